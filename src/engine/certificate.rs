@@ -1,0 +1,93 @@
+//! The certificate document (DESIGN §2): what was proven, how, and with which
+//! constants. It pins the job and the controller by SHA-256 so that
+//! `cbc-transfer verify` can recompute it from scratch.
+
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Verdict {
+    Certified,
+    NotCertified,
+}
+
+/// How a constant was obtained (DESIGN §1.5).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Provenance {
+    /// Closed form (quadratic barrier, linear map, product of norms).
+    Exact,
+    /// A sound upper bound by interval arithmetic with subdivision.
+    Derived,
+    /// Given by the user, not refuted by sampled difference quotients.
+    Declared,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Constant {
+    pub value: f64,
+    pub provenance: Provenance,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Bounds {
+    pub paper: f64,
+    pub mismatch: f64,
+    /// `None` when the local pass was not run (method `paper` or `mismatch`
+    /// already certified, or an earlier stage stopped).
+    pub local: Option<f64>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Cells {
+    /// Cells of the ε grid over the state set.
+    pub total: u64,
+    /// Cells that may meet the region `R`.
+    pub relevant: u64,
+    /// Boxes split below cell size by the local pass.
+    pub refined: u64,
+    /// Boxes the local pass evaluated (blocks, cells and sub-cells).
+    pub boxes_evaluated: u64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WorstCell {
+    pub lower: Vec<f64>,
+    pub upper: Vec<f64>,
+    /// The cell's bound on `‖d‖` (times nothing: multiply by `L_B` for the barrier).
+    pub delta: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct NextStates {
+    pub inside_state_set: bool,
+    pub method: String,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Certificate {
+    pub verdict: Verdict,
+    pub method: String,
+    pub condition: serde_json::Value,
+    pub eta: f64,
+    /// `L_B · max δ` of the deciding method.
+    pub bound: f64,
+    /// `η − bound`; certified only if positive.
+    pub margin: f64,
+    pub bounds: Bounds,
+    #[serde(rename = "E")]
+    pub e: f64,
+    pub eps: f64,
+    pub cells: Cells,
+    pub lipschitz: serde_json::Map<String, serde_json::Value>,
+    pub source_check: serde_json::Value,
+    pub next_states: NextStates,
+    pub worst_cell: Option<WorstCell>,
+    /// Relative widening applied to f64 results to cover rounding.
+    pub rounding: String,
+    pub reason: Option<String>,
+    pub training: serde_json::Value,
+    pub controller_sha256: String,
+    pub job_sha256: String,
+    pub version: String,
+}

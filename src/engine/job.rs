@@ -1,0 +1,689 @@
+//! Validation of a job document: every problem at once, each with its JSON
+//! pointer, then the typed [`Job`] the rest of the engine works on.
+
+use serde::de::DeserializeOwned;
+use serde_json::Value;
+use sha2::{Digest, Sha256};
+
+use crate::engine::sets::{BoxN, UnsafeSet};
+use crate::engine::spec::*;
+
+/// One thing wrong with a job document, located by a JSON pointer.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct Problem {
+    pub path: String,
+    pub message: String,
+}
+
+impl std::fmt::Display for Problem {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let path = if self.path.is_empty() {
+            "/"
+        } else {
+            &self.path
+        };
+        write!(f, "{path}: {}", self.message)
+    }
+}
+
+/// `"3 problems: /eps: …; /barrier/P: …"`.
+pub fn summarize(problems: &[Problem]) -> String {
+    let list: Vec<String> = problems.iter().map(|p| p.to_string()).collect();
+    format!(
+        "{} problem{}: {}",
+        problems.len(),
+        if problems.len() == 1 { "" } else { "s" },
+        list.join("; ")
+    )
+}
+
+/// Resource limits a caller imposes on jobs.
+#[derive(Debug, Clone)]
+pub struct Limits {
+    /// Largest number of grid cells (of the ε grid and of the source-check grid).
+    pub max_cells: u64,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits {
+            max_cells: 2_000_000_000,
+        }
+    }
+}
+
+/// A validated job: the document with defaults filled in, and its sets.
+#[derive(Debug, Clone)]
+pub struct Job {
+    pub spec: JobSpec,
+    pub n: usize,
+    pub m_source: usize,
+    pub m_target: usize,
+    pub state: BoxN,
+    pub initial: Vec<BoxN>,
+    pub unsafe_set: UnsafeSet,
+    pub source_input: BoxN,
+    pub target_input: BoxN,
+    sha256: String,
+}
+
+struct Collector {
+    problems: Vec<Problem>,
+}
+
+impl Collector {
+    fn push(&mut self, path: impl Into<String>, message: impl Into<String>) {
+        self.problems.push(Problem {
+            path: path.into(),
+            message: message.into(),
+        });
+    }
+
+    /// Deserialize one section, recording a type error with its full path.
+    fn section<T: DeserializeOwned>(
+        &mut self,
+        doc: &Value,
+        key: &str,
+        required: bool,
+    ) -> Option<T> {
+        match doc.get(key) {
+            None | Some(Value::Null) => {
+                if required {
+                    self.push(format!("/{key}"), "is required");
+                }
+                None
+            }
+            Some(v) => match serde_path_to_error::deserialize::<_, T>(v) {
+                Ok(t) => Some(t),
+                Err(e) => {
+                    let mut path = format!("/{key}");
+                    for seg in e.path().iter() {
+                        use serde_path_to_error::Segment;
+                        match seg {
+                            Segment::Seq { index } => path.push_str(&format!("/{index}")),
+                            Segment::Map { key } => path.push_str(&format!("/{key}")),
+                            Segment::Enum { variant } => path.push_str(&format!("/{variant}")),
+                            Segment::Unknown => path.push_str("/?"),
+                        }
+                    }
+                    self.push(path, e.into_inner().to_string());
+                    None
+                }
+            },
+        }
+    }
+}
+
+const SECTIONS: &[&str] = &[
+    "name",
+    "state_set",
+    "initial_set",
+    "unsafe_set",
+    "source",
+    "target",
+    "barrier",
+    "eps",
+    "source_check",
+    "network",
+    "training",
+    "certification",
+];
+
+impl Job {
+    /// Validate a whole document. On failure, every problem found is returned.
+    pub fn from_json(doc: &Value, limits: &Limits) -> Result<Job, Vec<Problem>> {
+        let mut c = Collector {
+            problems: Vec::new(),
+        };
+        let Some(obj) = doc.as_object() else {
+            c.push("", "a job document must be a JSON object");
+            return Err(c.problems);
+        };
+        for key in obj.keys() {
+            if !SECTIONS.contains(&key.as_str()) {
+                c.push(
+                    format!("/{key}"),
+                    format!("unknown field; expected one of {}", SECTIONS.join(", ")),
+                );
+            }
+        }
+        let name: Option<String> = c.section(doc, "name", true);
+        let state_set: Option<BoxSpec> = c.section(doc, "state_set", true);
+        let initial_set: Option<BoxUnionSpec> = c.section(doc, "initial_set", true);
+        let unsafe_set: Option<UnsafeSpec> = c.section(doc, "unsafe_set", true);
+        let source: Option<SourceSpec> = c.section(doc, "source", true);
+        let target: Option<TargetSpec> = c.section(doc, "target", true);
+        let barrier: Option<BarrierSpec> = c.section(doc, "barrier", true);
+        let eps: Option<f64> = c.section(doc, "eps", true);
+        let source_check: Option<SourceCheckSpec> = c.section(doc, "source_check", false);
+        let network: Option<NetworkSpec> = c.section(doc, "network", false);
+        let training: Option<TrainingSpec> = c.section(doc, "training", false);
+        let certification: Option<CertificationSpec> = c.section(doc, "certification", false);
+
+        let (
+            Some(name),
+            Some(state_set),
+            Some(initial_set),
+            Some(unsafe_set),
+            Some(source),
+            Some(target),
+            Some(barrier),
+            Some(eps),
+        ) = (
+            name,
+            state_set,
+            initial_set,
+            unsafe_set,
+            source,
+            target,
+            barrier,
+            eps,
+        )
+        else {
+            return Err(c.problems);
+        };
+        if !c.problems.is_empty() {
+            return Err(c.problems);
+        }
+        let spec = JobSpec {
+            name,
+            state_set,
+            initial_set,
+            unsafe_set,
+            source,
+            target,
+            barrier,
+            eps,
+            source_check,
+            network: network.unwrap_or_default(),
+            training: training.unwrap_or_default(),
+            certification: certification.unwrap_or_default(),
+        };
+        let job = check_spec(spec, limits, &mut c);
+        match job {
+            Some(job) if c.problems.is_empty() => Ok(job),
+            _ => Err(c.problems),
+        }
+    }
+
+    /// SHA-256 of the canonical JSON of the normalised document (defaults filled in).
+    pub fn sha256(&self) -> &str {
+        &self.sha256
+    }
+
+    /// The ε used by the source check's grid.
+    pub fn source_eps(&self) -> f64 {
+        self.spec
+            .source_check
+            .as_ref()
+            .map(|s| s.eps)
+            .unwrap_or(self.spec.eps)
+    }
+
+    /// Number of cells of the grid with step `eps` over the state set.
+    pub fn cells_for(&self, eps: f64) -> f64 {
+        grid_cells(&self.state, eps)
+    }
+}
+
+fn grid_cells(state: &BoxN, eps: f64) -> f64 {
+    state
+        .widths()
+        .iter()
+        .map(|w| (w / eps).ceil().max(1.0))
+        .product()
+}
+
+fn check_box(c: &mut Collector, path: &str, b: &BoxSpec, n: Option<usize>) -> Option<BoxN> {
+    let mut ok = true;
+    if b.lower.len() != b.upper.len() {
+        c.push(
+            path,
+            format!(
+                "lower has {} entries, upper has {}",
+                b.lower.len(),
+                b.upper.len()
+            ),
+        );
+        return None;
+    }
+    if let Some(n) = n {
+        if b.lower.len() != n {
+            c.push(
+                path,
+                format!("has dimension {}, expected {n}", b.lower.len()),
+            );
+            ok = false;
+        }
+    }
+    if b.lower.is_empty() {
+        c.push(path, "a box needs at least one dimension");
+        ok = false;
+    }
+    for (j, (l, u)) in b.lower.iter().zip(&b.upper).enumerate() {
+        if !l.is_finite() || !u.is_finite() {
+            c.push(format!("{path}/lower/{j}"), "bounds must be finite");
+            ok = false;
+        } else if l > u {
+            c.push(
+                format!("{path}/lower/{j}"),
+                format!("lower {l} is greater than upper {u}"),
+            );
+            ok = false;
+        }
+    }
+    ok.then(|| BoxN::new(b.lower.clone(), b.upper.clone()))
+}
+
+fn check_matrix(c: &mut Collector, path: &str, m: &[Vec<f64>], rows: usize, cols: usize) -> bool {
+    let mut ok = true;
+    if m.len() != rows {
+        c.push(path, format!("has {} rows, expected {rows}", m.len()));
+        ok = false;
+    }
+    for (i, row) in m.iter().enumerate() {
+        if row.len() != cols {
+            c.push(
+                format!("{path}/{i}"),
+                format!("has {} entries, expected {cols}", row.len()),
+            );
+            ok = false;
+        }
+        if row.iter().any(|v| !v.is_finite()) {
+            c.push(format!("{path}/{i}"), "entries must be finite");
+            ok = false;
+        }
+    }
+    ok
+}
+
+/// Input dimension a dynamics section implies, or `None` when it cannot be told.
+fn dynamics_input_dim(d: &DynamicsSpec) -> Option<usize> {
+    if let Some(lin) = &d.linear {
+        return lin.b.first().map(|r| r.len());
+    }
+    None
+}
+
+fn check_dynamics(c: &mut Collector, path: &str, d: &DynamicsSpec, n: usize, m: usize) {
+    match (&d.expressions, &d.linear) {
+        (Some(_), Some(_)) => c.push(path, "give either `expressions` or `linear`, not both"),
+        (None, None) => c.push(path, "needs `expressions` or `linear`"),
+        (Some(exprs), None) => {
+            if exprs.len() != n {
+                c.push(
+                    format!("{path}/expressions"),
+                    format!(
+                        "has {} expressions, the state has dimension {n}",
+                        exprs.len()
+                    ),
+                );
+            }
+            for (k, v) in &d.params {
+                if !v.is_finite() {
+                    c.push(format!("{path}/params/{k}"), "must be finite");
+                }
+                if is_reserved_name(k, n, m) {
+                    c.push(
+                        format!("{path}/params/{k}"),
+                        "a parameter may not be named like a variable, a function or `pi`",
+                    );
+                }
+            }
+        }
+        (None, Some(lin)) => {
+            if !d.params.is_empty() {
+                c.push(
+                    format!("{path}/params"),
+                    "params apply to `expressions` only",
+                );
+            }
+            check_matrix(c, &format!("{path}/linear/A"), &lin.a, n, n);
+            check_matrix(c, &format!("{path}/linear/B"), &lin.b, n, m);
+        }
+    }
+}
+
+/// Names that variables and functions own in expressions.
+pub fn is_reserved_name(name: &str, n: usize, m: usize) -> bool {
+    const FUNCTIONS: &[&str] = &[
+        "sin", "cos", "tan", "exp", "log", "sqrt", "abs", "tanh", "atan", "min", "max", "pi",
+    ];
+    if FUNCTIONS.contains(&name) {
+        return true;
+    }
+    let var = |prefix: &str, count: usize| {
+        name.strip_prefix(prefix)
+            .and_then(|d| d.parse::<usize>().ok())
+            .is_some_and(|i| (1..=count).contains(&i))
+    };
+    var("x", n) || var("u", m)
+}
+
+fn check_lipschitz(c: &mut Collector, path: &str, l: &Option<SystemLipschitzSpec>) {
+    if let Some(l) = l {
+        for (name, v) in [("x", l.x), ("u", l.u)] {
+            if let Some(v) = v {
+                if !(v.is_finite() && v >= 0.0) {
+                    c.push(format!("{path}/{name}"), "must be a finite number >= 0");
+                }
+            }
+        }
+    }
+}
+
+fn check_positive_definite(c: &mut Collector, path: &str, p: &[Vec<f64>], n: usize) {
+    let mut asym = None;
+    for i in 0..n {
+        for j in 0..i {
+            let (a, b) = (p[i][j], p[j][i]);
+            if (a - b).abs() > 1e-12 * (1.0 + a.abs().max(b.abs())) {
+                asym = Some((i, j));
+            }
+        }
+    }
+    if let Some((i, j)) = asym {
+        c.push(
+            format!("{path}/{i}/{j}"),
+            format!(
+                "P must be symmetric: P[{i}][{j}] = {} but P[{j}][{i}] = {}",
+                p[i][j], p[j][i]
+            ),
+        );
+        return;
+    }
+    let m = nalgebra::DMatrix::from_fn(n, n, |i, j| p[i][j]);
+    if m.cholesky().is_none() {
+        c.push(
+            path,
+            "P must be positive definite (its Cholesky factorisation fails)",
+        );
+    }
+}
+
+fn check_spec(spec: JobSpec, limits: &Limits, c: &mut Collector) -> Option<Job> {
+    if spec.name.trim().is_empty() {
+        c.push("/name", "must not be empty");
+    }
+    let state = check_box(c, "/state_set", &spec.state_set, None)?;
+    let n = state.dim();
+    let mut initial = Vec::new();
+    if spec.initial_set.boxes.is_empty() {
+        c.push("/initial_set/boxes", "needs at least one box");
+    }
+    for (i, b) in spec.initial_set.boxes.iter().enumerate() {
+        let path = format!("/initial_set/boxes/{i}");
+        if let Some(b) = check_box(c, &path, b, Some(n)) {
+            if !state.contains_box(&b) {
+                c.push(path, "the initial set must lie inside the state set");
+            }
+            initial.push(b);
+        }
+    }
+    let unsafe_set = match (&spec.unsafe_set.boxes, &spec.unsafe_set.outside) {
+        (Some(_), Some(_)) | (None, None) => {
+            c.push("/unsafe_set", "give exactly one of `boxes` or `outside`");
+            None
+        }
+        (Some(boxes), None) => {
+            if boxes.is_empty() {
+                c.push("/unsafe_set/boxes", "needs at least one box");
+            }
+            let mut out = Vec::new();
+            for (i, b) in boxes.iter().enumerate() {
+                let path = format!("/unsafe_set/boxes/{i}");
+                if let Some(b) = check_box(c, &path, b, Some(n)) {
+                    if !state.contains_box(&b) {
+                        c.push(path, "the unsafe set must lie inside the state set");
+                    }
+                    out.push(b);
+                }
+            }
+            Some(UnsafeSet::Boxes(out))
+        }
+        (None, Some(b)) => check_box(c, "/unsafe_set/outside", b, Some(n)).map(|b| {
+            if !state.contains_box(&b) {
+                c.push(
+                    "/unsafe_set/outside",
+                    "the box must lie inside the state set",
+                );
+            }
+            UnsafeSet::Outside(b)
+        }),
+    };
+    if let Some(u) = &unsafe_set {
+        for (i, b) in initial.iter().enumerate() {
+            let meets = match u {
+                UnsafeSet::Boxes(bs) => bs
+                    .iter()
+                    .any(|u| (0..n).all(|j| u.lo[j] <= b.hi[j] && b.lo[j] <= u.hi[j])),
+                UnsafeSet::Outside(inner) => {
+                    !inner.contains_box(b)
+                        || (0..n).any(|j| b.lo[j] <= inner.lo[j] || b.hi[j] >= inner.hi[j])
+                }
+            };
+            if meets {
+                c.push(
+                    format!("/initial_set/boxes/{i}"),
+                    "the initial set meets the unsafe set: no certificate can exist",
+                );
+            }
+        }
+    }
+
+    let source_input = check_box(c, "/source/input_set", &spec.source.input_set, None);
+    let target_input = check_box(c, "/target/input_set", &spec.target.input_set, None);
+    let m_source = source_input
+        .as_ref()
+        .map(|b| b.dim())
+        .or_else(|| dynamics_input_dim(&spec.source.dynamics))
+        .unwrap_or(0);
+    let m_target = target_input
+        .as_ref()
+        .map(|b| b.dim())
+        .or_else(|| dynamics_input_dim(&spec.target.dynamics))
+        .unwrap_or(0);
+    check_dynamics(c, "/source/dynamics", &spec.source.dynamics, n, m_source);
+    check_dynamics(c, "/target/dynamics", &spec.target.dynamics, n, m_target);
+    check_lipschitz(c, "/source/lipschitz", &spec.source.lipschitz);
+    check_lipschitz(c, "/target/lipschitz", &spec.target.lipschitz);
+
+    let ctl = &spec.source.controller;
+    let given = [
+        ctl.linear.is_some(),
+        ctl.expression.is_some(),
+        ctl.mlp.is_some(),
+    ]
+    .iter()
+    .filter(|b| **b)
+    .count();
+    if given != 1 {
+        c.push(
+            "/source/controller",
+            "give exactly one of `linear`, `expression` or `mlp`",
+        );
+    }
+    if let Some(lin) = &ctl.linear {
+        check_matrix(c, "/source/controller/linear/gain", &lin.gain, m_source, n);
+        if let Some(o) = &lin.offset {
+            if o.len() != m_source {
+                c.push(
+                    "/source/controller/linear/offset",
+                    format!(
+                        "has {} entries, the input has dimension {m_source}",
+                        o.len()
+                    ),
+                );
+            }
+        }
+    }
+    if let Some(e) = &ctl.expression {
+        if e.len() != m_source {
+            c.push(
+                "/source/controller/expression",
+                format!(
+                    "has {} expressions, the input has dimension {m_source}",
+                    e.len()
+                ),
+            );
+        }
+    }
+    if let Some(w) = &ctl.mlp {
+        for p in w.problems() {
+            c.push(format!("/source/controller/mlp{}", p.path), p.message);
+        }
+        if w.input_dim != n || w.output_dim != m_source {
+            c.push(
+                "/source/controller/mlp",
+                format!(
+                    "maps R^{} to R^{}, expected R^{n} to R^{m_source}",
+                    w.input_dim, w.output_dim
+                ),
+            );
+        }
+    }
+    if let Some(l) = ctl.lipschitz {
+        if !(l.is_finite() && l >= 0.0) {
+            c.push(
+                "/source/controller/lipschitz",
+                "must be a finite number >= 0",
+            );
+        }
+    }
+
+    let bar = &spec.barrier;
+    let given = [
+        bar.quadratic.is_some(),
+        bar.expression.is_some(),
+        bar.mlp.is_some(),
+    ]
+    .iter()
+    .filter(|b| **b)
+    .count();
+    if given != 1 {
+        c.push(
+            "/barrier",
+            "give exactly one of `quadratic`, `expression` or `mlp`",
+        );
+    }
+    if let Some(q) = &bar.quadratic {
+        if check_matrix(c, "/barrier/quadratic/P", &q.p, n, n) {
+            check_positive_definite(c, "/barrier/quadratic/P", &q.p, n);
+        }
+        if !(q.r.is_finite() && q.r > 0.0) {
+            c.push("/barrier/quadratic/r", "must be a finite number > 0");
+        }
+        if let Some(center) = &q.center {
+            if center.len() != n || center.iter().any(|v| !v.is_finite()) {
+                c.push(
+                    "/barrier/quadratic/center",
+                    format!("must be {n} finite numbers"),
+                );
+            }
+        }
+    }
+    if let Some(w) = &bar.mlp {
+        for p in w.problems() {
+            c.push(format!("/barrier/mlp{}", p.path), p.message);
+        }
+        if w.input_dim != n || w.output_dim != 1 {
+            c.push(
+                "/barrier/mlp",
+                format!(
+                    "maps R^{} to R^{}, expected R^{n} to R",
+                    w.input_dim, w.output_dim
+                ),
+            );
+        }
+    }
+    if !(bar.eta.is_finite() && bar.eta > 0.0) {
+        c.push("/barrier/eta", "must be a finite number > 0");
+    }
+    if let ConditionSpec::Contraction(k) = bar.condition {
+        if !(0.0..=1.0).contains(&k.gamma) {
+            c.push("/barrier/condition/contraction/gamma", "must lie in [0, 1]");
+        }
+    }
+    if let Some(l) = bar.lipschitz {
+        if !(l.is_finite() && l > 0.0) {
+            c.push("/barrier/lipschitz", "must be a finite number > 0");
+        }
+    }
+
+    if !(spec.eps.is_finite() && spec.eps > 0.0) {
+        c.push("/eps", "must be a finite number > 0");
+    } else {
+        let cells = grid_cells(&state, spec.eps);
+        if cells > limits.max_cells as f64 {
+            c.push(
+                "/eps",
+                format!(
+                    "eps = {} implies {cells:.3e} cells, more than the limit of {}",
+                    spec.eps, limits.max_cells
+                ),
+            );
+        }
+    }
+    if let Some(sc) = &spec.source_check {
+        if !(sc.eps.is_finite() && sc.eps > 0.0) {
+            c.push("/source_check/eps", "must be a finite number > 0");
+        } else {
+            let cells = grid_cells(&state, sc.eps);
+            if cells > limits.max_cells as f64 {
+                c.push(
+                    "/source_check/eps",
+                    format!(
+                        "eps = {} implies {cells:.3e} cells, more than the limit of {}",
+                        sc.eps, limits.max_cells
+                    ),
+                );
+            }
+        }
+    }
+    if spec.network.hidden.is_empty() || spec.network.hidden.iter().any(|h| *h == 0 || *h > 4096) {
+        c.push(
+            "/network/hidden",
+            "needs at least one hidden layer, each of 1..=4096 neurons",
+        );
+    }
+    let t = &spec.training;
+    if t.max_iterations == 0 {
+        c.push("/training/max_iterations", "must be at least 1");
+    }
+    if !(t.learning_rate.is_finite() && t.learning_rate > 0.0) {
+        c.push("/training/learning_rate", "must be a finite number > 0");
+    }
+    if t.batch_size == 0 || t.batch_size > 1 << 20 {
+        c.push("/training/batch_size", "must be in 1..=1048576");
+    }
+    if t.check_every == 0 {
+        c.push("/training/check_every", "must be at least 1");
+    }
+    if !(t.time_limit_s.is_finite() && t.time_limit_s > 0.0) {
+        c.push("/training/time_limit_s", "must be a finite number > 0");
+    }
+    if spec.certification.max_depth > 12 {
+        c.push("/certification/max_depth", "must be at most 12");
+    }
+
+    let unsafe_set = unsafe_set?;
+    let source_input = source_input?;
+    let target_input = target_input?;
+    if !c.problems.is_empty() {
+        return None;
+    }
+    let canonical = serde_json::to_vec(&spec).expect("spec serialises");
+    let sha256 = hex::encode(Sha256::digest(&canonical));
+    Some(Job {
+        spec,
+        n,
+        m_source,
+        m_target,
+        state,
+        initial,
+        unsafe_set,
+        source_input,
+        target_input,
+        sha256,
+    })
+}

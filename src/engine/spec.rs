@@ -1,0 +1,265 @@
+//! The job document of DESIGN §2 as serde types: exactly what a user writes.
+//!
+//! These types only describe shape; [`crate::engine::job::Job::from_json`]
+//! turns a document into a validated [`crate::engine::job::Job`], reporting
+//! every problem with its JSON path.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+use crate::engine::mlp::MlpWeights;
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct BoxSpec {
+    pub lower: Vec<f64>,
+    pub upper: Vec<f64>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct BoxUnionSpec {
+    pub boxes: Vec<BoxSpec>,
+}
+
+/// `{boxes: [...]}` or `{outside: box}` (the state set minus the box's interior).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct UnsafeSpec {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub boxes: Option<Vec<BoxSpec>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub outside: Option<BoxSpec>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct LinearDynamicsSpec {
+    #[serde(rename = "A")]
+    pub a: Vec<Vec<f64>>,
+    #[serde(rename = "B")]
+    pub b: Vec<Vec<f64>>,
+}
+
+/// Exactly one of `expressions` (with `params`) or `linear`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct DynamicsSpec {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub expressions: Option<Vec<String>>,
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub params: BTreeMap<String, f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub linear: Option<LinearDynamicsSpec>,
+}
+
+/// Declared Lipschitz constants of a system (inf-norm), checked by sampling.
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SystemLipschitzSpec {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub x: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub u: Option<f64>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct LinearControllerSpec {
+    pub gain: Vec<Vec<f64>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub offset: Option<Vec<f64>>,
+}
+
+/// Exactly one of `linear`, `expression` (one expression per input, in
+/// `x1..xn` and `params`), `mlp`. Outputs are saturated to the input set.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ControllerSpec {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub linear: Option<LinearControllerSpec>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub expression: Option<Vec<String>>,
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub params: BTreeMap<String, f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mlp: Option<MlpWeights>,
+    /// Declared Lipschitz constant of the controller.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lipschitz: Option<f64>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SourceSpec {
+    pub dynamics: DynamicsSpec,
+    pub input_set: BoxSpec,
+    pub controller: ControllerSpec,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lipschitz: Option<SystemLipschitzSpec>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct TargetSpec {
+    pub dynamics: DynamicsSpec,
+    pub input_set: BoxSpec,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lipschitz: Option<SystemLipschitzSpec>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct QuadraticSpec {
+    #[serde(rename = "P")]
+    pub p: Vec<Vec<f64>>,
+    pub r: f64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub center: Option<Vec<f64>>,
+}
+
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum RegionSpec {
+    Sublevel,
+    StateSet,
+}
+
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ContractionSpec {
+    pub gamma: f64,
+    pub region: RegionSpec,
+}
+
+/// `"decrease"`, `"invariance"` or `{"contraction": {gamma, region}}` (DESIGN §1.1).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
+#[serde(rename_all = "snake_case")]
+pub enum ConditionSpec {
+    Decrease,
+    Invariance,
+    Contraction(ContractionSpec),
+}
+
+impl Default for ConditionSpec {
+    fn default() -> Self {
+        ConditionSpec::Invariance
+    }
+}
+
+/// Exactly one of `quadratic`, `expression` (in `x1..xn` and `params`), `mlp`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct BarrierSpec {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub quadratic: Option<QuadraticSpec>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub expression: Option<String>,
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub params: BTreeMap<String, f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mlp: Option<MlpWeights>,
+    pub eta: f64,
+    #[serde(default)]
+    pub condition: ConditionSpec,
+    /// Declared Lipschitz constant of the barrier.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lipschitz: Option<f64>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SourceCheckSpec {
+    pub eps: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct NetworkSpec {
+    #[serde(default = "NetworkSpec::default_hidden")]
+    pub hidden: Vec<usize>,
+}
+
+impl NetworkSpec {
+    fn default_hidden() -> Vec<usize> {
+        vec![64, 64]
+    }
+}
+
+impl Default for NetworkSpec {
+    fn default() -> Self {
+        NetworkSpec {
+            hidden: Self::default_hidden(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainingSpec {
+    pub max_iterations: u64,
+    pub learning_rate: f64,
+    pub batch_size: usize,
+    pub seed: u64,
+    pub check_every: u64,
+    pub time_limit_s: f64,
+}
+
+impl Default for TrainingSpec {
+    fn default() -> Self {
+        TrainingSpec {
+            max_iterations: 20_000,
+            learning_rate: 1e-3,
+            batch_size: 1024,
+            seed: 0,
+            check_every: 500,
+            time_limit_s: 600.0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum MethodSpec {
+    Paper,
+    Mismatch,
+    Local,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct CertificationSpec {
+    pub method: MethodSpec,
+    pub max_depth: u32,
+}
+
+impl Default for CertificationSpec {
+    fn default() -> Self {
+        CertificationSpec {
+            method: MethodSpec::Local,
+            max_depth: 4,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct JobSpec {
+    pub name: String,
+    pub state_set: BoxSpec,
+    pub initial_set: BoxUnionSpec,
+    pub unsafe_set: UnsafeSpec,
+    pub source: SourceSpec,
+    pub target: TargetSpec,
+    pub barrier: BarrierSpec,
+    pub eps: f64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub source_check: Option<SourceCheckSpec>,
+    #[serde(default)]
+    pub network: NetworkSpec,
+    #[serde(default)]
+    pub training: TrainingSpec,
+    #[serde(default)]
+    pub certification: CertificationSpec,
+}
