@@ -244,3 +244,429 @@ impl Mlp {
             * (1.0 + 1e-12)
     }
 }
+
+fn dgemm(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f64],
+    (rsa, csa): (isize, isize),
+    b: &[f64],
+    (rsb, csb): (isize, isize),
+    beta: f64,
+    c: &mut [f64],
+) {
+    debug_assert!(c.len() >= m * n);
+    // SAFETY: the strides describe matrices inside the given slices (the
+    // callers size them from the layer shapes), and `c` aliases neither input.
+    unsafe {
+        matrixmultiply::dgemm(
+            m,
+            k,
+            n,
+            1.0,
+            a.as_ptr(),
+            rsa,
+            csa,
+            b.as_ptr(),
+            rsb,
+            csb,
+            beta,
+            c.as_mut_ptr(),
+            n as isize,
+            1,
+        );
+    }
+}
+
+/// Error factor of a rounded dot product of `k` terms: `γ_k = k·u/(1 − k·u)`
+/// with `u = 2⁻⁵³`, taken for `k + 2` terms and enlarged by 1 % to absorb the
+/// rounding of the bound itself.
+fn gamma(k: usize) -> f64 {
+    let ku = (k + 2) as f64 * f64::EPSILON * 0.5;
+    1.01 * ku / (1.0 - ku)
+}
+
+/// The derivative of a piecewise-linear unit over an interval of its input:
+/// exactly 1, exactly 0, or anything in `[0, 1]`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Slope {
+    Zero,
+    One,
+    Unknown,
+}
+
+/// Reused buffers of [`Mlp::enclose_batch`].
+#[derive(Debug, Default)]
+pub struct EncloseWs {
+    mid: Vec<f64>,
+    rad: Vec<f64>,
+    zmid: Vec<f64>,
+    zrad: Vec<f64>,
+    slopes: Vec<Vec<Slope>>,
+    gmid: Vec<f64>,
+    grad: Vec<f64>,
+    gmid2: Vec<f64>,
+    grad2: Vec<f64>,
+    colmax: Vec<f64>,
+    /// Output enclosure, `m × batch`: lower and upper ends.
+    pub out_lo: Vec<f64>,
+    pub out_hi: Vec<f64>,
+    /// Jacobian enclosure, `(batch·m) × n` row-major: midpoints and radii.
+    pub jac_mid: Vec<f64>,
+    pub jac_rad: Vec<f64>,
+}
+
+impl Mlp {
+    /// Exact-as-f64 forward pass of a batch: `xs` is `n × batch` (one row per
+    /// coordinate), `out` is `m × batch`.
+    pub fn eval_batch(
+        &self,
+        xs: &[f64],
+        batch: usize,
+        a: &mut Vec<f64>,
+        z: &mut Vec<f64>,
+        out: &mut [f64],
+    ) {
+        a.clear();
+        a.extend_from_slice(&xs[..self.input_dim() * batch]);
+        let last = self.layers.len() - 1;
+        for (l, layer) in self.layers.iter().enumerate() {
+            z.resize(layer.rows * batch, 0.0);
+            for r in 0..layer.rows {
+                z[r * batch..(r + 1) * batch].fill(layer.b[r]);
+            }
+            dgemm(
+                layer.rows,
+                layer.cols,
+                batch,
+                &layer.w,
+                (layer.cols as isize, 1),
+                a,
+                (batch as isize, 1),
+                1.0,
+                z,
+            );
+            if l < last {
+                z.iter_mut().for_each(|v| *v = v.max(0.0));
+                std::mem::swap(a, z);
+            }
+        }
+        for j in 0..self.output_dim() {
+            for b in 0..batch {
+                out[j * batch + b] = z[j * batch + b].clamp(self.lower[j], self.upper[j]);
+            }
+        }
+    }
+
+    /// Sound enclosures of the outputs and of the (Clarke) Jacobian over a
+    /// batch of boxes `centers ± radii` (each `n × batch`), in midpoint–radius
+    /// arithmetic on dgemm with the rounding error of every product bounded
+    /// by [`gamma`]. A ReLU or clamp whose input interval straddles its kink
+    /// has slope `[0, 1]`.
+    pub fn enclose_batch(&self, centers: &[f64], radii: &[f64], batch: usize, ws: &mut EncloseWs) {
+        let n = self.input_dim();
+        let m = self.output_dim();
+        let layers = self.layers.len();
+        ws.mid.clear();
+        ws.mid.extend_from_slice(&centers[..n * batch]);
+        ws.rad.clear();
+        ws.rad.extend_from_slice(&radii[..n * batch]);
+        ws.slopes.resize_with(layers, Vec::new);
+        for (l, layer) in self.layers.iter().enumerate() {
+            let (rows, cols) = (layer.rows, layer.cols);
+            let g = gamma(cols);
+            // Per box: max |mid| over the layer input, for the rounding bound.
+            ws.colmax.clear();
+            ws.colmax.resize(batch, 0.0);
+            for j in 0..cols {
+                for b in 0..batch {
+                    ws.colmax[b] = ws.colmax[b].max(ws.mid[j * batch + b].abs());
+                }
+            }
+            ws.zmid.resize(rows * batch, 0.0);
+            ws.zrad.resize(rows * batch, 0.0);
+            for r in 0..rows {
+                ws.zmid[r * batch..(r + 1) * batch].fill(layer.b[r]);
+            }
+            dgemm(
+                rows,
+                cols,
+                batch,
+                &layer.w,
+                (cols as isize, 1),
+                &ws.mid,
+                (batch as isize, 1),
+                1.0,
+                &mut ws.zmid,
+            );
+            let abs_w: Vec<f64> = layer.w.iter().map(|v| v.abs()).collect();
+            dgemm(
+                rows,
+                cols,
+                batch,
+                &abs_w,
+                (cols as isize, 1),
+                &ws.rad,
+                (batch as isize, 1),
+                0.0,
+                &mut ws.zrad,
+            );
+            let slopes = &mut ws.slopes[l];
+            slopes.clear();
+            ws.mid.resize(rows * batch, 0.0);
+            ws.rad.resize(rows * batch, 0.0);
+            let is_last = l + 1 == layers;
+            if is_last {
+                ws.out_lo.resize(m * batch, 0.0);
+                ws.out_hi.resize(m * batch, 0.0);
+            }
+            for r in 0..rows {
+                let row_sum: f64 = abs_w[r * cols..(r + 1) * cols].iter().sum();
+                for b in 0..batch {
+                    let i = r * batch + b;
+                    let err = g * (row_sum * ws.colmax[b] + layer.b[r].abs() + ws.zrad[i]);
+                    let rad = (ws.zrad[i] + err).next_up();
+                    let lo = (ws.zmid[i] - rad).next_down();
+                    let hi = (ws.zmid[i] + rad).next_up();
+                    let (floor, ceil) = if is_last {
+                        (self.lower[r], self.upper[r])
+                    } else {
+                        (0.0, f64::INFINITY)
+                    };
+                    let slope = if lo >= floor && hi <= ceil {
+                        Slope::One
+                    } else if hi <= floor || lo >= ceil {
+                        Slope::Zero
+                    } else {
+                        Slope::Unknown
+                    };
+                    slopes.push(slope);
+                    let (vlo, vhi) = (lo.clamp(floor, ceil), hi.clamp(floor, ceil));
+                    if is_last {
+                        ws.out_lo[i] = vlo;
+                        ws.out_hi[i] = vhi;
+                    } else {
+                        let mid = 0.5 * vlo + 0.5 * vhi;
+                        ws.mid[i] = mid;
+                        ws.rad[i] = (vhi - mid).max(mid - vlo).next_up();
+                    }
+                }
+            }
+        }
+
+        // Jacobian, from the output side: G ← G · D_l · W_l, G stacked over boxes.
+        let last = &self.layers[layers - 1];
+        let h = last.cols;
+        ws.gmid.resize(batch * m * h, 0.0);
+        ws.grad.resize(batch * m * h, 0.0);
+        let out_slopes = &ws.slopes[layers - 1];
+        for b in 0..batch {
+            for i in 0..m {
+                let s = out_slopes[i * batch + b];
+                let row = (b * m + i) * h;
+                for j in 0..h {
+                    let w = last.w[i * h + j];
+                    let (gm, gr) = match s {
+                        Slope::One => (w, 0.0),
+                        Slope::Zero => (0.0, 0.0),
+                        Slope::Unknown => (0.5 * w, (0.5 * w.abs()).next_up()),
+                    };
+                    ws.gmid[row + j] = gm;
+                    ws.grad[row + j] = gr;
+                }
+            }
+        }
+        for l in (0..layers - 1).rev() {
+            let layer = &self.layers[l];
+            let (rows, cols) = (layer.rows, layer.cols);
+            let slopes = &ws.slopes[l];
+            // G · D_l: the hull of 0 and G where the slope is unknown.
+            for b in 0..batch {
+                for i in 0..m {
+                    let row = (b * m + i) * rows;
+                    for j in 0..rows {
+                        match slopes[j * batch + b] {
+                            Slope::One => {}
+                            Slope::Zero => {
+                                ws.gmid[row + j] = 0.0;
+                                ws.grad[row + j] = 0.0;
+                            }
+                            Slope::Unknown => {
+                                let lo = (ws.gmid[row + j] - ws.grad[row + j]).min(0.0);
+                                let hi = (ws.gmid[row + j] + ws.grad[row + j]).max(0.0);
+                                let mid = 0.5 * lo + 0.5 * hi;
+                                ws.gmid[row + j] = mid;
+                                ws.grad[row + j] = (hi - mid).max(mid - lo).next_up();
+                            }
+                        }
+                    }
+                }
+            }
+            let k = batch * m;
+            ws.gmid2.resize(k * cols, 0.0);
+            ws.grad2.resize(k * cols, 0.0);
+            dgemm(
+                k,
+                rows,
+                cols,
+                &ws.gmid,
+                (rows as isize, 1),
+                &layer.w,
+                (cols as isize, 1),
+                0.0,
+                &mut ws.gmid2,
+            );
+            let abs_w: Vec<f64> = layer.w.iter().map(|v| v.abs()).collect();
+            dgemm(
+                k,
+                rows,
+                cols,
+                &ws.grad,
+                (rows as isize, 1),
+                &abs_w,
+                (cols as isize, 1),
+                0.0,
+                &mut ws.grad2,
+            );
+            let g = gamma(rows);
+            let col_sums: Vec<f64> = (0..cols)
+                .map(|c| (0..rows).map(|r| abs_w[r * cols + c]).sum())
+                .collect();
+            for q in 0..k {
+                let gmax = ws.gmid[q * rows..(q + 1) * rows]
+                    .iter()
+                    .fold(0.0f64, |a, v| a.max(v.abs()));
+                for c in 0..cols {
+                    let i = q * cols + c;
+                    let err = g * (gmax * col_sums[c] + ws.grad2[i]);
+                    ws.grad2[i] = (ws.grad2[i] + err).next_up();
+                }
+            }
+            std::mem::swap(&mut ws.gmid, &mut ws.gmid2);
+            std::mem::swap(&mut ws.grad, &mut ws.grad2);
+        }
+        ws.jac_mid.clear();
+        ws.jac_mid.extend_from_slice(&ws.gmid[..batch * m * n]);
+        ws.jac_rad.clear();
+        ws.jac_rad.extend_from_slice(&ws.grad[..batch * m * n]);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+    use rand::{Rng, SeedableRng};
+
+    fn random_mlp(seed: u64, dims: &[usize]) -> Mlp {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let layers = dims
+            .windows(2)
+            .map(|w| Layer {
+                rows: w[1],
+                cols: w[0],
+                w: (0..w[0] * w[1])
+                    .map(|_| rng.random_range(-1.0..1.0))
+                    .collect(),
+                b: (0..w[1]).map(|_| rng.random_range(-0.5..0.5)).collect(),
+            })
+            .collect();
+        let m = *dims.last().unwrap();
+        Mlp {
+            layers,
+            lower: vec![-0.8; m],
+            upper: vec![0.8; m],
+        }
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(64))]
+        /// Interval Jacobians of random small networks enclose central
+        /// finite-difference Jacobians at random points of random cells.
+        #[test]
+        fn interval_jacobian_encloses_finite_differences(
+            seed in 0u64..1000,
+            cx in -1.0f64..1.0, cy in -1.0f64..1.0,
+            r in 0.001f64..0.3,
+            s in -1.0f64..1.0, t in -1.0f64..1.0,
+        ) {
+            let mlp = random_mlp(seed, &[2, 6, 5, 2]);
+            let mut ws = EncloseWs::default();
+            mlp.enclose_batch(&[cx, cy], &[r, r], 1, &mut ws);
+            let x = [cx + s * r * 0.9, cy + t * r * 0.9];
+            let y = mlp.eval(&x);
+            for i in 0..2 {
+                prop_assert!(ws.out_lo[i] <= y[i] && y[i] <= ws.out_hi[i]);
+            }
+            let h = 1e-7;
+            for j in 0..2 {
+                let (mut a, mut b) = (x, x);
+                a[j] += h;
+                b[j] -= h;
+                let (ya, yb) = (mlp.eval(&a), mlp.eval(&b));
+                for i in 0..2 {
+                    let fd = (ya[i] - yb[i]) / (2.0 * h);
+                    let (mid, rad) = (ws.jac_mid[i * 2 + j], ws.jac_rad[i * 2 + j]);
+                    // a finite difference across a kink is a convex
+                    // combination of one-sided slopes: still inside.
+                    prop_assert!((fd - mid).abs() <= rad + 1e-6 * (1.0 + fd.abs()),
+                        "d{i}/dx{j}: fd {fd} not in {mid} ± {rad}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn batch_evaluation_matches_single_points() {
+        let mlp = random_mlp(3, &[2, 8, 8, 1]);
+        let xs = [0.1, 0.5, -0.3, 0.9, -0.7, 0.2];
+        let mut out = vec![0.0; 3];
+        mlp.eval_batch(&xs, 3, &mut Vec::new(), &mut Vec::new(), &mut out);
+        for b in 0..3 {
+            let y = mlp.eval(&[xs[b], xs[3 + b]]);
+            assert!((y[0] - out[b]).abs() < 1e-12);
+        }
+    }
+
+    /// The paper bounds a network's Lipschitz constant by the product of each
+    /// layer's largest weight. Sampling shows that is not an upper bound,
+    /// while the product of induced ∞-norms is.
+    #[test]
+    fn largest_weight_product_is_not_a_lipschitz_bound() {
+        let mlp = Mlp {
+            layers: vec![
+                Layer {
+                    rows: 2,
+                    cols: 2,
+                    w: vec![1.0, 1.0, 1.0, 1.0],
+                    b: vec![0.0, 0.0],
+                },
+                Layer {
+                    rows: 1,
+                    cols: 2,
+                    w: vec![1.0, 1.0],
+                    b: vec![0.0],
+                },
+            ],
+            lower: vec![f64::NEG_INFINITY],
+            upper: vec![f64::INFINITY],
+        };
+        let paper: f64 = mlp
+            .layers
+            .iter()
+            .map(|l| l.w.iter().fold(0.0f64, |a, w| a.max(w.abs())))
+            .product();
+        let mut sampled: f64 = 0.0;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        for _ in 0..1000 {
+            let a = [rng.random_range(0.0..1.0), rng.random_range(0.0..1.0)];
+            let b = [rng.random_range(0.0..1.0), rng.random_range(0.0..1.0)];
+            let num = (mlp.eval(&a)[0] - mlp.eval(&b)[0]).abs();
+            let den = (a[0] - b[0]).abs().max((a[1] - b[1]).abs());
+            sampled = sampled.max(num / den);
+        }
+        assert!(sampled > 1.5 * paper, "sampled {sampled} vs paper {paper}");
+        assert!(sampled <= mlp.lipschitz_inf());
+    }
+}

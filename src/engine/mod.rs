@@ -7,9 +7,12 @@
 //! CLI and the service call.
 
 pub mod certificate;
+pub mod grid;
 pub mod interval;
 pub mod job;
 pub mod mlp;
+pub mod network;
+pub mod quadratic;
 pub mod sets;
 pub mod spec;
 

@@ -1,0 +1,145 @@
+//! The ε grid over the state set (DESIGN §1.3), never materialised: a cell is
+//! an index, turned into its centre or box on demand, and work is spread over
+//! chunks of indices with rayon.
+
+use rayon::prelude::*;
+
+use crate::engine::sets::BoxN;
+
+#[derive(Debug, Clone)]
+pub struct Grid {
+    pub lo: Vec<f64>,
+    pub hi: Vec<f64>,
+    /// Side of a cell per dimension (`≤ ε`).
+    pub h: Vec<f64>,
+    pub counts: Vec<u64>,
+    total: u64,
+}
+
+/// Cells per rayon task: large enough to amortise scheduling, small enough
+/// to balance two cores.
+pub const CHUNK: u64 = 4096;
+
+impl Grid {
+    pub fn new(state: &BoxN, eps: f64) -> Grid {
+        let counts: Vec<u64> = state
+            .widths()
+            .iter()
+            .map(|w| ((w / eps).ceil() as u64).max(1))
+            .collect();
+        let h = state
+            .widths()
+            .iter()
+            .zip(&counts)
+            .map(|(w, c)| w / *c as f64)
+            .collect();
+        let total = counts.iter().product();
+        Grid {
+            lo: state.lo.clone(),
+            hi: state.hi.clone(),
+            h,
+            counts,
+            total,
+        }
+    }
+
+    pub fn dim(&self) -> usize {
+        self.counts.len()
+    }
+
+    pub fn total(&self) -> u64 {
+        self.total
+    }
+
+    /// Half-widths of a cell, enlarged by a relative 1e-12 so that the
+    /// closed cells cover the state set despite rounding of `lo + i·h`.
+    pub fn radius(&self) -> Vec<f64> {
+        self.h.iter().map(|h| 0.5 * h * (1.0 + 1e-12)).collect()
+    }
+
+    /// Multi-index of a cell, first coordinate fastest.
+    pub fn index(&self, mut k: u64, out: &mut [u64]) {
+        for (j, c) in self.counts.iter().enumerate() {
+            out[j] = k % c;
+            k /= c;
+        }
+    }
+
+    pub fn linear(&self, idx: &[u64]) -> u64 {
+        let mut k = 0;
+        for j in (0..self.dim()).rev() {
+            k = k * self.counts[j] + idx[j];
+        }
+        k
+    }
+
+    pub fn center_of(&self, idx: &[u64], out: &mut [f64]) {
+        for j in 0..self.dim() {
+            out[j] = self.lo[j] + (idx[j] as f64 + 0.5) * self.h[j];
+        }
+    }
+
+    pub fn center(&self, k: u64, out: &mut [f64]) {
+        let mut idx = vec![0; self.dim()];
+        self.index(k, &mut idx);
+        self.center_of(&idx, out);
+    }
+
+    /// The closed box of cells `idx_lo ..= idx_hi` (per dimension).
+    pub fn block(&self, idx_lo: &[u64], idx_hi: &[u64]) -> BoxN {
+        let n = self.dim();
+        let lo = (0..n)
+            .map(|j| self.lo[j] + idx_lo[j] as f64 * self.h[j])
+            .collect();
+        let hi = (0..n)
+            .map(|j| {
+                if idx_hi[j] + 1 == self.counts[j] {
+                    self.hi[j]
+                } else {
+                    self.lo[j] + (idx_hi[j] + 1) as f64 * self.h[j]
+                }
+            })
+            .collect();
+        BoxN::new(lo, hi)
+    }
+
+    pub fn cell(&self, k: u64) -> BoxN {
+        let mut idx = vec![0; self.dim()];
+        self.index(k, &mut idx);
+        self.block(&idx, &idx)
+    }
+
+    /// Apply `f` to consecutive index ranges in parallel and collect the results.
+    pub fn par_chunks<R: Send>(&self, f: impl Fn(std::ops::Range<u64>) -> R + Sync) -> Vec<R> {
+        let chunks = self.total.div_ceil(CHUNK);
+        (0..chunks)
+            .into_par_iter()
+            .map(|c| f(c * CHUNK..((c + 1) * CHUNK).min(self.total)))
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cells_cover_the_box_and_centres_are_within_half_a_step() {
+        let g = Grid::new(&BoxN::new(vec![-1.0, 0.0], vec![1.0, 0.5]), 0.3);
+        assert_eq!(g.counts, vec![7, 2]);
+        assert_eq!(g.total(), 14);
+        assert!(g.h.iter().all(|h| *h <= 0.3));
+        let mut c = [0.0; 2];
+        for k in 0..g.total() {
+            g.center(k, &mut c);
+            let cell = g.cell(k);
+            assert!(cell.contains(&c));
+            let mut idx = [0; 2];
+            g.index(k, &mut idx);
+            assert_eq!(g.linear(&idx), k);
+        }
+        assert_eq!(g.cell(13).hi, vec![1.0, 0.5]);
+        let sizes: u64 = g.par_chunks(|r| r.end - r.start).iter().sum();
+        assert_eq!(sizes, 14);
+    }
+}

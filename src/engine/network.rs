@@ -1,0 +1,388 @@
+//! The trainable controller network `k̂` in f32: batched forward and backward
+//! passes on `matrixmultiply`'s sgemm, Adam, seeded initialisation, and the
+//! export to the exact f64 [`Mlp`] that is certified and served.
+//!
+//! Inputs are normalised to `[-1, 1]` and outputs scaled from `[-1, 1]` to the
+//! input set `Û` inside the network; the export folds both into the first and
+//! last layers, so the exported weights are the plain `clamp(W_L σ(…) + b_L)`.
+
+use rand::Rng;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::engine::mlp::{Layer, Mlp};
+use crate::engine::sets::BoxN;
+
+#[derive(Debug, Clone)]
+pub struct Network {
+    /// Layer widths `[n, h_1, …, h_k, m]`.
+    pub dims: Vec<usize>,
+    /// All weights and biases, layer by layer (`W` row-major, then `b`).
+    pub params: Vec<f32>,
+    in_center: Vec<f32>,
+    in_scale: Vec<f32>,
+    out_center: Vec<f32>,
+    out_scale: Vec<f32>,
+    out_lo: Vec<f32>,
+    out_hi: Vec<f32>,
+}
+
+/// Buffers of one forward/backward pass, reused across iterations.
+#[derive(Debug, Default)]
+pub struct Workspace {
+    /// Pre-activations per layer, `width × batch`.
+    z: Vec<Vec<f32>>,
+    /// Activations per layer (index 0 is the normalised input).
+    a: Vec<Vec<f32>>,
+    dz: Vec<f32>,
+    da: Vec<f32>,
+    pub grad: Vec<f32>,
+}
+
+fn sgemm(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f32],
+    (rsa, csa): (isize, isize),
+    b: &[f32],
+    (rsb, csb): (isize, isize),
+    beta: f32,
+    c: &mut [f32],
+) {
+    debug_assert!(c.len() >= m * n);
+    // SAFETY: the strides describe matrices inside the given slices (checked
+    // by the callers' shapes), and `c` does not alias `a` or `b`.
+    unsafe {
+        matrixmultiply::sgemm(
+            m,
+            k,
+            n,
+            1.0,
+            a.as_ptr(),
+            rsa,
+            csa,
+            b.as_ptr(),
+            rsb,
+            csb,
+            beta,
+            c.as_mut_ptr(),
+            n as isize,
+            1,
+        );
+    }
+}
+
+impl Network {
+    /// He-uniform initialisation from a seed; the last layer starts small so
+    /// that the initial controller sits near the centre of `Û`.
+    pub fn new(state: &BoxN, input: &BoxN, hidden: &[usize], seed: u64) -> Network {
+        let mut dims = vec![state.dim()];
+        dims.extend_from_slice(hidden);
+        dims.push(input.dim());
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut params = Vec::new();
+        let layers = dims.len() - 1;
+        for l in 0..layers {
+            let (fan_in, fan_out) = (dims[l], dims[l + 1]);
+            let bound = if l + 1 == layers {
+                0.1 / (fan_in as f32).sqrt()
+            } else {
+                (6.0 / fan_in as f32).sqrt()
+            };
+            for _ in 0..fan_in * fan_out {
+                params.push(rng.random_range(-bound..bound));
+            }
+            params.extend(std::iter::repeat_n(0.0, fan_out));
+        }
+        let half = |b: &BoxN| -> Vec<f32> {
+            b.widths()
+                .iter()
+                .map(|w| (0.5 * w).max(1e-12) as f32)
+                .collect()
+        };
+        let center = |b: &BoxN| b.center().iter().map(|c| *c as f32).collect();
+        Network {
+            in_center: center(state),
+            in_scale: half(state).iter().map(|h| 1.0 / h).collect(),
+            out_center: center(input),
+            out_scale: half(input),
+            out_lo: input.lo.iter().map(|v| *v as f32).collect(),
+            out_hi: input.hi.iter().map(|v| *v as f32).collect(),
+            dims,
+            params,
+        }
+    }
+
+    pub fn layers(&self) -> usize {
+        self.dims.len() - 1
+    }
+
+    /// Offsets of layer `l`'s weights and biases in `params`.
+    fn offsets(&self, l: usize) -> (usize, usize) {
+        let mut off = 0;
+        for k in 0..l {
+            off += self.dims[k] * self.dims[k + 1] + self.dims[k + 1];
+        }
+        (off, off + self.dims[l] * self.dims[l + 1])
+    }
+
+    /// Forward pass on `xs` (`n × batch`, row-major: one row per coordinate);
+    /// returns the clamped outputs `m × batch`.
+    pub fn forward(&self, xs: &[f32], batch: usize, ws: &mut Workspace, out: &mut [f32]) {
+        let layers = self.layers();
+        ws.z.resize_with(layers, Vec::new);
+        ws.a.resize_with(layers, Vec::new);
+        let n = self.dims[0];
+        ws.a[0].resize(n * batch, 0.0);
+        for j in 0..n {
+            for b in 0..batch {
+                ws.a[0][j * batch + b] = (xs[j * batch + b] - self.in_center[j]) * self.in_scale[j];
+            }
+        }
+        for l in 0..layers {
+            let (rows, cols) = (self.dims[l + 1], self.dims[l]);
+            let (w_off, b_off) = self.offsets(l);
+            let w = &self.params[w_off..w_off + rows * cols];
+            let bias = &self.params[b_off..b_off + rows];
+            let z = &mut ws.z[l];
+            z.resize(rows * batch, 0.0);
+            for r in 0..rows {
+                z[r * batch..(r + 1) * batch].fill(bias[r]);
+            }
+            sgemm(
+                rows,
+                cols,
+                batch,
+                w,
+                (cols as isize, 1),
+                &ws.a[l],
+                (batch as isize, 1),
+                1.0,
+                z,
+            );
+            if l + 1 < layers {
+                let next = &mut ws.a[l + 1];
+                next.clear();
+                next.extend(z.iter().map(|v| v.max(0.0)));
+            }
+        }
+        let y = &ws.z[layers - 1];
+        let m = self.dims[layers];
+        for j in 0..m {
+            for b in 0..batch {
+                let v = y[j * batch + b] * self.out_scale[j] + self.out_center[j];
+                out[j * batch + b] = v.clamp(self.out_lo[j], self.out_hi[j]);
+            }
+        }
+    }
+
+    /// Backward pass after [`Network::forward`]: `d_out` is `∂L/∂k̂` (`m × batch`);
+    /// the parameter gradient lands in `ws.grad`. The clamp passes no gradient
+    /// where it is active.
+    pub fn backward(&self, d_out: &[f32], batch: usize, ws: &mut Workspace) {
+        let layers = self.layers();
+        ws.grad.clear();
+        ws.grad.resize(self.params.len(), 0.0);
+        let m = self.dims[layers];
+        ws.dz.resize(m * batch, 0.0);
+        let y = &ws.z[layers - 1];
+        for j in 0..m {
+            for b in 0..batch {
+                let i = j * batch + b;
+                let v = y[i] * self.out_scale[j] + self.out_center[j];
+                ws.dz[i] = if v > self.out_lo[j] && v < self.out_hi[j] {
+                    d_out[i] * self.out_scale[j]
+                } else {
+                    0.0
+                };
+            }
+        }
+        for l in (0..layers).rev() {
+            let (rows, cols) = (self.dims[l + 1], self.dims[l]);
+            let (w_off, b_off) = self.offsets(l);
+            // dW = dZ · Aᵀ
+            sgemm(
+                rows,
+                batch,
+                cols,
+                &ws.dz,
+                (batch as isize, 1),
+                &ws.a[l],
+                (1, batch as isize),
+                0.0,
+                &mut ws.grad[w_off..w_off + rows * cols],
+            );
+            for r in 0..rows {
+                ws.grad[b_off + r] = ws.dz[r * batch..(r + 1) * batch].iter().sum();
+            }
+            if l > 0 {
+                // dA = Wᵀ · dZ, then through the ReLU.
+                ws.da.resize(cols * batch, 0.0);
+                sgemm(
+                    cols,
+                    rows,
+                    batch,
+                    &self.params[w_off..w_off + rows * cols],
+                    (1, cols as isize),
+                    &ws.dz,
+                    (batch as isize, 1),
+                    0.0,
+                    &mut ws.da,
+                );
+                let z_prev = &ws.z[l - 1];
+                ws.dz.resize(cols * batch, 0.0);
+                for i in 0..cols * batch {
+                    ws.dz[i] = if z_prev[i] > 0.0 { ws.da[i] } else { 0.0 };
+                }
+            }
+        }
+    }
+
+    /// The f64 image of this network with the normalisations folded in; this
+    /// is the object that is certified, exported and served.
+    pub fn to_mlp(&self) -> Mlp {
+        let layers = self.layers();
+        let mut out = Vec::with_capacity(layers);
+        for l in 0..layers {
+            let (rows, cols) = (self.dims[l + 1], self.dims[l]);
+            let (w_off, b_off) = self.offsets(l);
+            let mut w: Vec<f64> = self.params[w_off..w_off + rows * cols]
+                .iter()
+                .map(|v| *v as f64)
+                .collect();
+            let mut b: Vec<f64> = self.params[b_off..b_off + rows]
+                .iter()
+                .map(|v| *v as f64)
+                .collect();
+            if l == 0 {
+                for r in 0..rows {
+                    let mut shift = 0.0;
+                    for c in 0..cols {
+                        w[r * cols + c] *= self.in_scale[c] as f64;
+                        shift += w[r * cols + c] * self.in_center[c] as f64;
+                    }
+                    b[r] -= shift;
+                }
+            }
+            if l + 1 == layers {
+                for r in 0..rows {
+                    let s = self.out_scale[r] as f64;
+                    for c in 0..cols {
+                        w[r * cols + c] *= s;
+                    }
+                    b[r] = b[r] * s + self.out_center[r] as f64;
+                }
+            }
+            out.push(Layer { rows, cols, w, b });
+        }
+        Mlp {
+            layers: out,
+            lower: self.out_lo.iter().map(|v| *v as f64).collect(),
+            upper: self.out_hi.iter().map(|v| *v as f64).collect(),
+        }
+    }
+}
+
+/// Adam with the usual constants.
+#[derive(Debug, Clone)]
+pub struct Adam {
+    pub m: Vec<f32>,
+    pub v: Vec<f32>,
+    pub t: u64,
+    pub lr: f32,
+}
+
+impl Adam {
+    pub fn new(len: usize, lr: f64) -> Adam {
+        Adam {
+            m: vec![0.0; len],
+            v: vec![0.0; len],
+            t: 0,
+            lr: lr as f32,
+        }
+    }
+
+    pub fn step(&mut self, params: &mut [f32], grad: &[f32]) {
+        const B1: f32 = 0.9;
+        const B2: f32 = 0.999;
+        const EPS: f32 = 1e-8;
+        self.t += 1;
+        let c1 = 1.0 - B1.powi(self.t.min(1 << 20) as i32);
+        let c2 = 1.0 - B2.powi(self.t.min(1 << 20) as i32);
+        let step = self.lr * c2.sqrt() / c1;
+        for i in 0..params.len() {
+            let g = grad[i];
+            self.m[i] = B1 * self.m[i] + (1.0 - B1) * g;
+            self.v[i] = B2 * self.v[i] + (1.0 - B2) * g * g;
+            params[i] -= step * self.m[i] / (self.v[i].sqrt() + EPS);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn net() -> Network {
+        Network::new(
+            &BoxN::new(vec![-1.0, -2.0], vec![1.0, 0.0]),
+            &BoxN::new(vec![-3.0], vec![3.0]),
+            &[8, 8],
+            7,
+        )
+    }
+
+    #[test]
+    fn f32_forward_matches_the_exported_f64_network() {
+        let net = net();
+        let mlp = net.to_mlp();
+        let xs = [0.3f32, -0.9, 0.7, -1.5, -0.2, -0.1];
+        let batch = 3;
+        let mut ws = Workspace::default();
+        let mut out = vec![0.0; batch];
+        net.forward(&xs, batch, &mut ws, &mut out);
+        for b in 0..batch {
+            let y = mlp.eval(&[xs[b] as f64, xs[batch + b] as f64]);
+            assert!((y[0] - out[b] as f64).abs() < 1e-5, "{y:?} {out:?}");
+        }
+    }
+
+    #[test]
+    fn gradient_matches_finite_differences() {
+        let mut net = net();
+        let xs = [0.3f32, -0.9, 0.7, -0.5, -1.5, -0.2, -0.1, -1.0];
+        let batch = 4;
+        let target = [0.5f32, -0.2, 0.1, 0.0];
+        let loss = |net: &Network| -> f64 {
+            let mut ws = Workspace::default();
+            let mut out = vec![0.0; batch];
+            net.forward(&xs, batch, &mut ws, &mut out);
+            out.iter()
+                .zip(&target)
+                .map(|(o, t)| 0.5 * ((o - t) as f64).powi(2))
+                .sum()
+        };
+        let mut ws = Workspace::default();
+        let mut out = vec![0.0; batch];
+        net.forward(&xs, batch, &mut ws, &mut out);
+        let d: Vec<f32> = out.iter().zip(&target).map(|(o, t)| o - t).collect();
+        net.backward(&d, batch, &mut ws);
+        let grad = ws.grad.clone();
+        for i in (0..net.params.len()).step_by(7) {
+            let h = 1e-2f32;
+            let p = net.params[i];
+            net.params[i] = p + h;
+            let up = loss(&net);
+            net.params[i] = p - h;
+            let dn = loss(&net);
+            net.params[i] = p;
+            let fd = (up - dn) / (2.0 * h as f64);
+            assert!(
+                (fd - grad[i] as f64).abs() < 2e-3 + 2e-2 * fd.abs(),
+                "param {i}: fd {fd} vs {}",
+                grad[i]
+            );
+        }
+    }
+}
