@@ -5,6 +5,7 @@ use serde::de::DeserializeOwned;
 use serde_json::Value;
 use sha2::{Digest, Sha256};
 
+use crate::engine::model::{self, Model};
 use crate::engine::sets::{BoxN, UnsafeSet};
 use crate::engine::spec::*;
 
@@ -64,6 +65,7 @@ pub struct Job {
     pub unsafe_set: UnsafeSet,
     pub source_input: BoxN,
     pub target_input: BoxN,
+    pub model: Model,
     sha256: String,
 }
 
@@ -182,9 +184,6 @@ impl Job {
         else {
             return Err(c.problems);
         };
-        if !c.problems.is_empty() {
-            return Err(c.problems);
-        }
         let spec = JobSpec {
             name,
             state_set,
@@ -405,8 +404,14 @@ fn check_spec(spec: JobSpec, limits: &Limits, c: &mut Collector) -> Option<Job> 
     if spec.name.trim().is_empty() {
         c.push("/name", "must not be empty");
     }
-    let state = check_box(c, "/state_set", &spec.state_set, None)?;
-    let n = state.dim();
+    let state_checked = check_box(c, "/state_set", &spec.state_set, None);
+    let n = spec.state_set.lower.len();
+    // Later checks still run against the declared box when it is invalid,
+    // so that every problem is reported at once.
+    let state = state_checked
+        .clone()
+        .unwrap_or_else(|| BoxN::new(spec.state_set.lower.clone(), spec.state_set.lower.clone()));
+    let state_ok = state_checked.is_some();
     let mut initial = Vec::new();
     if spec.initial_set.boxes.is_empty() {
         c.push("/initial_set/boxes", "needs at least one box");
@@ -414,7 +419,7 @@ fn check_spec(spec: JobSpec, limits: &Limits, c: &mut Collector) -> Option<Job> 
     for (i, b) in spec.initial_set.boxes.iter().enumerate() {
         let path = format!("/initial_set/boxes/{i}");
         if let Some(b) = check_box(c, &path, b, Some(n)) {
-            if !state.contains_box(&b) {
+            if state_ok && !state.contains_box(&b) {
                 c.push(path, "the initial set must lie inside the state set");
             }
             initial.push(b);
@@ -433,7 +438,7 @@ fn check_spec(spec: JobSpec, limits: &Limits, c: &mut Collector) -> Option<Job> 
             for (i, b) in boxes.iter().enumerate() {
                 let path = format!("/unsafe_set/boxes/{i}");
                 if let Some(b) = check_box(c, &path, b, Some(n)) {
-                    if !state.contains_box(&b) {
+                    if state_ok && !state.contains_box(&b) {
                         c.push(path, "the unsafe set must lie inside the state set");
                     }
                     out.push(b);
@@ -442,7 +447,7 @@ fn check_spec(spec: JobSpec, limits: &Limits, c: &mut Collector) -> Option<Job> 
             Some(UnsafeSet::Boxes(out))
         }
         (None, Some(b)) => check_box(c, "/unsafe_set/outside", b, Some(n)).map(|b| {
-            if !state.contains_box(&b) {
+            if state_ok && !state.contains_box(&b) {
                 c.push(
                     "/unsafe_set/outside",
                     "the box must lie inside the state set",
@@ -612,7 +617,7 @@ fn check_spec(spec: JobSpec, limits: &Limits, c: &mut Collector) -> Option<Job> 
 
     if !(spec.eps.is_finite() && spec.eps > 0.0) {
         c.push("/eps", "must be a finite number > 0");
-    } else {
+    } else if state_ok {
         let cells = grid_cells(&state, spec.eps);
         if cells > limits.max_cells as f64 {
             c.push(
@@ -627,7 +632,7 @@ fn check_spec(spec: JobSpec, limits: &Limits, c: &mut Collector) -> Option<Job> 
     if let Some(sc) = &spec.source_check {
         if !(sc.eps.is_finite() && sc.eps > 0.0) {
             c.push("/source_check/eps", "must be a finite number > 0");
-        } else {
+        } else if state_ok {
             let cells = grid_cells(&state, sc.eps);
             if cells > limits.max_cells as f64 {
                 c.push(
@@ -666,9 +671,14 @@ fn check_spec(spec: JobSpec, limits: &Limits, c: &mut Collector) -> Option<Job> 
         c.push("/certification/max_depth", "must be at most 12");
     }
 
+    let state = state_checked?;
     let unsafe_set = unsafe_set?;
     let source_input = source_input?;
     let target_input = target_input?;
+    if !c.problems.is_empty() {
+        return None;
+    }
+    let model = model::build(&spec, &state, &source_input, &target_input, &mut c.problems)?;
     if !c.problems.is_empty() {
         return None;
     }
@@ -684,6 +694,7 @@ fn check_spec(spec: JobSpec, limits: &Limits, c: &mut Collector) -> Option<Job> 
         unsafe_set,
         source_input,
         target_input,
+        model,
         sha256,
     })
 }

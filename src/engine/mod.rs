@@ -7,14 +7,21 @@
 //! CLI and the service call.
 
 pub mod certificate;
+pub mod certify;
+pub mod constants;
+pub mod expr;
 pub mod grid;
 pub mod interval;
 pub mod job;
 pub mod mlp;
+pub mod model;
 pub mod network;
 pub mod quadratic;
 pub mod sets;
+pub mod source_check;
 pub mod spec;
+pub mod system;
+pub mod train;
 
 pub use certificate::Certificate;
 pub use job::{Job, Limits, Problem};
@@ -45,6 +52,8 @@ pub struct Progress {
     pub bound: Option<f64>,
     pub eta: f64,
     pub elapsed_s: f64,
+    /// Fraction of the current phase done, where it is known.
+    pub fraction: Option<f64>,
 }
 
 /// Everything needed to continue training where it stopped: the f32
@@ -101,11 +110,29 @@ pub enum EngineError {
     Internal(String),
 }
 
-/// Run a whole transfer: source check, training with periodic certificate
-/// checks, final certificate.
+/// Run a whole transfer: constants, source check, training with periodic
+/// certificate checks, final certificate.
 pub fn transfer(job: &Job, run: &RunControl) -> Result<Outcome, EngineError> {
-    let _ = (job, run);
-    Err(EngineError::Internal(
-        "the training pipeline is not built yet".into(),
-    ))
+    let started = std::time::Instant::now();
+    let eta = job.spec.barrier.eta;
+    let report = |phase, fraction: Option<f64>| {
+        (run.on_progress)(&Progress {
+            phase,
+            iteration: 0,
+            max_iterations: job.spec.training.max_iterations,
+            loss: None,
+            e: None,
+            bound: None,
+            eta,
+            elapsed_s: started.elapsed().as_secs_f64(),
+            fraction,
+        })
+    };
+    report(Phase::SourceCheck, Some(0.0));
+    let consts = constants::compute(job).map_err(EngineError::Invalid)?;
+    let source = source_check::check(job, &consts, &|f| report(Phase::SourceCheck, Some(f)));
+    if let Some(why) = source.failure() {
+        return Err(EngineError::SourceCheckFailed(why));
+    }
+    train::Trainer::new(job, &consts, &source).run(run)
 }

@@ -1,0 +1,412 @@
+//! Subcommands that work on files: `check`, `run`, `verify`. Exit codes:
+//! 0 success (certified), 1 internal error, 2 invalid job (or a source
+//! certificate that does not hold), 3 not certified, 4 verification mismatch.
+
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::sync::atomic::AtomicBool;
+use std::time::Instant;
+
+use cbc_transfer::engine::certificate::{Certificate, Verdict};
+use cbc_transfer::engine::{
+    self, EngineError, Job, Limits, Mlp, MlpWeights, Outcome, Phase, Progress, RunControl,
+    constants, source_check,
+};
+
+#[derive(clap::Args)]
+pub struct CheckArgs {
+    /// The job document (JSON).
+    pub job: PathBuf,
+}
+
+#[derive(clap::Args)]
+pub struct RunArgs {
+    /// The job document (JSON).
+    pub job: PathBuf,
+    /// Directory for controller.json and certificate.json (created if missing).
+    #[arg(long, default_value = "out")]
+    pub out: PathBuf,
+}
+
+#[derive(clap::Args)]
+pub struct VerifyArgs {
+    #[arg(long)]
+    pub job: PathBuf,
+    #[arg(long)]
+    pub controller: PathBuf,
+    #[arg(long)]
+    pub certificate: PathBuf,
+}
+
+const INTERNAL: u8 = 1;
+const INVALID: u8 = 2;
+const NOT_CERTIFIED: u8 = 3;
+const MISMATCH: u8 = 4;
+
+fn read_json(path: &Path) -> Result<serde_json::Value, String> {
+    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    serde_json::from_str(&text).map_err(|e| {
+        format!(
+            "{}: not valid JSON at line {}, column {}: {e}",
+            path.display(),
+            e.line(),
+            e.column()
+        )
+    })
+}
+
+fn load_job(path: &Path) -> Result<Job, ExitCode> {
+    let doc = read_json(path).map_err(|e| {
+        eprintln!("error: {e}");
+        ExitCode::from(INVALID)
+    })?;
+    Job::from_json(&doc, &Limits::default()).map_err(|problems| {
+        eprintln!(
+            "error: {} is not a valid job ({} problem{}):",
+            path.display(),
+            problems.len(),
+            if problems.len() == 1 { "" } else { "s" }
+        );
+        for p in problems {
+            eprintln!("  {p}");
+        }
+        ExitCode::from(INVALID)
+    })
+}
+
+fn print_condition(name: &str, r: &source_check::ConditionReport) {
+    println!(
+        "  {name:<28} {}  verified eta {:.6e}  margin {:+.3e}  ({}; {} cells)",
+        if r.passed { "pass" } else { "FAIL" },
+        r.verified_eta,
+        r.margin,
+        r.method,
+        r.cells_checked
+    );
+    if !r.passed {
+        if let Some(w) = &r.worst {
+            println!(
+                "  {:<28} worst cell lower {:?} upper {:?} value {:.6e}; {} cells fail",
+                "", w.lower, w.upper, w.value, r.cells_failed
+            );
+        }
+    }
+}
+
+pub fn check(args: CheckArgs) -> ExitCode {
+    let job = match load_job(&args.job) {
+        Ok(j) => j,
+        Err(code) => return code,
+    };
+    let started = Instant::now();
+    println!("job          {}", job.spec.name);
+    println!("sha256       {}", job.sha256());
+    println!(
+        "dimensions   state {}, source input {}, target input {}",
+        job.n, job.m_source, job.m_target
+    );
+    let cells = job.cells_for(job.spec.eps);
+    let source_cells = job.cells_for(job.source_eps());
+    println!(
+        "eps          {} -> {:.0} cells (never materialised)",
+        job.spec.eps, cells
+    );
+    println!(
+        "source check eps {} -> {:.0} cells",
+        job.source_eps(),
+        source_cells
+    );
+    println!(
+        "estimate     source grid ~{:.1} s, one full certificate pass ~{:.1} s on 2 cores; memory ~{} MiB independent of cells",
+        source_cells / 2.0e7,
+        cells / 2.0e6,
+        16 + job.spec.training.batch_size * 64 * 4 * 8 / (1 << 20)
+    );
+    let consts = match constants::compute(&job) {
+        Ok(c) => c,
+        Err(problems) => {
+            eprintln!("error: declared constants do not hold:");
+            for p in problems {
+                eprintln!("  {p}");
+            }
+            return ExitCode::from(INVALID);
+        }
+    };
+    println!("constants (inf-norm):");
+    for (k, v) in consts.to_json(&job.model) {
+        println!(
+            "  {k:<14} {:.6}  ({})",
+            v["value"].as_f64().unwrap_or(f64::NAN),
+            v["provenance"].as_str().unwrap_or("?")
+        );
+    }
+    let report = source_check::check(&job, &consts, &|_| {});
+    println!("source certificate (eta = {}):", job.spec.barrier.eta);
+    print_condition("(1) B <= -eta on X0", &report.initial);
+    print_condition("(2) B > eta on Xu", &report.unsafe_);
+    print_condition("(3) source condition on R", &report.condition);
+    println!(
+        "  {:<28} {}  ({})",
+        "next states in X",
+        if report.next_states_in_state_set {
+            "pass"
+        } else {
+            "FAIL"
+        },
+        report.next_states_method
+    );
+    println!("checked in {:.2} s", started.elapsed().as_secs_f64());
+    match report.failure() {
+        None => ExitCode::SUCCESS,
+        Some(why) => {
+            eprintln!("error: the source certificate does not hold: {why}");
+            ExitCode::from(INVALID)
+        }
+    }
+}
+
+fn write_json(path: &Path, value: &impl serde::Serialize) -> Result<(), String> {
+    let text = serde_json::to_string_pretty(value).map_err(|e| e.to_string())?;
+    std::fs::write(path, text + "\n").map_err(|e| format!("{}: {e}", path.display()))
+}
+
+pub fn run(args: RunArgs) -> ExitCode {
+    let job = match load_job(&args.job) {
+        Ok(j) => j,
+        Err(code) => return code,
+    };
+    if let Err(e) = std::fs::create_dir_all(&args.out) {
+        eprintln!("error: {}: {e}", args.out.display());
+        return ExitCode::from(INTERNAL);
+    }
+    let bar = std::io::stderr().is_terminal().then(|| {
+        let b = indicatif::ProgressBar::new(job.spec.training.max_iterations);
+        b.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} {msg}",
+            )
+            .expect("static template"),
+        );
+        b
+    });
+    let last_line = std::sync::Mutex::new(Instant::now());
+    let on_progress = |p: &Progress| {
+        let msg = format!(
+            "{:?} loss {} E {} bound {} eta {:.3e}",
+            p.phase,
+            p.loss.map(|v| format!("{v:.3e}")).unwrap_or("-".into()),
+            p.e.map(|v| format!("{v:.3e}")).unwrap_or("-".into()),
+            p.bound.map(|v| format!("{v:.3e}")).unwrap_or("-".into()),
+            p.eta
+        );
+        match &bar {
+            Some(b) => {
+                b.set_position(p.iteration);
+                b.set_message(msg);
+            }
+            None => {
+                // Plain lines off a terminal: every certificate check, and at most one a second otherwise.
+                let mut last = last_line.lock().expect("progress lock");
+                if p.e.is_some()
+                    || p.phase != Phase::Training
+                    || last.elapsed().as_secs_f64() >= 1.0
+                {
+                    eprintln!("[{:7.1}s] it {:>6} {msg}", p.elapsed_s, p.iteration);
+                    *last = Instant::now();
+                }
+            }
+        }
+    };
+    let cancel = AtomicBool::new(false);
+    let control = RunControl {
+        cancel: &cancel,
+        on_progress: &on_progress,
+        on_checkpoint: &|_| {},
+        resume: None,
+    };
+    let started = Instant::now();
+    let outcome = engine::transfer(&job, &control);
+    if let Some(b) = &bar {
+        b.finish_and_clear();
+    }
+    match outcome {
+        Ok(Outcome::Finished {
+            controller,
+            certificate,
+        }) => {
+            let cpath = args.out.join("controller.json");
+            let kpath = args.out.join("certificate.json");
+            if let Err(e) =
+                write_json(&cpath, &controller).and_then(|_| write_json(&kpath, &certificate))
+            {
+                eprintln!("error: {e}");
+                return ExitCode::from(INTERNAL);
+            }
+            print_certificate(&certificate);
+            println!(
+                "wrote {} and {} in {:.1} s",
+                cpath.display(),
+                kpath.display(),
+                started.elapsed().as_secs_f64()
+            );
+            match certificate.verdict {
+                Verdict::Certified => ExitCode::SUCCESS,
+                Verdict::NotCertified => ExitCode::from(NOT_CERTIFIED),
+            }
+        }
+        Ok(Outcome::Cancelled) => {
+            eprintln!("cancelled");
+            ExitCode::from(INTERNAL)
+        }
+        Err(
+            e @ (EngineError::Invalid(_)
+            | EngineError::SourceCheckFailed(_)
+            | EngineError::Limit(_)),
+        ) => {
+            eprintln!("error: {e}");
+            ExitCode::from(INVALID)
+        }
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::from(INTERNAL)
+        }
+    }
+}
+
+fn print_certificate(c: &Certificate) {
+    println!(
+        "verdict      {:?} (method {}, margin {:+.3e})",
+        c.verdict, c.method, c.margin
+    );
+    println!("eta          {:.6e}", c.eta);
+    println!(
+        "bounds       paper {:.6e}  mismatch {:.6e}  local {}",
+        c.bounds.paper,
+        c.bounds.mismatch,
+        c.bounds
+            .local
+            .map(|v| format!("{v:.6e}"))
+            .unwrap_or("-".into())
+    );
+    println!("E            {:.6e}", c.e);
+    println!(
+        "cells        total {}  relevant {}  refined {}  boxes evaluated {}",
+        c.cells.total, c.cells.relevant, c.cells.refined, c.cells.boxes_evaluated
+    );
+    if let Some(w) = &c.worst_cell {
+        println!(
+            "worst box    lower {:?} upper {:?} delta {:.6e}",
+            w.lower, w.upper, w.delta
+        );
+    }
+    if let Some(r) = &c.reason {
+        println!("reason       {r}");
+    }
+}
+
+pub fn verify(args: VerifyArgs) -> ExitCode {
+    let job = match load_job(&args.job) {
+        Ok(j) => j,
+        Err(code) => return code,
+    };
+    let load = |p: &Path| read_json(p);
+    let (weights, stored) = match (load(&args.controller), load(&args.certificate)) {
+        (Ok(w), Ok(c)) => (w, c),
+        (Err(e), _) | (_, Err(e)) => {
+            eprintln!("error: {e}");
+            return ExitCode::from(INVALID);
+        }
+    };
+    let weights: MlpWeights = match serde_json::from_value(weights) {
+        Ok(w) => w,
+        Err(e) => {
+            eprintln!(
+                "error: {}: not a weights document: {e}",
+                args.controller.display()
+            );
+            return ExitCode::from(INVALID);
+        }
+    };
+    let stored: Certificate = match serde_json::from_value(stored) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!(
+                "error: {}: not a certificate: {e}",
+                args.certificate.display()
+            );
+            return ExitCode::from(INVALID);
+        }
+    };
+    let mut mismatches = Vec::new();
+    if stored.job_sha256 != job.sha256() {
+        mismatches.push(format!(
+            "the job differs from the certified one (sha256 {} vs {})",
+            job.sha256(),
+            stored.job_sha256
+        ));
+    }
+    if stored.controller_sha256 != weights.sha256() {
+        mismatches.push(format!(
+            "the controller differs from the certified one (sha256 {} vs {})",
+            weights.sha256(),
+            stored.controller_sha256
+        ));
+    }
+    let mlp = match Mlp::from_weights(&weights, Some(&job.spec.target.input_set)) {
+        Ok(m) if m.input_dim() == job.n && m.output_dim() == job.m_target => m,
+        Ok(_) => {
+            eprintln!("error: the controller's dimensions do not match the job");
+            return ExitCode::from(INVALID);
+        }
+        Err(problems) => {
+            for p in problems {
+                eprintln!(
+                    "error: {}{}: {}",
+                    args.controller.display(),
+                    p.path,
+                    p.message
+                );
+            }
+            return ExitCode::from(INVALID);
+        }
+    };
+    let consts = match constants::compute(&job) {
+        Ok(c) => c,
+        Err(problems) => {
+            for p in problems {
+                eprintln!("error: {p}");
+            }
+            return ExitCode::from(INVALID);
+        }
+    };
+    let source = source_check::check(&job, &consts, &|_| {});
+    if let Some(why) = source.failure() {
+        eprintln!("error: the source certificate does not hold: {why}");
+        return ExitCode::from(INVALID);
+    }
+    let trainer = engine::train::Trainer::new(&job, &consts, &source);
+    let fresh = trainer.certificate(&mlp, stored.training.clone(), &AtomicBool::new(false));
+    print_certificate(&fresh);
+    if fresh.verdict != stored.verdict {
+        mismatches.push(format!(
+            "the recomputed verdict is {:?}, the stored one {:?}",
+            fresh.verdict, stored.verdict
+        ));
+    }
+    if (fresh.bound - stored.bound).abs() > 1e-9 * stored.bound.abs().max(1e-12) {
+        mismatches.push(format!(
+            "the recomputed bound {:.9e} differs from the stored {:.9e}",
+            fresh.bound, stored.bound
+        ));
+    }
+    if mismatches.is_empty() {
+        println!("verified: the certificate holds for this job and controller");
+        ExitCode::SUCCESS
+    } else {
+        for m in &mismatches {
+            eprintln!("mismatch: {m}");
+        }
+        ExitCode::from(MISMATCH)
+    }
+}

@@ -1,0 +1,586 @@
+//! Certification of a trained controller (DESIGN §1.2–§1.4, §1.8).
+//!
+//! With `d(x) = f(x,k(x)) − f̂(x,k̂(x))`, the target condition holds on `R`
+//! when `L_B·‖d(x)‖ < η` there. Three sound bounds on `sup_R ‖d‖` are computed:
+//! `paper` and `mismatch` from `E` (the largest `‖d‖` at relevant ε-cell
+//! centres) and global constants, and `local`, a mean-value bound per box
+//! with an interval Jacobian of the whole map `d`.
+//!
+//! The local pass runs top-down: it starts from aligned blocks of ε cells,
+//! splits a block that fails into its sub-blocks down to single cells, and
+//! splits cells geometrically up to `max_depth` more times. The mean-value
+//! bound holds for any box, so accepting a whole block is as sound as
+//! accepting each of its cells; it is just cheaper. Every leaf is either
+//! accepted (`L_B·δ < η`) or a failure, and the certified bound is
+//! `L_B · max δ` over the leaves.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use rayon::prelude::*;
+
+use crate::engine::certificate::{Constant, WorstCell};
+use crate::engine::constants::Constants;
+use crate::engine::grid::Grid;
+use crate::engine::interval::Interval;
+use crate::engine::job::Job;
+use crate::engine::mlp::{EncloseWs, Mlp};
+use crate::engine::model::Region;
+use crate::engine::quadratic;
+use crate::engine::sets::BoxN;
+use crate::engine::source_check::{POINT_SLACK, barrier_lower_near, sublevel_inside};
+use crate::engine::system::{Barrier, children};
+
+/// Boxes evaluated together in one batched enclosure.
+const BATCH: usize = 64;
+/// Blocks above cell level are accepted only with this fraction of η to
+/// spare, so that the reported bound is not pressed against η by coarse boxes.
+const BLOCK_ACCEPT: f64 = 0.5;
+
+/// One box to evaluate: a block of cells (`depth = 0`) or a sub-cell.
+#[derive(Debug, Clone)]
+struct Task {
+    lo_idx: Vec<u64>,
+    hi_idx: Vec<u64>,
+    /// Geometric sub-box below cell size, with its refinement depth.
+    sub: Option<(BoxN, u32)>,
+}
+
+/// What the local pass found.
+#[derive(Debug, Clone, Default)]
+pub struct LocalResult {
+    pub max_delta: f64,
+    pub worst: Option<(BoxN, f64)>,
+    pub failed: u64,
+    /// Failed leaves whose next-state enclosure left `X`.
+    pub next_failed: u64,
+    pub refined: u64,
+    pub boxes: u64,
+    pub aborted: bool,
+}
+
+impl LocalResult {
+    fn merge(mut self, o: LocalResult) -> LocalResult {
+        if o.max_delta > self.max_delta {
+            self.max_delta = o.max_delta;
+        }
+        match (&self.worst, &o.worst) {
+            (None, Some(_)) => self.worst = o.worst,
+            (Some(a), Some(b)) if b.1 > a.1 => self.worst = o.worst,
+            _ => {}
+        }
+        self.failed += o.failed;
+        self.next_failed += o.next_failed;
+        self.refined += o.refined;
+        self.boxes += o.boxes;
+        self.aborted |= o.aborted;
+        self
+    }
+}
+
+/// The result of the pass over relevant cell centres.
+#[derive(Debug, Clone, Default)]
+pub struct CentrePass {
+    pub e: f64,
+    pub relevant: u64,
+    pub worst_cell: Option<u64>,
+}
+
+pub struct Certifier<'a> {
+    pub job: &'a Job,
+    pub consts: &'a Constants,
+    pub grid: Grid,
+    pub l_b: Constant,
+    radius: Vec<f64>,
+    /// Next states need a per-box check (they are implied for invariance
+    /// with the ellipsoid inside `X`).
+    check_next: bool,
+    max_depth: u32,
+}
+
+struct Scratch {
+    enc: EncloseWs,
+    a: Vec<f64>,
+    z: Vec<f64>,
+    centres: Vec<f64>,
+    radii: Vec<f64>,
+    khat: Vec<f64>,
+    grad: Vec<f64>,
+}
+
+impl Scratch {
+    fn new() -> Scratch {
+        Scratch {
+            enc: EncloseWs::default(),
+            a: Vec::new(),
+            z: Vec::new(),
+            centres: Vec::new(),
+            radii: Vec::new(),
+            khat: Vec::new(),
+            grad: Vec::new(),
+        }
+    }
+}
+
+impl<'a> Certifier<'a> {
+    pub fn new(job: &'a Job, consts: &'a Constants) -> Certifier<'a> {
+        let model = &job.model;
+        let invariance = model.condition.is_invariance();
+        let quad_inside = match &model.barrier {
+            Barrier::Quadratic(q) => sublevel_inside(q, &job.state),
+            _ => false,
+        };
+        let grid = Grid::new(&job.state, job.spec.eps);
+        Certifier {
+            job,
+            consts,
+            radius: grid.radius(),
+            grid,
+            l_b: consts.l_b(invariance),
+            check_next: !(invariance && quad_inside),
+            max_depth: job.spec.certification.max_depth,
+        }
+    }
+
+    pub fn checks_next_states(&self) -> bool {
+        self.check_next
+    }
+
+    pub fn next_states_method(&self) -> &'static str {
+        if self.check_next {
+            "per box: the interval enclosure of f̂(x, k̂(x)) lies inside X"
+        } else {
+            "implied: B(f̂) <= -eta + L_B·bound < 0, and the ellipsoid {B <= 0} lies inside X"
+        }
+    }
+
+    /// Whether a box `c ± r` may meet the region `R`.
+    fn relevant(&self, c: &[f64], r: &[f64], grad: &mut Vec<f64>) -> bool {
+        if self.job.model.condition.region == Region::StateSet {
+            return true;
+        }
+        grad.resize(c.len(), 0.0);
+        barrier_lower_near(
+            &self.job.model.barrier,
+            grad,
+            c,
+            r,
+            self.consts.l_b_hull.value,
+        ) <= 0.0
+    }
+
+    /// `‖d(x)‖` at points, `xs` as `n × batch`; `khat_out` receives k̂ (`m̂ × batch`).
+    fn mismatch_at(&self, khat: &Mlp, xs: &[f64], batch: usize, s: &mut Scratch, out: &mut [f64]) {
+        let (n, m, mh) = (self.job.n, self.job.m_source, self.job.m_target);
+        let model = &self.job.model;
+        s.khat.resize(mh * batch, 0.0);
+        khat.eval_batch(xs, batch, &mut s.a, &mut s.z, &mut s.khat);
+        let mut x = vec![0.0; n];
+        let mut xu = vec![0.0; n + m];
+        let mut xv = vec![0.0; n + mh];
+        let mut f = vec![0.0; n];
+        let mut fh = vec![0.0; n];
+        for b in 0..batch {
+            for j in 0..n {
+                x[j] = xs[j * batch + b];
+            }
+            xu[..n].copy_from_slice(&x);
+            model.controller.eval(&x, &mut xu[n..]);
+            model.source.eval(&xu, &mut f);
+            xv[..n].copy_from_slice(&x);
+            for j in 0..mh {
+                xv[n + j] = s.khat[j * batch + b];
+            }
+            model.target.eval(&xv, &mut fh);
+            out[b] = (0..n)
+                .map(|i| {
+                    let d = (f[i] - fh[i]).abs();
+                    d + POINT_SLACK * (1.0 + f[i].abs() + fh[i].abs())
+                })
+                .fold(0.0, f64::max);
+        }
+    }
+
+    /// `E`: the largest `‖d‖` over relevant ε-cell centres, and their count.
+    pub fn centre_pass(&self, khat: &Mlp, cancel: &AtomicBool) -> CentrePass {
+        let n = self.job.n;
+        let parts = self.grid.par_chunks(|range| {
+            let mut s = Scratch::new();
+            let mut c = vec![0.0; n];
+            let mut cells = Vec::new();
+            let mut res = CentrePass::default();
+            if cancel.load(Ordering::Relaxed) {
+                return res;
+            }
+            s.centres.clear();
+            for cell in range {
+                self.grid.center(cell, &mut c);
+                let mut g = std::mem::take(&mut s.grad);
+                let rel = self.relevant(&c, &self.radius, &mut g);
+                s.grad = g;
+                if rel {
+                    cells.push(cell);
+                    s.centres.extend_from_slice(&c);
+                }
+            }
+            let batch = cells.len();
+            if batch == 0 {
+                return res;
+            }
+            // centres were pushed point by point; transpose to n × batch.
+            let mut xs = vec![0.0; n * batch];
+            for b in 0..batch {
+                for j in 0..n {
+                    xs[j * batch + b] = s.centres[b * n + j];
+                }
+            }
+            let mut d = vec![0.0; batch];
+            self.mismatch_at(khat, &xs, batch, &mut s, &mut d);
+            res.relevant = batch as u64;
+            for (b, v) in d.iter().enumerate() {
+                if *v > res.e {
+                    res.e = *v;
+                    res.worst_cell = Some(cells[b]);
+                }
+            }
+            res
+        });
+        parts.into_iter().fold(CentrePass::default(), |mut a, p| {
+            a.relevant += p.relevant;
+            if p.e > a.e {
+                a.e = p.e;
+                a.worst_cell = p.worst_cell;
+            }
+            a
+        })
+    }
+
+    /// The mean-value bound `δ` of a batch of boxes (and whether their next
+    /// states are enclosed in `X`, when that must be checked).
+    fn evaluate(&self, khat: &Mlp, boxes: &[BoxN], s: &mut Scratch) -> Vec<(f64, bool)> {
+        let (n, m, mh) = (self.job.n, self.job.m_source, self.job.m_target);
+        let model = &self.job.model;
+        let batch = boxes.len();
+        s.centres.resize(n * batch, 0.0);
+        s.radii.resize(n * batch, 0.0);
+        for (b, bx) in boxes.iter().enumerate() {
+            for j in 0..n {
+                let c = 0.5 * bx.lo[j] + 0.5 * bx.hi[j];
+                s.centres[j * batch + b] = c;
+                s.radii[j * batch + b] = (bx.hi[j] - c).max(c - bx.lo[j]).next_up();
+            }
+        }
+        let centres = std::mem::take(&mut s.centres);
+        let mut d_centre = vec![0.0; batch];
+        self.mismatch_at(khat, &centres, batch, s, &mut d_centre);
+        let radii = std::mem::take(&mut s.radii);
+        khat.enclose_batch(&centres, &radii, batch, &mut s.enc);
+
+        let mut out = Vec::with_capacity(batch);
+        let mut k_iv = vec![Interval::ZERO; m];
+        let mut jk = vec![Interval::ZERO; m * n];
+        let mut xu = vec![Interval::ZERO; n + m];
+        let mut xv = vec![Interval::ZERO; n + mh];
+        let mut fo = vec![Interval::ZERO; n];
+        let mut fho = vec![Interval::ZERO; n];
+        let mut jf = vec![Interval::ZERO; n * (n + m)];
+        let mut jfh = vec![Interval::ZERO; n * (n + mh)];
+        let mut ctl_ws = EncloseWs::default();
+        for (b, bx) in boxes.iter().enumerate() {
+            let iv = bx.intervals();
+            let ok = model
+                .controller
+                .enclose_jacobian(&iv, &mut k_iv, &mut jk, &mut ctl_ws)
+                .is_ok();
+            xu[..n].copy_from_slice(&iv);
+            xu[n..].copy_from_slice(&k_iv);
+            xv[..n].copy_from_slice(&iv);
+            for v in 0..mh {
+                xv[n + v] = Interval::new(s.enc.out_lo[v * batch + b], s.enc.out_hi[v * batch + b]);
+            }
+            let ok = ok
+                && model.source.enclose_jacobian(&xu, &mut fo, &mut jf).is_ok()
+                && model
+                    .target
+                    .enclose_jacobian(&xv, &mut fho, &mut jfh)
+                    .is_ok();
+            if !ok {
+                out.push((f64::INFINITY, false));
+                continue;
+            }
+            let mut delta: f64 = 0.0;
+            for r in 0..n {
+                let mut d_abs = Interval::ZERO;
+                let mut row = 0.0;
+                for j in 0..n {
+                    let mut t = jf[r * (n + m) + j] - jfh[r * (n + mh) + j];
+                    for u in 0..m {
+                        t = t + jf[r * (n + m) + n + u] * jk[u * n + j];
+                    }
+                    for v in 0..mh {
+                        let (mid, rad) = (
+                            s.enc.jac_mid[(b * mh + v) * n + j],
+                            s.enc.jac_rad[(b * mh + v) * n + j],
+                        );
+                        let jkh = Interval::new((mid - rad).next_down(), (mid + rad).next_up());
+                        t = t - jfh[r * (n + mh) + n + v] * jkh;
+                    }
+                    row += t.mag() * radii[j * batch + b];
+                    d_abs = d_abs.hull(t);
+                }
+                // |d_r(x)| ≤ |d_r(x_c)| + Σ_j |J_d|_rj r_j, bounded here with ‖d(x_c)‖.
+                delta = delta.max(d_centre[b] + row * (1.0 + 1e-12));
+            }
+            let next_ok = !self.check_next
+                || (0..n).all(|j| {
+                    fho[j].lo >= self.job.state.lo[j] && fho[j].hi <= self.job.state.hi[j]
+                });
+            out.push((delta, next_ok));
+        }
+        s.centres = centres;
+        s.radii = radii;
+        out
+    }
+
+    fn task_box(&self, t: &Task) -> BoxN {
+        match &t.sub {
+            Some((b, _)) => b.clone(),
+            None => self.grid.block(&t.lo_idx, &t.hi_idx),
+        }
+    }
+
+    /// Split a block of cells in two along every dimension with more than one cell.
+    fn split_block(&self, t: &Task) -> Vec<Task> {
+        let n = self.job.n;
+        let mut out = vec![Task {
+            lo_idx: t.lo_idx.clone(),
+            hi_idx: t.hi_idx.clone(),
+            sub: None,
+        }];
+        for j in 0..n {
+            let (lo, hi) = (t.lo_idx[j], t.hi_idx[j]);
+            if hi > lo {
+                let mid = lo + (hi - lo + 1).div_ceil(2);
+                out = out
+                    .into_iter()
+                    .flat_map(|c| {
+                        let mut a = c.clone();
+                        let mut b = c;
+                        a.hi_idx[j] = mid - 1;
+                        b.lo_idx[j] = mid;
+                        [a, b]
+                    })
+                    .collect();
+            }
+        }
+        out
+    }
+
+    /// Run the local bound depth-first from the given tasks. With `stop`,
+    /// any failure aborts the whole pass early (used during training).
+    fn run_tasks(
+        &self,
+        khat: &Mlp,
+        tasks: Vec<Task>,
+        stop: Option<&AtomicBool>,
+        cancel: &AtomicBool,
+    ) -> LocalResult {
+        let mut res = LocalResult::default();
+        let mut s = Scratch::new();
+        let mut stack = tasks;
+        let eta = self.job.spec.barrier.eta;
+        let l_b = self.l_b.value;
+        let mut grad = Vec::new();
+        while !stack.is_empty() {
+            if cancel.load(Ordering::Relaxed) || stop.is_some_and(|s| s.load(Ordering::Relaxed)) {
+                res.aborted = true;
+                break;
+            }
+            let take = stack.len().min(BATCH);
+            let batch: Vec<Task> = stack.split_off(stack.len() - take);
+            let mut boxes = Vec::with_capacity(take);
+            let mut kept = Vec::with_capacity(take);
+            for t in batch {
+                let b = self.task_box(&t);
+                let c = b.center();
+                let r: Vec<f64> = b.widths().iter().map(|w| 0.5 * w * (1.0 + 1e-12)).collect();
+                if self.relevant(&c, &r, &mut grad) {
+                    boxes.push(b);
+                    kept.push(t);
+                }
+            }
+            if boxes.is_empty() {
+                continue;
+            }
+            res.boxes += boxes.len() as u64;
+            let evals = self.evaluate(khat, &boxes, &mut s);
+            for ((t, b), (delta, next_ok)) in kept.into_iter().zip(boxes).zip(evals) {
+                let is_block = t.sub.is_none() && t.lo_idx != t.hi_idx;
+                let bound = l_b * delta;
+                let accept = next_ok
+                    && if is_block {
+                        bound < BLOCK_ACCEPT * eta
+                    } else {
+                        bound < eta
+                    };
+                if accept {
+                    res.max_delta = res.max_delta.max(delta);
+                    continue;
+                }
+                if is_block {
+                    stack.extend(self.split_block(&t));
+                    continue;
+                }
+                let depth = t.sub.as_ref().map(|(_, d)| *d).unwrap_or(0);
+                if depth < self.max_depth {
+                    res.refined += 1;
+                    stack.extend(children(&b).map(|c| Task {
+                        lo_idx: t.lo_idx.clone(),
+                        hi_idx: t.hi_idx.clone(),
+                        sub: Some((c, depth + 1)),
+                    }));
+                    continue;
+                }
+                res.failed += 1;
+                res.next_failed += u64::from(!next_ok);
+                res.max_delta = res.max_delta.max(delta);
+                if res.worst.as_ref().is_none_or(|w| delta > w.1) {
+                    res.worst = Some((b, delta));
+                }
+                if let Some(stop) = stop {
+                    stop.store(true, Ordering::Relaxed);
+                }
+            }
+        }
+        res
+    }
+
+    /// Top-level blocks: aligned blocks of up to `2^k` cells per dimension,
+    /// with `k` chosen so that there are enough blocks to keep the cores busy.
+    fn top_blocks(&self) -> Vec<Task> {
+        let n = self.job.n;
+        let min_count = *self.grid.counts.iter().min().unwrap_or(&1);
+        let mut k = 0u32;
+        while k < 5 && (min_count >> (k + 1)) >= 8 {
+            k += 1;
+        }
+        let side = 1u64 << k;
+        let blocks: Vec<u64> = self.grid.counts.iter().map(|c| c.div_ceil(side)).collect();
+        let total: u64 = blocks.iter().product();
+        let mut out = Vec::with_capacity(total as usize);
+        let mut idx = vec![0u64; n];
+        for mut t in 0..total {
+            for j in 0..n {
+                idx[j] = t % blocks[j];
+                t /= blocks[j];
+            }
+            let lo: Vec<u64> = idx.iter().map(|i| i * side).collect();
+            let hi: Vec<u64> = (0..n)
+                .map(|j| ((idx[j] + 1) * side).min(self.grid.counts[j]) - 1)
+                .collect();
+            out.push(Task {
+                lo_idx: lo,
+                hi_idx: hi,
+                sub: None,
+            });
+        }
+        out
+    }
+
+    /// The full local pass over `R`.
+    pub fn local_pass(
+        &self,
+        khat: &Mlp,
+        stop_at_failure: bool,
+        cancel: &AtomicBool,
+    ) -> LocalResult {
+        let stop = AtomicBool::new(false);
+        let stop = stop_at_failure.then_some(&stop);
+        self.top_blocks()
+            .into_par_iter()
+            .with_min_len(4)
+            .map(|t| self.run_tasks(khat, vec![t], stop, cancel))
+            .reduce(LocalResult::default, LocalResult::merge)
+    }
+
+    /// The local bound on a sample of cells (indices of the ε grid).
+    pub fn local_on_cells(&self, khat: &Mlp, cells: &[u64], cancel: &AtomicBool) -> LocalResult {
+        let n = self.job.n;
+        cells
+            .par_chunks(BATCH)
+            .map(|chunk| {
+                let tasks = chunk
+                    .iter()
+                    .map(|c| {
+                        let mut idx = vec![0; n];
+                        self.grid.index(*c, &mut idx);
+                        Task {
+                            lo_idx: idx.clone(),
+                            hi_idx: idx,
+                            sub: None,
+                        }
+                    })
+                    .collect();
+                self.run_tasks(khat, tasks, None, cancel)
+            })
+            .reduce(LocalResult::default, LocalResult::merge)
+    }
+
+    /// `E` over a list of cells.
+    pub fn e_on_cells(&self, khat: &Mlp, cells: &[u64]) -> f64 {
+        let n = self.job.n;
+        let mut s = Scratch::new();
+        let batch = cells.len();
+        let mut xs = vec![0.0; n * batch];
+        let mut c = vec![0.0; n];
+        for (b, cell) in cells.iter().enumerate() {
+            self.grid.center(*cell, &mut c);
+            for j in 0..n {
+                xs[j * batch + b] = c[j];
+            }
+        }
+        let mut d = vec![0.0; batch];
+        self.mismatch_at(khat, &xs, batch, &mut s, &mut d);
+        d.iter().copied().fold(0.0, f64::max)
+    }
+
+    /// Random relevant cells, drawn by rejection from the whole grid.
+    pub fn sample_cells(&self, count: usize, rng: &mut impl rand::Rng) -> Vec<u64> {
+        let n = self.job.n;
+        let mut out = Vec::with_capacity(count);
+        let mut c = vec![0.0; n];
+        let mut grad = Vec::new();
+        let total = self.grid.total();
+        let mut tries = 0usize;
+        while out.len() < count && tries < count * 10_000 {
+            tries += 1;
+            let cell = rng.random_range(0..total);
+            self.grid.center(cell, &mut c);
+            if self.relevant(&c, &self.radius, &mut grad) {
+                out.push(cell);
+            }
+        }
+        out
+    }
+
+    /// A box and its bound as reported in a certificate.
+    pub fn worst_cell(&self, b: &BoxN, delta: f64) -> WorstCell {
+        WorstCell {
+            lower: b.lo.clone(),
+            upper: b.hi.clone(),
+            delta,
+        }
+    }
+
+    /// `(paper, mismatch)` bounds from `E` and the global constants.
+    pub fn global_bounds(&self, khat: &Mlp, e: f64) -> (f64, f64, f64) {
+        let k = self.consts;
+        let half = 0.5 * self.job.spec.eps;
+        let l_kh = khat.lipschitz_inf();
+        let l_b = self.l_b.value;
+        let dagger = k.l_x.value + k.l_u.value * k.l_k.value + k.l_xh.value + k.l_uh.value * l_kh;
+        let paper = l_b * (dagger * half + e);
+        let mismatch =
+            l_b * ((k.l_dx.value + k.l_u.value * k.l_k.value + k.l_uh.value * l_kh) * half + e);
+        (quadratic::up(paper), quadratic::up(mismatch), l_kh)
+    }
+}

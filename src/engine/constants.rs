@@ -1,0 +1,550 @@
+//! Sound Lipschitz constants (∞-norm) with their provenance (DESIGN §1.5):
+//! derived by interval arithmetic with branch-and-bound subdivision, exact
+//! for quadratics and linear maps, or declared by the user and tested by
+//! sampled difference quotients.
+
+use std::cmp::Ordering;
+use std::collections::BinaryHeap;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::engine::certificate::{Constant, Provenance};
+use crate::engine::interval::Interval;
+use crate::engine::job::{Job, Problem};
+use crate::engine::mlp::EncloseWs;
+use crate::engine::model::Model;
+use crate::engine::sets::BoxN;
+use crate::engine::system::{Barrier, Controller, Dynamics, children};
+
+struct Node {
+    upper: f64,
+    b: BoxN,
+}
+
+impl PartialEq for Node {
+    fn eq(&self, o: &Self) -> bool {
+        self.upper == o.upper
+    }
+}
+impl Eq for Node {}
+impl PartialOrd for Node {
+    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
+        Some(self.cmp(o))
+    }
+}
+impl Ord for Node {
+    fn cmp(&self, o: &Self) -> Ordering {
+        self.upper.total_cmp(&o.upper)
+    }
+}
+
+/// Branch and bound for `sup_b φ`: `upper(box)` is a sound bound of φ on a
+/// box, `at(point)` a value of φ. The box with the largest bound is bisected
+/// until the bound is within `rel_tol` of the best value found or `budget`
+/// boxes were split. Returns `(sound upper bound, best value found)`: the
+/// maximum of the bounds over a partition of `b` is a bound over `b`.
+pub fn sup_bound(
+    b: &BoxN,
+    upper: &dyn Fn(&[Interval]) -> f64,
+    at: &dyn Fn(&[f64]) -> f64,
+    budget: usize,
+    rel_tol: f64,
+) -> (f64, f64) {
+    let mut best = at(&b.center());
+    let mut heap = BinaryHeap::new();
+    heap.push(Node {
+        upper: upper(&b.intervals()),
+        b: b.clone(),
+    });
+    for _ in 0..budget {
+        let Some(top) = heap.peek() else { break };
+        if top.upper <= best + rel_tol * best.abs().max(1e-12) {
+            break;
+        }
+        let Some(top) = heap.pop() else { break };
+        let (l, r) = top.b.bisect();
+        for c in [l, r] {
+            best = best.max(at(&c.center()));
+            heap.push(Node {
+                upper: upper(&c.intervals()),
+                b: c,
+            });
+        }
+    }
+    let bound = heap.peek().map(|n| n.upper).unwrap_or(f64::INFINITY);
+    (bound.max(best), best)
+}
+
+/// The hull of `f` over a box, tightened by splitting the box `2^n`-fold once.
+fn image_hull(d: &Dynamics, b: &BoxN) -> Option<BoxN> {
+    let n = d.n();
+    let mut hull: Option<BoxN> = None;
+    for c in children(b) {
+        let mut out = vec![Interval::ZERO; n];
+        d.enclose(&c.intervals(), &mut out).ok()?;
+        let img = BoxN::from_intervals(&out);
+        hull = Some(match hull {
+            None => img,
+            Some(h) => BoxN::new(
+                (0..n).map(|j| h.lo[j].min(img.lo[j])).collect(),
+                (0..n).map(|j| h.hi[j].max(img.hi[j])).collect(),
+            ),
+        });
+    }
+    hull
+}
+
+fn hull(a: &BoxN, b: &BoxN) -> BoxN {
+    BoxN::new(
+        (0..a.dim()).map(|j| a.lo[j].min(b.lo[j])).collect(),
+        (0..a.dim()).map(|j| a.hi[j].max(b.hi[j])).collect(),
+    )
+}
+
+const BUDGET: usize = 20_000;
+const TOL: f64 = 1e-3;
+
+/// Row-sum norm of columns `cols` of an interval Jacobian with `width` columns.
+fn row_norm(jac: &[Interval], rows: usize, width: usize, cols: std::ops::Range<usize>) -> f64 {
+    (0..rows)
+        .map(|i| cols.clone().map(|j| jac[i * width + j].mag()).sum::<f64>())
+        .fold(0.0, f64::max)
+}
+
+fn point_row_norm(jac: &[f64], rows: usize, width: usize, cols: std::ops::Range<usize>) -> f64 {
+    (0..rows)
+        .map(|i| cols.clone().map(|j| jac[i * width + j].abs()).sum::<f64>())
+        .fold(0.0, f64::max)
+}
+
+/// `(L_x, L_u)` of dynamics over `X × U`.
+fn dynamics_constants(d: &Dynamics, xu: &BoxN) -> (Constant, Constant) {
+    let (n, m) = (d.n(), d.m());
+    let w = n + m;
+    let exact = matches!(d, Dynamics::Linear { .. });
+    let part = |cols: std::ops::Range<usize>| {
+        let c2 = cols.clone();
+        let upper = move |b: &[Interval]| {
+            let mut out = vec![Interval::ZERO; n];
+            let mut jac = vec![Interval::ZERO; n * w];
+            match d.enclose_jacobian(b, &mut out, &mut jac) {
+                Ok(()) => row_norm(&jac, n, w, cols.clone()),
+                Err(_) => f64::INFINITY,
+            }
+        };
+        let at = move |x: &[f64]| {
+            let mut out = vec![0.0; n];
+            let mut jac = vec![0.0; n * w];
+            d.jacobian(x, &mut out, &mut jac);
+            point_row_norm(&jac, n, w, c2.clone())
+        };
+        let (ub, _) = sup_bound(xu, &upper, &at, BUDGET, TOL);
+        Constant {
+            value: ub,
+            provenance: if exact {
+                Provenance::Exact
+            } else {
+                Provenance::Derived
+            },
+        }
+    };
+    (part(0..n), part(n..w))
+}
+
+/// `L_Δx = sup ‖∂f/∂x(x,u) − ∂f̂/∂x(x,v)‖` over `X × U × Û`.
+fn mismatch_constant(f: &Dynamics, fh: &Dynamics, x: &BoxN, u: &BoxN, v: &BoxN) -> Constant {
+    let (n, m, mh) = (f.n(), f.m(), fh.m());
+    let b = x.product(u).product(v);
+    let split = |p: &[Interval]| -> (Vec<Interval>, Vec<Interval>) {
+        let xu = p[..n + m].to_vec();
+        let mut xv = p[..n].to_vec();
+        xv.extend_from_slice(&p[n + m..]);
+        (xu, xv)
+    };
+    let upper = |p: &[Interval]| {
+        let (xu, xv) = split(p);
+        let mut o = vec![Interval::ZERO; n];
+        let mut j1 = vec![Interval::ZERO; n * (n + m)];
+        let mut j2 = vec![Interval::ZERO; n * (n + mh)];
+        if f.enclose_jacobian(&xu, &mut o, &mut j1).is_err()
+            || fh.enclose_jacobian(&xv, &mut o, &mut j2).is_err()
+        {
+            return f64::INFINITY;
+        }
+        (0..n)
+            .map(|i| {
+                (0..n)
+                    .map(|j| (j1[i * (n + m) + j] - j2[i * (n + mh) + j]).mag())
+                    .sum::<f64>()
+            })
+            .fold(0.0, f64::max)
+    };
+    let at = |p: &[f64]| {
+        let mut xu = p[..n + m].to_vec();
+        let mut xv = p[..n].to_vec();
+        xv.extend_from_slice(&p[n + m..]);
+        let mut o = vec![0.0; n];
+        let mut j1 = vec![0.0; n * (n + m)];
+        let mut j2 = vec![0.0; n * (n + mh)];
+        f.jacobian(&xu, &mut o, &mut j1);
+        fh.jacobian(&xv, &mut o, &mut j2);
+        xu.clear();
+        (0..n)
+            .map(|i| {
+                (0..n)
+                    .map(|j| (j1[i * (n + m) + j] - j2[i * (n + mh) + j]).abs())
+                    .sum::<f64>()
+            })
+            .fold(0.0, f64::max)
+    };
+    let (ub, _) = sup_bound(&b, &upper, &at, BUDGET, TOL);
+    let exact = matches!(f, Dynamics::Linear { .. }) && matches!(fh, Dynamics::Linear { .. });
+    Constant {
+        value: ub,
+        provenance: if exact {
+            Provenance::Exact
+        } else {
+            Provenance::Derived
+        },
+    }
+}
+
+fn controller_constant(k: &Controller, x: &BoxN) -> Constant {
+    match k {
+        Controller::Linear { gain, .. } => {
+            // Saturation is 1-Lipschitz per coordinate: ‖G‖_∞ bounds sat(Gx + o).
+            let v = (0..gain.nrows())
+                .map(|i| (0..gain.ncols()).map(|j| gain[(i, j)].abs()).sum::<f64>())
+                .fold(0.0, f64::max);
+            Constant {
+                value: v * (1.0 + 1e-12),
+                provenance: Provenance::Exact,
+            }
+        }
+        Controller::Mlp(net) => Constant {
+            value: net.lipschitz_inf(),
+            provenance: Provenance::Derived,
+        },
+        Controller::Expr { program, .. } => {
+            let n = x.dim();
+            let m = program.n_outputs();
+            let wrt: Vec<usize> = (0..n).collect();
+            let upper = |b: &[Interval]| {
+                let mut o = vec![Interval::ZERO; m];
+                let mut j = vec![Interval::ZERO; m * n];
+                match program.jacobian_interval(b, &wrt, &mut o, &mut j) {
+                    Ok(()) => row_norm(&j, m, n, 0..n),
+                    Err(_) => f64::INFINITY,
+                }
+            };
+            let at = |p: &[f64]| {
+                let mut o = vec![0.0; m];
+                let mut j = vec![0.0; m * n];
+                program.jacobian(p, &wrt, &mut o, &mut j);
+                point_row_norm(&j, m, n, 0..n)
+            };
+            Constant {
+                value: sup_bound(x, &upper, &at, BUDGET, TOL).0,
+                provenance: Provenance::Derived,
+            }
+        }
+    }
+}
+
+/// `sup ‖∇B‖₁` over a box.
+pub fn barrier_constant_on_box(b: &Barrier, over: &BoxN) -> Constant {
+    match b {
+        Barrier::Quadratic(q) => Constant {
+            value: q.grad_l1_on_box(over),
+            provenance: Provenance::Exact,
+        },
+        Barrier::Mlp(net) => Constant {
+            value: net.lipschitz_inf(),
+            provenance: Provenance::Derived,
+        },
+        Barrier::Expr(_) => {
+            let n = over.dim();
+            let upper = |x: &[Interval]| {
+                let mut g = vec![Interval::ZERO; n];
+                let mut ws = EncloseWs::default();
+                match b.enclose_gradient(x, &mut g, &mut ws) {
+                    Ok(_) => g.iter().map(|v| v.mag()).sum(),
+                    Err(_) => f64::INFINITY,
+                }
+            };
+            let at = |x: &[f64]| {
+                let iv: Vec<Interval> = x.iter().map(|v| Interval::point(*v)).collect();
+                upper(&iv)
+            };
+            Constant {
+                value: sup_bound(over, &upper, &at, BUDGET, TOL).0,
+                provenance: Provenance::Derived,
+            }
+        }
+    }
+}
+
+/// All constants a transfer uses.
+#[derive(Debug, Clone)]
+pub struct Constants {
+    pub l_x: Constant,
+    pub l_u: Constant,
+    pub l_xh: Constant,
+    pub l_uh: Constant,
+    pub l_dx: Constant,
+    pub l_k: Constant,
+    /// `sup ‖∇B‖₁` over `H`, a box containing `X` and the images of `f` and `f̂`.
+    pub l_b_hull: Constant,
+    /// `sup ‖∇B‖₁` over the sublevel set `{B ≤ 0}` (quadratic barriers).
+    pub l_b_sublevel: Option<Constant>,
+    pub hull: BoxN,
+}
+
+impl Constants {
+    /// The `L_B` the argument of DESIGN §1.2 may use for this condition.
+    pub fn l_b(&self, invariance: bool) -> Constant {
+        match (&self.l_b_sublevel, invariance) {
+            (Some(s), true) if s.value < self.l_b_hull.value => *s,
+            _ => self.l_b_hull,
+        }
+    }
+
+    pub fn to_json(&self, model: &Model) -> serde_json::Map<String, serde_json::Value> {
+        let mut m = serde_json::Map::new();
+        let mut put = |k: &str, c: &Constant| {
+            m.insert(
+                k.into(),
+                serde_json::to_value(c).expect("constant serialises"),
+            );
+        };
+        put("L_x", &self.l_x);
+        put("L_u", &self.l_u);
+        put("L_x_hat", &self.l_xh);
+        put("L_u_hat", &self.l_uh);
+        put("L_dx", &self.l_dx);
+        put("L_k", &self.l_k);
+        put("L_B", &self.l_b(model.condition.is_invariance()));
+        put("L_B_hull", &self.l_b_hull);
+        if let Some(s) = &self.l_b_sublevel {
+            put("L_B_sublevel", s);
+        }
+        m
+    }
+}
+
+/// Largest sampled difference quotient `‖g(a) − g(b)‖ / ‖a − b‖` over random
+/// pairs in a box (far pairs and near pairs), with its witness.
+fn sampled_quotient(
+    b: &BoxN,
+    seed: u64,
+    g: &dyn Fn(&[f64]) -> Vec<f64>,
+) -> (f64, Vec<f64>, Vec<f64>) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let n = b.dim();
+    let mut best = (0.0, b.lo.clone(), b.hi.clone());
+    let point = |rng: &mut ChaCha8Rng| -> Vec<f64> {
+        (0..n)
+            .map(|j| {
+                if b.hi[j] > b.lo[j] {
+                    rng.random_range(b.lo[j]..=b.hi[j])
+                } else {
+                    b.lo[j]
+                }
+            })
+            .collect()
+    };
+    for k in 0..4000 {
+        let a = point(&mut rng);
+        let c = if k % 2 == 0 {
+            point(&mut rng)
+        } else {
+            a.iter()
+                .enumerate()
+                .map(|(j, v)| {
+                    let h = 1e-4 * (b.hi[j] - b.lo[j]);
+                    (v + rng.random_range(-h..=h)).clamp(b.lo[j], b.hi[j])
+                })
+                .collect()
+        };
+        let den = a
+            .iter()
+            .zip(&c)
+            .map(|(p, q)| (p - q).abs())
+            .fold(0.0, f64::max);
+        if den == 0.0 {
+            continue;
+        }
+        let (ga, gc) = (g(&a), g(&c));
+        let num = ga
+            .iter()
+            .zip(&gc)
+            .map(|(p, q)| (p - q).abs())
+            .fold(0.0, f64::max);
+        if num / den > best.0 {
+            best = (num / den, a, c);
+        }
+    }
+    best
+}
+
+/// Accept a declared constant unless sampling refutes it; use the smaller
+/// of it and the derived one (both are upper bounds when the declared holds).
+fn reconcile(
+    derived: Constant,
+    declared: Option<f64>,
+    path: &str,
+    b: &BoxN,
+    g: &dyn Fn(&[f64]) -> Vec<f64>,
+    problems: &mut Vec<Problem>,
+) -> Constant {
+    let Some(value) = declared else {
+        return derived;
+    };
+    let (q, a, c) = sampled_quotient(b, 7, g);
+    if q > value * (1.0 + 1e-9) {
+        problems.push(Problem {
+            path: path.into(),
+            message: format!(
+                "declared Lipschitz constant {value} is too small: between {a:?} and {c:?} the difference quotient is {q:.6}"
+            ),
+        });
+        return derived;
+    }
+    if value < derived.value {
+        Constant {
+            value,
+            provenance: Provenance::Declared,
+        }
+    } else {
+        derived
+    }
+}
+
+/// Derive every constant of the job, reconcile declared ones, and report
+/// refuted declarations as problems (with their JSON path and witness).
+pub fn compute(job: &Job) -> Result<Constants, Vec<Problem>> {
+    let model = &job.model;
+    let x = &job.state;
+    let mut problems = Vec::new();
+    let xu = x.product(&job.source_input);
+    let xv = x.product(&job.target_input);
+    let (l_x, l_u) = dynamics_constants(&model.source, &xu);
+    let (l_xh, l_uh) = dynamics_constants(&model.target, &xv);
+    let l_dx = mismatch_constant(
+        &model.source,
+        &model.target,
+        x,
+        &job.source_input,
+        &job.target_input,
+    );
+    let l_k = controller_constant(&model.controller, x);
+    let n = job.n;
+    let f_src = |d: &Dynamics, p: &[f64]| {
+        let mut o = vec![0.0; n];
+        d.eval(p, &mut o);
+        o
+    };
+    // Declared x-constants are tested with u fixed at the input set's centre,
+    // u-constants with x fixed at the state set's centre.
+    let fix = |b: &BoxN, keep: std::ops::Range<usize>, full: &BoxN| {
+        let c = full.center();
+        let mut lo = c.clone();
+        let mut hi = c;
+        for j in keep {
+            lo[j] = b.lo[j];
+            hi[j] = b.hi[j];
+        }
+        BoxN::new(lo, hi)
+    };
+    let m = job.m_source;
+    let mh = job.m_target;
+    let src_l = job.spec.source.lipschitz.clone().unwrap_or_default();
+    let tgt_l = job.spec.target.lipschitz.clone().unwrap_or_default();
+    let l_x = reconcile(
+        l_x,
+        src_l.x,
+        "/source/lipschitz/x",
+        &fix(&xu, 0..n, &xu),
+        &|p| f_src(&model.source, p),
+        &mut problems,
+    );
+    let l_u = reconcile(
+        l_u,
+        src_l.u,
+        "/source/lipschitz/u",
+        &fix(&xu, n..n + m, &xu),
+        &|p| f_src(&model.source, p),
+        &mut problems,
+    );
+    let l_xh = reconcile(
+        l_xh,
+        tgt_l.x,
+        "/target/lipschitz/x",
+        &fix(&xv, 0..n, &xv),
+        &|p| f_src(&model.target, p),
+        &mut problems,
+    );
+    let l_uh = reconcile(
+        l_uh,
+        tgt_l.u,
+        "/target/lipschitz/u",
+        &fix(&xv, n..n + mh, &xv),
+        &|p| f_src(&model.target, p),
+        &mut problems,
+    );
+    let l_k = reconcile(
+        l_k,
+        job.spec.source.controller.lipschitz,
+        "/source/controller/lipschitz",
+        x,
+        &|p| {
+            let mut o = vec![0.0; m];
+            model.controller.eval(p, &mut o);
+            o
+        },
+        &mut problems,
+    );
+
+    let mut h = x.clone();
+    for (d, b) in [(&model.source, &xu), (&model.target, &xv)] {
+        match image_hull(d, b) {
+            Some(img) => h = hull(&h, &img),
+            None => problems.push(Problem {
+                path: "/".into(),
+                message:
+                    "the image of the dynamics over the state and input sets could not be enclosed"
+                        .into(),
+            }),
+        }
+    }
+    let l_b_hull = reconcile(
+        barrier_constant_on_box(&model.barrier, &h),
+        job.spec.barrier.lipschitz,
+        "/barrier/lipschitz",
+        &h,
+        &|p| vec![model.barrier.value(p)],
+        &mut problems,
+    );
+    let l_b_sublevel = match &model.barrier {
+        Barrier::Quadratic(q) => Some(Constant {
+            value: q.grad_l1_on_sublevel(),
+            provenance: Provenance::Exact,
+        }),
+        _ => None,
+    };
+    if !problems.is_empty() {
+        return Err(problems);
+    }
+    Ok(Constants {
+        l_x,
+        l_u,
+        l_xh,
+        l_uh,
+        l_dx,
+        l_k,
+        l_b_hull,
+        l_b_sublevel,
+        hull: h,
+    })
+}

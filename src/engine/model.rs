@@ -1,0 +1,278 @@
+//! From a checked job document to the objects the engine evaluates:
+//! compiled dynamics, controller, barrier and the condition form.
+
+use nalgebra::{DMatrix, DVector};
+
+use crate::engine::expr::{DomainError, Program};
+use crate::engine::interval::Interval;
+use crate::engine::job::Problem;
+use crate::engine::mlp::Mlp;
+use crate::engine::quadratic::Quadratic;
+use crate::engine::sets::BoxN;
+use crate::engine::spec::{ConditionSpec, DynamicsSpec, JobSpec, RegionSpec};
+use crate::engine::system::{Barrier, Controller, Dynamics, children, state_vars};
+
+/// Where the condition must hold.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Region {
+    /// `S = {x ∈ X : B(x) ≤ 0}`.
+    Sublevel,
+    StateSet,
+}
+
+/// `B(f(x,k(x))) − (1−γ)·B(x) ≤ −η` on `R` (source), `≤ 0` (target).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Condition {
+    pub gamma: f64,
+    pub region: Region,
+}
+
+impl Condition {
+    pub fn from_spec(c: ConditionSpec) -> Condition {
+        match c {
+            ConditionSpec::Decrease => Condition {
+                gamma: 0.0,
+                region: Region::StateSet,
+            },
+            ConditionSpec::Invariance => Condition {
+                gamma: 1.0,
+                region: Region::Sublevel,
+            },
+            ConditionSpec::Contraction(k) => Condition {
+                gamma: k.gamma,
+                region: match k.region {
+                    RegionSpec::Sublevel => Region::Sublevel,
+                    RegionSpec::StateSet => Region::StateSet,
+                },
+            },
+        }
+    }
+
+    /// The invariance form, where `L_B` over `S` suffices (first-crossing argument).
+    pub fn is_invariance(&self) -> bool {
+        self.gamma == 1.0 && self.region == Region::Sublevel
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct Model {
+    pub source: Dynamics,
+    pub target: Dynamics,
+    pub controller: Controller,
+    pub barrier: Barrier,
+    pub condition: Condition,
+}
+
+fn dynamics(
+    path: &str,
+    d: &DynamicsSpec,
+    n: usize,
+    m: usize,
+    problems: &mut Vec<Problem>,
+) -> Option<Dynamics> {
+    if let Some(lin) = &d.linear {
+        return Some(Dynamics::Linear {
+            a: DMatrix::from_fn(n, n, |i, j| lin.a[i][j]),
+            b: DMatrix::from_fn(n, m, |i, j| lin.b[i][j]),
+        });
+    }
+    let exprs = d.expressions.as_ref()?;
+    match Dynamics::from_expressions(exprs, &d.params, n, m) {
+        Ok(dy) => Some(dy),
+        Err(e) => {
+            problems.push(Problem {
+                path: format!("{path}/expressions/{}", e.expression),
+                message: e.to_string(),
+            });
+            None
+        }
+    }
+}
+
+/// Search a box for a domain error that survives subdivision: interval
+/// arithmetic over a large box may flag `sqrt` of a negative interval that
+/// no point of the box produces, so a flagged box is bisected up to
+/// `depth` times before the error is believed.
+fn domain_problem(
+    b: &BoxN,
+    depth: u32,
+    check: &dyn Fn(&[Interval]) -> Result<(), DomainError>,
+) -> Option<(DomainError, BoxN)> {
+    match check(&b.intervals()) {
+        Ok(()) => None,
+        Err(e) if depth == 0 => Some((e, b.clone())),
+        Err(_) => children(b).find_map(|c| domain_problem(&c, depth - 1, check)),
+    }
+}
+
+fn push_domain(
+    problems: &mut Vec<Problem>,
+    path: &str,
+    what: &str,
+    found: Option<(DomainError, BoxN)>,
+) {
+    if let Some((e, b)) = found {
+        problems.push(Problem {
+            path: format!("{path}/{}", e.expression),
+            message: format!(
+                "{e}: the {what} is not defined everywhere on the box lower {:?}, upper {:?}",
+                b.lo, b.hi
+            ),
+        });
+    }
+}
+
+/// Build the model; `problems` receives compile and domain errors.
+pub fn build(
+    spec: &JobSpec,
+    state: &BoxN,
+    source_input: &BoxN,
+    target_input: &BoxN,
+    problems: &mut Vec<Problem>,
+) -> Option<Model> {
+    let n = state.dim();
+    let (m, mh) = (source_input.dim(), target_input.dim());
+    let source = dynamics("/source/dynamics", &spec.source.dynamics, n, m, problems);
+    let target = dynamics("/target/dynamics", &spec.target.dynamics, n, mh, problems);
+    let depth = if n + m.max(mh) <= 4 { 6 } else { 3 };
+    if let Some(Dynamics::Expr(p)) = &source {
+        let b = state.product(source_input);
+        let found = domain_problem(&b, depth, &|xu| {
+            let mut out = vec![Interval::ZERO; n];
+            let mut jac = vec![Interval::ZERO; n * (n + m)];
+            p.jacobian_interval(xu, &(0..n + m).collect::<Vec<_>>(), &mut out, &mut jac)
+        });
+        push_domain(problems, "/source/dynamics/expressions", "dynamics", found);
+    }
+    if let Some(Dynamics::Expr(p)) = &target {
+        let b = state.product(target_input);
+        let found = domain_problem(&b, depth, &|xu| {
+            let mut out = vec![Interval::ZERO; n];
+            let mut jac = vec![Interval::ZERO; n * (n + mh)];
+            p.jacobian_interval(xu, &(0..n + mh).collect::<Vec<_>>(), &mut out, &mut jac)
+        });
+        push_domain(problems, "/target/dynamics/expressions", "dynamics", found);
+    }
+
+    let ctl = &spec.source.controller;
+    let controller = if let Some(lin) = &ctl.linear {
+        Some(Controller::Linear {
+            gain: DMatrix::from_fn(m, n, |i, j| lin.gain[i][j]),
+            offset: lin
+                .offset
+                .as_ref()
+                .map(|o| DVector::from_column_slice(o))
+                .unwrap_or_else(|| DVector::zeros(m)),
+            lo: source_input.lo.clone(),
+            hi: source_input.hi.clone(),
+        })
+    } else if let Some(exprs) = &ctl.expression {
+        match Program::compile(exprs, &state_vars(n), &ctl.params) {
+            Ok(program) => {
+                let found = domain_problem(state, depth, &|x| {
+                    let mut out = vec![Interval::ZERO; m];
+                    let mut jac = vec![Interval::ZERO; m * n];
+                    program.jacobian_interval(x, &(0..n).collect::<Vec<_>>(), &mut out, &mut jac)
+                });
+                push_domain(
+                    problems,
+                    "/source/controller/expression",
+                    "controller",
+                    found,
+                );
+                Some(Controller::Expr {
+                    program,
+                    lo: source_input.lo.clone(),
+                    hi: source_input.hi.clone(),
+                })
+            }
+            Err(e) => {
+                problems.push(Problem {
+                    path: format!("/source/controller/expression/{}", e.expression),
+                    message: e.to_string(),
+                });
+                None
+            }
+        }
+    } else if let Some(w) = &ctl.mlp {
+        let bounds = crate::engine::spec::BoxSpec {
+            lower: source_input.lo.clone(),
+            upper: source_input.hi.clone(),
+        };
+        // The source controller is saturated to U whatever its own bounds say.
+        let mut w = w.clone();
+        w.output_bounds = Some(match &w.output_bounds {
+            Some(b) => crate::engine::spec::BoxSpec {
+                lower: b
+                    .lower
+                    .iter()
+                    .zip(&bounds.lower)
+                    .map(|(a, c)| a.max(*c))
+                    .collect(),
+                upper: b
+                    .upper
+                    .iter()
+                    .zip(&bounds.upper)
+                    .map(|(a, c)| a.min(*c))
+                    .collect(),
+            },
+            None => bounds,
+        });
+        Mlp::from_weights(&w, None).ok().map(Controller::Mlp)
+    } else {
+        None
+    };
+
+    let bar = &spec.barrier;
+    let barrier = if let Some(q) = &bar.quadratic {
+        Quadratic::new(
+            DMatrix::from_fn(n, n, |i, j| q.p[i][j]),
+            q.r,
+            q.center
+                .as_ref()
+                .map(|c| DVector::from_column_slice(c))
+                .unwrap_or_else(|| DVector::zeros(n)),
+        )
+        .map(Barrier::Quadratic)
+    } else if let Some(e) = &bar.expression {
+        match Program::compile(std::slice::from_ref(e), &state_vars(n), &bar.params) {
+            Ok(p) => {
+                let found = domain_problem(state, depth, &|x| {
+                    let mut out = [Interval::ZERO];
+                    let mut jac = vec![Interval::ZERO; n];
+                    p.jacobian_interval(x, &(0..n).collect::<Vec<_>>(), &mut out, &mut jac)
+                });
+                if let Some((e, b)) = found {
+                    problems.push(Problem {
+                        path: "/barrier/expression".into(),
+                        message: format!(
+                            "{e}: the barrier is not defined everywhere on the box lower {:?}, upper {:?}",
+                            b.lo, b.hi
+                        ),
+                    });
+                }
+                Some(Barrier::Expr(p))
+            }
+            Err(e) => {
+                problems.push(Problem {
+                    path: "/barrier/expression".into(),
+                    message: e.to_string(),
+                });
+                None
+            }
+        }
+    } else {
+        bar.mlp
+            .as_ref()
+            .and_then(|w| Mlp::from_weights(w, None).ok())
+            .map(Barrier::Mlp)
+    };
+
+    Some(Model {
+        source: source?,
+        target: target?,
+        controller: controller?,
+        barrier: barrier?,
+        condition: Condition::from_spec(bar.condition),
+    })
+}

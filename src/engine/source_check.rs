@@ -1,0 +1,428 @@
+//! The source certificate is checked before anything is trained (DESIGN §1.6):
+//! (1) `B ≤ −η` on `X0`, (2) `B > η` on `Xu`, (3) the source condition on `R`,
+//! and that next states of `R` stay in `X`. Exact where a quadratic barrier
+//! and a linear closed loop allow, otherwise on a sound grid.
+
+use serde::Serialize;
+
+use crate::engine::constants::{Constants, sup_bound};
+use crate::engine::grid::Grid;
+use crate::engine::interval::Interval;
+use crate::engine::job::Job;
+use crate::engine::mlp::EncloseWs;
+use crate::engine::model::{Model, Region};
+use crate::engine::quadratic::{self, Quadratic};
+use crate::engine::sets::BoxN;
+use crate::engine::system::{Barrier, Controller};
+
+/// Relative widening of point evaluations (value, at magnitudes of order 1)
+/// to cover f64 rounding in the grid pass; far above the actual error.
+pub const POINT_SLACK: f64 = 1e-10;
+
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct Worst {
+    pub lower: Vec<f64>,
+    pub upper: Vec<f64>,
+    /// The bound of the checked quantity on this cell.
+    pub value: f64,
+}
+
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct ConditionReport {
+    pub passed: bool,
+    /// The largest `η` this condition verifies (e.g. `−max B` over `X0`).
+    pub verified_eta: f64,
+    /// `verified_eta − η`.
+    pub margin: f64,
+    pub method: String,
+    pub cells_checked: u64,
+    pub cells_failed: u64,
+    pub worst: Option<Worst>,
+}
+
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct SourceReport {
+    pub passed: bool,
+    pub initial: ConditionReport,
+    #[serde(rename = "unsafe")]
+    pub unsafe_: ConditionReport,
+    pub condition: ConditionReport,
+    pub next_states_in_state_set: bool,
+    pub next_states_method: String,
+}
+
+impl SourceReport {
+    /// The first failed condition in words: which, how many cells, where, what value.
+    pub fn failure(&self) -> Option<String> {
+        let describe = |what: &str, r: &ConditionReport| {
+            let worst = r
+                .worst
+                .as_ref()
+                .map(|w| {
+                    format!(
+                        "; worst cell lower {:?}, upper {:?} with value {:.6e}",
+                        w.lower, w.upper, w.value
+                    )
+                })
+                .unwrap_or_default();
+            format!(
+                "{what} fails ({}): verified eta {:.6e} < eta (margin {:.3e}); {} of {} cells fail{worst}",
+                r.method, r.verified_eta, r.margin, r.cells_failed, r.cells_checked
+            )
+        };
+        if !self.initial.passed {
+            return Some(describe("(1) B <= -eta on the initial set", &self.initial));
+        }
+        if !self.unsafe_.passed {
+            return Some(describe("(2) B > eta on the unsafe set", &self.unsafe_));
+        }
+        if !self.condition.passed {
+            return Some(describe("(3) the source condition", &self.condition));
+        }
+        if !self.next_states_in_state_set {
+            return Some(format!(
+                "next states of the region may leave the state set ({})",
+                self.next_states_method
+            ));
+        }
+        None
+    }
+}
+
+fn report(
+    verified: f64,
+    eta: f64,
+    strict: bool,
+    method: &str,
+    cells: u64,
+    failed: u64,
+    worst: Option<Worst>,
+) -> ConditionReport {
+    let passed = if strict {
+        verified > eta
+    } else {
+        verified >= eta
+    };
+    ConditionReport {
+        passed,
+        verified_eta: verified,
+        margin: verified - eta,
+        method: method.into(),
+        cells_checked: cells,
+        cells_failed: failed,
+        worst,
+    }
+}
+
+/// Sound `max B` over a box (`min` with `sign = -1`), and where it is attained.
+fn barrier_extreme(b: &Barrier, over: &BoxN, sign: f64) -> (f64, Vec<f64>, &'static str) {
+    if let Barrier::Quadratic(q) = b {
+        return if sign > 0.0 {
+            let (v, x) = q.max_over_box(over);
+            (v, x, "exact: vertex maximum")
+        } else if over.dim() <= 10 {
+            let (v, x) = q.min_over_box(over);
+            (v, x, "exact: box QP")
+        } else {
+            let mut g = vec![0.0; over.dim()];
+            let r: Vec<f64> = over.widths().iter().map(|w| 0.5 * w).collect();
+            (
+                q.lower_bound_near(&over.center(), &r, &mut g),
+                over.center(),
+                "sound: gradient lower bound",
+            )
+        };
+    }
+    let n = over.dim();
+    let upper = |x: &[Interval]| {
+        let mut g = vec![Interval::ZERO; n];
+        let mut ws = EncloseWs::default();
+        match b.enclose_gradient(x, &mut g, &mut ws) {
+            Ok(v) => {
+                if sign > 0.0 {
+                    v.hi
+                } else {
+                    -v.lo
+                }
+            }
+            Err(_) => f64::INFINITY,
+        }
+    };
+    let at = |x: &[f64]| sign * b.value(x);
+    let (ub, _) = sup_bound(over, &upper, &at, 50_000, 1e-6);
+    (sign * ub, over.center(), "sound: interval branch and bound")
+}
+
+/// The exact linear–quadratic path for (3), when it applies: affine source
+/// dynamics, a linear controller unsaturated on the ellipsoid, a quadratic
+/// barrier whose centre the closed loop fixes, and `R = S`.
+fn exact_condition(model: &Model, job: &Job) -> Option<(f64, String)> {
+    let Barrier::Quadratic(q) = &model.barrier else {
+        return None;
+    };
+    let Controller::Linear {
+        gain,
+        offset,
+        lo,
+        hi,
+    } = &model.controller
+    else {
+        return None;
+    };
+    if model.condition.region != Region::Sublevel {
+        return None;
+    }
+    let aff = model.source.affine()?;
+    for i in 0..gain.nrows() {
+        let g: Vec<f64> = (0..job.n).map(|j| gain[(i, j)]).collect();
+        let (a, b) = q.linear_range_on_sublevel(&g, offset[i]);
+        if a < lo[i] || b > hi[i] {
+            return None;
+        }
+    }
+    let a_cl = &aff.a + &aff.b * gain;
+    let fixed = &a_cl * &q.c + &aff.b * offset + &aff.c - &q.c;
+    if fixed.amax() > 1e-12 * (1.0 + q.c.amax()) {
+        return None;
+    }
+    let max = q.max_linear_step_on_sublevel(&a_cl, model.condition.gamma);
+    Some((
+        -max,
+        "exact: generalised eigenvalue on the ellipsoid {B <= 0} (linear closed loop, unsaturated there)".into(),
+    ))
+}
+
+/// Sound lower bound of `B` over the cell `c ± r`, for the relevance test.
+pub fn barrier_lower_near(b: &Barrier, q_grad: &mut [f64], c: &[f64], r: &[f64], l_b: f64) -> f64 {
+    match b {
+        Barrier::Quadratic(q) => q.lower_bound_near(c, r, q_grad),
+        _ => {
+            let rmax = r.iter().copied().fold(0.0, f64::max);
+            quadratic::down(b.value(c) - l_b * rmax)
+        }
+    }
+}
+
+/// Whether the ellipsoid `{B ≤ 0}` of a quadratic barrier lies in `X`.
+pub fn sublevel_inside(q: &Quadratic, x: &BoxN) -> bool {
+    x.contains_box(&q.sublevel_hull())
+}
+
+/// Check (1), (2), (3) and next states; `progress` receives the fraction done.
+pub fn check(job: &Job, k: &Constants, progress: &(dyn Fn(f64) + Sync)) -> SourceReport {
+    let model = &job.model;
+    let eta = job.spec.barrier.eta;
+
+    // (1) max B over X0 ≤ −η.
+    let mut worst1: Option<(f64, &BoxN, &'static str)> = None;
+    for b in &job.initial {
+        let (v, _, how) = barrier_extreme(&model.barrier, b, 1.0);
+        if worst1.is_none_or(|w| v > w.0) {
+            worst1 = Some((v, b, how));
+        }
+    }
+    let (max_b0, b0, how1) = worst1.expect("validation requires an initial box");
+    let initial = report(
+        -max_b0,
+        eta,
+        false,
+        how1,
+        job.initial.len() as u64,
+        u64::from(-max_b0 < eta),
+        Some(Worst {
+            lower: b0.lo.clone(),
+            upper: b0.hi.clone(),
+            value: max_b0,
+        }),
+    );
+
+    // (2) min B over Xu > η.
+    let pieces = job.unsafe_set.pieces(&job.state);
+    let mut worst2: Option<(f64, BoxN, &'static str)> = None;
+    for b in &pieces {
+        let (v, _, how) = barrier_extreme(&model.barrier, b, -1.0);
+        if worst2.as_ref().is_none_or(|w| v < w.0) {
+            worst2 = Some((v, b.clone(), how));
+        }
+    }
+    let unsafe_ = match worst2 {
+        Some((v, b, how)) => report(
+            v,
+            eta,
+            true,
+            how,
+            pieces.len() as u64,
+            u64::from(v <= eta),
+            Some(Worst {
+                lower: b.lo,
+                upper: b.hi,
+                value: v,
+            }),
+        ),
+        None => report(f64::INFINITY, eta, true, "empty unsafe set", 0, 0, None),
+    };
+
+    let invariance = model.condition.is_invariance();
+    let quad_inside = match &model.barrier {
+        Barrier::Quadratic(q) => sublevel_inside(q, &job.state),
+        _ => false,
+    };
+
+    // (3) exact, or the sound grid (which also encloses next states per cell).
+    let (condition, grid_next_ok) = match exact_condition(model, job) {
+        Some((verified, how)) => (
+            report(
+                verified,
+                eta,
+                false,
+                &how,
+                0,
+                u64::from(verified < eta),
+                None,
+            ),
+            None,
+        ),
+        None => {
+            let (r, ok) = grid_condition(job, k, progress);
+            (r, Some(ok))
+        }
+    };
+    let (next_ok, next_how) = if invariance && quad_inside {
+        (
+            true,
+            "next states satisfy B <= -eta, and the ellipsoid {B <= 0} lies inside X".to_string(),
+        )
+    } else if let Some(ok) = grid_next_ok {
+        (
+            ok,
+            "per cell: f(x_c, k(x_c)) ± (L_x + L_u L_k)·h/2 inside X".to_string(),
+        )
+    } else {
+        (
+            false,
+            "not shown: the ellipsoid {B <= 0} is not inside X".to_string(),
+        )
+    };
+    let passed = initial.passed && unsafe_.passed && condition.passed && next_ok;
+    SourceReport {
+        passed,
+        initial,
+        unsafe_,
+        condition,
+        next_states_in_state_set: next_ok,
+        next_states_method: next_how,
+    }
+}
+
+/// The grid pass for (3): at each relevant cell centre, the condition's value
+/// plus `L·h/2` with `L = L_B (L_x + L_u L_k) + (1−γ) L_B`; for invariance the
+/// first-crossing argument lets `L_B` be taken over `{B ≤ 0}`. Also checks
+/// that the next-state enclosure of each relevant cell lies in `X`.
+fn grid_condition(
+    job: &Job,
+    k: &Constants,
+    progress: &(dyn Fn(f64) + Sync),
+) -> (ConditionReport, bool) {
+    let model = &job.model;
+    let eta = job.spec.barrier.eta;
+    let gamma = model.condition.gamma;
+    let grid = Grid::new(&job.state, job.source_eps());
+    let r = grid.radius();
+    let rmax = r.iter().copied().fold(0.0, f64::max);
+    let l_b = k.l_b(model.condition.is_invariance()).value;
+    let l_b_rel = k.l_b_hull.value;
+    let step = k.l_x.value + k.l_u.value * k.l_k.value;
+    let lipschitz = l_b * step + (1.0 - gamma) * l_b_rel;
+    let next_rad = step * rmax;
+    let n = job.n;
+    let m = job.m_source;
+    let sublevel = model.condition.region == Region::Sublevel;
+    let total = grid.total();
+    let done = std::sync::atomic::AtomicU64::new(0);
+
+    #[derive(Default)]
+    struct Acc {
+        relevant: u64,
+        failed: u64,
+        next_bad: u64,
+        worst: Option<(f64, u64)>,
+    }
+    let accs = grid.par_chunks(|range| {
+        let mut acc = Acc::default();
+        let mut c = vec![0.0; n];
+        let mut xu = vec![0.0; n + m];
+        let mut fx = vec![0.0; n];
+        let mut g = vec![0.0; n];
+        let len = range.end - range.start;
+        for cell in range {
+            grid.center(cell, &mut c);
+            let b_here = model.barrier.value(&c);
+            if sublevel {
+                let lower = barrier_lower_near(&model.barrier, &mut g, &c, &r, l_b_rel);
+                if lower > 0.0 {
+                    continue;
+                }
+            }
+            acc.relevant += 1;
+            xu[..n].copy_from_slice(&c);
+            model.controller.eval(&c, &mut xu[n..]);
+            model.source.eval(&xu, &mut fx);
+            let value = model.barrier.value(&fx) - (1.0 - gamma) * b_here;
+            let bound = value + POINT_SLACK * (1.0 + value.abs() + b_here.abs()) + lipschitz * rmax;
+            if bound > -eta {
+                acc.failed += 1;
+            }
+            if acc.worst.is_none_or(|w| bound > w.0) {
+                acc.worst = Some((bound, cell));
+            }
+            if (0..n)
+                .any(|j| fx[j] - next_rad < job.state.lo[j] || fx[j] + next_rad > job.state.hi[j])
+            {
+                acc.next_bad += 1;
+            }
+        }
+        let d = done.fetch_add(len, std::sync::atomic::Ordering::Relaxed) + len;
+        if cell_chunk_boundary(d) {
+            progress(d as f64 / total as f64);
+        }
+        acc
+    });
+    let mut all = Acc::default();
+    for a in accs {
+        all.relevant += a.relevant;
+        all.failed += a.failed;
+        all.next_bad += a.next_bad;
+        if let Some(w) = a.worst {
+            if all.worst.is_none_or(|x| w.0 > x.0) {
+                all.worst = Some(w);
+            }
+        }
+    }
+    let (verified, worst) = match all.worst {
+        Some((v, cell)) => {
+            let b = grid.cell(cell);
+            (
+                -v,
+                Some(Worst {
+                    lower: b.lo,
+                    upper: b.hi,
+                    value: v,
+                }),
+            )
+        }
+        None => (f64::INFINITY, None),
+    };
+    let how = format!(
+        "sound grid: h = {:.3e}, value at the centre + L·h/2 with L = {lipschitz:.6}",
+        rmax * 2.0
+    );
+    (
+        report(verified, eta, false, &how, all.relevant, all.failed, worst),
+        all.next_bad == 0,
+    )
+}
+
+/// Report progress about every 2^22 cells.
+fn cell_chunk_boundary(done: u64) -> bool {
+    done % (1 << 22) < crate::engine::grid::CHUNK
+}

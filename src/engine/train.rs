@@ -1,0 +1,427 @@
+//! Algorithm 1 of the paper, made sound: train `k̂` on the MSE of
+//! `d(x) = f(x,k(x)) − f̂(x,k̂(x))` over mini-batches of relevant cell centres,
+//! and every `check_every` iterations try to certify — on a sample first,
+//! fully when the sample may pass. Stops at the first certified network, at
+//! the iteration or time budget, or on cancel; keeps the best network.
+
+use std::sync::atomic::Ordering;
+use std::time::Instant;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::engine::certificate::{Bounds, Cells, Certificate, NextStates, Verdict};
+use crate::engine::certify::{Certifier, LocalResult};
+use crate::engine::constants::Constants;
+use crate::engine::expr::Scratch as ExprScratch;
+use crate::engine::job::Job;
+use crate::engine::mlp::Mlp;
+use crate::engine::network::{Adam, Network, Workspace};
+use crate::engine::source_check::SourceReport;
+use crate::engine::spec::MethodSpec;
+use crate::engine::{BestSoFar, Checkpoint, EngineError, Outcome, Phase, Progress, RunControl};
+
+/// Cells in the sample a certificate check starts with.
+const SAMPLE_CELLS: usize = 1024;
+
+/// Per-iteration buffers of the loss and its gradient.
+struct Batch {
+    xs: Vec<f32>,
+    targets: Vec<f32>,
+    v: Vec<f32>,
+    dv: Vec<f32>,
+    cols: Vec<Vec<f32>>,
+    fh: Vec<Vec<f32>>,
+    ju: Vec<Vec<f32>>,
+    ws: Workspace,
+    expr: ExprScratch<f32>,
+}
+
+impl Batch {
+    fn new(n: usize, mh: usize, size: usize) -> Batch {
+        Batch {
+            xs: vec![0.0; n * size],
+            targets: vec![0.0; n * size],
+            v: vec![0.0; mh * size],
+            dv: vec![0.0; mh * size],
+            cols: vec![vec![0.0; size]; n + mh],
+            fh: vec![vec![0.0; size]; n],
+            ju: vec![vec![0.0; size]; n * mh],
+            ws: Workspace::default(),
+            expr: ExprScratch::default(),
+        }
+    }
+}
+
+/// The outcome of one certificate check.
+struct Check {
+    bound: f64,
+    e: f64,
+    certified: bool,
+}
+
+pub struct Trainer<'a> {
+    job: &'a Job,
+    cert: Certifier<'a>,
+    source: &'a SourceReport,
+}
+
+impl<'a> Trainer<'a> {
+    pub fn new(job: &'a Job, consts: &'a Constants, source: &'a SourceReport) -> Trainer<'a> {
+        Trainer {
+            job,
+            cert: Certifier::new(job, consts),
+            source,
+        }
+    }
+
+    /// One mini-batch: sample relevant centres, compute the loss and its
+    /// gradient with `∂f̂/∂v` by forward mode, and return the loss.
+    fn loss_and_grad(
+        &self,
+        net: &Network,
+        rng: &mut ChaCha8Rng,
+        bt: &mut Batch,
+        size: usize,
+    ) -> f64 {
+        let (n, m, mh) = (self.job.n, self.job.m_source, self.job.m_target);
+        let model = &self.job.model;
+        let cells = self.cert.sample_cells(size, rng);
+        let size = cells.len();
+        let mut c = vec![0.0; n];
+        let mut xu = vec![0.0; n + m];
+        let mut f = vec![0.0; n];
+        for (b, cell) in cells.iter().enumerate() {
+            self.cert.grid.center(*cell, &mut c);
+            xu[..n].copy_from_slice(&c);
+            model.controller.eval(&c, &mut xu[n..]);
+            model.source.eval(&xu, &mut f);
+            for j in 0..n {
+                bt.xs[j * size + b] = c[j] as f32;
+                bt.targets[j * size + b] = f[j] as f32;
+            }
+        }
+        net.forward(&bt.xs[..n * size], size, &mut bt.ws, &mut bt.v[..mh * size]);
+        for j in 0..n {
+            bt.cols[j][..size].copy_from_slice(&bt.xs[j * size..(j + 1) * size]);
+        }
+        for k in 0..mh {
+            bt.cols[n + k][..size].copy_from_slice(&bt.v[k * size..(k + 1) * size]);
+        }
+        {
+            let cols: Vec<&[f32]> = bt.cols.iter().map(|c| &c[..size]).collect();
+            let mut fh: Vec<&mut [f32]> = bt.fh.iter_mut().map(|c| &mut c[..size]).collect();
+            let mut ju: Vec<&mut [f32]> = bt.ju.iter_mut().map(|c| &mut c[..size]).collect();
+            model
+                .target
+                .jacobian_u_batch(&cols, &mut fh, &mut ju, &mut bt.expr);
+        }
+        let scale = 1.0 / size as f32;
+        let mut loss = 0.0f64;
+        bt.dv[..mh * size].fill(0.0);
+        for i in 0..n {
+            for b in 0..size {
+                let r = bt.fh[i][b] - bt.targets[i * size + b];
+                loss += 0.5 * (r as f64) * (r as f64);
+                for k in 0..mh {
+                    bt.dv[k * size + b] += scale * r * bt.ju[i * mh + k][b];
+                }
+            }
+        }
+        net.backward(&bt.dv[..mh * size], size, &mut bt.ws);
+        loss / size as f64
+    }
+
+    /// Sample first; the full passes only when the sample may pass.
+    fn check(
+        &self,
+        mlp: &Mlp,
+        rng: &mut ChaCha8Rng,
+        cancel: &std::sync::atomic::AtomicBool,
+    ) -> Check {
+        let eta = self.job.spec.barrier.eta;
+        let l_b = self.cert.l_b.value;
+        let cells = self.cert.sample_cells(SAMPLE_CELLS, rng);
+        let e_sample = self.cert.e_on_cells(mlp, &cells);
+        let method = self.job.spec.certification.method;
+        let sample_bound = match method {
+            MethodSpec::Local => l_b * self.cert.local_on_cells(mlp, &cells, cancel).max_delta,
+            _ => {
+                let (paper, mismatch, _) = self.cert.global_bounds(mlp, e_sample);
+                if method == MethodSpec::Paper {
+                    paper
+                } else {
+                    mismatch
+                }
+            }
+        };
+        if sample_bound >= eta {
+            return Check {
+                bound: sample_bound,
+                e: e_sample,
+                certified: false,
+            };
+        }
+        let centre = self.cert.centre_pass(mlp, cancel);
+        let (paper, mismatch, _) = self.cert.global_bounds(mlp, centre.e);
+        let (bound, ok) = match method {
+            MethodSpec::Paper => (paper, paper < eta),
+            MethodSpec::Mismatch => (mismatch, mismatch < eta),
+            MethodSpec::Local => {
+                let local = self.cert.local_pass(mlp, true, cancel);
+                let ok = local.failed == 0 && !local.aborted;
+                (l_b * local.max_delta, ok)
+            }
+        };
+        let ok = ok
+            && (!self.cert.checks_next_states() || method == MethodSpec::Local || {
+                let local = self.cert.local_pass(mlp, true, cancel);
+                local.failed == 0 && !local.aborted
+            });
+        Check {
+            bound: bound.max(sample_bound),
+            e: centre.e,
+            certified: ok,
+        }
+    }
+
+    /// The full certificate of a controller, with every bound computed.
+    pub fn certificate(
+        &self,
+        mlp: &Mlp,
+        training: serde_json::Value,
+        cancel: &std::sync::atomic::AtomicBool,
+    ) -> Certificate {
+        let job = self.job;
+        let eta = job.spec.barrier.eta;
+        let l_b = self.cert.l_b.value;
+        let centre = self.cert.centre_pass(mlp, cancel);
+        let (paper, mismatch, l_kh) = self.cert.global_bounds(mlp, centre.e);
+        let local: LocalResult = self.cert.local_pass(mlp, false, cancel);
+        let local_bound = l_b * local.max_delta;
+        let local_ok = local.failed == 0 && !local.aborted;
+        let method = job.spec.certification.method;
+        // Where next states need their own check, only a complete local pass
+        // with no failed leaf shows them inside X.
+        let next_ok = !self.cert.checks_next_states() || local_ok;
+        let (bound, ok, name) = match method {
+            MethodSpec::Paper => (paper, paper < eta && next_ok, "paper"),
+            MethodSpec::Mismatch => (mismatch, mismatch < eta && next_ok, "mismatch"),
+            MethodSpec::Local => (local_bound, local_ok && local_bound < eta, "local"),
+        };
+        let mut lipschitz = self.cert.consts.to_json(&job.model);
+        lipschitz.insert(
+            "L_k_hat".into(),
+            serde_json::json!({"value": l_kh, "provenance": "derived"}),
+        );
+        let reason = if ok {
+            None
+        } else if local.next_failed > 0 {
+            Some(format!(
+                "{} box(es) may have next states outside the state set",
+                local.next_failed
+            ))
+        } else if method == MethodSpec::Local && local.failed > 0 {
+            Some(format!(
+                "{} box(es) at the refinement limit (max_depth {}) have L_B·δ >= eta",
+                local.failed, job.spec.certification.max_depth
+            ))
+        } else if local.aborted {
+            Some("the local pass was cancelled".into())
+        } else {
+            Some(format!(
+                "the {name} bound {bound:.6e} is not below eta {eta:.6e}"
+            ))
+        };
+        let worst = local
+            .worst
+            .as_ref()
+            .map(|(b, d)| self.cert.worst_cell(b, *d));
+        let controller = mlp.to_weights();
+        Certificate {
+            verdict: if ok {
+                Verdict::Certified
+            } else {
+                Verdict::NotCertified
+            },
+            method: name.into(),
+            condition: serde_json::to_value(job.spec.barrier.condition)
+                .expect("condition serialises"),
+            eta,
+            bound,
+            margin: eta - bound,
+            bounds: Bounds {
+                paper,
+                mismatch,
+                local: Some(local_bound),
+            },
+            e: centre.e,
+            eps: job.spec.eps,
+            cells: Cells {
+                total: self.cert.grid.total(),
+                relevant: centre.relevant,
+                refined: local.refined,
+                boxes_evaluated: local.boxes,
+            },
+            lipschitz,
+            source_check: serde_json::to_value(self.source).expect("report serialises"),
+            next_states: NextStates {
+                inside_state_set: next_ok,
+                method: self.cert.next_states_method().into(),
+            },
+            worst_cell: worst,
+            rounding: format!(
+                "interval ends rounded outward by one ulp per operation (libm results by {} ulps); point values of d widened by {:e}·(1+|f|+|f̂|); closed-form quadratic results by a relative {:e}",
+                crate::engine::interval::LIBM_ULPS,
+                crate::engine::source_check::POINT_SLACK,
+                crate::engine::quadratic::SLACK
+            ),
+            reason,
+            training,
+            controller_sha256: controller.sha256(),
+            job_sha256: job.sha256().into(),
+            version: env!("CARGO_PKG_VERSION").into(),
+        }
+    }
+
+    /// Train until certified, out of budget, or cancelled.
+    pub fn run(&self, run: &RunControl) -> Result<Outcome, EngineError> {
+        let job = self.job;
+        let t = &job.spec.training;
+        let eta = job.spec.barrier.eta;
+        let mut net = Network::new(
+            &job.state,
+            &job.target_input,
+            &job.spec.network.hidden,
+            t.seed,
+        );
+        let mut adam = Adam::new(net.params.len(), t.learning_rate);
+        let mut rng = ChaCha8Rng::seed_from_u64(t.seed ^ 0x9e37_79b9_7f4a_7c15);
+        let mut start_iter = 0;
+        let mut elapsed0 = 0.0;
+        let mut best: Option<BestSoFar> = None;
+        if let Some(cp) = &run.resume {
+            if cp.params.len() == net.params.len() && cp.adam_m.len() == net.params.len() {
+                net.params.clone_from(&cp.params);
+                adam.m.clone_from(&cp.adam_m);
+                adam.v.clone_from(&cp.adam_v);
+                adam.t = cp.iteration;
+                start_iter = cp.iteration;
+                elapsed0 = cp.elapsed_s;
+                best = cp.best.clone();
+                if let Ok(seed) = <[u8; 32]>::try_from(cp.rng_state.as_slice()) {
+                    rng = ChaCha8Rng::from_seed(seed);
+                }
+            }
+        }
+        let started = Instant::now();
+        let elapsed = || elapsed0 + started.elapsed().as_secs_f64();
+        let mut bt = Batch::new(job.n, job.m_target, t.batch_size);
+        let mut last_loss = None;
+        let mut iteration = start_iter;
+        let mut certified_at = None;
+        let mut stop_reason = "iteration budget spent";
+        while iteration < t.max_iterations {
+            if run.cancel.load(Ordering::Relaxed) {
+                return Ok(Outcome::Cancelled);
+            }
+            if elapsed() > t.time_limit_s {
+                stop_reason = "time limit reached";
+                break;
+            }
+            let loss = self.loss_and_grad(&net, &mut rng, &mut bt, t.batch_size);
+            adam.step(&mut net.params, &bt.ws.grad);
+            iteration += 1;
+            last_loss = Some(loss);
+            if iteration % 50 == 0 {
+                (run.on_progress)(&Progress {
+                    phase: Phase::Training,
+                    iteration,
+                    max_iterations: t.max_iterations,
+                    loss: last_loss,
+                    e: None,
+                    bound: best.as_ref().map(|b| b.bound),
+                    eta,
+                    elapsed_s: elapsed(),
+                    fraction: Some(iteration as f64 / t.max_iterations as f64),
+                });
+            }
+            if iteration % t.check_every == 0 || iteration == t.max_iterations {
+                let mlp = net.to_mlp();
+                let check = self.check(&mlp, &mut rng, run.cancel);
+                if best.as_ref().is_none_or(|b| check.bound < b.bound) {
+                    best = Some(BestSoFar {
+                        iteration,
+                        params: net.params.clone(),
+                        bound: check.bound,
+                    });
+                }
+                (run.on_progress)(&Progress {
+                    phase: Phase::Training,
+                    iteration,
+                    max_iterations: t.max_iterations,
+                    loss: last_loss,
+                    e: Some(check.e),
+                    bound: Some(check.bound),
+                    eta,
+                    elapsed_s: elapsed(),
+                    fraction: Some(iteration as f64 / t.max_iterations as f64),
+                });
+                let mut seed = [0u8; 32];
+                rng.fill(&mut seed);
+                rng = ChaCha8Rng::from_seed(seed);
+                (run.on_checkpoint)(&Checkpoint {
+                    iteration,
+                    params: net.params.clone(),
+                    adam_m: adam.m.clone(),
+                    adam_v: adam.v.clone(),
+                    rng_state: seed.to_vec(),
+                    best: best.clone(),
+                    elapsed_s: elapsed(),
+                });
+                if check.certified {
+                    certified_at = Some(iteration);
+                    break;
+                }
+            }
+        }
+        if run.cancel.load(Ordering::Relaxed) {
+            return Ok(Outcome::Cancelled);
+        }
+        if certified_at.is_none() {
+            if let Some(b) = &best {
+                net.params.clone_from(&b.params);
+            }
+        }
+        (run.on_progress)(&Progress {
+            phase: Phase::Certifying,
+            iteration,
+            max_iterations: t.max_iterations,
+            loss: last_loss,
+            e: None,
+            bound: best.as_ref().map(|b| b.bound),
+            eta,
+            elapsed_s: elapsed(),
+            fraction: None,
+        });
+        let mlp = net.to_mlp();
+        let training = serde_json::json!({
+            "iterations": iteration,
+            "certified_at_iteration": certified_at,
+            "stopped": if certified_at.is_some() { "certified" } else { stop_reason },
+            "best_iteration": best.as_ref().map(|b| b.iteration),
+            "elapsed_s": elapsed(),
+            "final_loss": last_loss,
+            "seed": t.seed,
+            "network": job.spec.network.hidden,
+        });
+        let certificate = self.certificate(&mlp, training, run.cancel);
+        if run.cancel.load(Ordering::Relaxed) {
+            return Ok(Outcome::Cancelled);
+        }
+        Ok(Outcome::Finished {
+            controller: mlp.to_weights(),
+            certificate: Box::new(certificate),
+        })
+    }
+}
