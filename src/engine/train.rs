@@ -23,6 +23,10 @@ use crate::engine::{BestSoFar, Checkpoint, EngineError, Outcome, Phase, Progress
 
 /// Cells in the sample a certificate check starts with.
 const SAMPLE_CELLS: usize = 1024;
+/// A full pass is tried early only when the sample's bound has this much of
+/// η to spare: a network that only just passes on the sample needs heavy
+/// refinement over the whole region, and training on is cheaper.
+const SAMPLE_HEADROOM: f64 = 0.8;
 
 /// Per-iteration buffers of the loss and its gradient.
 struct Batch {
@@ -138,6 +142,7 @@ impl<'a> Trainer<'a> {
         mlp: &Mlp,
         rng: &mut ChaCha8Rng,
         cancel: &std::sync::atomic::AtomicBool,
+        last_chance: bool,
     ) -> Check {
         let eta = self.job.spec.barrier.eta;
         let l_b = self.cert.l_b.value;
@@ -155,7 +160,12 @@ impl<'a> Trainer<'a> {
                 }
             }
         };
-        if sample_bound >= eta {
+        let threshold = if last_chance {
+            eta
+        } else {
+            SAMPLE_HEADROOM * eta
+        };
+        if sample_bound >= threshold {
             return Check {
                 bound: sample_bound,
                 e: e_sample,
@@ -348,7 +358,13 @@ impl<'a> Trainer<'a> {
             }
             if iteration % t.check_every == 0 || iteration == t.max_iterations {
                 let mlp = net.to_mlp();
-                let check = self.check(&mlp, &mut rng, run.cancel);
+                let last_chance = iteration + t.check_every > t.max_iterations
+                    || elapsed()
+                        + 2.0
+                            * (elapsed() / (iteration - start_iter).max(1) as f64)
+                            * t.check_every as f64
+                        > t.time_limit_s;
+                let check = self.check(&mlp, &mut rng, run.cancel, last_chance);
                 if best.as_ref().is_none_or(|b| check.bound < b.bound) {
                     best = Some(BestSoFar {
                         iteration,

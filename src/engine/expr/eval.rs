@@ -2,10 +2,13 @@
 //! plus forward-mode derivatives over a column of points) and one for
 //! intervals (values plus forward-mode derivatives over one box).
 //!
-//! Plain evaluation is the derivative kernel with no derivative directions:
-//! the derivative loops are then empty and the extra work per instruction is
-//! a few branches per column, while values and derivatives can never
-//! disagree about what an instruction means.
+//! Batch and interval evaluation without derivatives run those kernels with
+//! no derivative directions: the derivative loops are then empty and the
+//! extra work per instruction is a few branches per column, while values and
+//! derivatives can never disagree about what an instruction means. Only
+//! single-point `eval` has its own scalar loop, because one-lane columns
+//! cost more than the arithmetic; it is checked bit for bit against the
+//! kernel.
 //!
 //! Register layout: register `r` owns a block of `1 + k` columns (`k` =
 //! number of derivative directions) of `stride` lanes each; column 0 is the
@@ -26,10 +29,20 @@ use crate::engine::interval::Interval;
 /// Buffers grow on first use to what the program needs and are then reused,
 /// so evaluating batches allocates nothing after the first call. One
 /// `Scratch` can serve several programs (it grows to the largest).
-#[derive(Debug, Clone)]
+#[derive(Clone)]
 pub struct Scratch<T> {
     regs: Vec<T>,
     tmp: Vec<T>,
+}
+
+/// Sizes only: the buffers hold stale lanes of no interest to a reader.
+impl<T> std::fmt::Debug for Scratch<T> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Scratch")
+            .field("regs", &self.regs.len())
+            .field("tmp", &self.tmp.len())
+            .finish()
+    }
 }
 
 impl<T> Scratch<T> {
@@ -122,6 +135,68 @@ impl Cols {
     }
 }
 
+// Forward mode is full of exact zeros and ones (seed directions, constant
+// factors, derivatives of variables that an operand does not depend on).
+// Interval `+`/`*` would widen those results by an ulp each time, so the
+// helpers below compute them exactly; every other case goes to the
+// outward-rounded operators.
+
+fn add(p: Interval, q: Interval) -> Interval {
+    if q == Interval::ZERO {
+        p
+    } else if p == Interval::ZERO {
+        q
+    } else {
+        p + q
+    }
+}
+
+fn sub(p: Interval, q: Interval) -> Interval {
+    if q == Interval::ZERO {
+        p
+    } else if p == Interval::ZERO {
+        -q
+    } else {
+        p - q
+    }
+}
+
+fn mul(p: Interval, q: Interval) -> Interval {
+    if p == Interval::ZERO || q == Interval::ZERO {
+        Interval::ZERO
+    } else if q == ONE {
+        p
+    } else if p == ONE {
+        q
+    } else if q.lo == q.hi {
+        p * q.lo // two products instead of four
+    } else if p.lo == p.hi {
+        q * p.lo
+    } else {
+        p * q
+    }
+}
+
+/// `p / q` for a divisor already known not to contain 0.
+fn div(p: Interval, q: Interval) -> Interval {
+    if q == ONE {
+        p
+    } else if p == Interval::ZERO && !q.contains_zero() {
+        Interval::ZERO
+    } else {
+        p / q
+    }
+}
+
+/// Chain rule `f'(a) * da` where a zero `da` wins over a NaN or infinite
+/// `f'(a)`: the operand does not move in that direction, so neither does the
+/// result (`d sqrt(x1) / d x2` is 0 at `x1 = 0`, not NaN). Interval mode
+/// treats exact zeros the same way.
+fn chain<T: Real>(s: T, da: T) -> T {
+    let zero = T::from_f64(0.0);
+    if da == zero { zero } else { s * da }
+}
+
 fn check_wrt(wrt: &[usize], n_vars: usize) {
     assert!(
         wrt.iter().all(|&v| v < n_vars),
@@ -131,8 +206,43 @@ fn check_wrt(wrt: &[usize], n_vars: usize) {
 
 impl Program {
     /// Evaluates all outputs at one point; `out.len() == n_outputs`.
+    ///
+    /// A scalar loop rather than the column kernel with one lane: slicing
+    /// columns of length 1 costs more than the arithmetic. It computes the
+    /// same IEEE operations in the same order as the batch kernel, so the two
+    /// agree bit for bit (a property test checks this).
     pub fn eval(&self, x: &[f64], out: &mut [f64]) {
-        self.jacobian(x, &[], out, &mut []);
+        assert_eq!(x.len(), self.n_vars, "one value per variable");
+        assert_eq!(out.len(), self.n_outputs(), "one value slot per output");
+        POINT.with_borrow_mut(|s| {
+            let (r, _) = s.buffers(self.n_regs, 0);
+            for inst in &self.tape {
+                let (a, b) = (inst.a as usize, inst.b as usize);
+                let c = |i: u32| self.consts[i as usize].value;
+                r[inst.dst as usize] = match inst.op {
+                    Op::Var(v) => x[v as usize],
+                    Op::Const(i) => c(i),
+                    Op::Neg => -r[a],
+                    Op::Add => r[a] + r[b],
+                    Op::Sub => r[a] - r[b],
+                    Op::Mul => r[a] * r[b],
+                    Op::Div => r[a] / r[b],
+                    Op::Min => ops::min(r[a], r[b]),
+                    Op::Max => ops::max(r[a], r[b]),
+                    Op::Pow => ops::pow(r[a], r[b]),
+                    Op::AddC(i) => r[a] + c(i),
+                    Op::MulC(i) => r[a] * c(i),
+                    Op::DivC(i) => r[a] / c(i),
+                    Op::CSub(i) => c(i) - r[a],
+                    Op::CDiv(i) => c(i) / r[a],
+                    Op::Unary(f) => ops::unary(f, r[a]),
+                    Op::Powi(n) => r[a].powi(n),
+                };
+            }
+            for (o, &reg) in out.iter_mut().zip(&self.outputs) {
+                *o = r[reg as usize];
+            }
+        });
     }
 
     /// Values and `jac[o * wrt.len() + k] = d out_o / d x_{wrt[k]}` at one
@@ -437,7 +547,7 @@ impl Program {
                         zip2(t1, dv, a0, |q, x| -(q / x));
                     }
                     for j in 0..k {
-                        zip2(cols.get_mut(dd, j), t1, cols.get(a, 1 + j), |s, da| s * da);
+                        zip2(cols.get_mut(dd, j), t1, cols.get(a, 1 + j), chain);
                     }
                 }
                 Op::Unary(f) => {
@@ -448,7 +558,7 @@ impl Program {
                         slope_column(f, t1, a0, dv);
                     }
                     for j in 0..k {
-                        zip2(cols.get_mut(dd, j), t1, cols.get(a, 1 + j), |s, da| s * da);
+                        zip2(cols.get_mut(dd, j), t1, cols.get(a, 1 + j), chain);
                     }
                 }
                 Op::Powi(n) => {
@@ -464,7 +574,7 @@ impl Program {
                         }
                     }
                     for j in 0..k {
-                        zip2(cols.get_mut(dd, j), t1, cols.get(a, 1 + j), |s, da| s * da);
+                        zip2(cols.get_mut(dd, j), t1, cols.get(a, 1 + j), chain);
                     }
                 }
             }
@@ -509,26 +619,26 @@ impl Program {
                 }
                 Op::Add => {
                     for ((o, &p), &q) in d.iter_mut().zip(src.get(inst.a)).zip(src.get(inst.b)) {
-                        *o = p + q;
+                        *o = add(p, q);
                     }
                 }
                 Op::Sub => {
                     for ((o, &p), &q) in d.iter_mut().zip(src.get(inst.a)).zip(src.get(inst.b)) {
-                        *o = p - q;
+                        *o = sub(p, q);
                     }
                 }
                 Op::Mul => {
                     let (a, b) = (src.get(inst.a), src.get(inst.b));
-                    d[0] = a[0] * b[0];
+                    d[0] = mul(a[0], b[0]);
                     for j in 1..block {
-                        d[j] = a[j] * b[0] + a[0] * b[j];
+                        d[j] = add(mul(a[j], b[0]), mul(a[0], b[j]));
                     }
                 }
                 Op::Div => {
                     let (a, b) = (src.get(inst.a), src.get(inst.b));
                     d[0] = iv_div(a[0], b[0]).map_err(|f| fail(f, b[0]))?;
                     for j in 1..block {
-                        d[j] = (a[j] - d[0] * b[j]) / b[0];
+                        d[j] = div(sub(a[j], mul(d[0], b[j])), b[0]);
                     }
                 }
                 Op::Min | Op::Max => {
@@ -560,20 +670,19 @@ impl Program {
                         let t1 = d[0] * b[0] / a[0];
                         let t2 = d[0] * a[0].ln();
                         for j in 1..block {
-                            d[j] = t1 * a[j] + t2 * b[j];
+                            d[j] = add(mul(t1, a[j]), mul(t2, b[j]));
                         }
                     }
                 }
                 Op::AddC(i) => {
                     let a = src.get(inst.a);
-                    d[0] = a[0] + c(i);
+                    d[0] = add(a[0], c(i));
                     d[1..].copy_from_slice(&a[1..]);
                 }
                 Op::MulC(i) => {
                     let c = c(i);
                     for (o, &v) in d.iter_mut().zip(src.get(inst.a)) {
-                        // An exact constant needs two products, not four.
-                        *o = if c.lo == c.hi { v * c.lo } else { v * c };
+                        *o = mul(v, c);
                     }
                 }
                 Op::DivC(i) => {
@@ -582,12 +691,12 @@ impl Program {
                         return Err(fail(Fault::Division, c));
                     }
                     for (o, &v) in d.iter_mut().zip(src.get(inst.a)) {
-                        *o = v / c;
+                        *o = div(v, c);
                     }
                 }
                 Op::CSub(i) => {
                     let a = src.get(inst.a);
-                    d[0] = c(i) - a[0];
+                    d[0] = sub(c(i), a[0]);
                     for j in 1..block {
                         d[j] = -a[j];
                     }
@@ -598,18 +707,23 @@ impl Program {
                     if k > 0 {
                         let s = -(d[0] / a[0]);
                         for j in 1..block {
-                            d[j] = s * a[j];
+                            d[j] = mul(s, a[j]);
                         }
                     }
                 }
                 Op::Unary(f) => {
                     let a = src.get(inst.a);
                     d[0] = iv_unary(f, a[0]).map_err(|e| fail(e, a[0]))?;
-                    if k > 0 {
+                    // An operand constant along every direction (exact zero
+                    // derivatives) gives zero derivatives even where f' is
+                    // unbounded, e.g. d sqrt(x1) / d x2 with x1 touching 0.
+                    if a[1..].iter().any(|&da| da != zero) {
                         let s = iv_slope(f, a[0], d[0]).map_err(|e| fail(e, a[0]))?;
                         for j in 1..block {
-                            d[j] = s * a[j];
+                            d[j] = mul(s, a[j]);
                         }
+                    } else {
+                        d[1..].fill(zero);
                     }
                 }
                 Op::Powi(n) => {
@@ -618,7 +732,7 @@ impl Program {
                     if k > 0 {
                         let s = iv_powi_slope(a[0], n);
                         for j in 1..block {
-                            d[j] = s * a[j];
+                            d[j] = mul(s, a[j]);
                         }
                     }
                 }

@@ -134,19 +134,19 @@ impl Graph {
     }
 
     pub fn binary(&mut self, op: BinOp, a: NodeId, b: NodeId) -> NodeId {
-        if let (Some(x), Some(y)) = (self.constant_of(a), self.constant_of(b)) {
-            if let Some(c) = fold_binary(op, x, y) {
-                return self.constant(c);
-            }
+        if let (Some(x), Some(y)) = (self.constant_of(a), self.constant_of(b))
+            && let Some(c) = fold_binary(op, x, y)
+        {
+            return self.constant(c);
         }
         self.intern(Node::Bin(op, a, b))
     }
 
     pub fn unary(&mut self, f: Func, a: NodeId) -> NodeId {
-        if let Some(x) = self.constant_of(a) {
-            if let Some(c) = fold_unary(f, x) {
-                return self.constant(c);
-            }
+        if let Some(x) = self.constant_of(a)
+            && let Some(c) = fold_unary(f, x)
+        {
+            return self.constant(c);
         }
         self.intern(Node::Unary(f, a))
     }
@@ -165,10 +165,10 @@ impl Graph {
         if n == 1 {
             return a; // powi(x, 1) is x, bit for bit
         }
-        if let Some(x) = self.constant_of(a) {
-            if let Some(c) = fold_powi(x, n) {
-                return self.constant(c);
-            }
+        if let Some(x) = self.constant_of(a)
+            && let Some(c) = fold_powi(x, n)
+        {
+            return self.constant(c);
         }
         self.intern(Node::Powi(a, n))
     }

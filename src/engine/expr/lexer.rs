@@ -227,7 +227,7 @@ pub(super) fn decimal_is_exact(text: &str) -> bool {
     // Divide out 5^-e for negative exponents; then M*10^e = m * 2^e.
     if e < 0 {
         for _ in 0..-e {
-            if m % 5 != 0 {
+            if !m.is_multiple_of(5) {
                 return false;
             }
             m /= 5;

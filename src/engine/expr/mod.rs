@@ -32,7 +32,8 @@
 //! and interval mode uses that enclosure. Where interval mode has no finite
 //! enclosure (see [`DomainError`]) it reports an error instead of returning
 //! an unbounded or wrong interval. Point modes follow IEEE arithmetic and may
-//! produce NaN or infinities for inputs outside the domain.
+//! produce NaN or infinities for inputs outside the domain; `f32` batches use
+//! the `f64`-folded constants rounded to `f32`.
 
 mod eval;
 mod graph;

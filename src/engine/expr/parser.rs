@@ -1,4 +1,4 @@
-//! Recursive-descent parser that emits DAG nodes as it goes.
+//! Operator-precedence parser that emits DAG nodes as it goes.
 //!
 //! Grammar (`^` is right-associative and binds tighter than unary signs,
 //! whose operand is a power: `-x^2 = -(x^2)`, `2^-1 = 0.5`):
@@ -11,10 +11,11 @@
 //! primary := number | name | function '(' sum (',' sum)* ')' | '(' sum ')'
 //! ```
 //!
-//! The parser recurses only through brackets, function arguments and
-//! exponents, and every such step, as well as every unary sign, counts
-//! towards [`MAX_DEPTH`]; that bound is what keeps the stack small, while
-//! long chains of `+` or `*` are loops and cost no depth.
+//! The parser does not recurse: pending operators, brackets and calls live
+//! on an explicit stack, so stack use is constant whatever the input and the
+//! optimization level. Nesting (brackets, calls, exponents and unary signs,
+//! each one level) is still bounded by [`MAX_DEPTH`] as a policy, and that
+//! also bounds the explicit stack; long chains of `+` or `*` cost no depth.
 
 use std::collections::{BTreeMap, HashMap};
 use std::f64::consts::PI;
@@ -96,10 +97,13 @@ impl<'a> Names<'a> {
         .filter(|(present, _)| *present)
         .map(|&(_, kind)| kind)
         .collect();
-        if kinds.len() > 1 {
+        if let Some((last, rest)) = kinds.split_last()
+            && !rest.is_empty()
+        {
+            let both = if rest.len() == 1 { "both " } else { "" };
             return Err(format!(
-                "'{name}' is ambiguous: it is both {}",
-                kinds.join(" and ")
+                "'{name}' is ambiguous: it is {both}{} and {last}",
+                rest.join(", ")
             ));
         }
         if let Some((i, count)) = var {
@@ -164,27 +168,79 @@ pub(super) fn parse(
             message: format!("expression longer than {MAX_SOURCE_CHARS} characters"),
         });
     }
-    let mut p = Parser {
+    Parser {
         lex: Lexer::new(src, expression),
         names,
         graph,
-        depth: 0,
         budget,
-    };
-    let root = p.sum()?;
-    let end = p.lex.next()?;
-    if end.kind != Tok::End {
-        return Err(p.unexpected(&end, "an operator or end of input"));
+        depth: 0,
+        frames: Vec::new(),
+        operands: Vec::new(),
     }
-    Ok(root)
+    .run()
+}
+
+/// Something waiting on the parser stack for operands still to come.
+#[derive(Clone, Copy, Debug)]
+enum Frame {
+    Op(Pending),
+    Paren,
+    /// A function call with `argc` arguments complete (on the operand
+    /// stack).
+    Call {
+        callee: Callee,
+        name: Token,
+        argc: usize,
+    },
+}
+
+/// An operator waiting for its right operand.
+#[derive(Clone, Copy, Debug)]
+enum Pending {
+    /// Its left operand is on the operand stack.
+    Bin {
+        op: BinOp,
+        at: usize,
+    },
+    /// `^`; the base is on the operand stack.
+    Pow {
+        at: usize,
+    },
+    Sign {
+        negative: bool,
+    },
+}
+
+impl Pending {
+    fn precedence(self) -> u8 {
+        match self {
+            Pending::Bin {
+                op: BinOp::Add | BinOp::Sub,
+                ..
+            } => 1,
+            Pending::Bin { .. } => 2,
+            Pending::Sign { .. } => 3,
+            Pending::Pow { .. } => 4,
+        }
+    }
+}
+
+fn arity(callee: Callee) -> usize {
+    match callee {
+        Callee::Unary(_) => 1,
+        Callee::Min | Callee::Max => 2,
+    }
 }
 
 struct Parser<'s, 'n> {
     lex: Lexer<'s>,
     names: &'n Names<'n>,
     graph: &'n mut Graph,
-    depth: usize,
     budget: &'n mut usize,
+    /// Open brackets, calls, exponents and signs.
+    depth: usize,
+    frames: Vec<Frame>,
+    operands: Vec<NodeId>,
 }
 
 impl Parser<'_, '_> {
@@ -192,6 +248,16 @@ impl Parser<'_, '_> {
         self.lex.error(
             t.start,
             format!("expected {expected}, found {}", self.lex.describe(t)),
+        )
+    }
+
+    fn arity_error(&self, at: usize, name: &Token, callee: Callee, found: &str) -> ExprError {
+        let n = arity(callee);
+        let s = if n == 1 { "" } else { "s" };
+        let name = self.lex.text(name);
+        self.lex.error(
+            at,
+            format!("function '{name}' takes {n} argument{s}, found {found}"),
         )
     }
 
@@ -216,105 +282,214 @@ impl Parser<'_, '_> {
         Ok(())
     }
 
-    fn sum(&mut self) -> Result<NodeId, ExprError> {
-        let mut lhs = self.product()?;
-        loop {
-            let t = self.lex.peek()?;
-            let op = match t.kind {
-                Tok::Plus => BinOp::Add,
-                Tok::Minus => BinOp::Sub,
-                _ => return Ok(lhs),
-            };
-            self.lex.next()?;
-            let rhs = self.product()?;
-            self.count(t.start)?;
-            lhs = self.graph.binary(op, lhs, rhs);
-        }
-    }
-
-    fn product(&mut self) -> Result<NodeId, ExprError> {
-        let mut lhs = self.unary()?;
-        loop {
-            let t = self.lex.peek()?;
-            let op = match t.kind {
-                Tok::Star => BinOp::Mul,
-                Tok::Slash => BinOp::Div,
-                _ => return Ok(lhs),
-            };
-            self.lex.next()?;
-            let rhs = self.unary()?;
-            self.count(t.start)?;
-            lhs = self.graph.binary(op, lhs, rhs);
-        }
-    }
-
-    /// Signs are consumed in a loop (a run of them is not recursion), but
-    /// each still counts as a level of nesting.
-    fn unary(&mut self) -> Result<NodeId, ExprError> {
-        let outer = self.depth;
-        let mut negative = false;
-        loop {
-            let t = self.lex.peek()?;
-            match t.kind {
-                Tok::Minus => negative = !negative,
-                Tok::Plus => {}
-                _ => break,
-            }
-            self.lex.next()?;
-            self.enter(t.start)?;
-            self.count(t.start)?;
-        }
-        let operand = self.power()?;
-        self.depth = outer;
-        // An even number of minus signs is the identity: negation is exact.
-        Ok(if negative {
-            self.graph.neg(operand)
-        } else {
-            operand
+    /// The state machine pushes an operand before every frame that consumes
+    /// one, so this cannot fail; if it ever did, the expression is rejected
+    /// rather than compiled wrong.
+    fn pop(&mut self) -> Result<NodeId, ExprError> {
+        self.operands.pop().ok_or_else(|| {
+            self.lex.error(
+                0,
+                "internal error: parser operand stack is empty".to_string(),
+            )
         })
     }
 
-    fn power(&mut self) -> Result<NodeId, ExprError> {
-        let base = self.primary()?;
-        let t = self.lex.peek()?;
-        if t.kind != Tok::Caret {
-            return Ok(base);
+    /// Applies pending operators that bind at least as tightly as `min`
+    /// (all of them, up to the innermost bracket or call, for `min == 0`).
+    fn reduce(&mut self, min: u8) -> Result<(), ExprError> {
+        while let Some(&Frame::Op(top)) = self.frames.last() {
+            if top.precedence() < min {
+                break;
+            }
+            self.frames.pop();
+            let node = match top {
+                Pending::Bin { op, at } => {
+                    let rhs = self.pop()?;
+                    let lhs = self.pop()?;
+                    self.count(at)?;
+                    self.graph.binary(op, lhs, rhs)
+                }
+                Pending::Pow { at } => {
+                    let exponent = self.pop()?;
+                    let base = self.pop()?;
+                    self.count(at)?;
+                    self.depth -= 1;
+                    self.graph.pow(base, exponent)
+                }
+                Pending::Sign { negative } => {
+                    let operand = self.pop()?;
+                    self.depth -= 1;
+                    // Negation is exact, so `--x` is `x` (the graph
+                    // simplifies it).
+                    if negative {
+                        self.graph.neg(operand)
+                    } else {
+                        operand
+                    }
+                }
+            };
+            self.operands.push(node);
         }
-        self.lex.next()?;
-        self.enter(t.start)?;
-        let exponent = self.unary()?;
-        self.depth -= 1;
-        self.count(t.start)?;
-        Ok(self.graph.pow(base, exponent))
+        Ok(())
     }
 
-    fn primary(&mut self) -> Result<NodeId, ExprError> {
-        let t = self.lex.next()?;
-        match t.kind {
-            Tok::Num { value, exact } => {
-                self.count(t.start)?;
-                Ok(self.graph.constant(if exact {
-                    Constant::exact(value)
-                } else {
-                    Constant::rounded(value)
-                }))
+    /// What may follow a complete operand, for error messages.
+    fn after_operand(&self) -> &'static str {
+        for f in self.frames.iter().rev() {
+            match *f {
+                Frame::Paren => return "')' or an operator",
+                Frame::Call { callee, argc, .. } => {
+                    return if argc + 1 == arity(callee) {
+                        "')' or an operator"
+                    } else {
+                        "',' or an operator"
+                    };
+                }
+                Frame::Op(_) => {}
             }
-            Tok::LParen => {
-                self.enter(t.start)?;
-                let inner = self.sum()?;
-                let close = self.lex.next()?;
-                if close.kind != Tok::RParen {
-                    return Err(self.unexpected(&close, "')' or an operator"));
+        }
+        "an operator or end of input"
+    }
+
+    fn run(mut self) -> Result<NodeId, ExprError> {
+        loop {
+            self.operand()?;
+            // After an operand: an operator, a closing `)` or `,`, or the end.
+            loop {
+                let t = self.lex.next()?;
+                let op = match t.kind {
+                    Tok::Plus => Some(BinOp::Add),
+                    Tok::Minus => Some(BinOp::Sub),
+                    Tok::Star => Some(BinOp::Mul),
+                    Tok::Slash => Some(BinOp::Div),
+                    _ => None,
+                };
+                if let Some(op) = op {
+                    let pending = Pending::Bin { op, at: t.start };
+                    // Left-associative: apply what binds at least as tightly.
+                    self.reduce(pending.precedence())?;
+                    self.frames.push(Frame::Op(pending));
+                    break;
+                }
+                match t.kind {
+                    Tok::Caret => {
+                        // Right-associative and tightest: nothing to apply.
+                        self.enter(t.start)?;
+                        self.frames.push(Frame::Op(Pending::Pow { at: t.start }));
+                        break;
+                    }
+                    Tok::RParen | Tok::Comma => {
+                        self.reduce(0)?;
+                        if self.close(&t)? {
+                            break; // a `,`: the next argument follows
+                        }
+                    }
+                    Tok::End => {
+                        self.reduce(0)?;
+                        if !self.frames.is_empty() {
+                            return Err(self.unexpected(&t, self.after_operand()));
+                        }
+                        return self.pop();
+                    }
+                    _ => return Err(self.unexpected(&t, self.after_operand())),
+                }
+            }
+        }
+    }
+
+    /// Handles `)` or `,` once the operators inside the innermost bracket
+    /// or call are applied. Returns whether an operand must follow (after a
+    /// `,`); after a `)` the group is itself a complete operand.
+    fn close(&mut self, t: &Token) -> Result<bool, ExprError> {
+        let comma = t.kind == Tok::Comma;
+        match self.frames.last().copied() {
+            Some(Frame::Paren) if !comma => {
+                self.frames.pop();
+                self.depth -= 1;
+                Ok(false)
+            }
+            Some(Frame::Call { callee, name, argc }) => {
+                let n = arity(callee);
+                let argc = argc + 1;
+                if comma && argc == n {
+                    return Err(self.arity_error(t.start, &name, callee, "more"));
+                }
+                if !comma && argc < n {
+                    return Err(self.arity_error(t.start, &name, callee, &argc.to_string()));
+                }
+                self.frames.pop();
+                if comma {
+                    self.frames.push(Frame::Call { callee, name, argc });
+                    return Ok(true);
                 }
                 self.depth -= 1;
-                Ok(inner)
+                let node = match callee {
+                    Callee::Unary(f) => {
+                        let a = self.pop()?;
+                        self.graph.unary(f, a)
+                    }
+                    Callee::Min | Callee::Max => {
+                        let b = self.pop()?;
+                        let a = self.pop()?;
+                        let op = if matches!(callee, Callee::Min) {
+                            BinOp::Min
+                        } else {
+                            BinOp::Max
+                        };
+                        self.graph.binary(op, a, b)
+                    }
+                };
+                self.operands.push(node);
+                Ok(false)
             }
-            Tok::Ident => self.name(t),
-            _ => Err(self.unexpected(&t, "a number, a name or '('")),
+            _ => Err(self.unexpected(t, self.after_operand())),
         }
     }
 
-    fn name(&mut self, t: Token) -> Result<NodeId, ExprError> {
+    /// Reads signs and opening brackets up to and including one operand
+    /// (a number, a name, or a function name with its `(`), pushing frames
+    /// for what stays open.
+    fn operand(&mut self) -> Result<(), ExprError> {
+        loop {
+            let t = self.lex.next()?;
+            match t.kind {
+                Tok::Minus | Tok::Plus => {
+                    self.enter(t.start)?;
+                    self.count(t.start)?;
+                    self.frames.push(Frame::Op(Pending::Sign {
+                        negative: t.kind == Tok::Minus,
+                    }));
+                }
+                Tok::LParen => {
+                    self.enter(t.start)?;
+                    self.frames.push(Frame::Paren);
+                }
+                Tok::Num { value, exact } => {
+                    self.count(t.start)?;
+                    let c = if exact {
+                        Constant::exact(value)
+                    } else {
+                        Constant::rounded(value)
+                    };
+                    let node = self.graph.constant(c);
+                    self.operands.push(node);
+                    return Ok(());
+                }
+                // `None` is a call: its first argument follows.
+                Tok::Ident => {
+                    if let Some(node) = self.name(t)? {
+                        self.operands.push(node);
+                        return Ok(());
+                    }
+                }
+                _ => return Err(self.unexpected(&t, "a number, a name or '('")),
+            }
+        }
+    }
+
+    /// The node a name stands for, or `None` after opening a call frame
+    /// for a function name.
+    fn name(&mut self, t: Token) -> Result<Option<NodeId>, ExprError> {
         let name = self.lex.text(&t);
         let call = self.lex.peek()?.kind == Tok::LParen;
         let meaning = self
@@ -322,68 +497,39 @@ impl Parser<'_, '_> {
             .resolve(name, call)
             .map_err(|m| self.lex.error(t.start, m))?;
         self.count(t.start)?;
-        match meaning {
+        let node = match meaning {
             Meaning::Var(i) => {
                 let v = u32::try_from(i).map_err(|_| {
                     self.lex
                         .error(t.start, format!("variable index {i} is too large"))
                 })?;
-                Ok(self.graph.var(v))
+                self.graph.var(v)
             }
             // A parameter is the exact `f64` the caller passed.
-            Meaning::Param(v) => Ok(self.graph.constant(Constant::exact(v))),
+            Meaning::Param(v) => self.graph.constant(Constant::exact(v)),
             // The f64 `PI` is just below the real pi, and its successor above.
-            Meaning::Pi => Ok(self.graph.constant(Constant {
+            Meaning::Pi => self.graph.constant(Constant {
                 value: PI,
                 enclosure: Interval::new(PI, PI.next_up()),
-            })),
-            Meaning::Function(callee) => self.call(t, name, callee),
-        }
-    }
-
-    fn call(&mut self, t: Token, name: &str, callee: Callee) -> Result<NodeId, ExprError> {
-        let open = self.lex.next()?;
-        if open.kind != Tok::LParen {
-            return Err(self.unexpected(&open, &format!("'(' after function '{name}'")));
-        }
-        self.enter(t.start)?;
-        let arity = match callee {
-            Callee::Unary(_) => 1,
-            Callee::Min | Callee::Max => 2,
-        };
-        let takes = |found: &str| {
-            let s = if arity == 1 { "" } else { "s" };
-            format!("function '{name}' takes {arity} argument{s}, found {found}")
-        };
-        let first = self.lex.peek()?;
-        if first.kind == Tok::RParen {
-            return Err(self.lex.error(first.start, takes("0")));
-        }
-        let mut args: [NodeId; 2] = [0; 2];
-        for (i, arg) in args.iter_mut().enumerate().take(arity) {
-            *arg = self.sum()?;
-            let sep = self.lex.next()?;
-            let last = i + 1 == arity;
-            match sep.kind {
-                Tok::Comma if !last => {}
-                Tok::RParen if last => {}
-                Tok::RParen => return Err(self.lex.error(sep.start, takes(&(i + 1).to_string()))),
-                Tok::Comma => return Err(self.lex.error(sep.start, takes("more"))),
-                _ => {
-                    let expected = if last {
-                        "')' or an operator"
-                    } else {
-                        "',' or an operator"
-                    };
-                    return Err(self.unexpected(&sep, expected));
+            }),
+            Meaning::Function(callee) => {
+                let open = self.lex.next()?;
+                if open.kind != Tok::LParen {
+                    return Err(self.unexpected(&open, &format!("'(' after function '{name}'")));
                 }
+                self.enter(t.start)?;
+                let first = self.lex.peek()?;
+                if first.kind == Tok::RParen {
+                    return Err(self.arity_error(first.start, &t, callee, "0"));
+                }
+                self.frames.push(Frame::Call {
+                    callee,
+                    name: t,
+                    argc: 0,
+                });
+                return Ok(None);
             }
-        }
-        self.depth -= 1;
-        Ok(match callee {
-            Callee::Unary(f) => self.graph.unary(f, args[0]),
-            Callee::Min => self.graph.binary(BinOp::Min, args[0], args[1]),
-            Callee::Max => self.graph.binary(BinOp::Max, args[0], args[1]),
-        })
+        };
+        Ok(Some(node))
     }
 }

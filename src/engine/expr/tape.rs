@@ -29,8 +29,10 @@ pub(super) enum Op {
     Max,
     /// `a^b = exp(b ln a)`.
     Pow,
+    // Constant operands are part of the instruction: they need no register,
+    // and their zero derivative costs nothing in forward mode.
     /// `a + c`. Subtraction of a constant is addition of its negation, which
-    /// is the same IEEE operation.
+    /// is the same IEEE operation (and the same interval operation).
     AddC(u32),
     /// `c * a`.
     MulC(u32),
