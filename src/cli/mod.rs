@@ -84,13 +84,13 @@ fn print_condition(name: &str, r: &source_check::ConditionReport) {
         r.method,
         r.cells_checked
     );
-    if !r.passed {
-        if let Some(w) = &r.worst {
-            println!(
-                "  {:<28} worst cell lower {:?} upper {:?} value {:.6e}; {} cells fail",
-                "", w.lower, w.upper, w.value, r.cells_failed
-            );
-        }
+    if !r.passed
+        && let Some(w) = &r.worst
+    {
+        println!(
+            "  {:<28} worst cell lower {:?} upper {:?} value {:.6e}; {} cells fail",
+            "", w.lower, w.upper, w.value, r.cells_failed
+        );
     }
 }
 

@@ -95,6 +95,10 @@ pub struct Certifier<'a> {
     /// with the ellipsoid inside `X`).
     check_next: bool,
     max_depth: u32,
+    /// Index ranges of the cells that can be relevant (the cells meeting the
+    /// bounding box of `{B ≤ 0}` for a quadratic barrier); sampling draws here.
+    sample_lo: Vec<u64>,
+    sample_hi: Vec<u64>,
 }
 
 struct Scratch {
@@ -130,7 +134,23 @@ impl<'a> Certifier<'a> {
             _ => false,
         };
         let grid = Grid::new(&job.state, job.spec.eps);
+        let (mut sample_lo, mut sample_hi): (Vec<u64>, Vec<u64>) =
+            grid.counts.iter().map(|c| (0, c - 1)).unzip();
+        if let (Barrier::Quadratic(q), Region::Sublevel) = (&model.barrier, model.condition.region)
+        {
+            let hull = q.sublevel_hull();
+            for j in 0..grid.dim() {
+                let cell = |v: f64| {
+                    (((v - grid.lo[j]) / grid.h[j]).floor().max(0.0) as u64).min(grid.counts[j] - 1)
+                };
+                // One cell of slack on each side absorbs rounding in the division.
+                sample_lo[j] = cell(hull.lo[j]).saturating_sub(1);
+                sample_hi[j] = (cell(hull.hi[j]) + 1).min(grid.counts[j] - 1);
+            }
+        }
         Certifier {
+            sample_lo,
+            sample_hi,
             job,
             consts,
             radius: grid.radius(),
@@ -549,12 +569,15 @@ impl<'a> Certifier<'a> {
         let mut out = Vec::with_capacity(count);
         let mut c = vec![0.0; n];
         let mut grad = Vec::new();
-        let total = self.grid.total();
+        let mut idx = vec![0u64; n];
         let mut tries = 0usize;
         while out.len() < count && tries < count * 10_000 {
             tries += 1;
-            let cell = rng.random_range(0..total);
-            self.grid.center(cell, &mut c);
+            for j in 0..n {
+                idx[j] = rng.random_range(self.sample_lo[j]..=self.sample_hi[j]);
+            }
+            let cell = self.grid.linear(&idx);
+            self.grid.center_of(&idx, &mut c);
             if self.relevant(&c, &self.radius, &mut grad) {
                 out.push(cell);
             }

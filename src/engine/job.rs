@@ -246,14 +246,14 @@ fn check_box(c: &mut Collector, path: &str, b: &BoxSpec, n: Option<usize>) -> Op
         );
         return None;
     }
-    if let Some(n) = n {
-        if b.lower.len() != n {
-            c.push(
-                path,
-                format!("has dimension {}, expected {n}", b.lower.len()),
-            );
-            ok = false;
-        }
+    if let Some(n) = n
+        && b.lower.len() != n
+    {
+        c.push(
+            path,
+            format!("has dimension {}, expected {n}", b.lower.len()),
+        );
+        ok = false;
     }
     if b.lower.is_empty() {
         c.push(path, "a box needs at least one dimension");
@@ -362,10 +362,10 @@ pub fn is_reserved_name(name: &str, n: usize, m: usize) -> bool {
 fn check_lipschitz(c: &mut Collector, path: &str, l: &Option<SystemLipschitzSpec>) {
     if let Some(l) = l {
         for (name, v) in [("x", l.x), ("u", l.u)] {
-            if let Some(v) = v {
-                if !(v.is_finite() && v >= 0.0) {
-                    c.push(format!("{path}/{name}"), "must be a finite number >= 0");
-                }
+            if let Some(v) = v
+                && !(v.is_finite() && v >= 0.0)
+            {
+                c.push(format!("{path}/{name}"), "must be a finite number >= 0");
             }
         }
     }
@@ -510,28 +510,28 @@ fn check_spec(spec: JobSpec, limits: &Limits, c: &mut Collector) -> Option<Job> 
     }
     if let Some(lin) = &ctl.linear {
         check_matrix(c, "/source/controller/linear/gain", &lin.gain, m_source, n);
-        if let Some(o) = &lin.offset {
-            if o.len() != m_source {
-                c.push(
-                    "/source/controller/linear/offset",
-                    format!(
-                        "has {} entries, the input has dimension {m_source}",
-                        o.len()
-                    ),
-                );
-            }
-        }
-    }
-    if let Some(e) = &ctl.expression {
-        if e.len() != m_source {
+        if let Some(o) = &lin.offset
+            && o.len() != m_source
+        {
             c.push(
-                "/source/controller/expression",
+                "/source/controller/linear/offset",
                 format!(
-                    "has {} expressions, the input has dimension {m_source}",
-                    e.len()
+                    "has {} entries, the input has dimension {m_source}",
+                    o.len()
                 ),
             );
         }
+    }
+    if let Some(e) = &ctl.expression
+        && e.len() != m_source
+    {
+        c.push(
+            "/source/controller/expression",
+            format!(
+                "has {} expressions, the input has dimension {m_source}",
+                e.len()
+            ),
+        );
     }
     if let Some(w) = &ctl.mlp {
         for p in w.problems() {
@@ -547,13 +547,13 @@ fn check_spec(spec: JobSpec, limits: &Limits, c: &mut Collector) -> Option<Job> 
             );
         }
     }
-    if let Some(l) = ctl.lipschitz {
-        if !(l.is_finite() && l >= 0.0) {
-            c.push(
-                "/source/controller/lipschitz",
-                "must be a finite number >= 0",
-            );
-        }
+    if let Some(l) = ctl.lipschitz
+        && !(l.is_finite() && l >= 0.0)
+    {
+        c.push(
+            "/source/controller/lipschitz",
+            "must be a finite number >= 0",
+        );
     }
 
     let bar = &spec.barrier;
@@ -578,13 +578,13 @@ fn check_spec(spec: JobSpec, limits: &Limits, c: &mut Collector) -> Option<Job> 
         if !(q.r.is_finite() && q.r > 0.0) {
             c.push("/barrier/quadratic/r", "must be a finite number > 0");
         }
-        if let Some(center) = &q.center {
-            if center.len() != n || center.iter().any(|v| !v.is_finite()) {
-                c.push(
-                    "/barrier/quadratic/center",
-                    format!("must be {n} finite numbers"),
-                );
-            }
+        if let Some(center) = &q.center
+            && (center.len() != n || center.iter().any(|v| !v.is_finite()))
+        {
+            c.push(
+                "/barrier/quadratic/center",
+                format!("must be {n} finite numbers"),
+            );
         }
     }
     if let Some(w) = &bar.mlp {
@@ -604,15 +604,15 @@ fn check_spec(spec: JobSpec, limits: &Limits, c: &mut Collector) -> Option<Job> 
     if !(bar.eta.is_finite() && bar.eta > 0.0) {
         c.push("/barrier/eta", "must be a finite number > 0");
     }
-    if let ConditionSpec::Contraction(k) = bar.condition {
-        if !(0.0..=1.0).contains(&k.gamma) {
-            c.push("/barrier/condition/contraction/gamma", "must lie in [0, 1]");
-        }
+    if let ConditionSpec::Contraction(k) = bar.condition
+        && !(0.0..=1.0).contains(&k.gamma)
+    {
+        c.push("/barrier/condition/contraction/gamma", "must lie in [0, 1]");
     }
-    if let Some(l) = bar.lipschitz {
-        if !(l.is_finite() && l > 0.0) {
-            c.push("/barrier/lipschitz", "must be a finite number > 0");
-        }
+    if let Some(l) = bar.lipschitz
+        && !(l.is_finite() && l > 0.0)
+    {
+        c.push("/barrier/lipschitz", "must be a finite number > 0");
     }
 
     if !(spec.eps.is_finite() && spec.eps > 0.0) {

@@ -129,7 +129,7 @@ impl MlpWeights {
                 .lower
                 .iter()
                 .zip(&bounds.upper)
-                .any(|(l, u)| !(l <= u))
+                .any(|(l, u)| l > u || l.is_nan() || u.is_nan())
             {
                 bad("/output_bounds".into(), "lower must be <= upper".into());
             }
@@ -245,6 +245,8 @@ impl Mlp {
     }
 }
 
+// Mirrors the BLAS signature it wraps.
+#[allow(clippy::too_many_arguments)]
 fn dgemm(
     m: usize,
     k: usize,

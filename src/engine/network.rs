@@ -39,6 +39,8 @@ pub struct Workspace {
     pub grad: Vec<f32>,
 }
 
+// Mirrors the BLAS signature it wraps.
+#[allow(clippy::too_many_arguments)]
 fn sgemm(
     m: usize,
     k: usize,

@@ -271,13 +271,16 @@ mod tests {
         let q = pendulum();
         // cases/README.md: L_B over S = 9.480 (pendulum).
         assert!((q.grad_l1_on_sublevel() - 9.480).abs() < 5e-3);
-        let x0 = BoxN::new(vec![-0.20943951023931953; 2], vec![0.20943951023931953; 2]);
+        let x0 = BoxN::new(
+            vec![-std::f64::consts::PI / 15.0; 2],
+            vec![std::f64::consts::PI / 15.0; 2],
+        );
         // (1): max B on X0 = -0.014465 (so eta 0.0132 passes).
         assert!((q.max_over_box(&x0).0 + 0.014465).abs() < 1e-5);
         // (2): min B on the slab x1 >= pi/6.
         let slab = BoxN::new(
-            vec![0.5235987755982988, -0.7853981633974483],
-            vec![0.7853981633974483, 0.7853981633974483],
+            vec![std::f64::consts::FRAC_PI_6, -std::f64::consts::FRAC_PI_4],
+            vec![std::f64::consts::FRAC_PI_4, std::f64::consts::FRAC_PI_4],
         );
         let (min, _) = q.min_over_box(&slab);
         assert!(min > 0.0132);

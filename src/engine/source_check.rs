@@ -392,10 +392,10 @@ fn grid_condition(
         all.relevant += a.relevant;
         all.failed += a.failed;
         all.next_bad += a.next_bad;
-        if let Some(w) = a.worst {
-            if all.worst.is_none_or(|x| w.0 > x.0) {
-                all.worst = Some(w);
-            }
+        if let Some(w) = a.worst
+            && all.worst.is_none_or(|x| w.0 > x.0)
+        {
+            all.worst = Some(w);
         }
     }
     let (verified, worst) = match all.worst {

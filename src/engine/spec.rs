@@ -136,16 +136,12 @@ pub struct ContractionSpec {
 /// `"decrease"`, `"invariance"` or `{"contraction": {gamma, region}}` (DESIGN §1.1).
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
 #[serde(rename_all = "snake_case")]
+#[derive(Default)]
 pub enum ConditionSpec {
     Decrease,
+    #[default]
     Invariance,
     Contraction(ContractionSpec),
-}
-
-impl Default for ConditionSpec {
-    fn default() -> Self {
-        ConditionSpec::Invariance
-    }
 }
 
 /// Exactly one of `quadratic`, `expression` (in `x1..xn` and `params`), `mlp`.

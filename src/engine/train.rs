@@ -11,7 +11,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::engine::certificate::{Bounds, Cells, Certificate, NextStates, Verdict};
-use crate::engine::certify::{Certifier, LocalResult};
+use crate::engine::certify::{CentrePass, Certifier, LocalResult};
 use crate::engine::constants::Constants;
 use crate::engine::expr::Scratch as ExprScratch;
 use crate::engine::job::Job;
@@ -57,11 +57,13 @@ impl Batch {
     }
 }
 
-/// The outcome of one certificate check.
+/// The outcome of one certificate check; a certified check keeps its
+/// complete passes so that the certificate need not repeat them.
 struct Check {
     bound: f64,
     e: f64,
     certified: bool,
+    passes: Option<(CentrePass, LocalResult)>,
 }
 
 pub struct Trainer<'a> {
@@ -170,28 +172,45 @@ impl<'a> Trainer<'a> {
                 bound: sample_bound,
                 e: e_sample,
                 certified: false,
+                passes: None,
             };
         }
         let centre = self.cert.centre_pass(mlp, cancel);
         let (paper, mismatch, _) = self.cert.global_bounds(mlp, centre.e);
-        let (bound, ok) = match method {
-            MethodSpec::Paper => (paper, paper < eta),
-            MethodSpec::Mismatch => (mismatch, mismatch < eta),
-            MethodSpec::Local => {
-                let local = self.cert.local_pass(mlp, true, cancel);
-                let ok = local.failed == 0 && !local.aborted;
-                (l_b * local.max_delta, ok)
-            }
+        let needs_local = method == MethodSpec::Local || self.cert.checks_next_states();
+        let global = if method == MethodSpec::Paper {
+            paper
+        } else {
+            mismatch
         };
-        let ok = ok
-            && (!self.cert.checks_next_states() || method == MethodSpec::Local || {
-                let local = self.cert.local_pass(mlp, true, cancel);
-                local.failed == 0 && !local.aborted
-            });
+        if method != MethodSpec::Local && global >= eta {
+            return Check {
+                bound: global,
+                e: centre.e,
+                certified: false,
+                passes: None,
+            };
+        }
+        if !needs_local {
+            return Check {
+                bound: global,
+                e: centre.e,
+                certified: true,
+                passes: None,
+            };
+        }
+        let local = self.cert.local_pass(mlp, true, cancel);
+        let complete = local.failed == 0 && !local.aborted;
+        let bound = if method == MethodSpec::Local {
+            l_b * local.max_delta
+        } else {
+            global
+        };
         Check {
             bound: bound.max(sample_bound),
             e: centre.e,
-            certified: ok,
+            certified: complete && bound < eta,
+            passes: complete.then_some((centre, local)),
         }
     }
 
@@ -202,12 +221,28 @@ impl<'a> Trainer<'a> {
         training: serde_json::Value,
         cancel: &std::sync::atomic::AtomicBool,
     ) -> Certificate {
+        self.certificate_with(mlp, training, cancel, None)
+    }
+
+    /// The certificate, reusing complete passes of a check where given.
+    fn certificate_with(
+        &self,
+        mlp: &Mlp,
+        training: serde_json::Value,
+        cancel: &std::sync::atomic::AtomicBool,
+        passes: Option<(CentrePass, LocalResult)>,
+    ) -> Certificate {
         let job = self.job;
         let eta = job.spec.barrier.eta;
         let l_b = self.cert.l_b.value;
-        let centre = self.cert.centre_pass(mlp, cancel);
+        let (centre, local) = match passes {
+            Some(p) => p,
+            None => (
+                self.cert.centre_pass(mlp, cancel),
+                self.cert.local_pass(mlp, false, cancel),
+            ),
+        };
         let (paper, mismatch, l_kh) = self.cert.global_bounds(mlp, centre.e);
-        let local: LocalResult = self.cert.local_pass(mlp, false, cancel);
         let local_bound = l_b * local.max_delta;
         let local_ok = local.failed == 0 && !local.aborted;
         let method = job.spec.certification.method;
@@ -310,18 +345,19 @@ impl<'a> Trainer<'a> {
         let mut start_iter = 0;
         let mut elapsed0 = 0.0;
         let mut best: Option<BestSoFar> = None;
-        if let Some(cp) = &run.resume {
-            if cp.params.len() == net.params.len() && cp.adam_m.len() == net.params.len() {
-                net.params.clone_from(&cp.params);
-                adam.m.clone_from(&cp.adam_m);
-                adam.v.clone_from(&cp.adam_v);
-                adam.t = cp.iteration;
-                start_iter = cp.iteration;
-                elapsed0 = cp.elapsed_s;
-                best = cp.best.clone();
-                if let Ok(seed) = <[u8; 32]>::try_from(cp.rng_state.as_slice()) {
-                    rng = ChaCha8Rng::from_seed(seed);
-                }
+        if let Some(cp) = &run.resume
+            && cp.params.len() == net.params.len()
+            && cp.adam_m.len() == net.params.len()
+        {
+            net.params.clone_from(&cp.params);
+            adam.m.clone_from(&cp.adam_m);
+            adam.v.clone_from(&cp.adam_v);
+            adam.t = cp.iteration;
+            start_iter = cp.iteration;
+            elapsed0 = cp.elapsed_s;
+            best = cp.best.clone();
+            if let Ok(seed) = <[u8; 32]>::try_from(cp.rng_state.as_slice()) {
+                rng = ChaCha8Rng::from_seed(seed);
             }
         }
         let started = Instant::now();
@@ -330,6 +366,7 @@ impl<'a> Trainer<'a> {
         let mut last_loss = None;
         let mut iteration = start_iter;
         let mut certified_at = None;
+        let mut certified_passes = None;
         let mut stop_reason = "iteration budget spent";
         while iteration < t.max_iterations {
             if run.cancel.load(Ordering::Relaxed) {
@@ -397,6 +434,7 @@ impl<'a> Trainer<'a> {
                 });
                 if check.certified {
                     certified_at = Some(iteration);
+                    certified_passes = check.passes;
                     break;
                 }
             }
@@ -404,10 +442,10 @@ impl<'a> Trainer<'a> {
         if run.cancel.load(Ordering::Relaxed) {
             return Ok(Outcome::Cancelled);
         }
-        if certified_at.is_none() {
-            if let Some(b) = &best {
-                net.params.clone_from(&b.params);
-            }
+        if certified_at.is_none()
+            && let Some(b) = &best
+        {
+            net.params.clone_from(&b.params);
         }
         (run.on_progress)(&Progress {
             phase: Phase::Certifying,
@@ -431,7 +469,7 @@ impl<'a> Trainer<'a> {
             "seed": t.seed,
             "network": job.spec.network.hidden,
         });
-        let certificate = self.certificate(&mlp, training, run.cancel);
+        let certificate = self.certificate_with(&mlp, training, run.cancel, certified_passes);
         if run.cancel.load(Ordering::Relaxed) {
             return Ok(Outcome::Cancelled);
         }
