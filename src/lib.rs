@@ -4,3 +4,4 @@
 //! the service is a thin shell around it.
 
 pub mod engine;
+pub mod service;

@@ -1,0 +1,724 @@
+//! Request handlers and the JSON shapes they exchange (see `openapi.yaml`).
+
+use std::convert::Infallible;
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+
+use axum::Json;
+use axum::extract::rejection::QueryRejection;
+use axum::extract::{Path, Query, State};
+use axum::http::{StatusCode, header};
+use axum::response::sse::{Event, KeepAlive, Sse};
+use axum::response::{IntoResponse, Response};
+use futures::{Stream, StreamExt};
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+
+use crate::engine::sets::BoxN;
+use crate::engine::{Job, MlpWeights, Phase, Progress};
+use crate::service::db::{ControllerDocument, DeploymentRow, JobRow, JobStatus, NewJob, not_found};
+use crate::service::error::ServiceError;
+use crate::service::json::ApiJson;
+use crate::service::metrics::ControlOutcome;
+use crate::service::snapshot::LoadedController;
+use crate::service::state::AppState;
+
+// ----- jobs -------------------------------------------------------------
+
+#[derive(Debug, Serialize)]
+pub struct JobAccepted {
+    pub id: String,
+    pub status: &'static str,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ProgressView {
+    pub phase: Option<Phase>,
+    pub iteration: u64,
+    pub max_iterations: u64,
+    pub loss: Option<f64>,
+    #[serde(rename = "E")]
+    pub e: Option<f64>,
+    pub bound: Option<f64>,
+    pub eta: f64,
+    pub elapsed_s: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct JobView {
+    pub id: String,
+    pub name: String,
+    pub status: &'static str,
+    pub progress: ProgressView,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub controller_id: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+    pub cancel_requested: bool,
+    pub attempts: i64,
+    pub created_at: String,
+    pub updated_at: String,
+}
+
+impl JobView {
+    /// `live` (from a run in this process) is fresher than the stored progress.
+    fn new(row: JobRow, live: Option<Progress>) -> JobView {
+        let stored: Option<Progress> = row
+            .progress
+            .as_deref()
+            .and_then(|text| serde_json::from_str(text).ok());
+        let progress = match live.or(stored) {
+            Some(p) => ProgressView {
+                phase: Some(p.phase),
+                iteration: p.iteration,
+                max_iterations: p.max_iterations,
+                loss: p.loss,
+                e: p.e,
+                bound: p.bound,
+                eta: p.eta,
+                elapsed_s: p.elapsed_s,
+            },
+            None => ProgressView {
+                phase: None,
+                iteration: 0,
+                max_iterations: row.max_iterations.max(0) as u64,
+                loss: None,
+                e: None,
+                bound: None,
+                eta: row.eta,
+                elapsed_s: 0.0,
+            },
+        };
+        JobView {
+            id: row.id,
+            name: row.name,
+            status: row.status.as_str(),
+            progress,
+            controller_id: row.controller_id,
+            error: row.error,
+            cancel_requested: row.cancel_requested,
+            attempts: row.attempts,
+            created_at: row.created_at,
+            updated_at: row.updated_at,
+        }
+    }
+}
+
+pub async fn submit_job(
+    State(state): State<AppState>,
+    ApiJson(document): ApiJson<Value>,
+) -> Result<Response, ServiceError> {
+    let _permit = state.submissions.try_acquire().map_err(|_| {
+        ServiceError::Overloaded(
+            "too many job submissions are being validated; retry shortly".into(),
+        )
+    })?;
+    let limits = state.limits.clone();
+    // Validation parses expressions and counts cells: CPU work, off the runtime.
+    let job = tokio::task::spawn_blocking(move || Job::from_json(&document, &limits))
+        .await
+        .map_err(|e| ServiceError::Internal(format!("validation task failed: {e}")))?
+        .map_err(|problems| ServiceError::Unprocessable {
+            summary: crate::engine::job::summarize(&problems),
+            problems,
+        })?;
+    let id = uuid::Uuid::new_v4().to_string();
+    let spec =
+        serde_json::to_value(&job.spec).map_err(|e| ServiceError::Internal(e.to_string()))?;
+    let inserted = state
+        .db
+        .insert_job(
+            &NewJob {
+                id: &id,
+                name: &job.spec.name,
+                spec: &spec,
+                job_sha256: job.sha256(),
+                max_iterations: job.spec.training.max_iterations,
+                eta: job.spec.barrier.eta,
+            },
+            state.max_queued_jobs,
+        )
+        .await?;
+    if !inserted {
+        return Err(ServiceError::Overloaded(format!(
+            "the queue holds {} jobs, its limit; retry when some have started",
+            state.max_queued_jobs
+        )));
+    }
+    state.metrics.job_submitted();
+    state.runs.wake.notify_one();
+    tracing::info!(job_id = %id, name = %job.spec.name, "job queued");
+    let location = format!("/v1/jobs/{id}");
+    Ok((
+        StatusCode::ACCEPTED,
+        [(header::LOCATION, location)],
+        Json(JobAccepted {
+            id,
+            status: JobStatus::Queued.as_str(),
+        }),
+    )
+        .into_response())
+}
+
+async fn job_view(state: &AppState, id: &str) -> Result<JobView, ServiceError> {
+    let row = state
+        .db
+        .job(id)
+        .await?
+        .ok_or_else(|| not_found("job", id))?;
+    let live = if row.status == JobStatus::Running {
+        state.runs.latest_progress(id)
+    } else {
+        None
+    };
+    Ok(JobView::new(row, live))
+}
+
+pub async fn get_job(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<JobView>, ServiceError> {
+    job_view(&state, &id).await.map(Json)
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ListParams {
+    limit: Option<u32>,
+    cursor: Option<String>,
+    status: Option<String>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct JobList {
+    pub items: Vec<JobView>,
+    /// Pass as `cursor` for the next (older) page; absent on the last page.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub next_cursor: Option<String>,
+}
+
+const MAX_PAGE: u32 = 100;
+const DEFAULT_PAGE: u32 = 20;
+
+pub async fn list_jobs(
+    State(state): State<AppState>,
+    params: Result<Query<ListParams>, QueryRejection>,
+) -> Result<Json<JobList>, ServiceError> {
+    let Query(params) = params.map_err(|e| ServiceError::BadRequest(e.body_text()))?;
+    let limit = params.limit.unwrap_or(DEFAULT_PAGE);
+    if !(1..=MAX_PAGE).contains(&limit) {
+        return Err(ServiceError::BadRequest(format!(
+            "limit must be between 1 and {MAX_PAGE}"
+        )));
+    }
+    let before = params
+        .cursor
+        .map(|c| {
+            c.parse::<i64>()
+                .map_err(|_| ServiceError::BadRequest(format!("invalid cursor {c:?}")))
+        })
+        .transpose()?;
+    let status = params
+        .status
+        .map(|s| {
+            JobStatus::parse(&s)
+                .ok_or_else(|| ServiceError::BadRequest(format!("unknown status {s:?}")))
+        })
+        .transpose()?;
+    // One more than asked tells whether another page exists.
+    let mut rows = state.db.list_jobs(before, status, limit + 1).await?;
+    let next_cursor = if rows.len() > limit as usize {
+        rows.truncate(limit as usize);
+        rows.last().map(|r| r.seq.to_string())
+    } else {
+        None
+    };
+    let items = rows
+        .into_iter()
+        .map(|row| {
+            let live = (row.status == JobStatus::Running)
+                .then(|| state.runs.latest_progress(&row.id))
+                .flatten();
+            JobView::new(row, live)
+        })
+        .collect();
+    Ok(Json(JobList { items, next_cursor }))
+}
+
+pub async fn cancel_job(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ServiceError> {
+    match state.db.request_cancel(&id).await? {
+        Some(status) => {
+            if status == JobStatus::Running {
+                state.runs.signal_cancel(&id);
+            } else {
+                state.metrics.job_finished(JobStatus::Cancelled);
+            }
+            tracing::info!(job_id = %id, "cancel requested");
+            let view = job_view(&state, &id).await?;
+            Ok((StatusCode::ACCEPTED, Json(view)).into_response())
+        }
+        None => {
+            let row = state
+                .db
+                .job(&id)
+                .await?
+                .ok_or_else(|| not_found("job", &id))?;
+            Err(ServiceError::Conflict(format!(
+                "job {id} has already ended ({}); there is nothing to cancel",
+                row.status.as_str()
+            )))
+        }
+    }
+}
+
+/// How often the event stream looks for news.
+const EVENT_POLL: Duration = Duration::from_millis(250);
+
+pub async fn job_events(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Sse<impl Stream<Item = Result<Event, Infallible>>>, ServiceError> {
+    // 404 before the stream starts, not as an event.
+    let first = job_view(&state, &id).await?;
+    let mut shutdown = state.shutdown.clone();
+    let stop = async move {
+        let _ = shutdown.wait_for(|stopping| *stopping).await;
+    };
+    let stream = futures::stream::unfold(
+        (state, id, Some(first), None::<JobView>, false),
+        |(state, id, mut pending, mut last, done)| async move {
+            if done {
+                return None;
+            }
+            loop {
+                let view = match pending.take() {
+                    Some(view) => view,
+                    None => {
+                        tokio::time::sleep(EVENT_POLL).await;
+                        match job_view(&state, &id).await {
+                            Ok(view) => view,
+                            Err(error) => {
+                                let event = Event::default().event("error").data(error.to_string());
+                                return Some((Ok(event), (state, id, None, last, true)));
+                            }
+                        }
+                    }
+                };
+                let terminal = JobStatus::parse(view.status).is_some_and(JobStatus::is_terminal);
+                if terminal || last.as_ref() != Some(&view) {
+                    let name = if terminal { "end" } else { "progress" };
+                    let event = Event::default()
+                        .event(name)
+                        .json_data(&view)
+                        .expect("a job view serialises");
+                    last = Some(view);
+                    return Some((Ok(event), (state, id, None, last, terminal)));
+                }
+            }
+        },
+    )
+    .take_until(stop);
+    Ok(Sse::new(stream).keep_alive(KeepAlive::default()))
+}
+
+// ----- controllers --------------------------------------------------------
+
+#[derive(Debug, Serialize)]
+pub struct StateSetView {
+    pub lower: Vec<f64>,
+    pub upper: Vec<f64>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct ControllerView {
+    pub id: String,
+    pub job_id: String,
+    pub certified: bool,
+    pub verdict: &'static str,
+    pub input_dim: i64,
+    pub output_dim: i64,
+    pub state_set: StateSetView,
+    pub controller_sha256: String,
+    pub created_at: String,
+}
+
+pub async fn get_controller(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<ControllerView>, ServiceError> {
+    let row = state
+        .db
+        .controller(&id)
+        .await?
+        .ok_or_else(|| not_found("controller", &id))?;
+    Ok(Json(ControllerView {
+        id: row.id,
+        job_id: row.job_id,
+        certified: row.certified,
+        verdict: if row.certified {
+            "certified"
+        } else {
+            "not_certified"
+        },
+        input_dim: row.input_dim,
+        output_dim: row.output_dim,
+        state_set: StateSetView {
+            lower: row.state_lower,
+            upper: row.state_upper,
+        },
+        controller_sha256: row.controller_sha256,
+        created_at: row.created_at,
+    }))
+}
+
+async fn controller_document(
+    state: &AppState,
+    id: &str,
+    document: ControllerDocument,
+) -> Result<Response, ServiceError> {
+    let text = state
+        .db
+        .controller_document(id, document)
+        .await?
+        .ok_or_else(|| not_found("controller", id))?;
+    // Stored as the engine serialised it: served verbatim.
+    Ok(([(header::CONTENT_TYPE, "application/json")], text).into_response())
+}
+
+pub async fn get_certificate(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ServiceError> {
+    controller_document(&state, &id, ControllerDocument::Certificate).await
+}
+
+pub async fn get_weights(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ServiceError> {
+    controller_document(&state, &id, ControllerDocument::Weights).await
+}
+
+/// The controller, from the snapshot or (once) from the database.
+async fn loaded_controller(
+    state: &AppState,
+    id: &str,
+) -> Result<Arc<LoadedController>, ServiceError> {
+    if let Some(controller) = state.snapshot.controller(id) {
+        return Ok(controller);
+    }
+    let row = state
+        .db
+        .controller(id)
+        .await?
+        .ok_or_else(|| not_found("controller", id))?;
+    let weights_text = state
+        .db
+        .controller_document(id, ControllerDocument::Weights)
+        .await?
+        .ok_or_else(|| not_found("controller", id))?;
+    let weights: MlpWeights = serde_json::from_str(&weights_text)
+        .map_err(|e| ServiceError::Internal(format!("stored weights of {id} do not parse: {e}")))?;
+    let controller = Arc::new(LoadedController::from_weights(
+        row.id,
+        row.certified,
+        BoxN::new(row.state_lower, row.state_upper),
+        &weights,
+    )?);
+    state.snapshot.insert_controller(controller.clone());
+    Ok(controller)
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControlRequest {
+    x: Option<Vec<f64>>,
+    xs: Option<Vec<Vec<f64>>>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct ControlResponse {
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub u: Option<Vec<f64>>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub us: Option<Vec<Vec<f64>>>,
+    pub certified: bool,
+    pub controller_id: String,
+}
+
+/// Largest batch per query; bigger batches should be split by the client.
+pub const MAX_BATCH: usize = 10_000;
+/// Batches above this are evaluated on the blocking pool, not the runtime.
+const INLINE_BATCH: usize = 64;
+
+async fn control(
+    controller: Arc<LoadedController>,
+    request: ControlRequest,
+) -> Result<ControlResponse, ServiceError> {
+    let (states, single) = match (request.x, request.xs) {
+        (Some(x), None) => (vec![x], true),
+        (None, Some(xs)) => (xs, false),
+        _ => {
+            return Err(ServiceError::invalid(
+                "",
+                "give exactly one of `x` (a state) or `xs` (a list of states)",
+            ));
+        }
+    };
+    if states.len() > MAX_BATCH {
+        return Err(ServiceError::invalid(
+            "/xs",
+            format!("at most {MAX_BATCH} states per query"),
+        ));
+    }
+    let path_of = move |i: usize| {
+        if single {
+            "/x".to_string()
+        } else {
+            format!("/xs/{i}")
+        }
+    };
+    let outputs = if states.len() <= INLINE_BATCH {
+        controller.control(&states, path_of)?
+    } else {
+        let worker = controller.clone();
+        tokio::task::spawn_blocking(move || worker.control(&states, path_of))
+            .await
+            .map_err(|e| ServiceError::Internal(format!("control task failed: {e}")))??
+    };
+    let (u, us) = if single {
+        (outputs.into_iter().next(), None)
+    } else {
+        (None, Some(outputs))
+    };
+    Ok(ControlResponse {
+        u,
+        us,
+        certified: controller.certified,
+        controller_id: controller.id.clone(),
+    })
+}
+
+fn record_control(
+    state: &AppState,
+    started: Instant,
+    result: &Result<ControlResponse, ServiceError>,
+) {
+    let outcome = match result {
+        Ok(_) => ControlOutcome::Ok,
+        Err(ServiceError::NotFound { .. }) => ControlOutcome::NotFound,
+        Err(e) if e.status().is_client_error() => ControlOutcome::Rejected,
+        Err(_) => ControlOutcome::Error,
+    };
+    state
+        .metrics
+        .control(outcome, started.elapsed().as_secs_f64());
+}
+
+pub async fn control_controller(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+    body: Result<ApiJson<ControlRequest>, ServiceError>,
+) -> Result<Json<ControlResponse>, ServiceError> {
+    let started = Instant::now();
+    let result = async {
+        let ApiJson(request) = body?;
+        let controller = loaded_controller(&state, &id).await?;
+        control(controller, request).await
+    }
+    .await;
+    record_control(&state, started, &result);
+    result.map(Json)
+}
+
+// ----- deployments --------------------------------------------------------
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DeploymentRequest {
+    controller_id: String,
+}
+
+#[derive(Debug, Serialize)]
+pub struct DeploymentView {
+    pub name: String,
+    pub controller_id: String,
+    pub revision: i64,
+    pub created_at: String,
+    pub updated_at: String,
+}
+
+impl From<DeploymentRow> for DeploymentView {
+    fn from(row: DeploymentRow) -> Self {
+        DeploymentView {
+            name: row.name,
+            controller_id: row.controller_id,
+            revision: row.revision,
+            created_at: row.created_at,
+            updated_at: row.updated_at,
+        }
+    }
+}
+
+#[derive(Debug, Serialize)]
+pub struct DeploymentList {
+    pub items: Vec<DeploymentView>,
+}
+
+fn check_deployment_name(name: &str) -> Result<(), ServiceError> {
+    let ok = !name.is_empty()
+        && name.len() <= 64
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'));
+    if ok {
+        Ok(())
+    } else {
+        Err(ServiceError::invalid(
+            "",
+            format!("deployment name {name:?} must be 1–64 characters of A–Z a–z 0–9 - _ ."),
+        ))
+    }
+}
+
+pub async fn put_deployment(
+    State(state): State<AppState>,
+    Path(name): Path<String>,
+    ApiJson(request): ApiJson<DeploymentRequest>,
+) -> Result<Response, ServiceError> {
+    check_deployment_name(&name)?;
+    let controller = match loaded_controller(&state, &request.controller_id).await {
+        Err(ServiceError::NotFound { .. }) => {
+            return Err(ServiceError::invalid(
+                "/controller_id",
+                format!("controller {} does not exist", request.controller_id),
+            ));
+        }
+        other => other?,
+    };
+    if !controller.certified {
+        return Err(ServiceError::Conflict(format!(
+            "controller {} is not certified; only certified controllers can be deployed",
+            controller.id
+        )));
+    }
+    let _order = state.deploy_lock.lock().await;
+    let row = state.db.upsert_deployment(&name, &controller.id).await?;
+    state.snapshot.deploy(&name, controller);
+    tracing::info!(deployment = %name, controller_id = %row.controller_id, revision = row.revision, "deployed");
+    let status = if row.revision == 1 {
+        StatusCode::CREATED
+    } else {
+        StatusCode::OK
+    };
+    Ok((status, Json(DeploymentView::from(row))).into_response())
+}
+
+pub async fn list_deployments(
+    State(state): State<AppState>,
+) -> Result<Json<DeploymentList>, ServiceError> {
+    let items = state
+        .db
+        .deployments()
+        .await?
+        .into_iter()
+        .map(DeploymentView::from)
+        .collect();
+    Ok(Json(DeploymentList { items }))
+}
+
+pub async fn get_deployment(
+    State(state): State<AppState>,
+    Path(name): Path<String>,
+) -> Result<Json<DeploymentView>, ServiceError> {
+    let row = state
+        .db
+        .deployment(&name)
+        .await?
+        .ok_or_else(|| not_found("deployment", &name))?;
+    Ok(Json(row.into()))
+}
+
+pub async fn control_deployment(
+    State(state): State<AppState>,
+    Path(name): Path<String>,
+    body: Result<ApiJson<ControlRequest>, ServiceError>,
+) -> Result<Json<ControlResponse>, ServiceError> {
+    let started = Instant::now();
+    let result = async {
+        let ApiJson(request) = body?;
+        // One Arc for the whole query: a concurrent swap cannot mix controllers.
+        let controller = state
+            .snapshot
+            .deployment(&name)
+            .ok_or_else(|| not_found("deployment", &name))?;
+        control(controller, request).await
+    }
+    .await;
+    record_control(&state, started, &result);
+    result.map(Json)
+}
+
+// ----- operations ---------------------------------------------------------
+
+#[derive(Debug, Serialize)]
+pub struct Health {
+    pub status: &'static str,
+    pub version: &'static str,
+}
+
+pub async fn healthz() -> Json<Health> {
+    Json(Health {
+        status: "ok",
+        version: env!("CARGO_PKG_VERSION"),
+    })
+}
+
+#[derive(Debug, Serialize)]
+pub struct Readiness {
+    pub status: &'static str,
+    pub database: String,
+    pub workers: String,
+}
+
+pub async fn readyz(State(state): State<AppState>) -> Result<Json<Readiness>, ServiceError> {
+    let mut failures = Vec::new();
+    let database = match state.db.check_ready().await {
+        Ok(()) => "ok".to_string(),
+        Err(e) => {
+            failures.push(e.clone());
+            e
+        }
+    };
+    let alive = state.workers_alive.load(Ordering::Relaxed);
+    if alive < state.workers_expected {
+        failures.push(format!(
+            "{alive} of {} workers alive",
+            state.workers_expected
+        ));
+    }
+    if !failures.is_empty() {
+        return Err(ServiceError::Unavailable(format!(
+            "not ready: {}",
+            failures.join("; ")
+        )));
+    }
+    Ok(Json(Readiness {
+        status: "ready",
+        database,
+        workers: format!("{alive}/{}", state.workers_expected),
+    }))
+}
+
+pub async fn metrics(State(state): State<AppState>) -> Result<Response, ServiceError> {
+    let counts = state.db.count_by_status().await?;
+    state
+        .metrics
+        .workers_alive(state.workers_alive.load(Ordering::Relaxed));
+    let text = state.metrics.render(&counts);
+    Ok(([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], text).into_response())
+}

@@ -1,0 +1,248 @@
+//! The application: build (bind, open and migrate the database, recover
+//! jobs), then run until a shutdown signal, then drain within a bound.
+
+use std::fs::File;
+use std::future::Future;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::Duration;
+
+use anyhow::Context;
+use tokio::net::TcpListener;
+use tokio::sync::{Mutex, Semaphore, watch};
+
+use crate::engine::MlpWeights;
+use crate::service::auth::Auth;
+use crate::service::config::Settings;
+use crate::service::db::Database;
+use crate::service::metrics::Metrics;
+use crate::service::routes;
+use crate::service::snapshot::{ControlSnapshot, LoadedController};
+use crate::service::state::{AppState, Shared};
+use crate::service::worker::{self, RunRegistry, WorkerContext};
+
+pub struct Application {
+    listener: TcpListener,
+    local_addr: SocketAddr,
+    state: AppState,
+    settings: Settings,
+    worker_context: Arc<WorkerContext>,
+    shutdown_tx: watch::Sender<bool>,
+    // Held for the application's lifetime: one server per database file.
+    _lock: File,
+}
+
+/// An exclusive lock on `<db>.lock`. It makes "every job marked running
+/// belongs to a dead process" true at start-up, which is what lets a
+/// restart resume those jobs at once instead of waiting for their leases.
+fn lock_database(database: &Path) -> anyhow::Result<File> {
+    let mut name = database.as_os_str().to_owned();
+    name.push(".lock");
+    let path = PathBuf::from(name);
+    let file = File::options()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&path)
+        .with_context(|| format!("opening {}", path.display()))?;
+    file.try_lock().map_err(|_| {
+        anyhow::anyhow!(
+            "another cbc-transfer server is using {} (lock {} is held)",
+            database.display(),
+            path.display()
+        )
+    })?;
+    Ok(file)
+}
+
+impl Application {
+    pub async fn build(settings: Settings) -> anyhow::Result<Application> {
+        settings.check_exposure().map_err(anyhow::Error::msg)?;
+        if let Some(parent) = settings
+            .database
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+        {
+            std::fs::create_dir_all(parent)
+                .with_context(|| format!("creating {}", parent.display()))?;
+        }
+        let lock = lock_database(&settings.database)?;
+        let db = Database::open(&settings.database)
+            .await
+            .with_context(|| format!("opening the database {}", settings.database.display()))?;
+        let recovered = db.recover_orphans(settings.max_attempts).await?;
+        if recovered != Default::default() {
+            tracing::warn!(
+                requeued = recovered.requeued,
+                failed = recovered.failed,
+                cancelled = recovered.cancelled,
+                "recovered jobs left running by a previous process"
+            );
+        }
+
+        let snapshot = Arc::new(ControlSnapshot::default());
+        for (name, controller_id, weights_text) in db.deployed_weights().await? {
+            let weights: MlpWeights = serde_json::from_str(&weights_text)
+                .with_context(|| format!("weights of deployed controller {controller_id}"))?;
+            let row = db
+                .controller(&controller_id)
+                .await?
+                .with_context(|| format!("deployed controller {controller_id} is missing"))?;
+            let state = crate::engine::sets::BoxN::new(row.state_lower, row.state_upper);
+            let controller =
+                LoadedController::from_weights(controller_id, row.certified, state, &weights)?;
+            snapshot.deploy(&name, Arc::new(controller));
+        }
+
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(settings.threads.max(1))
+            .thread_name(|i| format!("cbc-train-{i}"))
+            .build()
+            .context("starting the training thread pool")?;
+        let runs = Arc::new(RunRegistry::default());
+        let metrics = Arc::new(Metrics::new());
+        let (shutdown_tx, shutdown_rx) = watch::channel(false);
+        let worker_context = Arc::new(WorkerContext {
+            db: db.clone(),
+            runs: runs.clone(),
+            snapshot: snapshot.clone(),
+            metrics: metrics.clone(),
+            pool: Arc::new(pool),
+            engine: settings.engine.clone(),
+            limits: settings.limits.clone(),
+            lease: settings.lease,
+        });
+        let state = Arc::new(Shared {
+            db,
+            snapshot,
+            runs,
+            metrics,
+            auth: Auth::new(settings.api_token.as_ref(), settings.control_token.as_ref()),
+            limits: settings.limits.clone(),
+            max_queued_jobs: settings.max_queued_jobs,
+            submissions: Semaphore::new(settings.max_concurrent_submissions.max(1)),
+            deploy_lock: Mutex::new(()),
+            workers_expected: settings.workers,
+            workers_alive: Arc::new(AtomicUsize::new(0)),
+            shutdown: shutdown_rx,
+        });
+
+        let listener = TcpListener::bind(settings.bind)
+            .await
+            .with_context(|| format!("binding {}", settings.bind))?;
+        let local_addr = listener.local_addr()?;
+        Ok(Application {
+            listener,
+            local_addr,
+            state,
+            settings,
+            worker_context,
+            shutdown_tx,
+            _lock: lock,
+        })
+    }
+
+    pub fn port(&self) -> u16 {
+        self.local_addr.port()
+    }
+
+    pub fn local_addr(&self) -> SocketAddr {
+        self.local_addr
+    }
+
+    /// Serve until `shutdown` completes; then stop accepting, hand running
+    /// jobs back to the queue (they checkpoint and resume at next start) and
+    /// return, within the configured shutdown timeout.
+    pub async fn run_until_stopped(
+        self,
+        shutdown: impl Future<Output = ()> + Send + 'static,
+    ) -> anyhow::Result<()> {
+        let Application {
+            listener,
+            local_addr,
+            state,
+            settings,
+            worker_context,
+            shutdown_tx,
+            _lock,
+        } = self;
+        tracing::info!(addr = %local_addr, workers = settings.workers, threads = settings.threads, "listening");
+
+        let mut tasks = tokio::task::JoinSet::new();
+        for index in 0..settings.workers {
+            let ctx = worker_context.clone();
+            let stop = shutdown_tx.subscribe();
+            let alive = state.workers_alive.clone();
+            tasks.spawn(async move {
+                alive.fetch_add(1, Ordering::Relaxed);
+                // Decrements even if the worker panics, so /readyz notices.
+                let _alive = AliveGuard(alive);
+                worker::run_worker(ctx, index, stop).await;
+            });
+        }
+        tasks.spawn(worker::run_reaper(
+            state.db.clone(),
+            (settings.lease / 2).max(Duration::from_millis(100)),
+            settings.max_attempts,
+            shutdown_tx.subscribe(),
+        ));
+
+        let app = routes::router(
+            state.clone(),
+            settings.max_body_bytes,
+            settings.request_timeout,
+        );
+        let mut stop_serving = shutdown_tx.subscribe();
+        let server = axum::serve(listener, app).with_graceful_shutdown(async move {
+            let _ = stop_serving.wait_for(|stopping| *stopping).await;
+        });
+        let mut server = tokio::spawn(server.into_future());
+
+        let server_error = tokio::select! {
+            () = shutdown => None,
+            result = &mut server => Some(result),
+        };
+        tracing::info!("shutting down");
+        let _ = shutdown_tx.send(true);
+
+        let drain = async {
+            if server_error.is_none() {
+                let _ = (&mut server).await;
+            }
+            while tasks.join_next().await.is_some() {}
+        };
+        if tokio::time::timeout(settings.shutdown_timeout, drain)
+            .await
+            .is_err()
+        {
+            tracing::warn!(
+                timeout_s = settings.shutdown_timeout.as_secs_f64(),
+                "shutdown timed out; unfinished jobs resume from their last checkpoint at the next start"
+            );
+            tasks.abort_all();
+            server.abort();
+        }
+        if tokio::time::timeout(Duration::from_secs(2), state.db.close())
+            .await
+            .is_err()
+        {
+            tracing::warn!("database connections still busy at exit");
+        }
+        tracing::info!("stopped");
+        match server_error {
+            Some(Ok(Err(e))) => Err(anyhow::Error::new(e).context("the HTTP server failed")),
+            Some(Err(e)) => Err(anyhow::Error::new(e).context("the HTTP server task failed")),
+            _ => Ok(()),
+        }
+    }
+}
+
+struct AliveGuard(Arc<AtomicUsize>);
+
+impl Drop for AliveGuard {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::Relaxed);
+    }
+}

@@ -1,0 +1,234 @@
+//! The service's subcommands: `serve`, `healthcheck`, `backup`. `main.rs`
+//! parses these argument structs and calls the functions.
+
+use std::io::{Read, Write};
+use std::net::{SocketAddr, TcpStream, ToSocketAddrs};
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::{Context, bail};
+
+use crate::engine::Limits;
+use crate::service::app::Application;
+use crate::service::config::{Secret, Settings};
+use crate::service::telemetry::{self, LogFormat};
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct ServeArgs {
+    /// Address to listen on.
+    #[arg(long, env = "CBC_TRANSFER_BIND", default_value = "127.0.0.1:8080")]
+    pub bind: SocketAddr,
+    /// SQLite database file (created, with its directories, on first start).
+    #[arg(
+        long,
+        env = "CBC_TRANSFER_DB",
+        default_value = "./data/cbc-transfer.db"
+    )]
+    pub db: PathBuf,
+    /// Jobs trained at the same time.
+    #[arg(long, env = "CBC_TRANSFER_WORKERS", default_value_t = 1)]
+    pub workers: usize,
+    /// Threads of the training pool [default: the number of cores].
+    #[arg(long, env = "CBC_TRANSFER_THREADS")]
+    pub threads: Option<usize>,
+    /// Largest grid (cells) a job may ask for.
+    #[arg(long, env = "CBC_TRANSFER_MAX_CELLS")]
+    pub max_cells: Option<u64>,
+    /// Largest request body, in bytes.
+    #[arg(long, env = "CBC_TRANSFER_MAX_BODY_BYTES", default_value_t = 4 * 1024 * 1024)]
+    pub max_body_bytes: usize,
+    /// Jobs allowed to wait in the queue; further submissions get 503.
+    #[arg(long, env = "CBC_TRANSFER_MAX_QUEUED_JOBS", default_value_t = 64)]
+    pub max_queued_jobs: usize,
+    /// Bearer token for every state-changing request (also grants reads).
+    #[arg(long, env = "CBC_TRANSFER_API_TOKEN", hide_env_values = true)]
+    pub api_token: Option<String>,
+    /// Bearer token for reads and control queries only.
+    #[arg(long, env = "CBC_TRANSFER_CONTROL_TOKEN", hide_env_values = true)]
+    pub control_token: Option<String>,
+    #[arg(
+        long,
+        env = "CBC_TRANSFER_LOG_FORMAT",
+        value_enum,
+        default_value = "text"
+    )]
+    pub log_format: LogFormat,
+    /// Allow a non-loopback address without an API token.
+    #[arg(long)]
+    pub insecure_no_auth: bool,
+    /// Bound on a graceful shutdown, in seconds.
+    #[arg(long, env = "CBC_TRANSFER_SHUTDOWN_TIMEOUT_S", default_value_t = 10.0)]
+    pub shutdown_timeout_s: f64,
+    /// Bound on every request except event streams, in seconds.
+    #[arg(long, env = "CBC_TRANSFER_REQUEST_TIMEOUT_S", default_value_t = 30.0)]
+    pub request_timeout_s: f64,
+    /// Lease of a running job, renewed by heartbeats; an expired lease
+    /// means its worker is gone and the job is taken back.
+    #[arg(long, env = "CBC_TRANSFER_LEASE_S", default_value_t = 30.0)]
+    pub lease_s: f64,
+}
+
+impl ServeArgs {
+    pub fn settings(&self) -> anyhow::Result<Settings> {
+        let positive = |name: &str, v: f64| -> anyhow::Result<Duration> {
+            if v.is_finite() && v > 0.0 {
+                Ok(Duration::from_secs_f64(v))
+            } else {
+                bail!("{name} must be a positive number of seconds, not {v}")
+            }
+        };
+        let mut settings = Settings::new(self.bind, self.db.clone());
+        settings.workers = self.workers;
+        if let Some(threads) = self.threads {
+            settings.threads = threads.max(1);
+        }
+        if let Some(max_cells) = self.max_cells {
+            settings.limits = Limits { max_cells };
+        }
+        settings.max_body_bytes = self.max_body_bytes;
+        settings.max_queued_jobs = self.max_queued_jobs;
+        let token = |t: &Option<String>| t.as_ref().filter(|t| !t.is_empty()).map(Secret::new);
+        settings.api_token = token(&self.api_token);
+        settings.control_token = token(&self.control_token);
+        settings.insecure_no_auth = self.insecure_no_auth;
+        settings.shutdown_timeout = positive("the shutdown timeout", self.shutdown_timeout_s)?;
+        settings.request_timeout = positive("the request timeout", self.request_timeout_s)?;
+        settings.lease = positive("the lease", self.lease_s)?;
+        Ok(settings)
+    }
+}
+
+/// Run the server until SIGTERM or SIGINT.
+pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
+    telemetry::init(args.log_format);
+    let settings = args.settings()?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .thread_name("cbc-http")
+        .build()
+        .context("starting the async runtime")?;
+    let result = runtime.block_on(async {
+        let app = Application::build(settings).await?;
+        app.run_until_stopped(shutdown_signal()).await
+    });
+    // Threads still busy after a timed-out drain must not hold the exit.
+    runtime.shutdown_timeout(Duration::from_millis(500));
+    result
+}
+
+/// SIGINT (Ctrl-C) or, on Unix, SIGTERM.
+pub async fn shutdown_signal() {
+    let interrupt = async {
+        if let Err(e) = tokio::signal::ctrl_c().await {
+            tracing::error!(error = %e, "cannot listen for Ctrl-C");
+            std::future::pending::<()>().await;
+        }
+    };
+    #[cfg(unix)]
+    let terminate = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut signal) => {
+                signal.recv().await;
+            }
+            Err(e) => {
+                tracing::error!(error = %e, "cannot listen for SIGTERM");
+                std::future::pending::<()>().await;
+            }
+        }
+    };
+    #[cfg(not(unix))]
+    let terminate = std::future::pending::<()>();
+    tokio::select! {
+        () = interrupt => tracing::info!("SIGINT received"),
+        () = terminate => tracing::info!("SIGTERM received"),
+    }
+}
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct HealthcheckArgs {
+    /// The liveness URL to GET (plain HTTP).
+    #[arg(long, default_value = "http://127.0.0.1:8080/healthz")]
+    pub url: String,
+}
+
+/// GET the URL; succeed only on a 2xx status. For container health checks,
+/// so it needs no HTTP client library: one HTTP/1.1 request over TCP.
+pub fn healthcheck(args: HealthcheckArgs) -> anyhow::Result<()> {
+    let rest = args
+        .url
+        .strip_prefix("http://")
+        .with_context(|| format!("{}: only http:// URLs are supported", args.url))?;
+    let (authority, path) = match rest.find('/') {
+        Some(i) => (&rest[..i], &rest[i..]),
+        None => (rest, "/"),
+    };
+    let address = if authority.contains(':') {
+        authority.to_string()
+    } else {
+        format!("{authority}:80")
+    };
+    let timeout = Duration::from_secs(5);
+    let socket = address
+        .to_socket_addrs()
+        .with_context(|| format!("resolving {address}"))?
+        .next()
+        .with_context(|| format!("{address} resolves to no address"))?;
+    let mut stream = TcpStream::connect_timeout(&socket, timeout)
+        .with_context(|| format!("connecting to {address}"))?;
+    stream.set_read_timeout(Some(timeout))?;
+    stream.set_write_timeout(Some(timeout))?;
+    write!(
+        stream,
+        "GET {path} HTTP/1.1\r\nHost: {authority}\r\nConnection: close\r\n\r\n"
+    )?;
+    let mut response = Vec::new();
+    stream.take(64 * 1024).read_to_end(&mut response)?;
+    let text = String::from_utf8_lossy(&response);
+    let status_line = text.lines().next().unwrap_or_default();
+    let status: u16 = status_line
+        .split_whitespace()
+        .nth(1)
+        .and_then(|code| code.parse().ok())
+        .with_context(|| format!("not an HTTP response: {status_line:?}"))?;
+    if !(200..300).contains(&status) {
+        bail!("{} answered {status_line}", args.url);
+    }
+    println!("{status_line}");
+    Ok(())
+}
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct BackupArgs {
+    /// Where to write the copy (must not exist).
+    pub path: PathBuf,
+    /// The live database to copy.
+    #[arg(
+        long,
+        env = "CBC_TRANSFER_DB",
+        default_value = "./data/cbc-transfer.db"
+    )]
+    pub db: PathBuf,
+}
+
+/// A consistent copy of the database, safe while the server runs.
+/// Restore by stopping the server and copying the file over the database.
+pub fn backup(args: BackupArgs) -> anyhow::Result<()> {
+    if !args.db.exists() {
+        bail!("no database at {}", args.db.display());
+    }
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?;
+    runtime
+        .block_on(crate::service::db::backup(&args.db, &args.path))
+        .with_context(|| {
+            format!(
+                "backing up {} to {}",
+                args.db.display(),
+                args.path.display()
+            )
+        })?;
+    println!("backed up {} to {}", args.db.display(), args.path.display());
+    Ok(())
+}

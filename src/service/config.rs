@@ -1,0 +1,127 @@
+//! Everything an [`crate::service::Application`] is built from. The CLI
+//! ([`crate::service::cli::ServeArgs`]) fills it from flags and environment;
+//! tests build it directly.
+
+use std::fmt;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use crate::engine;
+use crate::service::worker::{CbcEngine, TransferEngine};
+
+/// A token that never appears in logs or debug output.
+#[derive(Clone)]
+pub struct Secret(String);
+
+impl Secret {
+    pub fn new(value: impl Into<String>) -> Secret {
+        Secret(value.into())
+    }
+
+    pub fn expose(&self) -> &str {
+        &self.0
+    }
+}
+
+impl fmt::Debug for Secret {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str("Secret(…)")
+    }
+}
+
+#[derive(Clone)]
+pub struct Settings {
+    pub bind: SocketAddr,
+    pub database: PathBuf,
+    /// Jobs trained at the same time.
+    pub workers: usize,
+    /// Threads of the CPU pool shared by all running jobs.
+    pub threads: usize,
+    pub limits: engine::Limits,
+    pub max_body_bytes: usize,
+    /// Jobs allowed to wait in the queue; submissions beyond are refused (503).
+    pub max_queued_jobs: usize,
+    /// Job submissions validated at the same time; beyond that 503.
+    pub max_concurrent_submissions: usize,
+    pub api_token: Option<Secret>,
+    pub control_token: Option<Secret>,
+    pub insecure_no_auth: bool,
+    pub shutdown_timeout: Duration,
+    /// Time without a heartbeat after which a running job is taken back.
+    pub lease: Duration,
+    /// Bound on every request except the event stream.
+    pub request_timeout: Duration,
+    /// Claims of one job that may end without a result before it is failed.
+    pub max_attempts: u32,
+    /// The pipeline the workers run; tests substitute a scripted one.
+    pub engine: Arc<dyn TransferEngine>,
+}
+
+impl fmt::Debug for Settings {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Settings")
+            .field("bind", &self.bind)
+            .field("database", &self.database)
+            .field("workers", &self.workers)
+            .field("threads", &self.threads)
+            .field("max_cells", &self.limits.max_cells)
+            .field("max_body_bytes", &self.max_body_bytes)
+            .field("max_queued_jobs", &self.max_queued_jobs)
+            .field("api_token_set", &self.api_token.is_some())
+            .field("control_token_set", &self.control_token.is_some())
+            .field("insecure_no_auth", &self.insecure_no_auth)
+            .field("shutdown_timeout", &self.shutdown_timeout)
+            .field("lease", &self.lease)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Settings {
+    /// Defaults for everything but where to listen and where the database is.
+    pub fn new(bind: SocketAddr, database: PathBuf) -> Settings {
+        Settings {
+            bind,
+            database,
+            workers: 1,
+            threads: std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(1),
+            limits: engine::Limits::default(),
+            max_body_bytes: 4 * 1024 * 1024,
+            max_queued_jobs: 64,
+            max_concurrent_submissions: 8,
+            api_token: None,
+            control_token: None,
+            insecure_no_auth: false,
+            shutdown_timeout: Duration::from_secs(10),
+            lease: Duration::from_secs(30),
+            request_timeout: Duration::from_secs(30),
+            max_attempts: 3,
+            engine: Arc::new(CbcEngine),
+        }
+    }
+
+    /// Without an API token anyone who can reach the port may submit jobs and
+    /// deploy controllers, so that is allowed on loopback only, or when the
+    /// operator says so explicitly.
+    pub fn check_exposure(&self) -> Result<(), String> {
+        if self.api_token.is_none() && !self.bind.ip().is_loopback() {
+            if self.insecure_no_auth {
+                tracing::warn!(
+                    bind = %self.bind,
+                    "INSECURE: no CBC_TRANSFER_API_TOKEN and a non-loopback address; \
+                     anyone who can reach this port can submit jobs and deploy controllers"
+                );
+            } else {
+                return Err(format!(
+                    "refusing to listen on {} without CBC_TRANSFER_API_TOKEN; \
+                     set a token, bind a loopback address, or pass --insecure-no-auth",
+                    self.bind
+                ));
+            }
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,169 @@
+//! The service layer's one error type and its single mapping to HTTP:
+//! every error leaves as `application/problem+json` (RFC 9457).
+
+use axum::http::{HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use serde::Serialize;
+
+use crate::engine::Problem;
+
+pub const PROBLEM_JSON: &str = "application/problem+json";
+
+#[derive(Debug, thiserror::Error)]
+pub enum ServiceError {
+    #[error("{what} {id} does not exist")]
+    NotFound { what: &'static str, id: String },
+    #[error("no route for {0}")]
+    RouteNotFound(String),
+    #[error("method {0} is not allowed on this resource")]
+    MethodNotAllowed(String),
+    #[error("{0}")]
+    Conflict(String),
+    #[error("the request body exceeds the limit of {0} bytes")]
+    PayloadTooLarge(usize),
+    #[error("the request body must be JSON (content-type: application/json)")]
+    UnsupportedMediaType,
+    #[error("{summary}")]
+    Unprocessable {
+        summary: String,
+        problems: Vec<Problem>,
+    },
+    #[error("{0}")]
+    BadRequest(String),
+    #[error("a valid bearer token is required")]
+    Unauthorized,
+    #[error("{0}")]
+    Overloaded(String),
+    #[error("{0}")]
+    Unavailable(String),
+    #[error("database error: {0}")]
+    Database(#[from] sqlx::Error),
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+impl ServiceError {
+    /// A 422 with one problem, for request bodies that parse but make no sense.
+    pub fn invalid(path: impl Into<String>, message: impl Into<String>) -> ServiceError {
+        let problem = Problem {
+            path: path.into(),
+            message: message.into(),
+        };
+        ServiceError::Unprocessable {
+            summary: problem.to_string(),
+            problems: vec![problem],
+        }
+    }
+
+    pub fn status(&self) -> StatusCode {
+        match self {
+            ServiceError::NotFound { .. } | ServiceError::RouteNotFound(_) => StatusCode::NOT_FOUND,
+            ServiceError::MethodNotAllowed(_) => StatusCode::METHOD_NOT_ALLOWED,
+            ServiceError::Conflict(_) => StatusCode::CONFLICT,
+            ServiceError::PayloadTooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
+            ServiceError::UnsupportedMediaType => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            ServiceError::Unprocessable { .. } => StatusCode::UNPROCESSABLE_ENTITY,
+            ServiceError::BadRequest(_) => StatusCode::BAD_REQUEST,
+            ServiceError::Unauthorized => StatusCode::UNAUTHORIZED,
+            ServiceError::Overloaded(_) | ServiceError::Unavailable(_) => {
+                StatusCode::SERVICE_UNAVAILABLE
+            }
+            ServiceError::Database(_) | ServiceError::Internal(_) => {
+                StatusCode::INTERNAL_SERVER_ERROR
+            }
+        }
+    }
+
+    fn kind(&self) -> &'static str {
+        match self {
+            ServiceError::NotFound { .. } | ServiceError::RouteNotFound(_) => "not-found",
+            ServiceError::MethodNotAllowed(_) => "method-not-allowed",
+            ServiceError::Conflict(_) => "conflict",
+            ServiceError::PayloadTooLarge(_) => "payload-too-large",
+            ServiceError::UnsupportedMediaType => "unsupported-media-type",
+            ServiceError::Unprocessable { .. } => "invalid-request",
+            ServiceError::BadRequest(_) => "bad-request",
+            ServiceError::Unauthorized => "unauthorized",
+            ServiceError::Overloaded(_) => "overloaded",
+            ServiceError::Unavailable(_) => "unavailable",
+            ServiceError::Database(_) | ServiceError::Internal(_) => "internal",
+        }
+    }
+}
+
+/// The RFC 9457 body; `problems` lists every located problem of a 422.
+#[derive(Debug, Serialize)]
+pub struct ProblemBody {
+    #[serde(rename = "type")]
+    pub kind: String,
+    pub title: String,
+    pub status: u16,
+    pub detail: String,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub problems: Option<Vec<Problem>>,
+}
+
+/// A problem response for a bare status code (used for responses produced
+/// outside our handlers, e.g. by a timeout layer).
+pub fn problem_for_status(status: StatusCode, detail: String) -> Response {
+    let body = ProblemBody {
+        kind: format!(
+            "urn:cbc-transfer:problem:{}",
+            status
+                .canonical_reason()
+                .unwrap_or("error")
+                .to_lowercase()
+                .replace(' ', "-")
+        ),
+        title: status.canonical_reason().unwrap_or("Error").to_string(),
+        status: status.as_u16(),
+        detail,
+        problems: None,
+    };
+    problem_response(status, &body)
+}
+
+fn problem_response(status: StatusCode, body: &ProblemBody) -> Response {
+    let json = serde_json::to_vec(body).expect("a problem body serialises");
+    let mut response = (status, json).into_response();
+    response
+        .headers_mut()
+        .insert(header::CONTENT_TYPE, HeaderValue::from_static(PROBLEM_JSON));
+    response
+}
+
+impl IntoResponse for ServiceError {
+    fn into_response(self) -> Response {
+        let status = self.status();
+        // Server-side failures are logged in full and answered vaguely: the
+        // database's message may carry paths and SQL.
+        let detail = if status.is_server_error() && status != StatusCode::SERVICE_UNAVAILABLE {
+            tracing::error!(error = %self, "request failed");
+            "the server failed to handle the request; see its log".to_string()
+        } else {
+            self.to_string()
+        };
+        let body = ProblemBody {
+            kind: format!("urn:cbc-transfer:problem:{}", self.kind()),
+            title: status.canonical_reason().unwrap_or("Error").to_string(),
+            status: status.as_u16(),
+            detail,
+            problems: match self {
+                ServiceError::Unprocessable { problems, .. } => Some(problems),
+                _ => None,
+            },
+        };
+        let mut response = problem_response(status, &body);
+        let headers = response.headers_mut();
+        if status == StatusCode::UNAUTHORIZED {
+            headers.insert(
+                header::WWW_AUTHENTICATE,
+                HeaderValue::from_static("Bearer realm=\"cbc-transfer\""),
+            );
+        }
+        if status == StatusCode::SERVICE_UNAVAILABLE {
+            headers.insert(header::RETRY_AFTER, HeaderValue::from_static("5"));
+        }
+        response
+    }
+}

@@ -1,0 +1,26 @@
+//! The network service around the engine (DESIGN §3): HTTP API (axum),
+//! SQLite storage and job queue (sqlx), workers that run the engine on a
+//! dedicated CPU pool, and an in-memory snapshot that answers `/control`.
+//!
+//! Start with [`Application::build`] and [`Application::run_until_stopped`];
+//! [`cli`] wraps them for the binary.
+
+mod api;
+pub mod app;
+pub mod auth;
+pub mod cli;
+pub mod config;
+pub mod db;
+pub mod error;
+mod json;
+mod metrics;
+pub mod routes;
+mod snapshot;
+mod state;
+pub mod telemetry;
+pub mod worker;
+
+pub use app::Application;
+pub use config::{Secret, Settings};
+pub use error::ServiceError;
+pub use worker::{CbcEngine, TransferEngine};

@@ -1,0 +1,183 @@
+//! The one list of routes. The router is built from it, and a test compares
+//! it with the (method, path) pairs of `openapi.yaml`.
+
+use std::time::Duration;
+
+use axum::Router;
+use axum::extract::{DefaultBodyLimit, Request};
+use axum::http::{HeaderName, StatusCode, header};
+use axum::middleware::{self, Next};
+use axum::response::Response;
+use axum::routing::{MethodRouter, get, post, put};
+use tower::ServiceBuilder;
+use tower_http::catch_panic::CatchPanicLayer;
+use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
+use tower_http::timeout::TimeoutLayer;
+use tower_http::trace::TraceLayer;
+
+use crate::service::api;
+use crate::service::auth::{self, Access};
+use crate::service::error::{PROBLEM_JSON, ServiceError, problem_for_status};
+use crate::service::json::BodyLimit;
+use crate::service::state::AppState;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Verb {
+    Get,
+    Post,
+    Put,
+}
+
+impl Verb {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Verb::Get => "GET",
+            Verb::Post => "POST",
+            Verb::Put => "PUT",
+        }
+    }
+}
+
+/// A route as documented: what the OpenAPI test compares.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RouteSpec {
+    pub verb: Verb,
+    /// In axum's and OpenAPI's shared `{param}` syntax.
+    pub path: &'static str,
+    pub access: Access,
+    /// Long-lived responses (server-sent events) get no request timeout.
+    pub streaming: bool,
+}
+
+const fn route(verb: Verb, path: &'static str, access: Access) -> RouteSpec {
+    RouteSpec {
+        verb,
+        path,
+        access,
+        streaming: false,
+    }
+}
+
+pub const ROUTES: &[RouteSpec] = &[
+    route(Verb::Post, "/v1/jobs", Access::Write),
+    route(Verb::Get, "/v1/jobs", Access::Read),
+    route(Verb::Get, "/v1/jobs/{id}", Access::Read),
+    route(Verb::Post, "/v1/jobs/{id}/cancel", Access::Write),
+    RouteSpec {
+        streaming: true,
+        ..route(Verb::Get, "/v1/jobs/{id}/events", Access::Read)
+    },
+    route(Verb::Get, "/v1/controllers/{id}", Access::Read),
+    route(Verb::Get, "/v1/controllers/{id}/certificate", Access::Read),
+    route(Verb::Get, "/v1/controllers/{id}/weights", Access::Read),
+    route(Verb::Post, "/v1/controllers/{id}/control", Access::Read),
+    route(Verb::Get, "/v1/deployments", Access::Read),
+    route(Verb::Get, "/v1/deployments/{name}", Access::Read),
+    route(Verb::Put, "/v1/deployments/{name}", Access::Write),
+    route(Verb::Post, "/v1/deployments/{name}/control", Access::Read),
+    route(Verb::Get, "/healthz", Access::Public),
+    route(Verb::Get, "/readyz", Access::Public),
+    route(Verb::Get, "/metrics", Access::Read),
+];
+
+/// The handler of each route in [`ROUTES`]; a route without one fails the
+/// router build (and so every test) instead of silently answering 404.
+fn handler(spec: &RouteSpec) -> MethodRouter<AppState> {
+    match (spec.verb, spec.path) {
+        (Verb::Post, "/v1/jobs") => post(api::submit_job),
+        (Verb::Get, "/v1/jobs") => get(api::list_jobs),
+        (Verb::Get, "/v1/jobs/{id}") => get(api::get_job),
+        (Verb::Post, "/v1/jobs/{id}/cancel") => post(api::cancel_job),
+        (Verb::Get, "/v1/jobs/{id}/events") => get(api::job_events),
+        (Verb::Get, "/v1/controllers/{id}") => get(api::get_controller),
+        (Verb::Get, "/v1/controllers/{id}/certificate") => get(api::get_certificate),
+        (Verb::Get, "/v1/controllers/{id}/weights") => get(api::get_weights),
+        (Verb::Post, "/v1/controllers/{id}/control") => post(api::control_controller),
+        (Verb::Get, "/v1/deployments") => get(api::list_deployments),
+        (Verb::Get, "/v1/deployments/{name}") => get(api::get_deployment),
+        (Verb::Put, "/v1/deployments/{name}") => put(api::put_deployment),
+        (Verb::Post, "/v1/deployments/{name}/control") => post(api::control_deployment),
+        (Verb::Get, "/healthz") => get(api::healthz),
+        (Verb::Get, "/readyz") => get(api::readyz),
+        (Verb::Get, "/metrics") => get(api::metrics),
+        (verb, path) => panic!("route {} {path} is listed without a handler", verb.as_str()),
+    }
+}
+
+pub fn router(state: AppState, max_body_bytes: usize, request_timeout: Duration) -> Router {
+    let mut router = Router::new();
+    for spec in ROUTES {
+        let mut method_router = handler(spec);
+        if !spec.streaming {
+            method_router = method_router.layer(TimeoutLayer::with_status_code(
+                StatusCode::REQUEST_TIMEOUT,
+                request_timeout,
+            ));
+        }
+        // Outermost: unauthorised requests are refused before anything else runs.
+        method_router = method_router.layer(middleware::from_fn_with_state(
+            (state.clone(), spec.access),
+            auth::require,
+        ));
+        router = router.route(spec.path, method_router);
+    }
+    let request_id = HeaderName::from_static("x-request-id");
+    router
+        .fallback(|request: Request| async move {
+            ServiceError::RouteNotFound(request.uri().path().to_string())
+        })
+        .method_not_allowed_fallback(|request: Request| async move {
+            ServiceError::MethodNotAllowed(request.method().to_string())
+        })
+        .layer(
+            ServiceBuilder::new()
+                .layer(SetRequestIdLayer::new(request_id.clone(), MakeRequestUuid))
+                .layer(
+                    TraceLayer::new_for_http().make_span_with(|request: &Request| {
+                        let request_id = request
+                            .headers()
+                            .get("x-request-id")
+                            .and_then(|v| v.to_str().ok())
+                            .unwrap_or("-");
+                        // Headers are not recorded: they carry bearer tokens.
+                        tracing::info_span!(
+                            "request",
+                            method = %request.method(),
+                            path = %request.uri().path(),
+                            request_id = %request_id,
+                        )
+                    }),
+                )
+                .layer(PropagateRequestIdLayer::new(request_id))
+                .layer(CatchPanicLayer::custom(|_panic| {
+                    tracing::error!("a handler panicked");
+                    problem_for_status(
+                        StatusCode::INTERNAL_SERVER_ERROR,
+                        "the server failed to handle the request; see its log".into(),
+                    )
+                }))
+                .layer(middleware::from_fn(problems_everywhere))
+                .layer(axum::Extension(BodyLimit(max_body_bytes)))
+                .layer(DefaultBodyLimit::max(max_body_bytes)),
+        )
+        .with_state(state)
+}
+
+/// Error responses made outside our handlers (timeouts, the router's own
+/// rejections) become problem+json too, so clients see one error shape.
+async fn problems_everywhere(request: Request, next: Next) -> Response {
+    let response = next.run(request).await;
+    let status = response.status();
+    let is_problem = response
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .is_some_and(|v| v.as_bytes() == PROBLEM_JSON.as_bytes());
+    if (status.is_client_error() || status.is_server_error()) && !is_problem {
+        let detail = match status {
+            StatusCode::REQUEST_TIMEOUT => "the request took too long".to_string(),
+            _ => status.canonical_reason().unwrap_or("error").to_string(),
+        };
+        return problem_for_status(status, detail);
+    }
+    response
+}

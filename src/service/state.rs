@@ -1,0 +1,34 @@
+//! State shared by the handlers.
+
+use std::sync::Arc;
+use std::sync::atomic::AtomicUsize;
+
+use tokio::sync::{Mutex, Semaphore, watch};
+
+use crate::engine::Limits;
+use crate::service::auth::Auth;
+use crate::service::db::Database;
+use crate::service::metrics::Metrics;
+use crate::service::snapshot::ControlSnapshot;
+use crate::service::worker::RunRegistry;
+
+pub type AppState = Arc<Shared>;
+
+pub struct Shared {
+    pub db: Database,
+    pub snapshot: Arc<ControlSnapshot>,
+    pub runs: Arc<RunRegistry>,
+    pub metrics: Arc<Metrics>,
+    pub auth: Auth,
+    pub limits: Limits,
+    pub max_queued_jobs: usize,
+    /// Submissions being validated; a full semaphore means 503.
+    pub submissions: Semaphore,
+    /// Serialises deployment swaps so the database and the snapshot agree
+    /// on the order of concurrent PUTs.
+    pub deploy_lock: Mutex<()>,
+    pub workers_expected: usize,
+    pub workers_alive: Arc<AtomicUsize>,
+    /// Turns true at shutdown; event streams end on it.
+    pub shutdown: watch::Receiver<bool>,
+}

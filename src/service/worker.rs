@@ -1,0 +1,448 @@
+//! Workers: claim a job from the queue, run the engine on the CPU pool,
+//! keep the lease alive, persist progress and checkpoints, store the result.
+//!
+//! The engine runs on a dedicated rayon pool of `threads` threads, never on
+//! the async runtime; it talks back through channels (progress: a `watch`
+//! holding the latest report; checkpoints and the result: one ordered
+//! `mpsc`), so the async side only waits and writes to the database.
+
+use std::collections::HashMap;
+use std::panic::AssertUnwindSafe;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use tokio::sync::{Notify, mpsc, watch};
+use tracing::Instrument;
+
+use crate::engine::certificate::Verdict;
+use crate::engine::{self, Checkpoint, EngineError, Job, Limits, Outcome, Progress, RunControl};
+use crate::service::db::{ClaimedJob, Database, JobStatus, NewController};
+use crate::service::metrics::Metrics;
+use crate::service::snapshot::{ControlSnapshot, LoadedController};
+
+/// The transfer pipeline as the workers see it. The real one is
+/// [`CbcEngine`]; tests substitute scripted engines to exercise the queue.
+pub trait TransferEngine: Send + Sync + 'static {
+    fn transfer(&self, job: &Job, run: &RunControl) -> Result<Outcome, EngineError>;
+}
+
+/// [`engine::transfer`].
+pub struct CbcEngine;
+
+impl TransferEngine for CbcEngine {
+    fn transfer(&self, job: &Job, run: &RunControl) -> Result<Outcome, EngineError> {
+        engine::transfer(job, run)
+    }
+}
+
+/// Progress is written to the database at most this often between checkpoints.
+const PROGRESS_FLUSH: Duration = Duration::from_secs(1);
+/// An idle worker looks at the queue this often even without a wake-up.
+const IDLE_POLL: Duration = Duration::from_millis(500);
+
+/// Jobs running in this process: their cancel flags and latest progress.
+#[derive(Default)]
+pub struct RunRegistry {
+    runs: Mutex<HashMap<String, RunHandle>>,
+    /// Signalled on every submission so an idle worker claims at once.
+    pub wake: Notify,
+}
+
+struct RunHandle {
+    cancel: Arc<AtomicBool>,
+    progress: watch::Receiver<Option<Progress>>,
+}
+
+impl RunRegistry {
+    fn lock(&self) -> std::sync::MutexGuard<'_, HashMap<String, RunHandle>> {
+        self.runs.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Stop a job running here now, rather than at the next heartbeat.
+    pub fn signal_cancel(&self, id: &str) {
+        if let Some(run) = self.lock().get(id) {
+            run.cancel.store(true, Ordering::Relaxed);
+        }
+    }
+
+    /// Fresher than the database, which is written at most once a second.
+    pub fn latest_progress(&self, id: &str) -> Option<Progress> {
+        self.lock()
+            .get(id)
+            .and_then(|run| run.progress.borrow().clone())
+    }
+}
+
+/// What the workers share.
+pub struct WorkerContext {
+    pub db: Database,
+    pub runs: Arc<RunRegistry>,
+    pub snapshot: Arc<ControlSnapshot>,
+    pub metrics: Arc<Metrics>,
+    pub pool: Arc<rayon::ThreadPool>,
+    pub engine: Arc<dyn TransferEngine>,
+    pub limits: Limits,
+    pub lease: Duration,
+}
+
+enum EngineEvent {
+    Checkpoint(Box<Checkpoint>),
+    Done(Result<Outcome, EngineError>),
+}
+
+/// Why a run was asked to stop before the engine finished.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum StopReason {
+    Cancel,
+    Shutdown,
+    LostLease,
+}
+
+/// One worker: claim, run, repeat, until `shutdown` turns true.
+pub async fn run_worker(
+    ctx: Arc<WorkerContext>,
+    index: usize,
+    mut shutdown: watch::Receiver<bool>,
+) {
+    tracing::debug!(worker = index, "worker started");
+    while !*shutdown.borrow() {
+        match ctx.db.claim_next(ctx.lease).await {
+            Ok(Some(claim)) => {
+                let span = tracing::info_span!("job", job_id = %claim.id, attempt = claim.attempt);
+                run_claimed(&ctx, claim, shutdown.clone())
+                    .instrument(span)
+                    .await;
+            }
+            Ok(None) => {
+                tokio::select! {
+                    _ = ctx.runs.wake.notified() => {}
+                    _ = tokio::time::sleep(IDLE_POLL) => {}
+                    _ = shutdown.changed() => {}
+                }
+            }
+            Err(error) => {
+                tracing::error!(%error, "claiming a job failed");
+                tokio::time::sleep(Duration::from_secs(1)).await;
+            }
+        }
+    }
+    tracing::debug!(worker = index, "worker stopped");
+}
+
+async fn run_claimed(ctx: &WorkerContext, claim: ClaimedJob, mut shutdown: watch::Receiver<bool>) {
+    let id = claim.id.clone();
+    let attempt = claim.attempt;
+    let job = match serde_json::from_str(&claim.spec)
+        .map_err(|e| e.to_string())
+        .and_then(|doc| Job::from_json(&doc, &ctx.limits).map_err(|p| engine::job::summarize(&p)))
+    {
+        Ok(job) => job,
+        Err(message) => {
+            // The document was valid at submission; limits may have changed since.
+            let error = format!("the stored job document no longer validates: {message}");
+            finish(ctx, &id, attempt, JobStatus::Failed, Some(&error)).await;
+            return;
+        }
+    };
+    let resume: Option<Checkpoint> = claim.checkpoint.as_deref().and_then(|text| {
+        serde_json::from_str(text)
+            .inspect_err(|e| tracing::warn!(error = %e, "unreadable checkpoint; starting over"))
+            .ok()
+    });
+    let mut last_iteration = resume.as_ref().map(|c| c.iteration).unwrap_or(0);
+    tracing::info!(
+        resume_from = resume.as_ref().map(|c| c.iteration),
+        "job started"
+    );
+
+    let cancel = Arc::new(AtomicBool::new(claim.cancel_requested));
+    let (progress_tx, progress_rx) = watch::channel::<Option<Progress>>(None);
+    let (event_tx, mut events) = mpsc::unbounded_channel::<EngineEvent>();
+    ctx.runs.lock().insert(
+        id.clone(),
+        RunHandle {
+            cancel: cancel.clone(),
+            progress: progress_rx.clone(),
+        },
+    );
+
+    let job = Arc::new(job);
+    let engine_job = job.clone();
+    let engine = ctx.engine.clone();
+    let engine_cancel = cancel.clone();
+    let engine_span = tracing::Span::current();
+    ctx.pool.spawn(move || {
+        let _entered = engine_span.enter();
+        let checkpoint_tx = event_tx.clone();
+        let on_progress = move |p: &Progress| {
+            progress_tx.send_replace(Some(p.clone()));
+        };
+        let on_checkpoint = move |c: &Checkpoint| {
+            let _ = checkpoint_tx.send(EngineEvent::Checkpoint(Box::new(c.clone())));
+        };
+        let run = RunControl {
+            cancel: &engine_cancel,
+            on_progress: &on_progress,
+            on_checkpoint: &on_checkpoint,
+            resume,
+        };
+        let result =
+            std::panic::catch_unwind(AssertUnwindSafe(|| engine.transfer(&engine_job, &run)))
+                .unwrap_or_else(|panic| {
+                    let message = panic
+                        .downcast_ref::<&str>()
+                        .map(|s| s.to_string())
+                        .or_else(|| panic.downcast_ref::<String>().cloned())
+                        .unwrap_or_else(|| "unknown panic".into());
+                    Err(EngineError::Internal(format!(
+                        "the engine panicked: {message}"
+                    )))
+                });
+        let _ = event_tx.send(EngineEvent::Done(result));
+    });
+
+    let mut heartbeat = tokio::time::interval(ctx.lease / 4);
+    let mut flush = tokio::time::interval(PROGRESS_FLUSH);
+    let mut flushed: Option<Progress> = None;
+    let mut stop: Option<StopReason> = None;
+    let result = loop {
+        tokio::select! {
+            event = events.recv() => match event {
+                Some(EngineEvent::Checkpoint(checkpoint)) => {
+                    let progress = progress_rx.borrow().clone();
+                    save(ctx, &id, attempt, progress.as_ref(), Some(&checkpoint), &mut flushed, &mut last_iteration).await;
+                }
+                Some(EngineEvent::Done(result)) => break result,
+                None => break Err(EngineError::Internal("the engine thread ended without a result".into())),
+            },
+            _ = heartbeat.tick() => match ctx.db.heartbeat(&id, attempt, ctx.lease).await {
+                Ok(Some(true)) => {
+                    cancel.store(true, Ordering::Relaxed);
+                    stop.get_or_insert(StopReason::Cancel);
+                }
+                Ok(Some(false)) => {}
+                Ok(None) => {
+                    tracing::warn!("lost the lease on this job; stopping this run");
+                    cancel.store(true, Ordering::Relaxed);
+                    stop = Some(StopReason::LostLease);
+                }
+                Err(error) => tracing::warn!(%error, "heartbeat failed"),
+            },
+            _ = flush.tick() => {
+                let progress = progress_rx.borrow().clone();
+                if progress.is_some() && progress != flushed {
+                    save(ctx, &id, attempt, progress.as_ref(), None, &mut flushed, &mut last_iteration).await;
+                }
+            }
+            _ = shutdown.changed(), if stop.is_none() => {
+                tracing::info!("shutting down: stopping the run at its next cancellation point");
+                cancel.store(true, Ordering::Relaxed);
+                stop = Some(StopReason::Shutdown);
+            }
+        }
+    };
+    // Checkpoints sent just before the result are still in the channel.
+    while let Ok(EngineEvent::Checkpoint(checkpoint)) = events.try_recv() {
+        let progress = progress_rx.borrow().clone();
+        save(
+            ctx,
+            &id,
+            attempt,
+            progress.as_ref(),
+            Some(&checkpoint),
+            &mut flushed,
+            &mut last_iteration,
+        )
+        .await;
+    }
+    ctx.runs.lock().remove(&id);
+    let final_progress = progress_rx.borrow().clone();
+    if let Some(p) = &final_progress {
+        count_iterations(ctx, p, &mut last_iteration);
+    }
+
+    match result {
+        Ok(Outcome::Finished {
+            controller,
+            certificate,
+        }) => {
+            store_controller(
+                ctx,
+                &id,
+                attempt,
+                &job,
+                controller,
+                *certificate,
+                final_progress,
+            )
+            .await;
+        }
+        Ok(Outcome::Cancelled) => match stop {
+            Some(StopReason::Shutdown) => {
+                if let Err(error) = ctx.db.hand_back(&id, attempt).await {
+                    tracing::error!(%error, "could not hand the job back; it will be recovered at start");
+                } else {
+                    tracing::info!(
+                        "job handed back to the queue; it resumes from its last checkpoint"
+                    );
+                }
+            }
+            Some(StopReason::LostLease) => {}
+            _ => finish(ctx, &id, attempt, JobStatus::Cancelled, None).await,
+        },
+        Err(error) => {
+            tracing::warn!(%error, "job failed");
+            finish(
+                ctx,
+                &id,
+                attempt,
+                JobStatus::Failed,
+                Some(&error.to_string()),
+            )
+            .await;
+        }
+    }
+}
+
+fn count_iterations(ctx: &WorkerContext, progress: &Progress, last_iteration: &mut u64) {
+    if progress.iteration > *last_iteration {
+        ctx.metrics
+            .training_iterations(progress.iteration - *last_iteration);
+        *last_iteration = progress.iteration;
+    }
+}
+
+async fn save(
+    ctx: &WorkerContext,
+    id: &str,
+    attempt: i64,
+    progress: Option<&Progress>,
+    checkpoint: Option<&Checkpoint>,
+    flushed: &mut Option<Progress>,
+    last_iteration: &mut u64,
+) {
+    let Some(progress) = progress else {
+        return;
+    };
+    count_iterations(ctx, progress, last_iteration);
+    let progress_text = serde_json::to_string(progress).expect("progress serialises");
+    let checkpoint_text =
+        checkpoint.map(|c| serde_json::to_string(c).expect("checkpoints serialise"));
+    match ctx
+        .db
+        .save_progress(id, attempt, &progress_text, checkpoint_text.as_deref())
+        .await
+    {
+        Ok(()) => *flushed = Some(progress.clone()),
+        Err(error) => tracing::warn!(%error, "saving progress failed"),
+    }
+}
+
+async fn finish(
+    ctx: &WorkerContext,
+    id: &str,
+    attempt: i64,
+    status: JobStatus,
+    error: Option<&str>,
+) {
+    match ctx.db.finish_job(id, attempt, status, error).await {
+        Ok(()) => {
+            ctx.metrics.job_finished(status);
+            tracing::info!(status = status.as_str(), "job ended");
+        }
+        Err(e) => tracing::error!(error = %e, "recording the end of the job failed"),
+    }
+}
+
+async fn store_controller(
+    ctx: &WorkerContext,
+    id: &str,
+    attempt: i64,
+    job: &Job,
+    weights: engine::MlpWeights,
+    certificate: engine::Certificate,
+    final_progress: Option<Progress>,
+) {
+    let certified = certificate.verdict == Verdict::Certified;
+    let controller_id = uuid::Uuid::new_v4().to_string();
+    let loaded = match LoadedController::from_weights(
+        controller_id.clone(),
+        certified,
+        job.state.clone(),
+        &weights,
+    ) {
+        Ok(loaded) => loaded,
+        Err(error) => {
+            let message = format!("the engine returned unusable weights: {error}");
+            finish(ctx, id, attempt, JobStatus::Failed, Some(&message)).await;
+            return;
+        }
+    };
+    let weights_text = serde_json::to_string(&weights).expect("weights serialise");
+    let certificate_text = serde_json::to_string(&certificate).expect("certificates serialise");
+    let progress_text =
+        final_progress.map(|p| serde_json::to_string(&p).expect("progress serialises"));
+    let record = NewController {
+        id: &controller_id,
+        job_id: id,
+        certified,
+        input_dim: weights.input_dim,
+        output_dim: weights.output_dim,
+        state_lower: &job.state.lo,
+        state_upper: &job.state.hi,
+        controller_sha256: &certificate.controller_sha256,
+        weights: &weights_text,
+        certificate: &certificate_text,
+    };
+    match ctx
+        .db
+        .finish_with_controller(attempt, &record, progress_text.as_deref())
+        .await
+    {
+        Ok(true) => {
+            ctx.snapshot.insert_controller(Arc::new(loaded));
+            let status = if certified {
+                JobStatus::Certified
+            } else {
+                JobStatus::NotCertified
+            };
+            ctx.metrics.job_finished(status);
+            ctx.metrics.certification_cells(
+                certificate.cells.relevant,
+                certificate.cells.boxes_evaluated,
+            );
+            tracing::info!(
+                status = status.as_str(),
+                controller_id = %controller_id,
+                bound = certificate.bound,
+                margin = certificate.margin,
+                "job ended"
+            );
+        }
+        Ok(false) => tracing::warn!("another run owns the job now; this result is dropped"),
+        Err(error) => {
+            tracing::error!(%error, "storing the controller failed; the job will be retried")
+        }
+    }
+}
+
+/// Take back jobs whose lease expired, until `shutdown`.
+pub async fn run_reaper(
+    db: Database,
+    every: Duration,
+    max_attempts: u32,
+    mut shutdown: watch::Receiver<bool>,
+) {
+    let mut tick = tokio::time::interval(every);
+    loop {
+        tokio::select! {
+            _ = tick.tick() => match db.reap_expired(max_attempts).await {
+                Ok(r) if r != Default::default() => tracing::warn!(?r, "took back jobs with expired leases"),
+                Ok(_) => {}
+                Err(error) => tracing::warn!(%error, "lease reaper failed"),
+            },
+            _ = shutdown.changed() => return,
+        }
+    }
+}
