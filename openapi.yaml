@@ -1,0 +1,928 @@
+openapi: 3.1.0
+info:
+  title: cbc-transfer
+  version: 0.1.0
+  summary: Transfer certified safety controllers to changed systems.
+  description: |
+    Submit a transfer job (a source system with a controller proven safe by a
+    control barrier certificate, and a changed target system). The service
+    trains a neural controller for the target and proves the certificate
+    still holds for it — or reports honestly that it could not
+    (`not_certified`). Certified controllers can be queried (`/control`) and
+    deployed behind a name.
+
+    **Errors** are always `application/problem+json` (RFC 9457) with `type`,
+    `title`, `status`, `detail`; a 422 also lists every `problems` entry with
+    its JSON pointer `path`.
+
+    **Auth**: bearer tokens. When `CBC_TRANSFER_API_TOKEN` is set, every
+    state-changing request needs it. When `CBC_TRANSFER_CONTROL_TOKEN` is set,
+    it grants reads and control queries (the API token grants them too); with
+    only an API token set, reads need the API token. With no token at all the
+    server is open and may only listen on loopback (unless `--insecure-no-auth`).
+    `/healthz` and `/readyz` are always public.
+
+    **Limits**: bodies larger than `CBC_TRANSFER_MAX_BODY_BYTES` get 413; when
+    the queue holds `CBC_TRANSFER_MAX_QUEUED_JOBS` jobs, or too many submissions
+    are being validated at once, a submission gets 503 with `Retry-After`.
+    Requests other than event streams time out with 408 after
+    `CBC_TRANSFER_REQUEST_TIMEOUT_S`. Every response carries `x-request-id`
+    (the client's, if it sent one).
+servers:
+  - url: http://127.0.0.1:8080
+security:
+  - bearer: []
+tags:
+  - name: jobs
+  - name: controllers
+  - name: deployments
+  - name: operations
+
+paths:
+  /v1/jobs:
+    post:
+      tags: [jobs]
+      operationId: submitJob
+      summary: Submit a transfer job.
+      description: |
+        The document is validated completely before it is queued: a 422 lists
+        every problem with its JSON path. Needs the API token.
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema: { $ref: "#/components/schemas/JobDocument" }
+            examples:
+              dc-motor: { $ref: "#/components/examples/DcMotorJob" }
+      responses:
+        "202":
+          description: Queued.
+          headers:
+            Location:
+              description: The job's URL.
+              schema: { type: string }
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/JobAccepted" }
+              example: { id: 5f0c6a4e-2a43-4a4f-9f8e-2f8a4d2c1b10, status: queued }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "413": { $ref: "#/components/responses/PayloadTooLarge" }
+        "415": { $ref: "#/components/responses/UnsupportedMediaType" }
+        "422": { $ref: "#/components/responses/Unprocessable" }
+        "503": { $ref: "#/components/responses/Unavailable" }
+        "500": { $ref: "#/components/responses/Internal" }
+    get:
+      tags: [jobs]
+      operationId: listJobs
+      summary: List jobs, newest first, a page at a time.
+      description: |
+        Cursor paging: pass the `next_cursor` of a page as `cursor` to get the
+        next (older) page; the last page has no `next_cursor`.
+      parameters:
+        - name: limit
+          in: query
+          schema: { type: integer, minimum: 1, maximum: 100, default: 20 }
+        - name: cursor
+          in: query
+          schema: { type: string }
+        - name: status
+          in: query
+          schema: { $ref: "#/components/schemas/JobStatus" }
+      responses:
+        "200":
+          description: A page of jobs.
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/JobList" }
+        "400": { $ref: "#/components/responses/BadRequest" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "500": { $ref: "#/components/responses/Internal" }
+  /v1/jobs/{id}:
+    get:
+      tags: [jobs]
+      operationId: getJob
+      summary: A job's status and progress.
+      parameters: [{ $ref: "#/components/parameters/JobId" }]
+      responses:
+        "200":
+          description: The job.
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/Job" }
+              example:
+                id: 5f0c6a4e-2a43-4a4f-9f8e-2f8a4d2c1b10
+                name: "dc motor: R=1, L=0.5 -> R=1.2, L=0.55"
+                status: running
+                progress:
+                  { phase: training, iteration: 1500, max_iterations: 20000, loss: 1.2e-7,
+                    E: 6.1e-5, bound: 0.41, eta: 0.35, elapsed_s: 3.2 }
+                cancel_requested: false
+                attempts: 1
+                created_at: "2026-01-01T12:00:00.000Z"
+                updated_at: "2026-01-01T12:00:03.200Z"
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "404": { $ref: "#/components/responses/NotFound" }
+        "500": { $ref: "#/components/responses/Internal" }
+  /v1/jobs/{id}/cancel:
+    post:
+      tags: [jobs]
+      operationId: cancelJob
+      summary: Cancel a queued or running job.
+      description: |
+        A queued job is cancelled at once; a running job stops at the
+        engine's next cancellation point (within about a second) and then
+        shows `cancelled`. Needs the API token.
+      parameters: [{ $ref: "#/components/parameters/JobId" }]
+      responses:
+        "202":
+          description: Cancelled, or cancellation requested (`cancel_requested` is true).
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/Job" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "404": { $ref: "#/components/responses/NotFound" }
+        "409": { $ref: "#/components/responses/Conflict" }
+        "500": { $ref: "#/components/responses/Internal" }
+  /v1/jobs/{id}/events:
+    get:
+      tags: [jobs]
+      operationId: jobEvents
+      summary: Server-sent events of a job's progress.
+      description: |
+        A `progress` event (data: a Job) whenever the job's view changes, and
+        a final `end` event (data: the Job in its terminal status) after which
+        the stream closes. No request timeout applies.
+      parameters: [{ $ref: "#/components/parameters/JobId" }]
+      responses:
+        "200":
+          description: An event stream.
+          content:
+            text/event-stream:
+              schema:
+                type: string
+                description: "`event: progress|end` lines with `data:` a Job as JSON."
+              example: |
+                event: progress
+                data: {"id":"…","status":"running",…}
+
+                event: end
+                data: {"id":"…","status":"certified",…}
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "404": { $ref: "#/components/responses/NotFound" }
+        "500": { $ref: "#/components/responses/Internal" }
+  /v1/controllers/{id}:
+    get:
+      tags: [controllers]
+      operationId: getController
+      summary: A trained controller's summary.
+      parameters: [{ $ref: "#/components/parameters/ControllerId" }]
+      responses:
+        "200":
+          description: The controller.
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/Controller" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "404": { $ref: "#/components/responses/NotFound" }
+        "500": { $ref: "#/components/responses/Internal" }
+  /v1/controllers/{id}/certificate:
+    get:
+      tags: [controllers]
+      operationId: getCertificate
+      summary: The certificate (or the honest failure to certify) of a controller.
+      parameters: [{ $ref: "#/components/parameters/ControllerId" }]
+      responses:
+        "200":
+          description: The certificate document.
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/Certificate" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "404": { $ref: "#/components/responses/NotFound" }
+        "500": { $ref: "#/components/responses/Internal" }
+  /v1/controllers/{id}/weights:
+    get:
+      tags: [controllers]
+      operationId: getWeights
+      summary: The controller's network in the weights format (f64, exact).
+      parameters: [{ $ref: "#/components/parameters/ControllerId" }]
+      responses:
+        "200":
+          description: The weights document.
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/Weights" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "404": { $ref: "#/components/responses/NotFound" }
+        "500": { $ref: "#/components/responses/Internal" }
+  /v1/controllers/{id}/control:
+    post:
+      tags: [controllers]
+      operationId: controlController
+      summary: Evaluate a controller at one state or a batch of states.
+      description: |
+        Every state must have the controller's dimension and lie in the job's
+        state set X (the certificate says nothing outside it): otherwise 422
+        listing the offending states. At most 10000 states per query.
+      parameters: [{ $ref: "#/components/parameters/ControllerId" }]
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema: { $ref: "#/components/schemas/ControlRequest" }
+            examples:
+              single: { value: { x: [0.1, -0.02] } }
+              batch: { value: { xs: [[0.1, -0.02], [0.0, 0.0]] } }
+      responses:
+        "200": { $ref: "#/components/responses/Control" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "404": { $ref: "#/components/responses/NotFound" }
+        "413": { $ref: "#/components/responses/PayloadTooLarge" }
+        "415": { $ref: "#/components/responses/UnsupportedMediaType" }
+        "422": { $ref: "#/components/responses/Unprocessable" }
+        "500": { $ref: "#/components/responses/Internal" }
+  /v1/deployments:
+    get:
+      tags: [deployments]
+      operationId: listDeployments
+      summary: All deployments, by name.
+      responses:
+        "200":
+          description: The deployments.
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/DeploymentList" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "500": { $ref: "#/components/responses/Internal" }
+  /v1/deployments/{name}:
+    get:
+      tags: [deployments]
+      operationId: getDeployment
+      summary: Which controller a name serves.
+      parameters: [{ $ref: "#/components/parameters/DeploymentName" }]
+      responses:
+        "200":
+          description: The deployment.
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/Deployment" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "404": { $ref: "#/components/responses/NotFound" }
+        "500": { $ref: "#/components/responses/Internal" }
+    put:
+      tags: [deployments]
+      operationId: putDeployment
+      summary: Point a name at a certified controller (atomic swap).
+      description: |
+        Only a certified controller can be deployed (409 otherwise). Control
+        queries through the name see either the old or the new controller,
+        never a mix. `revision` counts the swaps. Needs the API token.
+      parameters: [{ $ref: "#/components/parameters/DeploymentName" }]
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema: { $ref: "#/components/schemas/DeploymentRequest" }
+            example: { controller_id: 0b7e8a5c-7d0e-4a3b-8e7a-51a1f1f0c0aa }
+      responses:
+        "200":
+          description: Swapped.
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/Deployment" }
+        "201":
+          description: Created.
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/Deployment" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "409": { $ref: "#/components/responses/Conflict" }
+        "413": { $ref: "#/components/responses/PayloadTooLarge" }
+        "415": { $ref: "#/components/responses/UnsupportedMediaType" }
+        "422": { $ref: "#/components/responses/Unprocessable" }
+        "500": { $ref: "#/components/responses/Internal" }
+  /v1/deployments/{name}/control:
+    post:
+      tags: [deployments]
+      operationId: controlDeployment
+      summary: Evaluate the controller currently deployed under a name.
+      parameters: [{ $ref: "#/components/parameters/DeploymentName" }]
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema: { $ref: "#/components/schemas/ControlRequest" }
+      responses:
+        "200": { $ref: "#/components/responses/Control" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "404": { $ref: "#/components/responses/NotFound" }
+        "413": { $ref: "#/components/responses/PayloadTooLarge" }
+        "415": { $ref: "#/components/responses/UnsupportedMediaType" }
+        "422": { $ref: "#/components/responses/Unprocessable" }
+        "500": { $ref: "#/components/responses/Internal" }
+  /healthz:
+    get:
+      tags: [operations]
+      operationId: healthz
+      summary: Liveness (the process answers).
+      security: []
+      responses:
+        "200":
+          description: Alive.
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/Health" }
+  /readyz:
+    get:
+      tags: [operations]
+      operationId: readyz
+      summary: Readiness (database reachable, migrations applied, workers alive).
+      security: []
+      responses:
+        "200":
+          description: Ready.
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/Readiness" }
+        "503": { $ref: "#/components/responses/Unavailable" }
+  /metrics:
+    get:
+      tags: [operations]
+      operationId: metrics
+      summary: Prometheus metrics (text exposition format).
+      description: |
+        `cbc_jobs{status}`, `cbc_queue_depth`, `cbc_jobs_submitted_total`,
+        `cbc_jobs_finished_total{status}`, `cbc_training_iterations_total`,
+        `cbc_certification_cells_total{kind}`, `cbc_control_requests_total{status}`,
+        `cbc_control_request_duration_seconds` (histogram), `cbc_workers_alive`,
+        `cbc_build_info{version}`. A read: needs a token when tokens are set.
+      responses:
+        "200":
+          description: Metrics.
+          content:
+            text/plain:
+              schema: { type: string }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "500": { $ref: "#/components/responses/Internal" }
+
+components:
+  securitySchemes:
+    bearer:
+      type: http
+      scheme: bearer
+
+  parameters:
+    JobId:
+      name: id
+      in: path
+      required: true
+      schema: { type: string }
+    ControllerId:
+      name: id
+      in: path
+      required: true
+      schema: { type: string }
+    DeploymentName:
+      name: name
+      in: path
+      required: true
+      schema: { type: string, pattern: "^[A-Za-z0-9._-]{1,64}$" }
+
+  responses:
+    Control:
+      description: The control input(s), in the target's input set.
+      content:
+        application/json:
+          schema: { $ref: "#/components/schemas/ControlResponse" }
+          examples:
+            single: { value: { u: [-0.83], certified: true, controller_id: 0b7e8a5c-7d0e-4a3b-8e7a-51a1f1f0c0aa } }
+    BadRequest:
+      description: Malformed query parameters.
+      content:
+        application/problem+json:
+          schema: { $ref: "#/components/schemas/Problem" }
+    Unauthorized:
+      description: No valid bearer token for this route.
+      headers:
+        WWW-Authenticate:
+          schema: { type: string, example: 'Bearer realm="cbc-transfer"' }
+      content:
+        application/problem+json:
+          schema: { $ref: "#/components/schemas/Problem" }
+    NotFound:
+      description: No such resource.
+      content:
+        application/problem+json:
+          schema: { $ref: "#/components/schemas/Problem" }
+          example:
+            { type: "urn:cbc-transfer:problem:not-found", title: Not Found, status: 404,
+              detail: job 5f0c6a4e-2a43-4a4f-9f8e-2f8a4d2c1b10 does not exist }
+    Conflict:
+      description: The resource is in a state that does not allow this.
+      content:
+        application/problem+json:
+          schema: { $ref: "#/components/schemas/Problem" }
+          example:
+            { type: "urn:cbc-transfer:problem:conflict", title: Conflict, status: 409,
+              detail: controller 0b7e… is not certified; only certified controllers can be deployed }
+    PayloadTooLarge:
+      description: The body exceeds `CBC_TRANSFER_MAX_BODY_BYTES`.
+      content:
+        application/problem+json:
+          schema: { $ref: "#/components/schemas/Problem" }
+    UnsupportedMediaType:
+      description: The body is not declared as JSON.
+      content:
+        application/problem+json:
+          schema: { $ref: "#/components/schemas/Problem" }
+    Unprocessable:
+      description: Malformed JSON, a wrong shape, or invalid values; `problems` lists them all.
+      content:
+        application/problem+json:
+          schema: { $ref: "#/components/schemas/Problem" }
+          example:
+            type: "urn:cbc-transfer:problem:invalid-request"
+            title: Unprocessable Entity
+            status: 422
+            detail: "2 problems: /eps: must be a finite number > 0; /barrier/eta: must be > 0"
+            problems:
+              - { path: /eps, message: must be a finite number > 0 }
+              - { path: /barrier/eta, message: must be > 0 }
+    Unavailable:
+      description: Overloaded (queue full, too many submissions) or not ready. Retry after `Retry-After` seconds.
+      headers:
+        Retry-After:
+          schema: { type: integer }
+      content:
+        application/problem+json:
+          schema: { $ref: "#/components/schemas/Problem" }
+    Internal:
+      description: A server failure (details in the server's log).
+      content:
+        application/problem+json:
+          schema: { $ref: "#/components/schemas/Problem" }
+
+  examples:
+    DcMotorJob:
+      summary: The paper's DC motor case study.
+      value:
+        name: "dc motor: R=1, L=0.5 -> R=1.2, L=0.55"
+        state_set: { lower: [-0.7, -0.1], upper: [0.7, 0.1] }
+        initial_set: { boxes: [{ lower: [-0.005, -0.05], upper: [0.005, 0.05] }] }
+        unsafe_set: { boxes: [{ lower: [0.5, 0.06], upper: [0.7, 0.1] }] }
+        source:
+          dynamics:
+            expressions: ["x1 + tau*(-R/L*x1 - K/L*x2 + u1/L)", "x2 + tau*(K/J*x1 - b/J*x2)"]
+            params: { tau: 0.01, R: 1.0, L: 0.5, J: 0.05, b: 1.0, K: 0.01 }
+          input_set: { lower: [-1.0], upper: [1.0] }
+          controller: { linear: { gain: [[-8.999999850439867, -0.09411190649127962]] } }
+        target:
+          dynamics:
+            expressions: ["x1 + tau*(-R/L*x1 - K/L*x2 + u1/L)", "x2 + tau*(K/J*x1 - b/J*x2)"]
+            params: { tau: 0.01, R: 1.2, L: 0.55, J: 0.05, b: 1.0, K: 0.01 }
+          input_set: { lower: [-1.0], upper: [1.0] }
+        barrier:
+          quadratic:
+            P: [[96.41269283999365, -7.081654953600379e-05], [-7.081654953600379e-05, 100.37709439968405]]
+            r: 1.0
+          eta: 0.35
+          condition: invariance
+        eps: 0.0004
+
+  schemas:
+    # ----- the job document (DESIGN §2) ---------------------------------
+    JobDocument:
+      type: object
+      additionalProperties: false
+      required: [name, state_set, initial_set, unsafe_set, source, target, barrier, eps]
+      properties:
+        name: { type: string, minLength: 1 }
+        state_set:
+          $ref: "#/components/schemas/Box"
+          description: The state set X.
+        initial_set: { $ref: "#/components/schemas/BoxUnion" }
+        unsafe_set: { $ref: "#/components/schemas/UnsafeSet" }
+        source: { $ref: "#/components/schemas/Source" }
+        target: { $ref: "#/components/schemas/Target" }
+        barrier: { $ref: "#/components/schemas/Barrier" }
+        eps:
+          type: number
+          exclusiveMinimum: 0
+          description: Grid step ε; cells per dimension are ceil(width/ε).
+        source_check:
+          type: object
+          additionalProperties: false
+          required: [eps]
+          description: "Grid of the source-certificate check. Default: the job's `eps`."
+          properties:
+            eps: { type: number, exclusiveMinimum: 0 }
+        network:
+          type: object
+          additionalProperties: false
+          default: { hidden: [64, 64] }
+          properties:
+            hidden:
+              type: array
+              items: { type: integer, minimum: 1 }
+              default: [64, 64]
+              description: Widths of the hidden ReLU layers.
+        training:
+          type: object
+          additionalProperties: false
+          properties:
+            max_iterations: { type: integer, minimum: 1, default: 20000 }
+            learning_rate: { type: number, exclusiveMinimum: 0, default: 0.001 }
+            batch_size: { type: integer, minimum: 1, default: 1024 }
+            seed: { type: integer, minimum: 0, default: 0 }
+            check_every:
+              type: integer
+              minimum: 1
+              default: 500
+              description: Iterations between certificate checks (and checkpoints).
+            time_limit_s: { type: number, exclusiveMinimum: 0, default: 600 }
+        certification:
+          type: object
+          additionalProperties: false
+          properties:
+            method:
+              type: string
+              enum: [paper, mismatch, local]
+              default: local
+              description: Which of the three sound bounds decides (all are reported).
+            max_depth:
+              type: integer
+              minimum: 0
+              default: 4
+              description: How often a failing cell of the local pass may be split.
+    Box:
+      type: object
+      additionalProperties: false
+      required: [lower, upper]
+      properties:
+        lower: { type: array, items: { type: number }, minItems: 1 }
+        upper: { type: array, items: { type: number }, minItems: 1 }
+    BoxUnion:
+      type: object
+      additionalProperties: false
+      required: [boxes]
+      properties:
+        boxes: { type: array, items: { $ref: "#/components/schemas/Box" }, minItems: 1 }
+    UnsafeSet:
+      description: A union of boxes, or X minus the interior of a box (`outside`).
+      type: object
+      additionalProperties: false
+      properties:
+        boxes: { type: array, items: { $ref: "#/components/schemas/Box" } }
+        outside: { $ref: "#/components/schemas/Box" }
+    Dynamics:
+      description: |
+        Exactly one of `expressions` (one per state, in `x1..xn`, `u1..um` and
+        the named `params`; numbers, `pi`, `+ - * / ^`, unary minus,
+        parentheses, `sin cos tan exp log sqrt abs tanh atan min max`) or
+        `linear` (`x+ = A x + B u`).
+      type: object
+      additionalProperties: false
+      properties:
+        expressions: { type: array, items: { type: string } }
+        params:
+          type: object
+          additionalProperties: { type: number }
+          default: {}
+        linear:
+          type: object
+          additionalProperties: false
+          required: [A, B]
+          properties:
+            A: { $ref: "#/components/schemas/Matrix" }
+            B: { $ref: "#/components/schemas/Matrix" }
+    Matrix:
+      type: array
+      items: { type: array, items: { type: number } }
+    SystemLipschitz:
+      description: Declared Lipschitz constants (∞-norm); checked by sampling. Default derived.
+      type: object
+      additionalProperties: false
+      properties:
+        x: { type: number, minimum: 0 }
+        u: { type: number, minimum: 0 }
+    Controller:
+      type: object
+      additionalProperties: false
+      required: [id, job_id, certified, verdict, input_dim, output_dim, state_set, controller_sha256, created_at]
+      properties:
+        id: { type: string }
+        job_id: { type: string }
+        certified: { type: boolean }
+        verdict: { $ref: "#/components/schemas/Verdict" }
+        input_dim: { type: integer }
+        output_dim: { type: integer }
+        state_set: { $ref: "#/components/schemas/Box" }
+        controller_sha256: { type: string }
+        created_at: { $ref: "#/components/schemas/Timestamp" }
+    SourceController:
+      description: |
+        Exactly one of `linear` (`u = sat_U(gain·x + offset)`), `expression`
+        (one per input, in `x1..xn` and `params`) or `mlp` (weights).
+        Outputs are saturated to the source input set.
+      type: object
+      additionalProperties: false
+      properties:
+        linear:
+          type: object
+          additionalProperties: false
+          required: [gain]
+          properties:
+            gain: { $ref: "#/components/schemas/Matrix" }
+            offset: { type: array, items: { type: number } }
+        expression: { type: array, items: { type: string } }
+        params: { type: object, additionalProperties: { type: number }, default: {} }
+        mlp: { $ref: "#/components/schemas/Weights" }
+        lipschitz: { type: number, minimum: 0, description: Declared; checked by sampling. }
+    Source:
+      type: object
+      additionalProperties: false
+      required: [dynamics, input_set, controller]
+      properties:
+        dynamics: { $ref: "#/components/schemas/Dynamics" }
+        input_set: { $ref: "#/components/schemas/Box" }
+        controller: { $ref: "#/components/schemas/SourceController" }
+        lipschitz: { $ref: "#/components/schemas/SystemLipschitz" }
+    Target:
+      type: object
+      additionalProperties: false
+      required: [dynamics, input_set]
+      properties:
+        dynamics: { $ref: "#/components/schemas/Dynamics" }
+        input_set: { $ref: "#/components/schemas/Box" }
+        lipschitz: { $ref: "#/components/schemas/SystemLipschitz" }
+    Condition:
+      description: |
+        `decrease` (γ = 0 on X, the paper's form), `invariance` (γ = 1 on the
+        zero sublevel set; the default) or a contraction with factor γ.
+      default: invariance
+      oneOf:
+        - type: string
+          enum: [decrease, invariance]
+        - type: object
+          additionalProperties: false
+          required: [contraction]
+          properties:
+            contraction:
+              type: object
+              additionalProperties: false
+              required: [gamma, region]
+              properties:
+                gamma: { type: number, minimum: 0, maximum: 1 }
+                region: { type: string, enum: [sublevel, state_set] }
+    Barrier:
+      description: Exactly one of `quadratic` (`(x−c)ᵀP(x−c) − r`), `expression` or `mlp`.
+      type: object
+      additionalProperties: false
+      required: [eta]
+      properties:
+        quadratic:
+          type: object
+          additionalProperties: false
+          required: [P, r]
+          properties:
+            P: { $ref: "#/components/schemas/Matrix" }
+            r: { type: number }
+            center: { type: array, items: { type: number }, description: Default the origin. }
+        expression: { type: string }
+        params: { type: object, additionalProperties: { type: number }, default: {} }
+        mlp: { $ref: "#/components/schemas/Weights" }
+        eta: { type: number, exclusiveMinimum: 0 }
+        condition: { $ref: "#/components/schemas/Condition" }
+        lipschitz: { type: number, minimum: 0, description: Declared; checked by sampling. }
+    Weights:
+      description: A ReLU MLP, `clamp(W_L σ(… σ(W_1 x + b_1) …) + b_L, output_bounds)`.
+      type: object
+      additionalProperties: false
+      required: [input_dim, output_dim, activation, layers]
+      properties:
+        input_dim: { type: integer, minimum: 1 }
+        output_dim: { type: integer, minimum: 1 }
+        activation: { type: string, const: relu }
+        layers:
+          type: array
+          minItems: 1
+          items:
+            type: object
+            additionalProperties: false
+            required: [weights, biases]
+            properties:
+              weights: { $ref: "#/components/schemas/Matrix" }
+              biases: { type: array, items: { type: number } }
+        output_bounds: { $ref: "#/components/schemas/Box" }
+
+    # ----- jobs -----------------------------------------------------------
+    JobStatus:
+      type: string
+      enum: [queued, running, certified, not_certified, failed, cancelled]
+      description: "`queued → running → certified | not_certified | failed | cancelled`."
+    JobAccepted:
+      type: object
+      additionalProperties: false
+      required: [id, status]
+      properties:
+        id: { type: string }
+        status: { $ref: "#/components/schemas/JobStatus" }
+    Progress:
+      description: The last progress report; `E` and `bound` are known after a certificate check.
+      type: object
+      additionalProperties: false
+      required: [phase, iteration, max_iterations, loss, E, bound, eta, elapsed_s]
+      properties:
+        phase:
+          oneOf:
+            - { type: string, enum: [source_check, training, certifying] }
+            - { type: "null" }
+        iteration: { type: integer, minimum: 0 }
+        max_iterations: { type: integer, minimum: 0 }
+        loss: { type: [number, "null"] }
+        E: { type: [number, "null"] }
+        bound: { type: [number, "null"] }
+        eta: { type: number }
+        elapsed_s: { type: number, minimum: 0 }
+    Job:
+      type: object
+      additionalProperties: false
+      required: [id, name, status, progress, cancel_requested, attempts, created_at, updated_at]
+      properties:
+        id: { type: string }
+        name: { type: string }
+        status: { $ref: "#/components/schemas/JobStatus" }
+        progress: { $ref: "#/components/schemas/Progress" }
+        controller_id:
+          type: string
+          description: Present once the job is certified or not_certified.
+        error:
+          type: string
+          description: Why the job failed (e.g. the source certificate does not hold).
+        cancel_requested: { type: boolean }
+        attempts:
+          type: integer
+          minimum: 0
+          description: |
+            Runs of this job that did not end in a clean hand-back at shutdown
+            (a crash counts; after 3 the job fails).
+        created_at: { $ref: "#/components/schemas/Timestamp" }
+        updated_at: { $ref: "#/components/schemas/Timestamp" }
+    JobList:
+      type: object
+      additionalProperties: false
+      required: [items]
+      properties:
+        items: { type: array, items: { $ref: "#/components/schemas/Job" } }
+        next_cursor: { type: string }
+    Timestamp:
+      type: string
+      description: RFC 3339, UTC, milliseconds.
+      pattern: "^\\d{4}-\\d{2}-\\d{2}T\\d{2}:\\d{2}:\\d{2}\\.\\d{3}Z$"
+
+    # ----- controllers ----------------------------------------------------
+    Verdict:
+      type: string
+      enum: [certified, not_certified]
+    Constant:
+      type: object
+      required: [value, provenance]
+      properties:
+        value: { type: number }
+        provenance: { type: string, enum: [exact, derived, declared] }
+    Certificate:
+      description: What was proven, how, and with which constants (DESIGN §2).
+      type: object
+      required: [verdict, method, condition, eta, bound, margin, bounds, E, eps, cells, lipschitz,
+                 source_check, next_states, worst_cell, rounding, reason, training,
+                 controller_sha256, job_sha256, version]
+      properties:
+        verdict: { $ref: "#/components/schemas/Verdict" }
+        method: { type: string, enum: [paper, mismatch, local] }
+        condition: {}
+        eta: { type: number }
+        bound: { type: number, description: "L_B · max δ of the deciding method." }
+        margin: { type: number, description: "η − bound; certified only if positive." }
+        bounds:
+          type: object
+          required: [paper, mismatch, local]
+          properties:
+            paper: { type: number }
+            mismatch: { type: number }
+            local: { type: [number, "null"] }
+        E: { type: number, description: "max ‖d(x_i)‖ over relevant cell centres." }
+        eps: { type: number }
+        cells:
+          type: object
+          required: [total, relevant, refined, boxes_evaluated]
+          properties:
+            total: { type: integer }
+            relevant: { type: integer }
+            refined: { type: integer }
+            boxes_evaluated: { type: integer }
+        lipschitz:
+          type: object
+          description: Each constant with its value and provenance.
+          additionalProperties: {}
+        source_check: {}
+        next_states:
+          type: object
+          required: [inside_state_set, method]
+          properties:
+            inside_state_set: { type: boolean }
+            method: { type: string }
+        worst_cell:
+          oneOf:
+            - type: "null"
+            - type: object
+              required: [lower, upper, delta]
+              properties:
+                lower: { type: array, items: { type: number } }
+                upper: { type: array, items: { type: number } }
+                delta: { type: number }
+        rounding: { type: string }
+        reason: { type: [string, "null"] }
+        training: {}
+        controller_sha256: { type: string }
+        job_sha256: { type: string }
+        version: { type: string }
+    ControlRequest:
+      description: Exactly one of `x` (a state) or `xs` (up to 10000 states).
+      type: object
+      additionalProperties: false
+      oneOf:
+        - required: [x]
+        - required: [xs]
+      properties:
+        x: { type: array, items: { type: number } }
+        xs: { type: array, maxItems: 10000, items: { type: array, items: { type: number } } }
+    ControlResponse:
+      description: "`u` for an `x` query, `us` for an `xs` query."
+      type: object
+      additionalProperties: false
+      required: [certified, controller_id]
+      oneOf:
+        - required: [u]
+        - required: [us]
+      properties:
+        u: { type: array, items: { type: number } }
+        us: { type: array, items: { type: array, items: { type: number } } }
+        certified: { type: boolean, description: Whether the answering controller is certified. }
+        controller_id: { type: string }
+
+    # ----- deployments ----------------------------------------------------
+    DeploymentRequest:
+      type: object
+      additionalProperties: false
+      required: [controller_id]
+      properties:
+        controller_id: { type: string }
+    Deployment:
+      type: object
+      additionalProperties: false
+      required: [name, controller_id, revision, created_at, updated_at]
+      properties:
+        name: { type: string }
+        controller_id: { type: string }
+        revision: { type: integer, minimum: 1 }
+        created_at: { $ref: "#/components/schemas/Timestamp" }
+        updated_at: { $ref: "#/components/schemas/Timestamp" }
+    DeploymentList:
+      type: object
+      additionalProperties: false
+      required: [items]
+      properties:
+        items: { type: array, items: { $ref: "#/components/schemas/Deployment" } }
+
+    # ----- operations -----------------------------------------------------
+    Health:
+      type: object
+      required: [status, version]
+      properties:
+        status: { type: string, const: ok }
+        version: { type: string }
+    Readiness:
+      type: object
+      required: [status, database, workers]
+      properties:
+        status: { type: string, const: ready }
+        database: { type: string }
+        workers: { type: string, description: "alive/expected" }
+    Problem:
+      description: RFC 9457 problem details.
+      type: object
+      required: [type, title, status, detail]
+      properties:
+        type: { type: string }
+        title: { type: string }
+        status: { type: integer }
+        detail: { type: string }
+        problems:
+          type: array
+          items:
+            type: object
+            additionalProperties: false
+            required: [path, message]
+            properties:
+              path: { type: string, description: "A JSON pointer into the request body ('' = the whole body)." }
+              message: { type: string }

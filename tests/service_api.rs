@@ -1,0 +1,712 @@
+//! The HTTP API against a real listener and a real SQLite file, with the
+//! scripted engine (these tests do not depend on the real pipeline).
+
+mod service_support;
+
+use std::collections::BTreeSet;
+use std::time::Duration;
+
+use cbc_transfer::service::routes::ROUTES;
+use cbc_transfer::service::{Secret, Settings};
+use futures::StreamExt;
+use serde_json::{Value, json};
+use service_support::*;
+
+async fn certified_controller(app: &TestApp, name: &str) -> (String, String) {
+    let id = app.submit(&job_document(name, 20, 10)).await;
+    let job = app.wait_for(&id, is_terminal).await;
+    assert_eq!(job["status"], "certified", "{job}");
+    (id, job["controller_id"].as_str().unwrap().to_string())
+}
+
+#[tokio::test]
+async fn health_readiness_and_request_ids() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), |_| {}).await;
+    let response = app.get("/healthz").await;
+    assert_eq!(response.status(), 200);
+    assert!(response.headers().contains_key("x-request-id"));
+    assert_schema(&response.json().await.unwrap(), "Health");
+
+    let response = app.get("/readyz").await;
+    assert_eq!(response.status(), 200);
+    assert_schema(&response.json().await.unwrap(), "Readiness");
+
+    let response = app
+        .client
+        .get(app.url("/healthz"))
+        .header("x-request-id", "trace-me-42")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.headers()["x-request-id"], "trace-me-42");
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn whole_flow_with_scripted_engine() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), |_| {}).await;
+    let (job_id, controller_id) = certified_controller(&app, "motor").await;
+
+    let job = app.job(&job_id).await;
+    assert_eq!(job["progress"]["iteration"], 20);
+    assert_eq!(job["attempts"], 1);
+
+    let response = app.get(&format!("/v1/controllers/{controller_id}")).await;
+    assert_eq!(response.status(), 200);
+    let controller: Value = response.json().await.unwrap();
+    assert_schema(&controller, "Controller");
+    assert_eq!(controller["certified"], true);
+    assert_eq!(controller["job_id"], job_id.as_str());
+
+    let certificate: Value = app
+        .get(&format!("/v1/controllers/{controller_id}/certificate"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_schema(&certificate, "Certificate");
+    assert_eq!(certificate["verdict"], "certified");
+
+    let weights: Value = app
+        .get(&format!("/v1/controllers/{controller_id}/weights"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_schema(&weights, "Weights");
+
+    // u = clamp(x1 + x2, [-1, 1]).
+    let control = format!("/v1/controllers/{controller_id}/control");
+    let response = app.post_json(&control, &json!({"x": [0.1, -0.05]})).await;
+    assert_eq!(response.status(), 200);
+    let body: Value = response.json().await.unwrap();
+    assert_schema(&body, "ControlResponse");
+    assert!((body["u"][0].as_f64().unwrap() - 0.05).abs() < 1e-12);
+    assert_eq!(body["certified"], true);
+
+    let response = app
+        .post_json(&control, &json!({"xs": [[0.1, 0.0], [0.7, 0.1], [-0.7, -0.1]]}))
+        .await;
+    let body: Value = response.json().await.unwrap();
+    assert_schema(&body, "ControlResponse");
+    assert_eq!(body["us"], json!([[0.1], [0.7999999999999999], [-0.7999999999999999]]));
+
+    // A large batch goes to the blocking pool; same answers.
+    let xs: Vec<Value> = (0..500).map(|i| json!([0.001 * i as f64, 0.0])).collect();
+    let body: Value = app.post_json(&control, &json!({ "xs": xs })).await.json().await.unwrap();
+    assert_eq!(body["us"].as_array().unwrap().len(), 500);
+
+    // Deploy, control through the name.
+    let response = app
+        .put_json("/v1/deployments/motor-1", &json!({"controller_id": controller_id}))
+        .await;
+    assert_eq!(response.status(), 201);
+    let deployment: Value = response.json().await.unwrap();
+    assert_schema(&deployment, "Deployment");
+    assert_eq!(deployment["revision"], 1);
+
+    let body: Value = app
+        .post_json("/v1/deployments/motor-1/control", &json!({"x": [0.2, 0.05]}))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_schema(&body, "ControlResponse");
+    assert_eq!(body["controller_id"], controller_id.as_str());
+
+    // Swap to a second controller: the name follows at once.
+    let (_, second) = certified_controller(&app, "motor v2").await;
+    let response = app
+        .put_json("/v1/deployments/motor-1", &json!({"controller_id": second}))
+        .await;
+    assert_eq!(response.status(), 200);
+    let deployment: Value = response.json().await.unwrap();
+    assert_eq!(deployment["revision"], 2);
+    let body: Value = app
+        .post_json("/v1/deployments/motor-1/control", &json!({"x": [0.2, 0.05]}))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(body["controller_id"], second.as_str());
+
+    let list: Value = app.get("/v1/deployments").await.json().await.unwrap();
+    assert_schema(&list, "DeploymentList");
+    assert_eq!(list["items"].as_array().unwrap().len(), 1);
+    let one: Value = app.get("/v1/deployments/motor-1").await.json().await.unwrap();
+    assert_schema(&one, "Deployment");
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn outcomes_not_certified_and_failed() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), |_| {}).await;
+    let id = app.submit(&job_document("uncertified motor", 5, 5)).await;
+    let job = app.wait_for(&id, is_terminal).await;
+    assert_eq!(job["status"], "not_certified");
+    let controller_id = job["controller_id"].as_str().unwrap();
+    let certificate: Value = app
+        .get(&format!("/v1/controllers/{controller_id}/certificate"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(certificate["verdict"], "not_certified");
+    // An uncertified controller answers, and says so, but cannot be deployed.
+    let body: Value = app
+        .post_json(&format!("/v1/controllers/{controller_id}/control"), &json!({"x": [0.0, 0.0]}))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(body["certified"], false);
+    let response = app
+        .put_json("/v1/deployments/bad", &json!({"controller_id": controller_id}))
+        .await;
+    assert_problem(response, 409).await;
+
+    let id = app.submit(&job_document("failing source", 5, 5)).await;
+    let job = app.wait_for(&id, is_terminal).await;
+    assert_eq!(job["status"], "failed");
+    assert!(job["error"].as_str().unwrap().contains("source certificate"), "{job}");
+    assert!(job.get("controller_id").is_none());
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn invalid_jobs_list_every_problem() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), |_| {}).await;
+    let mut doc = job_document("x", 5, 5);
+    doc["eps"] = json!(-1.0);
+    doc["barrier"]["eta"] = json!("big");
+    doc["colour"] = json!("blue");
+    let body = assert_problem(app.post_json("/v1/jobs", &doc).await, 422).await;
+    let paths: BTreeSet<String> = body["problems"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["path"].as_str().unwrap().to_string())
+        .collect();
+    assert!(paths.contains("/colour"), "{body}");
+    assert!(paths.contains("/barrier/eta"), "{body}");
+
+    let body = assert_problem(app.post_json("/v1/jobs", &json!({"name": 7})).await, 422).await;
+    assert!(body["problems"].as_array().unwrap().len() >= 5, "{body}");
+
+    let list: Value = app.get("/v1/jobs").await.json().await.unwrap();
+    assert_eq!(list["items"], json!([]), "nothing invalid was queued");
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn http_errors_are_problems() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), |s| s.max_body_bytes = 64 * 1024).await;
+    let (job_id, controller_id) = certified_controller(&app, "motor").await;
+
+    assert_problem(app.get("/v1/jobs/nope").await, 404).await;
+    assert_problem(app.get("/v1/controllers/nope").await, 404).await;
+    assert_problem(app.get("/v1/controllers/nope/certificate").await, 404).await;
+    assert_problem(app.get("/v1/deployments/nope").await, 404).await;
+    assert_problem(app.post_json("/v1/deployments/nope/control", &json!({"x": [0, 0]})).await, 404).await;
+    assert_problem(app.post_json("/v1/controllers/nope/control", &json!({"x": [0, 0]})).await, 404).await;
+    assert_problem(app.get("/v2/anything").await, 404).await;
+
+    let response = app.client.delete(app.url("/v1/jobs")).send().await.unwrap();
+    assert_problem(response, 405).await;
+    let response = app.client.put(app.url("/healthz")).send().await.unwrap();
+    assert_problem(response, 405).await;
+
+    assert_problem(app.post_json(&format!("/v1/jobs/{job_id}/cancel"), &json!({})).await, 409).await;
+
+    let huge = json!({"xs": vec![vec![0.0; 2]; 20_000]});
+    let control = format!("/v1/controllers/{controller_id}/control");
+    assert_problem(app.post_json(&control, &huge).await, 413).await;
+
+    let response = app
+        .client
+        .post(app.url(&control))
+        .header("content-type", "text/plain")
+        .body(r#"{"x": [0, 0]}"#)
+        .send()
+        .await
+        .unwrap();
+    assert_problem(response, 415).await;
+    let response = app.client.post(app.url(&control)).body(r#"{"x": [0, 0]}"#).send().await.unwrap();
+    assert_problem(response, 415).await;
+
+    for body in [r#"{"x": [0, "#, r#"{"x": [0, 0]} trailing"#] {
+        let response = app
+            .client
+            .post(app.url(&control))
+            .header("content-type", "application/json")
+            .body(body)
+            .send()
+            .await
+            .unwrap();
+        let problem = assert_problem(response, 422).await;
+        assert!(problem["detail"].as_str().unwrap().contains("malformed JSON"), "{problem}");
+    }
+
+    // Type errors are located.
+    let problem = assert_problem(app.post_json(&control, &json!({"x": [0, "a"]})).await, 422).await;
+    assert_eq!(problem["problems"][0]["path"], "/x/1");
+    // Neither or both of x and xs; unknown fields.
+    assert_problem(app.post_json(&control, &json!({})).await, 422).await;
+    assert_problem(app.post_json(&control, &json!({"x": [0, 0], "xs": [[0, 0]]})).await, 422).await;
+    assert_problem(app.post_json(&control, &json!({"y": [0, 0]})).await, 422).await;
+    // Wrong dimension, outside X (X = [-0.7, 0.7] × [-0.1, 0.1]).
+    let problem = assert_problem(app.post_json(&control, &json!({"x": [0.0]})).await, 422).await;
+    assert_eq!(problem["problems"][0]["path"], "/x");
+    let problem = assert_problem(
+        app.post_json(&control, &json!({"xs": [[0.0, 0.0], [0.8, 0.0], [0.0, -0.2]]})).await,
+        422,
+    )
+    .await;
+    let paths: Vec<&str> = problem["problems"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["path"].as_str().unwrap())
+        .collect();
+    assert_eq!(paths, ["/xs/1", "/xs/2"]);
+
+    // Deployments: unknown controller, bad name.
+    assert_problem(app.put_json("/v1/deployments/d", &json!({"controller_id": "nope"})).await, 422).await;
+    assert_problem(
+        app.put_json("/v1/deployments/bad%20name", &json!({"controller_id": controller_id})).await,
+        422,
+    )
+    .await;
+    // Bad paging parameters.
+    assert_problem(app.get("/v1/jobs?limit=0").await, 400).await;
+    assert_problem(app.get("/v1/jobs?cursor=abc").await, 400).await;
+    assert_problem(app.get("/v1/jobs?status=done").await, 400).await;
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn cancel_queued_and_running_jobs() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), |s| {
+        s.engine = std::sync::Arc::new(ScriptedEngine {
+            step: Duration::from_millis(20),
+        })
+    })
+    .await;
+    // A long job occupies the single worker; the second one waits.
+    let running = app.submit(&job_document("long", 100_000, 10)).await;
+    let queued = app.submit(&job_document("waiting", 100_000, 10)).await;
+    app.wait_for(&running, |s| s == "running").await;
+
+    let response = app.post_json(&format!("/v1/jobs/{queued}/cancel"), &json!({})).await;
+    assert_eq!(response.status(), 202);
+    let body: Value = response.json().await.unwrap();
+    assert_schema(&body, "Job");
+    assert_eq!(body["status"], "cancelled");
+
+    let response = app.post_json(&format!("/v1/jobs/{running}/cancel"), &json!({})).await;
+    assert_eq!(response.status(), 202);
+    let body: Value = response.json().await.unwrap();
+    assert_eq!(body["cancel_requested"], true);
+    let job = app.wait_for(&running, is_terminal).await;
+    assert_eq!(job["status"], "cancelled");
+    assert!(job["progress"]["iteration"].as_u64().unwrap() < 100_000);
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn a_full_queue_refuses_with_503() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), |s| {
+        s.workers = 0;
+        s.max_queued_jobs = 2;
+    })
+    .await;
+    app.submit(&job_document("a", 5, 5)).await;
+    app.submit(&job_document("b", 5, 5)).await;
+    let response = app.post_json("/v1/jobs", &job_document("c", 5, 5)).await;
+    assert_eq!(response.headers()["retry-after"], "5");
+    assert_problem(response, 503).await;
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn paging_through_jobs() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), |s| s.workers = 0).await;
+    let mut ids = Vec::new();
+    for i in 0..5 {
+        ids.push(app.submit(&job_document(&format!("job {i}"), 5, 5)).await);
+    }
+    let mut seen = Vec::new();
+    let mut cursor: Option<String> = None;
+    let mut pages = 0;
+    loop {
+        let path = match &cursor {
+            Some(c) => format!("/v1/jobs?limit=2&cursor={c}"),
+            None => "/v1/jobs?limit=2".to_string(),
+        };
+        let page: Value = app.get(&path).await.json().await.unwrap();
+        assert_schema(&page, "JobList");
+        pages += 1;
+        seen.extend(page["items"].as_array().unwrap().iter().map(|j| j["id"].as_str().unwrap().to_string()));
+        match page.get("next_cursor").and_then(Value::as_str) {
+            Some(c) => cursor = Some(c.to_string()),
+            None => break,
+        }
+    }
+    assert_eq!(pages, 3);
+    ids.reverse();
+    assert_eq!(seen, ids, "newest first, each once");
+    let queued: Value = app.get("/v1/jobs?status=queued&limit=100").await.json().await.unwrap();
+    assert_eq!(queued["items"].as_array().unwrap().len(), 5);
+    let none: Value = app.get("/v1/jobs?status=certified").await.json().await.unwrap();
+    assert_eq!(none["items"], json!([]));
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn events_stream_until_the_job_ends() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), |s| {
+        s.engine = std::sync::Arc::new(ScriptedEngine {
+            step: Duration::from_millis(5),
+        })
+    })
+    .await;
+    let id = app.submit(&job_document("streamed", 200, 50)).await;
+    assert_problem(app.get("/v1/jobs/nope/events").await, 404).await;
+    let response = app.get(&format!("/v1/jobs/{id}/events")).await;
+    assert_eq!(response.status(), 200);
+    assert!(response.headers()["content-type"].to_str().unwrap().starts_with("text/event-stream"));
+    let mut text = String::new();
+    let mut body = response.bytes_stream();
+    // The stream ends by itself after the `end` event.
+    while let Some(chunk) = body.next().await {
+        text.push_str(&String::from_utf8_lossy(&chunk.unwrap()));
+    }
+    let events: Vec<(&str, Value)> = text
+        .split("\n\n")
+        .filter_map(|block| {
+            let event = block.lines().find_map(|l| l.strip_prefix("event: "))?;
+            let data = block.lines().find_map(|l| l.strip_prefix("data: "))?;
+            Some((event, serde_json::from_str(data).unwrap()))
+        })
+        .collect();
+    let (last, data) = events.last().expect("at least one event");
+    assert_eq!(*last, "end");
+    assert_eq!(data["status"], "certified");
+    for (_, data) in &events {
+        assert_schema(data, "Job");
+    }
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn data_survive_a_restart() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), |_| {}).await;
+    let (job_id, controller_id) = certified_controller(&app, "persistent").await;
+    let response = app
+        .put_json("/v1/deployments/prod", &json!({"controller_id": controller_id}))
+        .await;
+    assert_eq!(response.status(), 201);
+    let before: Value = app
+        .post_json("/v1/deployments/prod/control", &json!({"x": [0.3, 0.01]}))
+        .await
+        .json()
+        .await
+        .unwrap();
+    let certificate: Value = app
+        .get(&format!("/v1/controllers/{controller_id}/certificate"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    app.stop().await;
+
+    let app = spawn_app_in(dir.path(), |_| {}).await;
+    let job = app.job(&job_id).await;
+    assert_eq!(job["status"], "certified");
+    assert_eq!(job["controller_id"], controller_id.as_str());
+    let again: Value = app
+        .get(&format!("/v1/controllers/{controller_id}/certificate"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(again, certificate);
+    // The deployment is back in the snapshot without any PUT.
+    let after: Value = app
+        .post_json("/v1/deployments/prod/control", &json!({"x": [0.3, 0.01]}))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(after, before);
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn one_server_per_database() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), |_| {}).await;
+    let second = cbc_transfer::service::Application::build(settings_in(dir.path())).await;
+    let error = second.err().expect("a second server on the same database is refused");
+    assert!(error.to_string().contains("another cbc-transfer server"), "{error}");
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn graceful_shutdown_hands_running_jobs_back_and_they_resume() {
+    let dir = tempfile::tempdir().unwrap();
+    let slow = |s: &mut Settings| {
+        s.engine = std::sync::Arc::new(ScriptedEngine {
+            step: Duration::from_millis(10),
+        })
+    };
+    let app = spawn_app_in(dir.path(), slow).await;
+    let id = app.submit(&job_document("interrupted", 400, 20)).await;
+    // Wait until at least one checkpoint is behind us.
+    loop {
+        let job = app.job(&id).await;
+        if job["progress"]["iteration"].as_u64().unwrap_or(0) >= 40 {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    app.stop().await;
+
+    // Inspect with no workers: handed back, not cancelled, not counted.
+    let app = spawn_app_in(dir.path(), |s| s.workers = 0).await;
+    let job = app.job(&id).await;
+    assert_eq!(job["status"], "queued", "{job}");
+    assert_eq!(job["attempts"], 0);
+    let stopped_at = job["progress"]["iteration"].as_u64().unwrap();
+    assert!(stopped_at >= 40);
+    app.stop().await;
+
+    let app = spawn_app_in(dir.path(), slow).await;
+    let job = app.wait_for(&id, is_terminal).await;
+    assert_eq!(job["status"], "certified");
+    let controller_id = job["controller_id"].as_str().unwrap();
+    let certificate: Value = app
+        .get(&format!("/v1/controllers/{controller_id}/certificate"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    let resumed_from = certificate["training"]["resumed_from"].as_u64().expect("resumed from a checkpoint");
+    assert!(resumed_from >= 20, "{certificate}");
+    app.stop().await;
+}
+
+/// A crash leaves a job `running`; the next start resumes it from its
+/// checkpoint, and gives up after `max_attempts` crashes.
+#[tokio::test]
+async fn orphaned_running_jobs_are_recovered_at_start() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), |s| s.workers = 0).await;
+    let resumable = app.submit(&job_document("crashed once", 60, 10)).await;
+    let hopeless = app.submit(&job_document("crashed thrice", 60, 10)).await;
+    let db_path = app.db_path.clone();
+    app.stop().await;
+
+    // What a killed process leaves behind.
+    let pool = sqlx::SqlitePool::connect(&format!("sqlite:{}", db_path.display())).await.unwrap();
+    let checkpoint = json!({"iteration": 30, "params": [0.5], "adam_m": [0.0], "adam_v": [0.0],
+                            "rng_state": [], "best": null, "elapsed_s": 1.0});
+    sqlx::query(
+        "UPDATE jobs SET status = 'running', attempts = 1, lease_until_ms = 9999999999999,
+             checkpoint = ?1 WHERE id = ?2",
+    )
+    .bind(checkpoint.to_string())
+    .bind(&resumable)
+    .execute(&pool)
+    .await
+    .unwrap();
+    sqlx::query("UPDATE jobs SET status = 'running', attempts = 3 WHERE id = ?1")
+        .bind(&hopeless)
+        .execute(&pool)
+        .await
+        .unwrap();
+    pool.close().await;
+
+    let app = spawn_app_in(dir.path(), |_| {}).await;
+    let job = app.wait_for(&resumable, is_terminal).await;
+    assert_eq!(job["status"], "certified");
+    assert_eq!(job["attempts"], 2);
+    let certificate: Value = app
+        .get(&format!("/v1/controllers/{}/certificate", job["controller_id"].as_str().unwrap()))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(certificate["training"]["resumed_from"], 30);
+    let job = app.job(&hopeless).await;
+    assert_eq!(job["status"], "failed");
+    assert!(job["error"].as_str().unwrap().contains("giving up"), "{job}");
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn bearer_tokens_guard_writes_and_reads() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), |s| {
+        s.api_token = Some(Secret::new("api-secret"));
+        s.control_token = Some(Secret::new("control-secret"));
+    })
+    .await;
+    let doc = job_document("guarded", 5, 5);
+    let response = app.post_json("/v1/jobs", &doc).await;
+    assert_eq!(response.headers()["www-authenticate"], "Bearer realm=\"cbc-transfer\"");
+    assert_problem(response, 401).await;
+    let response = app
+        .client
+        .post(app.url("/v1/jobs"))
+        .bearer_auth("control-secret")
+        .json(&doc)
+        .send()
+        .await
+        .unwrap();
+    assert_problem(response, 401).await;
+    let response = app
+        .client
+        .post(app.url("/v1/jobs"))
+        .bearer_auth("api-secret-but-longer")
+        .json(&doc)
+        .send()
+        .await
+        .unwrap();
+    assert_problem(response, 401).await;
+    let response = app
+        .client
+        .post(app.url("/v1/jobs"))
+        .bearer_auth("api-secret")
+        .json(&doc)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), 202);
+    let id = response.json::<Value>().await.unwrap()["id"].as_str().unwrap().to_string();
+
+    // Reads: either token; none is 401.
+    assert_problem(app.get(&format!("/v1/jobs/{id}")).await, 401).await;
+    assert_problem(app.get("/metrics").await, 401).await;
+    for token in ["api-secret", "control-secret"] {
+        let response = app
+            .client
+            .get(app.url(&format!("/v1/jobs/{id}")))
+            .bearer_auth(token)
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(response.status(), 200);
+    }
+    // Public probes.
+    assert_eq!(app.get("/healthz").await.status(), 200);
+    assert_eq!(app.get("/readyz").await.status(), 200);
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn no_token_means_loopback_only() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut settings = settings_in(dir.path());
+    settings.bind = "0.0.0.0:0".parse().unwrap();
+    let refused = cbc_transfer::service::Application::build(settings.clone()).await;
+    let error = refused.err().expect("refused without a token");
+    assert!(error.to_string().contains("refusing to listen"), "{error}");
+
+    let mut insecure = settings.clone();
+    insecure.insecure_no_auth = true;
+    let app = spawn_with(insecure).await;
+    app.stop().await;
+
+    let mut with_token = settings;
+    with_token.api_token = Some(Secret::new("t"));
+    let app = spawn_with(with_token).await;
+    app.stop().await;
+}
+
+fn metric(text: &str, name_and_labels: &str) -> f64 {
+    text.lines()
+        .find_map(|line| line.strip_prefix(name_and_labels)?.trim().parse().ok())
+        .unwrap_or(0.0)
+}
+
+#[tokio::test]
+async fn metrics_move_after_a_job_and_a_control_query() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), |_| {}).await;
+    let before = app.get("/metrics").await.text().await.unwrap();
+    assert!(before.contains("cbc_build_info{version=\""), "{before}");
+    let (_, controller_id) = certified_controller(&app, "measured").await;
+    let response = app
+        .post_json(&format!("/v1/controllers/{controller_id}/control"), &json!({"x": [0.0, 0.0]}))
+        .await;
+    assert_eq!(response.status(), 200);
+    app.post_json(&format!("/v1/controllers/{controller_id}/control"), &json!({"x": [9.0, 0.0]}))
+        .await;
+    let after = app.get("/metrics").await.text().await.unwrap();
+    assert_eq!(metric(&after, "cbc_control_requests_total{status=\"ok\"}"), 1.0);
+    assert_eq!(metric(&after, "cbc_control_requests_total{status=\"rejected\"}"), 1.0);
+    assert_eq!(metric(&after, "cbc_control_request_duration_seconds_count"), 2.0);
+    assert_eq!(metric(&after, "cbc_training_iterations_total"), 20.0);
+    assert_eq!(metric(&after, "cbc_certification_cells_total{kind=\"relevant\"}"), 40.0);
+    assert_eq!(metric(&after, "cbc_jobs{status=\"certified\"}"), 1.0);
+    assert_eq!(metric(&after, "cbc_jobs_finished_total{status=\"certified\"}"), 1.0);
+    assert_eq!(metric(&after, "cbc_queue_depth"), 0.0);
+    assert_eq!(metric(&after, "cbc_workers_alive"), 1.0);
+    app.stop().await;
+}
+
+/// The spec and the router list the same (method, path) pairs.
+#[test]
+fn openapi_documents_exactly_the_routes() {
+    let spec = openapi();
+    let mut documented = BTreeSet::new();
+    for (path, item) in spec["paths"].as_object().expect("paths") {
+        for method in ["get", "post", "put", "delete", "patch"] {
+            if item.get(method).is_some() {
+                documented.insert((method.to_uppercase(), path.clone()));
+            }
+        }
+    }
+    let routed: BTreeSet<(String, String)> = ROUTES
+        .iter()
+        .map(|r| (r.verb.as_str().to_string(), r.path.to_string()))
+        .collect();
+    let undocumented: Vec<_> = routed.difference(&documented).collect();
+    let unrouted: Vec<_> = documented.difference(&routed).collect();
+    assert!(undocumented.is_empty(), "routes missing from openapi.yaml: {undocumented:?}");
+    assert!(unrouted.is_empty(), "openapi.yaml documents routes that do not exist: {unrouted:?}");
+}
+
+/// The documented defaults are the engine's defaults.
+#[test]
+fn openapi_defaults_match_the_engine() {
+    let training = &openapi()["components"]["schemas"]["JobDocument"]["properties"]["training"]["properties"];
+    let defaults = serde_json::to_value(cbc_transfer::engine::spec::TrainingSpec::default()).unwrap();
+    for (key, value) in defaults.as_object().unwrap() {
+        assert_eq!(
+            training[key]["default"].as_f64(),
+            value.as_f64(),
+            "training.{key}: openapi.yaml says {}, the engine {value}",
+            training[key]["default"]
+        );
+    }
+    let certification = &openapi()["components"]["schemas"]["JobDocument"]["properties"]["certification"]["properties"];
+    let defaults = serde_json::to_value(cbc_transfer::engine::spec::CertificationSpec::default()).unwrap();
+    assert_eq!(certification["method"]["default"], defaults["method"]);
+    assert_eq!(certification["max_depth"]["default"], defaults["max_depth"]);
+    // Every example job document is valid against the schema.
+    for name in ["dc-motor", "pendulum", "drone"] {
+        assert_schema(&example(name), "JobDocument");
+    }
+}
