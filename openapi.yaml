@@ -115,7 +115,7 @@ paths:
                 status: running
                 progress:
                   { phase: training, iteration: 1500, max_iterations: 20000, loss: 1.2e-7,
-                    E: 6.1e-5, bound: 0.41, eta: 0.35, elapsed_s: 3.2 }
+                    E: 6.1e-5, bound: 0.41, eta: 0.35, elapsed_s: 3.2, fraction: 0.075 }
                 cancel_requested: false
                 attempts: 1
                 created_at: "2026-01-01T12:00:00.000Z"
@@ -731,7 +731,7 @@ components:
       description: The last progress report; `E` and `bound` are known after a certificate check.
       type: object
       additionalProperties: false
-      required: [phase, iteration, max_iterations, loss, E, bound, eta, elapsed_s]
+      required: [phase, iteration, max_iterations, loss, E, bound, eta, elapsed_s, fraction]
       properties:
         phase:
           oneOf:
@@ -744,6 +744,9 @@ components:
         bound: { type: [number, "null"] }
         eta: { type: number }
         elapsed_s: { type: number, minimum: 0 }
+        fraction:
+          type: [number, "null"]
+          description: Fraction of the current phase done, where it is known.
     Job:
       type: object
       additionalProperties: false

@@ -62,6 +62,8 @@ fn main() -> ExitCode {
         Some(Command::Serve(a)) => exit(service::serve(a)),
         Some(Command::Healthcheck(a)) => exit(service::healthcheck(a)),
         Some(Command::Backup(a)) => exit(service::backup(a)),
-        None => exit(service::serve(ServeDefaults::parse_from(["cbc-transfer"]).args)),
+        None => exit(service::serve(
+            ServeDefaults::parse_from(["cbc-transfer"]).args,
+        )),
     }
 }

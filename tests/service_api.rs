@@ -87,20 +87,34 @@ async fn whole_flow_with_scripted_engine() {
     assert_eq!(body["certified"], true);
 
     let response = app
-        .post_json(&control, &json!({"xs": [[0.1, 0.0], [0.7, 0.1], [-0.7, -0.1]]}))
+        .post_json(
+            &control,
+            &json!({"xs": [[0.1, 0.0], [0.7, 0.1], [-0.7, -0.1]]}),
+        )
         .await;
     let body: Value = response.json().await.unwrap();
     assert_schema(&body, "ControlResponse");
-    assert_eq!(body["us"], json!([[0.1], [0.7999999999999999], [-0.7999999999999999]]));
+    assert_eq!(
+        body["us"],
+        json!([[0.1], [0.7999999999999999], [-0.7999999999999999]])
+    );
 
     // A large batch goes to the blocking pool; same answers.
     let xs: Vec<Value> = (0..500).map(|i| json!([0.001 * i as f64, 0.0])).collect();
-    let body: Value = app.post_json(&control, &json!({ "xs": xs })).await.json().await.unwrap();
+    let body: Value = app
+        .post_json(&control, &json!({ "xs": xs }))
+        .await
+        .json()
+        .await
+        .unwrap();
     assert_eq!(body["us"].as_array().unwrap().len(), 500);
 
     // Deploy, control through the name.
     let response = app
-        .put_json("/v1/deployments/motor-1", &json!({"controller_id": controller_id}))
+        .put_json(
+            "/v1/deployments/motor-1",
+            &json!({"controller_id": controller_id}),
+        )
         .await;
     assert_eq!(response.status(), 201);
     let deployment: Value = response.json().await.unwrap();
@@ -108,7 +122,10 @@ async fn whole_flow_with_scripted_engine() {
     assert_eq!(deployment["revision"], 1);
 
     let body: Value = app
-        .post_json("/v1/deployments/motor-1/control", &json!({"x": [0.2, 0.05]}))
+        .post_json(
+            "/v1/deployments/motor-1/control",
+            &json!({"x": [0.2, 0.05]}),
+        )
         .await
         .json()
         .await
@@ -125,7 +142,10 @@ async fn whole_flow_with_scripted_engine() {
     let deployment: Value = response.json().await.unwrap();
     assert_eq!(deployment["revision"], 2);
     let body: Value = app
-        .post_json("/v1/deployments/motor-1/control", &json!({"x": [0.2, 0.05]}))
+        .post_json(
+            "/v1/deployments/motor-1/control",
+            &json!({"x": [0.2, 0.05]}),
+        )
         .await
         .json()
         .await
@@ -135,7 +155,12 @@ async fn whole_flow_with_scripted_engine() {
     let list: Value = app.get("/v1/deployments").await.json().await.unwrap();
     assert_schema(&list, "DeploymentList");
     assert_eq!(list["items"].as_array().unwrap().len(), 1);
-    let one: Value = app.get("/v1/deployments/motor-1").await.json().await.unwrap();
+    let one: Value = app
+        .get("/v1/deployments/motor-1")
+        .await
+        .json()
+        .await
+        .unwrap();
     assert_schema(&one, "Deployment");
     app.stop().await;
 }
@@ -157,21 +182,33 @@ async fn outcomes_not_certified_and_failed() {
     assert_eq!(certificate["verdict"], "not_certified");
     // An uncertified controller answers, and says so, but cannot be deployed.
     let body: Value = app
-        .post_json(&format!("/v1/controllers/{controller_id}/control"), &json!({"x": [0.0, 0.0]}))
+        .post_json(
+            &format!("/v1/controllers/{controller_id}/control"),
+            &json!({"x": [0.0, 0.0]}),
+        )
         .await
         .json()
         .await
         .unwrap();
     assert_eq!(body["certified"], false);
     let response = app
-        .put_json("/v1/deployments/bad", &json!({"controller_id": controller_id}))
+        .put_json(
+            "/v1/deployments/bad",
+            &json!({"controller_id": controller_id}),
+        )
         .await;
     assert_problem(response, 409).await;
 
     let id = app.submit(&job_document("failing source", 5, 5)).await;
     let job = app.wait_for(&id, is_terminal).await;
     assert_eq!(job["status"], "failed");
-    assert!(job["error"].as_str().unwrap().contains("source certificate"), "{job}");
+    assert!(
+        job["error"]
+            .as_str()
+            .unwrap()
+            .contains("source certificate"),
+        "{job}"
+    );
     assert!(job.get("controller_id").is_none());
     app.stop().await;
 }
@@ -212,8 +249,18 @@ async fn http_errors_are_problems() {
     assert_problem(app.get("/v1/controllers/nope").await, 404).await;
     assert_problem(app.get("/v1/controllers/nope/certificate").await, 404).await;
     assert_problem(app.get("/v1/deployments/nope").await, 404).await;
-    assert_problem(app.post_json("/v1/deployments/nope/control", &json!({"x": [0, 0]})).await, 404).await;
-    assert_problem(app.post_json("/v1/controllers/nope/control", &json!({"x": [0, 0]})).await, 404).await;
+    assert_problem(
+        app.post_json("/v1/deployments/nope/control", &json!({"x": [0, 0]}))
+            .await,
+        404,
+    )
+    .await;
+    assert_problem(
+        app.post_json("/v1/controllers/nope/control", &json!({"x": [0, 0]}))
+            .await,
+        404,
+    )
+    .await;
     assert_problem(app.get("/v2/anything").await, 404).await;
 
     let response = app.client.delete(app.url("/v1/jobs")).send().await.unwrap();
@@ -221,7 +268,12 @@ async fn http_errors_are_problems() {
     let response = app.client.put(app.url("/healthz")).send().await.unwrap();
     assert_problem(response, 405).await;
 
-    assert_problem(app.post_json(&format!("/v1/jobs/{job_id}/cancel"), &json!({})).await, 409).await;
+    assert_problem(
+        app.post_json(&format!("/v1/jobs/{job_id}/cancel"), &json!({}))
+            .await,
+        409,
+    )
+    .await;
 
     let huge = json!({"xs": vec![vec![0.0; 2]; 20_000]});
     let control = format!("/v1/controllers/{controller_id}/control");
@@ -236,7 +288,13 @@ async fn http_errors_are_problems() {
         .await
         .unwrap();
     assert_problem(response, 415).await;
-    let response = app.client.post(app.url(&control)).body(r#"{"x": [0, 0]}"#).send().await.unwrap();
+    let response = app
+        .client
+        .post(app.url(&control))
+        .body(r#"{"x": [0, 0]}"#)
+        .send()
+        .await
+        .unwrap();
     assert_problem(response, 415).await;
 
     for body in [r#"{"x": [0, "#, r#"{"x": [0, 0]} trailing"#] {
@@ -249,7 +307,13 @@ async fn http_errors_are_problems() {
             .await
             .unwrap();
         let problem = assert_problem(response, 422).await;
-        assert!(problem["detail"].as_str().unwrap().contains("malformed JSON"), "{problem}");
+        assert!(
+            problem["detail"]
+                .as_str()
+                .unwrap()
+                .contains("malformed JSON"),
+            "{problem}"
+        );
     }
 
     // Type errors are located.
@@ -257,13 +321,22 @@ async fn http_errors_are_problems() {
     assert_eq!(problem["problems"][0]["path"], "/x/1");
     // Neither or both of x and xs; unknown fields.
     assert_problem(app.post_json(&control, &json!({})).await, 422).await;
-    assert_problem(app.post_json(&control, &json!({"x": [0, 0], "xs": [[0, 0]]})).await, 422).await;
+    assert_problem(
+        app.post_json(&control, &json!({"x": [0, 0], "xs": [[0, 0]]}))
+            .await,
+        422,
+    )
+    .await;
     assert_problem(app.post_json(&control, &json!({"y": [0, 0]})).await, 422).await;
     // Wrong dimension, outside X (X = [-0.7, 0.7] × [-0.1, 0.1]).
     let problem = assert_problem(app.post_json(&control, &json!({"x": [0.0]})).await, 422).await;
     assert_eq!(problem["problems"][0]["path"], "/x");
     let problem = assert_problem(
-        app.post_json(&control, &json!({"xs": [[0.0, 0.0], [0.8, 0.0], [0.0, -0.2]]})).await,
+        app.post_json(
+            &control,
+            &json!({"xs": [[0.0, 0.0], [0.8, 0.0], [0.0, -0.2]]}),
+        )
+        .await,
         422,
     )
     .await;
@@ -276,9 +349,18 @@ async fn http_errors_are_problems() {
     assert_eq!(paths, ["/xs/1", "/xs/2"]);
 
     // Deployments: unknown controller, bad name.
-    assert_problem(app.put_json("/v1/deployments/d", &json!({"controller_id": "nope"})).await, 422).await;
     assert_problem(
-        app.put_json("/v1/deployments/bad%20name", &json!({"controller_id": controller_id})).await,
+        app.put_json("/v1/deployments/d", &json!({"controller_id": "nope"}))
+            .await,
+        422,
+    )
+    .await;
+    assert_problem(
+        app.put_json(
+            "/v1/deployments/bad%20name",
+            &json!({"controller_id": controller_id}),
+        )
+        .await,
         422,
     )
     .await;
@@ -303,13 +385,17 @@ async fn cancel_queued_and_running_jobs() {
     let queued = app.submit(&job_document("waiting", 100_000, 10)).await;
     app.wait_for(&running, |s| s == "running").await;
 
-    let response = app.post_json(&format!("/v1/jobs/{queued}/cancel"), &json!({})).await;
+    let response = app
+        .post_json(&format!("/v1/jobs/{queued}/cancel"), &json!({}))
+        .await;
     assert_eq!(response.status(), 202);
     let body: Value = response.json().await.unwrap();
     assert_schema(&body, "Job");
     assert_eq!(body["status"], "cancelled");
 
-    let response = app.post_json(&format!("/v1/jobs/{running}/cancel"), &json!({})).await;
+    let response = app
+        .post_json(&format!("/v1/jobs/{running}/cancel"), &json!({}))
+        .await;
     assert_eq!(response.status(), 202);
     let body: Value = response.json().await.unwrap();
     assert_eq!(body["cancel_requested"], true);
@@ -354,7 +440,13 @@ async fn paging_through_jobs() {
         let page: Value = app.get(&path).await.json().await.unwrap();
         assert_schema(&page, "JobList");
         pages += 1;
-        seen.extend(page["items"].as_array().unwrap().iter().map(|j| j["id"].as_str().unwrap().to_string()));
+        seen.extend(
+            page["items"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|j| j["id"].as_str().unwrap().to_string()),
+        );
         match page.get("next_cursor").and_then(Value::as_str) {
             Some(c) => cursor = Some(c.to_string()),
             None => break,
@@ -363,9 +455,19 @@ async fn paging_through_jobs() {
     assert_eq!(pages, 3);
     ids.reverse();
     assert_eq!(seen, ids, "newest first, each once");
-    let queued: Value = app.get("/v1/jobs?status=queued&limit=100").await.json().await.unwrap();
+    let queued: Value = app
+        .get("/v1/jobs?status=queued&limit=100")
+        .await
+        .json()
+        .await
+        .unwrap();
     assert_eq!(queued["items"].as_array().unwrap().len(), 5);
-    let none: Value = app.get("/v1/jobs?status=certified").await.json().await.unwrap();
+    let none: Value = app
+        .get("/v1/jobs?status=certified")
+        .await
+        .json()
+        .await
+        .unwrap();
     assert_eq!(none["items"], json!([]));
     app.stop().await;
 }
@@ -383,7 +485,12 @@ async fn events_stream_until_the_job_ends() {
     assert_problem(app.get("/v1/jobs/nope/events").await, 404).await;
     let response = app.get(&format!("/v1/jobs/{id}/events")).await;
     assert_eq!(response.status(), 200);
-    assert!(response.headers()["content-type"].to_str().unwrap().starts_with("text/event-stream"));
+    assert!(
+        response.headers()["content-type"]
+            .to_str()
+            .unwrap()
+            .starts_with("text/event-stream")
+    );
     let mut text = String::new();
     let mut body = response.bytes_stream();
     // The stream ends by itself after the `end` event.
@@ -413,7 +520,10 @@ async fn data_survive_a_restart() {
     let app = spawn_app_in(dir.path(), |_| {}).await;
     let (job_id, controller_id) = certified_controller(&app, "persistent").await;
     let response = app
-        .put_json("/v1/deployments/prod", &json!({"controller_id": controller_id}))
+        .put_json(
+            "/v1/deployments/prod",
+            &json!({"controller_id": controller_id}),
+        )
         .await;
     assert_eq!(response.status(), 201);
     let before: Value = app
@@ -457,8 +567,13 @@ async fn one_server_per_database() {
     let dir = tempfile::tempdir().unwrap();
     let app = spawn_app_in(dir.path(), |_| {}).await;
     let second = cbc_transfer::service::Application::build(settings_in(dir.path())).await;
-    let error = second.err().expect("a second server on the same database is refused");
-    assert!(error.to_string().contains("another cbc-transfer server"), "{error}");
+    let error = second
+        .err()
+        .expect("a second server on the same database is refused");
+    assert!(
+        error.to_string().contains("another cbc-transfer server"),
+        "{error}"
+    );
     app.stop().await;
 }
 
@@ -501,7 +616,9 @@ async fn graceful_shutdown_hands_running_jobs_back_and_they_resume() {
         .json()
         .await
         .unwrap();
-    let resumed_from = certificate["training"]["resumed_from"].as_u64().expect("resumed from a checkpoint");
+    let resumed_from = certificate["training"]["resumed_from"]
+        .as_u64()
+        .expect("resumed from a checkpoint");
     assert!(resumed_from >= 20, "{certificate}");
     app.stop().await;
 }
@@ -518,7 +635,9 @@ async fn orphaned_running_jobs_are_recovered_at_start() {
     app.stop().await;
 
     // What a killed process leaves behind.
-    let pool = sqlx::SqlitePool::connect(&format!("sqlite:{}", db_path.display())).await.unwrap();
+    let pool = sqlx::SqlitePool::connect(&format!("sqlite:{}", db_path.display()))
+        .await
+        .unwrap();
     let checkpoint = json!({"iteration": 30, "params": [0.5], "adam_m": [0.0], "adam_v": [0.0],
                             "rng_state": [], "best": null, "elapsed_s": 1.0});
     sqlx::query(
@@ -542,7 +661,10 @@ async fn orphaned_running_jobs_are_recovered_at_start() {
     assert_eq!(job["status"], "certified");
     assert_eq!(job["attempts"], 2);
     let certificate: Value = app
-        .get(&format!("/v1/controllers/{}/certificate", job["controller_id"].as_str().unwrap()))
+        .get(&format!(
+            "/v1/controllers/{}/certificate",
+            job["controller_id"].as_str().unwrap()
+        ))
         .await
         .json()
         .await
@@ -550,7 +672,10 @@ async fn orphaned_running_jobs_are_recovered_at_start() {
     assert_eq!(certificate["training"]["resumed_from"], 30);
     let job = app.job(&hopeless).await;
     assert_eq!(job["status"], "failed");
-    assert!(job["error"].as_str().unwrap().contains("giving up"), "{job}");
+    assert!(
+        job["error"].as_str().unwrap().contains("giving up"),
+        "{job}"
+    );
     app.stop().await;
 }
 
@@ -564,7 +689,10 @@ async fn bearer_tokens_guard_writes_and_reads() {
     .await;
     let doc = job_document("guarded", 5, 5);
     let response = app.post_json("/v1/jobs", &doc).await;
-    assert_eq!(response.headers()["www-authenticate"], "Bearer realm=\"cbc-transfer\"");
+    assert_eq!(
+        response.headers()["www-authenticate"],
+        "Bearer realm=\"cbc-transfer\""
+    );
     assert_problem(response, 401).await;
     let response = app
         .client
@@ -593,7 +721,10 @@ async fn bearer_tokens_guard_writes_and_reads() {
         .await
         .unwrap();
     assert_eq!(response.status(), 202);
-    let id = response.json::<Value>().await.unwrap()["id"].as_str().unwrap().to_string();
+    let id = response.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
 
     // Reads: either token; none is 401.
     assert_problem(app.get(&format!("/v1/jobs/{id}")).await, 401).await;
@@ -648,19 +779,40 @@ async fn metrics_move_after_a_job_and_a_control_query() {
     assert!(before.contains("cbc_build_info{version=\""), "{before}");
     let (_, controller_id) = certified_controller(&app, "measured").await;
     let response = app
-        .post_json(&format!("/v1/controllers/{controller_id}/control"), &json!({"x": [0.0, 0.0]}))
+        .post_json(
+            &format!("/v1/controllers/{controller_id}/control"),
+            &json!({"x": [0.0, 0.0]}),
+        )
         .await;
     assert_eq!(response.status(), 200);
-    app.post_json(&format!("/v1/controllers/{controller_id}/control"), &json!({"x": [9.0, 0.0]}))
-        .await;
+    app.post_json(
+        &format!("/v1/controllers/{controller_id}/control"),
+        &json!({"x": [9.0, 0.0]}),
+    )
+    .await;
     let after = app.get("/metrics").await.text().await.unwrap();
-    assert_eq!(metric(&after, "cbc_control_requests_total{status=\"ok\"}"), 1.0);
-    assert_eq!(metric(&after, "cbc_control_requests_total{status=\"rejected\"}"), 1.0);
-    assert_eq!(metric(&after, "cbc_control_request_duration_seconds_count"), 2.0);
+    assert_eq!(
+        metric(&after, "cbc_control_requests_total{status=\"ok\"}"),
+        1.0
+    );
+    assert_eq!(
+        metric(&after, "cbc_control_requests_total{status=\"rejected\"}"),
+        1.0
+    );
+    assert_eq!(
+        metric(&after, "cbc_control_request_duration_seconds_count"),
+        2.0
+    );
     assert_eq!(metric(&after, "cbc_training_iterations_total"), 20.0);
-    assert_eq!(metric(&after, "cbc_certification_cells_total{kind=\"relevant\"}"), 40.0);
+    assert_eq!(
+        metric(&after, "cbc_certification_cells_total{kind=\"relevant\"}"),
+        40.0
+    );
     assert_eq!(metric(&after, "cbc_jobs{status=\"certified\"}"), 1.0);
-    assert_eq!(metric(&after, "cbc_jobs_finished_total{status=\"certified\"}"), 1.0);
+    assert_eq!(
+        metric(&after, "cbc_jobs_finished_total{status=\"certified\"}"),
+        1.0
+    );
     assert_eq!(metric(&after, "cbc_queue_depth"), 0.0);
     assert_eq!(metric(&after, "cbc_workers_alive"), 1.0);
     app.stop().await;
@@ -684,15 +836,23 @@ fn openapi_documents_exactly_the_routes() {
         .collect();
     let undocumented: Vec<_> = routed.difference(&documented).collect();
     let unrouted: Vec<_> = documented.difference(&routed).collect();
-    assert!(undocumented.is_empty(), "routes missing from openapi.yaml: {undocumented:?}");
-    assert!(unrouted.is_empty(), "openapi.yaml documents routes that do not exist: {unrouted:?}");
+    assert!(
+        undocumented.is_empty(),
+        "routes missing from openapi.yaml: {undocumented:?}"
+    );
+    assert!(
+        unrouted.is_empty(),
+        "openapi.yaml documents routes that do not exist: {unrouted:?}"
+    );
 }
 
 /// The documented defaults are the engine's defaults.
 #[test]
 fn openapi_defaults_match_the_engine() {
-    let training = &openapi()["components"]["schemas"]["JobDocument"]["properties"]["training"]["properties"];
-    let defaults = serde_json::to_value(cbc_transfer::engine::spec::TrainingSpec::default()).unwrap();
+    let training =
+        &openapi()["components"]["schemas"]["JobDocument"]["properties"]["training"]["properties"];
+    let defaults =
+        serde_json::to_value(cbc_transfer::engine::spec::TrainingSpec::default()).unwrap();
     for (key, value) in defaults.as_object().unwrap() {
         assert_eq!(
             training[key]["default"].as_f64(),
@@ -701,8 +861,10 @@ fn openapi_defaults_match_the_engine() {
             training[key]["default"]
         );
     }
-    let certification = &openapi()["components"]["schemas"]["JobDocument"]["properties"]["certification"]["properties"];
-    let defaults = serde_json::to_value(cbc_transfer::engine::spec::CertificationSpec::default()).unwrap();
+    let certification = &openapi()["components"]["schemas"]["JobDocument"]["properties"]["certification"]
+        ["properties"];
+    let defaults =
+        serde_json::to_value(cbc_transfer::engine::spec::CertificationSpec::default()).unwrap();
     assert_eq!(certification["method"]["default"], defaults["method"]);
     assert_eq!(certification["max_depth"]["default"], defaults["max_depth"]);
     // Every example job document is valid against the schema.

@@ -43,6 +43,8 @@ pub struct ProgressView {
     pub bound: Option<f64>,
     pub eta: f64,
     pub elapsed_s: f64,
+    /// Fraction of the current phase done, where the engine knows it.
+    pub fraction: Option<f64>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -78,6 +80,7 @@ impl JobView {
                 bound: p.bound,
                 eta: p.eta,
                 elapsed_s: p.elapsed_s,
+                fraction: p.fraction,
             },
             None => ProgressView {
                 phase: None,
@@ -88,6 +91,7 @@ impl JobView {
                 bound: None,
                 eta: row.eta,
                 elapsed_s: 0.0,
+                fraction: None,
             },
         };
         JobView {

@@ -53,6 +53,7 @@ impl TransferEngine for ScriptedEngine {
             bound: Some(eta / 2.0),
             eta,
             elapsed_s: iteration as f64 * self.step.as_secs_f64(),
+            fraction: Some(iteration as f64 / max as f64),
         };
         for iteration in start + 1..=max {
             if run.cancel.load(Ordering::Relaxed) {
@@ -103,7 +104,12 @@ fn sum_controller(job: &Job) -> MlpWeights {
     }
 }
 
-fn certificate(job: &Job, controller: &MlpWeights, certified: bool, resumed_from: Option<u64>) -> Certificate {
+fn certificate(
+    job: &Job,
+    controller: &MlpWeights,
+    certified: bool,
+    resumed_from: Option<u64>,
+) -> Certificate {
     let eta = job.spec.barrier.eta;
     let bound = if certified { eta / 2.0 } else { eta * 2.0 };
     Certificate {
@@ -188,7 +194,9 @@ pub async fn spawn_app_in(dir: &Path, configure: impl FnOnce(&mut Settings)) -> 
 
 pub async fn spawn_with(settings: Settings) -> TestApp {
     let db_path = settings.database.clone();
-    let app = Application::build(settings).await.expect("the application builds");
+    let app = Application::build(settings)
+        .await
+        .expect("the application builds");
     let addr = app.local_addr();
     let (stop, stopped) = oneshot::channel::<()>();
     let task = tokio::spawn(app.run_until_stopped(async move {
@@ -225,16 +233,31 @@ impl TestApp {
     }
 
     pub async fn post_json(&self, path: &str, body: &Value) -> reqwest::Response {
-        self.client.post(self.url(path)).json(body).send().await.expect("POST")
+        self.client
+            .post(self.url(path))
+            .json(body)
+            .send()
+            .await
+            .expect("POST")
     }
 
     pub async fn put_json(&self, path: &str, body: &Value) -> reqwest::Response {
-        self.client.put(self.url(path)).json(body).send().await.expect("PUT")
+        self.client
+            .put(self.url(path))
+            .json(body)
+            .send()
+            .await
+            .expect("PUT")
     }
 
     pub async fn submit(&self, doc: &Value) -> String {
         let response = self.post_json("/v1/jobs", doc).await;
-        assert_eq!(response.status(), 202, "{}", response.text().await.unwrap_or_default());
+        assert_eq!(
+            response.status(),
+            202,
+            "{}",
+            response.text().await.unwrap_or_default()
+        );
         let body: Value = response.json().await.unwrap();
         assert_schema(&body, "JobAccepted");
         body["id"].as_str().unwrap().to_string()
@@ -304,7 +327,11 @@ pub fn assert_schema(instance: &Value, schema: &str) {
         .iter_errors(instance)
         .map(|e| format!("{} at {}", e, e.instance_path))
         .collect();
-    assert!(errors.is_empty(), "{schema} does not match {instance}:\n{}", errors.join("\n"));
+    assert!(
+        errors.is_empty(),
+        "{schema} does not match {instance}:\n{}",
+        errors.join("\n")
+    );
 }
 
 /// A problem+json response with this status; returns its body.

@@ -1,0 +1,87 @@
+//! The whole flow with the real engine: the DC motor case study is
+//! submitted, trained, certified, queried and deployed.
+
+mod service_support;
+
+use std::sync::Arc;
+
+use cbc_transfer::service::CbcEngine;
+use serde_json::{Value, json};
+use service_support::*;
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn dc_motor_is_certified_queried_and_deployed() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), |s| {
+        s.engine = Arc::new(CbcEngine);
+        s.threads = 2;
+    })
+    .await;
+    let id = app.submit(&example("dc-motor")).await;
+    let job = app.wait_for(&id, is_terminal).await;
+    assert_eq!(job["status"], "certified", "{job}");
+    assert!(job["progress"]["bound"].as_f64().unwrap() < 0.35, "{job}");
+    let controller_id = job["controller_id"].as_str().unwrap().to_string();
+
+    let certificate: Value = app
+        .get(&format!("/v1/controllers/{controller_id}/certificate"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_schema(&certificate, "Certificate");
+    assert_eq!(certificate["verdict"], "certified");
+    assert!(certificate["margin"].as_f64().unwrap() > 0.0);
+
+    let weights: Value = app
+        .get(&format!("/v1/controllers/{controller_id}/weights"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_schema(&weights, "Weights");
+    assert_eq!(weights["input_dim"], 2);
+
+    // The answers lie in the target's input set [-1, 1].
+    let body: Value = app
+        .post_json(
+            &format!("/v1/controllers/{controller_id}/control"),
+            &json!({"xs": [[0.0, 0.0], [0.05, -0.01], [-0.1, 0.02]]}),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_schema(&body, "ControlResponse");
+    for u in body["us"].as_array().unwrap() {
+        let u = u[0].as_f64().unwrap();
+        assert!((-1.0..=1.0).contains(&u), "{body}");
+    }
+    let response = app
+        .post_json(
+            &format!("/v1/controllers/{controller_id}/control"),
+            &json!({"x": [0.9, 0.0]}),
+        )
+        .await;
+    assert_problem(response, 422).await;
+
+    let response = app
+        .put_json(
+            "/v1/deployments/motor",
+            &json!({"controller_id": controller_id}),
+        )
+        .await;
+    assert_eq!(response.status(), 201);
+    let through: Value = app
+        .post_json(
+            "/v1/deployments/motor/control",
+            &json!({"x": [0.05, -0.01]}),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(through["u"][0], body["us"][1][0]);
+    assert_eq!(through["certified"], true);
+    app.stop().await;
+}

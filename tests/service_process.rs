@@ -1,0 +1,235 @@
+//! The real binary: bind refusal, health check, SIGTERM, backup while
+//! running, and recovery after SIGKILL.
+
+mod service_support;
+
+use std::net::TcpListener;
+use std::path::Path;
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+use serde_json::{Value, json};
+use service_support::{example, is_terminal, wait_for_job};
+
+const BIN: &str = env!("CARGO_BIN_EXE_cbc-transfer");
+
+fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+struct Server {
+    child: Child,
+    base: String,
+}
+
+fn start(db: &Path, port: u16) -> Server {
+    let child = Command::new(BIN)
+        .arg("serve")
+        .env("CBC_TRANSFER_BIND", format!("127.0.0.1:{port}"))
+        .env("CBC_TRANSFER_DB", db)
+        .env("CBC_TRANSFER_THREADS", "2")
+        .env("CBC_TRANSFER_SHUTDOWN_TIMEOUT_S", "10")
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("the binary starts");
+    let base = format!("http://127.0.0.1:{port}");
+    let started = Instant::now();
+    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+        assert!(
+            started.elapsed() < Duration::from_secs(30),
+            "the server did not start listening"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    Server { child, base }
+}
+
+impl Server {
+    fn signal(&self, signal: &str) {
+        let status = Command::new("kill")
+            .arg(format!("-{signal}"))
+            .arg(self.child.id().to_string())
+            .status()
+            .unwrap();
+        assert!(status.success());
+    }
+
+    /// Wait for the process to exit (bounded generously; not a timing test).
+    fn wait(mut self) -> std::process::ExitStatus {
+        let started = Instant::now();
+        loop {
+            if let Some(status) = self.child.try_wait().unwrap() {
+                return status;
+            }
+            if started.elapsed() > Duration::from_secs(60) {
+                let _ = self.child.kill();
+                panic!("the server did not exit");
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+}
+
+fn run(args: &[&str], envs: &[(&str, &str)]) -> Output {
+    let mut command = Command::new(BIN);
+    command.args(args);
+    for (k, v) in envs {
+        command.env(k, v);
+    }
+    command.output().expect("the binary runs")
+}
+
+async fn submit(client: &reqwest::Client, base: &str, doc: &Value) -> String {
+    let response = client
+        .post(format!("{base}/v1/jobs"))
+        .json(doc)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), 202);
+    response.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string()
+}
+
+#[test]
+fn refuses_a_public_address_without_a_token() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("db.sqlite");
+    let output = run(
+        &["serve"],
+        &[
+            ("CBC_TRANSFER_BIND", "0.0.0.0:0"),
+            ("CBC_TRANSFER_DB", db.to_str().unwrap()),
+        ],
+    );
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("refusing to listen"), "{stderr}");
+}
+
+#[tokio::test]
+async fn healthcheck_sigterm_and_backup_while_running() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("nested/dir/db.sqlite");
+    let port = free_port();
+    let server = start(&db, port);
+    let client = reqwest::Client::new();
+
+    let url = format!("{}/healthz", server.base);
+    let output = run(&["healthcheck", "--url", &url], &[]);
+    assert!(output.status.success(), "{output:?}");
+
+    let mut doc = example("dc-motor");
+    doc["name"] = json!("backed up");
+    let id = submit(&client, &server.base, &doc).await;
+
+    // Back up while the server runs (and maybe trains).
+    let copy = dir.path().join("backup/copy.sqlite");
+    let output = run(
+        &[
+            "backup",
+            copy.to_str().unwrap(),
+            "--db",
+            db.to_str().unwrap(),
+        ],
+        &[],
+    );
+    assert!(output.status.success(), "{output:?}");
+    // A second backup to the same path is refused rather than overwriting.
+    let output = run(
+        &[
+            "backup",
+            copy.to_str().unwrap(),
+            "--db",
+            db.to_str().unwrap(),
+        ],
+        &[],
+    );
+    assert!(!output.status.success());
+
+    server.signal("TERM");
+    let status = server.wait();
+    assert!(
+        status.success(),
+        "SIGTERM ends the server cleanly: {status:?}"
+    );
+    let output = run(&["healthcheck", "--url", &url], &[]);
+    assert!(
+        !output.status.success(),
+        "nothing answers after the shutdown"
+    );
+
+    // Restore: the copy is a complete database.
+    let restored = dir.path().join("restored.sqlite");
+    std::fs::copy(&copy, &restored).unwrap();
+    let port = free_port();
+    let server = start(&restored, port);
+    let response = client
+        .get(format!("{}/v1/jobs/{id}", server.base))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), 200);
+    let job: Value = response.json().await.unwrap();
+    assert_eq!(job["name"], "backed up");
+    server.signal("TERM");
+    assert!(server.wait().success());
+}
+
+/// SIGKILL in the middle of training; the next start takes the job up again
+/// and it ends with a certificate. Needs the real engine.
+#[tokio::test]
+async fn a_killed_server_finishes_its_job_after_restart() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("db.sqlite");
+    let client = reqwest::Client::new();
+    let server = start(&db, free_port());
+    let mut doc = example("dc-motor");
+    // A long first stretch of training, so the kill lands inside it.
+    doc["training"] = json!({ "check_every": 3000, "max_iterations": 6000 });
+    let id = submit(&client, &server.base, &doc).await;
+    wait_for_job(&client, &server.base, &id, Duration::from_secs(120), |s| {
+        s == "running"
+    })
+    .await;
+    server.signal("KILL");
+    let status = server.wait();
+    assert!(!status.success());
+
+    let server = start(&db, free_port());
+    let job = wait_for_job(
+        &client,
+        &server.base,
+        &id,
+        Duration::from_secs(300),
+        is_terminal,
+    )
+    .await;
+    assert!(
+        job["status"] == "certified" || job["status"] == "not_certified",
+        "{job}"
+    );
+    assert_eq!(job["attempts"], 2, "{job}");
+    let controller_id = job["controller_id"].as_str().unwrap();
+    let response = client
+        .get(format!(
+            "{}/v1/controllers/{controller_id}/certificate",
+            server.base
+        ))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), 200);
+    let certificate: Value = response.json().await.unwrap();
+    assert!(certificate["verdict"].is_string());
+    server.signal("TERM");
+    assert!(server.wait().success());
+}
