@@ -688,7 +688,7 @@ pub async fn backup(database: &Path, target: &Path) -> Result<(), ServiceError> 
     Ok(())
 }
 
-/// Map row-level failures to the service error (a helper for handlers).
+/// The 404 of a missing row.
 pub fn not_found(what: &'static str, id: &str) -> ServiceError {
     ServiceError::NotFound {
         what,
