@@ -1,8 +1,10 @@
 //! The `cbc-transfer` command line: `check`, `run` and `verify` on job
-//! documents; `serve` (the default) runs the HTTP service.
+//! documents; `serve` (the default) runs the HTTP service, `healthcheck`
+//! probes it and `backup` copies its database.
 
 use std::process::ExitCode;
 
+use cbc_transfer::service::cli::{self as service, BackupArgs, HealthcheckArgs, ServeArgs};
 use clap::{Parser, Subcommand};
 
 mod cli;
@@ -26,6 +28,29 @@ enum Command {
     Run(cli::RunArgs),
     /// Recompute a certificate from scratch and compare it with a stored one.
     Verify(cli::VerifyArgs),
+    /// Run the HTTP service (the default).
+    Serve(ServeArgs),
+    /// GET /healthz; exit nonzero unless it answers 2xx.
+    Healthcheck(HealthcheckArgs),
+    /// Copy the live database with VACUUM INTO.
+    Backup(BackupArgs),
+}
+
+/// `cbc-transfer` with no subcommand serves, configured by the environment.
+#[derive(Parser)]
+struct ServeDefaults {
+    #[command(flatten)]
+    args: ServeArgs,
+}
+
+fn exit(result: anyhow::Result<()>) -> ExitCode {
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(error) => {
+            eprintln!("cbc-transfer: {error:#}");
+            ExitCode::FAILURE
+        }
+    }
 }
 
 fn main() -> ExitCode {
@@ -34,9 +59,11 @@ fn main() -> ExitCode {
         Some(Command::Check(a)) => cli::check(a),
         Some(Command::Run(a)) => cli::run(a),
         Some(Command::Verify(a)) => cli::verify(a),
-        None => {
-            eprintln!("cbc-transfer: give a subcommand (see --help)");
-            ExitCode::from(2)
-        }
+        Some(Command::Serve(a)) => exit(service::serve(a)),
+        Some(Command::Healthcheck(a)) => exit(service::healthcheck(a)),
+        Some(Command::Backup(a)) => exit(service::backup(a)),
+        None => exit(service::serve(
+            ServeDefaults::parse_from(["cbc-transfer"]).args,
+        )),
     }
 }
