@@ -141,7 +141,7 @@ pub fn check(args: CheckArgs) -> ExitCode {
             v["provenance"].as_str().unwrap_or("?")
         );
     }
-    let report = source_check::check(&job, &consts, &|_| {});
+    let report = source_check::check(&job, &consts, &|_| {}, &AtomicBool::new(false));
     println!("source certificate (eta = {}):", job.spec.barrier.eta);
     print_condition("(1) B <= -eta on X0", &report.initial);
     print_condition("(2) B > eta on Xu", &report.unsafe_);
@@ -380,7 +380,7 @@ pub fn verify(args: VerifyArgs) -> ExitCode {
             return ExitCode::from(INVALID);
         }
     };
-    let source = source_check::check(&job, &consts, &|_| {});
+    let source = source_check::check(&job, &consts, &|_| {}, &AtomicBool::new(false));
     if let Some(why) = source.failure() {
         eprintln!("error: the source certificate does not hold: {why}");
         return ExitCode::from(INVALID);

@@ -14,7 +14,7 @@
 //! accepted (`L_B·δ < η`) or a failure, and the certified bound is
 //! `L_B · max δ` over the leaves.
 
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 use rayon::prelude::*;
 
@@ -28,13 +28,16 @@ use crate::engine::model::Region;
 use crate::engine::quadratic;
 use crate::engine::sets::BoxN;
 use crate::engine::source_check::{POINT_SLACK, barrier_lower_near, sublevel_inside};
-use crate::engine::system::{Barrier, children};
+use crate::engine::system::Barrier;
 
 /// Boxes evaluated together in one batched enclosure.
 const BATCH: usize = 64;
 /// Blocks above cell level are accepted only with this fraction of η to
 /// spare, so that the reported bound is not pressed against η by coarse boxes.
 const BLOCK_ACCEPT: f64 = 0.5;
+/// Cells and sub-cells that may still be refined are accepted with this
+/// fraction of η; only at the refinement limit does anything below η pass.
+const CELL_ACCEPT: f64 = 0.9;
 
 /// One box to evaluate: a block of cells (`depth = 0`) or a sub-cell.
 #[derive(Debug, Clone)]
@@ -43,6 +46,29 @@ struct Task {
     hi_idx: Vec<u64>,
     /// Geometric sub-box below cell size, with its refinement depth.
     sub: Option<(BoxN, u32)>,
+}
+
+/// Splits one local pass may make. A network that cannot be certified would
+/// otherwise be refined to the depth limit everywhere; past the budget,
+/// failing boxes are reported as they are.
+const SPLIT_BUDGET: u64 = 4_000_000;
+
+/// The shared state of one local pass.
+struct Pass<'p> {
+    /// Set at the first failure when the pass only needs a yes or no.
+    stop: Option<&'p AtomicBool>,
+    cancel: &'p AtomicBool,
+    splits: &'p AtomicU64,
+    budget: u64,
+}
+
+/// The local bound of one box, and the dimension whose half-width
+/// contributes most to the worst row (where a bisection helps most).
+#[derive(Debug, Clone, Copy)]
+struct BoxEval {
+    delta: f64,
+    next_ok: bool,
+    split: usize,
 }
 
 /// What the local pass found.
@@ -56,6 +82,8 @@ pub struct LocalResult {
     pub refined: u64,
     pub boxes: u64,
     pub aborted: bool,
+    /// The split budget ran out, so some failures were not refined further.
+    pub budget_exhausted: bool,
 }
 
 impl LocalResult {
@@ -73,6 +101,7 @@ impl LocalResult {
         self.refined += o.refined;
         self.boxes += o.boxes;
         self.aborted |= o.aborted;
+        self.budget_exhausted |= o.budget_exhausted;
         self
     }
 }
@@ -94,7 +123,9 @@ pub struct Certifier<'a> {
     /// Next states need a per-box check (they are implied for invariance
     /// with the ellipsoid inside `X`).
     check_next: bool,
-    max_depth: u32,
+    /// Bisections allowed below a cell: `max_depth · n`, the resolution of
+    /// `max_depth` rounds of splitting every dimension.
+    max_bisections: u32,
     /// Index ranges of the cells that can be relevant (the cells meeting the
     /// bounding box of `{B ≤ 0}` for a quadratic barrier); sampling draws here.
     sample_lo: Vec<u64>,
@@ -123,6 +154,16 @@ impl Scratch {
             grad: Vec::new(),
         }
     }
+}
+
+/// Split a box in two halves along dimension `j`.
+fn bisect_at(b: &BoxN, j: usize) -> (BoxN, BoxN) {
+    let m = 0.5 * b.lo[j] + 0.5 * b.hi[j];
+    let mut lo = b.clone();
+    let mut hi = b.clone();
+    lo.hi[j] = m;
+    hi.lo[j] = m;
+    (lo, hi)
 }
 
 impl<'a> Certifier<'a> {
@@ -157,7 +198,7 @@ impl<'a> Certifier<'a> {
             grid,
             l_b: consts.l_b(invariance),
             check_next: !(invariance && quad_inside),
-            max_depth: job.spec.certification.max_depth,
+            max_bisections: job.spec.certification.max_depth * job.n as u32,
         }
     }
 
@@ -276,7 +317,7 @@ impl<'a> Certifier<'a> {
 
     /// The mean-value bound `δ` of a batch of boxes (and whether their next
     /// states are enclosed in `X`, when that must be checked).
-    fn evaluate(&self, khat: &Mlp, boxes: &[BoxN], s: &mut Scratch) -> Vec<(f64, bool)> {
+    fn evaluate(&self, khat: &Mlp, boxes: &[BoxN], s: &mut Scratch) -> Vec<BoxEval> {
         let (n, m, mh) = (self.job.n, self.job.m_source, self.job.m_target);
         let model = &self.job.model;
         let batch = boxes.len();
@@ -324,12 +365,17 @@ impl<'a> Certifier<'a> {
                     .enclose_jacobian(&xv, &mut fho, &mut jfh)
                     .is_ok();
             if !ok {
-                out.push((f64::INFINITY, false));
+                out.push(BoxEval {
+                    delta: f64::INFINITY,
+                    next_ok: false,
+                    split: 0,
+                });
                 continue;
             }
             let mut delta: f64 = 0.0;
+            let mut worst_row = vec![0.0; n];
             for r in 0..n {
-                let mut d_abs = Interval::ZERO;
+                let mut contribution = vec![0.0; n];
                 let mut row = 0.0;
                 for j in 0..n {
                     let mut t = jf[r * (n + m) + j] - jfh[r * (n + mh) + j];
@@ -344,17 +390,29 @@ impl<'a> Certifier<'a> {
                         let jkh = Interval::new((mid - rad).next_down(), (mid + rad).next_up());
                         t = t - jfh[r * (n + mh) + n + v] * jkh;
                     }
-                    row += t.mag() * radii[j * batch + b];
-                    d_abs = d_abs.hull(t);
+                    let term = t.mag() * radii[j * batch + b];
+                    row += term;
+                    contribution[j] = term;
                 }
                 // |d_r(x)| ≤ |d_r(x_c)| + Σ_j |J_d|_rj r_j, bounded here with ‖d(x_c)‖.
-                delta = delta.max(d_centre[b] + row * (1.0 + 1e-12));
+                let bound = d_centre[b] + row * (1.0 + 1e-12);
+                if bound > delta {
+                    delta = bound;
+                    worst_row.copy_from_slice(&contribution);
+                }
             }
             let next_ok = !self.check_next
                 || (0..n).all(|j| {
                     fho[j].lo >= self.job.state.lo[j] && fho[j].hi <= self.job.state.hi[j]
                 });
-            out.push((delta, next_ok));
+            let split = (0..n)
+                .max_by(|a, b| worst_row[*a].total_cmp(&worst_row[*b]))
+                .unwrap_or(0);
+            out.push(BoxEval {
+                delta,
+                next_ok,
+                split,
+            });
         }
         s.centres = centres;
         s.radii = radii;
@@ -397,13 +455,8 @@ impl<'a> Certifier<'a> {
 
     /// Run the local bound depth-first from the given tasks. With `stop`,
     /// any failure aborts the whole pass early (used during training).
-    fn run_tasks(
-        &self,
-        khat: &Mlp,
-        tasks: Vec<Task>,
-        stop: Option<&AtomicBool>,
-        cancel: &AtomicBool,
-    ) -> LocalResult {
+    fn run_tasks(&self, khat: &Mlp, tasks: Vec<Task>, pass: &Pass) -> LocalResult {
+        let (stop, cancel) = (pass.stop, pass.cancel);
         let mut res = LocalResult::default();
         let mut s = Scratch::new();
         let mut stack = tasks;
@@ -414,6 +467,17 @@ impl<'a> Certifier<'a> {
             if cancel.load(Ordering::Relaxed) || stop.is_some_and(|s| s.load(Ordering::Relaxed)) {
                 res.aborted = true;
                 break;
+            }
+            // A deeply refined cell must not pin one core: hand half of a
+            // large stack to rayon, which runs it here unless a core is idle.
+            if stack.len() >= 4 * BATCH {
+                let half = stack.split_off(stack.len() / 2);
+                let rest = std::mem::take(&mut stack);
+                let (a, b) = rayon::join(
+                    || self.run_tasks(khat, half, pass),
+                    || self.run_tasks(khat, rest, pass),
+                );
+                return res.merge(a).merge(b);
             }
             let take = stack.len().min(BATCH);
             let batch: Vec<Task> = stack.split_off(stack.len() - take);
@@ -433,31 +497,43 @@ impl<'a> Certifier<'a> {
             }
             res.boxes += boxes.len() as u64;
             let evals = self.evaluate(khat, &boxes, &mut s);
-            for ((t, b), (delta, next_ok)) in kept.into_iter().zip(boxes).zip(evals) {
+            for ((t, b), ev) in kept.into_iter().zip(boxes).zip(evals) {
+                let (delta, next_ok) = (ev.delta, ev.next_ok);
                 let is_block = t.sub.is_none() && t.lo_idx != t.hi_idx;
                 let bound = l_b * delta;
-                let accept = next_ok
-                    && if is_block {
-                        bound < BLOCK_ACCEPT * eta
-                    } else {
-                        bound < eta
-                    };
+                let depth = t.sub.as_ref().map(|(_, d)| *d).unwrap_or(0);
+                let headroom = if is_block {
+                    BLOCK_ACCEPT
+                } else if depth < self.max_bisections {
+                    CELL_ACCEPT
+                } else {
+                    1.0
+                };
+                let accept = next_ok && bound < headroom * eta;
                 if accept {
                     res.max_delta = res.max_delta.max(delta);
                     continue;
                 }
-                if is_block {
+                // Past the split budget a failing box is a failed leaf as it
+                // is: its δ still bounds ‖d‖ on it, so the bound stays sound.
+                let may_split = pass.splits.fetch_add(1, Ordering::Relaxed) < pass.budget;
+                if !may_split {
+                    res.budget_exhausted = true;
+                }
+                if is_block && may_split {
                     stack.extend(self.split_block(&t));
                     continue;
                 }
-                let depth = t.sub.as_ref().map(|(_, d)| *d).unwrap_or(0);
-                if depth < self.max_depth {
+                if !is_block && may_split && depth < self.max_bisections {
                     res.refined += 1;
-                    stack.extend(children(&b).map(|c| Task {
-                        lo_idx: t.lo_idx.clone(),
-                        hi_idx: t.hi_idx.clone(),
-                        sub: Some((c, depth + 1)),
-                    }));
+                    let (lo, hi) = bisect_at(&b, ev.split);
+                    for c in [lo, hi] {
+                        stack.push(Task {
+                            lo_idx: t.lo_idx.clone(),
+                            hi_idx: t.hi_idx.clone(),
+                            sub: Some((c, depth + 1)),
+                        });
+                    }
                     continue;
                 }
                 res.failed += 1;
@@ -514,17 +590,32 @@ impl<'a> Certifier<'a> {
         cancel: &AtomicBool,
     ) -> LocalResult {
         let stop = AtomicBool::new(false);
-        let stop = stop_at_failure.then_some(&stop);
+        let splits = AtomicU64::new(0);
+        let pass = Pass {
+            stop: stop_at_failure.then_some(&stop),
+            cancel,
+            splits: &splits,
+            budget: SPLIT_BUDGET,
+        };
+        // Tasks start with many blocks so that batches of boxes stay full.
         self.top_blocks()
-            .into_par_iter()
-            .with_min_len(4)
-            .map(|t| self.run_tasks(khat, vec![t], stop, cancel))
+            .par_chunks(4 * BATCH)
+            .map(|chunk| self.run_tasks(khat, chunk.to_vec(), &pass))
             .reduce(LocalResult::default, LocalResult::merge)
     }
 
     /// The local bound on a sample of cells (indices of the ε grid).
+    /// Stops at the first failed leaf (the answer is then "does not pass").
     pub fn local_on_cells(&self, khat: &Mlp, cells: &[u64], cancel: &AtomicBool) -> LocalResult {
         let n = self.job.n;
+        let stop = AtomicBool::new(false);
+        let splits = AtomicU64::new(0);
+        let pass = Pass {
+            stop: Some(&stop),
+            cancel,
+            splits: &splits,
+            budget: SPLIT_BUDGET,
+        };
         cells
             .par_chunks(BATCH)
             .map(|chunk| {
@@ -540,7 +631,7 @@ impl<'a> Certifier<'a> {
                         }
                     })
                     .collect();
-                self.run_tasks(khat, tasks, None, cancel)
+                self.run_tasks(khat, tasks, &pass)
             })
             .reduce(LocalResult::default, LocalResult::merge)
     }

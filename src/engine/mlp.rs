@@ -48,9 +48,32 @@ pub struct Layer {
     pub cols: usize,
     pub w: Vec<f64>,
     pub b: Vec<f64>,
+    /// `|W|`, `|W|` row sums and column sums, kept for the interval passes.
+    abs_w: Vec<f64>,
+    row_sums: Vec<f64>,
+    col_sums: Vec<f64>,
 }
 
 impl Layer {
+    pub fn new(rows: usize, cols: usize, w: Vec<f64>, b: Vec<f64>) -> Layer {
+        let abs_w: Vec<f64> = w.iter().map(|v| v.abs()).collect();
+        let row_sums = (0..rows)
+            .map(|r| abs_w[r * cols..(r + 1) * cols].iter().sum())
+            .collect();
+        let col_sums = (0..cols)
+            .map(|c| (0..rows).map(|r| abs_w[r * cols + c]).sum())
+            .collect();
+        Layer {
+            rows,
+            cols,
+            w,
+            b,
+            abs_w,
+            row_sums,
+            col_sums,
+        }
+    }
+
     pub fn row(&self, r: usize) -> &[f64] {
         &self.w[r * self.cols..(r + 1) * self.cols]
     }
@@ -158,11 +181,13 @@ impl Mlp {
         let layers = weights
             .layers
             .iter()
-            .map(|l| Layer {
-                rows: l.weights.len(),
-                cols: l.weights[0].len(),
-                w: l.weights.iter().flatten().copied().collect(),
-                b: l.biases.clone(),
+            .map(|l| {
+                Layer::new(
+                    l.weights.len(),
+                    l.weights[0].len(),
+                    l.weights.iter().flatten().copied().collect(),
+                    l.biases.clone(),
+                )
             })
             .collect();
         let (lower, upper) = match weights.output_bounds.as_ref().or(clamp) {
@@ -402,12 +427,11 @@ impl Mlp {
                 1.0,
                 &mut ws.zmid,
             );
-            let abs_w: Vec<f64> = layer.w.iter().map(|v| v.abs()).collect();
             dgemm(
                 rows,
                 cols,
                 batch,
-                &abs_w,
+                &layer.abs_w,
                 (cols as isize, 1),
                 &ws.rad,
                 (batch as isize, 1),
@@ -424,7 +448,7 @@ impl Mlp {
                 ws.out_hi.resize(m * batch, 0.0);
             }
             for r in 0..rows {
-                let row_sum: f64 = abs_w[r * cols..(r + 1) * cols].iter().sum();
+                let row_sum = layer.row_sums[r];
                 for b in 0..batch {
                     let i = r * batch + b;
                     let err = g * (row_sum * ws.colmax[b] + layer.b[r].abs() + ws.zrad[i]);
@@ -519,22 +543,19 @@ impl Mlp {
                 0.0,
                 &mut ws.gmid2,
             );
-            let abs_w: Vec<f64> = layer.w.iter().map(|v| v.abs()).collect();
             dgemm(
                 k,
                 rows,
                 cols,
                 &ws.grad,
                 (rows as isize, 1),
-                &abs_w,
+                &layer.abs_w,
                 (cols as isize, 1),
                 0.0,
                 &mut ws.grad2,
             );
             let g = gamma(rows);
-            let col_sums: Vec<f64> = (0..cols)
-                .map(|c| (0..rows).map(|r| abs_w[r * cols + c]).sum())
-                .collect();
+            let col_sums = &layer.col_sums;
             for q in 0..k {
                 let gmax = ws.gmid[q * rows..(q + 1) * rows]
                     .iter()
@@ -638,18 +659,8 @@ mod tests {
     fn largest_weight_product_is_not_a_lipschitz_bound() {
         let mlp = Mlp {
             layers: vec![
-                Layer {
-                    rows: 2,
-                    cols: 2,
-                    w: vec![1.0, 1.0, 1.0, 1.0],
-                    b: vec![0.0, 0.0],
-                },
-                Layer {
-                    rows: 1,
-                    cols: 2,
-                    w: vec![1.0, 1.0],
-                    b: vec![0.0],
-                },
+                Layer::new(2, 2, vec![1.0, 1.0, 1.0, 1.0], vec![0.0, 0.0]),
+                Layer::new(1, 2, vec![1.0, 1.0], vec![0.0]),
             ],
             lower: vec![f64::NEG_INFINITY],
             upper: vec![f64::INFINITY],

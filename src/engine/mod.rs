@@ -130,9 +130,17 @@ pub fn transfer(job: &Job, run: &RunControl) -> Result<Outcome, EngineError> {
     };
     report(Phase::SourceCheck, Some(0.0));
     let consts = constants::compute(job).map_err(EngineError::Invalid)?;
-    let source = source_check::check(job, &consts, &|f| report(Phase::SourceCheck, Some(f)));
+    let source = source_check::check(
+        job,
+        &consts,
+        &|f| report(Phase::SourceCheck, Some(f)),
+        run.cancel,
+    );
+    if run.cancel.load(std::sync::atomic::Ordering::Relaxed) {
+        return Ok(Outcome::Cancelled);
+    }
     if let Some(why) = source.failure() {
         return Err(EngineError::SourceCheckFailed(why));
     }
-    train::Trainer::new(job, &consts, &source).run(run)
+    train::Trainer::new(job, &consts, &source).run(run, started)
 }

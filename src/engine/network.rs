@@ -276,7 +276,7 @@ impl Network {
                     b[r] = b[r] * s + self.out_center[r] as f64;
                 }
             }
-            out.push(Layer { rows, cols, w, b });
+            out.push(Layer::new(rows, cols, w, b));
         }
         Mlp {
             layers: out,

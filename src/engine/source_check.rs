@@ -3,6 +3,8 @@
 //! and that next states of `R` stay in `X`. Exact where a quadratic barrier
 //! and a linear closed loop allow, otherwise on a sound grid.
 
+use std::sync::atomic::{AtomicBool, Ordering};
+
 use serde::Serialize;
 
 use crate::engine::constants::{Constants, sup_bound};
@@ -209,7 +211,14 @@ pub fn sublevel_inside(q: &Quadratic, x: &BoxN) -> bool {
 }
 
 /// Check (1), (2), (3) and next states; `progress` receives the fraction done.
-pub fn check(job: &Job, k: &Constants, progress: &(dyn Fn(f64) + Sync)) -> SourceReport {
+/// A cancelled check returns early with an incomplete report; callers test
+/// the flag before they use it.
+pub fn check(
+    job: &Job,
+    k: &Constants,
+    progress: &(dyn Fn(f64) + Sync),
+    cancel: &AtomicBool,
+) -> SourceReport {
     let model = &job.model;
     let eta = job.spec.barrier.eta;
 
@@ -283,7 +292,7 @@ pub fn check(job: &Job, k: &Constants, progress: &(dyn Fn(f64) + Sync)) -> Sourc
             None,
         ),
         None => {
-            let (r, ok) = grid_condition(job, k, progress);
+            let (r, ok) = grid_condition(job, k, progress, cancel);
             (r, Some(ok))
         }
     };
@@ -322,6 +331,7 @@ fn grid_condition(
     job: &Job,
     k: &Constants,
     progress: &(dyn Fn(f64) + Sync),
+    cancel: &AtomicBool,
 ) -> (ConditionReport, bool) {
     let model = &job.model;
     let eta = job.spec.barrier.eta;
@@ -354,6 +364,9 @@ fn grid_condition(
         let mut fx = vec![0.0; n];
         let mut g = vec![0.0; n];
         let len = range.end - range.start;
+        if cancel.load(Ordering::Relaxed) {
+            return acc;
+        }
         for cell in range {
             grid.center(cell, &mut c);
             let b_here = model.barrier.value(&c);
@@ -381,7 +394,7 @@ fn grid_condition(
                 acc.next_bad += 1;
             }
         }
-        let d = done.fetch_add(len, std::sync::atomic::Ordering::Relaxed) + len;
+        let d = done.fetch_add(len, Ordering::Relaxed) + len;
         if cell_chunk_boundary(d) {
             progress(d as f64 / total as f64);
         }

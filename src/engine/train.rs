@@ -152,7 +152,16 @@ impl<'a> Trainer<'a> {
         let e_sample = self.cert.e_on_cells(mlp, &cells);
         let method = self.job.spec.certification.method;
         let sample_bound = match method {
-            MethodSpec::Local => l_b * self.cert.local_on_cells(mlp, &cells, cancel).max_delta,
+            MethodSpec::Local => {
+                let sample = self.cert.local_on_cells(mlp, &cells, cancel);
+                let bound = l_b * sample.max_delta;
+                // An aborted sample failed somewhere: it is at least η.
+                if sample.failed > 0 {
+                    bound.max(eta)
+                } else {
+                    bound
+                }
+            }
             _ => {
                 let (paper, mismatch, _) = self.cert.global_bounds(mlp, e_sample);
                 if method == MethodSpec::Paper {
@@ -268,8 +277,14 @@ impl<'a> Trainer<'a> {
             ))
         } else if method == MethodSpec::Local && local.failed > 0 {
             Some(format!(
-                "{} box(es) at the refinement limit (max_depth {}) have L_B·δ >= eta",
-                local.failed, job.spec.certification.max_depth
+                "{} box(es) have L_B·δ >= eta at the refinement limit (max_depth {}){}",
+                local.failed,
+                job.spec.certification.max_depth,
+                if local.budget_exhausted {
+                    " or after the split budget ran out"
+                } else {
+                    ""
+                }
             ))
         } else if local.aborted {
             Some("the local pass was cancelled".into())
@@ -329,8 +344,30 @@ impl<'a> Trainer<'a> {
         }
     }
 
+    /// Training throughput: run `iterations` plain steps (no certificate
+    /// checks) from a fresh network and return the iterations per second.
+    pub fn training_rate(&self, iterations: u64) -> f64 {
+        let t = &self.job.spec.training;
+        let mut net = Network::new(&self.job.state, &self.job.target_input, &self.job.spec.network.hidden, t.seed);
+        let mut adam = Adam::new(net.params.len(), t.learning_rate);
+        let mut rng = ChaCha8Rng::seed_from_u64(t.seed);
+        let mut bt = Batch::new(self.job.n, self.job.m_target, t.batch_size);
+        let started = Instant::now();
+        for _ in 0..iterations {
+            self.loss_and_grad(&net, &mut rng, &mut bt, t.batch_size);
+            adam.step(&mut net.params, &bt.ws.grad);
+        }
+        iterations as f64 / started.elapsed().as_secs_f64()
+    }
+
+    pub fn certifier(&self) -> &Certifier<'a> {
+        &self.cert
+    }
+
     /// Train until certified, out of budget, or cancelled.
-    pub fn run(&self, run: &RunControl) -> Result<Outcome, EngineError> {
+    /// `started` is when the transfer began: progress times include the
+    /// source check (and, after a resume, the time of earlier attempts).
+    pub fn run(&self, run: &RunControl, started: Instant) -> Result<Outcome, EngineError> {
         let job = self.job;
         let t = &job.spec.training;
         let eta = job.spec.barrier.eta;
@@ -360,7 +397,6 @@ impl<'a> Trainer<'a> {
                 rng = ChaCha8Rng::from_seed(seed);
             }
         }
-        let started = Instant::now();
         let elapsed = || elapsed0 + started.elapsed().as_secs_f64();
         let mut bt = Batch::new(job.n, job.m_target, t.batch_size);
         let mut last_loss = None;
@@ -368,8 +404,24 @@ impl<'a> Trainer<'a> {
         let mut certified_at = None;
         let mut certified_passes = None;
         let mut stop_reason = "iteration budget spent";
+        let checkpoint =
+            |net: &Network, adam: &Adam, iteration, best: &Option<BestSoFar>, seed: [u8; 32]| {
+                (run.on_checkpoint)(&Checkpoint {
+                    iteration,
+                    params: net.params.clone(),
+                    adam_m: adam.m.clone(),
+                    adam_v: adam.v.clone(),
+                    rng_state: seed.to_vec(),
+                    best: best.clone(),
+                    elapsed_s: elapsed(),
+                })
+            };
         while iteration < t.max_iterations {
             if run.cancel.load(Ordering::Relaxed) {
+                // A cancel may be a shutdown that will resume: keep the work.
+                let mut seed = [0u8; 32];
+                rng.fill(&mut seed);
+                checkpoint(&net, &adam, iteration, &best, seed);
                 return Ok(Outcome::Cancelled);
             }
             if elapsed() > t.time_limit_s {
@@ -423,15 +475,7 @@ impl<'a> Trainer<'a> {
                 let mut seed = [0u8; 32];
                 rng.fill(&mut seed);
                 rng = ChaCha8Rng::from_seed(seed);
-                (run.on_checkpoint)(&Checkpoint {
-                    iteration,
-                    params: net.params.clone(),
-                    adam_m: adam.m.clone(),
-                    adam_v: adam.v.clone(),
-                    rng_state: seed.to_vec(),
-                    best: best.clone(),
-                    elapsed_s: elapsed(),
-                });
+                checkpoint(&net, &adam, iteration, &best, seed);
                 if check.certified {
                     certified_at = Some(iteration);
                     certified_passes = check.passes;

@@ -1,0 +1,108 @@
+//! End-to-end and kernel figures of the engine (DESIGN §4), printed as a
+//! table: `cargo bench --bench engine`. Per case study: wall time to the
+//! certificate, training iterations per second, the `E` pass and the local
+//! pass in cells (boxes) per second, and peak RSS. The pendulum is also run
+//! with the paper's 4×200 network. Figures, not assertions: this machine is
+//! shared and noisy.
+
+use std::sync::atomic::AtomicBool;
+use std::time::Instant;
+
+use cbc_transfer::engine::{
+    self, Job, Limits, Mlp, Outcome, RunControl, constants, source_check, train::Trainer,
+};
+
+fn job(case: &str, edit: impl FnOnce(&mut serde_json::Value)) -> Job {
+    let path = format!("{}/examples/{case}.json", env!("CARGO_MANIFEST_DIR"));
+    let mut doc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(path).expect("example")).expect("json");
+    edit(&mut doc);
+    Job::from_json(&doc, &Limits::default()).expect("valid example")
+}
+
+/// Peak resident set size since the last reset, in MiB (Linux).
+fn peak_rss_mib() -> f64 {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    status
+        .lines()
+        .find(|l| l.starts_with("VmHWM:"))
+        .and_then(|l| l.split_whitespace().nth(1))
+        .and_then(|kb| kb.parse::<f64>().ok())
+        .map(|kb| kb / 1024.0)
+        .unwrap_or(f64::NAN)
+}
+
+fn reset_peak_rss() {
+    // Writing 5 to clear_refs resets VmHWM to the current RSS.
+    let _ = std::fs::write("/proc/self/clear_refs", "5");
+}
+
+fn bench(label: &str, job: &Job) {
+    reset_peak_rss();
+    let cancel = AtomicBool::new(false);
+    let control = RunControl {
+        cancel: &cancel,
+        on_progress: &|_| {},
+        on_checkpoint: &|_| {},
+        resume: None,
+    };
+    let started = Instant::now();
+    let outcome = engine::transfer(job, &control).expect("transfer");
+    let wall = started.elapsed().as_secs_f64();
+    let peak = peak_rss_mib();
+    let Outcome::Finished {
+        controller,
+        certificate,
+    } = outcome
+    else {
+        panic!("not cancelled")
+    };
+    let consts = constants::compute(job).expect("constants");
+    let source = source_check::check(job, &consts, &|_| {}, &cancel);
+    let trainer = Trainer::new(job, &consts, &source);
+    let mlp = Mlp::from_weights(&controller, None).expect("weights");
+    let t0 = Instant::now();
+    trainer.certifier().centre_pass(&mlp, &cancel);
+    let e_rate = trainer.certifier().grid.total() as f64 / t0.elapsed().as_secs_f64();
+    let t1 = Instant::now();
+    let local = trainer.certifier().local_pass(&mlp, false, &cancel);
+    let local_s = t1.elapsed().as_secs_f64();
+    let rate = trainer.training_rate(300);
+    println!(
+        "| {label} | {:?} | {wall:.1} | {} | {rate:.0} | {:.2} | {local_s:.2} ({:.0} boxes/s) | {:.3e} | {:.3e} / {:.3e} / {:.3e} | {:.4e} | {} / {} / {} | {peak:.0} |",
+        certificate.verdict,
+        certificate.training["iterations"],
+        e_rate / 1e6,
+        local.boxes as f64 / local_s,
+        certificate.e,
+        certificate.bounds.paper,
+        certificate.bounds.mismatch,
+        certificate.bounds.local.unwrap_or(f64::NAN),
+        certificate.eta,
+        certificate.cells.total,
+        certificate.cells.relevant,
+        certificate.cells.refined,
+    );
+}
+
+fn main() {
+    println!(
+        "machine: {} cores; {}",
+        std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+        std::fs::read_to_string("/proc/cpuinfo")
+            .unwrap_or_default()
+            .lines()
+            .find(|l| l.starts_with("model name"))
+            .unwrap_or("cpu: unknown")
+    );
+    println!(
+        "| case | verdict | wall s | iterations | train it/s | E pass M cells/s | local pass s | E | paper / mismatch / local | eta | cells total / relevant / refined | peak RSS MiB |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
+    bench("dc-motor", &job("dc-motor", |_| {}));
+    bench("pendulum", &job("pendulum", |_| {}));
+    bench("pendulum 4×200", &job("pendulum", |d| {
+        d["network"] = serde_json::json!({"hidden": [200, 200, 200, 200]});
+    }));
+    bench("drone", &job("drone", |_| {}));
+}

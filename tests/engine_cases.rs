@@ -1,0 +1,181 @@
+//! The case studies end to end through the engine, and the checks that make
+//! a "certified" believable: dense sampling of the region (uniform and near
+//! the boundary of `S`) must respect the certified bound and the target
+//! condition; a controller that cannot work must end `not_certified`; a
+//! perturbed network must lose its certificate.
+
+use std::sync::atomic::AtomicBool;
+
+use cbc_transfer::engine::certificate::{Certificate, Verdict};
+use cbc_transfer::engine::system::Barrier;
+use cbc_transfer::engine::{
+    self, Job, Limits, Mlp, MlpWeights, Outcome, RunControl, constants, source_check,
+};
+use rand::{Rng, SeedableRng};
+
+fn job(path: &str, edit: impl FnOnce(&mut serde_json::Value)) -> Job {
+    let text = std::fs::read_to_string(format!("{}/{path}", env!("CARGO_MANIFEST_DIR"))).unwrap();
+    let mut doc: serde_json::Value = serde_json::from_str(&text).unwrap();
+    edit(&mut doc);
+    Job::from_json(&doc, &Limits::default()).unwrap_or_else(|p| panic!("{path}: {p:?}"))
+}
+
+fn transfer(job: &Job) -> (MlpWeights, Certificate) {
+    let cancel = AtomicBool::new(false);
+    let control = RunControl {
+        cancel: &cancel,
+        on_progress: &|_| {},
+        on_checkpoint: &|_| {},
+        resume: None,
+    };
+    match engine::transfer(job, &control).expect("transfer runs") {
+        Outcome::Finished {
+            controller,
+            certificate,
+        } => (controller, *certificate),
+        Outcome::Cancelled => panic!("not cancelled"),
+    }
+}
+
+/// Sample `count` states of `S = {x ∈ X : B(x) ≤ 0}`: half uniformly, half
+/// within the outer 3 % of the ellipsoid (where `S` meets its boundary).
+fn sample_region(job: &Job, count: usize, seed: u64) -> Vec<Vec<f64>> {
+    let Barrier::Quadratic(q) = &job.model.barrier else {
+        panic!("the case studies have quadratic barriers");
+    };
+    let n = job.n;
+    let hull = q.sublevel_hull();
+    let lo: Vec<f64> = (0..n).map(|j| hull.lo[j].max(job.state.lo[j])).collect();
+    let hi: Vec<f64> = (0..n).map(|j| hull.hi[j].min(job.state.hi[j])).collect();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut out = Vec::with_capacity(count);
+    while out.len() < count / 2 {
+        let x: Vec<f64> = (0..n).map(|j| rng.random_range(lo[j]..hi[j])).collect();
+        if q.value(&x) <= 0.0 {
+            out.push(x);
+        }
+    }
+    while out.len() < count {
+        let y: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let mut py = 0.0;
+        for i in 0..n {
+            for j in 0..n {
+                py += y[i] * q.p[(i, j)] * y[j];
+            }
+        }
+        let t = rng.random_range(0.97..1.0) * (q.r / py).sqrt();
+        let x: Vec<f64> = (0..n).map(|j| q.c[j] + t * y[j]).collect();
+        if job.state.contains(&x) && q.value(&x) <= 0.0 {
+            out.push(x);
+        }
+    }
+    out
+}
+
+/// For every sampled state: `L_B·‖d(x)‖ ≤ bound` and the target condition
+/// `B(f̂(x, k̂(x))) − (1−γ)B(x) ≤ 0`.
+fn assert_holds_on_samples(job: &Job, weights: &MlpWeights, cert: &Certificate, count: usize) {
+    let khat = Mlp::from_weights(weights, None).unwrap();
+    let model = &job.model;
+    let (n, m) = (job.n, job.m_source);
+    let l_b = cert.lipschitz["L_B"]["value"].as_f64().unwrap();
+    let gamma = model.condition.gamma;
+    let mut worst: f64 = 0.0;
+    for x in sample_region(job, count, 11) {
+        let mut xu = x.clone();
+        xu.resize(n + m, 0.0);
+        model.controller.eval(&x, &mut xu[n..]);
+        let mut f = vec![0.0; n];
+        model.source.eval(&xu, &mut f);
+        let mut xv = x.clone();
+        xv.extend(khat.eval(&x));
+        let mut fh = vec![0.0; n];
+        model.target.eval(&xv, &mut fh);
+        let d = (0..n).map(|i| (f[i] - fh[i]).abs()).fold(0.0, f64::max);
+        worst = worst.max(l_b * d);
+        assert!(
+            l_b * d <= cert.bound,
+            "at {x:?}: L_B·‖d‖ = {} exceeds the certified bound {}",
+            l_b * d,
+            cert.bound
+        );
+        let condition = model.barrier.value(&fh) - (1.0 - gamma) * model.barrier.value(&x);
+        assert!(
+            condition <= 0.0,
+            "target condition fails at {x:?}: {condition}"
+        );
+        assert!(
+            job.state.contains(&fh),
+            "next state {fh:?} of {x:?} leaves X"
+        );
+    }
+    assert!(worst > 0.0);
+}
+
+fn assert_certified(job: &Job, weights: &MlpWeights, cert: &Certificate) {
+    assert_eq!(cert.verdict, Verdict::Certified, "{cert:#?}");
+    assert!(cert.margin > 0.0 && cert.bound < cert.eta);
+    assert_eq!(cert.controller_sha256, weights.sha256());
+    assert_eq!(cert.job_sha256, job.sha256());
+    assert!(cert.cells.relevant > 0 && cert.cells.relevant < cert.cells.total);
+    assert_holds_on_samples(job, weights, cert, 100_000);
+}
+
+#[test]
+fn dc_motor_certifies_and_the_bound_holds_on_dense_samples() {
+    let job = job("examples/dc-motor.json", |_| {});
+    let (w, cert) = transfer(&job);
+    assert_certified(&job, &w, &cert);
+    // the paper's global bound certifies the motor too (cases/README.md).
+    assert!(cert.bounds.paper < cert.eta);
+}
+
+#[test]
+fn pendulum_certifies_with_the_local_bound_only() {
+    let job = job("examples/pendulum.json", |_| {});
+    let (w, cert) = transfer(&job);
+    assert_certified(&job, &w, &cert);
+    assert!(cert.bounds.paper > cert.eta && cert.bounds.mismatch > cert.eta);
+}
+
+#[test]
+fn drone_certifies_at_the_papers_eps() {
+    let job = job("examples/drone.json", |d| {
+        d["training"] = serde_json::json!({"check_every": 5000});
+    });
+    let (w, cert) = transfer(&job);
+    assert_certified(&job, &w, &cert);
+}
+
+#[test]
+fn a_too_heavy_pendulum_ends_not_certified_with_its_worst_cell() {
+    let job = job("examples/pendulum-too-heavy.json", |d| {
+        d["training"] = serde_json::json!({"max_iterations": 1000, "check_every": 500});
+    });
+    let (_, cert) = transfer(&job);
+    assert_eq!(cert.verdict, Verdict::NotCertified);
+    assert!(cert.margin < 0.0, "margin {}", cert.margin);
+    let worst = cert.worst_cell.as_ref().expect("a worst cell is reported");
+    assert!(cert.eta <= cert.lipschitz["L_B"]["value"].as_f64().unwrap() * worst.delta);
+    assert!(cert.reason.is_some());
+}
+
+#[test]
+fn a_perturbed_network_loses_its_certificate() {
+    let job = job("examples/pendulum.json", |_| {});
+    let (mut w, cert) = transfer(&job);
+    assert_eq!(cert.verdict, Verdict::Certified);
+    let last = w.layers.last_mut().unwrap();
+    last.biases[0] += 0.1;
+    let mlp = Mlp::from_weights(&w, None).unwrap();
+    let consts = constants::compute(&job).unwrap();
+    let cancel = AtomicBool::new(false);
+    let source = source_check::check(&job, &consts, &|_| {}, &cancel);
+    let again = engine::train::Trainer::new(&job, &consts, &source).certificate(
+        &mlp,
+        serde_json::Value::Null,
+        &cancel,
+    );
+    assert_eq!(again.verdict, Verdict::NotCertified, "{again:#?}");
+    assert_ne!(again.controller_sha256, cert.controller_sha256);
+}
