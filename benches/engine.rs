@@ -88,7 +88,9 @@ fn bench(label: &str, job: &Job) {
 fn main() {
     println!(
         "machine: {} cores; {}",
-        std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1),
         std::fs::read_to_string("/proc/cpuinfo")
             .unwrap_or_default()
             .lines()
@@ -101,8 +103,11 @@ fn main() {
     println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
     bench("dc-motor", &job("dc-motor", |_| {}));
     bench("pendulum", &job("pendulum", |_| {}));
-    bench("pendulum 4×200", &job("pendulum", |d| {
-        d["network"] = serde_json::json!({"hidden": [200, 200, 200, 200]});
-    }));
+    bench(
+        "pendulum 4×200",
+        &job("pendulum", |d| {
+            d["network"] = serde_json::json!({"hidden": [200, 200, 200, 200]});
+        }),
+    );
     bench("drone", &job("drone", |_| {}));
 }

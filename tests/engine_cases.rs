@@ -160,6 +160,53 @@ fn a_too_heavy_pendulum_ends_not_certified_with_its_worst_cell() {
     assert!(cert.reason.is_some());
 }
 
+/// The core of the local bound: on random boxes of many sizes, `‖d(x)‖` at
+/// random points of the box never exceeds the box's `δ`.
+#[test]
+fn the_local_bound_of_a_box_holds_at_its_points() {
+    let job = job("examples/pendulum.json", |d| {
+        d["training"] = serde_json::json!({"max_iterations": 300, "check_every": 300});
+    });
+    let (w, _) = transfer(&job);
+    let khat = Mlp::from_weights(&w, None).unwrap();
+    let consts = constants::compute(&job).unwrap();
+    let cancel = AtomicBool::new(false);
+    let source = source_check::check(&job, &consts, &|_| {}, &cancel);
+    let trainer = engine::train::Trainer::new(&job, &consts, &source);
+    let cert = trainer.certifier();
+    let model = &job.model;
+    let n = job.n;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let mut checked = 0;
+    for _ in 0..400 {
+        let half = 10f64.powf(rng.random_range(-3.5..-1.0));
+        let c: Vec<f64> = (0..n).map(|_| rng.random_range(-0.5..0.5)).collect();
+        let b = cbc_transfer::engine::sets::BoxN::new(
+            c.iter().map(|v| v - half).collect(),
+            c.iter().map(|v| v + half).collect(),
+        );
+        let delta = cert.box_bound(&khat, &b);
+        for _ in 0..200 {
+            let x: Vec<f64> = (0..n)
+                .map(|j| rng.random_range(b.lo[j]..=b.hi[j]))
+                .collect();
+            let mut xu = x.clone();
+            xu.push(0.0);
+            model.controller.eval(&x, &mut xu[n..]);
+            let mut f = vec![0.0; n];
+            model.source.eval(&xu, &mut f);
+            let mut xv = x.clone();
+            xv.extend(khat.eval(&x));
+            let mut fh = vec![0.0; n];
+            model.target.eval(&xv, &mut fh);
+            let d = (0..n).map(|i| (f[i] - fh[i]).abs()).fold(0.0, f64::max);
+            assert!(d <= delta, "‖d({x:?})‖ = {d} > δ = {delta} of {b:?}");
+            checked += 1;
+        }
+    }
+    assert_eq!(checked, 80_000);
+}
+
 #[test]
 fn a_perturbed_network_loses_its_certificate() {
     let job = job("examples/pendulum.json", |_| {});

@@ -419,6 +419,11 @@ impl<'a> Certifier<'a> {
         out
     }
 
+    /// The local bound `δ` of one box: `‖d(x)‖ ≤ δ` for every `x` in it.
+    pub fn box_bound(&self, khat: &Mlp, b: &BoxN) -> f64 {
+        self.evaluate(khat, std::slice::from_ref(b), &mut Scratch::new())[0].delta
+    }
+
     fn task_box(&self, t: &Task) -> BoxN {
         match &t.sub {
             Some((b, _)) => b.clone(),

@@ -348,7 +348,12 @@ impl<'a> Trainer<'a> {
     /// checks) from a fresh network and return the iterations per second.
     pub fn training_rate(&self, iterations: u64) -> f64 {
         let t = &self.job.spec.training;
-        let mut net = Network::new(&self.job.state, &self.job.target_input, &self.job.spec.network.hidden, t.seed);
+        let mut net = Network::new(
+            &self.job.state,
+            &self.job.target_input,
+            &self.job.spec.network.hidden,
+            t.seed,
+        );
         let mut adam = Adam::new(net.params.len(), t.learning_rate);
         let mut rng = ChaCha8Rng::seed_from_u64(t.seed);
         let mut bt = Batch::new(self.job.n, self.job.m_target, t.batch_size);

@@ -287,14 +287,14 @@ pub async fn wait_for_job(
 ) -> Value {
     let started = Instant::now();
     loop {
-        if let Ok(response) = client.get(format!("{base}/v1/jobs/{id}")).send().await {
-            if let Ok(body) = response.json::<Value>().await {
-                if body["status"].as_str().is_some_and(&done) {
-                    return body;
-                }
-                if started.elapsed() > limit {
-                    panic!("job {id} did not reach the expected status: {body}");
-                }
+        if let Ok(response) = client.get(format!("{base}/v1/jobs/{id}")).send().await
+            && let Ok(body) = response.json::<Value>().await
+        {
+            if body["status"].as_str().is_some_and(&done) {
+                return body;
+            }
+            if started.elapsed() > limit {
+                panic!("job {id} did not reach the expected status: {body}");
             }
         }
         assert!(started.elapsed() < limit, "job {id}: no answer from {base}");
