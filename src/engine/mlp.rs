@@ -586,13 +586,15 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let layers = dims
             .windows(2)
-            .map(|w| Layer {
-                rows: w[1],
-                cols: w[0],
-                w: (0..w[0] * w[1])
-                    .map(|_| rng.random_range(-1.0..1.0))
-                    .collect(),
-                b: (0..w[1]).map(|_| rng.random_range(-0.5..0.5)).collect(),
+            .map(|w| {
+                Layer::new(
+                    w[1],
+                    w[0],
+                    (0..w[0] * w[1])
+                        .map(|_| rng.random_range(-1.0..1.0))
+                        .collect(),
+                    (0..w[1]).map(|_| rng.random_range(-0.5..0.5)).collect(),
+                )
             })
             .collect();
         let m = *dims.last().unwrap();
