@@ -122,3 +122,61 @@ fn a_document_with_several_problems_lists_them_all() {
         assert!(err.contains(n), "{n} not in\n{err}");
     }
 }
+
+#[test]
+fn verify_accepts_a_run_and_refuses_tampered_weights() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().to_str().unwrap();
+    let bin = env!("CARGO_BIN_EXE_cbc-transfer");
+    let root = env!("CARGO_MANIFEST_DIR");
+    let run = Command::new(bin)
+        .args(["run", "examples/dc-motor.json", "--out", out])
+        .current_dir(root)
+        .output()
+        .unwrap();
+    assert_eq!(
+        run.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let verify = |job: &str| {
+        Command::new(bin)
+            .args(["verify", "--job", job])
+            .arg("--controller")
+            .arg(dir.path().join("controller.json"))
+            .arg("--certificate")
+            .arg(dir.path().join("certificate.json"))
+            .current_dir(root)
+            .output()
+            .unwrap()
+    };
+    let ok = verify("examples/dc-motor.json");
+    assert_eq!(
+        ok.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
+
+    // a changed job is refused
+    let other = dir.path().join("job.json");
+    let mut doc: serde_json::Value =
+        serde_json::from_str(include_str!("../examples/dc-motor.json")).unwrap();
+    doc["barrier"]["eta"] = serde_json::json!(0.3);
+    std::fs::write(&other, doc.to_string()).unwrap();
+    let changed = verify(other.to_str().unwrap());
+    assert_eq!(changed.status.code(), Some(4));
+    assert!(String::from_utf8_lossy(&changed.stderr).contains("the job differs"));
+
+    // one changed weight is refused
+    let path = dir.path().join("controller.json");
+    let mut weights: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let w = weights["layers"][1]["weights"][0][0].as_f64().unwrap();
+    weights["layers"][1]["weights"][0][0] = serde_json::json!(w + 1e-9);
+    std::fs::write(&path, weights.to_string()).unwrap();
+    let tampered = verify("examples/dc-motor.json");
+    assert_eq!(tampered.status.code(), Some(4));
+    assert!(String::from_utf8_lossy(&tampered.stderr).contains("the controller differs"));
+}

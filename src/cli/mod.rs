@@ -141,6 +141,11 @@ pub fn check(args: CheckArgs) -> ExitCode {
             v["provenance"].as_str().unwrap_or("?")
         );
     }
+    let relevant = engine::certify::Certifier::new(&job, &consts).count_relevant();
+    println!(
+        "relevant     {relevant} of {cells:.0} cells may meet the region R ({:.1} %)",
+        100.0 * relevant as f64 / cells
+    );
     let report = source_check::check(&job, &consts, &|_| {}, &AtomicBool::new(false));
     println!("source certificate (eta = {}):", job.spec.barrier.eta);
     print_condition("(1) B <= -eta on X0", &report.initial);

@@ -659,6 +659,24 @@ impl<'a> Certifier<'a> {
         d.iter().copied().fold(0.0, f64::max)
     }
 
+    /// The number of ε cells that may meet the region `R`.
+    pub fn count_relevant(&self) -> u64 {
+        let n = self.job.n;
+        self.grid
+            .par_chunks(|range| {
+                let mut c = vec![0.0; n];
+                let mut grad = Vec::new();
+                range
+                    .filter(|cell| {
+                        self.grid.center(*cell, &mut c);
+                        self.relevant(&c, &self.radius, &mut grad)
+                    })
+                    .count() as u64
+            })
+            .into_iter()
+            .sum()
+    }
+
     /// Random relevant cells, drawn by rejection from the whole grid.
     pub fn sample_cells(&self, count: usize, rng: &mut impl rand::Rng) -> Vec<u64> {
         let n = self.job.n;
