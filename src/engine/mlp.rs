@@ -314,6 +314,14 @@ fn gamma(k: usize) -> f64 {
     1.01 * ku / (1.0 - ku)
 }
 
+/// Round a non-negative radius up by one ulp, keeping an exact zero exact.
+/// A zero radius here comes from equal ends or zero factors, where it is
+/// exact; `0.0.next_up()` would be a subnormal, and subnormals in the
+/// matrix products are an order of magnitude slower on x86.
+fn rad_up(r: f64) -> f64 {
+    if r == 0.0 { 0.0 } else { r.next_up() }
+}
+
 /// The derivative of a piecewise-linear unit over an interval of its input:
 /// exactly 1, exactly 0, or anything in `[0, 1]`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -452,7 +460,7 @@ impl Mlp {
                 for b in 0..batch {
                     let i = r * batch + b;
                     let err = g * (row_sum * ws.colmax[b] + layer.b[r].abs() + ws.zrad[i]);
-                    let rad = (ws.zrad[i] + err).next_up();
+                    let rad = rad_up((ws.zrad[i] + err));
                     let lo = (ws.zmid[i] - rad).next_down();
                     let hi = (ws.zmid[i] + rad).next_up();
                     let (floor, ceil) = if is_last {
@@ -475,7 +483,7 @@ impl Mlp {
                     } else {
                         let mid = 0.5 * vlo + 0.5 * vhi;
                         ws.mid[i] = mid;
-                        ws.rad[i] = (vhi - mid).max(mid - vlo).next_up();
+                        ws.rad[i] = rad_up((vhi - mid).max(mid - vlo));
                     }
                 }
             }
@@ -496,7 +504,7 @@ impl Mlp {
                     let (gm, gr) = match s {
                         Slope::One => (w, 0.0),
                         Slope::Zero => (0.0, 0.0),
-                        Slope::Unknown => (0.5 * w, (0.5 * w.abs()).next_up()),
+                        Slope::Unknown => (0.5 * w, rad_up((0.5 * w.abs()))),
                     };
                     ws.gmid[row + j] = gm;
                     ws.grad[row + j] = gr;
@@ -523,7 +531,7 @@ impl Mlp {
                                 let hi = (ws.gmid[row + j] + ws.grad[row + j]).max(0.0);
                                 let mid = 0.5 * lo + 0.5 * hi;
                                 ws.gmid[row + j] = mid;
-                                ws.grad[row + j] = (hi - mid).max(mid - lo).next_up();
+                                ws.grad[row + j] = rad_up((hi - mid).max(mid - lo));
                             }
                         }
                     }
@@ -563,7 +571,7 @@ impl Mlp {
                 for c in 0..cols {
                     let i = q * cols + c;
                     let err = g * (gmax * col_sums[c] + ws.grad2[i]);
-                    ws.grad2[i] = (ws.grad2[i] + err).next_up();
+                    ws.grad2[i] = rad_up((ws.grad2[i] + err));
                 }
             }
             std::mem::swap(&mut ws.gmid, &mut ws.gmid2);

@@ -17,7 +17,10 @@ fn pendulum_program() -> Program {
         .map(|(k, v)| (k.to_string(), v))
         .collect();
     Program::compile(
-        &["x1 + tau*x2".into(), "x2 + g*tau/l*sin(x1 + u1/(m*l^2))".into()],
+        &[
+            "x1 + tau*x2".into(),
+            "x2 + g*tau/l*sin(x1 + u1/(m*l^2))".into(),
+        ],
         &["x1".into(), "x2".into(), "u1".into()],
         &params,
     )
@@ -78,12 +81,26 @@ fn matmul(c: &mut Criterion) {
         bench.iter(|| unsafe {
             // SAFETY: row-major matrices of the stated shapes in the slices.
             matrixmultiply::sgemm(
-                m, k, n, 1.0, a.as_ptr(), k as isize, 1, b.as_ptr(), n as isize, 1, 0.0,
-                out.as_mut_ptr(), n as isize, 1,
+                m,
+                k,
+                n,
+                1.0,
+                a.as_ptr(),
+                k as isize,
+                1,
+                b.as_ptr(),
+                n as isize,
+                1,
+                0.0,
+                out.as_mut_ptr(),
+                n as isize,
+                1,
             )
         })
     });
-    g.bench_function("plain loops", |bench| bench.iter(|| naive_sgemm(m, k, n, &a, &b, &mut out)));
+    g.bench_function("plain loops", |bench| {
+        bench.iter(|| naive_sgemm(m, k, n, &a, &b, &mut out))
+    });
     g.finish();
 }
 
@@ -96,7 +113,9 @@ fn enclosure(c: &mut Criterion) {
             Layer::new(
                 w[1],
                 w[0],
-                (0..w[0] * w[1]).map(|_| rng.random_range(-0.5..0.5)).collect(),
+                (0..w[0] * w[1])
+                    .map(|_| rng.random_range(-0.5..0.5))
+                    .collect(),
                 (0..w[1]).map(|_| rng.random_range(-0.1..0.1)).collect(),
             )
         })
@@ -107,7 +126,9 @@ fn enclosure(c: &mut Criterion) {
         upper: vec![10.0],
     };
     let batch = 64;
-    let centres: Vec<f64> = (0..2 * batch).map(|_| rng.random_range(-0.7..0.7)).collect();
+    let centres: Vec<f64> = (0..2 * batch)
+        .map(|_| rng.random_range(-0.7..0.7))
+        .collect();
     let radii = vec![4.5e-4; 2 * batch];
     let mut ws = EncloseWs::default();
     let mut g = c.benchmark_group("network enclosure");
