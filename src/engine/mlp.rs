@@ -460,7 +460,7 @@ impl Mlp {
                 for b in 0..batch {
                     let i = r * batch + b;
                     let err = g * (row_sum * ws.colmax[b] + layer.b[r].abs() + ws.zrad[i]);
-                    let rad = rad_up((ws.zrad[i] + err));
+                    let rad = rad_up(ws.zrad[i] + err);
                     let lo = (ws.zmid[i] - rad).next_down();
                     let hi = (ws.zmid[i] + rad).next_up();
                     let (floor, ceil) = if is_last {
@@ -504,7 +504,7 @@ impl Mlp {
                     let (gm, gr) = match s {
                         Slope::One => (w, 0.0),
                         Slope::Zero => (0.0, 0.0),
-                        Slope::Unknown => (0.5 * w, rad_up((0.5 * w.abs()))),
+                        Slope::Unknown => (0.5 * w, rad_up(0.5 * w.abs())),
                     };
                     ws.gmid[row + j] = gm;
                     ws.grad[row + j] = gr;
@@ -571,7 +571,7 @@ impl Mlp {
                 for c in 0..cols {
                     let i = q * cols + c;
                     let err = g * (gmax * col_sums[c] + ws.grad2[i]);
-                    ws.grad2[i] = rad_up((ws.grad2[i] + err));
+                    ws.grad2[i] = rad_up(ws.grad2[i] + err);
                 }
             }
             std::mem::swap(&mut ws.gmid, &mut ws.gmid2);
