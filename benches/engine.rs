@@ -103,11 +103,13 @@ fn main() {
     println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
     bench("dc-motor", &job("dc-motor", |_| {}));
     bench("pendulum", &job("pendulum", |_| {}));
+    bench("drone", &job("drone", |_| {}));
+    // The paper's network on a bounded budget: a figure, not a promise.
     bench(
-        "pendulum 4×200",
+        "pendulum 4×200 (budget 120 s)",
         &job("pendulum", |d| {
             d["network"] = serde_json::json!({"hidden": [200, 200, 200, 200]});
+            d["training"] = serde_json::json!({"time_limit_s": 120.0});
         }),
     );
-    bench("drone", &job("drone", |_| {}));
 }

@@ -4,6 +4,7 @@
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
+use crate::engine::gemm::dgemm;
 use crate::engine::spec::BoxSpec;
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -267,42 +268,6 @@ impl Mlp {
             // The sums and products above are rounded to nearest; a relative
             // slack far above their accumulated error keeps the bound upward.
             * (1.0 + 1e-12)
-    }
-}
-
-// Mirrors the BLAS signature it wraps.
-#[allow(clippy::too_many_arguments)]
-fn dgemm(
-    m: usize,
-    k: usize,
-    n: usize,
-    a: &[f64],
-    (rsa, csa): (isize, isize),
-    b: &[f64],
-    (rsb, csb): (isize, isize),
-    beta: f64,
-    c: &mut [f64],
-) {
-    debug_assert!(c.len() >= m * n);
-    // SAFETY: the strides describe matrices inside the given slices (the
-    // callers size them from the layer shapes), and `c` aliases neither input.
-    unsafe {
-        matrixmultiply::dgemm(
-            m,
-            k,
-            n,
-            1.0,
-            a.as_ptr(),
-            rsa,
-            csa,
-            b.as_ptr(),
-            rsb,
-            csb,
-            beta,
-            c.as_mut_ptr(),
-            n as isize,
-            1,
-        );
     }
 }
 

@@ -10,6 +10,7 @@ pub mod certificate;
 pub mod certify;
 pub mod constants;
 pub mod expr;
+pub mod gemm;
 pub mod grid;
 pub mod interval;
 pub mod job;

@@ -10,6 +10,7 @@ use rand::Rng;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
+use crate::engine::gemm::sgemm;
 use crate::engine::mlp::{Layer, Mlp};
 use crate::engine::sets::BoxN;
 
@@ -37,42 +38,6 @@ pub struct Workspace {
     dz: Vec<f32>,
     da: Vec<f32>,
     pub grad: Vec<f32>,
-}
-
-// Mirrors the BLAS signature it wraps.
-#[allow(clippy::too_many_arguments)]
-fn sgemm(
-    m: usize,
-    k: usize,
-    n: usize,
-    a: &[f32],
-    (rsa, csa): (isize, isize),
-    b: &[f32],
-    (rsb, csb): (isize, isize),
-    beta: f32,
-    c: &mut [f32],
-) {
-    debug_assert!(c.len() >= m * n);
-    // SAFETY: the strides describe matrices inside the given slices (checked
-    // by the callers' shapes), and `c` does not alias `a` or `b`.
-    unsafe {
-        matrixmultiply::sgemm(
-            m,
-            k,
-            n,
-            1.0,
-            a.as_ptr(),
-            rsa,
-            csa,
-            b.as_ptr(),
-            rsb,
-            csb,
-            beta,
-            c.as_mut_ptr(),
-            n as isize,
-            1,
-        );
-    }
 }
 
 impl Network {

@@ -28,8 +28,8 @@ const SAMPLE_CELLS: usize = 1024;
 /// refinement over the whole region, and training on is cheaper.
 const SAMPLE_HEADROOM: f64 = 0.8;
 
-/// Per-iteration buffers of the loss and its gradient.
-struct Batch {
+/// Buffers of one half of a mini-batch (each half runs on its own core).
+struct Half {
     xs: Vec<f32>,
     targets: Vec<f32>,
     v: Vec<f32>,
@@ -41,9 +41,9 @@ struct Batch {
     expr: ExprScratch<f32>,
 }
 
-impl Batch {
-    fn new(n: usize, mh: usize, size: usize) -> Batch {
-        Batch {
+impl Half {
+    fn new(n: usize, mh: usize, size: usize) -> Half {
+        Half {
             xs: vec![0.0; n * size],
             targets: vec![0.0; n * size],
             v: vec![0.0; mh * size],
@@ -53,6 +53,23 @@ impl Batch {
             ju: vec![vec![0.0; size]; n * mh],
             ws: Workspace::default(),
             expr: ExprScratch::default(),
+        }
+    }
+}
+
+/// Per-iteration buffers of the loss and its gradient: the batch is split
+/// in two halves evaluated in parallel, and their gradients are summed.
+struct Batch {
+    halves: [Half; 2],
+    grad: Vec<f32>,
+}
+
+impl Batch {
+    fn new(n: usize, mh: usize, size: usize) -> Batch {
+        let half = size.div_ceil(2);
+        Batch {
+            halves: [Half::new(n, mh, half), Half::new(n, mh, half)],
+            grad: Vec::new(),
         }
     }
 }
@@ -83,6 +100,9 @@ impl<'a> Trainer<'a> {
 
     /// One mini-batch: sample relevant centres, compute the loss and its
     /// gradient with `∂f̂/∂v` by forward mode, and return the loss.
+    /// One mini-batch: sample relevant centres (sequentially, so the batch
+    /// depends only on the seed), then the loss and its gradient of each half
+    /// in parallel, with `∂f̂/∂v` by forward mode. Returns the mean loss.
     fn loss_and_grad(
         &self,
         net: &Network,
@@ -90,9 +110,25 @@ impl<'a> Trainer<'a> {
         bt: &mut Batch,
         size: usize,
     ) -> f64 {
+        let cells = self.cert.sample_cells(size, rng);
+        let total = cells.len();
+        let (a, b) = cells.split_at(total / 2);
+        let [h0, h1] = &mut bt.halves;
+        let (la, lb) = rayon::join(
+            || self.half_loss(net, a, total, h0),
+            || self.half_loss(net, b, total, h1),
+        );
+        bt.grad.clear();
+        bt.grad
+            .extend(h0.ws.grad.iter().zip(&h1.ws.grad).map(|(x, y)| x + y));
+        (la + lb) / total as f64
+    }
+
+    /// The summed loss of `cells` and, in `bt.ws.grad`, its share of the
+    /// gradient of the mean loss over `total` cells.
+    fn half_loss(&self, net: &Network, cells: &[u64], total: usize, bt: &mut Half) -> f64 {
         let (n, m, mh) = (self.job.n, self.job.m_source, self.job.m_target);
         let model = &self.job.model;
-        let cells = self.cert.sample_cells(size, rng);
         let size = cells.len();
         let mut c = vec![0.0; n];
         let mut xu = vec![0.0; n + m];
@@ -122,7 +158,7 @@ impl<'a> Trainer<'a> {
                 .target
                 .jacobian_u_batch(&cols, &mut fh, &mut ju, &mut bt.expr);
         }
-        let scale = 1.0 / size as f32;
+        let scale = 1.0 / total as f32;
         let mut loss = 0.0f64;
         bt.dv[..mh * size].fill(0.0);
         for i in 0..n {
@@ -135,7 +171,7 @@ impl<'a> Trainer<'a> {
             }
         }
         net.backward(&bt.dv[..mh * size], size, &mut bt.ws);
-        loss / size as f64
+        loss
     }
 
     /// Sample first; the full passes only when the sample may pass.
@@ -360,7 +396,7 @@ impl<'a> Trainer<'a> {
         let started = Instant::now();
         for _ in 0..iterations {
             self.loss_and_grad(&net, &mut rng, &mut bt, t.batch_size);
-            adam.step(&mut net.params, &bt.ws.grad);
+            adam.step(&mut net.params, &bt.grad);
         }
         iterations as f64 / started.elapsed().as_secs_f64()
     }
@@ -434,7 +470,7 @@ impl<'a> Trainer<'a> {
                 break;
             }
             let loss = self.loss_and_grad(&net, &mut rng, &mut bt, t.batch_size);
-            adam.step(&mut net.params, &bt.ws.grad);
+            adam.step(&mut net.params, &bt.grad);
             iteration += 1;
             last_loss = Some(loss);
             if iteration % 50 == 0 {
