@@ -264,11 +264,7 @@ pub fn run(args: RunArgs) -> ExitCode {
             eprintln!("cancelled");
             ExitCode::from(INTERNAL)
         }
-        Err(
-            e @ (EngineError::Invalid(_)
-            | EngineError::SourceCheckFailed(_)
-            | EngineError::Limit(_)),
-        ) => {
+        Err(e @ (EngineError::Invalid(_) | EngineError::SourceCheckFailed(_))) => {
             eprintln!("error: {e}");
             ExitCode::from(INVALID)
         }

@@ -18,7 +18,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 use rayon::prelude::*;
 
-use crate::engine::certificate::{Constant, WorstCell};
+use crate::engine::certificate::Constant;
 use crate::engine::constants::Constants;
 use crate::engine::grid::Grid;
 use crate::engine::interval::Interval;
@@ -697,15 +697,6 @@ impl<'a> Certifier<'a> {
             }
         }
         out
-    }
-
-    /// A box and its bound as reported in a certificate.
-    pub fn worst_cell(&self, b: &BoxN, delta: f64) -> WorstCell {
-        WorstCell {
-            lower: b.lo.clone(),
-            upper: b.hi.clone(),
-            delta,
-        }
     }
 
     /// `(paper, mismatch)` bounds from `E` and the global constants.

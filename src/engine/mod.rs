@@ -105,8 +105,6 @@ pub enum EngineError {
     Invalid(Vec<Problem>),
     #[error("source certificate does not hold: {0}")]
     SourceCheckFailed(String),
-    #[error("{0}")]
-    Limit(String),
     #[error("internal error: {0}")]
     Internal(String),
 }

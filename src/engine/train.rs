@@ -10,7 +10,7 @@ use std::time::Instant;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::engine::certificate::{Bounds, Cells, Certificate, NextStates, Verdict};
+use crate::engine::certificate::{Bounds, Cells, Certificate, NextStates, Verdict, WorstCell};
 use crate::engine::certify::{CentrePass, Certifier, LocalResult};
 use crate::engine::constants::Constants;
 use crate::engine::expr::Scratch as ExprScratch;
@@ -329,10 +329,11 @@ impl<'a> Trainer<'a> {
                 "the {name} bound {bound:.6e} is not below eta {eta:.6e}"
             ))
         };
-        let worst = local
-            .worst
-            .as_ref()
-            .map(|(b, d)| self.cert.worst_cell(b, *d));
+        let worst = local.worst.as_ref().map(|(b, d)| WorstCell {
+            lower: b.lo.clone(),
+            upper: b.hi.clone(),
+            delta: *d,
+        });
         let controller = mlp.to_weights();
         Certificate {
             verdict: if ok {
