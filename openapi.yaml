@@ -552,8 +552,13 @@ components:
             max_depth:
               type: integer
               minimum: 0
+              maximum: 12
               default: 4
-              description: How often a failing cell of the local pass may be split.
+              description: >-
+                Refinement below cell size in the local pass: a failing cell may be
+                bisected max_depth·n times (n the state dimension), always along the
+                dimension that contributes most to its bound — the resolution of
+                max_depth rounds of splitting every dimension.
     Box:
       type: object
       additionalProperties: false
