@@ -346,6 +346,9 @@ impl<'a> Certifier<'a> {
         let mut jf = vec![Interval::ZERO; n * (n + m)];
         let mut jfh = vec![Interval::ZERO; n * (n + mh)];
         let mut ctl_ws = EncloseWs::default();
+        // Per dimension: this row's `|J_d|_rj h_j/2`, and that of the worst row.
+        let mut contribution = vec![0.0; n];
+        let mut worst_row = vec![0.0; n];
         for (b, bx) in boxes.iter().enumerate() {
             let iv = bx.intervals();
             let ok = model
@@ -373,9 +376,8 @@ impl<'a> Certifier<'a> {
                 continue;
             }
             let mut delta: f64 = 0.0;
-            let mut worst_row = vec![0.0; n];
+            worst_row.fill(0.0);
             for r in 0..n {
-                let mut contribution = vec![0.0; n];
                 let mut row = 0.0;
                 for j in 0..n {
                     let mut t = jf[r * (n + m) + j] - jfh[r * (n + mh) + j];

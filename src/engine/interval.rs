@@ -96,15 +96,6 @@ impl Interval {
         self.lo.abs().max(self.hi.abs())
     }
 
-    /// The smallest `|x|` over the interval.
-    pub fn mig(self) -> f64 {
-        if self.lo <= 0.0 && self.hi >= 0.0 {
-            0.0
-        } else {
-            self.lo.abs().min(self.hi.abs())
-        }
-    }
-
     pub fn contains(self, x: f64) -> bool {
         self.lo <= x && x <= self.hi
     }
