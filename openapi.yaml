@@ -801,15 +801,19 @@ components:
     Certificate:
       description: What was proven, how, and with which constants (DESIGN §2).
       type: object
-      required: [verdict, method, condition, eta, bound, margin, bounds, E, eps, cells, lipschitz,
-                 source_check, next_states, worst_cell, rounding, reason, training,
+      required: [verdict, method, condition, eta, bound, margin, bounds, E, eps, cells, bound_form,
+                 lipschitz, source_check, next_states, worst_cell, rounding, reason, training,
                  controller_sha256, job_sha256, version]
       properties:
         verdict: { $ref: "#/components/schemas/Verdict" }
         method: { type: string, enum: [paper, mismatch, local] }
         condition: {}
         eta: { type: number }
-        bound: { type: number, description: "L_B · max δ of the deciding method." }
+        bound:
+          type: number
+          description: >-
+            The deciding method's bound on B(f̂(x,k̂(x))) − B(f(x,k(x))) over R: L_B·(…) for
+            paper and mismatch; for local the largest box bound (see bound_form).
         margin: { type: number, description: "η − bound; certified only if positive." }
         bounds:
           type: object
@@ -828,6 +832,12 @@ components:
             relevant: { type: integer }
             refined: { type: integer }
             boxes_evaluated: { type: integer }
+        bound_form:
+          type: string
+          description: >-
+            How the local pass bounds one box from its per-coordinate bounds δ_i on |d_i|:
+            L_B·max δ_i, and for "invariance" with a quadratic barrier also the directional
+            2·sqrt(r·Σ|P_ij|δ_iδ_j), whichever is smaller.
         lipschitz:
           type: object
           description: Each constant with its value and provenance.
@@ -843,11 +853,13 @@ components:
           oneOf:
             - type: "null"
             - type: object
-              required: [lower, upper, delta]
+              description: The leaf box of the local pass with the largest bound.
+              required: [lower, upper, delta, bound]
               properties:
                 lower: { type: array, items: { type: number } }
                 upper: { type: array, items: { type: number } }
-                delta: { type: number }
+                delta: { type: number, description: "The box's bound on ‖d‖." }
+                bound: { type: number, description: "The box's bound (bound_form)." }
         rounding: { type: string }
         reason: { type: [string, "null"] }
         training: {}

@@ -72,31 +72,66 @@ fn sample_region(job: &Job, count: usize, seed: u64) -> Vec<Vec<f64>> {
     out
 }
 
-/// For every sampled state: `L_B·‖d(x)‖ ≤ bound` and the target condition
-/// `B(f̂(x, k̂(x))) − (1−γ)B(x) ≤ 0`.
+/// `f(x, k(x))` and `f̂(x, k̂(x))`.
+fn next_states(job: &Job, khat: &Mlp, x: &[f64]) -> (Vec<f64>, Vec<f64>) {
+    let model = &job.model;
+    let (n, m) = (job.n, job.m_source);
+    let mut xu = x.to_vec();
+    xu.resize(n + m, 0.0);
+    model.controller.eval(x, &mut xu[n..]);
+    let mut f = vec![0.0; n];
+    model.source.eval(&xu, &mut f);
+    let mut xv = x.to_vec();
+    xv.extend(khat.eval(x));
+    let mut fh = vec![0.0; n];
+    model.target.eval(&xv, &mut fh);
+    (f, fh)
+}
+
+/// What a box bound claims to cover at a point with mismatch `d`:
+/// `min(L_B‖d‖, 2·sqrt(r·dᵀPd))` (the second for invariance with a quadratic
+/// barrier, see `Certifier::barrier_bound`).
+fn covered_quantity(job: &Job, l_b: f64, d: &[f64]) -> f64 {
+    let inf = l_b * d.iter().map(|v| v.abs()).fold(0.0, f64::max);
+    match &job.model.barrier {
+        Barrier::Quadratic(q) if job.model.condition.is_invariance() => {
+            let n = d.len();
+            let mut dpd = 0.0;
+            for i in 0..n {
+                for j in 0..n {
+                    dpd += d[i] * q.p[(i, j)] * d[j];
+                }
+            }
+            inf.min(2.0 * (q.r * dpd).sqrt())
+        }
+        _ => inf,
+    }
+}
+
+/// For every sampled state: what the certified bound claims,
+/// `B(f̂(x,k̂(x))) − B(f(x,k(x))) ≤ bound`, and the quantity it bounds box
+/// by box; then the target condition `B(f̂(x, k̂(x))) − (1−γ)B(x) ≤ 0` and
+/// the next state in `X`.
 fn assert_holds_on_samples(job: &Job, weights: &MlpWeights, cert: &Certificate, count: usize) {
     let khat = Mlp::from_weights(weights, None).unwrap();
     let model = &job.model;
-    let (n, m) = (job.n, job.m_source);
     let l_b = cert.lipschitz["L_B"]["value"].as_f64().unwrap();
     let gamma = model.condition.gamma;
     let mut worst: f64 = 0.0;
     for x in sample_region(job, count, 11) {
-        let mut xu = x.clone();
-        xu.resize(n + m, 0.0);
-        model.controller.eval(&x, &mut xu[n..]);
-        let mut f = vec![0.0; n];
-        model.source.eval(&xu, &mut f);
-        let mut xv = x.clone();
-        xv.extend(khat.eval(&x));
-        let mut fh = vec![0.0; n];
-        model.target.eval(&xv, &mut fh);
-        let d = (0..n).map(|i| (f[i] - fh[i]).abs()).fold(0.0, f64::max);
-        worst = worst.max(l_b * d);
+        let (f, fh) = next_states(job, &khat, &x);
+        let d: Vec<f64> = f.iter().zip(&fh).map(|(a, b)| a - b).collect();
+        let covered = covered_quantity(job, l_b, &d);
+        worst = worst.max(covered);
         assert!(
-            l_b * d <= cert.bound,
-            "at {x:?}: L_B·‖d‖ = {} exceeds the certified bound {}",
-            l_b * d,
+            covered <= cert.bound,
+            "at {x:?}: the bounded quantity {covered} exceeds the certified bound {}",
+            cert.bound
+        );
+        let rise = model.barrier.value(&fh) - model.barrier.value(&f);
+        assert!(
+            rise <= cert.bound,
+            "at {x:?}: B(f̂) − B(f) = {rise} exceeds the certified bound {}",
             cert.bound
         );
         let condition = model.barrier.value(&fh) - (1.0 - gamma) * model.barrier.value(&x);
@@ -140,9 +175,7 @@ fn pendulum_certifies_with_the_local_bound_only() {
 
 #[test]
 fn drone_certifies_at_the_papers_eps() {
-    let job = job("examples/drone.json", |d| {
-        d["training"] = serde_json::json!({"check_every": 5000});
-    });
+    let job = job("examples/drone.json", |_| {});
     let (w, cert) = transfer(&job);
     assert_certified(&job, &w, &cert);
 }
@@ -156,15 +189,16 @@ fn a_too_heavy_pendulum_ends_not_certified_with_its_worst_cell() {
     assert_eq!(cert.verdict, Verdict::NotCertified);
     assert!(cert.margin < 0.0, "margin {}", cert.margin);
     let worst = cert.worst_cell.as_ref().expect("a worst cell is reported");
-    assert!(cert.eta <= cert.lipschitz["L_B"]["value"].as_f64().unwrap() * worst.delta);
+    assert!(cert.eta <= worst.bound);
+    assert!(worst.bound <= cert.lipschitz["L_B"]["value"].as_f64().unwrap() * worst.delta);
     assert!(cert.reason.is_some());
 }
 
-/// The core of the local bound: on random boxes of many sizes, `‖d(x)‖` at
-/// random points of the box never exceeds the box's `δ`.
-#[test]
-fn the_local_bound_of_a_box_holds_at_its_points() {
-    let job = job("examples/pendulum.json", |d| {
+/// The core of the local bound: on random boxes of many sizes, at random
+/// points of the box, `‖d(x)‖` never exceeds the box's `δ` and the quantity
+/// the box's barrier-side bound covers never exceeds that bound.
+fn assert_box_bounds_hold(case: &str, centre_half_width: f64, sizes: std::ops::Range<f64>) {
+    let job = job(case, |d| {
         d["training"] = serde_json::json!({"max_iterations": 300, "check_every": 300});
     });
     let (w, _) = transfer(&job);
@@ -174,33 +208,34 @@ fn the_local_bound_of_a_box_holds_at_its_points() {
     let source = source_check::check(&job, &consts, &|_| {}, &cancel);
     let trainer = engine::train::Trainer::new(&job, &consts, &source);
     let cert = trainer.certifier();
-    let model = &job.model;
+    let l_b = cert.l_b.value;
     let n = job.n;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
     let mut checked = 0;
     for _ in 0..400 {
-        let half = 10f64.powf(rng.random_range(-3.5..-1.0));
-        let c: Vec<f64> = (0..n).map(|_| rng.random_range(-0.5..0.5)).collect();
+        let half = 10f64.powf(rng.random_range(sizes.clone()));
+        let c: Vec<f64> = (0..n)
+            .map(|_| rng.random_range(-centre_half_width..centre_half_width))
+            .collect();
         let b = cbc_transfer::engine::sets::BoxN::new(
             c.iter().map(|v| v - half).collect(),
             c.iter().map(|v| v + half).collect(),
         );
-        let delta = cert.box_bound(&khat, &b);
+        let (delta, bound) = cert.box_bound(&khat, &b);
+        assert!(bound <= l_b * delta * (1.0 + 1e-9));
         for _ in 0..200 {
             let x: Vec<f64> = (0..n)
                 .map(|j| rng.random_range(b.lo[j]..=b.hi[j]))
                 .collect();
-            let mut xu = x.clone();
-            xu.push(0.0);
-            model.controller.eval(&x, &mut xu[n..]);
-            let mut f = vec![0.0; n];
-            model.source.eval(&xu, &mut f);
-            let mut xv = x.clone();
-            xv.extend(khat.eval(&x));
-            let mut fh = vec![0.0; n];
-            model.target.eval(&xv, &mut fh);
-            let d = (0..n).map(|i| (f[i] - fh[i]).abs()).fold(0.0, f64::max);
-            assert!(d <= delta, "‖d({x:?})‖ = {d} > δ = {delta} of {b:?}");
+            let (f, fh) = next_states(&job, &khat, &x);
+            let d: Vec<f64> = f.iter().zip(&fh).map(|(a, b)| a - b).collect();
+            let norm = d.iter().map(|v| v.abs()).fold(0.0, f64::max);
+            assert!(norm <= delta, "‖d({x:?})‖ = {norm} > δ = {delta} of {b:?}");
+            let covered = covered_quantity(&job, l_b, &d);
+            assert!(
+                covered <= bound,
+                "at {x:?}: {covered} > the box bound {bound} of {b:?}"
+            );
             checked += 1;
         }
     }
@@ -208,21 +243,44 @@ fn the_local_bound_of_a_box_holds_at_its_points() {
 }
 
 #[test]
+fn the_local_bound_of_a_box_holds_at_its_points() {
+    assert_box_bounds_hold("examples/pendulum.json", 0.5, -3.5..-1.0);
+}
+
+#[test]
+fn the_directional_bound_of_a_box_holds_at_its_points() {
+    assert_box_bounds_hold("examples/drone.json", 1.5, -3.0..-0.7);
+}
+
+/// A network made unsafe on purpose — its output shifted until dense
+/// sampling finds a state of `S` where the target condition fails — must not
+/// be certified.
+#[test]
 fn a_perturbed_network_loses_its_certificate() {
     let job = job("examples/pendulum.json", |_| {});
-    let (mut w, cert) = transfer(&job);
+    let (w, cert) = transfer(&job);
     assert_eq!(cert.verdict, Verdict::Certified);
-    let last = w.layers.last_mut().unwrap();
-    last.biases[0] += 0.1;
-    let mlp = Mlp::from_weights(&w, None).unwrap();
     let consts = constants::compute(&job).unwrap();
     let cancel = AtomicBool::new(false);
     let source = source_check::check(&job, &consts, &|_| {}, &cancel);
-    let again = engine::train::Trainer::new(&job, &consts, &source).certificate(
-        &mlp,
-        serde_json::Value::Null,
-        &cancel,
-    );
-    assert_eq!(again.verdict, Verdict::NotCertified, "{again:#?}");
-    assert_ne!(again.controller_sha256, cert.controller_sha256);
+    let trainer = engine::train::Trainer::new(&job, &consts, &source);
+    let gamma = job.model.condition.gamma;
+    let samples = sample_region(&job, 20_000, 3);
+    for shift in [0.1, 0.2, 0.5, 1.0, 2.0, 5.0] {
+        let mut bad = w.clone();
+        bad.layers.last_mut().unwrap().biases[0] += shift;
+        let mlp = Mlp::from_weights(&bad, None).unwrap();
+        let violated = samples.iter().any(|x| {
+            let (_, fh) = next_states(&job, &mlp, x);
+            job.model.barrier.value(&fh) - (1.0 - gamma) * job.model.barrier.value(x) > 0.0
+        });
+        if violated {
+            let again = trainer.certificate(&mlp, serde_json::Value::Null, &cancel);
+            assert_eq!(again.verdict, Verdict::NotCertified, "{again:#?}");
+            assert!(again.margin < 0.0);
+            assert_ne!(again.controller_sha256, cert.controller_sha256);
+            return;
+        }
+    }
+    panic!("no shift of the output made the network unsafe on the samples");
 }

@@ -297,8 +297,8 @@ fn print_certificate(c: &Certificate) {
     );
     if let Some(w) = &c.worst_cell {
         println!(
-            "worst box    lower {:?} upper {:?} delta {:.6e}",
-            w.lower, w.upper, w.delta
+            "worst box    lower {:?} upper {:?} delta {:.6e} bound {:.6e}",
+            w.lower, w.upper, w.delta, w.bound
         );
     }
     if let Some(r) = &c.reason {

@@ -54,8 +54,10 @@ pub struct Cells {
 pub struct WorstCell {
     pub lower: Vec<f64>,
     pub upper: Vec<f64>,
-    /// The cell's bound on `‖d‖` (times nothing: multiply by `L_B` for the barrier).
+    /// The box's bound on `‖d‖`.
     pub delta: f64,
+    /// The box's bound on `B(f̂) − B(f)` (see `Certificate::bound_form`).
+    pub bound: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -70,7 +72,9 @@ pub struct Certificate {
     pub method: String,
     pub condition: serde_json::Value,
     pub eta: f64,
-    /// `L_B · max δ` of the deciding method.
+    /// The deciding method's bound on `B(f̂(x,k̂(x))) − B(f(x,k(x)))` over
+    /// `R`: `L_B · (…)` for `paper` and `mismatch`, the largest box bound
+    /// (`bound_form`) for `local`.
     pub bound: f64,
     /// `η − bound`; certified only if positive.
     pub margin: f64,
@@ -79,6 +83,9 @@ pub struct Certificate {
     pub e: f64,
     pub eps: f64,
     pub cells: Cells,
+    /// How the `local` pass bounds one box (the directional form applies to
+    /// `"invariance"` with a quadratic barrier).
+    pub bound_form: String,
     pub lipschitz: serde_json::Map<String, serde_json::Value>,
     pub source_check: serde_json::Value,
     pub next_states: NextStates,

@@ -37,7 +37,7 @@ const BATCH: usize = 64;
 const BLOCK_ACCEPT: f64 = 0.5;
 /// Cells and sub-cells that may still be refined are accepted with this
 /// fraction of η; only at the refinement limit does anything below η pass.
-const CELL_ACCEPT: f64 = 0.9;
+const CELL_ACCEPT: f64 = 0.97;
 
 /// One box to evaluate: a block of cells (`depth = 0`) or a sub-cell.
 #[derive(Debug, Clone)]
@@ -48,10 +48,15 @@ struct Task {
     sub: Option<(BoxN, u32)>,
 }
 
-/// Splits one local pass may make. A network that cannot be certified would
+/// Splits one local pass may make, for a network whose layers hold
+/// [`REFERENCE_WEIGHTS`] weights; a wider network gets proportionally fewer,
+/// so that the budget bounds the work (each box costs about its weight
+/// count), not the box count. A network that cannot be certified would
 /// otherwise be refined to the depth limit everywhere; past the budget,
 /// failing boxes are reported as they are.
 const SPLIT_BUDGET: u64 = 4_000_000;
+/// The weight count of a 2×64 network on a 4-D state with 2 inputs.
+const REFERENCE_WEIGHTS: u64 = 4 * 64 + 64 * 64 + 64 * 2;
 
 /// The shared state of one local pass.
 struct Pass<'p> {
@@ -67,6 +72,8 @@ struct Pass<'p> {
 #[derive(Debug, Clone, Copy)]
 struct BoxEval {
     delta: f64,
+    /// The box's bound on `B(f̂) − B(f)`, see [`Certifier::barrier_bound`].
+    bound: f64,
     next_ok: bool,
     split: usize,
 }
@@ -74,8 +81,12 @@ struct BoxEval {
 /// What the local pass found.
 #[derive(Debug, Clone, Default)]
 pub struct LocalResult {
+    /// The largest `δ` (a bound on `‖d‖`) over the leaves.
     pub max_delta: f64,
-    pub worst: Option<(BoxN, f64)>,
+    /// The largest barrier-side bound over the leaves: the `local` bound.
+    pub max_bound: f64,
+    /// The leaf with the largest barrier-side bound: (box, δ, bound).
+    pub worst: Option<(BoxN, f64, f64)>,
     pub failed: u64,
     /// Failed leaves whose next-state enclosure left `X`.
     pub next_failed: u64,
@@ -88,12 +99,11 @@ pub struct LocalResult {
 
 impl LocalResult {
     fn merge(mut self, o: LocalResult) -> LocalResult {
-        if o.max_delta > self.max_delta {
-            self.max_delta = o.max_delta;
-        }
+        self.max_delta = self.max_delta.max(o.max_delta);
+        self.max_bound = self.max_bound.max(o.max_bound);
         match (&self.worst, &o.worst) {
             (None, Some(_)) => self.worst = o.worst,
-            (Some(a), Some(b)) if b.1 > a.1 => self.worst = o.worst,
+            (Some(a), Some(b)) if b.2 > a.2 => self.worst = o.worst,
             _ => {}
         }
         self.failed += o.failed;
@@ -130,6 +140,9 @@ pub struct Certifier<'a> {
     /// bounding box of `{B ≤ 0}` for a quadratic barrier); sampling draws here.
     sample_lo: Vec<u64>,
     sample_hi: Vec<u64>,
+    /// For `"invariance"` with a quadratic barrier: `|P|` (row-major) and
+    /// `r`, for the directional bound of [`Certifier::barrier_bound`].
+    directional: Option<(Vec<f64>, f64)>,
 }
 
 struct Scratch {
@@ -189,7 +202,16 @@ impl<'a> Certifier<'a> {
                 sample_hi[j] = (cell(hull.hi[j]) + 1).min(grid.counts[j] - 1);
             }
         }
+        let directional = match &model.barrier {
+            Barrier::Quadratic(q) if invariance => {
+                let n = q.dim();
+                let abs_p = (0..n * n).map(|k| q.p[(k / n, k % n)].abs()).collect();
+                Some((abs_p, q.r))
+            }
+            _ => None,
+        };
         Certifier {
+            directional,
             sample_lo,
             sample_hi,
             job,
@@ -202,6 +224,39 @@ impl<'a> Certifier<'a> {
         }
     }
 
+    /// A bound on `B(f̂(x,k̂(x))) − B(f(x,k(x)))` over a box where
+    /// `|d_i| ≤ delta[i]`: `L_B·max δ_i` (DESIGN §1.2), and for invariance
+    /// with `B = (x−c)ᵀP(x−c) − r` also the directional form
+    /// `sup_{B(y)≤0} |∇B(y)·d| = 2·sqrt(r·dᵀPd) ≤ 2·sqrt(r·Σ|P_ij|δ_iδ_j)`
+    /// (Cauchy–Schwarz in the `P` inner product; the first-crossing argument
+    /// of §1.2 holds with it unchanged), whichever is smaller. The directional
+    /// form wins where `d` is small in some coordinates, as when only the
+    /// actuated rows of `f` change.
+    pub fn barrier_bound(&self, delta: &[f64]) -> f64 {
+        let inf = self.l_b.value * delta.iter().copied().fold(0.0, f64::max);
+        let Some((abs_p, r)) = &self.directional else {
+            return inf;
+        };
+        let n = delta.len();
+        let mut q = 0.0;
+        for i in 0..n {
+            for j in 0..n {
+                q += abs_p[i * n + j] * delta[i] * delta[j];
+            }
+        }
+        let directional = quadratic::up(2.0 * quadratic::up(r * quadratic::up(q)).sqrt());
+        inf.min(directional)
+    }
+
+    /// How [`Certifier::barrier_bound`] bounds a box, for the certificate.
+    pub fn bound_form(&self) -> &'static str {
+        if self.directional.is_some() {
+            "per box min(L_B·max_i δ_i, 2·sqrt(r·Σ_ij |P_ij|·δ_i·δ_j)), δ_i the box's bound on |d_i|"
+        } else {
+            "per box L_B·max_i δ_i, δ_i the box's bound on |d_i|"
+        }
+    }
+
     pub fn checks_next_states(&self) -> bool {
         self.check_next
     }
@@ -210,7 +265,7 @@ impl<'a> Certifier<'a> {
         if self.check_next {
             "per box: the interval enclosure of f̂(x, k̂(x)) lies inside X"
         } else {
-            "implied: B(f̂) <= -eta + L_B·bound < 0, and the ellipsoid {B <= 0} lies inside X"
+            "implied: B(f̂) <= -eta + bound < 0, and the ellipsoid {B <= 0} lies inside X"
         }
     }
 
@@ -229,7 +284,8 @@ impl<'a> Certifier<'a> {
         ) <= 0.0
     }
 
-    /// `‖d(x)‖` at points, `xs` as `n × batch`; `khat_out` receives k̂ (`m̂ × batch`).
+    /// `|d_i(x)|` widened for rounding at points `xs` (`n × batch`), into
+    /// `out` as `batch × n`.
     fn mismatch_at(&self, khat: &Mlp, xs: &[f64], batch: usize, s: &mut Scratch, out: &mut [f64]) {
         let (n, m, mh) = (self.job.n, self.job.m_source, self.job.m_target);
         let model = &self.job.model;
@@ -252,12 +308,27 @@ impl<'a> Certifier<'a> {
                 xv[n + j] = s.khat[j * batch + b];
             }
             model.target.eval(&xv, &mut fh);
-            out[b] = (0..n)
-                .map(|i| {
-                    let d = (f[i] - fh[i]).abs();
-                    d + POINT_SLACK * (1.0 + f[i].abs() + fh[i].abs())
-                })
-                .fold(0.0, f64::max);
+            for i in 0..n {
+                let d = (f[i] - fh[i]).abs();
+                out[b * n + i] = d + POINT_SLACK * (1.0 + f[i].abs() + fh[i].abs());
+            }
+        }
+    }
+
+    /// `‖d(x)‖` at points `xs` (`n × batch`), widened for rounding.
+    fn mismatch_norm_at(
+        &self,
+        khat: &Mlp,
+        xs: &[f64],
+        batch: usize,
+        s: &mut Scratch,
+        out: &mut [f64],
+    ) {
+        let n = self.job.n;
+        let mut rows = vec![0.0; n * batch];
+        self.mismatch_at(khat, xs, batch, s, &mut rows);
+        for (o, r) in out.iter_mut().zip(rows.chunks_exact(n)) {
+            *o = r.iter().copied().fold(0.0, f64::max);
         }
     }
 
@@ -295,7 +366,7 @@ impl<'a> Certifier<'a> {
                 }
             }
             let mut d = vec![0.0; batch];
-            self.mismatch_at(khat, &xs, batch, &mut s, &mut d);
+            self.mismatch_norm_at(khat, &xs, batch, &mut s, &mut d);
             res.relevant = batch as u64;
             for (b, v) in d.iter().enumerate() {
                 if *v > res.e {
@@ -331,7 +402,7 @@ impl<'a> Certifier<'a> {
             }
         }
         let centres = std::mem::take(&mut s.centres);
-        let mut d_centre = vec![0.0; batch];
+        let mut d_centre = vec![0.0; n * batch];
         self.mismatch_at(khat, &centres, batch, s, &mut d_centre);
         let radii = std::mem::take(&mut s.radii);
         khat.enclose_batch(&centres, &radii, batch, &mut s.enc);
@@ -349,6 +420,7 @@ impl<'a> Certifier<'a> {
         // Per dimension: this row's `|J_d|_rj h_j/2`, and that of the worst row.
         let mut contribution = vec![0.0; n];
         let mut worst_row = vec![0.0; n];
+        let mut rows = vec![0.0; n];
         for (b, bx) in boxes.iter().enumerate() {
             let iv = bx.intervals();
             let ok = model
@@ -370,6 +442,7 @@ impl<'a> Certifier<'a> {
             if !ok {
                 out.push(BoxEval {
                     delta: f64::INFINITY,
+                    bound: f64::INFINITY,
                     next_ok: false,
                     split: 0,
                 });
@@ -396,10 +469,10 @@ impl<'a> Certifier<'a> {
                     row += term;
                     contribution[j] = term;
                 }
-                // |d_r(x)| ≤ |d_r(x_c)| + Σ_j |J_d|_rj r_j, bounded here with ‖d(x_c)‖.
-                let bound = d_centre[b] + row * (1.0 + 1e-12);
-                if bound > delta {
-                    delta = bound;
+                // |d_r(x)| ≤ |d_r(x_c)| + Σ_j |J_d|_rj r_j.
+                rows[r] = d_centre[b * n + r] + row * (1.0 + 1e-12);
+                if rows[r] > delta {
+                    delta = rows[r];
                     worst_row.copy_from_slice(&contribution);
                 }
             }
@@ -412,6 +485,7 @@ impl<'a> Certifier<'a> {
                 .unwrap_or(0);
             out.push(BoxEval {
                 delta,
+                bound: self.barrier_bound(&rows),
                 next_ok,
                 split,
             });
@@ -421,9 +495,11 @@ impl<'a> Certifier<'a> {
         out
     }
 
-    /// The local bound `δ` of one box: `‖d(x)‖ ≤ δ` for every `x` in it.
-    pub fn box_bound(&self, khat: &Mlp, b: &BoxN) -> f64 {
-        self.evaluate(khat, std::slice::from_ref(b), &mut Scratch::new())[0].delta
+    /// The local bounds of one box: `δ` with `‖d(x)‖ ≤ δ` for every `x` in
+    /// it, and its bound on `B(f̂) − B(f)`.
+    pub fn box_bound(&self, khat: &Mlp, b: &BoxN) -> (f64, f64) {
+        let ev = self.evaluate(khat, std::slice::from_ref(b), &mut Scratch::new())[0];
+        (ev.delta, ev.bound)
     }
 
     fn task_box(&self, t: &Task) -> BoxN {
@@ -468,7 +544,6 @@ impl<'a> Certifier<'a> {
         let mut s = Scratch::new();
         let mut stack = tasks;
         let eta = self.job.spec.barrier.eta;
-        let l_b = self.l_b.value;
         let mut grad = Vec::new();
         while !stack.is_empty() {
             if cancel.load(Ordering::Relaxed) || stop.is_some_and(|s| s.load(Ordering::Relaxed)) {
@@ -505,9 +580,8 @@ impl<'a> Certifier<'a> {
             res.boxes += boxes.len() as u64;
             let evals = self.evaluate(khat, &boxes, &mut s);
             for ((t, b), ev) in kept.into_iter().zip(boxes).zip(evals) {
-                let (delta, next_ok) = (ev.delta, ev.next_ok);
+                let (delta, bound, next_ok) = (ev.delta, ev.bound, ev.next_ok);
                 let is_block = t.sub.is_none() && t.lo_idx != t.hi_idx;
-                let bound = l_b * delta;
                 let depth = t.sub.as_ref().map(|(_, d)| *d).unwrap_or(0);
                 let headroom = if is_block {
                     BLOCK_ACCEPT
@@ -519,6 +593,10 @@ impl<'a> Certifier<'a> {
                 let accept = next_ok && bound < headroom * eta;
                 if accept {
                     res.max_delta = res.max_delta.max(delta);
+                    if res.worst.as_ref().is_none_or(|w| bound > w.2) {
+                        res.worst = Some((b, delta, bound));
+                    }
+                    res.max_bound = res.max_bound.max(bound);
                     continue;
                 }
                 // Past the split budget a failing box is a failed leaf as it
@@ -546,8 +624,9 @@ impl<'a> Certifier<'a> {
                 res.failed += 1;
                 res.next_failed += u64::from(!next_ok);
                 res.max_delta = res.max_delta.max(delta);
-                if res.worst.as_ref().is_none_or(|w| delta > w.1) {
-                    res.worst = Some((b, delta));
+                res.max_bound = res.max_bound.max(bound);
+                if res.worst.as_ref().is_none_or(|w| bound > w.2) {
+                    res.worst = Some((b, delta, bound));
                 }
                 if let Some(stop) = stop {
                     stop.store(true, Ordering::Relaxed);
@@ -589,6 +668,12 @@ impl<'a> Certifier<'a> {
         out
     }
 
+    /// The splits a local pass of `khat` may make (see [`SPLIT_BUDGET`]).
+    pub fn split_budget(khat: &Mlp) -> u64 {
+        let weights: u64 = khat.layers.iter().map(|l| (l.rows * l.cols) as u64).sum();
+        (SPLIT_BUDGET * REFERENCE_WEIGHTS / weights.max(1)).clamp(1000, SPLIT_BUDGET)
+    }
+
     /// The full local pass over `R`.
     pub fn local_pass(
         &self,
@@ -602,7 +687,7 @@ impl<'a> Certifier<'a> {
             stop: stop_at_failure.then_some(&stop),
             cancel,
             splits: &splits,
-            budget: SPLIT_BUDGET,
+            budget: Self::split_budget(khat),
         };
         // Tasks start with many blocks so that batches of boxes stay full.
         self.top_blocks()
@@ -621,7 +706,7 @@ impl<'a> Certifier<'a> {
             stop: Some(&stop),
             cancel,
             splits: &splits,
-            budget: SPLIT_BUDGET,
+            budget: Self::split_budget(khat),
         };
         cells
             .par_chunks(BATCH)
@@ -657,7 +742,7 @@ impl<'a> Certifier<'a> {
             }
         }
         let mut d = vec![0.0; batch];
-        self.mismatch_at(khat, &xs, batch, &mut s, &mut d);
+        self.mismatch_norm_at(khat, &xs, batch, &mut s, &mut d);
         d.iter().copied().fold(0.0, f64::max)
     }
 

@@ -23,10 +23,11 @@ use crate::engine::{BestSoFar, Checkpoint, EngineError, Outcome, Phase, Progress
 
 /// Cells in the sample a certificate check starts with.
 const SAMPLE_CELLS: usize = 1024;
-/// A full pass is tried early only when the sample's bound has this much of
-/// η to spare: a network that only just passes on the sample needs heavy
-/// refinement over the whole region, and training on is cheaper.
-const SAMPLE_HEADROOM: f64 = 0.8;
+/// A full local pass is tried before the last check only when the sample
+/// predicts that it needs at most this fraction of the split budget: a
+/// network that passes the sample only after heavy refinement would run the
+/// full pass into its budget, and training on is cheaper.
+const PREDICTED_BUDGET_SHARE: f64 = 0.75;
 
 /// Buffers of one half of a mini-batch (each half runs on its own core).
 struct Half {
@@ -87,6 +88,8 @@ pub struct Trainer<'a> {
     job: &'a Job,
     cert: Certifier<'a>,
     source: &'a SourceReport,
+    /// The number of relevant ε cells, counted at the first check.
+    relevant: std::sync::OnceLock<u64>,
 }
 
 impl<'a> Trainer<'a> {
@@ -95,11 +98,14 @@ impl<'a> Trainer<'a> {
             job,
             cert: Certifier::new(job, consts),
             source,
+            relevant: std::sync::OnceLock::new(),
         }
     }
 
-    /// One mini-batch: sample relevant centres, compute the loss and its
-    /// gradient with `∂f̂/∂v` by forward mode, and return the loss.
+    fn relevant_cells(&self) -> u64 {
+        *self.relevant.get_or_init(|| self.cert.count_relevant())
+    }
+
     /// One mini-batch: sample relevant centres (sequentially, so the batch
     /// depends only on the seed), then the loss and its gradient of each half
     /// in parallel, with `∂f̂/∂v` by forward mode. Returns the mean loss.
@@ -174,7 +180,8 @@ impl<'a> Trainer<'a> {
         loss
     }
 
-    /// Sample first; the full passes only when the sample may pass.
+    /// Sample first; the full passes only when the sample may pass (and,
+    /// for `local`, when its refinement predicts a full pass within budget).
     fn check(
         &self,
         mlp: &Mlp,
@@ -183,36 +190,35 @@ impl<'a> Trainer<'a> {
         last_chance: bool,
     ) -> Check {
         let eta = self.job.spec.barrier.eta;
-        let l_b = self.cert.l_b.value;
         let cells = self.cert.sample_cells(SAMPLE_CELLS, rng);
         let e_sample = self.cert.e_on_cells(mlp, &cells);
         let method = self.job.spec.certification.method;
-        let sample_bound = match method {
+        let (sample_bound, affordable) = match method {
             MethodSpec::Local => {
                 let sample = self.cert.local_on_cells(mlp, &cells, cancel);
-                let bound = l_b * sample.max_delta;
+                let bound = sample.max_bound;
                 // An aborted sample failed somewhere: it is at least η.
-                if sample.failed > 0 {
+                let bound = if sample.failed > 0 || sample.aborted {
                     bound.max(eta)
                 } else {
                     bound
-                }
+                };
+                let predicted_splits = sample.refined as f64 / cells.len().max(1) as f64
+                    * self.relevant_cells() as f64;
+                let budget = Certifier::split_budget(mlp) as f64;
+                (bound, predicted_splits <= PREDICTED_BUDGET_SHARE * budget)
             }
             _ => {
                 let (paper, mismatch, _) = self.cert.global_bounds(mlp, e_sample);
-                if method == MethodSpec::Paper {
+                let bound = if method == MethodSpec::Paper {
                     paper
                 } else {
                     mismatch
-                }
+                };
+                (bound, true)
             }
         };
-        let threshold = if last_chance {
-            eta
-        } else {
-            SAMPLE_HEADROOM * eta
-        };
-        if sample_bound >= threshold {
+        if sample_bound >= eta || !(affordable || last_chance) {
             return Check {
                 bound: sample_bound,
                 e: e_sample,
@@ -247,7 +253,7 @@ impl<'a> Trainer<'a> {
         let local = self.cert.local_pass(mlp, true, cancel);
         let complete = local.failed == 0 && !local.aborted;
         let bound = if method == MethodSpec::Local {
-            l_b * local.max_delta
+            local.max_bound
         } else {
             global
         };
@@ -279,7 +285,6 @@ impl<'a> Trainer<'a> {
     ) -> Certificate {
         let job = self.job;
         let eta = job.spec.barrier.eta;
-        let l_b = self.cert.l_b.value;
         let (centre, local) = match passes {
             Some(p) => p,
             None => (
@@ -288,7 +293,7 @@ impl<'a> Trainer<'a> {
             ),
         };
         let (paper, mismatch, l_kh) = self.cert.global_bounds(mlp, centre.e);
-        let local_bound = l_b * local.max_delta;
+        let local_bound = local.max_bound;
         let local_ok = local.failed == 0 && !local.aborted;
         let method = job.spec.certification.method;
         // Where next states need their own check, only a complete local pass
@@ -329,10 +334,11 @@ impl<'a> Trainer<'a> {
                 "the {name} bound {bound:.6e} is not below eta {eta:.6e}"
             ))
         };
-        let worst = local.worst.as_ref().map(|(b, d)| WorstCell {
+        let worst = local.worst.as_ref().map(|(b, d, bound)| WorstCell {
             lower: b.lo.clone(),
             upper: b.hi.clone(),
             delta: *d,
+            bound: *bound,
         });
         let controller = mlp.to_weights();
         Certificate {
@@ -362,6 +368,7 @@ impl<'a> Trainer<'a> {
             },
             lipschitz,
             source_check: serde_json::to_value(self.source).expect("report serialises"),
+            bound_form: self.cert.bound_form().into(),
             next_states: NextStates {
                 inside_state_set: next_ok,
                 method: self.cert.next_states_method().into(),

@@ -136,6 +136,7 @@ fn certificate(
             refined: 2,
             boxes_evaluated: 48,
         },
+        bound_form: "scripted".into(),
         lipschitz: serde_json::Map::new(),
         source_check: json!({"ok": true}),
         next_states: NextStates {
