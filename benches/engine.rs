@@ -85,7 +85,25 @@ fn bench(label: &str, job: &Job) {
     );
 }
 
+/// Training iterations per second alone, per case (`cargo bench --bench
+/// engine -- rates`): the quick figure while tuning the training step.
+fn rates() {
+    for case in ["dc-motor", "pendulum", "drone"] {
+        let job = job(case, |_| {});
+        let consts = constants::compute(&job).expect("constants");
+        let cancel = AtomicBool::new(false);
+        let source = source_check::check(&job, &consts, &|_| {}, &cancel);
+        let trainer = Trainer::new(&job, &consts, &source);
+        trainer.training_rate(50);
+        println!("{case}: {:.0} it/s", trainer.training_rate(1000));
+    }
+}
+
 fn main() {
+    if std::env::args().any(|a| a == "rates") {
+        rates();
+        return;
+    }
     println!(
         "machine: {} cores; {}",
         std::thread::available_parallelism()

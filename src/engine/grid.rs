@@ -79,10 +79,13 @@ impl Grid {
         }
     }
 
-    pub fn center(&self, k: u64, out: &mut [f64]) {
-        let mut idx = vec![0; self.dim()];
-        self.index(k, &mut idx);
-        self.center_of(&idx, out);
+    /// The centre of cell `k`: `center_of(index(k))` without the index
+    /// buffer (this runs once per cell in every pass over the grid).
+    pub fn center(&self, mut k: u64, out: &mut [f64]) {
+        for (j, c) in self.counts.iter().enumerate() {
+            out[j] = self.lo[j] + ((k % c) as f64 + 0.5) * self.h[j];
+            k /= c;
+        }
     }
 
     /// The closed box of cells `idx_lo ..= idx_hi` (per dimension).

@@ -40,6 +40,21 @@ pub struct Workspace {
     pub grad: Vec<f32>,
 }
 
+/// A sum in eight independent lanes: the sequential `iter().sum()` of f32
+/// cannot be vectorised (float addition is not associative) and was a
+/// tenth of the backward pass.
+fn sum_f32(xs: &[f32]) -> f32 {
+    let mut lanes = [0.0f32; 8];
+    let chunks = xs.chunks_exact(8);
+    let tail: f32 = chunks.remainder().iter().sum();
+    for c in chunks {
+        for (l, v) in lanes.iter_mut().zip(c) {
+            *l += v;
+        }
+    }
+    lanes.iter().sum::<f32>() + tail
+}
+
 impl Network {
     /// He-uniform initialisation from a seed; the last layer starts small so
     /// that the initial controller sits near the centre of `Û`.
@@ -180,8 +195,11 @@ impl Network {
                 0.0,
                 &mut ws.grad[w_off..w_off + rows * cols],
             );
-            for r in 0..rows {
-                ws.grad[b_off + r] = ws.dz[r * batch..(r + 1) * batch].iter().sum();
+            for (g, dz) in ws.grad[b_off..b_off + rows]
+                .iter_mut()
+                .zip(ws.dz.chunks_exact(batch))
+            {
+                *g = sum_f32(dz);
             }
             if l > 0 {
                 // dA = Wᵀ · dZ, then through the ReLU.
@@ -197,10 +215,11 @@ impl Network {
                     0.0,
                     &mut ws.da,
                 );
-                let z_prev = &ws.z[l - 1];
                 ws.dz.resize(cols * batch, 0.0);
-                for i in 0..cols * batch {
-                    ws.dz[i] = if z_prev[i] > 0.0 { ws.da[i] } else { 0.0 };
+                // A bit mask instead of a branch, so that the loop vectorises.
+                for ((dz, z), da) in ws.dz.iter_mut().zip(&ws.z[l - 1]).zip(&ws.da) {
+                    let keep = (-i32::from(*z > 0.0)) as u32;
+                    *dz = f32::from_bits(da.to_bits() & keep);
                 }
             }
         }

@@ -369,13 +369,13 @@ fn grid_condition(
         }
         for cell in range {
             grid.center(cell, &mut c);
-            let b_here = model.barrier.value(&c);
             if sublevel {
                 let lower = barrier_lower_near(&model.barrier, &mut g, &c, &r, l_b_rel);
                 if lower > 0.0 {
                     continue;
                 }
             }
+            let b_here = model.barrier.value(&c);
             acc.relevant += 1;
             xu[..n].copy_from_slice(&c);
             model.controller.eval(&c, &mut xu[n..]);

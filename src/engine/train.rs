@@ -106,9 +106,10 @@ impl<'a> Trainer<'a> {
         *self.relevant.get_or_init(|| self.cert.count_relevant())
     }
 
-    /// One mini-batch: sample relevant centres (sequentially, so the batch
-    /// depends only on the seed), then the loss and its gradient of each half
-    /// in parallel, with `∂f̂/∂v` by forward mode. Returns the mean loss.
+    /// One mini-batch: each half samples its relevant centres (from its own
+    /// generator, seeded from `rng`, so the batch depends only on the seed)
+    /// and computes its loss and gradient on its own core, with `∂f̂/∂v` by
+    /// forward mode. Returns the mean loss.
     fn loss_and_grad(
         &self,
         net: &Network,
@@ -116,18 +117,19 @@ impl<'a> Trainer<'a> {
         bt: &mut Batch,
         size: usize,
     ) -> f64 {
-        let cells = self.cert.sample_cells(size, rng);
-        let total = cells.len();
-        let (a, b) = cells.split_at(total / 2);
+        let seeds: [u64; 2] = [rng.random(), rng.random()];
+        let sizes = [size / 2, size - size / 2];
         let [h0, h1] = &mut bt.halves;
-        let (la, lb) = rayon::join(
-            || self.half_loss(net, a, total, h0),
-            || self.half_loss(net, b, total, h1),
-        );
+        let half = |k: usize, h: &mut Half| {
+            let mut rng = ChaCha8Rng::seed_from_u64(seeds[k]);
+            let cells = self.cert.sample_cells(sizes[k], &mut rng);
+            self.half_loss(net, &cells, size, h)
+        };
+        let (la, lb) = rayon::join(|| half(0, h0), || half(1, h1));
         bt.grad.clear();
         bt.grad
             .extend(h0.ws.grad.iter().zip(&h1.ws.grad).map(|(x, y)| x + y));
-        (la + lb) / total as f64
+        (la + lb) / size as f64
     }
 
     /// The summed loss of `cells` and, in `bt.ws.grad`, its share of the
