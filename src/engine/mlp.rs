@@ -299,10 +299,12 @@ enum Slope {
 /// Reused buffers of [`Mlp::enclose_batch`].
 #[derive(Debug, Default)]
 pub struct EncloseWs {
-    mid: Vec<f64>,
-    rad: Vec<f64>,
-    zmid: Vec<f64>,
-    zrad: Vec<f64>,
+    sym: Vec<f64>,
+    cst: Vec<f64>,
+    err: Vec<f64>,
+    zsym: Vec<f64>,
+    zcst: Vec<f64>,
+    zerr: Vec<f64>,
     slopes: Vec<Vec<Slope>>,
     gmid: Vec<f64>,
     grad: Vec<f64>,
@@ -360,34 +362,71 @@ impl Mlp {
     }
 
     /// Sound enclosures of the outputs and of the (Clarke) Jacobian over a
-    /// batch of boxes `centers ± radii` (each `n × batch`), in midpoint–radius
-    /// arithmetic on dgemm with the rounding error of every product bounded
-    /// by [`gamma`]. A ReLU or clamp whose input interval straddles its kink
-    /// has slope `[0, 1]`.
+    /// batch of boxes `centers ± radii` (each `n × batch`).
+    ///
+    /// Forward, every unit is carried as an affine form of the input with an
+    /// error radius, `a(x) = A·(x − c) + a₀ ± e` (symbolic intervals): a
+    /// stable ReLU passes it on exactly, an unstable one on `[l, u]` is
+    /// relaxed to `λ·z + [0, max(−λl, (1−λ)u)]` with `λ = u/(u − l)`, which
+    /// holds for any `λ ∈ [0, 1]`, so the rounding of `λ` does not matter.
+    /// Plain midpoint–radius intervals lose the correlation between units at
+    /// every layer and blow up with depth (a 4×200 network over a 1e-3 cell
+    /// was unstable almost everywhere); the affine form keeps it. All
+    /// products run on dgemm, their rounding bounded by [`gamma`]. Backward,
+    /// a ReLU or clamp whose input interval straddles its kink has slope
+    /// `[0, 1]`.
     pub fn enclose_batch(&self, centers: &[f64], radii: &[f64], batch: usize, ws: &mut EncloseWs) {
         let n = self.input_dim();
         let m = self.output_dim();
         let layers = self.layers.len();
-        ws.mid.clear();
-        ws.mid.extend_from_slice(&centers[..n * batch]);
-        ws.rad.clear();
-        ws.rad.extend_from_slice(&radii[..n * batch]);
+        let bn = batch * n;
+        // The layer input: `sym` is `cols × (batch·n)`, `cst` and `err` are `cols × batch`.
+        ws.sym.clear();
+        ws.sym.resize(n * bn, 0.0);
+        for k in 0..n {
+            for b in 0..batch {
+                ws.sym[k * bn + b * n + k] = 1.0;
+            }
+        }
+        ws.cst.clear();
+        ws.cst.extend_from_slice(&centers[..n * batch]);
+        ws.err.clear();
+        ws.err.resize(n * batch, 0.0);
         ws.slopes.resize_with(layers, Vec::new);
         for (l, layer) in self.layers.iter().enumerate() {
             let (rows, cols) = (layer.rows, layer.cols);
-            let g = gamma(cols);
-            // Per box: max |mid| over the layer input, for the rounding bound.
+            let g = gamma(cols + 1);
+            let g_n = gamma(n);
+            // Per box: a bound on |a_j(x)| over the box and the layer's inputs,
+            // for the rounding bound of the products.
             ws.colmax.clear();
             ws.colmax.resize(batch, 0.0);
             for j in 0..cols {
                 for b in 0..batch {
-                    ws.colmax[b] = ws.colmax[b].max(ws.mid[j * batch + b].abs());
+                    let reach: f64 = (0..n)
+                        .map(|k| ws.sym[j * bn + b * n + k].abs() * radii[k * batch + b])
+                        .sum();
+                    let v =
+                        (reach + ws.cst[j * batch + b].abs() + ws.err[j * batch + b]) * (1.0 + g_n);
+                    ws.colmax[b] = ws.colmax[b].max(v);
                 }
             }
-            ws.zmid.resize(rows * batch, 0.0);
-            ws.zrad.resize(rows * batch, 0.0);
+            ws.zsym.resize(rows * bn, 0.0);
+            ws.zcst.resize(rows * batch, 0.0);
+            ws.zerr.resize(rows * batch, 0.0);
+            dgemm(
+                rows,
+                cols,
+                bn,
+                &layer.w,
+                (cols as isize, 1),
+                &ws.sym,
+                (bn as isize, 1),
+                0.0,
+                &mut ws.zsym,
+            );
             for r in 0..rows {
-                ws.zmid[r * batch..(r + 1) * batch].fill(layer.b[r]);
+                ws.zcst[r * batch..(r + 1) * batch].fill(layer.b[r]);
             }
             dgemm(
                 rows,
@@ -395,10 +434,10 @@ impl Mlp {
                 batch,
                 &layer.w,
                 (cols as isize, 1),
-                &ws.mid,
+                &ws.cst,
                 (batch as isize, 1),
                 1.0,
-                &mut ws.zmid,
+                &mut ws.zcst,
             );
             dgemm(
                 rows,
@@ -406,33 +445,46 @@ impl Mlp {
                 batch,
                 &layer.abs_w,
                 (cols as isize, 1),
-                &ws.rad,
+                &ws.err,
                 (batch as isize, 1),
                 0.0,
-                &mut ws.zrad,
+                &mut ws.zerr,
             );
             let slopes = &mut ws.slopes[l];
             slopes.clear();
-            ws.mid.resize(rows * batch, 0.0);
-            ws.rad.resize(rows * batch, 0.0);
             let is_last = l + 1 == layers;
             if is_last {
                 ws.out_lo.resize(m * batch, 0.0);
                 ws.out_hi.resize(m * batch, 0.0);
+            } else {
+                ws.sym.resize(rows * bn, 0.0);
+                ws.cst.resize(rows * batch, 0.0);
+                ws.err.resize(rows * batch, 0.0);
             }
+            let (floor, ceil) = (0.0, f64::INFINITY);
             for r in 0..rows {
                 let row_sum = layer.row_sums[r];
+                let (floor, ceil) = if is_last {
+                    (self.lower[r], self.upper[r])
+                } else {
+                    (floor, ceil)
+                };
                 for b in 0..batch {
                     let i = r * batch + b;
-                    let err = g * (row_sum * ws.colmax[b] + layer.b[r].abs() + ws.zrad[i]);
-                    let rad = rad_up(ws.zrad[i] + err);
-                    let lo = (ws.zmid[i] - rad).next_down();
-                    let hi = (ws.zmid[i] + rad).next_up();
-                    let (floor, ceil) = if is_last {
-                        (self.lower[r], self.upper[r])
-                    } else {
-                        (0.0, f64::INFINITY)
-                    };
+                    let zs = &ws.zsym[r * bn + b * n..r * bn + (b + 1) * n];
+                    // The products W·A, W·a₀ + b and |W|·e, each off by at
+                    // most γ·|W|·(their operands) ≤ γ·row_sum·colmax.
+                    let e =
+                        rad_up(ws.zerr[i] + 3.0 * g * (row_sum * ws.colmax[b] + layer.b[r].abs()));
+                    let reach: f64 = zs
+                        .iter()
+                        .enumerate()
+                        .map(|(k, v)| v.abs() * radii[k * batch + b])
+                        .sum();
+                    let rad = rad_up((reach + e) * (1.0 + g_n));
+                    let zc = ws.zcst[i];
+                    let lo = (zc - rad).next_down();
+                    let hi = (zc + rad).next_up();
                     let slope = if lo >= floor && hi <= ceil {
                         Slope::One
                     } else if hi <= floor || lo >= ceil {
@@ -441,14 +493,39 @@ impl Mlp {
                         Slope::Unknown
                     };
                     slopes.push(slope);
-                    let (vlo, vhi) = (lo.clamp(floor, ceil), hi.clamp(floor, ceil));
                     if is_last {
-                        ws.out_lo[i] = vlo;
-                        ws.out_hi[i] = vhi;
-                    } else {
-                        let mid = 0.5 * vlo + 0.5 * vhi;
-                        ws.mid[i] = mid;
-                        ws.rad[i] = rad_up((vhi - mid).max(mid - vlo));
+                        ws.out_lo[i] = lo.clamp(floor, ceil);
+                        ws.out_hi[i] = hi.clamp(floor, ceil);
+                        continue;
+                    }
+                    let out = &mut ws.sym[r * bn + b * n..r * bn + (b + 1) * n];
+                    match slope {
+                        Slope::One => {
+                            out.copy_from_slice(zs);
+                            ws.cst[i] = zc;
+                            ws.err[i] = e;
+                        }
+                        Slope::Zero => {
+                            out.fill(0.0);
+                            ws.cst[i] = 0.0;
+                            ws.err[i] = 0.0;
+                        }
+                        Slope::Unknown => {
+                            // relu(z) − λz ∈ [0, top] on [lo, hi] for any λ in [0, 1].
+                            let lambda = (hi / (hi - lo)).clamp(0.0, 1.0);
+                            let top = (-lambda * lo)
+                                .next_up()
+                                .max(((1.0 - lambda) * hi).next_up());
+                            for (o, v) in out.iter_mut().zip(zs) {
+                                *o = lambda * v;
+                            }
+                            ws.cst[i] = lambda * zc + 0.5 * top;
+                            // λ·e, half the relaxation's width, and the
+                            // rounding of the products by λ just made.
+                            let slack =
+                                4.0 * f64::EPSILON * (lambda * (reach + zc.abs() + e) + top);
+                            ws.err[i] = rad_up((lambda * e + 0.5 * top + slack) * (1.0 + g_n));
+                        }
                     }
                 }
             }
@@ -610,6 +687,39 @@ mod tests {
                     // combination of one-sided slopes: still inside.
                     prop_assert!((fd - mid).abs() <= rad + 1e-6 * (1.0 + fd.abs()),
                         "d{i}/dx{j}: fd {fd} not in {mid} ± {rad}");
+                }
+            }
+        }
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(32))]
+        /// The output enclosure of deeper random networks (where the affine
+        /// forms pass through several relaxed layers) holds at many random
+        /// points of each box of a batch.
+        #[test]
+        fn output_enclosure_of_deep_networks_holds_at_points(
+            seed in 0u64..1000,
+            log_r in -3.0f64..0.0,
+        ) {
+            let mlp = random_mlp(seed, &[3, 16, 16, 16, 2]);
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let batch = 8;
+            let r = 10f64.powf(log_r);
+            let centres: Vec<f64> = (0..3 * batch).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let radii = vec![r; 3 * batch];
+            let mut ws = EncloseWs::default();
+            mlp.enclose_batch(&centres, &radii, batch, &mut ws);
+            for b in 0..batch {
+                for _ in 0..100 {
+                    let x: Vec<f64> = (0..3)
+                        .map(|k| centres[k * batch + b] + r * rng.random_range(-1.0..=1.0))
+                        .collect();
+                    let y = mlp.eval(&x);
+                    for i in 0..2 {
+                        let (lo, hi) = (ws.out_lo[i * batch + b], ws.out_hi[i * batch + b]);
+                        prop_assert!(lo <= y[i] && y[i] <= hi, "output {i} {} not in [{lo}, {hi}]", y[i]);
+                    }
                 }
             }
         }
