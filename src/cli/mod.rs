@@ -195,11 +195,14 @@ pub fn run(args: RunArgs) -> ExitCode {
         );
         b
     });
-    let last_line = std::sync::Mutex::new(Instant::now());
+    let last_line = std::sync::Mutex::new((Instant::now(), None::<Phase>));
     let on_progress = |p: &Progress| {
         let msg = format!(
-            "{:?} loss {} E {} bound {} eta {:.3e}",
+            "{:?}{} loss {} E {} bound {} eta {:.3e}",
             p.phase,
+            p.fraction
+                .map(|f| format!(" {:.0}%", 100.0 * f))
+                .unwrap_or_default(),
             p.loss.map(|v| format!("{v:.3e}")).unwrap_or("-".into()),
             p.e.map(|v| format!("{v:.3e}")).unwrap_or("-".into()),
             p.bound.map(|v| format!("{v:.3e}")).unwrap_or("-".into()),
@@ -211,14 +214,13 @@ pub fn run(args: RunArgs) -> ExitCode {
                 b.set_message(msg);
             }
             None => {
-                // Plain lines off a terminal: every certificate check, and at most one a second otherwise.
+                // Plain lines off a terminal: every certificate check and
+                // change of phase, and at most one a second otherwise.
                 let mut last = last_line.lock().expect("progress lock");
-                if p.e.is_some()
-                    || p.phase != Phase::Training
-                    || last.elapsed().as_secs_f64() >= 1.0
+                if p.e.is_some() || last.1 != Some(p.phase) || last.0.elapsed().as_secs_f64() >= 1.0
                 {
                     eprintln!("[{:7.1}s] it {:>6} {msg}", p.elapsed_s, p.iteration);
-                    *last = Instant::now();
+                    *last = (Instant::now(), Some(p.phase));
                 }
             }
         }

@@ -48,7 +48,7 @@ struct Task {
     sub: Option<(BoxN, u32)>,
 }
 
-/// Splits one local pass may make, for a network whose layers hold
+/// Bisections below cell size one local pass may make, for a network whose layers hold
 /// [`REFERENCE_WEIGHTS`] weights; a wider network gets proportionally fewer,
 /// so that the budget bounds the work (each box costs about its weight
 /// count), not the box count. A network that cannot be certified would
@@ -599,17 +599,20 @@ impl<'a> Certifier<'a> {
                     res.max_bound = res.max_bound.max(bound);
                     continue;
                 }
-                // Past the split budget a failing box is a failed leaf as it
-                // is: its δ still bounds ‖d‖ on it, so the bound stays sound.
-                let may_split = pass.splits.fetch_add(1, Ordering::Relaxed) < pass.budget;
-                if !may_split {
-                    res.budget_exhausted = true;
-                }
-                if is_block && may_split {
+                // Blocks always split: that work is bounded by the number of
+                // cells. Bisections below cell size draw on the budget; past
+                // it a failing box is a failed leaf as it is: its δ still
+                // bounds ‖d‖ on it, so the bound stays sound.
+                if is_block {
                     stack.extend(self.split_block(&t));
                     continue;
                 }
-                if !is_block && may_split && depth < self.max_bisections {
+                let may_split = depth < self.max_bisections
+                    && pass.splits.fetch_add(1, Ordering::Relaxed) < pass.budget;
+                if depth < self.max_bisections && !may_split {
+                    res.budget_exhausted = true;
+                }
+                if may_split {
                     res.refined += 1;
                     let (lo, hi) = bisect_at(&b, ev.split);
                     for c in [lo, hi] {

@@ -320,7 +320,7 @@ impl<'a> Trainer<'a> {
             ))
         } else if method == MethodSpec::Local && local.failed > 0 {
             Some(format!(
-                "{} box(es) have L_B·δ >= eta at the refinement limit (max_depth {}){}",
+                "{} box(es) have a bound >= eta at the refinement limit (max_depth {}){}",
                 local.failed,
                 job.spec.certification.max_depth,
                 if local.budget_exhausted {

@@ -99,6 +99,7 @@ impl Application {
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(settings.threads.max(1))
             .thread_name(|i| format!("cbc-train-{i}"))
+            .start_handler(|_| lower_thread_priority())
             .build()
             .context("starting the training thread pool")?;
         let runs = Arc::new(RunRegistry::default());
@@ -246,3 +247,25 @@ impl Drop for AliveGuard {
         self.0.fetch_sub(1, Ordering::Relaxed);
     }
 }
+
+/// Training threads yield the CPU to the HTTP runtime, so that `/control`
+/// answers do not queue behind certificate passes (DESIGN §4: p99 ≤ 5 ms
+/// while a job trains). On Linux the nice value is per thread.
+fn lower_thread_priority() {
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: gettid and setpriority have no memory-safety preconditions;
+        // a failure (e.g. a seccomp filter) only leaves the priority as it was.
+        let failed = unsafe {
+            let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+            libc::setpriority(libc::PRIO_PROCESS, tid, TRAINING_NICE) != 0
+        };
+        if failed {
+            tracing::debug!("could not lower the priority of a training thread");
+        }
+    }
+}
+
+/// The nice value of training threads (0 is the default, 19 the lowest).
+#[cfg(target_os = "linux")]
+const TRAINING_NICE: libc::c_int = 10;
