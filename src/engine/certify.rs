@@ -153,6 +153,10 @@ struct Scratch {
     radii: Vec<f64>,
     khat: Vec<f64>,
     grad: Vec<f64>,
+    u: Vec<f64>,
+    f: Vec<f64>,
+    fh: Vec<f64>,
+    expr: crate::engine::expr::Scratch<f64>,
 }
 
 impl Scratch {
@@ -165,6 +169,10 @@ impl Scratch {
             radii: Vec::new(),
             khat: Vec::new(),
             grad: Vec::new(),
+            u: Vec::new(),
+            f: Vec::new(),
+            fh: Vec::new(),
+            expr: Default::default(),
         }
     }
 }
@@ -287,30 +295,39 @@ impl<'a> Certifier<'a> {
     /// `|d_i(x)|` widened for rounding at points `xs` (`n × batch`), into
     /// `out` as `batch × n`.
     fn mismatch_at(&self, khat: &Mlp, xs: &[f64], batch: usize, s: &mut Scratch, out: &mut [f64]) {
+        if batch == 0 {
+            return;
+        }
         let (n, m, mh) = (self.job.n, self.job.m_source, self.job.m_target);
         let model = &self.job.model;
         s.khat.resize(mh * batch, 0.0);
         khat.eval_batch(xs, batch, &mut s.a, &mut s.z, &mut s.khat);
+        // k(x), then f and f̂ evaluated column-wise over the whole batch.
+        s.u.resize(m * batch, 0.0);
         let mut x = vec![0.0; n];
-        let mut xu = vec![0.0; n + m];
-        let mut xv = vec![0.0; n + mh];
-        let mut f = vec![0.0; n];
-        let mut fh = vec![0.0; n];
+        let mut u = vec![0.0; m];
         for b in 0..batch {
             for j in 0..n {
                 x[j] = xs[j * batch + b];
             }
-            xu[..n].copy_from_slice(&x);
-            model.controller.eval(&x, &mut xu[n..]);
-            model.source.eval(&xu, &mut f);
-            xv[..n].copy_from_slice(&x);
-            for j in 0..mh {
-                xv[n + j] = s.khat[j * batch + b];
+            model.controller.eval(&x, &mut u);
+            for j in 0..m {
+                s.u[j * batch + b] = u[j];
             }
-            model.target.eval(&xv, &mut fh);
+        }
+        s.f.resize(n * batch, 0.0);
+        s.fh.resize(n * batch, 0.0);
+        let x_rows = xs[..n * batch].chunks_exact(batch);
+        let xu: Vec<&[f64]> = x_rows.clone().chain(s.u.chunks_exact(batch)).collect();
+        let xv: Vec<&[f64]> = x_rows.chain(s.khat.chunks_exact(batch)).collect();
+        let mut f: Vec<&mut [f64]> = s.f.chunks_exact_mut(batch).collect();
+        model.source.eval_batch(&xu, &mut f, &mut s.expr);
+        let mut fh: Vec<&mut [f64]> = s.fh.chunks_exact_mut(batch).collect();
+        model.target.eval_batch(&xv, &mut fh, &mut s.expr);
+        for b in 0..batch {
             for i in 0..n {
-                let d = (f[i] - fh[i]).abs();
-                out[b * n + i] = d + POINT_SLACK * (1.0 + f[i].abs() + fh[i].abs());
+                let (f, fh) = (s.f[i * batch + b], s.fh[i * batch + b]);
+                out[b * n + i] = (f - fh).abs() + POINT_SLACK * (1.0 + f.abs() + fh.abs());
             }
         }
     }
@@ -337,23 +354,20 @@ impl<'a> Certifier<'a> {
         let n = self.job.n;
         let parts = self.grid.par_chunks(|range| {
             let mut s = Scratch::new();
-            let mut c = vec![0.0; n];
             let mut cells = Vec::new();
             let mut res = CentrePass::default();
             if cancel.load(Ordering::Relaxed) {
                 return res;
             }
             s.centres.clear();
-            for cell in range {
-                self.grid.center(cell, &mut c);
-                let mut g = std::mem::take(&mut s.grad);
-                let rel = self.relevant(&c, &self.radius, &mut g);
-                s.grad = g;
-                if rel {
+            let mut g = std::mem::take(&mut s.grad);
+            self.grid.for_each_center(range, |cell, c| {
+                if self.relevant(c, &self.radius, &mut g) {
                     cells.push(cell);
-                    s.centres.extend_from_slice(&c);
+                    s.centres.extend_from_slice(c);
                 }
-            }
+            });
+            s.grad = g;
             let batch = cells.len();
             if batch == 0 {
                 return res;
@@ -751,17 +765,14 @@ impl<'a> Certifier<'a> {
 
     /// The number of ε cells that may meet the region `R`.
     pub fn count_relevant(&self) -> u64 {
-        let n = self.job.n;
         self.grid
             .par_chunks(|range| {
-                let mut c = vec![0.0; n];
                 let mut grad = Vec::new();
-                range
-                    .filter(|cell| {
-                        self.grid.center(*cell, &mut c);
-                        self.relevant(&c, &self.radius, &mut grad)
-                    })
-                    .count() as u64
+                let mut count = 0;
+                self.grid.for_each_center(range, |_, c| {
+                    count += u64::from(self.relevant(c, &self.radius, &mut grad));
+                });
+                count
             })
             .into_iter()
             .sum()

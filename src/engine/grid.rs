@@ -88,6 +88,33 @@ impl Grid {
         }
     }
 
+    /// Call `f(cell, centre)` for each cell of `range` in order. The index
+    /// is advanced like an odometer: a 64-bit division per dimension and
+    /// cell (as in [`Grid::center`]) was most of the cost of a pass that
+    /// only tests each cell for relevance.
+    pub fn for_each_center(&self, range: std::ops::Range<u64>, mut f: impl FnMut(u64, &[f64])) {
+        if range.is_empty() {
+            return;
+        }
+        let n = self.dim();
+        let mut idx = vec![0; n];
+        self.index(range.start, &mut idx);
+        let mut c = vec![0.0; n];
+        self.center_of(&idx, &mut c);
+        for cell in range {
+            f(cell, &c);
+            for j in 0..n {
+                idx[j] += 1;
+                if idx[j] < self.counts[j] {
+                    c[j] = self.lo[j] + (idx[j] as f64 + 0.5) * self.h[j];
+                    break;
+                }
+                idx[j] = 0;
+                c[j] = self.lo[j] + 0.5 * self.h[j];
+            }
+        }
+    }
+
     /// The closed box of cells `idx_lo ..= idx_hi` (per dimension).
     pub fn block(&self, idx_lo: &[u64], idx_hi: &[u64]) -> BoxN {
         let n = self.dim();
@@ -125,6 +152,19 @@ impl Grid {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn centres_in_order_match_centres_by_index() {
+        let g = Grid::new(&BoxN::new(vec![-1.0, 0.0, 2.0], vec![1.0, 0.5, 3.0]), 0.3);
+        let mut expected = vec![0.0; 3];
+        let mut seen = 0;
+        g.for_each_center(5..g.total(), |cell, c| {
+            g.center(cell, &mut expected);
+            assert_eq!(c, expected.as_slice(), "cell {cell}");
+            seen += 1;
+        });
+        assert_eq!(seen, g.total() - 5);
+    }
 
     #[test]
     fn cells_cover_the_box_and_centres_are_within_half_a_step() {

@@ -29,6 +29,8 @@ pub struct Quadratic {
     p_inv: DMatrix<f64>,
     /// Lower Cholesky factor of `P`.
     l: DMatrix<f64>,
+    /// `P` row-major, for the per-cell relevance test.
+    p_rows: Vec<f64>,
 }
 
 impl Quadratic {
@@ -37,7 +39,16 @@ impl Quadratic {
         let chol = p.clone().cholesky()?;
         let l = chol.l();
         let p_inv = chol.inverse();
-        Some(Quadratic { p, r, c, p_inv, l })
+        let n = c.len();
+        let p_rows = (0..n * n).map(|k| p[(k / n, k % n)]).collect();
+        Some(Quadratic {
+            p,
+            r,
+            c,
+            p_inv,
+            l,
+            p_rows,
+        })
     }
 
     pub fn dim(&self) -> usize {
@@ -145,10 +156,30 @@ impl Quadratic {
 
     /// A cheap sound lower bound of `B` over the box `center ± radius`:
     /// `B(x_c + δ) = B(x_c) + ∇B(x_c)ᵀδ + δᵀPδ ≥ B(x_c) − Σ_j |∇B(x_c)_j| r_j`.
+    /// `grad` receives `∇B(x_c)`. One pass computes `P(x_c − c)` for both
+    /// terms (this runs for every cell of a grid), and the rounding slack is
+    /// relative to the magnitudes of the terms, not to the result, which
+    /// cancels near the boundary of `{B ≤ 0}`.
     pub fn lower_bound_near(&self, center: &[f64], radius: &[f64], grad: &mut [f64]) -> f64 {
-        self.gradient(center, grad);
-        let lin: f64 = grad.iter().zip(radius).map(|(g, r)| g.abs() * r).sum();
-        down(self.value(center) - lin)
+        let n = self.dim();
+        let (mut quad, mut lin, mut magnitude) = (0.0, 0.0, self.r);
+        for i in 0..n {
+            let row = &self.p_rows[i * n..(i + 1) * n];
+            let (mut py, mut abs_py) = (0.0, 0.0);
+            for (j, p) in row.iter().enumerate() {
+                let y = center[j] - self.c[j];
+                py += p * y;
+                abs_py += (p * y).abs();
+            }
+            let yi = center[i] - self.c[i];
+            grad[i] = 2.0 * py;
+            quad += yi * py;
+            lin += 2.0 * py.abs() * radius[i];
+            magnitude += yi.abs() * abs_py + 2.0 * abs_py * radius[i];
+        }
+        // Each term carries at most (n + 3) roundings of relative 2⁻⁵³.
+        let slack = (n + 4) as f64 * f64::EPSILON * magnitude;
+        (quad - self.r - lin - slack).next_down()
     }
 
     /// `sup ‖∇B‖₁` over the ellipsoid `{B ≤ 0}`: `max_s 2·sqrt(r·sᵀPs)` over

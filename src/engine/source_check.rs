@@ -8,6 +8,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use serde::Serialize;
 
 use crate::engine::constants::{Constants, sup_bound};
+use crate::engine::expr::Scratch as ExprScratch;
 use crate::engine::grid::Grid;
 use crate::engine::interval::Interval;
 use crate::engine::job::Job;
@@ -360,39 +361,59 @@ fn grid_condition(
     let accs = grid.par_chunks(|range| {
         let mut acc = Acc::default();
         let mut c = vec![0.0; n];
-        let mut xu = vec![0.0; n + m];
-        let mut fx = vec![0.0; n];
+        let mut u = vec![0.0; m];
         let mut g = vec![0.0; n];
         let len = range.end - range.start;
         if cancel.load(Ordering::Relaxed) {
             return acc;
         }
-        for cell in range {
-            grid.center(cell, &mut c);
-            if sublevel {
-                let lower = barrier_lower_near(&model.barrier, &mut g, &c, &r, l_b_rel);
-                if lower > 0.0 {
-                    continue;
+        // The relevant cells of the chunk, their centres as n + m columns
+        // (state, then k(x)), so that f is evaluated over them in one batch.
+        let mut cells = Vec::new();
+        let mut columns: Vec<Vec<f64>> = vec![Vec::new(); n + m];
+        grid.for_each_center(range, |cell, c| {
+            if sublevel && barrier_lower_near(&model.barrier, &mut g, c, &r, l_b_rel) > 0.0 {
+                return;
+            }
+            cells.push(cell);
+            model.controller.eval(c, &mut u);
+            for (col, v) in columns.iter_mut().zip(c.iter().chain(&u)) {
+                col.push(*v);
+            }
+        });
+        let batch = cells.len();
+        if batch > 0 {
+            let mut next = vec![vec![0.0; batch]; n];
+            {
+                let xu: Vec<&[f64]> = columns.iter().map(|c| c.as_slice()).collect();
+                let mut out: Vec<&mut [f64]> = next.iter_mut().map(|c| c.as_mut_slice()).collect();
+                model
+                    .source
+                    .eval_batch(&xu, &mut out, &mut ExprScratch::default());
+            }
+            let mut fx = vec![0.0; n];
+            for (b, &cell) in cells.iter().enumerate() {
+                for j in 0..n {
+                    c[j] = columns[j][b];
+                    fx[j] = next[j][b];
+                }
+                let b_here = model.barrier.value(&c);
+                let value = model.barrier.value(&fx) - (1.0 - gamma) * b_here;
+                let bound =
+                    value + POINT_SLACK * (1.0 + value.abs() + b_here.abs()) + lipschitz * rmax;
+                if bound > -eta {
+                    acc.failed += 1;
+                }
+                if acc.worst.is_none_or(|w| bound > w.0) {
+                    acc.worst = Some((bound, cell));
+                }
+                if (0..n).any(|j| {
+                    fx[j] - next_rad < job.state.lo[j] || fx[j] + next_rad > job.state.hi[j]
+                }) {
+                    acc.next_bad += 1;
                 }
             }
-            let b_here = model.barrier.value(&c);
-            acc.relevant += 1;
-            xu[..n].copy_from_slice(&c);
-            model.controller.eval(&c, &mut xu[n..]);
-            model.source.eval(&xu, &mut fx);
-            let value = model.barrier.value(&fx) - (1.0 - gamma) * b_here;
-            let bound = value + POINT_SLACK * (1.0 + value.abs() + b_here.abs()) + lipschitz * rmax;
-            if bound > -eta {
-                acc.failed += 1;
-            }
-            if acc.worst.is_none_or(|w| bound > w.0) {
-                acc.worst = Some((bound, cell));
-            }
-            if (0..n)
-                .any(|j| fx[j] - next_rad < job.state.lo[j] || fx[j] + next_rad > job.state.hi[j])
-            {
-                acc.next_bad += 1;
-            }
+            acc.relevant = batch as u64;
         }
         let d = done.fetch_add(len, Ordering::Relaxed) + len;
         if cell_chunk_boundary(d) {

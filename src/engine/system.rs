@@ -106,6 +106,28 @@ impl Dynamics {
         }
     }
 
+    /// Batched values in f64: `xs` holds `n + m` columns, `out` `n` columns.
+    /// Each point sees the same operations in the same order as [`Dynamics::eval`].
+    pub fn eval_batch(&self, xs: &[&[f64]], out: &mut [&mut [f64]], scratch: &mut Scratch<f64>) {
+        match self {
+            Dynamics::Expr(p) => p.eval_batch(xs, out, scratch),
+            Dynamics::Linear { a, b } => {
+                let n = a.nrows();
+                for (i, o) in out.iter_mut().enumerate() {
+                    o.fill(0.0);
+                    let coefficients = (0..n)
+                        .map(|j| a[(i, j)])
+                        .chain((0..b.ncols()).map(|j| b[(i, j)]));
+                    for (c, x) in coefficients.zip(xs) {
+                        for (o, x) in o.iter_mut().zip(x.iter()) {
+                            *o += c * x;
+                        }
+                    }
+                }
+            }
+        }
+    }
+
     /// Batched values and `∂f/∂u` in f32 for training: `xs` holds `n + m`
     /// columns, `out` `n` columns, `ju[i*m + k]` the column `∂f_i/∂u_k`.
     pub fn jacobian_u_batch(
