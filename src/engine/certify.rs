@@ -1,18 +1,20 @@
 //! Certification of a trained controller (DESIGN §1.2–§1.4, §1.8).
 //!
 //! With `d(x) = f(x,k(x)) − f̂(x,k̂(x))`, the target condition holds on `R`
-//! when `L_B·‖d(x)‖ < η` there. Three sound bounds on `sup_R ‖d‖` are computed:
-//! `paper` and `mismatch` from `E` (the largest `‖d‖` at relevant ε-cell
-//! centres) and global constants, and `local`, a mean-value bound per box
-//! with an interval Jacobian of the whole map `d`.
+//! when `B(f̂) − B(f) < η` there, which `L_B·‖d(x)‖ < η` implies. Three
+//! sound bounds are computed: `paper` and `mismatch` from `E` (the largest
+//! `‖d‖` at relevant ε-cell centres) and global constants, and `local`, a
+//! mean-value bound of each `|d_i|` per box with an interval Jacobian of the
+//! whole map `d`, turned into a bound on `B(f̂) − B(f)` by
+//! [`Certifier::barrier_bound`].
 //!
 //! The local pass runs top-down: it starts from aligned blocks of ε cells,
 //! splits a block that fails into its sub-blocks down to single cells, and
 //! splits cells geometrically up to `max_depth` more times. The mean-value
 //! bound holds for any box, so accepting a whole block is as sound as
 //! accepting each of its cells; it is just cheaper. Every leaf is either
-//! accepted (`L_B·δ < η`) or a failure, and the certified bound is
-//! `L_B · max δ` over the leaves.
+//! accepted (its bound below η) or a failure, and the certified bound is the
+//! largest leaf bound.
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
