@@ -331,11 +331,19 @@ pub fn verify(args: VerifyArgs) -> ExitCode {
             return ExitCode::from(INVALID);
         }
     };
+    let written_by = stored["version"].as_str().map(str::to_owned);
     let stored: Certificate = match serde_json::from_value(stored) {
         Ok(c) => c,
         Err(e) => {
+            let version_note = match written_by {
+                Some(v) if v != env!("CARGO_PKG_VERSION") => format!(
+                    " (it was written by cbc-transfer {v}; this is {}, recompute it with `run`)",
+                    env!("CARGO_PKG_VERSION")
+                ),
+                _ => String::new(),
+            };
             eprintln!(
-                "error: {}: not a certificate: {e}",
+                "error: {}: not a certificate: {e}{version_note}",
                 args.certificate.display()
             );
             return ExitCode::from(INVALID);
