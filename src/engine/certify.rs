@@ -76,6 +76,9 @@ struct BoxEval {
     delta: f64,
     /// The box's bound on `B(f̂) − B(f)`, see [`Certifier::barrier_bound`].
     bound: f64,
+    /// The same bound at the box's centre alone: every box containing the
+    /// centre has a bound at least this large (up to the point widening).
+    centre_bound: f64,
     next_ok: bool,
     split: usize,
 }
@@ -92,6 +95,8 @@ pub struct LocalResult {
     pub failed: u64,
     /// Failed leaves whose next-state enclosure left `X`.
     pub next_failed: u64,
+    /// Failed leaves whose centre alone reaches η (no refinement can help).
+    pub failed_at_centre: u64,
     pub refined: u64,
     pub boxes: u64,
     pub aborted: bool,
@@ -110,6 +115,7 @@ impl LocalResult {
         }
         self.failed += o.failed;
         self.next_failed += o.next_failed;
+        self.failed_at_centre += o.failed_at_centre;
         self.refined += o.refined;
         self.boxes += o.boxes;
         self.aborted |= o.aborted;
@@ -459,6 +465,7 @@ impl<'a> Certifier<'a> {
                 out.push(BoxEval {
                     delta: f64::INFINITY,
                     bound: f64::INFINITY,
+                    centre_bound: 0.0,
                     next_ok: false,
                     split: 0,
                 });
@@ -502,6 +509,7 @@ impl<'a> Certifier<'a> {
             out.push(BoxEval {
                 delta,
                 bound: self.barrier_bound(&rows),
+                centre_bound: self.barrier_bound(&d_centre[b * n..(b + 1) * n]),
                 next_ok,
                 split,
             });
@@ -623,9 +631,12 @@ impl<'a> Certifier<'a> {
                     stack.extend(self.split_block(&t));
                     continue;
                 }
+                // Where the centre alone reaches η no refinement can help:
+                // the box is a failed leaf as it is.
                 let may_split = depth < self.max_bisections
+                    && ev.centre_bound < eta
                     && pass.splits.fetch_add(1, Ordering::Relaxed) < pass.budget;
-                if depth < self.max_bisections && !may_split {
+                if depth < self.max_bisections && ev.centre_bound < eta && !may_split {
                     res.budget_exhausted = true;
                 }
                 if may_split {
@@ -642,6 +653,7 @@ impl<'a> Certifier<'a> {
                 }
                 res.failed += 1;
                 res.next_failed += u64::from(!next_ok);
+                res.failed_at_centre += u64::from(ev.centre_bound >= eta);
                 res.max_delta = res.max_delta.max(delta);
                 res.max_bound = res.max_bound.max(bound);
                 if res.worst.as_ref().is_none_or(|w| bound > w.2) {

@@ -320,11 +320,12 @@ impl<'a> Trainer<'a> {
             ))
         } else if method == MethodSpec::Local && local.failed > 0 {
             Some(format!(
-                "{} box(es) have a bound >= eta at the refinement limit (max_depth {}){}",
+                "{} box(es) have a bound >= eta: {} of them where the bound at the box's centre point alone reaches eta (no refinement can bring it below), the rest at the refinement limit (max_depth {}){}",
                 local.failed,
+                local.failed_at_centre,
                 job.spec.certification.max_depth,
                 if local.budget_exhausted {
-                    " or after the split budget ran out"
+                    " or after the bisection budget ran out"
                 } else {
                     ""
                 }
