@@ -69,10 +69,11 @@ fn bench(label: &str, job: &Job) {
     let local_s = t1.elapsed().as_secs_f64();
     let rate = trainer.training_rate(300);
     println!(
-        "| {label} | {:?} | {wall:.1} | {} | {rate:.0} | {:.2} | {local_s:.2} ({:.0} boxes/s) | {:.3e} | {:.3e} / {:.3e} / {:.3e} | {:.4e} | {} / {} / {} | {peak:.0} |",
+        "| {label} | {:?} | {wall:.1} | {} | {rate:.0} | {:.2} | {local_s:.2} ({:.1} M cells/s, {:.0} boxes/s) | {:.3e} | {:.3e} / {:.3e} / {:.3e} | {:.4e} | {} / {} / {} | {peak:.0} |",
         certificate.verdict,
         certificate.training["iterations"],
         e_rate / 1e6,
+        trainer.certifier().grid.total() as f64 / local_s / 1e6,
         local.boxes as f64 / local_s,
         certificate.e,
         certificate.bounds.paper,
@@ -116,7 +117,7 @@ fn main() {
             .unwrap_or("cpu: unknown")
     );
     println!(
-        "| case | verdict | wall s | iterations | train it/s | E pass M cells/s | local pass s | E | paper / mismatch / local | eta | cells total / relevant / refined | peak RSS MiB |"
+        "| case | verdict | wall s | iterations | train it/s | E pass M cells/s | local pass s (rate) | E | paper / mismatch / local | eta | cells total / relevant / refined | peak RSS MiB |"
     );
     println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
     bench("dc-motor", &job("dc-motor", |_| {}));
