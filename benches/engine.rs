@@ -65,7 +65,9 @@ fn bench(label: &str, job: &Job) {
     trainer.certifier().centre_pass(&mlp, &cancel);
     let e_rate = trainer.certifier().grid.total() as f64 / t0.elapsed().as_secs_f64();
     let t1 = Instant::now();
-    let local = trainer.certifier().local_pass(&mlp, false, &cancel);
+    let local = trainer
+        .certifier()
+        .local_pass(&mlp, false, &cancel, &|_| {});
     let local_s = t1.elapsed().as_secs_f64();
     let rate = trainer.training_rate(300);
     println!(

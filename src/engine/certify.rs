@@ -705,12 +705,14 @@ impl<'a> Certifier<'a> {
         (SPLIT_BUDGET * REFERENCE_WEIGHTS / weights.max(1)).clamp(1000, SPLIT_BUDGET)
     }
 
-    /// The full local pass over `R`.
+    /// The full local pass over `R`; `progress` receives the fraction of
+    /// top-level blocks done.
     pub fn local_pass(
         &self,
         khat: &Mlp,
         stop_at_failure: bool,
         cancel: &AtomicBool,
+        progress: &(dyn Fn(f64) + Sync),
     ) -> LocalResult {
         let stop = AtomicBool::new(false);
         let splits = AtomicU64::new(0);
@@ -721,9 +723,17 @@ impl<'a> Certifier<'a> {
             budget: Self::split_budget(khat),
         };
         // Tasks start with many blocks so that batches of boxes stay full.
-        self.top_blocks()
+        let blocks = self.top_blocks();
+        let total = blocks.len().max(1) as f64;
+        let done = AtomicU64::new(0);
+        blocks
             .par_chunks(4 * BATCH)
-            .map(|chunk| self.run_tasks(khat, chunk.to_vec(), &pass))
+            .map(|chunk| {
+                let res = self.run_tasks(khat, chunk.to_vec(), &pass);
+                let finished = done.fetch_add(chunk.len() as u64, Ordering::Relaxed);
+                progress((finished + chunk.len() as u64) as f64 / total);
+                res
+            })
             .reduce(LocalResult::default, LocalResult::merge)
     }
 

@@ -252,7 +252,7 @@ impl<'a> Trainer<'a> {
                 passes: None,
             };
         }
-        let local = self.cert.local_pass(mlp, true, cancel);
+        let local = self.cert.local_pass(mlp, true, cancel, &|_| {});
         let complete = local.failed == 0 && !local.aborted;
         let bound = if method == MethodSpec::Local {
             local.max_bound
@@ -274,16 +274,18 @@ impl<'a> Trainer<'a> {
         training: serde_json::Value,
         cancel: &std::sync::atomic::AtomicBool,
     ) -> Certificate {
-        self.certificate_with(mlp, training, cancel, None)
+        self.certificate_with(mlp, training, cancel, None, &|_| {})
     }
 
-    /// The certificate, reusing complete passes of a check where given.
+    /// The certificate, reusing complete passes of a check where given;
+    /// `progress` receives the fraction of the local pass done.
     fn certificate_with(
         &self,
         mlp: &Mlp,
         training: serde_json::Value,
         cancel: &std::sync::atomic::AtomicBool,
         passes: Option<(CentrePass, LocalResult)>,
+        progress: &(dyn Fn(f64) + Sync),
     ) -> Certificate {
         let job = self.job;
         let eta = job.spec.barrier.eta;
@@ -291,7 +293,7 @@ impl<'a> Trainer<'a> {
             Some(p) => p,
             None => (
                 self.cert.centre_pass(mlp, cancel),
-                self.cert.local_pass(mlp, false, cancel),
+                self.cert.local_pass(mlp, false, cancel, progress),
             ),
         };
         let (paper, mismatch, l_kh) = self.cert.global_bounds(mlp, centre.e);
@@ -565,7 +567,21 @@ impl<'a> Trainer<'a> {
             "seed": t.seed,
             "network": job.spec.network.hidden,
         });
-        let certificate = self.certificate_with(&mlp, training, run.cancel, certified_passes);
+        let certifying = |fraction: f64| {
+            (run.on_progress)(&Progress {
+                phase: Phase::Certifying,
+                iteration,
+                max_iterations: t.max_iterations,
+                loss: last_loss,
+                e: None,
+                bound: best.as_ref().map(|b| b.bound),
+                eta,
+                elapsed_s: elapsed(),
+                fraction: Some(fraction),
+            })
+        };
+        let certificate =
+            self.certificate_with(&mlp, training, run.cancel, certified_passes, &certifying);
         if run.cancel.load(Ordering::Relaxed) {
             return Ok(Outcome::Cancelled);
         }
