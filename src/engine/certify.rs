@@ -185,6 +185,16 @@ impl Scratch {
     }
 }
 
+/// The largest of non-negative bounds, where a NaN (an undefined value, as
+/// from an expression outside its domain) counts as unbounded: `f64::max`
+/// would silently drop it.
+fn sup(values: impl IntoIterator<Item = f64>) -> f64 {
+    values.into_iter().fold(
+        0.0,
+        |a, v| if v.is_nan() { f64::INFINITY } else { a.max(v) },
+    )
+}
+
 /// Split a box in two halves along dimension `j`.
 fn bisect_at(b: &BoxN, j: usize) -> (BoxN, BoxN) {
     let m = 0.5 * b.lo[j] + 0.5 * b.hi[j];
@@ -249,10 +259,13 @@ impl<'a> Certifier<'a> {
     /// form wins where `d` is small in some coordinates, as when only the
     /// actuated rows of `f` change.
     pub fn barrier_bound(&self, delta: &[f64]) -> f64 {
-        let inf = self.l_b.value * delta.iter().copied().fold(0.0, f64::max);
+        let inf = self.l_b.value * sup(delta.iter().copied());
         let Some((abs_p, r)) = &self.directional else {
             return inf;
         };
+        if inf.is_infinite() {
+            return inf;
+        }
         let n = delta.len();
         let mut q = 0.0;
         for i in 0..n {
@@ -353,7 +366,7 @@ impl<'a> Certifier<'a> {
         let mut rows = vec![0.0; n * batch];
         self.mismatch_at(khat, xs, batch, s, &mut rows);
         for (o, r) in out.iter_mut().zip(rows.chunks_exact(n)) {
-            *o = r.iter().copied().fold(0.0, f64::max);
+            *o = sup(r.iter().copied());
         }
     }
 
@@ -506,6 +519,9 @@ impl<'a> Certifier<'a> {
             let split = (0..n)
                 .max_by(|a, b| worst_row[*a].total_cmp(&worst_row[*b]))
                 .unwrap_or(0);
+            if rows.iter().any(|v| v.is_nan()) {
+                delta = f64::INFINITY;
+            }
             out.push(BoxEval {
                 delta,
                 bound: self.barrier_bound(&rows),
@@ -784,7 +800,7 @@ impl<'a> Certifier<'a> {
         }
         let mut d = vec![0.0; batch];
         self.mismatch_norm_at(khat, &xs, batch, &mut s, &mut d);
-        d.iter().copied().fold(0.0, f64::max)
+        sup(d.iter().copied())
     }
 
     /// The number of ε cells that may meet the region `R`.

@@ -401,6 +401,8 @@ fn grid_condition(
                 let value = model.barrier.value(&fx) - (1.0 - gamma) * b_here;
                 let bound =
                     value + POINT_SLACK * (1.0 + value.abs() + b_here.abs()) + lipschitz * rmax;
+                // An undefined value (NaN) fails the cell.
+                let bound = if bound.is_nan() { f64::INFINITY } else { bound };
                 if bound > -eta {
                     acc.failed += 1;
                 }
