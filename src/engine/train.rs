@@ -545,17 +545,20 @@ impl<'a> Trainer<'a> {
         {
             net.params.clone_from(&b.params);
         }
-        (run.on_progress)(&Progress {
-            phase: Phase::Certifying,
-            iteration,
-            max_iterations: t.max_iterations,
-            loss: last_loss,
-            e: None,
-            bound: best.as_ref().map(|b| b.bound),
-            eta,
-            elapsed_s: elapsed(),
-            fraction: None,
-        });
+        let certifying = |fraction: Option<f64>| {
+            (run.on_progress)(&Progress {
+                phase: Phase::Certifying,
+                iteration,
+                max_iterations: t.max_iterations,
+                loss: last_loss,
+                e: None,
+                bound: best.as_ref().map(|b| b.bound),
+                eta,
+                elapsed_s: elapsed(),
+                fraction,
+            })
+        };
+        certifying(None);
         let mlp = net.to_mlp();
         let training = serde_json::json!({
             "iterations": iteration,
@@ -567,21 +570,10 @@ impl<'a> Trainer<'a> {
             "seed": t.seed,
             "network": job.spec.network.hidden,
         });
-        let certifying = |fraction: f64| {
-            (run.on_progress)(&Progress {
-                phase: Phase::Certifying,
-                iteration,
-                max_iterations: t.max_iterations,
-                loss: last_loss,
-                e: None,
-                bound: best.as_ref().map(|b| b.bound),
-                eta,
-                elapsed_s: elapsed(),
-                fraction: Some(fraction),
-            })
-        };
         let certificate =
-            self.certificate_with(&mlp, training, run.cancel, certified_passes, &certifying);
+            self.certificate_with(&mlp, training, run.cancel, certified_passes, &|fraction| {
+                certifying(Some(fraction))
+            });
         if run.cancel.load(Ordering::Relaxed) {
             return Ok(Outcome::Cancelled);
         }
