@@ -461,13 +461,13 @@ impl Mlp {
                 ws.cst.resize(rows * batch, 0.0);
                 ws.err.resize(rows * batch, 0.0);
             }
-            let (floor, ceil) = (0.0, f64::INFINITY);
             for r in 0..rows {
                 let row_sum = layer.row_sums[r];
+                // ReLU on hidden layers, the clamp to Û on the output.
                 let (floor, ceil) = if is_last {
                     (self.lower[r], self.upper[r])
                 } else {
-                    (floor, ceil)
+                    (0.0, f64::INFINITY)
                 };
                 for b in 0..batch {
                     let i = r * batch + b;
