@@ -86,8 +86,6 @@ struct BoxEval {
 /// What the local pass found.
 #[derive(Debug, Clone, Default)]
 pub struct LocalResult {
-    /// The largest `δ` (a bound on `‖d‖`) over the leaves.
-    pub max_delta: f64,
     /// The largest barrier-side bound over the leaves: the `local` bound.
     pub max_bound: f64,
     /// The leaf with the largest barrier-side bound: (box, δ, bound).
@@ -106,7 +104,6 @@ pub struct LocalResult {
 
 impl LocalResult {
     fn merge(mut self, o: LocalResult) -> LocalResult {
-        self.max_delta = self.max_delta.max(o.max_delta);
         self.max_bound = self.max_bound.max(o.max_bound);
         match (&self.worst, &o.worst) {
             (None, Some(_)) => self.worst = o.worst,
@@ -632,7 +629,6 @@ impl<'a> Certifier<'a> {
                 };
                 let accept = next_ok && bound < headroom * eta;
                 if accept {
-                    res.max_delta = res.max_delta.max(delta);
                     if res.worst.as_ref().is_none_or(|w| bound > w.2) {
                         res.worst = Some((b, delta, bound));
                     }
@@ -670,7 +666,6 @@ impl<'a> Certifier<'a> {
                 res.failed += 1;
                 res.next_failed += u64::from(!next_ok);
                 res.failed_at_centre += u64::from(ev.centre_bound >= eta);
-                res.max_delta = res.max_delta.max(delta);
                 res.max_bound = res.max_bound.max(bound);
                 if res.worst.as_ref().is_none_or(|w| bound > w.2) {
                     res.worst = Some((b, delta, bound));
@@ -851,5 +846,18 @@ impl<'a> Certifier<'a> {
         let mismatch =
             l_b * ((k.l_dx.value + k.l_u.value * k.l_k.value + k.l_uh.value * l_kh) * half + e);
         (quadratic::up(paper), quadratic::up(mismatch), l_kh)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::sup;
+
+    #[test]
+    fn an_undefined_value_makes_the_supremum_unbounded() {
+        assert_eq!(sup([0.5, 2.0, 1.0]), 2.0);
+        assert_eq!(sup([0.5, f64::NAN, 1.0]), f64::INFINITY);
+        assert_eq!(sup([f64::NAN]), f64::INFINITY);
+        assert_eq!(sup([]), 0.0);
     }
 }
