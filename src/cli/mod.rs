@@ -1,6 +1,7 @@
 //! Subcommands that work on files: `check`, `run`, `verify`. Exit codes:
 //! 0 success (certified), 1 internal error, 2 invalid job (or a source
-//! certificate that does not hold), 3 not certified, 4 verification mismatch.
+//! certificate that does not hold), 3 not certified, 4 verification
+//! mismatch, 5 certified only under assumptions (declared constants).
 
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
@@ -43,6 +44,7 @@ const INTERNAL: u8 = 1;
 const INVALID: u8 = 2;
 const NOT_CERTIFIED: u8 = 3;
 const MISMATCH: u8 = 4;
+const UNDER_ASSUMPTIONS: u8 = 5;
 
 fn read_json(path: &Path) -> Result<serde_json::Value, String> {
     let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
@@ -141,6 +143,7 @@ pub fn check(args: CheckArgs) -> ExitCode {
             v["provenance"].as_str().unwrap_or("?")
         );
     }
+    print_assumptions(&consts.assumptions, &consts.warnings);
     let relevant = engine::certify::Certifier::new(&job, &consts).count_relevant();
     println!(
         "relevant     {relevant} of {cells:.0} cells may meet the region R ({:.1} %)",
@@ -259,6 +262,7 @@ pub fn run(args: RunArgs) -> ExitCode {
             );
             match certificate.verdict {
                 Verdict::Certified => ExitCode::SUCCESS,
+                Verdict::CertifiedUnderAssumptions => ExitCode::from(UNDER_ASSUMPTIONS),
                 Verdict::NotCertified => ExitCode::from(NOT_CERTIFIED),
             }
         }
@@ -305,6 +309,19 @@ fn print_certificate(c: &Certificate) {
     }
     if let Some(r) = &c.reason {
         println!("reason       {r}");
+    }
+    print_assumptions(&c.assumptions, &c.warnings);
+}
+
+fn print_assumptions(assumptions: &[engine::certificate::Assumption], warnings: &[String]) {
+    for a in assumptions {
+        println!(
+            "ASSUMPTION   {} = {} (declared at {}; nothing could be derived): largest sampled quotient {:.6} over {} pairs",
+            a.constant, a.value, a.path, a.evidence.max_quotient, a.evidence.pairs
+        );
+    }
+    for w in warnings {
+        println!("warning      {w}");
     }
 }
 

@@ -8,7 +8,38 @@ use serde::{Deserialize, Serialize};
 #[serde(rename_all = "snake_case")]
 pub enum Verdict {
     Certified,
+    /// Certified only if every listed assumption (a declared constant used
+    /// where nothing could be derived) holds: never to be read as `certified`.
+    CertifiedUnderAssumptions,
     NotCertified,
+}
+
+impl Verdict {
+    /// Whether the bound closed (plainly or under assumptions).
+    pub fn holds(self) -> bool {
+        self != Verdict::NotCertified
+    }
+}
+
+/// A declared constant the verdict rests on, with what sampling saw of it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Assumption {
+    /// Its name in `lipschitz`, e.g. `L_u_hat`.
+    pub constant: String,
+    /// Where the job declares it.
+    pub path: String,
+    pub value: f64,
+    pub evidence: Evidence,
+}
+
+/// Sampled difference quotients of a declared constant. Sampling can refute
+/// a constant, never prove it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Evidence {
+    pub pairs: u64,
+    pub max_quotient: f64,
+    /// The pair of points where the largest quotient was seen.
+    pub witness: [Vec<f64>; 2],
 }
 
 /// How a constant was obtained (DESIGN §1.5).
@@ -93,6 +124,13 @@ pub struct Certificate {
     /// Relative widening applied to f64 results to cover rounding.
     pub rounding: String,
     pub reason: Option<String>,
+    /// Declared constants the verdict rests on (then the verdict is
+    /// `certified_under_assumptions`); empty for a plain certificate.
+    #[serde(default)]
+    pub assumptions: Vec<Assumption>,
+    /// Declared constants that were checked but not used, in words.
+    #[serde(default)]
+    pub warnings: Vec<String>,
     pub training: serde_json::Value,
     pub controller_sha256: String,
     pub job_sha256: String,

@@ -24,12 +24,12 @@ use crate::engine::certificate::Constant;
 use crate::engine::constants::Constants;
 use crate::engine::grid::Grid;
 use crate::engine::interval::Interval;
+use crate::engine::interval::{mul_up, sum_up};
 use crate::engine::job::Job;
 use crate::engine::mlp::{EncloseWs, Mlp};
 use crate::engine::model::Region;
-use crate::engine::quadratic;
 use crate::engine::sets::BoxN;
-use crate::engine::source_check::{POINT_SLACK, barrier_lower_near, sublevel_inside};
+use crate::engine::source_check::{PointErrors, barrier_lower_near, sublevel_inside};
 use crate::engine::system::Barrier;
 
 /// Boxes evaluated together in one batched enclosure.
@@ -148,6 +148,8 @@ pub struct Certifier<'a> {
     /// For `"invariance"` with a quadratic barrier: `|P|` (row-major) and
     /// `r`, for the directional bound of [`Certifier::barrier_bound`].
     directional: Option<(Vec<f64>, f64)>,
+    /// Rounding bounds of the point values of `f`, `k`, `f̂` and `B`.
+    point: PointErrors,
 }
 
 struct Scratch {
@@ -234,6 +236,7 @@ impl<'a> Certifier<'a> {
             _ => None,
         };
         Certifier {
+            point: PointErrors::new(job, consts),
             directional,
             sample_lo,
             sample_hi,
@@ -256,7 +259,7 @@ impl<'a> Certifier<'a> {
     /// form wins where `d` is small in some coordinates, as when only the
     /// actuated rows of `f` change.
     pub fn barrier_bound(&self, delta: &[f64]) -> f64 {
-        let inf = self.l_b.value * sup(delta.iter().copied());
+        let inf = mul_up(self.l_b.value, sup(delta.iter().copied()));
         let Some((abs_p, r)) = &self.directional else {
             return inf;
         };
@@ -270,7 +273,10 @@ impl<'a> Certifier<'a> {
                 q += abs_p[i * n + j] * delta[i] * delta[j];
             }
         }
-        let directional = quadratic::up(2.0 * quadratic::up(r * quadratic::up(q)).sqrt());
+        // Non-negative terms: two roundings per product and the sum's are
+        // within a relative (n² + 2)·u; a relative (n² + 2)·EPSILON covers them.
+        let q = mul_up(q, 1.0 + (n * n + 2) as f64 * f64::EPSILON);
+        let directional = 2.0 * mul_up(*r, q).sqrt().next_up();
         inf.min(directional)
     }
 
@@ -301,17 +307,25 @@ impl<'a> Certifier<'a> {
             return true;
         }
         grad.resize(c.len(), 0.0);
-        barrier_lower_near(
+        // A NaN lower bound (B undefined somewhere) keeps the cell: only a
+        // proof that B > 0 on the whole cell may drop it.
+        let lower = barrier_lower_near(
             &self.job.model.barrier,
             grad,
             c,
             r,
             self.consts.l_b_hull.value,
-        ) <= 0.0
+            self.point.barrier,
+        );
+        lower.is_nan() || lower <= 0.0
     }
 
-    /// `|d_i(x)|` widened for rounding at points `xs` (`n × batch`), into
-    /// `out` as `batch × n`.
+    /// Bounds on `|d_i(x)|` at points `xs` (`n × batch`), into `out` as
+    /// `batch × n`: the computed `|f_i − f̂_i|` plus the rounding bounds of
+    /// both point values ([`PointErrors`]), and twice `L_û` times that of
+    /// `k̂` — once because the computed `k̂(x)` is not the exact one the
+    /// mean-value bound is about, once because the served controller is the
+    /// computed one.
     fn mismatch_at(&self, khat: &Mlp, xs: &[f64], batch: usize, s: &mut Scratch, out: &mut [f64]) {
         if batch == 0 {
             return;
@@ -342,10 +356,20 @@ impl<'a> Certifier<'a> {
         model.source.eval_batch(&xu, &mut f, &mut s.expr);
         let mut fh: Vec<&mut [f64]> = s.fh.chunks_exact_mut(batch).collect();
         model.target.eval_batch(&xv, &mut fh, &mut s.expr);
+        let khat_err = self
+            .point
+            .khat(khat, &self.job.state, self.consts.l_uh.value);
+        let row_err: Vec<f64> = (0..n)
+            .map(|i| sum_up(&[self.point.source[i], self.point.target[i], khat_err]))
+            .collect();
+        // |f − f̂| computed is within a relative u of the exact difference of
+        // the two computed values; the sum with the error bound rounds once.
+        let widen = 1.0 + 2.0 * f64::EPSILON;
         for b in 0..batch {
             for i in 0..n {
                 let (f, fh) = (s.f[i * batch + b], s.fh[i * batch + b]);
-                out[b * n + i] = (f - fh).abs() + POINT_SLACK * (1.0 + f.abs() + fh.abs());
+                let v = ((f - fh).abs() + row_err[i]) * widen;
+                out[b * n + i] = if v.is_nan() { f64::INFINITY } else { v };
             }
         }
     }
@@ -503,7 +527,7 @@ impl<'a> Certifier<'a> {
                     contribution[j] = term;
                 }
                 // |d_r(x)| ≤ |d_r(x_c)| + Σ_j |J_d|_rj r_j.
-                rows[r] = d_centre[b * n + r] + row * (1.0 + 1e-12);
+                rows[r] = sum_up(&[d_centre[b * n + r], row * (1.0 + 1e-12)]);
                 if rows[r] > delta {
                     delta = rows[r];
                     worst_row.copy_from_slice(&contribution);
@@ -838,14 +862,24 @@ impl<'a> Certifier<'a> {
     /// `(paper, mismatch)` bounds from `E` and the global constants.
     pub fn global_bounds(&self, khat: &Mlp, e: f64) -> (f64, f64, f64) {
         let k = self.consts;
-        let half = 0.5 * self.job.spec.eps;
+        // Cells reach a little past h/2 around their rounded centres.
+        let half = sup(self.radius.iter().copied());
         let l_kh = khat.lipschitz_inf();
         let l_b = self.l_b.value;
-        let dagger = k.l_x.value + k.l_u.value * k.l_k.value + k.l_xh.value + k.l_uh.value * l_kh;
-        let paper = l_b * (dagger * half + e);
-        let mismatch =
-            l_b * ((k.l_dx.value + k.l_u.value * k.l_k.value + k.l_uh.value * l_kh) * half + e);
-        (quadratic::up(paper), quadratic::up(mismatch), l_kh)
+        let dagger = sum_up(&[
+            k.l_x.value,
+            mul_up(k.l_u.value, k.l_k.value),
+            k.l_xh.value,
+            mul_up(k.l_uh.value, l_kh),
+        ]);
+        let paper = mul_up(l_b, sum_up(&[mul_up(dagger, half), e]));
+        let slope = sum_up(&[
+            k.l_dx.value,
+            mul_up(k.l_u.value, k.l_k.value),
+            mul_up(k.l_uh.value, l_kh),
+        ]);
+        let mismatch = mul_up(l_b, sum_up(&[mul_up(slope, half), e]));
+        (paper, mismatch, l_kh)
     }
 }
 

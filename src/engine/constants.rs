@@ -9,7 +9,7 @@ use std::collections::BinaryHeap;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::engine::certificate::{Constant, Provenance};
+use crate::engine::certificate::{Assumption, Constant, Evidence, Provenance};
 use crate::engine::interval::Interval;
 use crate::engine::job::{Job, Problem};
 use crate::engine::mlp::EncloseWs;
@@ -299,6 +299,11 @@ pub struct Constants {
     /// `sup ‖∇B‖₁` over the sublevel set `{B ≤ 0}` (quadratic barriers).
     pub l_b_sublevel: Option<Constant>,
     pub hull: BoxN,
+    /// Declared constants in use because nothing could be derived: the
+    /// verdict is then conditional on them.
+    pub assumptions: Vec<Assumption>,
+    /// Declared constants that were not used, in words.
+    pub warnings: Vec<String>,
 }
 
 impl Constants {
@@ -333,92 +338,139 @@ impl Constants {
     }
 }
 
-/// Largest sampled difference quotient `‖g(a) − g(b)‖ / ‖a − b‖` over random
-/// pairs in a box (far pairs and near pairs), with its witness.
+/// Pairs drawn to test one declared constant: half far apart, half close.
+const SAMPLED_PAIRS: usize = 8000;
+
+/// The largest sampled difference quotient `‖g(p) − g(q)‖ / ‖p_V − q_V‖`
+/// of `g` over a box, where `q` differs from `p` only in the coordinates
+/// `vary`, and `p` is drawn from the whole box: a constant that must hold
+/// for every value of the other coordinates is tested at random values of
+/// them, never on a slice through the centre. Half the partners are drawn
+/// anywhere, half within 1e-4 of the box's width (where a local slope
+/// shows). An undefined quotient (NaN) counts as unbounded.
 fn sampled_quotient(
     b: &BoxN,
+    vary: std::ops::Range<usize>,
     seed: u64,
     g: &dyn Fn(&[f64]) -> Vec<f64>,
-) -> (f64, Vec<f64>, Vec<f64>) {
+) -> Evidence {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let n = b.dim();
-    let mut best = (0.0, b.lo.clone(), b.hi.clone());
-    let point = |rng: &mut ChaCha8Rng| -> Vec<f64> {
-        (0..n)
-            .map(|j| {
-                if b.hi[j] > b.lo[j] {
-                    rng.random_range(b.lo[j]..=b.hi[j])
-                } else {
-                    b.lo[j]
-                }
-            })
-            .collect()
-    };
-    for k in 0..4000 {
-        let a = point(&mut rng);
-        let c = if k % 2 == 0 {
-            point(&mut rng)
+    let draw = |rng: &mut ChaCha8Rng, j: usize| {
+        if b.hi[j] > b.lo[j] {
+            rng.random_range(b.lo[j]..=b.hi[j])
         } else {
-            a.iter()
-                .enumerate()
-                .map(|(j, v)| {
-                    let h = 1e-4 * (b.hi[j] - b.lo[j]);
-                    (v + rng.random_range(-h..=h)).clamp(b.lo[j], b.hi[j])
-                })
-                .collect()
-        };
-        let den = a
-            .iter()
-            .zip(&c)
-            .map(|(p, q)| (p - q).abs())
+            b.lo[j]
+        }
+    };
+    let mut best = Evidence {
+        pairs: 0,
+        max_quotient: 0.0,
+        witness: [b.lo.clone(), b.hi.clone()],
+    };
+    for k in 0..SAMPLED_PAIRS {
+        let p: Vec<f64> = (0..n).map(|j| draw(&mut rng, j)).collect();
+        let mut q = p.clone();
+        for j in vary.clone() {
+            q[j] = if k % 2 == 0 {
+                draw(&mut rng, j)
+            } else {
+                let h = 1e-4 * (b.hi[j] - b.lo[j]);
+                (p[j] + rng.random_range(-h..=h)).clamp(b.lo[j], b.hi[j])
+            };
+        }
+        let den = vary
+            .clone()
+            .map(|j| (p[j] - q[j]).abs())
             .fold(0.0, f64::max);
         if den == 0.0 {
             continue;
         }
-        let (ga, gc) = (g(&a), g(&c));
-        let num = ga
+        best.pairs += 1;
+        let num = g(&p)
             .iter()
-            .zip(&gc)
-            .map(|(p, q)| (p - q).abs())
-            .fold(0.0, f64::max);
-        if num / den > best.0 {
-            best = (num / den, a, c);
+            .zip(&g(&q))
+            .map(|(a, c)| (a - c).abs())
+            .fold(
+                0.0,
+                |m: f64, v| if v.is_nan() { f64::INFINITY } else { m.max(v) },
+            );
+        let quotient = num / den;
+        if quotient > best.max_quotient {
+            best.max_quotient = quotient;
+            best.witness = [p, q];
         }
     }
     best
 }
 
-/// Accept a declared constant unless sampling refutes it; use the smaller
-/// of it and the derived one (both are upper bounds when the declared holds).
+/// What a declaration is reconciled with: its name in the certificate, its
+/// JSON path, the box it holds over, the coordinates it is about, and the map.
+struct Declaration<'a> {
+    name: &'static str,
+    path: &'static str,
+    domain: &'a BoxN,
+    vary: std::ops::Range<usize>,
+    map: &'a dyn Fn(&[f64]) -> Vec<f64>,
+}
+
+/// The constants policy (ARCHITECTURE.md, "Constants"): a derived or exact
+/// constant is always the one used; a declared one below it is a warning
+/// and changes nothing. Only where nothing could be derived (the derived
+/// bound is +∞) is a declared constant used, as an assumption with its
+/// sampled evidence. A declaration that sampling refutes is a problem, with
+/// the witness pair.
 fn reconcile(
     derived: Constant,
     declared: Option<f64>,
-    path: &str,
-    b: &BoxN,
-    g: &dyn Fn(&[f64]) -> Vec<f64>,
-    problems: &mut Vec<Problem>,
+    d: Declaration,
+    out: &mut Reconciled,
 ) -> Constant {
     let Some(value) = declared else {
         return derived;
     };
-    let (q, a, c) = sampled_quotient(b, 7, g);
-    if q > value * (1.0 + 1e-9) {
-        problems.push(Problem {
-            path: path.into(),
+    let evidence = sampled_quotient(d.domain, d.vary, 7, d.map);
+    // Quotients of f64 values carry rounding noise far below 1e-9 relative;
+    // a refutation must be a real excess (and a NaN quotient is one).
+    let excess = evidence.max_quotient > value * (1.0 + 1e-9);
+    if excess || evidence.max_quotient.is_nan() {
+        let [a, c] = &evidence.witness;
+        out.problems.push(Problem {
+            path: d.path.into(),
             message: format!(
-                "declared Lipschitz constant {value} is too small: between {a:?} and {c:?} the difference quotient is {q:.6}"
+                "declared Lipschitz constant {value} is too small: between {a:?} and {c:?} the difference quotient is {:.6}",
+                evidence.max_quotient
             ),
         });
         return derived;
     }
-    if value < derived.value {
-        Constant {
-            value,
-            provenance: Provenance::Declared,
+    if derived.value.is_finite() {
+        if value < derived.value {
+            out.warnings.push(format!(
+                "{} (at {}): declared {value} < derived {}; the derived one is used",
+                d.name, d.path, derived.value
+            ));
         }
-    } else {
-        derived
+        return derived;
     }
+    out.assumptions.push(Assumption {
+        constant: d.name.into(),
+        path: d.path.into(),
+        value,
+        evidence,
+    });
+    Constant {
+        value,
+        provenance: Provenance::Declared,
+    }
+}
+
+/// What reconciling the declared constants found.
+#[derive(Default)]
+struct Reconciled {
+    problems: Vec<Problem>,
+    warnings: Vec<String>,
+    assumptions: Vec<Assumption>,
 }
 
 /// Derive every constant of the job, reconcile declared ones, and report
@@ -426,7 +478,6 @@ fn reconcile(
 pub fn compute(job: &Job) -> Result<Constants, Vec<Problem>> {
     let model = &job.model;
     let x = &job.state;
-    let mut problems = Vec::new();
     let xu = x.product(&job.source_input);
     let xv = x.product(&job.target_input);
     let (l_x, l_u) = dynamics_constants(&model.source, &xu);
@@ -440,77 +491,77 @@ pub fn compute(job: &Job) -> Result<Constants, Vec<Problem>> {
     );
     let l_k = controller_constant(&model.controller, x);
     let n = job.n;
-    let f_src = |d: &Dynamics, p: &[f64]| {
+    let (m, mh) = (job.m_source, job.m_target);
+    let eval = |d: &Dynamics, p: &[f64]| {
         let mut o = vec![0.0; n];
         d.eval(p, &mut o);
         o
     };
-    // Declared x-constants are tested with u fixed at the input set's centre,
-    // u-constants with x fixed at the state set's centre.
-    let fix = |b: &BoxN, keep: std::ops::Range<usize>, full: &BoxN| {
-        let c = full.center();
-        let mut lo = c.clone();
-        let mut hi = c;
-        for j in keep {
-            lo[j] = b.lo[j];
-            hi[j] = b.hi[j];
-        }
-        BoxN::new(lo, hi)
+    let source_map = |p: &[f64]| eval(&model.source, p);
+    let target_map = |p: &[f64]| eval(&model.target, p);
+    let controller_map = |p: &[f64]| {
+        let mut o = vec![0.0; m];
+        model.controller.eval(p, &mut o);
+        o
     };
-    let m = job.m_source;
-    let mh = job.m_target;
     let src_l = job.spec.source.lipschitz.clone().unwrap_or_default();
     let tgt_l = job.spec.target.lipschitz.clone().unwrap_or_default();
+    let mut found = Reconciled::default();
+    let declare = |name, path, domain, vary, map| Declaration {
+        name,
+        path,
+        domain,
+        vary,
+        map,
+    };
     let l_x = reconcile(
         l_x,
         src_l.x,
-        "/source/lipschitz/x",
-        &fix(&xu, 0..n, &xu),
-        &|p| f_src(&model.source, p),
-        &mut problems,
+        declare("L_x", "/source/lipschitz/x", &xu, 0..n, &source_map),
+        &mut found,
     );
     let l_u = reconcile(
         l_u,
         src_l.u,
-        "/source/lipschitz/u",
-        &fix(&xu, n..n + m, &xu),
-        &|p| f_src(&model.source, p),
-        &mut problems,
+        declare("L_u", "/source/lipschitz/u", &xu, n..n + m, &source_map),
+        &mut found,
     );
     let l_xh = reconcile(
         l_xh,
         tgt_l.x,
-        "/target/lipschitz/x",
-        &fix(&xv, 0..n, &xv),
-        &|p| f_src(&model.target, p),
-        &mut problems,
+        declare("L_x_hat", "/target/lipschitz/x", &xv, 0..n, &target_map),
+        &mut found,
     );
     let l_uh = reconcile(
         l_uh,
         tgt_l.u,
-        "/target/lipschitz/u",
-        &fix(&xv, n..n + mh, &xv),
-        &|p| f_src(&model.target, p),
-        &mut problems,
+        declare(
+            "L_u_hat",
+            "/target/lipschitz/u",
+            &xv,
+            n..n + mh,
+            &target_map,
+        ),
+        &mut found,
     );
     let l_k = reconcile(
         l_k,
         job.spec.source.controller.lipschitz,
-        "/source/controller/lipschitz",
-        x,
-        &|p| {
-            let mut o = vec![0.0; m];
-            model.controller.eval(p, &mut o);
-            o
-        },
-        &mut problems,
+        declare(
+            "L_k",
+            "/source/controller/lipschitz",
+            x,
+            0..n,
+            &controller_map,
+        ),
+        &mut found,
     );
 
     let mut h = x.clone();
     for (d, b) in [(&model.source, &xu), (&model.target, &xv)] {
         match image_hull(d, b) {
             Some(img) => h = hull(&h, &img),
-            None => problems.push(Problem {
+            None => found.problems.push(Problem {
                 path: "/".into(),
                 message:
                     "the image of the dynamics over the state and input sets could not be enclosed"
@@ -518,13 +569,12 @@ pub fn compute(job: &Job) -> Result<Constants, Vec<Problem>> {
             }),
         }
     }
+    let barrier_map = |p: &[f64]| vec![model.barrier.value(p)];
     let l_b_hull = reconcile(
         barrier_constant_on_box(&model.barrier, &h),
         job.spec.barrier.lipschitz,
-        "/barrier/lipschitz",
-        &h,
-        &|p| vec![model.barrier.value(p)],
-        &mut problems,
+        declare("L_B_hull", "/barrier/lipschitz", &h, 0..n, &barrier_map),
+        &mut found,
     );
     let l_b_sublevel = match &model.barrier {
         Barrier::Quadratic(q) => Some(Constant {
@@ -533,8 +583,8 @@ pub fn compute(job: &Job) -> Result<Constants, Vec<Problem>> {
         }),
         _ => None,
     };
-    if !problems.is_empty() {
-        return Err(problems);
+    if !found.problems.is_empty() {
+        return Err(found.problems);
     }
     Ok(Constants {
         l_x,
@@ -546,5 +596,7 @@ pub fn compute(job: &Job) -> Result<Constants, Vec<Problem>> {
         l_b_hull,
         l_b_sublevel,
         hull: h,
+        assumptions: found.assumptions,
+        warnings: found.warnings,
     })
 }

@@ -51,10 +51,18 @@ impl Grid {
         self.total
     }
 
-    /// Half-widths of a cell, enlarged by a relative 1e-12 so that the
-    /// closed cells cover the state set despite rounding of `lo + i·h`.
+    /// Half-widths around the computed cell centres: a centre
+    /// `lo + (i + ½)·h` is rounded twice, by up to an ulp of the coordinates'
+    /// magnitude, which for a small `h` is far more than a relative slack on
+    /// `h` would cover; `n·h` may also fall short of the width by a few ulps.
+    /// So the slack is relative to `|lo| + |hi|` as well.
     pub fn radius(&self) -> Vec<f64> {
-        self.h.iter().map(|h| 0.5 * h * (1.0 + 1e-12)).collect()
+        (0..self.dim())
+            .map(|j| {
+                let magnitude = self.lo[j].abs() + self.hi[j].abs() + self.h[j];
+                (0.5 * self.h[j] * (1.0 + 1e-12) + 4.0 * f64::EPSILON * magnitude).next_up()
+            })
+            .collect()
     }
 
     /// Multi-index of a cell, first coordinate fastest.
@@ -152,6 +160,20 @@ impl Grid {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_radius_covers_every_cell_around_its_rounded_centre() {
+        // h = 1e-4 at |x| ≈ 1e3: rounding the centre moves it by up to an ulp
+        // of 1e3 (1.1e-13), more than a relative 1e-12 of h/2 (5e-17).
+        let g = Grid::new(&BoxN::new(vec![1000.0], vec![1000.5]), 1e-4);
+        let r = g.radius()[0];
+        let mut c = [0.0];
+        for k in (0..g.total()).step_by(97) {
+            g.center(k, &mut c);
+            let cell = g.cell(k);
+            assert!(c[0] - r <= cell.lo[0] && cell.hi[0] <= c[0] + r, "cell {k}");
+        }
+    }
 
     #[test]
     fn centres_in_order_match_centres_by_index() {

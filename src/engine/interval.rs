@@ -51,6 +51,46 @@ fn up_n(mut x: f64, n: u32) -> f64 {
     x
 }
 
+/// `Σ terms` rounded upward: a naive sum of `k` terms is within
+/// `(k − 1)·u·Σ|t|` of the exact one (`u = EPSILON/2`), so adding
+/// `k·EPSILON·Σ|t|` covers it with a factor of two to spare. The slack is
+/// relative to the magnitudes of the terms, never to the result, which
+/// cancellation can make arbitrarily small. NaN gives +∞.
+pub fn sum_up(terms: &[f64]) -> f64 {
+    let (sum, slack) = sum_and_slack(terms);
+    let bound = sum + slack;
+    if bound.is_nan() {
+        f64::INFINITY
+    } else {
+        up(bound)
+    }
+}
+
+/// `Σ terms` rounded downward (see [`sum_up`]). NaN gives −∞.
+pub fn sum_down(terms: &[f64]) -> f64 {
+    let (sum, slack) = sum_and_slack(terms);
+    let bound = sum - slack;
+    if bound.is_nan() {
+        f64::NEG_INFINITY
+    } else {
+        down(bound)
+    }
+}
+
+fn sum_and_slack(terms: &[f64]) -> (f64, f64) {
+    let (sum, magnitude) = terms
+        .iter()
+        .fold((0.0, 0.0), |(s, m), t| (s + t, m + t.abs()));
+    let k = terms.len() as f64;
+    (sum, k * f64::EPSILON * magnitude + f64::MIN_POSITIVE)
+}
+
+/// `a·b` rounded upward (one rounding to nearest, then one ulp up).
+pub fn mul_up(a: f64, b: f64) -> f64 {
+    let p = a * b;
+    if p.is_nan() { f64::INFINITY } else { up(p) }
+}
+
 impl Interval {
     pub const ENTIRE: Interval = Interval {
         lo: f64::NEG_INFINITY,

@@ -5,6 +5,7 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use crate::engine::gemm::dgemm;
+use crate::engine::interval::Interval;
 use crate::engine::spec::BoxSpec;
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -250,6 +251,41 @@ impl Mlp {
             *v = v.clamp(self.lower[j], self.upper[j]);
         }
         a
+    }
+
+    /// A bound on `|computed k̂(x) − exact k̂(x)|` (every output) at every
+    /// point of the box, for any evaluation of the layers that sums each
+    /// row of `k` products and a bias in some order, with or without fused
+    /// multiply-adds: per row the error is at most `γ_{k+1}·Σ|w||a| + |b|`
+    /// on top of the propagated `Σ|w|·e` (the classic bound for inner
+    /// products; `(k+2)·EPSILON` is above `γ_{k+1}`). ReLU and the clamp are
+    /// exact and 1-Lipschitz. Magnitudes come from plain interval
+    /// propagation over the box: loose, but they only scale a bound of a few
+    /// ulps.
+    pub fn rounding_bound(&self, x: &[Interval]) -> f64 {
+        let mut mag: Vec<f64> = x.iter().map(|v| v.mag()).collect();
+        let mut err = vec![0.0; mag.len()];
+        for layer in &self.layers {
+            let gamma = (layer.cols as f64 + 2.0) * f64::EPSILON;
+            let (next_mag, next_err): (Vec<f64>, Vec<f64>) = (0..layer.rows)
+                .map(|r| {
+                    let row = layer.row(r);
+                    let terms: f64 = row.iter().zip(&mag).map(|(w, m)| w.abs() * m).sum();
+                    let propagated: f64 = row.iter().zip(&err).map(|(w, e)| w.abs() * e).sum();
+                    let computed = terms + propagated + layer.b[r].abs();
+                    let m = terms + layer.b[r].abs();
+                    let e = propagated + gamma * computed + f64::MIN_POSITIVE;
+                    let up = 1.0 + 4.0 * f64::EPSILON;
+                    (m * up, e * up)
+                })
+                .unzip();
+            mag = next_mag;
+            err = next_err;
+        }
+        err.into_iter().fold(
+            0.0,
+            |a, e| if e.is_nan() { f64::INFINITY } else { a.max(e) },
+        )
     }
 
     /// Product of the layers' induced ∞-norms (max absolute row sum): a true

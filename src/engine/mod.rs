@@ -17,6 +17,7 @@ pub mod job;
 pub mod mlp;
 pub mod model;
 pub mod network;
+pub mod precision;
 pub mod quadratic;
 pub mod sets;
 pub mod source_check;

@@ -237,16 +237,29 @@ pub fn build(
     } else if let Some(e) = &bar.expression {
         match Program::compile(std::slice::from_ref(e), &state_vars(n), &bar.params) {
             Ok(p) => {
+                // Without a declared constant, L_B must be derived from an
+                // enclosure of the gradient; with one, the value is enough
+                // (the declaration is then an assumption of the verdict).
+                let needs_gradient = bar.lipschitz.is_none();
                 let found = domain_problem(state, depth, &|x| {
                     let mut out = [Interval::ZERO];
-                    let mut jac = vec![Interval::ZERO; n];
-                    p.jacobian_interval(x, &(0..n).collect::<Vec<_>>(), &mut out, &mut jac)
+                    if needs_gradient {
+                        let mut jac = vec![Interval::ZERO; n];
+                        p.jacobian_interval(x, &(0..n).collect::<Vec<_>>(), &mut out, &mut jac)
+                    } else {
+                        p.eval_interval(x, &mut out)
+                    }
                 });
                 if let Some((e, b)) = found {
+                    let hint = if needs_gradient {
+                        " (where only the gradient has no enclosure, a declared barrier.lipschitz is used instead, as an assumption)"
+                    } else {
+                        ""
+                    };
                     problems.push(Problem {
                         path: "/barrier/expression".into(),
                         message: format!(
-                            "{e}: the barrier is not defined everywhere on the box lower {:?}, upper {:?}",
+                            "{e}: the barrier is not defined everywhere on the box lower {:?}, upper {:?}{hint}",
                             b.lo, b.hi
                         ),
                     });

@@ -26,6 +26,9 @@ pub struct Network {
     out_scale: Vec<f32>,
     out_lo: Vec<f32>,
     out_hi: Vec<f32>,
+    /// `Û` itself: the exported clamp uses these f64 ends, not their f32
+    /// roundings, which may lie outside `Û` (0.3 rounds up to 0.30000001192).
+    output_box: BoxN,
 }
 
 /// Buffers of one forward/backward pass, reused across iterations.
@@ -91,6 +94,7 @@ impl Network {
             out_scale: half(input),
             out_lo: input.lo.iter().map(|v| *v as f32).collect(),
             out_hi: input.hi.iter().map(|v| *v as f32).collect(),
+            output_box: input.clone(),
             dims,
             params,
         }
@@ -264,8 +268,8 @@ impl Network {
         }
         Mlp {
             layers: out,
-            lower: self.out_lo.iter().map(|v| *v as f64).collect(),
-            upper: self.out_hi.iter().map(|v| *v as f64).collect(),
+            lower: self.output_box.lo.clone(),
+            upper: self.output_box.hi.clone(),
         }
     }
 }
@@ -317,6 +321,20 @@ mod tests {
             &[8, 8],
             7,
         )
+    }
+
+    #[test]
+    fn the_exported_clamp_lies_inside_the_input_set() {
+        // 0.3 in f32 is 0.30000001192…: a clamp at that value would let the
+        // served controller leave Û.
+        let input = BoxN::new(vec![-0.3], vec![0.3]);
+        let mlp = Network::new(&BoxN::new(vec![-1.0], vec![1.0]), &input, &[4], 1).to_mlp();
+        assert!(
+            mlp.lower[0] >= -0.3 && mlp.upper[0] <= 0.3,
+            "{:?} {:?}",
+            mlp.lower,
+            mlp.upper
+        );
     }
 
     #[test]

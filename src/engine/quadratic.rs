@@ -3,22 +3,30 @@
 //! sublevel set, ellipsoid extents and the generalised-eigenvalue check for
 //! linear closed loops. These are what make 4-D cases possible.
 //!
-//! "Exact" means closed form evaluated in f64; every returned bound is moved
-//! outward by [`SLACK`] (relative) to cover rounding, and the certificate says so.
+//! "Exact" means closed form with every rounding accounted for: values at
+//! points are enclosed by interval arithmetic or by a rounding bound relative
+//! to the magnitudes of their terms, `P⁻¹` enters only through
+//! [`Quadratic::inverse_form_upper`], which bounds `gᵀP⁻¹g` from an
+//! approximate inverse and its verified residual, and the one floating-point
+//! solver result (the largest generalised eigenvalue) is widened by a slack
+//! scaled by the condition of `P` and the size of the matrix.
 
 use nalgebra::{DMatrix, DVector};
 
+use crate::engine::interval::{Interval, mul_up, sum_down, sum_up};
 use crate::engine::sets::BoxN;
 
-/// Relative slack added to every f64 result of this module.
-pub const SLACK: f64 = 1e-10;
-
-pub fn up(x: f64) -> f64 {
-    x + SLACK * x.abs() + 1e-300
+fn sqrt_up(x: f64) -> f64 {
+    x.max(0.0).sqrt().next_up()
 }
 
-pub fn down(x: f64) -> f64 {
-    x - SLACK * x.abs() - 1e-300
+/// Row-sum (∞-) norm of an interval matrix given row by row, rounded up.
+fn inf_norm_upper(rows: impl Iterator<Item = Vec<Interval>>) -> f64 {
+    rows.map(|row| sum_up(&row.iter().map(|v| v.mag()).collect::<Vec<_>>()))
+        .fold(
+            0.0,
+            |a: f64, v| if v.is_nan() { f64::INFINITY } else { a.max(v) },
+        )
 }
 
 #[derive(Debug, Clone)]
@@ -31,6 +39,8 @@ pub struct Quadratic {
     l: DMatrix<f64>,
     /// `P` row-major, for the per-cell relevance test.
     p_rows: Vec<f64>,
+    /// A verified upper bound of `‖P⁻¹‖_∞` (+∞ when it could not be verified).
+    inverse_norm: f64,
 }
 
 impl Quadratic {
@@ -41,6 +51,7 @@ impl Quadratic {
         let p_inv = chol.inverse();
         let n = c.len();
         let p_rows = (0..n * n).map(|k| p[(k / n, k % n)]).collect();
+        let inverse_norm = verified_inverse_norm(&p, &p_inv);
         Some(Quadratic {
             p,
             r,
@@ -48,7 +59,60 @@ impl Quadratic {
             p_inv,
             l,
             p_rows,
+            inverse_norm,
         })
+    }
+
+    /// A rigorous upper bound of `gᵀP⁻¹g`. With `z = Z·g` for the computed
+    /// inverse `Z` and the residual `ρ = g − P·z` (enclosed in intervals),
+    /// `P⁻¹g = z + P⁻¹ρ`, so `gᵀP⁻¹g ≤ gᵀz + ‖g‖₁·‖P⁻¹‖_∞·‖ρ‖_∞`.
+    pub fn inverse_form_upper(&self, g: &[f64]) -> f64 {
+        let n = self.dim();
+        let z: Vec<f64> = (0..n)
+            .map(|i| (0..n).map(|j| self.p_inv[(i, j)] * g[j]).sum())
+            .collect();
+        let gz = (0..n).fold(Interval::ZERO, |s, i| s + Interval::point(g[i]) * z[i]);
+        let residual = (0..n)
+            .map(|i| {
+                let pz = (0..n).fold(Interval::ZERO, |s, j| {
+                    s + Interval::point(self.p[(i, j)]) * z[j]
+                });
+                (Interval::point(g[i]) - pz).mag()
+            })
+            .fold(0.0, f64::max);
+        let g1 = sum_up(&g.iter().map(|v| v.abs()).collect::<Vec<_>>());
+        let correction = if residual == 0.0 {
+            0.0
+        } else {
+            mul_up(mul_up(g1, self.inverse_norm), residual)
+        };
+        sum_up(&[gz.hi, correction])
+    }
+
+    /// `B` at a point, enclosed.
+    fn value_enclosed(&self, x: &[f64]) -> Interval {
+        let n = self.dim();
+        let y: Vec<Interval> = (0..n)
+            .map(|j| Interval::point(x[j]) - Interval::point(self.c[j]))
+            .collect();
+        let mut value = Interval::point(-self.r);
+        for i in 0..n {
+            let row = (0..n).fold(Interval::ZERO, |s, j| s + y[j] * self.p[(i, j)]);
+            value = value + y[i] * row;
+        }
+        value
+    }
+
+    /// `∇B = 2P(x − c)` at a point, enclosed.
+    fn gradient_enclosed(&self, x: &[f64]) -> Vec<Interval> {
+        let n = self.dim();
+        (0..n)
+            .map(|i| {
+                (0..n).fold(Interval::ZERO, |s, j| {
+                    s + (Interval::point(x[j]) - Interval::point(self.c[j])) * self.p[(i, j)]
+                }) * 2.0
+            })
+            .collect()
     }
 
     pub fn dim(&self) -> usize {
@@ -67,6 +131,23 @@ impl Quadratic {
             s += yi * row;
         }
         s - self.r
+    }
+
+    /// A bound on `|computed value(x) − exact B(x)|` over the box `x`:
+    /// `y_j = x_j − c_j` is rounded once, then `Σ_i y_i·(Σ_j p_ij·y_j) − r`
+    /// has `n + 3` roundings per term, relative to `Σ|p_ij||y_i||y_j| + r`.
+    pub fn rounding_bound(&self, x: &[crate::engine::interval::Interval]) -> f64 {
+        let n = self.dim();
+        let y: Vec<f64> = (0..n)
+            .map(|j| (x[j] - crate::engine::interval::Interval::point(self.c[j])).mag())
+            .collect();
+        let mut magnitude = self.r.abs();
+        for i in 0..n {
+            for j in 0..n {
+                magnitude += self.p_rows[i * n + j].abs() * y[i] * y[j];
+            }
+        }
+        (n as f64 + 4.0) * f64::EPSILON * magnitude * (1.0 + 4.0 * f64::EPSILON) + f64::MIN_POSITIVE
     }
 
     /// `∇B(x) = 2P(x − c)`.
@@ -91,13 +172,19 @@ impl Quadratic {
                 best = (val, v);
             }
         }
-        (up(best.0), best.1)
+        (
+            sum_up(&[best.0, self.rounding_bound(&b.intervals())]),
+            best.1,
+        )
     }
 
     /// Exact minimum over a box by enumerating active sets: every coordinate
     /// at its lower end, its upper end, or free (then the free block solves
     /// the stationarity equations). The convex QP's minimiser is the best
-    /// feasible candidate. `3^n` systems: used for `n ≤ 10`.
+    /// feasible candidate. `3^n` systems: used for `n ≤ 10`. The returned
+    /// value is a rigorous lower bound whatever the solver's rounding: by
+    /// convexity `B(x) ≥ B(x̃) + ∇B(x̃)ᵀ(x − x̃)` for the best candidate `x̃`,
+    /// minimised over the box coordinate by coordinate, all in intervals.
     pub fn min_over_box(&self, b: &BoxN) -> (f64, Vec<f64>) {
         let n = self.dim();
         let mut best = (f64::INFINITY, b.center());
@@ -116,7 +203,18 @@ impl Quadratic {
                 }
             }
         }
-        (down(best.0), best.1)
+        (self.lower_bound_from(b, &best.1), best.1)
+    }
+
+    /// `min_{x ∈ b} B(x̃) + ∇B(x̃)ᵀ(x − x̃)`, rounded down.
+    fn lower_bound_from(&self, b: &BoxN, x: &[f64]) -> f64 {
+        let g = self.gradient_enclosed(x);
+        let mut terms = vec![self.value_enclosed(x).lo];
+        for j in 0..self.dim() {
+            let to = |end: f64| (g[j] * (Interval::point(end) - Interval::point(x[j]))).lo;
+            terms.push(to(b.lo[j]).min(to(b.hi[j])));
+        }
+        sum_down(&terms)
     }
 
     fn candidate(&self, b: &BoxN, code: &[u8]) -> Option<Vec<f64>> {
@@ -191,48 +289,54 @@ impl Quadratic {
             let s: Vec<f64> = (0..n)
                 .map(|j| if k >> j & 1 == 1 { -1.0 } else { 1.0 })
                 .collect();
-            let mut q = 0.0;
-            for i in 0..n {
-                for j in 0..n {
-                    q += s[i] * self.p[(i, j)] * s[j];
-                }
-            }
-            best = best.max(2.0 * (self.r * q).sqrt());
+            // Products with signs are exact; only the sum rounds.
+            let terms: Vec<f64> = (0..n * n)
+                .map(|k| s[k / n] * self.p_rows[k] * s[k % n])
+                .collect();
+            best = best.max(2.0 * sqrt_up(mul_up(self.r, sum_up(&terms))));
         }
-        up(best)
+        best
     }
 
     /// `sup ‖∇B‖₁` over a box: `‖2P(y − c)‖₁` is convex in `y`, so a vertex attains it.
     pub fn grad_l1_on_box(&self, b: &BoxN) -> f64 {
-        let mut g = vec![0.0; self.dim()];
         let mut best: f64 = 0.0;
         for k in 0..1usize << b.dim() {
-            self.gradient(&b.vertex(k), &mut g);
-            best = best.max(g.iter().map(|v| v.abs()).sum());
+            let g = self.gradient_enclosed(&b.vertex(k));
+            best = best.max(sum_up(&g.iter().map(|v| v.mag()).collect::<Vec<_>>()));
         }
-        up(best)
+        best
     }
 
     /// The bounding box of the ellipsoid `{B ≤ 0}`: `c_j ± sqrt(r·(P⁻¹)_jj)`.
     pub fn sublevel_hull(&self) -> BoxN {
+        let half = self.sublevel_half_widths();
         let n = self.dim();
-        let half: Vec<f64> = (0..n)
-            .map(|j| up((self.r * self.p_inv[(j, j)]).sqrt()))
-            .collect();
         BoxN::new(
-            (0..n).map(|j| self.c[j] - half[j]).collect(),
-            (0..n).map(|j| self.c[j] + half[j]).collect(),
+            (0..n).map(|j| sum_down(&[self.c[j], -half[j]])).collect(),
+            (0..n).map(|j| sum_up(&[self.c[j], half[j]])).collect(),
         )
+    }
+
+    /// `sup_{B ≤ 0} |x_j − c_j| = sqrt(r·(P⁻¹)_jj)`, rounded up.
+    pub fn sublevel_half_widths(&self) -> Vec<f64> {
+        let n = self.dim();
+        (0..n)
+            .map(|j| {
+                let e: Vec<f64> = (0..n).map(|i| f64::from(u8::from(i == j))).collect();
+                sqrt_up(mul_up(self.r, self.inverse_form_upper(&e)))
+            })
+            .collect()
     }
 
     /// Range of `gᵀx + o` over the ellipsoid `{B ≤ 0}`: `gᵀc + o ± sqrt(r·gᵀP⁻¹g)`.
     pub fn linear_range_on_sublevel(&self, g: &[f64], o: f64) -> (f64, f64) {
         let n = self.dim();
-        let gv = DVector::from_fn(n, |i, _| g[i]);
-        let q = (gv.transpose() * &self.p_inv * &gv)[(0, 0)];
-        let mid = gv.dot(&self.c) + o;
-        let rad = up((self.r * q.max(0.0)).sqrt());
-        (down(mid - rad), up(mid + rad))
+        let mid = (0..n).fold(Interval::point(o), |s, i| {
+            s + Interval::point(g[i]) * self.c[i]
+        });
+        let rad = sqrt_up(mul_up(self.r, self.inverse_form_upper(g)));
+        (sum_down(&[mid.lo, -rad]), sum_up(&[mid.hi, rad]))
     }
 
     /// `max { B(A(x−c) + c) − (1−γ)·B(x) : B(x) ≤ 0 }` for a linear closed
@@ -253,9 +357,40 @@ impl Quadratic {
             .iter()
             .copied()
             .fold(f64::NEG_INFINITY, f64::max);
-        // The eigen-solver's error is a few ulps of ‖M‖; SLACK covers it.
-        let lambda = up(lambda) + SLACK * m.norm();
-        up(self.r * (lambda - (1.0 - gamma)).max(0.0) - gamma * self.r)
+        // The solver's error, and that of forming M through L⁻¹, grow with
+        // the size of M's entries and the condition of P: the slack is
+        // relative to both, not to λ (which may be near 0).
+        let condition = mul_up(self.p.abs().row_sum().max(), self.inverse_norm);
+        let n = self.dim() as f64;
+        let slack = mul_up(64.0 * (n + 1.0) * f64::EPSILON * condition, m.norm());
+        let lambda = sum_up(&[lambda, slack]);
+        let excess = sum_up(&[lambda, -(1.0 - gamma)]).max(0.0);
+        sum_up(&[mul_up(self.r, excess), -gamma * self.r])
+    }
+}
+
+/// A verified upper bound of `‖P⁻¹‖_∞` from an approximate inverse `Z`:
+/// with `θ = ‖I − P·Z‖_∞ < 1` (enclosed in intervals),
+/// `‖P⁻¹‖_∞ ≤ ‖Z‖_∞ / (1 − θ)`. +∞ when `θ ≥ 1` (P too ill-conditioned to verify).
+fn verified_inverse_norm(p: &DMatrix<f64>, z: &DMatrix<f64>) -> f64 {
+    let n = p.nrows();
+    let residual_rows = (0..n).map(|i| {
+        (0..n)
+            .map(|j| {
+                let pz = (0..n).fold(Interval::ZERO, |s, k| {
+                    s + Interval::point(p[(i, k)]) * z[(k, j)]
+                });
+                Interval::point(f64::from(u8::from(i == j))) - pz
+            })
+            .collect()
+    });
+    let theta = inf_norm_upper(residual_rows);
+    let z_norm =
+        inf_norm_upper((0..n).map(|i| (0..n).map(|j| Interval::point(z[(i, j)])).collect()));
+    if theta < 1.0 {
+        (z_norm / (1.0 - theta).next_down()).next_up()
+    } else {
+        f64::INFINITY
     }
 }
 

@@ -11,16 +11,13 @@ use crate::engine::constants::{Constants, sup_bound};
 use crate::engine::expr::Scratch as ExprScratch;
 use crate::engine::grid::Grid;
 use crate::engine::interval::Interval;
+use crate::engine::interval::{mul_up, sum_down, sum_up};
 use crate::engine::job::Job;
-use crate::engine::mlp::EncloseWs;
 use crate::engine::model::{Model, Region};
-use crate::engine::quadratic::{self, Quadratic};
+pub use crate::engine::precision::PointErrors;
+use crate::engine::quadratic::Quadratic;
 use crate::engine::sets::BoxN;
 use crate::engine::system::{Barrier, Controller};
-
-/// Relative widening of point evaluations (value, at magnitudes of order 1)
-/// to cover f64 rounding in the grid pass; far above the actual error.
-pub const POINT_SLACK: f64 = 1e-10;
 
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct Worst {
@@ -136,20 +133,10 @@ fn barrier_extreme(b: &Barrier, over: &BoxN, sign: f64) -> (f64, Vec<f64>, &'sta
             )
         };
     }
-    let n = over.dim();
-    let upper = |x: &[Interval]| {
-        let mut g = vec![Interval::ZERO; n];
-        let mut ws = EncloseWs::default();
-        match b.enclose_gradient(x, &mut g, &mut ws) {
-            Ok(v) => {
-                if sign > 0.0 {
-                    v.hi
-                } else {
-                    -v.lo
-                }
-            }
-            Err(_) => f64::INFINITY,
-        }
+    let upper = |x: &[Interval]| match b.enclose_value(x) {
+        Ok(v) if sign > 0.0 => v.hi,
+        Ok(v) => -v.lo,
+        Err(_) => f64::INFINITY,
     };
     let at = |x: &[f64]| sign * b.value(x);
     let (ub, _) = sup_bound(over, &upper, &at, 50_000, 1e-6);
@@ -189,19 +176,73 @@ fn exact_condition(model: &Model, job: &Job) -> Option<(f64, String)> {
         return None;
     }
     let max = q.max_linear_step_on_sublevel(&a_cl, model.condition.gamma);
+    let max = sum_up(&[max, fixed_point_residual_term(q, &a_cl, &aff, gain, offset)]);
     Some((
         -max,
         "exact: generalised eigenvalue on the ellipsoid {B <= 0} (linear closed loop, unsaturated there)".into(),
     ))
 }
 
-/// Sound lower bound of `B` over the cell `c ± r`, for the relevance test.
-pub fn barrier_lower_near(b: &Barrier, q_grad: &mut [f64], c: &[f64], r: &[f64], l_b: f64) -> f64 {
+/// What the closed loop's residual at the barrier's centre adds to
+/// `max B(next)`: with `res = A_cl·c + B·o + c_f − c` (enclosed in intervals),
+/// `next − c = A_cl·y + res` for `y = x − c`, so
+/// `B(next) = yᵀA_clᵀPA_cl·y − r + 2·resᵀP·A_cl·y + resᵀP·res`; the last two
+/// are bounded by `2·Σ_j |(A_clᵀP·res)_j|·w_j + Σ|P_ij||res_i||res_j|` with
+/// `w` the half-widths of the ellipsoid.
+fn fixed_point_residual_term(
+    q: &Quadratic,
+    a_cl: &nalgebra::DMatrix<f64>,
+    aff: &crate::engine::system::Affine,
+    gain: &nalgebra::DMatrix<f64>,
+    offset: &nalgebra::DVector<f64>,
+) -> f64 {
+    use crate::engine::interval::Interval;
+    let n = q.dim();
+    let (m, pt) = (gain.nrows(), Interval::point);
+    let res: Vec<Interval> = (0..n)
+        .map(|i| {
+            let mut v = pt(aff.c[i]) - pt(q.c[i]);
+            for j in 0..n {
+                let mut a = pt(aff.a[(i, j)]);
+                for k in 0..m {
+                    a = a + pt(aff.b[(i, k)]) * gain[(k, j)];
+                }
+                v = v + a * q.c[j];
+            }
+            for k in 0..m {
+                v = v + pt(aff.b[(i, k)]) * offset[k];
+            }
+            v
+        })
+        .collect();
+    let p_res: Vec<Interval> = (0..n)
+        .map(|i| (0..n).fold(Interval::ZERO, |s, j| s + res[j] * q.p[(i, j)]))
+        .collect();
+    let half = q.sublevel_half_widths();
+    let mut terms = Vec::with_capacity(2 * n);
+    for j in 0..n {
+        let w = (0..n).fold(Interval::ZERO, |s, i| s + p_res[i] * a_cl[(i, j)]);
+        terms.push(mul_up(2.0 * w.mag(), half[j]));
+        terms.push(mul_up(res[j].mag(), p_res[j].mag()));
+    }
+    sum_up(&terms)
+}
+
+/// Sound lower bound of `B` over the cell `c ± r`, for the relevance test;
+/// `b_err` bounds the rounding of `B` at points of the state set.
+pub fn barrier_lower_near(
+    b: &Barrier,
+    q_grad: &mut [f64],
+    c: &[f64],
+    r: &[f64],
+    l_b: f64,
+    b_err: f64,
+) -> f64 {
     match b {
         Barrier::Quadratic(q) => q.lower_bound_near(c, r, q_grad),
         _ => {
             let rmax = r.iter().copied().fold(0.0, f64::max);
-            quadratic::down(b.value(c) - l_b * rmax)
+            sum_down(&[b.value(c), -mul_up(l_b, rmax), -b_err])
         }
     }
 }
@@ -342,9 +383,20 @@ fn grid_condition(
     let rmax = r.iter().copied().fold(0.0, f64::max);
     let l_b = k.l_b(model.condition.is_invariance()).value;
     let l_b_rel = k.l_b_hull.value;
-    let step = k.l_x.value + k.l_u.value * k.l_k.value;
-    let lipschitz = l_b * step + (1.0 - gamma) * l_b_rel;
-    let next_rad = step * rmax;
+    let step = sum_up(&[k.l_x.value, mul_up(k.l_u.value, k.l_k.value)]);
+    let lipschitz = sum_up(&[mul_up(l_b, step), mul_up(1.0 - gamma, l_b_rel)]);
+    let points = PointErrors::new(job, k);
+    // The computed next state is within `reach` of the exact one: its
+    // rounding moves B(f) by at most L_B over the hull times that, on top of
+    // B's own rounding there and at the centre.
+    let reach = points.source.iter().copied().fold(0.0, f64::max);
+    let next_rad = sum_up(&[mul_up(step, rmax), reach]);
+    let value_err = sum_up(&[
+        points.barrier_next,
+        mul_up(l_b_rel, reach),
+        mul_up(1.0 - gamma, points.barrier),
+    ]);
+    let cell_term = sum_up(&[value_err, mul_up(lipschitz, rmax)]);
     let n = job.n;
     let m = job.m_source;
     let sublevel = model.condition.region == Region::Sublevel;
@@ -372,7 +424,9 @@ fn grid_condition(
         let mut cells = Vec::new();
         let mut columns: Vec<Vec<f64>> = vec![Vec::new(); n + m];
         grid.for_each_center(range, |cell, c| {
-            if sublevel && barrier_lower_near(&model.barrier, &mut g, c, &r, l_b_rel) > 0.0 {
+            if sublevel
+                && barrier_lower_near(&model.barrier, &mut g, c, &r, l_b_rel, points.barrier) > 0.0
+            {
                 return;
             }
             cells.push(cell);
@@ -398,11 +452,12 @@ fn grid_condition(
                     fx[j] = next[j][b];
                 }
                 let b_here = model.barrier.value(&c);
-                let value = model.barrier.value(&fx) - (1.0 - gamma) * b_here;
-                let bound =
-                    value + POINT_SLACK * (1.0 + value.abs() + b_here.abs()) + lipschitz * rmax;
-                // An undefined value (NaN) fails the cell.
-                let bound = if bound.is_nan() { f64::INFINITY } else { bound };
+                // sum_up turns an undefined value (NaN) into +∞: the cell fails.
+                let bound = sum_up(&[
+                    model.barrier.value(&fx),
+                    -((1.0 - gamma) * b_here),
+                    cell_term,
+                ]);
                 if bound > -eta {
                     acc.failed += 1;
                 }

@@ -201,6 +201,26 @@ impl Dynamics {
         }
     }
 
+    /// Per output, a bound on `|computed f(x, u) − exact f(x, u)|` at every
+    /// point of the box `xu` (see `Program::rounding_bound`; a linear row is
+    /// an inner product of `n + m` terms).
+    pub fn rounding_bound(&self, xu: &[Interval]) -> Result<Vec<f64>, DomainError> {
+        match self {
+            Dynamics::Expr(p) => p.rounding_bound(xu),
+            Dynamics::Linear { a, b } => {
+                let n = a.nrows();
+                let coefficients = |i: usize| {
+                    (0..n)
+                        .map(move |j| a[(i, j)])
+                        .chain((0..b.ncols()).map(move |j| b[(i, j)]))
+                };
+                Ok((0..n)
+                    .map(|i| inner_product_error(coefficients(i), xu, 0.0))
+                    .collect())
+            }
+        }
+    }
+
     pub fn enclose(&self, xu: &[Interval], out: &mut [Interval]) -> Result<(), DomainError> {
         match self {
             Dynamics::Expr(p) => p.eval_interval(xu, out),
@@ -306,6 +326,28 @@ impl Controller {
         }
     }
 
+    /// A bound on `|computed k(x) − exact k(x)|` (every output) at every
+    /// point of the box; the saturation is exact and 1-Lipschitz.
+    pub fn rounding_bound(&self, x: &[Interval]) -> Result<f64, DomainError> {
+        let worst = |v: Vec<f64>| {
+            v.into_iter().fold(
+                0.0,
+                |a: f64, e| if e.is_nan() { f64::INFINITY } else { a.max(e) },
+            )
+        };
+        Ok(match self {
+            Controller::Linear { gain, offset, .. } => worst(
+                (0..gain.nrows())
+                    .map(|i| {
+                        inner_product_error((0..gain.ncols()).map(|j| gain[(i, j)]), x, offset[i])
+                    })
+                    .collect(),
+            ),
+            Controller::Expr { program, .. } => worst(program.rounding_bound(x)?),
+            Controller::Mlp(net) => net.rounding_bound(x),
+        })
+    }
+
     /// Enclosures of `k` and of its Jacobian (`m × n`) over a box.
     pub fn enclose_jacobian(
         &self,
@@ -357,6 +399,22 @@ impl Controller {
     }
 }
 
+/// The rounding bound of `offset + Σ c_j·x_j` summed in f64 over the box:
+/// `γ_{k+1}·(|offset| + Σ|c_j|·|x_j|)`, with `(k+2)·EPSILON` above `γ_{k+1}`.
+fn inner_product_error(
+    coefficients: impl Iterator<Item = f64>,
+    x: &[Interval],
+    offset: f64,
+) -> f64 {
+    let mut terms = offset.abs();
+    let mut k = 1.0;
+    for (c, v) in coefficients.zip(x) {
+        terms += c.abs() * v.mag();
+        k += 1.0;
+    }
+    (k + 2.0) * f64::EPSILON * terms * (1.0 + 4.0 * f64::EPSILON) + f64::MIN_POSITIVE
+}
+
 /// Enclosures of a network's outputs and Jacobian over one box.
 fn enclose_mlp(
     net: &Mlp,
@@ -400,6 +458,31 @@ impl Barrier {
                 out[0]
             }
             Barrier::Mlp(net) => net.eval(x)[0],
+        }
+    }
+
+    /// A bound on `|computed B(x) − exact B(x)|` at every point of the box.
+    pub fn rounding_bound(&self, x: &[Interval]) -> Result<f64, DomainError> {
+        Ok(match self {
+            Barrier::Quadratic(q) => q.rounding_bound(x),
+            Barrier::Expr(p) => p.rounding_bound(x)?[0],
+            Barrier::Mlp(net) => net.rounding_bound(x),
+        })
+    }
+
+    /// Enclosure of `B` over a box; unlike [`Barrier::enclose_gradient`] it
+    /// exists where `B` is continuous but not differentiable (`sqrt` at 0).
+    pub fn enclose_value(&self, x: &[Interval]) -> Result<Interval, DomainError> {
+        match self {
+            Barrier::Expr(p) => {
+                let mut out = [Interval::ZERO];
+                p.eval_interval(x, &mut out)?;
+                Ok(out[0])
+            }
+            _ => {
+                let mut grad = vec![Interval::ZERO; x.len()];
+                self.enclose_gradient(x, &mut grad, &mut EncloseWs::default())
+            }
         }
     }
 

@@ -347,17 +347,17 @@ impl<'a> Trainer<'a> {
         });
         let controller = mlp.to_weights();
         Certificate {
-            verdict: if ok {
-                Verdict::Certified
-            } else {
-                Verdict::NotCertified
+            verdict: match (ok, !self.cert.consts.assumptions.is_empty()) {
+                (false, _) => Verdict::NotCertified,
+                (true, false) => Verdict::Certified,
+                (true, true) => Verdict::CertifiedUnderAssumptions,
             },
             method: name.into(),
             condition: serde_json::to_value(job.spec.barrier.condition)
                 .expect("condition serialises"),
             eta,
             bound,
-            margin: eta - bound,
+            margin: crate::engine::interval::sum_down(&[eta, -bound]),
             bounds: Bounds {
                 paper,
                 mismatch,
@@ -380,12 +380,12 @@ impl<'a> Trainer<'a> {
             },
             worst_cell: worst,
             rounding: format!(
-                "interval ends rounded outward by one ulp per operation (libm results by {} ulps); point values of d widened by {:e}·(1+|f|+|f̂|); closed-form quadratic results by a relative {:e}",
+                "interval ends rounded outward by one ulp per operation (libm results by {} ulps); point values of f, f̂, k, k̂ and B carry a bound on their rounding error over the whole box (a forward error analysis relative to the magnitudes of the terms); closed forms of the quadratic barrier in interval arithmetic with a verified inverse of P, its largest generalised eigenvalue widened by a slack scaled by the condition of P; bounds rounded up, margins down",
                 crate::engine::interval::LIBM_ULPS,
-                crate::engine::source_check::POINT_SLACK,
-                crate::engine::quadratic::SLACK
             ),
             reason,
+            assumptions: self.cert.consts.assumptions.clone(),
+            warnings: self.cert.consts.warnings.clone(),
             training,
             controller_sha256: controller.sha256(),
             job_sha256: job.sha256().into(),

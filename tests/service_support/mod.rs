@@ -146,6 +146,8 @@ fn certificate(
         worst_cell: None,
         rounding: "1e-12 relative".into(),
         reason: None,
+        assumptions: vec![],
+        warnings: vec![],
         training: json!({ "resumed_from": resumed_from }),
         controller_sha256: controller.sha256(),
         job_sha256: job.sha256().to_string(),

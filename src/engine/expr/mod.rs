@@ -40,6 +40,7 @@ mod graph;
 mod lexer;
 mod ops;
 mod parser;
+mod rounding;
 mod tape;
 #[cfg(test)]
 mod tests;
