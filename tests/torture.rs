@@ -111,23 +111,29 @@ fn generate(seed: u64) -> Case {
     let eta = rng.random_range(0.05..0.6);
     let (mut source, mut target, mut controller, mut inverse) = (vec![], vec![], vec![], vec![]);
     for i in 0..n {
-        let c = rng.random_range(0.2..0.8);
+        // Cancelling rows come close to the identity, where f64's loss of
+        // `x` matters most to the source condition.
+        let c = match family {
+            Family::Cancelling => rng.random_range(0.5..1.0),
+            _ => rng.random_range(0.2..0.8),
+        };
+        let big = [1e8, 1e12, 1e16][rng.random_range(0..3)];
         let b = rng.random_range(0.2..0.6);
         let b_hat = b * rng.random_range(0.7..1.3);
         let c_hat = c + rng.random_range(-0.05..0.05);
         let g = rng.random_range(-0.9..0.3);
         let state = |c: f64| match family {
-            Family::Cancelling => {
-                let big = [1e3, 1e8, 1e16][i % 3];
-                mul(E::C(c), sub(add(E::X(i), E::C(big)), E::C(big)))
-            }
+            Family::Cancelling => mul(E::C(c), sub(add(E::X(i), E::C(big)), E::C(big))),
             Family::Trigonometric => add(mul(E::C(c), E::X(i)), mul(E::C(0.1), sin(E::X(i)))),
             _ => mul(E::C(c), E::X(i)),
         };
         match family {
             Family::HiddenOscillation => {
                 let w = 2.0 * std::f64::consts::PI / eps * rng.random_range(1..4) as f64;
-                let k = sin(mul(E::C(w), sub(E::X(i), E::C(rng.random_range(-2.0..2.0)))));
+                let k = sin(mul(
+                    E::C(w),
+                    sub(E::X(i), E::C(rng.random_range(-2.0..2.0))),
+                ));
                 source.push(mul(E::X(i), add(E::C(c), mul(E::C(b), E::U(i)))));
                 target.push(add(
                     mul(E::X(i), add(E::C(c), mul(E::C(b), k.clone()))),
@@ -175,7 +181,12 @@ fn generate(seed: u64) -> Case {
     if matches!(family, Family::HiddenOscillation) || rng.random_bool(0.3) {
         // Some declarations are true, some false; the engine must never
         // let one replace a derived constant.
-        doc["source"]["lipschitz"] = json!({"u": rng.random_range(0.0..1.5), "x": rng.random_range(0.0..2.0)});
+        let l_u = if rng.random_bool(0.5) {
+            0.0
+        } else {
+            rng.random_range(0.0..1.5)
+        };
+        doc["source"]["lipschitz"] = json!({"u": l_u, "x": rng.random_range(0.0..2.0)});
     }
     Case {
         doc,
@@ -194,9 +205,24 @@ fn generate(seed: u64) -> Case {
 fn linear_network(a: &[Vec<f64>]) -> MlpWeights {
     let (m, n) = (a.len(), a[0].len());
     let mut hidden: Vec<Vec<f64>> = a.to_vec();
-    hidden.extend(a.iter().map(|row| row.iter().map(|v| -v).collect::<Vec<_>>()));
+    hidden.extend(
+        a.iter()
+            .map(|row| row.iter().map(|v| -v).collect::<Vec<_>>()),
+    );
     let out: Vec<Vec<f64>> = (0..m)
-        .map(|i| (0..2 * m).map(|j| if j == i { 1.0 } else if j == i + m { -1.0 } else { 0.0 }).collect())
+        .map(|i| {
+            (0..2 * m)
+                .map(|j| {
+                    if j == i {
+                        1.0
+                    } else if j == i + m {
+                        -1.0
+                    } else {
+                        0.0
+                    }
+                })
+                .collect()
+        })
         .collect();
     serde_json::from_value(json!({
         "input_dim": n, "output_dim": m, "activation": "relu",
@@ -240,7 +266,9 @@ fn violation(case: &Case, job: &Job, seed: u64) -> Option<String> {
     let lo = job.state.lo.clone();
     let mut checked = 0;
     while checked < 10_000 {
-        let x: Vec<f64> = (0..n).map(|j| rng.random_range(lo[j] * 0.5..-lo[j] * 0.5)).collect();
+        let x: Vec<f64> = (0..n)
+            .map(|j| rng.random_range(lo[j] * 0.5..-lo[j] * 0.5))
+            .collect();
         let xd: Vec<TwoFloat> = x.iter().map(|v| TwoFloat::from(*v)).collect();
         if barrier(&case.p, &xd) > TwoFloat::from(0.0) {
             continue;
@@ -308,5 +336,8 @@ fn the_generator_yields_certified_jobs_in_every_dimension() {
             certified[case.n - 1] += 1;
         }
     }
-    assert!(certified.iter().all(|c| *c >= 3), "certified per dimension: {certified:?}");
+    assert!(
+        certified.iter().all(|c| *c >= 3),
+        "certified per dimension: {certified:?}"
+    );
 }
