@@ -8,9 +8,11 @@
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
+use cbc_transfer::engine::system::Barrier;
 use cbc_transfer::engine::{
     self, Job, Limits, Mlp, Outcome, RunControl, constants, source_check, train::Trainer,
 };
+use rand::{Rng, SeedableRng};
 
 fn job(case: &str, edit: impl FnOnce(&mut serde_json::Value)) -> Job {
     let path = format!("{}/examples/{case}.json", env!("CARGO_MANIFEST_DIR"));
@@ -35,6 +37,55 @@ fn peak_rss_mib() -> f64 {
 fn reset_peak_rss() {
     // Writing 5 to clear_refs resets VmHWM to the current RSS.
     let _ = std::fs::write("/proc/self/clear_refs", "5");
+}
+
+/// The largest `B(f̂(x,k̂(x))) − B(f(x,k(x)))` over `count` states of `S`
+/// (half uniform, half within the outer 3 % of the ellipsoid): what the
+/// certified bound bounds, seen from below.
+fn sampled_rise(job: &Job, khat: &Mlp, count: usize) -> f64 {
+    let Barrier::Quadratic(q) = &job.model.barrier else {
+        return f64::NAN;
+    };
+    let n = job.n;
+    let (m, mh) = (job.m_source, job.m_target);
+    let hull = q.sublevel_hull();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let mut worst = f64::NEG_INFINITY;
+    let (mut u, mut f, mut fh) = (vec![0.0; m], vec![0.0; n], vec![0.0; n]);
+    for k in 0..count {
+        let x: Vec<f64> = if k % 2 == 0 {
+            let x: Vec<f64> = (0..n)
+                .map(|j| {
+                    rng.random_range(
+                        hull.lo[j].max(job.state.lo[j])..hull.hi[j].min(job.state.hi[j]),
+                    )
+                })
+                .collect();
+            if q.value(&x) > 0.0 {
+                continue;
+            }
+            x
+        } else {
+            let y: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let yc: Vec<f64> = (0..n).map(|j| y[j] + q.c[j]).collect();
+            let scale = (q.r / (q.value(&yc) + q.r)).sqrt() * rng.random_range(0.97..1.0);
+            let x: Vec<f64> = (0..n).map(|j| q.c[j] + scale * y[j]).collect();
+            if !job.state.contains(&x) {
+                continue;
+            }
+            x
+        };
+        job.model.controller.eval(&x, &mut u);
+        let mut xu = x.clone();
+        xu.extend_from_slice(&u);
+        job.model.source.eval(&xu, &mut f);
+        let mut xv = x.clone();
+        xv.extend(khat.eval(&x));
+        debug_assert_eq!(xv.len(), n + mh);
+        job.model.target.eval(&xv, &mut fh);
+        worst = worst.max(q.value(&fh) - q.value(&f));
+    }
+    worst
 }
 
 fn bench(label: &str, job: &Job) {
@@ -70,8 +121,10 @@ fn bench(label: &str, job: &Job) {
         .local_pass(&mlp, false, &cancel, &|_| {});
     let local_s = t1.elapsed().as_secs_f64();
     let rate = trainer.training_rate(300);
+    let rise = sampled_rise(job, &mlp, 1_000_000);
+    let tightening = certificate.tightening.unwrap_or_default();
     println!(
-        "| {label} | {:?} | {wall:.1} | {} | {rate:.0} | {:.2} | {local_s:.2} ({:.1} M cells/s, {:.0} boxes/s) | {:.3e} | {:.3e} / {:.3e} / {:.3e} | {:.4e} | {} / {} / {} | {peak:.0} |",
+        "| {label} | {:?} | {wall:.1} | {} | {rate:.0} | {:.2} | {local_s:.2} ({:.1} M cells/s, {:.0} boxes/s) | {:.3e} | {:.3e} / {:.3e} / {:.3e} | {:.4e} | {} / {} / {} | {rise:.3e} | {:.2} | {:.3e} -> {:.3e}, {} boxes, {:.2} s, {:?} | {peak:.0} |",
         certificate.verdict,
         certificate.training["iterations"],
         e_rate / 1e6,
@@ -85,6 +138,12 @@ fn bench(label: &str, job: &Job) {
         certificate.cells.total,
         certificate.cells.relevant,
         certificate.cells.refined,
+        certificate.bound / rise,
+        tightening.before,
+        tightening.after,
+        tightening.boxes,
+        tightening.seconds,
+        tightening.stopped,
     );
 }
 
@@ -119,9 +178,9 @@ fn main() {
             .unwrap_or("cpu: unknown")
     );
     println!(
-        "| case | verdict | wall s | iterations | train it/s | E pass M cells/s | local pass s (rate) | E | paper / mismatch / local | eta | cells total / relevant / refined | peak RSS MiB |"
+        "| case | verdict | wall s | iterations | train it/s | E pass M cells/s | local pass s (rate) | E | paper / mismatch / local | eta | cells total / relevant / refined | sampled max B(f̂) − B(f) | tightness (bound ÷ sampled) | tightening | peak RSS MiB |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     bench("dc-motor", &job("dc-motor", |_| {}));
     bench("pendulum", &job("pendulum", |_| {}));
     bench("drone", &job("drone", |_| {}));

@@ -88,24 +88,12 @@ fn next_states(job: &Job, khat: &Mlp, x: &[f64]) -> (Vec<f64>, Vec<f64>) {
     (f, fh)
 }
 
-/// What a box bound claims to cover at a point with mismatch `d`:
-/// `min(L_B‖d‖, 2·sqrt(r·dᵀPd))` (the second for invariance with a quadratic
-/// barrier, see `Certifier::barrier_bound`).
-fn covered_quantity(job: &Job, l_b: f64, d: &[f64]) -> f64 {
-    let inf = l_b * d.iter().map(|v| v.abs()).fold(0.0, f64::max);
-    match &job.model.barrier {
-        Barrier::Quadratic(q) if job.model.condition.is_invariance() => {
-            let n = d.len();
-            let mut dpd = 0.0;
-            for i in 0..n {
-                for j in 0..n {
-                    dpd += d[i] * q.p[(i, j)] * d[j];
-                }
-            }
-            inf.min(2.0 * (q.r * dpd).sqrt())
-        }
-        _ => inf,
-    }
+/// What a box bound claims to cover at a point: `|B(f̂) − B(f)|`. Every
+/// form of the bound (`L_B‖d‖`, the directional `2·sqrt(r·dᵀPd)`, the
+/// gradient form over the box's next states) bounds it; see
+/// `Certifier::barrier_bound`.
+fn covered_quantity(job: &Job, f: &[f64], fh: &[f64]) -> f64 {
+    (job.model.barrier.value(fh) - job.model.barrier.value(f)).abs()
 }
 
 /// For every sampled state: what the certified bound claims,
@@ -115,23 +103,15 @@ fn covered_quantity(job: &Job, l_b: f64, d: &[f64]) -> f64 {
 fn assert_holds_on_samples(job: &Job, weights: &MlpWeights, cert: &Certificate, count: usize) {
     let khat = Mlp::from_weights(weights, None).unwrap();
     let model = &job.model;
-    let l_b = cert.lipschitz["L_B"]["value"].as_f64().unwrap();
     let gamma = model.condition.gamma;
     let mut worst: f64 = 0.0;
     for x in sample_region(job, count, 11) {
         let (f, fh) = next_states(job, &khat, &x);
-        let d: Vec<f64> = f.iter().zip(&fh).map(|(a, b)| a - b).collect();
-        let covered = covered_quantity(job, l_b, &d);
+        let covered = covered_quantity(job, &f, &fh);
         worst = worst.max(covered);
         assert!(
             covered <= cert.bound,
             "at {x:?}: the bounded quantity {covered} exceeds the certified bound {}",
-            cert.bound
-        );
-        let rise = model.barrier.value(&fh) - model.barrier.value(&f);
-        assert!(
-            rise <= cert.bound,
-            "at {x:?}: B(f̂) − B(f) = {rise} exceeds the certified bound {}",
             cert.bound
         );
         let condition = model.barrier.value(&fh) - (1.0 - gamma) * model.barrier.value(&x);
@@ -231,7 +211,7 @@ fn assert_box_bounds_hold(case: &str, centre_half_width: f64, sizes: std::ops::R
             let d: Vec<f64> = f.iter().zip(&fh).map(|(a, b)| a - b).collect();
             let norm = d.iter().map(|v| v.abs()).fold(0.0, f64::max);
             assert!(norm <= delta, "‖d({x:?})‖ = {norm} > δ = {delta} of {b:?}");
-            let covered = covered_quantity(&job, l_b, &d);
+            let covered = covered_quantity(&job, &f, &fh);
             assert!(
                 covered <= bound,
                 "at {x:?}: {covered} > the box bound {bound} of {b:?}"

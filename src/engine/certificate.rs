@@ -131,6 +131,11 @@ pub struct Certificate {
     /// Declared constants that were checked but not used, in words.
     #[serde(default)]
     pub warnings: Vec<String>,
+    /// The refinement of the worst leaves after the verdict, which brings
+    /// the reported bound near what the network does (absent when the local
+    /// pass did not certify).
+    #[serde(default)]
+    pub tightening: Option<crate::engine::certify::Tightening>,
     pub training: serde_json::Value,
     pub controller_sha256: String,
     pub job_sha256: String,

@@ -100,9 +100,96 @@ pub struct LocalResult {
     pub aborted: bool,
     /// The split budget ran out, so some failures were not refined further.
     pub budget_exhausted: bool,
+    /// The accepted leaves with the largest bounds (see [`TOP_LEAVES`]).
+    top: Vec<Leaf>,
+    /// The accepted leaf with the largest bound not in `top`.
+    rest_worst: Option<Leaf>,
+}
+
+/// An accepted leaf of the local pass, kept for tightening.
+#[derive(Debug, Clone)]
+pub struct Leaf {
+    pub bound: f64,
+    pub delta: f64,
+    /// The dimension whose bisection helps this box most.
+    split: usize,
+    pub b: BoxN,
+}
+
+impl PartialEq for Leaf {
+    fn eq(&self, o: &Self) -> bool {
+        self.bound.total_cmp(&o.bound).is_eq()
+    }
+}
+impl Eq for Leaf {}
+impl PartialOrd for Leaf {
+    fn partial_cmp(&self, o: &Self) -> Option<std::cmp::Ordering> {
+        Some(self.cmp(o))
+    }
+}
+impl Ord for Leaf {
+    fn cmp(&self, o: &Self) -> std::cmp::Ordering {
+        self.bound.total_cmp(&o.bound)
+    }
+}
+
+/// Accepted leaves kept per pass for tightening: the largest bounds, up to
+/// this many (a few MiB whatever the number of cells); every other leaf's
+/// bound is at most that of [`LocalResult::rest_worst`].
+const TOP_LEAVES: usize = 1 << 16;
+
+/// What tightening did (see [`Certifier::tighten`]).
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+pub struct Tightening {
+    /// The local bound before and after.
+    pub before: f64,
+    pub after: f64,
+    /// Leaves bisected and boxes evaluated.
+    pub bisections: u64,
+    pub boxes: u64,
+    pub seconds: f64,
+    /// Why it stopped.
+    pub stopped: TighteningStop,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TighteningStop {
+    /// Bisecting the worst leaves no longer lowered their bounds.
+    #[default]
+    StoppedFalling,
+    /// The leaves not kept for tightening already reach the maximum.
+    UnkeptLeaves,
+    Budget,
+    Cancelled,
 }
 
 impl LocalResult {
+    fn keep_leaf(&mut self, leaf: Leaf) {
+        self.top.push(leaf);
+        if self.top.len() >= 2 * TOP_LEAVES {
+            self.prune_leaves();
+        }
+    }
+
+    /// Keep the [`TOP_LEAVES`] largest, remembering the largest dropped.
+    fn prune_leaves(&mut self) {
+        if self.top.len() <= TOP_LEAVES {
+            return;
+        }
+        self.top
+            .select_nth_unstable_by(TOP_LEAVES, |a, b| b.bound.total_cmp(&a.bound));
+        for dropped in self.top.drain(TOP_LEAVES..) {
+            if self
+                .rest_worst
+                .as_ref()
+                .is_none_or(|w| dropped.bound > w.bound)
+            {
+                self.rest_worst = Some(dropped);
+            }
+        }
+    }
+
     fn merge(mut self, o: LocalResult) -> LocalResult {
         self.max_bound = self.max_bound.max(o.max_bound);
         match (&self.worst, &o.worst) {
@@ -117,6 +204,9 @@ impl LocalResult {
         self.boxes += o.boxes;
         self.aborted |= o.aborted;
         self.budget_exhausted |= o.budget_exhausted;
+        self.top.extend(o.top);
+        self.top.extend(o.rest_worst);
+        self.prune_leaves();
         self
     }
 }
@@ -258,7 +348,42 @@ impl<'a> Certifier<'a> {
     /// of §1.2 holds with it unchanged), whichever is smaller. The directional
     /// form wins where `d` is small in some coordinates, as when only the
     /// actuated rows of `f` change.
-    pub fn barrier_bound(&self, delta: &[f64]) -> f64 {
+    pub fn barrier_bound(&self, delta: &[f64], next: &[Interval]) -> f64 {
+        self.global_barrier_bound(delta)
+            .min(self.gradient_bound(delta, next))
+    }
+
+    /// The mean-value form on the box's own next states: the segment from
+    /// `f` to `f̂` lies in `Y ± δ` for `Y` an enclosure of `f(x, k(x))` over
+    /// the box, so `|B(f̂) − B(f)| ≤ Σ_i |[∇B](Y ± δ)_i|·δ_i`. It needs no
+    /// first-crossing argument (any condition form) and, on small boxes,
+    /// tends to the actual `|∇B(f)·d|` instead of a supremum over `S`: this is
+    /// what lets refinement bring the reported bound near the truth.
+    fn gradient_bound(&self, delta: &[f64], next: &[Interval]) -> f64 {
+        let widened: Vec<Interval> = next
+            .iter()
+            .zip(delta)
+            .map(|(y, d)| Interval::new((y.lo - d).next_down(), (y.hi + d).next_up()))
+            .collect();
+        let mut grad = vec![Interval::ZERO; delta.len()];
+        let ok =
+            self.job
+                .model
+                .barrier
+                .enclose_gradient(&widened, &mut grad, &mut EncloseWs::default());
+        if ok.is_err() {
+            return f64::INFINITY;
+        }
+        let terms: Vec<f64> = grad
+            .iter()
+            .zip(delta)
+            .map(|(g, d)| mul_up(g.mag(), *d))
+            .collect();
+        sum_up(&terms)
+    }
+
+    /// `L_B·max δ_i`, or the directional form; see [`Certifier::barrier_bound`].
+    fn global_barrier_bound(&self, delta: &[f64]) -> f64 {
         let inf = mul_up(self.l_b.value, sup(delta.iter().copied()));
         let Some((abs_p, r)) = &self.directional else {
             return inf;
@@ -283,9 +408,9 @@ impl<'a> Certifier<'a> {
     /// How [`Certifier::barrier_bound`] bounds a box, for the certificate.
     pub fn bound_form(&self) -> &'static str {
         if self.directional.is_some() {
-            "per box min(L_B·max_i δ_i, 2·sqrt(r·Σ_ij |P_ij|·δ_i·δ_j)), δ_i the box's bound on |d_i|"
+            "per box min(L_B·max_i δ_i, 2·sqrt(r·Σ_ij |P_ij|·δ_i·δ_j), Σ_i |[∇B](Y ± δ)_i|·δ_i), δ_i the box's bound on |d_i|, Y an enclosure of f(x, k(x)) over the box"
         } else {
-            "per box L_B·max_i δ_i, δ_i the box's bound on |d_i|"
+            "per box min(L_B·max_i δ_i, Σ_i |[∇B](Y ± δ)_i|·δ_i), δ_i the box's bound on |d_i|, Y an enclosure of f(x, k(x)) over the box"
         }
     }
 
@@ -545,8 +670,8 @@ impl<'a> Certifier<'a> {
             }
             out.push(BoxEval {
                 delta,
-                bound: self.barrier_bound(&rows),
-                centre_bound: self.barrier_bound(&d_centre[b * n..(b + 1) * n]),
+                bound: self.barrier_bound(&rows, &fo),
+                centre_bound: self.barrier_bound(&d_centre[b * n..(b + 1) * n], &fo),
                 next_ok,
                 split,
             });
@@ -654,9 +779,15 @@ impl<'a> Certifier<'a> {
                 let accept = next_ok && bound < headroom * eta;
                 if accept {
                     if res.worst.as_ref().is_none_or(|w| bound > w.2) {
-                        res.worst = Some((b, delta, bound));
+                        res.worst = Some((b.clone(), delta, bound));
                     }
                     res.max_bound = res.max_bound.max(bound);
+                    res.keep_leaf(Leaf {
+                        bound,
+                        delta,
+                        split: ev.split,
+                        b,
+                    });
                     continue;
                 }
                 // Blocks always split: that work is bounded by the number of
@@ -732,6 +863,91 @@ impl<'a> Certifier<'a> {
             });
         }
         out
+    }
+
+    /// After the verdict, bisect the worst accepted leaves to bring the
+    /// reported bound down to what the network really does: acceptance
+    /// stops refining a box as soon as it is below its threshold (half of η
+    /// for blocks, 97 % for cells), so without this the reported bound sits
+    /// at those thresholds, not at the truth. A child's bound is the smaller
+    /// of its own and its parent's (both hold on it), so the maximum never
+    /// rises; the leaves still partition the region, so the result is as
+    /// sound as the pass. Stops when bisection no longer lowers the worst
+    /// leaves' bounds, at the budget, or when the unkept leaves decide.
+    pub fn tighten(&self, khat: &Mlp, res: &mut LocalResult, cancel: &AtomicBool) -> Tightening {
+        let started = std::time::Instant::now();
+        let mut heap: std::collections::BinaryHeap<Leaf> = std::mem::take(&mut res.top).into();
+        let floor = res.rest_worst.as_ref().map_or(0.0, |l| l.bound);
+        let budget = Self::split_budget(khat) / 8;
+        let mut t = Tightening {
+            before: res.max_bound,
+            ..Tightening::default()
+        };
+        let (mut s1, mut s2) = (Scratch::new(), Scratch::new());
+        // Progress of recent rounds: the worst child's bound over its parent's.
+        let mut recent: std::collections::VecDeque<f64> = std::collections::VecDeque::new();
+        t.stopped = loop {
+            if cancel.load(Ordering::Relaxed) {
+                break TighteningStop::Cancelled;
+            }
+            if t.boxes >= budget {
+                break TighteningStop::Budget;
+            }
+            if heap.peek().is_none_or(|l| l.bound <= floor) {
+                break TighteningStop::UnkeptLeaves;
+            }
+            // One batch of children per core.
+            let mut parents = Vec::with_capacity(BATCH);
+            while parents.len() < BATCH && heap.peek().is_some_and(|l| l.bound > floor) {
+                parents.extend(heap.pop());
+            }
+            let children: Vec<BoxN> = parents
+                .iter()
+                .flat_map(|p| {
+                    let (lo, hi) = bisect_at(&p.b, p.split);
+                    [lo, hi]
+                })
+                .collect();
+            let (first, second) = children.split_at(children.len().div_ceil(2));
+            let (mut evals, rest) = rayon::join(
+                || self.evaluate(khat, first, &mut s1),
+                || self.evaluate(khat, second, &mut s2),
+            );
+            evals.extend(rest);
+            t.boxes += children.len() as u64;
+            t.bisections += parents.len() as u64;
+            let mut ratio: f64 = 0.0;
+            for (i, (child, ev)) in children.into_iter().zip(evals).enumerate() {
+                let parent = &parents[i / 2];
+                let bound = ev.bound.min(parent.bound);
+                ratio = ratio.max(bound / parent.bound);
+                heap.push(Leaf {
+                    bound,
+                    delta: ev.delta.min(parent.delta),
+                    split: ev.split,
+                    b: child,
+                });
+            }
+            recent.push_back(ratio);
+            if recent.len() > 16 {
+                recent.pop_front();
+            }
+            if recent.len() == 16 && recent.iter().sum::<f64>() / 16.0 > 0.995 {
+                break TighteningStop::StoppedFalling;
+            }
+        };
+        let worst = match (heap.peek(), &res.rest_worst) {
+            (Some(top), Some(rest)) if rest.bound > top.bound => rest,
+            (Some(top), _) => top,
+            (None, Some(rest)) => rest,
+            (None, None) => return t,
+        };
+        res.max_bound = worst.bound;
+        res.worst = Some((worst.b.clone(), worst.delta, worst.bound));
+        res.top = heap.into_vec();
+        t.after = res.max_bound;
+        t.seconds = started.elapsed().as_secs_f64();
+        t
     }
 
     /// The splits a local pass of `khat` may make (see [`SPLIT_BUDGET`]).

@@ -289,13 +289,15 @@ impl<'a> Trainer<'a> {
     ) -> Certificate {
         let job = self.job;
         let eta = job.spec.barrier.eta;
-        let (centre, local) = match passes {
+        let (centre, mut local) = match passes {
             Some(p) => p,
             None => (
                 self.cert.centre_pass(mlp, cancel),
                 self.cert.local_pass(mlp, false, cancel, progress),
             ),
         };
+        let tightening = (local.failed == 0 && !local.aborted)
+            .then(|| self.cert.tighten(mlp, &mut local, cancel));
         let (paper, mismatch, l_kh) = self.cert.global_bounds(mlp, centre.e);
         let local_bound = local.max_bound;
         let local_ok = local.failed == 0 && !local.aborted;
@@ -385,6 +387,7 @@ impl<'a> Trainer<'a> {
             ),
             reason,
             assumptions: self.cert.consts.assumptions.clone(),
+            tightening,
             warnings: self.cert.consts.warnings.clone(),
             training,
             controller_sha256: controller.sha256(),

@@ -148,6 +148,7 @@ fn certificate(
         reason: None,
         assumptions: vec![],
         warnings: vec![],
+        tightening: None,
         training: json!({ "resumed_from": resumed_from }),
         controller_sha256: controller.sha256(),
         job_sha256: job.sha256().to_string(),
