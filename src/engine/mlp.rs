@@ -233,17 +233,30 @@ impl Mlp {
         self.layers.last().map(|l| l.rows).unwrap_or(0)
     }
 
-    /// Exact f64 forward pass (up to the rounding of f64 arithmetic).
+    /// The served f64 forward pass: what `/control` answers, and what the C
+    /// export (`crate::export::c`) reproduces bit for bit. The order of its
+    /// operations is therefore part of the contract, and spelled out rather
+    /// than left to `Iterator::sum` (whose starting zero has changed sign
+    /// between Rust releases) or to `f64::max` (which may return either zero
+    /// for `max(-0.0, 0.0)`): per unit `s = −0.0`, `s += w_j·a_j` in order of
+    /// `j`, `s += b`, ReLU as `if s > 0 { s } else { 0 }`, then the clamp.
+    /// Rust never fuses `w·a + s` into an FMA. Change it only together with
+    /// the C export; `tests/export.rs` compares the two.
     pub fn eval(&self, x: &[f64]) -> Vec<f64> {
         let mut a = x.to_vec();
         let last = self.layers.len() - 1;
         for (i, layer) in self.layers.iter().enumerate() {
-            let mut z: Vec<f64> = (0..layer.rows)
-                .map(|r| layer.row(r).iter().zip(&a).map(|(w, v)| w * v).sum::<f64>() + layer.b[r])
+            let z: Vec<f64> = (0..layer.rows)
+                .map(|r| {
+                    let dot = layer
+                        .row(r)
+                        .iter()
+                        .zip(&a)
+                        .fold(-0.0, |s, (w, v)| s + w * v);
+                    let s = dot + layer.b[r];
+                    if i == last || s > 0.0 { s } else { 0.0 }
+                })
                 .collect();
-            if i < last {
-                z.iter_mut().for_each(|v| *v = v.max(0.0));
-            }
             a = z;
         }
         for (j, v) in a.iter_mut().enumerate() {
