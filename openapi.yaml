@@ -190,13 +190,19 @@ paths:
       tags: [controllers]
       operationId: getCertificate
       summary: The certificate (or the honest failure to certify) of a controller.
-      parameters: [{ $ref: "#/components/parameters/ControllerId" }]
+      parameters:
+        - { $ref: "#/components/parameters/ControllerId" }
+        - { $ref: "#/components/parameters/IfNoneMatch" }
       responses:
         "200":
           description: The certificate document.
+          headers:
+            ETag: { $ref: "#/components/headers/ETag" }
+            Cache-Control: { $ref: "#/components/headers/CacheControl" }
           content:
             application/json:
               schema: { $ref: "#/components/schemas/Certificate" }
+        "304": { $ref: "#/components/responses/NotModified" }
         "401": { $ref: "#/components/responses/Unauthorized" }
         "404": { $ref: "#/components/responses/NotFound" }
         "500": { $ref: "#/components/responses/Internal" }
@@ -205,13 +211,72 @@ paths:
       tags: [controllers]
       operationId: getWeights
       summary: The controller's network in the weights format (f64, exact).
-      parameters: [{ $ref: "#/components/parameters/ControllerId" }]
+      description: |
+        The canonical serialisation that the certificate pins, so the `ETag`
+        is the certificate's `controller_sha256` (quoted).
+      parameters:
+        - { $ref: "#/components/parameters/ControllerId" }
+        - { $ref: "#/components/parameters/IfNoneMatch" }
       responses:
         "200":
           description: The weights document.
+          headers:
+            ETag: { $ref: "#/components/headers/ETag" }
+            Cache-Control: { $ref: "#/components/headers/CacheControl" }
           content:
             application/json:
               schema: { $ref: "#/components/schemas/Weights" }
+        "304": { $ref: "#/components/responses/NotModified" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "404": { $ref: "#/components/responses/NotFound" }
+        "500": { $ref: "#/components/responses/Internal" }
+  /v1/controllers/{id}/export:
+    get:
+      tags: [controllers]
+      operationId: exportController
+      summary: The controller as C99 source (bit-exact) or an ONNX model (approximate).
+      description: |
+        `format=c`: one self-contained C99 file defining
+        `void cbc_<first 16 hex digits of controller_sha256>(const double x[n], double u[m])`,
+        with the weights as exact hexadecimal literals and the output clamp;
+        no allocation, no library calls. Compiled as the file says (no FMA
+        contraction, no `-ffast-math`, `FLT_EVAL_METHOD == 0`), it computes
+        exactly what `/control` answers, to the last bit: this is the
+        certified function.
+
+        `format=onnx`: an ONNX model (IR 8, opset 17) in double precision:
+        `Gemm` and `Relu` per layer, then `Clip` (or `Max`/`Min` when the
+        outputs have different bounds); input `x` of shape `[batch, n]`,
+        output `u` of shape `[batch, m]`, the sha256s and the verdict in its
+        metadata. An approximation: runtimes may sum in another order or
+        fuse multiply-adds, so outputs can differ from `/control` in the last
+        bits (the tests bound the difference by 1e-12 relative to the
+        magnitude of the sums).
+
+        Both carry the certificate's verdict; the certificate holds only on
+        the job's state set X.
+      parameters:
+        - { $ref: "#/components/parameters/ControllerId" }
+        - name: format
+          in: query
+          required: true
+          schema: { type: string, enum: [c, onnx] }
+        - { $ref: "#/components/parameters/IfNoneMatch" }
+      responses:
+        "200":
+          description: The exported file, as an attachment named `cbc_<prefix>.c` or `.onnx`.
+          headers:
+            ETag: { $ref: "#/components/headers/ETag" }
+            Cache-Control: { $ref: "#/components/headers/CacheControl" }
+            Content-Disposition:
+              schema: { type: string, example: 'attachment; filename="cbc_3f9a0c1d2b4e5f60.c"' }
+          content:
+            text/x-c:
+              schema: { type: string }
+            application/octet-stream:
+              schema: { type: string, contentMediaType: application/octet-stream }
+        "304": { $ref: "#/components/responses/NotModified" }
+        "400": { $ref: "#/components/responses/BadRequest" }
         "401": { $ref: "#/components/responses/Unauthorized" }
         "404": { $ref: "#/components/responses/NotFound" }
         "500": { $ref: "#/components/responses/Internal" }
@@ -382,13 +447,32 @@ components:
       in: path
       required: true
       schema: { type: string }
+    IfNoneMatch:
+      name: If-None-Match
+      in: header
+      required: false
+      description: An `ETag` from an earlier response; a match answers 304.
+      schema: { type: string }
     DeploymentName:
       name: name
       in: path
       required: true
       schema: { type: string, pattern: "^[A-Za-z0-9._-]{1,64}$" }
 
+  headers:
+    ETag:
+      description: The sha256 of the body, quoted. Send it back in `If-None-Match` to get 304.
+      schema: { type: string, example: '"9c1f…"' }
+    CacheControl:
+      description: What is under a controller's URL never changes.
+      schema: { type: string, example: "max-age=31536000, immutable" }
+
   responses:
+    NotModified:
+      description: The client's copy (named by `If-None-Match`) is current; no body.
+      headers:
+        ETag: { $ref: "#/components/headers/ETag" }
+        Cache-Control: { $ref: "#/components/headers/CacheControl" }
     Control:
       description: The control input(s), in the target's input set.
       content:

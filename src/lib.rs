@@ -8,4 +8,5 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod engine;
+pub mod export;
 pub mod service;

@@ -1,5 +1,5 @@
-//! The `cbc-transfer` command line: `check`, `run` and `verify` on job
-//! documents; `serve` (the default) runs the HTTP service, `healthcheck`
+//! The `cbc-transfer` command line: `check`, `run`, `verify` and `export`
+//! on job documents and controllers; `serve` (the default) runs the HTTP service, `healthcheck`
 //! probes it and `backup` copies its database.
 
 use std::process::ExitCode;
@@ -28,6 +28,8 @@ enum Command {
     Run(cli::RunArgs),
     /// Recompute a certificate from scratch and compare it with a stored one.
     Verify(cli::VerifyArgs),
+    /// Write a certified controller as C99 source or an ONNX model.
+    Export(cli::ExportArgs),
     /// Run the HTTP service (the default).
     Serve(ServeArgs),
     /// GET /healthz; exit nonzero unless it answers 2xx.
@@ -59,6 +61,7 @@ fn main() -> ExitCode {
         Some(Command::Check(a)) => cli::check(a),
         Some(Command::Run(a)) => cli::run(a),
         Some(Command::Verify(a)) => cli::verify(a),
+        Some(Command::Export(a)) => cli::export(a),
         Some(Command::Serve(a)) => exit(service::serve(a)),
         Some(Command::Healthcheck(a)) => exit(service::healthcheck(a)),
         Some(Command::Backup(a)) => exit(service::backup(a)),

@@ -166,6 +166,107 @@ async fn whole_flow_with_scripted_engine() {
 }
 
 #[tokio::test]
+async fn controller_documents_are_immutable_and_exported() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), |_| {}).await;
+    let (_, id) = certified_controller(&app, "exported").await;
+    let base = format!("/v1/controllers/{id}");
+    let certificate: Value = app
+        .get(&format!("{base}/certificate"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    let sha = certificate["controller_sha256"].as_str().unwrap();
+    let symbol = format!("cbc_{}", &sha[..16]);
+
+    let mut etags = BTreeSet::new();
+    for path in [
+        "/weights",
+        "/certificate",
+        "/export?format=c",
+        "/export?format=onnx",
+    ] {
+        let url = app.url(&format!("{base}{path}"));
+        let response = app.client.get(&url).send().await.unwrap();
+        assert_eq!(response.status(), 200, "{path}");
+        let headers = response.headers().clone();
+        assert_eq!(
+            headers["cache-control"], "max-age=31536000, immutable",
+            "{path}"
+        );
+        let etag = headers["etag"].to_str().unwrap().to_string();
+        let body = response.bytes().await.unwrap();
+        let digest = {
+            use sha2::Digest;
+            hex::encode(sha2::Sha256::digest(&body))
+        };
+        assert_eq!(etag, format!("\"{digest}\""), "{path}");
+        etags.insert(etag.clone());
+        // A client that has the document gets 304 without it.
+        let again = app
+            .client
+            .get(&url)
+            .header("if-none-match", format!("\"other\", {etag}"))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(again.status(), 304, "{path}");
+        assert_eq!(again.headers()["etag"], etag.as_str());
+        assert!(again.bytes().await.unwrap().is_empty());
+        let stale = app
+            .client
+            .get(&url)
+            .header("if-none-match", "\"other\"")
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(stale.status(), 200, "{path}");
+
+        match path {
+            // The canonical text the certificate pins.
+            "/weights" => assert_eq!(etag, format!("\"{sha}\"")),
+            "/export?format=c" => {
+                assert_eq!(headers["content-type"], "text/x-c; charset=utf-8");
+                assert_eq!(
+                    headers["content-disposition"],
+                    format!("attachment; filename=\"{symbol}.c\"").as_str()
+                );
+                let text = String::from_utf8(body.to_vec()).unwrap();
+                assert!(
+                    text.contains(&format!(
+                        "\nvoid {symbol}(const double x[2], double u[1])\n{{"
+                    )),
+                    "{text}"
+                );
+                assert!(text.contains(sha), "the file names its controller");
+            }
+            "/export?format=onnx" => {
+                assert_eq!(headers["content-type"], "application/octet-stream");
+                assert_eq!(
+                    headers["content-disposition"],
+                    format!("attachment; filename=\"{symbol}.onnx\"").as_str()
+                );
+            }
+            _ => {}
+        }
+    }
+    assert_eq!(etags.len(), 4, "four different documents");
+
+    assert_problem(app.get(&format!("{base}/export")).await, 400).await;
+    assert_problem(app.get(&format!("{base}/export?format=pdf")).await, 400).await;
+    assert_problem(
+        app.get(&format!("{base}/export?format=c&colour=blue"))
+            .await,
+        400,
+    )
+    .await;
+    assert_problem(app.get("/v1/controllers/nope/export?format=c").await, 404).await;
+    assert_problem(app.get("/v1/controllers/nope/weights").await, 404).await;
+    app.stop().await;
+}
+
+#[tokio::test]
 async fn outcomes_not_certified_and_failed() {
     let dir = tempfile::tempdir().unwrap();
     let app = spawn_app_in(dir.path(), |_| {}).await;

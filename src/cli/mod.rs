@@ -1,4 +1,4 @@
-//! Subcommands that work on files: `check`, `run`, `verify`. Exit codes:
+//! Subcommands that work on files: `check`, `run`, `verify`, `export`. Exit codes:
 //! 0 success (certified), 1 internal error, 2 invalid job (or a source
 //! certificate that does not hold), 3 not certified, 4 verification mismatch.
 
@@ -13,6 +13,7 @@ use cbc_transfer::engine::{
     self, EngineError, Job, Limits, Mlp, MlpWeights, Outcome, Phase, Progress, RunControl,
     constants, source_check,
 };
+use cbc_transfer::export::{self, ExportError, Format};
 
 #[derive(clap::Args)]
 pub struct CheckArgs {
@@ -37,6 +38,22 @@ pub struct VerifyArgs {
     pub controller: PathBuf,
     #[arg(long)]
     pub certificate: PathBuf,
+}
+
+#[derive(clap::Args)]
+pub struct ExportArgs {
+    /// The controller's weights document (controller.json from `run`).
+    #[arg(long)]
+    pub controller: PathBuf,
+    /// Its certificate (certificate.json from `run`); it must pin these weights.
+    #[arg(long)]
+    pub certificate: PathBuf,
+    /// `c`: one C99 file, bit-exact with /control; `onnx`: a double-precision ONNX model.
+    #[arg(long, value_parser = ["c", "onnx"])]
+    pub format: String,
+    /// Where to write the file [default: cbc_<sha256 prefix>.c or .onnx here].
+    #[arg(long)]
+    pub out: Option<PathBuf>,
 }
 
 const INTERNAL: u8 = 1;
@@ -420,4 +437,45 @@ pub fn verify(args: VerifyArgs) -> ExitCode {
         }
         ExitCode::from(MISMATCH)
     }
+}
+
+pub fn export(args: ExportArgs) -> ExitCode {
+    let (weights, certificate) = match (read_json(&args.controller), read_json(&args.certificate)) {
+        (Ok(w), Ok(c)) => (w, c),
+        (Err(e), _) | (_, Err(e)) => {
+            eprintln!("error: {e}");
+            return ExitCode::from(INVALID);
+        }
+    };
+    let weights: MlpWeights = match serde_json::from_value(weights) {
+        Ok(w) => w,
+        Err(e) => {
+            eprintln!(
+                "error: {}: not a weights document: {e}",
+                args.controller.display()
+            );
+            return ExitCode::from(INVALID);
+        }
+    };
+    let format = Format::parse(&args.format).expect("clap admits only known formats");
+    let exported = match export::export(&weights, &certificate, format) {
+        Ok(e) => e,
+        Err(e @ ExportError::Mismatch { .. }) => {
+            eprintln!("mismatch: {e}");
+            return ExitCode::from(MISMATCH);
+        }
+        Err(e) => {
+            eprintln!("error: {e}");
+            return ExitCode::from(INVALID);
+        }
+    };
+    let out = args
+        .out
+        .unwrap_or_else(|| PathBuf::from(&exported.file_name));
+    if let Err(e) = std::fs::write(&out, &exported.bytes) {
+        eprintln!("error: {}: {e}", out.display());
+        return ExitCode::from(INTERNAL);
+    }
+    println!("wrote {} ({} bytes)", out.display(), exported.bytes.len());
+    ExitCode::SUCCESS
 }

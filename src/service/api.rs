@@ -8,15 +8,17 @@ use std::time::{Duration, Instant};
 use axum::Json;
 use axum::extract::rejection::QueryRejection;
 use axum::extract::{Path, Query, State};
-use axum::http::{StatusCode, header};
+use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
 use futures::{Stream, StreamExt};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
+use sha2::{Digest, Sha256};
 
 use crate::engine::sets::BoxN;
 use crate::engine::{Job, MlpWeights, Phase, Progress};
+use crate::export::{self, Format};
 use crate::service::db::{ControllerDocument, DeploymentRow, JobRow, JobStatus, NewJob, not_found};
 use crate::service::error::ServiceError;
 use crate::service::json::ApiJson;
@@ -383,28 +385,129 @@ async fn controller_document(
     state: &AppState,
     id: &str,
     document: ControllerDocument,
-) -> Result<Response, ServiceError> {
+) -> Result<String, ServiceError> {
     let text = state
         .db
         .controller_document(id, document)
         .await?
         .ok_or_else(|| not_found("controller", id))?;
-    // Stored as the engine serialised it: served verbatim.
-    Ok(([(header::CONTENT_TYPE, "application/json")], text).into_response())
+    Ok(text)
+}
+
+/// A response for a document that never changes under its URL (a
+/// controller's weights, certificate and exports are fixed when its job
+/// ends): `ETag` is the sha256 of the body, so a client that has it gets
+/// 304 without the body, and caches may keep it for good.
+fn immutable(
+    request: &HeaderMap,
+    content_type: &'static str,
+    body: Vec<u8>,
+    file_name: Option<&str>,
+) -> Response {
+    let etag = format!("\"{}\"", hex::encode(Sha256::digest(&body)));
+    let cache = "max-age=31536000, immutable";
+    let known = request
+        .get_all(header::IF_NONE_MATCH)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(','))
+        .map(|tag| tag.trim().trim_start_matches("W/"))
+        .any(|tag| tag == etag || tag == "*");
+    if known {
+        return (
+            StatusCode::NOT_MODIFIED,
+            [(header::ETAG, etag), (header::CACHE_CONTROL, cache.into())],
+        )
+            .into_response();
+    }
+    let mut response = (
+        [
+            (header::CONTENT_TYPE, content_type.to_string()),
+            (header::ETAG, etag),
+            (header::CACHE_CONTROL, cache.to_string()),
+        ],
+        body,
+    )
+        .into_response();
+    if let Some(name) = file_name
+        && let Ok(value) = format!("attachment; filename=\"{name}\"").parse()
+    {
+        response
+            .headers_mut()
+            .insert(header::CONTENT_DISPOSITION, value);
+    }
+    response
 }
 
 pub async fn get_certificate(
     State(state): State<AppState>,
     Path(id): Path<String>,
+    request: HeaderMap,
 ) -> Result<Response, ServiceError> {
-    controller_document(&state, &id, ControllerDocument::Certificate).await
+    // Stored as the engine serialised it: served verbatim.
+    let text = controller_document(&state, &id, ControllerDocument::Certificate).await?;
+    Ok(immutable(
+        &request,
+        "application/json",
+        text.into_bytes(),
+        None,
+    ))
 }
 
 pub async fn get_weights(
     State(state): State<AppState>,
     Path(id): Path<String>,
+    request: HeaderMap,
 ) -> Result<Response, ServiceError> {
-    controller_document(&state, &id, ControllerDocument::Weights).await
+    // The canonical serialisation: the ETag is the certified controller_sha256.
+    let text = controller_document(&state, &id, ControllerDocument::Weights).await?;
+    Ok(immutable(
+        &request,
+        "application/json",
+        text.into_bytes(),
+        None,
+    ))
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExportParams {
+    format: Option<String>,
+}
+
+pub async fn export_controller(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+    params: Result<Query<ExportParams>, QueryRejection>,
+    request: HeaderMap,
+) -> Result<Response, ServiceError> {
+    let Query(params) = params.map_err(|e| ServiceError::BadRequest(e.body_text()))?;
+    let name = params
+        .format
+        .ok_or_else(|| ServiceError::BadRequest("give ?format=c or ?format=onnx".into()))?;
+    let format = Format::parse(&name).ok_or_else(|| {
+        ServiceError::BadRequest(format!("unknown export format {name:?}: c or onnx"))
+    })?;
+    let weights = controller_document(&state, &id, ControllerDocument::Weights).await?;
+    let certificate = controller_document(&state, &id, ControllerDocument::Certificate).await?;
+    let stored = |what: &str, e: serde_json::Error| {
+        ServiceError::Internal(format!("stored {what} of {id} do not parse: {e}"))
+    };
+    let weights: MlpWeights = serde_json::from_str(&weights).map_err(|e| stored("weights", e))?;
+    let certificate: Value =
+        serde_json::from_str(&certificate).map_err(|e| stored("certificate", e))?;
+    // A wide network has ~10^5 weights to format: off the runtime.
+    let exported =
+        tokio::task::spawn_blocking(move || export::export(&weights, &certificate, format))
+            .await
+            .map_err(|e| ServiceError::Internal(format!("export task failed: {e}")))?
+            .map_err(|e| ServiceError::Internal(format!("controller {id}: {e}")))?;
+    Ok(immutable(
+        &request,
+        format.content_type(),
+        exported.bytes,
+        Some(&exported.file_name),
+    ))
 }
 
 /// The controller, from the snapshot or (once) from the database.
