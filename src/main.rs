@@ -1,6 +1,8 @@
 //! The `cbc-transfer` command line: `check`, `run`, `verify` and `export`
-//! on job documents and controllers; `serve` (the default) runs the HTTP service, `healthcheck`
-//! probes it and `backup` copies its database.
+//! on job documents and controllers; `serve` (the default) runs the HTTP
+//! service, `healthcheck` probes it and `backup` copies its database;
+//! `submit`, `status`, `deploy` and `control` are its client. Usage errors
+//! exit 64, every other code is `run`'s (see `cli`).
 
 use std::process::ExitCode;
 
@@ -30,6 +32,14 @@ enum Command {
     Verify(cli::VerifyArgs),
     /// Write a certified controller as C99 source or an ONNX model.
     Export(cli::ExportArgs),
+    /// Submit a job document to a running service (and with --wait, follow it to its end).
+    Submit(cli::client::SubmitArgs),
+    /// Show a job on a running service.
+    Status(cli::client::StatusArgs),
+    /// Deploy a certified controller under a name on a running service.
+    Deploy(cli::client::DeployArgs),
+    /// Ask a deployment of a running service for the control input at a state.
+    Control(cli::client::ControlArgs),
     /// Run the HTTP service (the default).
     Serve(ServeArgs),
     /// GET /healthz; exit nonzero unless it answers 2xx.
@@ -55,13 +65,31 @@ fn exit(result: anyhow::Result<()>) -> ExitCode {
     }
 }
 
+/// A usage error: not 2, which means an invalid job (sysexits' EX_USAGE).
+const USAGE: u8 = 64;
+
 fn main() -> ExitCode {
-    let args = Args::parse();
+    let args = match Args::try_parse() {
+        Ok(args) => args,
+        Err(error) => {
+            // --help and --version "fail" too, on stdout and successfully.
+            let _ = error.print();
+            return if error.use_stderr() {
+                ExitCode::from(USAGE)
+            } else {
+                ExitCode::SUCCESS
+            };
+        }
+    };
     match args.command {
         Some(Command::Check(a)) => cli::check(a),
         Some(Command::Run(a)) => cli::run(a),
         Some(Command::Verify(a)) => cli::verify(a),
         Some(Command::Export(a)) => cli::export(a),
+        Some(Command::Submit(a)) => cli::client::submit(a),
+        Some(Command::Status(a)) => cli::client::status(a),
+        Some(Command::Deploy(a)) => cli::client::deploy(a),
+        Some(Command::Control(a)) => cli::client::control(a),
         Some(Command::Serve(a)) => exit(service::serve(a)),
         Some(Command::Healthcheck(a)) => exit(service::healthcheck(a)),
         Some(Command::Backup(a)) => exit(service::backup(a)),

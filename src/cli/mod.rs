@@ -1,6 +1,9 @@
 //! Subcommands that work on files: `check`, `run`, `verify`, `export`. Exit codes:
 //! 0 success (certified), 1 internal error, 2 invalid job (or a source
-//! certificate that does not hold), 3 not certified, 4 verification mismatch.
+//! certificate that does not hold), 3 not certified, 4 verification mismatch;
+//! [`client`] speaks to a running service with the same codes.
+
+pub mod client;
 
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
@@ -32,10 +35,13 @@ pub struct RunArgs {
 
 #[derive(clap::Args)]
 pub struct VerifyArgs {
+    /// The job document the certificate was computed for (JSON).
     #[arg(long)]
     pub job: PathBuf,
+    /// The controller's weights document (controller.json from `run`).
     #[arg(long)]
     pub controller: PathBuf,
+    /// The certificate to check (certificate.json from `run`).
     #[arg(long)]
     pub certificate: PathBuf,
 }
