@@ -123,6 +123,32 @@ paths:
         "401": { $ref: "#/components/responses/Unauthorized" }
         "404": { $ref: "#/components/responses/NotFound" }
         "500": { $ref: "#/components/responses/Internal" }
+  /v1/jobs/{id}/document:
+    get:
+      tags: [jobs]
+      operationId: getJobDocument
+      summary: The job document as it was accepted, with every default filled in.
+      description: |
+        The same job in meaning as the one posted (submitting it again gives
+        the same `job_sha256`), normalised: optional fields appear with their
+        defaults. It never changes, so it carries an `ETag` and
+        `Cache-Control: immutable`.
+      parameters:
+        - { $ref: "#/components/parameters/JobId" }
+        - { $ref: "#/components/parameters/IfNoneMatch" }
+      responses:
+        "200":
+          description: The job document.
+          headers:
+            ETag: { $ref: "#/components/headers/ETag" }
+            Cache-Control: { $ref: "#/components/headers/CacheControl" }
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/JobDocument" }
+        "304": { $ref: "#/components/responses/NotModified" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "404": { $ref: "#/components/responses/NotFound" }
+        "500": { $ref: "#/components/responses/Internal" }
   /v1/jobs/{id}/cancel:
     post:
       tags: [jobs]
@@ -169,6 +195,36 @@ paths:
                 data: {"id":"…","status":"certified",…}
         "401": { $ref: "#/components/responses/Unauthorized" }
         "404": { $ref: "#/components/responses/NotFound" }
+        "500": { $ref: "#/components/responses/Internal" }
+  /v1/controllers:
+    get:
+      tags: [controllers]
+      operationId: listControllers
+      summary: List controllers, newest first, a page at a time.
+      description: |
+        Cursor paging as for jobs: pass the `next_cursor` of a page as
+        `cursor` to get the next (older) page. `job_id` and `verdict` filter.
+      parameters:
+        - name: limit
+          in: query
+          schema: { type: integer, minimum: 1, maximum: 100, default: 20 }
+        - name: cursor
+          in: query
+          schema: { type: string }
+        - name: job_id
+          in: query
+          schema: { type: string }
+        - name: verdict
+          in: query
+          schema: { $ref: "#/components/schemas/Verdict" }
+      responses:
+        "200":
+          description: A page of controllers.
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/ControllerList" }
+        "400": { $ref: "#/components/responses/BadRequest" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
         "500": { $ref: "#/components/responses/Internal" }
   /v1/controllers/{id}:
     get:
@@ -708,6 +764,13 @@ components:
         state_set: { $ref: "#/components/schemas/Box" }
         controller_sha256: { type: string }
         created_at: { $ref: "#/components/schemas/Timestamp" }
+    ControllerList:
+      type: object
+      additionalProperties: false
+      required: [items]
+      properties:
+        items: { type: array, items: { $ref: "#/components/schemas/Controller" } }
+        next_cursor: { type: string }
     SourceController:
       description: |
         Exactly one of `linear` (`u = sat_U(gain·x + offset)`), `expression`

@@ -267,6 +267,101 @@ async fn controller_documents_are_immutable_and_exported() {
 }
 
 #[tokio::test]
+async fn listing_controllers_and_reading_job_documents() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), |_| {}).await;
+    // One at a time, so that the controllers are made in this order.
+    let mut jobs = Vec::new();
+    for name in ["first", "second uncertified", "third"] {
+        let id = app.submit(&job_document(name, 5, 5)).await;
+        let job = app.wait_for(&id, is_terminal).await;
+        jobs.push((id, job["controller_id"].as_str().unwrap().to_string()));
+    }
+    let ids = |page: &Value| -> Vec<String> {
+        assert_schema(page, "ControllerList");
+        page["items"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|c| c["id"].as_str().unwrap().to_string())
+            .collect()
+    };
+    let page: Value = app
+        .get("/v1/controllers?limit=2")
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(ids(&page), [jobs[2].1.clone(), jobs[1].1.clone()]);
+    let cursor = page["next_cursor"].as_str().unwrap();
+    let page: Value = app
+        .get(&format!("/v1/controllers?limit=2&cursor={cursor}"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(ids(&page), [jobs[0].1.clone()]);
+    assert!(page.get("next_cursor").is_none(), "{page}");
+
+    let page: Value = app
+        .get("/v1/controllers?verdict=certified")
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(ids(&page), [jobs[2].1.clone(), jobs[0].1.clone()]);
+    let page: Value = app
+        .get("/v1/controllers?verdict=not_certified")
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(ids(&page), [jobs[1].1.clone()]);
+    assert_eq!(page["items"][0]["certified"], false);
+    let page: Value = app
+        .get(&format!("/v1/controllers?job_id={}", jobs[0].0))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(ids(&page), [jobs[0].1.clone()]);
+    assert_eq!(page["items"][0]["job_id"], jobs[0].0.as_str());
+    for bad in [
+        "verdict=maybe",
+        "limit=0",
+        "limit=101",
+        "cursor=x",
+        "colour=blue",
+    ] {
+        assert_problem(app.get(&format!("/v1/controllers?{bad}")).await, 400).await;
+    }
+
+    // The stored document: the posted job with its defaults, the same job
+    // in meaning (submitted again, it has the same sha256).
+    let response = app.get(&format!("/v1/jobs/{}/document", jobs[0].0)).await;
+    assert_eq!(response.status(), 200);
+    assert_eq!(
+        response.headers()["cache-control"],
+        "max-age=31536000, immutable"
+    );
+    let document: Value = response.json().await.unwrap();
+    assert_schema(&document, "JobDocument");
+    assert_eq!(document["name"], "first");
+    assert!(document["certification"].is_object(), "defaults filled in");
+    let again = app.submit(&document).await;
+    let job = app.wait_for(&again, is_terminal).await;
+    let mut shas = Vec::new();
+    for controller in [job["controller_id"].as_str().unwrap(), &jobs[0].1] {
+        let url = format!("/v1/controllers/{controller}/certificate");
+        let certificate: Value = app.get(&url).await.json().await.unwrap();
+        shas.push(certificate["job_sha256"].as_str().unwrap().to_string());
+    }
+    assert_eq!(shas[0], shas[1]);
+    assert_problem(app.get("/v1/jobs/nope/document").await, 404).await;
+    app.stop().await;
+}
+
+#[tokio::test]
 async fn outcomes_not_certified_and_failed() {
     let dir = tempfile::tempdir().unwrap();
     let app = spawn_app_in(dir.path(), |_| {}).await;

@@ -19,7 +19,9 @@ use sha2::{Digest, Sha256};
 use crate::engine::sets::BoxN;
 use crate::engine::{Job, MlpWeights, Phase, Progress};
 use crate::export::{self, Format};
-use crate::service::db::{ControllerDocument, DeploymentRow, JobRow, JobStatus, NewJob, not_found};
+use crate::service::db::{
+    ControllerDocument, ControllerRow, DeploymentRow, JobRow, JobStatus, NewJob, not_found,
+};
 use crate::service::error::ServiceError;
 use crate::service::json::ApiJson;
 use crate::service::metrics::ControlOutcome;
@@ -207,24 +209,44 @@ pub struct JobList {
 const MAX_PAGE: u32 = 100;
 const DEFAULT_PAGE: u32 = 20;
 
+fn page_limit(limit: Option<u32>) -> Result<u32, ServiceError> {
+    let limit = limit.unwrap_or(DEFAULT_PAGE);
+    if (1..=MAX_PAGE).contains(&limit) {
+        Ok(limit)
+    } else {
+        Err(ServiceError::BadRequest(format!(
+            "limit must be between 1 and {MAX_PAGE}"
+        )))
+    }
+}
+
+fn parse_cursor(cursor: Option<String>) -> Result<Option<i64>, ServiceError> {
+    cursor
+        .map(|c| {
+            c.parse::<i64>()
+                .map_err(|_| ServiceError::BadRequest(format!("invalid cursor {c:?}")))
+        })
+        .transpose()
+}
+
+/// Rows are fetched one more than the page holds: the extra one tells that
+/// another page exists, and the page's last row is its cursor.
+fn next_cursor<T>(rows: &mut Vec<T>, limit: u32, key: impl Fn(&T) -> i64) -> Option<String> {
+    if rows.len() > limit as usize {
+        rows.truncate(limit as usize);
+        rows.last().map(|r| key(r).to_string())
+    } else {
+        None
+    }
+}
+
 pub async fn list_jobs(
     State(state): State<AppState>,
     params: Result<Query<ListParams>, QueryRejection>,
 ) -> Result<Json<JobList>, ServiceError> {
     let Query(params) = params.map_err(|e| ServiceError::BadRequest(e.body_text()))?;
-    let limit = params.limit.unwrap_or(DEFAULT_PAGE);
-    if !(1..=MAX_PAGE).contains(&limit) {
-        return Err(ServiceError::BadRequest(format!(
-            "limit must be between 1 and {MAX_PAGE}"
-        )));
-    }
-    let before = params
-        .cursor
-        .map(|c| {
-            c.parse::<i64>()
-                .map_err(|_| ServiceError::BadRequest(format!("invalid cursor {c:?}")))
-        })
-        .transpose()?;
+    let limit = page_limit(params.limit)?;
+    let before = parse_cursor(params.cursor)?;
     let status = params
         .status
         .map(|s| {
@@ -232,14 +254,8 @@ pub async fn list_jobs(
                 .ok_or_else(|| ServiceError::BadRequest(format!("unknown status {s:?}")))
         })
         .transpose()?;
-    // One more than asked tells whether another page exists.
     let mut rows = state.db.list_jobs(before, status, limit + 1).await?;
-    let next_cursor = if rows.len() > limit as usize {
-        rows.truncate(limit as usize);
-        rows.last().map(|r| r.seq.to_string())
-    } else {
-        None
-    };
+    let next_cursor = next_cursor(&mut rows, limit, |r| r.seq);
     let items = rows
         .into_iter()
         .map(|row| {
@@ -250,6 +266,24 @@ pub async fn list_jobs(
         })
         .collect();
     Ok(Json(JobList { items, next_cursor }))
+}
+
+pub async fn get_job_document(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+    request: HeaderMap,
+) -> Result<Response, ServiceError> {
+    let text = state
+        .db
+        .job_document(&id)
+        .await?
+        .ok_or_else(|| not_found("job", &id))?;
+    Ok(immutable(
+        &request,
+        "application/json",
+        text.into_bytes(),
+        None,
+    ))
 }
 
 pub async fn cancel_job(
@@ -352,6 +386,29 @@ pub struct ControllerView {
     pub created_at: String,
 }
 
+impl From<ControllerRow> for ControllerView {
+    fn from(row: ControllerRow) -> Self {
+        ControllerView {
+            id: row.id,
+            job_id: row.job_id,
+            certified: row.certified,
+            verdict: if row.certified {
+                "certified"
+            } else {
+                "not_certified"
+            },
+            input_dim: row.input_dim,
+            output_dim: row.output_dim,
+            state_set: StateSetView {
+                lower: row.state_lower,
+                upper: row.state_upper,
+            },
+            controller_sha256: row.controller_sha256,
+            created_at: row.created_at,
+        }
+    }
+}
+
 pub async fn get_controller(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -361,23 +418,51 @@ pub async fn get_controller(
         .controller(&id)
         .await?
         .ok_or_else(|| not_found("controller", &id))?;
-    Ok(Json(ControllerView {
-        id: row.id,
-        job_id: row.job_id,
-        certified: row.certified,
-        verdict: if row.certified {
-            "certified"
-        } else {
-            "not_certified"
-        },
-        input_dim: row.input_dim,
-        output_dim: row.output_dim,
-        state_set: StateSetView {
-            lower: row.state_lower,
-            upper: row.state_upper,
-        },
-        controller_sha256: row.controller_sha256,
-        created_at: row.created_at,
+    Ok(Json(row.into()))
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControllerListParams {
+    limit: Option<u32>,
+    cursor: Option<String>,
+    job_id: Option<String>,
+    verdict: Option<String>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct ControllerList {
+    pub items: Vec<ControllerView>,
+    /// Pass as `cursor` for the next (older) page; absent on the last page.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub next_cursor: Option<String>,
+}
+
+pub async fn list_controllers(
+    State(state): State<AppState>,
+    params: Result<Query<ControllerListParams>, QueryRejection>,
+) -> Result<Json<ControllerList>, ServiceError> {
+    let Query(params) = params.map_err(|e| ServiceError::BadRequest(e.body_text()))?;
+    let limit = page_limit(params.limit)?;
+    let before = parse_cursor(params.cursor)?;
+    let certified = match params.verdict.as_deref() {
+        None => None,
+        Some("certified") => Some(true),
+        Some("not_certified") => Some(false),
+        Some(other) => {
+            return Err(ServiceError::BadRequest(format!(
+                "unknown verdict {other:?}: certified or not_certified"
+            )));
+        }
+    };
+    let mut rows = state
+        .db
+        .list_controllers(before, params.job_id.as_deref(), certified, limit + 1)
+        .await?;
+    let next_cursor = next_cursor(&mut rows, limit, |(rowid, _)| *rowid);
+    Ok(Json(ControllerList {
+        items: rows.into_iter().map(|(_, row)| row.into()).collect(),
+        next_cursor,
     }))
 }
 

@@ -158,6 +158,26 @@ pub struct ControllerRow {
     pub created_at: String,
 }
 
+const CONTROLLER_COLUMNS: &str = "id, job_id, verdict, input_dim, output_dim, state_lower, \
+     state_upper, controller_sha256, created_at";
+
+impl ControllerRow {
+    fn from_row(row: &SqliteRow) -> Result<ControllerRow, sqlx::Error> {
+        let verdict: String = row.try_get("verdict")?;
+        Ok(ControllerRow {
+            id: row.try_get("id")?,
+            job_id: row.try_get("job_id")?,
+            certified: verdict == "certified",
+            input_dim: row.try_get("input_dim")?,
+            output_dim: row.try_get("output_dim")?,
+            state_lower: json_floats(&row.try_get::<String, _>("state_lower")?)?,
+            state_upper: json_floats(&row.try_get::<String, _>("state_upper")?)?,
+            controller_sha256: row.try_get("controller_sha256")?,
+            created_at: row.try_get("created_at")?,
+        })
+    }
+}
+
 #[derive(Debug, Clone)]
 pub struct DeploymentRow {
     pub name: String,
@@ -553,29 +573,48 @@ impl Database {
     // ----- controllers ----------------------------------------------------
 
     pub async fn controller(&self, id: &str) -> Result<Option<ControllerRow>, sqlx::Error> {
-        let row = sqlx::query(
-            "SELECT id, job_id, verdict, input_dim, output_dim, state_lower, state_upper,
-                    controller_sha256, created_at
-             FROM controllers WHERE id = ?1",
-        )
-        .bind(id)
-        .fetch_optional(&self.reader)
-        .await?;
-        row.map(|row| {
-            let verdict: String = row.try_get("verdict")?;
-            Ok(ControllerRow {
-                id: row.try_get("id")?,
-                job_id: row.try_get("job_id")?,
-                certified: verdict == "certified",
-                input_dim: row.try_get("input_dim")?,
-                output_dim: row.try_get("output_dim")?,
-                state_lower: json_floats(&row.try_get::<String, _>("state_lower")?)?,
-                state_upper: json_floats(&row.try_get::<String, _>("state_upper")?)?,
-                controller_sha256: row.try_get("controller_sha256")?,
-                created_at: row.try_get("created_at")?,
-            })
-        })
-        .transpose()
+        let sql = format!("SELECT {CONTROLLER_COLUMNS} FROM controllers WHERE id = ?1");
+        let row = sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(id)
+            .fetch_optional(&self.reader)
+            .await?;
+        row.as_ref().map(ControllerRow::from_row).transpose()
+    }
+
+    /// Newest first, with each row's `rowid` (the paging cursor; `before` is
+    /// the previous page's last), optionally of one job or one verdict.
+    pub async fn list_controllers(
+        &self,
+        before: Option<i64>,
+        job_id: Option<&str>,
+        certified: Option<bool>,
+        limit: u32,
+    ) -> Result<Vec<(i64, ControllerRow)>, sqlx::Error> {
+        let sql = format!(
+            "SELECT rowid, {CONTROLLER_COLUMNS} FROM controllers
+             WHERE (?1 IS NULL OR rowid < ?1) AND (?2 IS NULL OR job_id = ?2)
+                   AND (?3 IS NULL OR verdict = ?3)
+             ORDER BY rowid DESC LIMIT ?4"
+        );
+        let verdict = certified.map(|c| if c { "certified" } else { "not_certified" });
+        let rows = sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(before)
+            .bind(job_id)
+            .bind(verdict)
+            .bind(limit as i64)
+            .fetch_all(&self.reader)
+            .await?;
+        rows.iter()
+            .map(|row| Ok((row.try_get("rowid")?, ControllerRow::from_row(row)?)))
+            .collect()
+    }
+
+    /// The job document as stored at submission (normalised, defaults filled in).
+    pub async fn job_document(&self, id: &str) -> Result<Option<String>, sqlx::Error> {
+        sqlx::query_scalar("SELECT spec FROM jobs WHERE id = ?1")
+            .bind(id)
+            .fetch_optional(&self.reader)
+            .await
     }
 
     /// `certificate` or `weights` text of a controller.
