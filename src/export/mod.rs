@@ -95,7 +95,6 @@ impl Origin {
 pub struct Export {
     pub bytes: Vec<u8>,
     pub file_name: String,
-    pub format: Format,
 }
 
 /// Export `weights` as certified by `certificate`. The network is built as
@@ -128,6 +127,5 @@ pub fn export(
     Ok(Export {
         bytes,
         file_name: format!("{}.{}", origin.symbol(), format.extension()),
-        format,
     })
 }
