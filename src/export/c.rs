@@ -40,6 +40,14 @@ pub fn hex_literal(v: f64) -> String {
     }
 }
 
+/// Array initialiser lines, four values to a line.
+fn literals(w: &mut String, values: &[f64]) {
+    for chunk in values.chunks(4) {
+        let line: Vec<String> = chunk.iter().map(|&v| hex_literal(v)).collect();
+        let _ = writeln!(w, "    {},", line.join(", "));
+    }
+}
+
 /// The C source of `mlp`, whose function is named by [`Origin::symbol`].
 pub fn source(mlp: &Mlp, origin: &Origin) -> String {
     let name = origin.symbol();
@@ -79,10 +87,10 @@ pub fn source(mlp: &Mlp, origin: &Origin) -> String {
  *   f(x) = {formula}
  *
  * the function the certificate with the sha256s above is about, computed
- * exactly as the service's /control computes it, to the last bit. The certificate holds
- * only for states in the job's state set X; /control refuses any other
- * state, and so should the caller. x and u may overlap. No allocation, no
- * library calls, no global state: reentrant.
+ * exactly as the service's /control computes it, to the last bit. The
+ * certificate holds only for states in the job's state set X; /control
+ * refuses any other state, and so should the caller. x and u may overlap.
+ * No allocation, no library calls, no global state: reentrant.
  *
  * Bit equality with /control needs IEEE 754 binary64 arithmetic rounded to
  * nearest, evaluated as written: no excess precision (FLT_EVAL_METHOD 0,
@@ -140,24 +148,24 @@ void {name}(const double x[{n}], double u[{m}]);
             layer.rows * layer.cols
         );
         for r in 0..layer.rows {
-            let row: Vec<String> = layer.row(r).iter().map(|&v| hex_literal(v)).collect();
-            let _ = writeln!(w, "    {},", row.join(", "));
+            let _ = writeln!(w, "    /* row {r} */");
+            literals(w, layer.row(r));
         }
-        let biases: Vec<String> = layer.b.iter().map(|&v| hex_literal(v)).collect();
         let _ = writeln!(
             w,
-            "}};\nstatic const double {name}_b{}[{}] = {{\n    {}\n}};",
+            "}};\nstatic const double {name}_b{}[{}] = {{",
             l + 1,
-            layer.rows,
-            biases.join(", ")
+            layer.rows
         );
+        literals(w, &layer.b);
+        let _ = writeln!(w, "}};");
     }
 
     let _ = write!(
         w,
         r#"
-static void {name}_layer(int rows, int cols, const double *w, const double *b,
-                         const double *in, double *out, int relu)
+static void {name}_layer(int rows, int cols, const double *w,
+    const double *b, const double *in, double *out, int relu)
 {{
     int i, j;
     for (i = 0; i < rows; i++) {{
