@@ -223,6 +223,18 @@ paths:
           content:
             application/json:
               schema: { $ref: "#/components/schemas/ControllerList" }
+              example:
+                items:
+                  - id: 0b7e8a5c-7d0e-4a3b-8e7a-51a1f1f0c0aa
+                    job_id: 5f0c6a4e-2a43-4a4f-9f8e-2f8a4d2c1b10
+                    certified: true
+                    verdict: certified
+                    input_dim: 2
+                    output_dim: 1
+                    state_set: { lower: [-0.7, -0.1], upper: [0.7, 0.1] }
+                    controller_sha256: 3f9a0c1d2b4e5f60718293a4b5c6d7e8f90a1b2c3d4e5f60718293a4b5c6d7e8
+                    created_at: "2026-01-01T12:00:04.100Z"
+                next_cursor: "17"
         "400": { $ref: "#/components/responses/BadRequest" }
         "401": { $ref: "#/components/responses/Unauthorized" }
         "500": { $ref: "#/components/responses/Internal" }
