@@ -123,6 +123,32 @@ paths:
         "401": { $ref: "#/components/responses/Unauthorized" }
         "404": { $ref: "#/components/responses/NotFound" }
         "500": { $ref: "#/components/responses/Internal" }
+  /v1/jobs/{id}/document:
+    get:
+      tags: [jobs]
+      operationId: getJobDocument
+      summary: The job document as it was accepted, with every default filled in.
+      description: |
+        The same job in meaning as the one posted (submitting it again gives
+        the same `job_sha256`), normalised: optional fields appear with their
+        defaults. It never changes, so it carries an `ETag` and
+        `Cache-Control: immutable`.
+      parameters:
+        - { $ref: "#/components/parameters/JobId" }
+        - { $ref: "#/components/parameters/IfNoneMatch" }
+      responses:
+        "200":
+          description: The job document.
+          headers:
+            ETag: { $ref: "#/components/headers/ETag" }
+            Cache-Control: { $ref: "#/components/headers/CacheControl" }
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/JobDocument" }
+        "304": { $ref: "#/components/responses/NotModified" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "404": { $ref: "#/components/responses/NotFound" }
+        "500": { $ref: "#/components/responses/Internal" }
   /v1/jobs/{id}/cancel:
     post:
       tags: [jobs]
@@ -170,6 +196,48 @@ paths:
         "401": { $ref: "#/components/responses/Unauthorized" }
         "404": { $ref: "#/components/responses/NotFound" }
         "500": { $ref: "#/components/responses/Internal" }
+  /v1/controllers:
+    get:
+      tags: [controllers]
+      operationId: listControllers
+      summary: List controllers, newest first, a page at a time.
+      description: |
+        Cursor paging as for jobs: pass the `next_cursor` of a page as
+        `cursor` to get the next (older) page. `job_id` and `verdict` filter.
+      parameters:
+        - name: limit
+          in: query
+          schema: { type: integer, minimum: 1, maximum: 100, default: 20 }
+        - name: cursor
+          in: query
+          schema: { type: string }
+        - name: job_id
+          in: query
+          schema: { type: string }
+        - name: verdict
+          in: query
+          schema: { $ref: "#/components/schemas/Verdict" }
+      responses:
+        "200":
+          description: A page of controllers.
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/ControllerList" }
+              example:
+                items:
+                  - id: 0b7e8a5c-7d0e-4a3b-8e7a-51a1f1f0c0aa
+                    job_id: 5f0c6a4e-2a43-4a4f-9f8e-2f8a4d2c1b10
+                    certified: true
+                    verdict: certified
+                    input_dim: 2
+                    output_dim: 1
+                    state_set: { lower: [-0.7, -0.1], upper: [0.7, 0.1] }
+                    controller_sha256: 3f9a0c1d2b4e5f60718293a4b5c6d7e8f90a1b2c3d4e5f60718293a4b5c6d7e8
+                    created_at: "2026-01-01T12:00:04.100Z"
+                next_cursor: "17"
+        "400": { $ref: "#/components/responses/BadRequest" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "500": { $ref: "#/components/responses/Internal" }
   /v1/controllers/{id}:
     get:
       tags: [controllers]
@@ -190,13 +258,19 @@ paths:
       tags: [controllers]
       operationId: getCertificate
       summary: The certificate (or the honest failure to certify) of a controller.
-      parameters: [{ $ref: "#/components/parameters/ControllerId" }]
+      parameters:
+        - { $ref: "#/components/parameters/ControllerId" }
+        - { $ref: "#/components/parameters/IfNoneMatch" }
       responses:
         "200":
           description: The certificate document.
+          headers:
+            ETag: { $ref: "#/components/headers/ETag" }
+            Cache-Control: { $ref: "#/components/headers/CacheControl" }
           content:
             application/json:
               schema: { $ref: "#/components/schemas/Certificate" }
+        "304": { $ref: "#/components/responses/NotModified" }
         "401": { $ref: "#/components/responses/Unauthorized" }
         "404": { $ref: "#/components/responses/NotFound" }
         "500": { $ref: "#/components/responses/Internal" }
@@ -205,13 +279,72 @@ paths:
       tags: [controllers]
       operationId: getWeights
       summary: The controller's network in the weights format (f64, exact).
-      parameters: [{ $ref: "#/components/parameters/ControllerId" }]
+      description: |
+        The canonical serialisation that the certificate pins, so the `ETag`
+        is the certificate's `controller_sha256` (quoted).
+      parameters:
+        - { $ref: "#/components/parameters/ControllerId" }
+        - { $ref: "#/components/parameters/IfNoneMatch" }
       responses:
         "200":
           description: The weights document.
+          headers:
+            ETag: { $ref: "#/components/headers/ETag" }
+            Cache-Control: { $ref: "#/components/headers/CacheControl" }
           content:
             application/json:
               schema: { $ref: "#/components/schemas/Weights" }
+        "304": { $ref: "#/components/responses/NotModified" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "404": { $ref: "#/components/responses/NotFound" }
+        "500": { $ref: "#/components/responses/Internal" }
+  /v1/controllers/{id}/export:
+    get:
+      tags: [controllers]
+      operationId: exportController
+      summary: The controller as C99 source (bit-exact) or an ONNX model (approximate).
+      description: |
+        `format=c`: one self-contained C99 file defining
+        `void cbc_<first 16 hex digits of controller_sha256>(const double x[n], double u[m])`,
+        with the weights as exact hexadecimal literals and the output clamp;
+        no allocation, no library calls. Compiled as the file says (no FMA
+        contraction, no `-ffast-math`, `FLT_EVAL_METHOD == 0`), it computes
+        exactly what `/control` answers, to the last bit: this is the
+        certified function.
+
+        `format=onnx`: an ONNX model (IR 8, opset 17) in double precision:
+        `Gemm` and `Relu` per layer, then `Clip` (or `Max`/`Min` when the
+        outputs have different bounds); input `x` of shape `[batch, n]`,
+        output `u` of shape `[batch, m]`, the sha256s and the verdict in its
+        metadata. An approximation: runtimes may sum in another order or
+        fuse multiply-adds, so outputs can differ from `/control` in the last
+        bits (the tests bound the difference by 1e-12 relative to the
+        magnitude of the sums).
+
+        Both carry the certificate's verdict; the certificate holds only on
+        the job's state set X.
+      parameters:
+        - { $ref: "#/components/parameters/ControllerId" }
+        - name: format
+          in: query
+          required: true
+          schema: { type: string, enum: [c, onnx] }
+        - { $ref: "#/components/parameters/IfNoneMatch" }
+      responses:
+        "200":
+          description: The exported file, as an attachment named `cbc_<prefix>.c` or `.onnx`.
+          headers:
+            ETag: { $ref: "#/components/headers/ETag" }
+            Cache-Control: { $ref: "#/components/headers/CacheControl" }
+            Content-Disposition:
+              schema: { type: string, example: 'attachment; filename="cbc_3f9a0c1d2b4e5f60.c"' }
+          content:
+            text/x-c:
+              schema: { type: string }
+            application/octet-stream:
+              schema: { type: string, contentMediaType: application/octet-stream }
+        "304": { $ref: "#/components/responses/NotModified" }
+        "400": { $ref: "#/components/responses/BadRequest" }
         "401": { $ref: "#/components/responses/Unauthorized" }
         "404": { $ref: "#/components/responses/NotFound" }
         "500": { $ref: "#/components/responses/Internal" }
@@ -382,13 +515,32 @@ components:
       in: path
       required: true
       schema: { type: string }
+    IfNoneMatch:
+      name: If-None-Match
+      in: header
+      required: false
+      description: An `ETag` from an earlier response; a match answers 304.
+      schema: { type: string }
     DeploymentName:
       name: name
       in: path
       required: true
       schema: { type: string, pattern: "^[A-Za-z0-9._-]{1,64}$" }
 
+  headers:
+    ETag:
+      description: The sha256 of the body, quoted. Send it back in `If-None-Match` to get 304.
+      schema: { type: string, example: '"9c1f…"' }
+    CacheControl:
+      description: What is under a controller's URL never changes.
+      schema: { type: string, example: "max-age=31536000, immutable" }
+
   responses:
+    NotModified:
+      description: The client's copy (named by `If-None-Match`) is current; no body.
+      headers:
+        ETag: { $ref: "#/components/headers/ETag" }
+        Cache-Control: { $ref: "#/components/headers/CacheControl" }
     Control:
       description: The control input(s), in the target's input set.
       content:
@@ -624,6 +776,13 @@ components:
         state_set: { $ref: "#/components/schemas/Box" }
         controller_sha256: { type: string }
         created_at: { $ref: "#/components/schemas/Timestamp" }
+    ControllerList:
+      type: object
+      additionalProperties: false
+      required: [items]
+      properties:
+        items: { type: array, items: { $ref: "#/components/schemas/Controller" } }
+        next_cursor: { type: string }
     SourceController:
       description: |
         Exactly one of `linear` (`u = sat_U(gain·x + offset)`), `expression`
