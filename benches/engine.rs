@@ -89,6 +89,15 @@ fn sampled_rise(job: &Job, khat: &Mlp, count: usize) -> f64 {
 }
 
 fn bench(label: &str, job: &Job) {
+    // `cargo bench --bench engine -- drone` runs only the cases whose label
+    // contains "drone".
+    let filter: Vec<String> = std::env::args()
+        .skip(1)
+        .filter(|a| !a.starts_with('-'))
+        .collect();
+    if !filter.is_empty() && !filter.iter().any(|f| label.contains(f.as_str())) {
+        return;
+    }
     reset_peak_rss();
     let cancel = AtomicBool::new(false);
     let control = RunControl {

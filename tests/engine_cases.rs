@@ -88,12 +88,33 @@ fn next_states(job: &Job, khat: &Mlp, x: &[f64]) -> (Vec<f64>, Vec<f64>) {
     (f, fh)
 }
 
-/// What a box bound claims to cover at a point: `|B(f̂) − B(f)|`. Every
-/// form of the bound (`L_B‖d‖`, the directional `2·sqrt(r·dᵀPd)`, the
-/// gradient form over the box's next states) bounds it; see
-/// `Certifier::barrier_bound`.
+/// What a box bound claims to cover at a point: the rise `B(f̂) − B(f)`.
+/// Every form of the bound bounds it (`L_B‖d‖` and the directional
+/// `2·sqrt(r·dᵀPd)` even its absolute value, the signed gradient form over
+/// the box's next states only the rise, which is what the target condition
+/// needs); see `Certifier::barrier_bound`.
 fn covered_quantity(job: &Job, f: &[f64], fh: &[f64]) -> f64 {
-    (job.model.barrier.value(fh) - job.model.barrier.value(f)).abs()
+    job.model.barrier.value(fh) - job.model.barrier.value(f)
+}
+
+/// What the global form of a box bound covers at a point with mismatch `d`:
+/// `min(L_B‖d‖, 2·sqrt(r·dᵀPd))` (the second for invariance with a quadratic
+/// barrier); on `R` it bounds `|B(f̂) − B(f)|` by the first-crossing argument.
+fn global_quantity(job: &Job, l_b: f64, d: &[f64]) -> f64 {
+    let inf = l_b * d.iter().map(|v| v.abs()).fold(0.0, f64::max);
+    match &job.model.barrier {
+        Barrier::Quadratic(q) if job.model.condition.is_invariance() => {
+            let n = d.len();
+            let mut dpd = 0.0;
+            for i in 0..n {
+                for j in 0..n {
+                    dpd += d[i] * q.p[(i, j)] * d[j];
+                }
+            }
+            inf.min(2.0 * (q.r * dpd).sqrt())
+        }
+        _ => inf,
+    }
 }
 
 /// For every sampled state: what the certified bound claims,
@@ -201,8 +222,9 @@ fn assert_box_bounds_hold(case: &str, centre_half_width: f64, sizes: std::ops::R
             c.iter().map(|v| v - half).collect(),
             c.iter().map(|v| v + half).collect(),
         );
-        let (delta, bound) = cert.box_bound(&khat, &b);
-        assert!(bound <= l_b * delta * (1.0 + 1e-9));
+        let bounds = cert.box_bound(&khat, &b);
+        let delta = bounds.delta;
+        assert!(bounds.global <= l_b * delta * (1.0 + 1e-9));
         for _ in 0..200 {
             let x: Vec<f64> = (0..n)
                 .map(|j| rng.random_range(b.lo[j]..=b.hi[j]))
@@ -211,10 +233,17 @@ fn assert_box_bounds_hold(case: &str, centre_half_width: f64, sizes: std::ops::R
             let d: Vec<f64> = f.iter().zip(&fh).map(|(a, b)| a - b).collect();
             let norm = d.iter().map(|v| v.abs()).fold(0.0, f64::max);
             assert!(norm <= delta, "‖d({x:?})‖ = {norm} > δ = {delta} of {b:?}");
-            let covered = covered_quantity(&job, &f, &fh);
+            let rise = covered_quantity(&job, &f, &fh);
             assert!(
-                covered <= bound,
-                "at {x:?}: {covered} > the box bound {bound} of {b:?}"
+                rise <= bounds.gradient,
+                "at {x:?}: the rise {rise} > the gradient bound {} of {b:?}",
+                bounds.gradient
+            );
+            let magnitude = global_quantity(&job, l_b, &d);
+            assert!(
+                magnitude <= bounds.global,
+                "at {x:?}: {magnitude} > the global bound {} of {b:?}",
+                bounds.global
             );
             checked += 1;
         }

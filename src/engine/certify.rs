@@ -76,11 +76,27 @@ struct BoxEval {
     delta: f64,
     /// The box's bound on `B(f̂) − B(f)`, see [`Certifier::barrier_bound`].
     bound: f64,
+    /// Its two parts: the global form (`L_B·δ` or the directional one; they
+    /// bound the rise on `R` by the first-crossing argument) and the
+    /// gradient form (a bound of the rise at every point of the box).
+    global: f64,
+    gradient: f64,
     /// The same bound at the box's centre alone: every box containing the
     /// centre has a bound at least this large (up to the point widening).
     centre_bound: f64,
     next_ok: bool,
     split: usize,
+}
+
+/// The bounds of one box, as [`Certifier::box_bound`] reports them.
+#[derive(Debug, Clone, Copy)]
+pub struct BoxBounds {
+    /// `‖d(x)‖ ≤ delta` on the box.
+    pub delta: f64,
+    /// `L_B·δ` or the directional form: bounds `|B(f̂) − B(f)|` on `R`.
+    pub global: f64,
+    /// Bounds the rise `B(f̂) − B(f)` at every point of the box.
+    pub gradient: f64,
 }
 
 /// What the local pass found.
@@ -253,6 +269,8 @@ struct Scratch {
     u: Vec<f64>,
     f: Vec<f64>,
     fh: Vec<f64>,
+    /// `f − f̂` at the points of the last [`Certifier::mismatch_at`], `batch × n`.
+    signed: Vec<f64>,
     expr: crate::engine::expr::Scratch<f64>,
 }
 
@@ -269,6 +287,7 @@ impl Scratch {
             u: Vec::new(),
             f: Vec::new(),
             fh: Vec::new(),
+            signed: Vec::new(),
             expr: Default::default(),
         }
     }
@@ -282,6 +301,24 @@ fn sup(values: impl IntoIterator<Item = f64>) -> f64 {
         0.0,
         |a, v| if v.is_nan() { f64::INFINITY } else { a.max(v) },
     )
+}
+
+/// The signed enclosure `D_r = s_r ± (δ_r − |s_r|)` of `d` on a box from the
+/// computed `s = f − f̂` at its centre and the box's row bounds `δ ≥ |s| + …`
+/// (the subtraction is rounded up twice: exact when `δ ≤ 2|s|`, else within
+/// an ulp).
+fn signed_enclosure(s: &[f64], delta: &[f64]) -> Vec<Interval> {
+    s.iter()
+        .zip(delta)
+        .map(|(s, d)| {
+            let radius = (d - s.abs()).max(0.0).next_up().next_up();
+            if radius.is_nan() {
+                Interval::ENTIRE
+            } else {
+                Interval::new((s - radius).next_down(), (s + radius).next_up())
+            }
+        })
+        .collect()
 }
 
 /// Split a box in two halves along dimension `j`.
@@ -348,18 +385,20 @@ impl<'a> Certifier<'a> {
     /// of §1.2 holds with it unchanged), whichever is smaller. The directional
     /// form wins where `d` is small in some coordinates, as when only the
     /// actuated rows of `f` change.
-    pub fn barrier_bound(&self, delta: &[f64], next: &[Interval]) -> f64 {
+    pub fn barrier_bound(&self, delta: &[f64], next: &[Interval], d: &[Interval]) -> f64 {
         self.global_barrier_bound(delta)
-            .min(self.gradient_bound(delta, next))
+            .min(self.gradient_bound(delta, next, d))
     }
 
     /// The mean-value form on the box's own next states: the segment from
-    /// `f` to `f̂` lies in `Y ± δ` for `Y` an enclosure of `f(x, k(x))` over
-    /// the box, so `|B(f̂) − B(f)| ≤ Σ_i |[∇B](Y ± δ)_i|·δ_i`. It needs no
-    /// first-crossing argument (any condition form) and, on small boxes,
-    /// tends to the actual `|∇B(f)·d|` instead of a supremum over `S`: this is
-    /// what lets refinement bring the reported bound near the truth.
-    fn gradient_bound(&self, delta: &[f64], next: &[Interval]) -> f64 {
+    /// `f` to `f̂ = f − d` lies in `Y ± δ` for `Y` an enclosure of
+    /// `f(x, k(x))` over the box, so `B(f̂) − B(f) = −∇B(ξ)·d ≤
+    /// sup(−[∇B](Y ± δ)·D)` with `D ∋ d` the signed enclosure of `d` on the
+    /// box. It needs no first-crossing argument (any condition form), bounds
+    /// only the rise that matters (not its absolute value) and, on small
+    /// boxes, tends to the actual `−∇B(f)·d` instead of a supremum over `S`:
+    /// this is what lets refinement bring the reported bound near the truth.
+    fn gradient_bound(&self, delta: &[f64], next: &[Interval], d: &[Interval]) -> f64 {
         let widened: Vec<Interval> = next
             .iter()
             .zip(delta)
@@ -374,12 +413,15 @@ impl<'a> Certifier<'a> {
         if ok.is_err() {
             return f64::INFINITY;
         }
-        let terms: Vec<f64> = grad
+        let rise = grad
             .iter()
-            .zip(delta)
-            .map(|(g, d)| mul_up(g.mag(), *d))
-            .collect();
-        sum_up(&terms)
+            .zip(d)
+            .fold(Interval::ZERO, |s, (g, d)| s - *g * *d);
+        if rise.hi.is_nan() {
+            f64::INFINITY
+        } else {
+            rise.hi.max(0.0)
+        }
     }
 
     /// `L_B·max δ_i`, or the directional form; see [`Certifier::barrier_bound`].
@@ -490,9 +532,11 @@ impl<'a> Certifier<'a> {
         // |f − f̂| computed is within a relative u of the exact difference of
         // the two computed values; the sum with the error bound rounds once.
         let widen = 1.0 + 2.0 * f64::EPSILON;
+        s.signed.resize(n * batch, 0.0);
         for b in 0..batch {
             for i in 0..n {
                 let (f, fh) = (s.f[i * batch + b], s.fh[i * batch + b]);
+                s.signed[b * n + i] = f - fh;
                 let v = ((f - fh).abs() + row_err[i]) * widen;
                 out[b * n + i] = if v.is_nan() { f64::INFINITY } else { v };
             }
@@ -585,6 +629,7 @@ impl<'a> Certifier<'a> {
         let centres = std::mem::take(&mut s.centres);
         let mut d_centre = vec![0.0; n * batch];
         self.mismatch_at(khat, &centres, batch, s, &mut d_centre);
+        let signed = std::mem::take(&mut s.signed);
         let radii = std::mem::take(&mut s.radii);
         khat.enclose_batch(&centres, &radii, batch, &mut s.enc);
 
@@ -624,6 +669,8 @@ impl<'a> Certifier<'a> {
                 out.push(BoxEval {
                     delta: f64::INFINITY,
                     bound: f64::INFINITY,
+                    global: f64::INFINITY,
+                    gradient: f64::INFINITY,
                     centre_bound: 0.0,
                     next_ok: false,
                     split: 0,
@@ -668,24 +715,35 @@ impl<'a> Certifier<'a> {
             if rows.iter().any(|v| v.is_nan()) {
                 delta = f64::INFINITY;
             }
+            let centre = &d_centre[b * n..(b + 1) * n];
+            let signed = &signed[b * n..(b + 1) * n];
+            let global = self.global_barrier_bound(&rows);
+            let gradient = self.gradient_bound(&rows, &fo, &signed_enclosure(signed, &rows));
             out.push(BoxEval {
                 delta,
-                bound: self.barrier_bound(&rows, &fo),
-                centre_bound: self.barrier_bound(&d_centre[b * n..(b + 1) * n], &fo),
+                bound: global.min(gradient),
+                global,
+                gradient,
+                centre_bound: self.barrier_bound(centre, &fo, &signed_enclosure(signed, centre)),
                 next_ok,
                 split,
             });
         }
         s.centres = centres;
         s.radii = radii;
+        s.signed = signed;
         out
     }
 
     /// The local bounds of one box: `δ` with `‖d(x)‖ ≤ δ` for every `x` in
     /// it, and its bound on `B(f̂) − B(f)`.
-    pub fn box_bound(&self, khat: &Mlp, b: &BoxN) -> (f64, f64) {
+    pub fn box_bound(&self, khat: &Mlp, b: &BoxN) -> BoxBounds {
         let ev = self.evaluate(khat, std::slice::from_ref(b), &mut Scratch::new())[0];
-        (ev.delta, ev.bound)
+        BoxBounds {
+            delta: ev.delta,
+            global: ev.global,
+            gradient: ev.gradient,
+        }
     }
 
     fn task_box(&self, t: &Task) -> BoxN {
@@ -878,7 +936,7 @@ impl<'a> Certifier<'a> {
         let started = std::time::Instant::now();
         let mut heap: std::collections::BinaryHeap<Leaf> = std::mem::take(&mut res.top).into();
         let floor = res.rest_worst.as_ref().map_or(0.0, |l| l.bound);
-        let budget = Self::split_budget(khat) / 8;
+        let budget = Self::split_budget(khat) / 3;
         let mut t = Tightening {
             before: res.max_bound,
             ..Tightening::default()
