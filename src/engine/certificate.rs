@@ -15,9 +15,29 @@ pub enum Verdict {
 }
 
 impl Verdict {
+    pub const ALL: [Verdict; 3] = [
+        Verdict::Certified,
+        Verdict::CertifiedUnderAssumptions,
+        Verdict::NotCertified,
+    ];
+
     /// Whether the bound closed (plainly or under assumptions).
     pub fn holds(self) -> bool {
         self != Verdict::NotCertified
+    }
+
+    /// The serialised name (what the certificate says, and what the service
+    /// stores and answers).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Verdict::Certified => "certified",
+            Verdict::CertifiedUnderAssumptions => "certified_under_assumptions",
+            Verdict::NotCertified => "not_certified",
+        }
+    }
+
+    pub fn parse(text: &str) -> Option<Verdict> {
+        Verdict::ALL.into_iter().find(|v| v.as_str() == text)
     }
 }
 
@@ -135,4 +155,21 @@ pub struct Certificate {
     pub controller_sha256: String,
     pub job_sha256: String,
     pub version: String,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn verdict_names_are_the_serialised_ones() {
+        for verdict in Verdict::ALL {
+            assert_eq!(
+                serde_json::to_value(verdict).unwrap(),
+                serde_json::Value::from(verdict.as_str())
+            );
+            assert_eq!(Verdict::parse(verdict.as_str()), Some(verdict));
+        }
+        assert_eq!(Verdict::parse("certified_maybe"), None);
+    }
 }
