@@ -11,6 +11,15 @@ info:
     (`not_certified`). Certified controllers can be queried (`/control`) and
     deployed behind a name.
 
+    **Verdicts**: `certified` (every bound behind it is derived or exact),
+    `certified_under_assumptions` (the bound closed only because a declared
+    Lipschitz constant was used where nothing could be derived: it holds only
+    if each listed assumption does, and sampling can refute a constant, never
+    prove it) and `not_certified`. A job ends with the status of its verdict.
+    `certified_under_assumptions` is never reported as `certified: true`; a
+    deployment needs `accept_assumptions: true` for it, and every `/control`
+    answer carries the verdict and, for this one, the assumptions' names.
+
     **Errors** are always `application/problem+json` (RFC 9457) with `type`,
     `title`, `status`, `detail`; a 422 also lists every `problems` entry with
     its JSON pointer `path`.
@@ -274,16 +283,22 @@ paths:
       operationId: putDeployment
       summary: Point a name at a certified controller (atomic swap).
       description: |
-        Only a certified controller can be deployed (409 otherwise). Control
-        queries through the name see either the old or the new controller,
-        never a mix. `revision` counts the swaps. Needs the API token.
+        A `certified` controller can be deployed; a `not_certified` one never
+        (409). A controller `certified_under_assumptions` only with
+        `accept_assumptions: true` in the body: without it the answer is a 409
+        whose `assumptions` lists what the verdict rests on. Control queries
+        through the name see either the old or the new controller, never a
+        mix. `revision` counts the swaps. Needs the API token.
       parameters: [{ $ref: "#/components/parameters/DeploymentName" }]
       requestBody:
         required: true
         content:
           application/json:
             schema: { $ref: "#/components/schemas/DeploymentRequest" }
-            example: { controller_id: 0b7e8a5c-7d0e-4a3b-8e7a-51a1f1f0c0aa }
+            examples:
+              certified: { value: { controller_id: 0b7e8a5c-7d0e-4a3b-8e7a-51a1f1f0c0aa } }
+              under_assumptions:
+                value: { controller_id: 7c1d2e3f-4a5b-4c6d-8e7f-9a0b1c2d3e4f, accept_assumptions: true }
       responses:
         "200":
           description: Swapped.
@@ -296,7 +311,7 @@ paths:
             application/json:
               schema: { $ref: "#/components/schemas/Deployment" }
         "401": { $ref: "#/components/responses/Unauthorized" }
-        "409": { $ref: "#/components/responses/Conflict" }
+        "409": { $ref: "#/components/responses/DeployConflict" }
         "413": { $ref: "#/components/responses/PayloadTooLarge" }
         "415": { $ref: "#/components/responses/UnsupportedMediaType" }
         "422": { $ref: "#/components/responses/Unprocessable" }
@@ -395,7 +410,12 @@ components:
         application/json:
           schema: { $ref: "#/components/schemas/ControlResponse" }
           examples:
-            single: { value: { u: [-0.83], certified: true, controller_id: 0b7e8a5c-7d0e-4a3b-8e7a-51a1f1f0c0aa } }
+            single:
+              value: { u: [-0.83], certified: true, verdict: certified,
+                       controller_id: 0b7e8a5c-7d0e-4a3b-8e7a-51a1f1f0c0aa }
+            under_assumptions:
+              value: { u: [0.12], certified: false, verdict: certified_under_assumptions,
+                       assumptions: [L_B_hull], controller_id: 7c1d2e3f-4a5b-4c6d-8e7f-9a0b1c2d3e4f }
     BadRequest:
       description: Malformed query parameters.
       content:
@@ -424,7 +444,33 @@ components:
           schema: { $ref: "#/components/schemas/Problem" }
           example:
             { type: "urn:cbc-transfer:problem:conflict", title: Conflict, status: 409,
-              detail: controller 0b7e… is not certified; only certified controllers can be deployed }
+              detail: job 5f0c… has already ended (certified); there is nothing to cancel }
+    DeployConflict:
+      description: |
+        The controller is `not_certified` (never deployable), or
+        `certified_under_assumptions` and the request did not set
+        `accept_assumptions: true`; then `assumptions` lists them.
+      content:
+        application/problem+json:
+          schema: { $ref: "#/components/schemas/Problem" }
+          examples:
+            not_certified:
+              value:
+                { type: "urn:cbc-transfer:problem:conflict", title: Conflict, status: 409,
+                  detail: controller 0b7e… is not certified; only certified controllers can be deployed }
+            under_assumptions:
+              value:
+                type: "urn:cbc-transfer:problem:assumptions-not-accepted"
+                title: Conflict
+                status: 409
+                detail: >-
+                  controller 7c1d… is certified only under assumptions (L_B_hull = 1 declared at
+                  /barrier/lipschitz); deploy it with "accept_assumptions": true to accept them
+                assumptions:
+                  - constant: L_B_hull
+                    path: /barrier/lipschitz
+                    value: 1.0
+                    evidence: { pairs: 20000, max_quotient: 0.99998, witness: [[0.51], [-0.49]] }
     PayloadTooLarge:
       description: The body exceeds `CBC_TRANSFER_MAX_BODY_BYTES`.
       content:
@@ -614,11 +660,17 @@ components:
       type: object
       additionalProperties: false
       required: [id, job_id, certified, verdict, input_dim, output_dim, state_set, controller_sha256, created_at]
+      $ref: "#/components/schemas/AssumptionsIffConditional"
       properties:
         id: { type: string }
         job_id: { type: string }
-        certified: { type: boolean }
+        certified: { type: boolean, description: "True for the verdict `certified` only." }
         verdict: { $ref: "#/components/schemas/Verdict" }
+        assumptions:
+          type: array
+          minItems: 1
+          items: { $ref: "#/components/schemas/Assumption" }
+          description: What a `certified_under_assumptions` verdict rests on (absent otherwise).
         input_dim: { type: integer }
         output_dim: { type: integer }
         state_set: { $ref: "#/components/schemas/Box" }
@@ -723,8 +775,10 @@ components:
     # ----- jobs -----------------------------------------------------------
     JobStatus:
       type: string
-      enum: [queued, running, certified, not_certified, failed, cancelled]
-      description: "`queued → running → certified | not_certified | failed | cancelled`."
+      enum: [queued, running, certified, certified_under_assumptions, not_certified, failed, cancelled]
+      description: >-
+        `queued → running → certified | certified_under_assumptions | not_certified | failed |
+        cancelled`; the three verdicts as in the certificate.
     JobAccepted:
       type: object
       additionalProperties: false
@@ -763,7 +817,7 @@ components:
         progress: { $ref: "#/components/schemas/Progress" }
         controller_id:
           type: string
-          description: Present once the job is certified or not_certified.
+          description: Present once the job has a verdict (certified, certified_under_assumptions, not_certified).
         error:
           type: string
           description: Why the job failed (e.g. the source certificate does not hold).
@@ -791,7 +845,41 @@ components:
     # ----- controllers ----------------------------------------------------
     Verdict:
       type: string
-      enum: [certified, not_certified]
+      enum: [certified, certified_under_assumptions, not_certified]
+      description: >-
+        `certified_under_assumptions`: the bound closed only because a declared Lipschitz
+        constant was used where nothing could be derived; it holds only if every listed
+        assumption does. Never to be read as `certified`.
+    Assumption:
+      description: A declared constant a verdict rests on, with what sampling saw of it.
+      type: object
+      additionalProperties: false
+      required: [constant, path, value, evidence]
+      properties:
+        constant: { type: string, description: "Its name, e.g. L_B_hull or L_u_hat." }
+        path: { type: string, description: Where the job declares it (a JSON pointer). }
+        value: { type: number }
+        evidence:
+          type: object
+          additionalProperties: false
+          required: [pairs, max_quotient, witness]
+          description: Sampled difference quotients; sampling can refute a constant, never prove it.
+          properties:
+            pairs: { type: integer, minimum: 0 }
+            max_quotient: { type: number }
+            witness:
+              type: array
+              minItems: 2
+              maxItems: 2
+              items: { type: array, items: { type: number } }
+              description: The pair of points where the largest quotient was seen.
+    AssumptionsIffConditional:
+      description: "`assumptions` is present exactly when the verdict is certified_under_assumptions."
+      if:
+        required: [verdict]
+        properties: { verdict: { const: certified_under_assumptions } }
+      then: { required: [assumptions] }
+      else: { not: { required: [assumptions] } }
     Constant:
       type: object
       required: [value, provenance]
@@ -862,6 +950,16 @@ components:
                 bound: { type: number, description: "The box's bound (bound_form)." }
         rounding: { type: string }
         reason: { type: [string, "null"] }
+        assumptions:
+          type: array
+          items: { $ref: "#/components/schemas/Assumption" }
+          description: >-
+            Declared constants the verdict rests on: non-empty exactly when the verdict is
+            certified_under_assumptions (absent in certificates older than this field).
+        warnings:
+          type: array
+          items: { type: string }
+          description: Declared constants that were checked but not used, in words.
         training: {}
         controller_sha256: { type: string }
         job_sha256: { type: string }
@@ -880,14 +978,23 @@ components:
       description: "`u` for an `x` query, `us` for an `xs` query."
       type: object
       additionalProperties: false
-      required: [certified, controller_id]
+      required: [certified, verdict, controller_id]
       oneOf:
         - required: [u]
         - required: [us]
+      $ref: "#/components/schemas/AssumptionsIffConditional"
       properties:
         u: { type: array, items: { type: number } }
         us: { type: array, items: { type: array, items: { type: number } } }
-        certified: { type: boolean, description: Whether the answering controller is certified. }
+        certified:
+          type: boolean
+          description: Whether the answering controller is plainly `certified` (false under assumptions).
+        verdict: { $ref: "#/components/schemas/Verdict" }
+        assumptions:
+          type: array
+          minItems: 1
+          items: { type: string }
+          description: Names of the declared constants a `certified_under_assumptions` verdict rests on.
         controller_id: { type: string }
 
     # ----- deployments ----------------------------------------------------
@@ -897,6 +1004,12 @@ components:
       required: [controller_id]
       properties:
         controller_id: { type: string }
+        accept_assumptions:
+          type: boolean
+          default: false
+          description: >-
+            Needed (true) to deploy a controller that is certified_under_assumptions: the
+            caller accepts that its safety rests on the listed declared constants.
     Deployment:
       type: object
       additionalProperties: false
@@ -937,6 +1050,10 @@ components:
         title: { type: string }
         status: { type: integer }
         detail: { type: string }
+        assumptions:
+          type: array
+          items: { $ref: "#/components/schemas/Assumption" }
+          description: The assumptions a refused deployment would have accepted (409 only).
         problems:
           type: array
           items:

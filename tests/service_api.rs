@@ -85,6 +85,8 @@ async fn whole_flow_with_scripted_engine() {
     assert_schema(&body, "ControlResponse");
     assert!((body["u"][0].as_f64().unwrap() - 0.05).abs() < 1e-12);
     assert_eq!(body["certified"], true);
+    assert_eq!(body["verdict"], "certified");
+    assert!(body.get("assumptions").is_none(), "{body}");
 
     let response = app
         .post_json(
@@ -191,6 +193,8 @@ async fn outcomes_not_certified_and_failed() {
         .await
         .unwrap();
     assert_eq!(body["certified"], false);
+    assert_eq!(body["verdict"], "not_certified");
+    assert!(body.get("assumptions").is_none(), "{body}");
     let response = app
         .put_json(
             "/v1/deployments/bad",
@@ -198,6 +202,16 @@ async fn outcomes_not_certified_and_failed() {
         )
         .await;
     assert_problem(response, 409).await;
+    // Accepting assumptions does not make an uncertified controller deployable.
+    let response = app
+        .put_json(
+            "/v1/deployments/bad",
+            &json!({"controller_id": controller_id, "accept_assumptions": true}),
+        )
+        .await;
+    let problem = assert_problem(response, 409).await;
+    assert!(problem.get("assumptions").is_none(), "{problem}");
+    assert_problem(app.get("/v1/deployments/bad").await, 404).await;
 
     let id = app.submit(&job_document("failing source", 5, 5)).await;
     let job = app.wait_for(&id, is_terminal).await;
@@ -210,6 +224,210 @@ async fn outcomes_not_certified_and_failed() {
         "{job}"
     );
     assert!(job.get("controller_id").is_none());
+    app.stop().await;
+}
+
+async fn conditional_controller(app: &TestApp, name: &str) -> String {
+    let id = app.submit(&job_document(name, 5, 5)).await;
+    let job = app.wait_for(&id, is_terminal).await;
+    assert_eq!(job["status"], "certified_under_assumptions", "{job}");
+    job["controller_id"].as_str().unwrap().to_string()
+}
+
+/// `/control` of a conditional controller: the verdict, the assumptions'
+/// names, and never `certified: true`.
+async fn assert_conditional_answer(app: &TestApp, path: &str, controller_id: &str) {
+    let response = app.post_json(path, &json!({"x": [0.1, -0.05]})).await;
+    assert_eq!(response.status(), 200);
+    let body: Value = response.json().await.unwrap();
+    assert_schema(&body, "ControlResponse");
+    assert!((body["u"][0].as_f64().unwrap() - 0.05).abs() < 1e-12);
+    assert_eq!(body["certified"], false);
+    assert_eq!(body["verdict"], "certified_under_assumptions");
+    assert_eq!(body["assumptions"], json!(["L_B_hull"]));
+    assert_eq!(body["controller_id"], controller_id);
+    // A batch above the inline limit is answered from the blocking pool.
+    let xs: Vec<Value> = (0..100).map(|i| json!([0.001 * i as f64, 0.0])).collect();
+    let body: Value = app
+        .post_json(path, &json!({ "xs": xs }))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_schema(&body, "ControlResponse");
+    assert_eq!(body["us"].as_array().unwrap().len(), 100);
+    assert_eq!(body["verdict"], "certified_under_assumptions");
+    assert_eq!(body["assumptions"], json!(["L_B_hull"]));
+}
+
+/// A refused deployment of a conditional controller lists its assumptions.
+async fn assert_assumptions_refused(app: &TestApp, name: &str, body: &Value) {
+    let problem = assert_problem(
+        app.put_json(&format!("/v1/deployments/{name}"), body).await,
+        409,
+    )
+    .await;
+    assert_eq!(
+        problem["type"],
+        "urn:cbc-transfer:problem:assumptions-not-accepted"
+    );
+    assert_eq!(
+        problem["assumptions"],
+        json!([scripted_assumption()]),
+        "{problem}"
+    );
+    let detail = problem["detail"].as_str().unwrap();
+    assert!(
+        detail.contains("L_B_hull") && detail.contains("accept_assumptions"),
+        "{detail}"
+    );
+}
+
+#[tokio::test]
+async fn a_verdict_under_assumptions_is_never_certified_and_deploys_only_by_opt_in() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), |_| {}).await;
+    let controller_id = conditional_controller(&app, "assumed motor").await;
+
+    let controller: Value = app
+        .get(&format!("/v1/controllers/{controller_id}"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_schema(&controller, "Controller");
+    assert_eq!(controller["certified"], false);
+    assert_eq!(controller["verdict"], "certified_under_assumptions");
+    assert_eq!(controller["assumptions"], json!([scripted_assumption()]));
+    let certificate: Value = app
+        .get(&format!("/v1/controllers/{controller_id}/certificate"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_schema(&certificate, "Certificate");
+    assert_eq!(certificate["verdict"], "certified_under_assumptions");
+    assert_eq!(certificate["assumptions"], json!([scripted_assumption()]));
+
+    assert_conditional_answer(
+        &app,
+        &format!("/v1/controllers/{controller_id}/control"),
+        &controller_id,
+    )
+    .await;
+
+    // No opt-in, or a refused one: 409, and nothing is deployed.
+    for body in [
+        json!({"controller_id": controller_id}),
+        json!({"controller_id": controller_id, "accept_assumptions": false}),
+    ] {
+        assert_assumptions_refused(&app, "cautious", &body).await;
+    }
+    assert_problem(app.get("/v1/deployments/cautious").await, 404).await;
+    // An opt-in that is not a boolean is a malformed request, not a yes.
+    assert_problem(
+        app.put_json(
+            "/v1/deployments/cautious",
+            &json!({"controller_id": controller_id, "accept_assumptions": "yes"}),
+        )
+        .await,
+        422,
+    )
+    .await;
+
+    let response = app
+        .put_json(
+            "/v1/deployments/cautious",
+            &json!({"controller_id": controller_id, "accept_assumptions": true}),
+        )
+        .await;
+    assert_eq!(response.status(), 201);
+    assert_schema(&response.json().await.unwrap(), "Deployment");
+    assert_conditional_answer(&app, "/v1/deployments/cautious/control", &controller_id).await;
+
+    // A plainly certified controller needs no opt-in, and answers without assumptions.
+    let (_, certified) = certified_controller(&app, "plain motor").await;
+    let response = app
+        .put_json(
+            "/v1/deployments/cautious",
+            &json!({"controller_id": certified}),
+        )
+        .await;
+    assert_eq!(response.status(), 200);
+    let body: Value = app
+        .post_json(
+            "/v1/deployments/cautious/control",
+            &json!({"x": [0.1, 0.0]}),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_schema(&body, "ControlResponse");
+    assert_eq!(
+        (&body["verdict"], &body["certified"]),
+        (&json!("certified"), &json!(true))
+    );
+    assert!(body.get("assumptions").is_none(), "{body}");
+
+    let conditional: Value = app
+        .get("/v1/jobs?status=certified_under_assumptions")
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_schema(&conditional, "JobList");
+    let names: Vec<&str> = conditional["items"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|j| j["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, ["assumed motor"]);
+    let metrics = app.get("/metrics").await.text().await.unwrap();
+    assert_eq!(
+        metric(&metrics, "cbc_jobs{status=\"certified_under_assumptions\"}"),
+        1.0
+    );
+    assert_eq!(
+        metric(
+            &metrics,
+            "cbc_jobs_finished_total{status=\"certified_under_assumptions\"}"
+        ),
+        1.0
+    );
+    assert_eq!(metric(&metrics, "cbc_jobs{status=\"certified\"}"), 1.0);
+    app.stop().await;
+}
+
+/// After a restart the verdict comes from the database: through a
+/// deployment restored at start, and through a controller loaded on demand.
+#[tokio::test]
+async fn a_conditional_verdict_survives_a_restart() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), |_| {}).await;
+    let deployed = conditional_controller(&app, "assumed, deployed").await;
+    let kept = conditional_controller(&app, "assumed, kept").await;
+    let response = app
+        .put_json(
+            "/v1/deployments/accepted",
+            &json!({"controller_id": deployed, "accept_assumptions": true}),
+        )
+        .await;
+    assert_eq!(response.status(), 201);
+    app.stop().await;
+
+    let app = spawn_app_in(dir.path(), |_| {}).await;
+    assert_conditional_answer(&app, "/v1/deployments/accepted/control", &deployed).await;
+    assert_conditional_answer(&app, &format!("/v1/controllers/{kept}/control"), &kept).await;
+    assert_assumptions_refused(&app, "accepted", &json!({"controller_id": kept})).await;
+    let controller: Value = app
+        .get(&format!("/v1/controllers/{kept}"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(controller["assumptions"], json!([scripted_assumption()]));
     app.stop().await;
 }
 
@@ -868,7 +1086,187 @@ fn openapi_defaults_match_the_engine() {
     assert_eq!(certification["method"]["default"], defaults["method"]);
     assert_eq!(certification["max_depth"]["default"], defaults["max_depth"]);
     // Every example job document is valid against the schema.
-    for name in ["dc-motor", "pendulum", "drone"] {
+    for name in ["dc-motor", "pendulum", "drone", "declared-barrier-constant"] {
         assert_schema(&example(name), "JobDocument");
     }
+}
+
+/// Each row of `table` as the SQL literals of its columns (`quote` keeps
+/// `1`, `1.0` and `'1'` apart), sorted.
+async fn dump(pool: &sqlx::SqlitePool, table: &str) -> Vec<String> {
+    let columns: Vec<String> =
+        sqlx::query_scalar("SELECT name FROM pragma_table_info(?1) ORDER BY cid")
+            .bind(table)
+            .fetch_all(pool)
+            .await
+            .unwrap();
+    let row = columns
+        .iter()
+        .map(|c| format!("quote({c})"))
+        .collect::<Vec<_>>()
+        .join(" || '|' || ");
+    let mut rows: Vec<String> =
+        sqlx::query_scalar(sqlx::AssertSqlSafe(format!("SELECT {row} FROM {table}")))
+            .fetch_all(pool)
+            .await
+            .unwrap();
+    rows.sort();
+    rows
+}
+
+/// Rows, column definitions (types, NOT NULL, defaults, keys), indexes and
+/// the AUTOINCREMENT counter: everything a rebuild of the tables could lose.
+async fn database_contents(pool: &sqlx::SqlitePool) -> Vec<Vec<String>> {
+    let mut contents = Vec::new();
+    for table in ["jobs", "controllers", "deployments"] {
+        contents.push(dump(pool, table).await);
+        contents.push(
+            sqlx::query_scalar(
+                "SELECT name || ' ' || type || ' ' || \"notnull\" || ' ' ||
+                        ifnull(dflt_value, 'no default') || ' ' || pk
+                 FROM pragma_table_info(?1) ORDER BY cid",
+            )
+            .bind(table)
+            .fetch_all(pool)
+            .await
+            .unwrap(),
+        );
+    }
+    contents.push(
+        sqlx::query_scalar(
+            "SELECT name || ' on ' || tbl_name || ': ' || ifnull(sql, 'automatic')
+             FROM sqlite_master WHERE type = 'index' ORDER BY name",
+        )
+        .fetch_all(pool)
+        .await
+        .unwrap(),
+    );
+    contents.push(dump(pool, "sqlite_sequence").await);
+    contents
+}
+
+/// A database written by the first schema, migrated: every row, column
+/// default, index and the paging counter survive, foreign keys still hold,
+/// and the widened CHECKs take the new verdict but nothing else.
+#[tokio::test]
+async fn a_database_of_the_first_schema_keeps_its_data_when_migrated() {
+    use cbc_transfer::service::db::MIGRATOR;
+    use sqlx::sqlite::{SqliteConnectOptions, SqlitePoolOptions};
+
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("data/cbc.db");
+    std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+    let options = SqliteConnectOptions::new()
+        .filename(&path)
+        .create_if_missing(true)
+        .foreign_keys(true);
+    let pool = SqlitePoolOptions::new()
+        .max_connections(1)
+        .connect_with(options.clone())
+        .await
+        .unwrap();
+    let first = MIGRATOR.iter().next().unwrap().version;
+    assert!(MIGRATOR.iter().count() > 1, "nothing to migrate");
+    MIGRATOR.run_to(first, &pool).await.unwrap();
+
+    let weights = json!({"input_dim": 2, "output_dim": 1, "activation": "relu",
+        "layers": [{"weights": [[1.0, 1.0]], "biases": [0.0]}],
+        "output_bounds": {"lower": [-1.0], "upper": [1.0]}});
+    // The certificates of that schema had no `assumptions`.
+    let certificate = |verdict: &str| json!({"verdict": verdict, "bound": 0.1}).to_string();
+    sqlx::raw_sql(sqlx::AssertSqlSafe(format!(
+        "INSERT INTO jobs (id, name, status, spec, job_sha256, max_iterations, eta, attempts,
+                           progress, controller_id, created_at, updated_at)
+         VALUES ('j1', 'old certified', 'certified', '{{}}', 'aa', 20, 0.35, 1,
+                 '{{\"phase\":\"certifying\",\"iteration\":20}}', 'c1',
+                 '2026-01-02T03:04:05.678Z', '2026-01-02T03:04:06.789Z');
+         INSERT INTO jobs (id, name, status, spec, job_sha256, max_iterations, eta, controller_id, error)
+         VALUES ('j2', 'old not certified', 'not_certified', '{{}}', 'bb', 5, 0.35, 'c2', NULL);
+         INSERT INTO jobs (id, name, status, spec, job_sha256, max_iterations, eta, cancel_requested)
+         VALUES ('j3', 'old failed', 'failed', '{{}}', 'cc', 5, 0.35, 1);
+         INSERT INTO jobs (id, name, status, spec, job_sha256, max_iterations, eta)
+         VALUES ('j4', 'gone', 'cancelled', '{{}}', 'dd', 5, 0.35);
+         DELETE FROM jobs WHERE id = 'j4';
+         INSERT INTO controllers (id, job_id, verdict, input_dim, output_dim, state_lower,
+                                  state_upper, controller_sha256, weights, certificate)
+         VALUES ('c1', 'j1', 'certified', 2, 1, '[-0.7,-0.1]', '[0.7,0.1]', 'h1', '{weights}', '{c1}'),
+                ('c2', 'j2', 'not_certified', 2, 1, '[-0.7,-0.1]', '[0.7,0.1]', 'h2', '{weights}', '{c2}');
+         INSERT INTO deployments (name, controller_id, revision) VALUES ('prod', 'c1', 3);",
+        c1 = certificate("certified"),
+        c2 = certificate("not_certified"),
+    )))
+    .execute(&pool)
+    .await
+    .unwrap();
+    let before = database_contents(&pool).await;
+    pool.close().await;
+
+    let app = spawn_app_in(dir.path(), |s| s.workers = 0).await;
+    let pool = SqlitePoolOptions::new()
+        .connect_with(options.clone())
+        .await
+        .unwrap();
+    assert_eq!(database_contents(&pool).await, before);
+    let violations: Vec<String> =
+        sqlx::query_scalar("SELECT \"table\" FROM pragma_foreign_key_check")
+            .fetch_all(&pool)
+            .await
+            .unwrap();
+    assert_eq!(violations, Vec::<String>::new());
+
+    // The old rows, through the API.
+    let job = app.job("j1").await;
+    assert_eq!(
+        (&job["status"], &job["controller_id"]),
+        (&json!("certified"), &json!("c1"))
+    );
+    let controller: Value = app.get("/v1/controllers/c2").await.json().await.unwrap();
+    assert_schema(&controller, "Controller");
+    assert_eq!(controller["verdict"], "not_certified");
+    let body: Value = app
+        .post_json("/v1/deployments/prod/control", &json!({"x": [0.25, 0.05]}))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_schema(&body, "ControlResponse");
+    assert_eq!(body["u"], json!([0.3]));
+    assert_eq!(body["verdict"], "certified");
+
+    // The widened CHECKs: the new verdict goes in, a made-up one does not.
+    sqlx::query(
+        "INSERT INTO jobs (id, name, status, spec, job_sha256, max_iterations, eta)
+         VALUES ('j5', 'new', 'certified_under_assumptions', '{}', 'ee', 5, 0.35)",
+    )
+    .execute(&pool)
+    .await
+    .unwrap();
+    let seq: i64 = sqlx::query_scalar("SELECT seq FROM jobs WHERE id = 'j5'")
+        .fetch_one(&pool)
+        .await
+        .unwrap();
+    assert_eq!(seq, 5, "AUTOINCREMENT reused the seq of a deleted job");
+    sqlx::query(
+        "INSERT INTO controllers (id, job_id, verdict, input_dim, output_dim, state_lower,
+                                  state_upper, controller_sha256, weights, certificate)
+         VALUES ('c5', 'j5', 'certified_under_assumptions', 2, 1, '[0,0]', '[1,1]', 'h5', '{}', '{}')",
+    )
+    .execute(&pool)
+    .await
+    .unwrap();
+    for bad in [
+        "UPDATE jobs SET status = 'probably_certified' WHERE id = 'j5'",
+        "UPDATE controllers SET verdict = 'probably_certified' WHERE id = 'c5'",
+        "UPDATE controllers SET job_id = 'no such job' WHERE id = 'c5'",
+    ] {
+        assert!(
+            sqlx::query(sqlx::AssertSqlSafe(bad))
+                .execute(&pool)
+                .await
+                .is_err(),
+            "{bad} was accepted"
+        );
+    }
+    pool.close().await;
+    app.stop().await;
 }

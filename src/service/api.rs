@@ -15,6 +15,7 @@ use futures::{Stream, StreamExt};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
+use crate::engine::certificate::{Assumption, Verdict};
 use crate::engine::sets::BoxN;
 use crate::engine::{Job, MlpWeights, Phase, Progress};
 use crate::service::db::{ControllerDocument, DeploymentRow, JobRow, JobStatus, NewJob, not_found};
@@ -341,8 +342,11 @@ pub struct StateSetView {
 pub struct ControllerView {
     pub id: String,
     pub job_id: String,
+    /// True for a plain `certified` only.
     pub certified: bool,
-    pub verdict: &'static str,
+    pub verdict: Verdict,
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub assumptions: Vec<Assumption>,
     pub input_dim: i64,
     pub output_dim: i64,
     pub state_set: StateSetView,
@@ -362,12 +366,9 @@ pub async fn get_controller(
     Ok(Json(ControllerView {
         id: row.id,
         job_id: row.job_id,
-        certified: row.certified,
-        verdict: if row.certified {
-            "certified"
-        } else {
-            "not_certified"
-        },
+        certified: row.verdict == Verdict::Certified,
+        verdict: row.verdict,
+        assumptions: row.assumptions,
         input_dim: row.input_dim,
         output_dim: row.output_dim,
         state_set: StateSetView {
@@ -429,7 +430,8 @@ async fn loaded_controller(
         .map_err(|e| ServiceError::Internal(format!("stored weights of {id} do not parse: {e}")))?;
     let controller = Arc::new(LoadedController::from_weights(
         row.id,
-        row.certified,
+        row.verdict,
+        row.assumptions,
         BoxN::new(row.state_lower, row.state_upper),
         &weights,
     )?);
@@ -444,14 +446,14 @@ pub struct ControlRequest {
     xs: Option<Vec<Vec<f64>>>,
 }
 
-#[derive(Debug, Serialize)]
-pub struct ControlResponse {
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub u: Option<Vec<f64>>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub us: Option<Vec<Vec<f64>>>,
-    pub certified: bool,
-    pub controller_id: String,
+/// A `/control` answer, serialised by [`LoadedController::answer_one`] and
+/// [`LoadedController::answer_batch`] (see `ControlResponse` in openapi.yaml).
+pub struct ControlAnswer(Vec<u8>);
+
+impl IntoResponse for ControlAnswer {
+    fn into_response(self) -> Response {
+        ([(header::CONTENT_TYPE, "application/json")], self.0).into_response()
+    }
 }
 
 /// Largest batch per query; bigger batches should be split by the client.
@@ -462,7 +464,7 @@ const INLINE_BATCH: usize = 64;
 async fn control(
     controller: Arc<LoadedController>,
     request: ControlRequest,
-) -> Result<ControlResponse, ServiceError> {
+) -> Result<ControlAnswer, ServiceError> {
     let (states, single) = match (request.x, request.xs) {
         (Some(x), None) => (vec![x], true),
         (None, Some(xs)) => (xs, false),
@@ -486,31 +488,29 @@ async fn control(
             format!("/xs/{i}")
         }
     };
-    let outputs = if states.len() <= INLINE_BATCH {
-        controller.control(&states, path_of)?
+    let inline = states.len() <= INLINE_BATCH;
+    // Serialising a large batch is work too: it is done with the evaluation.
+    let answer = move |controller: &LoadedController| -> Result<ControlAnswer, ServiceError> {
+        let outputs = controller.control(&states, path_of)?;
+        Ok(ControlAnswer(if single {
+            controller.answer_one(&outputs[0])
+        } else {
+            controller.answer_batch(&outputs)
+        }))
+    };
+    if inline {
+        answer(&controller)
     } else {
-        let worker = controller.clone();
-        tokio::task::spawn_blocking(move || worker.control(&states, path_of))
+        tokio::task::spawn_blocking(move || answer(&controller))
             .await
-            .map_err(|e| ServiceError::Internal(format!("control task failed: {e}")))??
-    };
-    let (u, us) = if single {
-        (outputs.into_iter().next(), None)
-    } else {
-        (None, Some(outputs))
-    };
-    Ok(ControlResponse {
-        u,
-        us,
-        certified: controller.certified,
-        controller_id: controller.id.clone(),
-    })
+            .map_err(|e| ServiceError::Internal(format!("control task failed: {e}")))?
+    }
 }
 
 fn record_control(
     state: &AppState,
     started: Instant,
-    result: &Result<ControlResponse, ServiceError>,
+    result: &Result<ControlAnswer, ServiceError>,
 ) {
     let outcome = match result {
         Ok(_) => ControlOutcome::Ok,
@@ -527,7 +527,7 @@ pub async fn control_controller(
     State(state): State<AppState>,
     Path(id): Path<String>,
     body: Result<ApiJson<ControlRequest>, ServiceError>,
-) -> Result<Json<ControlResponse>, ServiceError> {
+) -> Result<ControlAnswer, ServiceError> {
     let started = Instant::now();
     let result = async {
         let ApiJson(request) = body?;
@@ -536,7 +536,7 @@ pub async fn control_controller(
     }
     .await;
     record_control(&state, started, &result);
-    result.map(Json)
+    result
 }
 
 // ----- deployments --------------------------------------------------------
@@ -545,6 +545,10 @@ pub async fn control_controller(
 #[serde(deny_unknown_fields)]
 pub struct DeploymentRequest {
     controller_id: String,
+    /// The caller's consent to deploy a controller whose verdict rests on
+    /// declared constants.
+    #[serde(default)]
+    accept_assumptions: bool,
 }
 
 #[derive(Debug, Serialize)]
@@ -604,16 +608,27 @@ pub async fn put_deployment(
         }
         other => other?,
     };
-    if !controller.certified {
-        return Err(ServiceError::Conflict(format!(
-            "controller {} is not certified; only certified controllers can be deployed",
-            controller.id
-        )));
+    match controller.verdict {
+        Verdict::Certified => {}
+        Verdict::CertifiedUnderAssumptions if request.accept_assumptions => {}
+        Verdict::CertifiedUnderAssumptions => {
+            return Err(ServiceError::AssumptionsNotAccepted {
+                controller_id: controller.id.clone(),
+                assumptions: controller.assumptions.clone(),
+            });
+        }
+        Verdict::NotCertified => {
+            return Err(ServiceError::Conflict(format!(
+                "controller {} is not certified; only certified controllers can be deployed",
+                controller.id
+            )));
+        }
     }
+    let verdict = controller.verdict;
     let _order = state.deploy_lock.lock().await;
     let row = state.db.upsert_deployment(&name, &controller.id).await?;
     state.snapshot.deploy(&name, controller);
-    tracing::info!(deployment = %name, controller_id = %row.controller_id, revision = row.revision, "deployed");
+    tracing::info!(deployment = %name, controller_id = %row.controller_id, revision = row.revision, verdict = verdict.as_str(), "deployed");
     let status = if row.revision == 1 {
         StatusCode::CREATED
     } else {
@@ -651,7 +666,7 @@ pub async fn control_deployment(
     State(state): State<AppState>,
     Path(name): Path<String>,
     body: Result<ApiJson<ControlRequest>, ServiceError>,
-) -> Result<Json<ControlResponse>, ServiceError> {
+) -> Result<ControlAnswer, ServiceError> {
     let started = Instant::now();
     let result = async {
         let ApiJson(request) = body?;
@@ -664,7 +679,7 @@ pub async fn control_deployment(
     }
     .await;
     record_control(&state, started, &result);
-    result.map(Json)
+    result
 }
 
 // ----- operations ---------------------------------------------------------

@@ -91,8 +91,13 @@ impl Application {
                 .await?
                 .with_context(|| format!("deployed controller {controller_id} is missing"))?;
             let state = crate::engine::sets::BoxN::new(row.state_lower, row.state_upper);
-            let controller =
-                LoadedController::from_weights(controller_id, row.certified, state, &weights)?;
+            let controller = LoadedController::from_weights(
+                controller_id,
+                row.verdict,
+                row.assumptions,
+                state,
+                &weights,
+            )?;
             snapshot.deploy(&name, Arc::new(controller));
         }
 

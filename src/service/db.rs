@@ -15,6 +15,7 @@ use sqlx::sqlite::{
 };
 use sqlx::{Row, Sqlite, Transaction};
 
+use crate::engine::certificate::{Assumption, Verdict};
 use crate::service::error::ServiceError;
 
 /// The embedded migrations, applied at start.
@@ -33,16 +34,18 @@ pub enum JobStatus {
     Queued,
     Running,
     Certified,
+    CertifiedUnderAssumptions,
     NotCertified,
     Failed,
     Cancelled,
 }
 
 impl JobStatus {
-    pub const ALL: [JobStatus; 6] = [
+    pub const ALL: [JobStatus; 7] = [
         JobStatus::Queued,
         JobStatus::Running,
         JobStatus::Certified,
+        JobStatus::CertifiedUnderAssumptions,
         JobStatus::NotCertified,
         JobStatus::Failed,
         JobStatus::Cancelled,
@@ -52,10 +55,11 @@ impl JobStatus {
         match self {
             JobStatus::Queued => "queued",
             JobStatus::Running => "running",
-            JobStatus::Certified => "certified",
-            JobStatus::NotCertified => "not_certified",
             JobStatus::Failed => "failed",
             JobStatus::Cancelled => "cancelled",
+            JobStatus::Certified => Verdict::Certified.as_str(),
+            JobStatus::CertifiedUnderAssumptions => Verdict::CertifiedUnderAssumptions.as_str(),
+            JobStatus::NotCertified => Verdict::NotCertified.as_str(),
         }
     }
 
@@ -65,6 +69,17 @@ impl JobStatus {
 
     pub fn is_terminal(self) -> bool {
         !matches!(self, JobStatus::Queued | JobStatus::Running)
+    }
+}
+
+/// A job that produced a controller ends with the status of its verdict.
+impl From<Verdict> for JobStatus {
+    fn from(verdict: Verdict) -> JobStatus {
+        match verdict {
+            Verdict::Certified => JobStatus::Certified,
+            Verdict::CertifiedUnderAssumptions => JobStatus::CertifiedUnderAssumptions,
+            Verdict::NotCertified => JobStatus::NotCertified,
+        }
     }
 }
 
@@ -135,7 +150,7 @@ pub struct ClaimedJob {
 pub struct NewController<'a> {
     pub id: &'a str,
     pub job_id: &'a str,
-    pub certified: bool,
+    pub verdict: Verdict,
     pub input_dim: usize,
     pub output_dim: usize,
     pub state_lower: &'a [f64],
@@ -149,7 +164,10 @@ pub struct NewController<'a> {
 pub struct ControllerRow {
     pub id: String,
     pub job_id: String,
-    pub certified: bool,
+    pub verdict: Verdict,
+    /// From the certificate: what a `certified_under_assumptions` verdict
+    /// rests on (empty otherwise, and in certificates older than the field).
+    pub assumptions: Vec<Assumption>,
     pub input_dim: i64,
     pub output_dim: i64,
     pub state_lower: Vec<f64>,
@@ -456,11 +474,7 @@ impl Database {
              WHERE id = ?4 AND attempts = ?5 AND status = 'running'"
         );
         let updated = sqlx::query(sqlx::AssertSqlSafe(sql))
-            .bind(if controller.certified {
-                "certified"
-            } else {
-                "not_certified"
-            })
+            .bind(JobStatus::from(controller.verdict).as_str())
             .bind(controller.id)
             .bind(final_progress)
             .bind(controller.job_id)
@@ -479,11 +493,7 @@ impl Database {
         )
         .bind(controller.id)
         .bind(controller.job_id)
-        .bind(if controller.certified {
-            "certified"
-        } else {
-            "not_certified"
-        })
+        .bind(controller.verdict.as_str())
         .bind(controller.input_dim as i64)
         .bind(controller.output_dim as i64)
         .bind(serde_json::to_string(controller.state_lower).expect("floats serialise"))
@@ -553,9 +563,10 @@ impl Database {
     // ----- controllers ----------------------------------------------------
 
     pub async fn controller(&self, id: &str) -> Result<Option<ControllerRow>, sqlx::Error> {
+        // Only the assumptions of the certificate, not the whole document.
         let row = sqlx::query(
-            "SELECT id, job_id, verdict, input_dim, output_dim, state_lower, state_upper,
-                    controller_sha256, created_at
+            "SELECT id, job_id, verdict, json_extract(certificate, '$.assumptions') AS assumptions,
+                    input_dim, output_dim, state_lower, state_upper, controller_sha256, created_at
              FROM controllers WHERE id = ?1",
         )
         .bind(id)
@@ -563,10 +574,19 @@ impl Database {
         .await?;
         row.map(|row| {
             let verdict: String = row.try_get("verdict")?;
+            let assumptions: Option<String> = row.try_get("assumptions")?;
             Ok(ControllerRow {
                 id: row.try_get("id")?,
                 job_id: row.try_get("job_id")?,
-                certified: verdict == "certified",
+                verdict: Verdict::parse(&verdict).ok_or_else(|| {
+                    sqlx::Error::Decode(format!("unknown verdict {verdict:?}").into())
+                })?,
+                assumptions: match assumptions {
+                    Some(text) => {
+                        serde_json::from_str(&text).map_err(|e| sqlx::Error::Decode(Box::new(e)))?
+                    }
+                    None => Vec::new(),
+                },
                 input_dim: row.try_get("input_dim")?,
                 output_dim: row.try_get("output_dim")?,
                 state_lower: json_floats(&row.try_get::<String, _>("state_lower")?)?,

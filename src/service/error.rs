@@ -6,6 +6,7 @@ use axum::response::{IntoResponse, Response};
 use serde::Serialize;
 
 use crate::engine::Problem;
+use crate::engine::certificate::Assumption;
 
 pub const PROBLEM_JSON: &str = "application/problem+json";
 
@@ -19,6 +20,14 @@ pub enum ServiceError {
     MethodNotAllowed(String),
     #[error("{0}")]
     Conflict(String),
+    #[error(
+        "controller {controller_id} is certified only under assumptions ({}); deploy it with \"accept_assumptions\": true to accept them",
+        listed(.assumptions)
+    )]
+    AssumptionsNotAccepted {
+        controller_id: String,
+        assumptions: Vec<Assumption>,
+    },
     #[error("the request body exceeds the limit of {0} bytes")]
     PayloadTooLarge(usize),
     #[error("the request body must be JSON (content-type: application/json)")]
@@ -59,7 +68,9 @@ impl ServiceError {
         match self {
             ServiceError::NotFound { .. } | ServiceError::RouteNotFound(_) => StatusCode::NOT_FOUND,
             ServiceError::MethodNotAllowed(_) => StatusCode::METHOD_NOT_ALLOWED,
-            ServiceError::Conflict(_) => StatusCode::CONFLICT,
+            ServiceError::Conflict(_) | ServiceError::AssumptionsNotAccepted { .. } => {
+                StatusCode::CONFLICT
+            }
             ServiceError::PayloadTooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
             ServiceError::UnsupportedMediaType => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             ServiceError::Unprocessable { .. } => StatusCode::UNPROCESSABLE_ENTITY,
@@ -79,6 +90,7 @@ impl ServiceError {
             ServiceError::NotFound { .. } | ServiceError::RouteNotFound(_) => "not-found",
             ServiceError::MethodNotAllowed(_) => "method-not-allowed",
             ServiceError::Conflict(_) => "conflict",
+            ServiceError::AssumptionsNotAccepted { .. } => "assumptions-not-accepted",
             ServiceError::PayloadTooLarge(_) => "payload-too-large",
             ServiceError::UnsupportedMediaType => "unsupported-media-type",
             ServiceError::Unprocessable { .. } => "invalid-request",
@@ -101,6 +113,17 @@ pub struct ProblemBody {
     pub detail: String,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub problems: Option<Vec<Problem>>,
+    /// What a refused deployment would have accepted.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub assumptions: Option<Vec<Assumption>>,
+}
+
+fn listed(assumptions: &[Assumption]) -> String {
+    let each: Vec<String> = assumptions
+        .iter()
+        .map(|a| format!("{} = {} declared at {}", a.constant, a.value, a.path))
+        .collect();
+    each.join(", ")
 }
 
 /// A problem response for a bare status code (used for responses produced
@@ -119,6 +142,7 @@ pub fn problem_for_status(status: StatusCode, detail: String) -> Response {
         status: status.as_u16(),
         detail,
         problems: None,
+        assumptions: None,
     };
     problem_response(status, &body)
 }
@@ -143,15 +167,19 @@ impl IntoResponse for ServiceError {
         } else {
             self.to_string()
         };
+        let kind = format!("urn:cbc-transfer:problem:{}", self.kind());
+        let (problems, assumptions) = match self {
+            ServiceError::Unprocessable { problems, .. } => (Some(problems), None),
+            ServiceError::AssumptionsNotAccepted { assumptions, .. } => (None, Some(assumptions)),
+            _ => (None, None),
+        };
         let body = ProblemBody {
-            kind: format!("urn:cbc-transfer:problem:{}", self.kind()),
+            kind,
             title: status.canonical_reason().unwrap_or("Error").to_string(),
             status: status.as_u16(),
             detail,
-            problems: match self {
-                ServiceError::Unprocessable { problems, .. } => Some(problems),
-                _ => None,
-            },
+            problems,
+            assumptions,
         };
         let mut response = problem_response(status, &body);
         let headers = response.headers_mut();

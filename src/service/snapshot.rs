@@ -8,21 +8,42 @@
 use std::collections::HashMap;
 use std::sync::{Arc, RwLock};
 
+use serde::Serialize;
+
+use crate::engine::certificate::{Assumption, Verdict};
 use crate::engine::sets::BoxN;
 use crate::engine::{Mlp, MlpWeights};
 use crate::service::error::ServiceError;
 
 pub struct LoadedController {
     pub id: String,
-    pub certified: bool,
+    pub verdict: Verdict,
+    /// What a `certified_under_assumptions` verdict rests on.
+    pub assumptions: Vec<Assumption>,
     pub state: BoxN,
     mlp: Mlp,
+    /// The end of every `/control` answer, which depends on the controller
+    /// only: serialised once here rather than at every query.
+    answer_tail: Vec<u8>,
+}
+
+/// What every `/control` answer says about the controller that gave it.
+#[derive(Serialize)]
+struct AnswerTail<'a> {
+    /// True for a plain `certified` only, so that a client that reads just
+    /// this flag never takes a conditional verdict for a proof.
+    certified: bool,
+    verdict: Verdict,
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    assumptions: Vec<&'a str>,
+    controller_id: &'a str,
 }
 
 impl LoadedController {
     pub fn from_weights(
         id: String,
-        certified: bool,
+        verdict: Verdict,
+        assumptions: Vec<Assumption>,
         state: BoxN,
         weights: &MlpWeights,
     ) -> Result<LoadedController, ServiceError> {
@@ -36,12 +57,46 @@ impl LoadedController {
                 list.join("; ")
             ))
         })?;
+        let tail = serde_json::to_vec(&AnswerTail {
+            certified: verdict == Verdict::Certified,
+            verdict,
+            assumptions: assumptions.iter().map(|a| a.constant.as_str()).collect(),
+            controller_id: &id,
+        })
+        .expect("the answer's tail serialises");
+        // `{"certified":…}` without its opening brace: it follows the outputs.
+        let answer_tail = tail[1..].to_vec();
         Ok(LoadedController {
             id,
-            certified,
+            verdict,
+            assumptions,
             state,
             mlp,
+            answer_tail,
         })
+    }
+
+    /// The JSON body of the `/control` answer for one state.
+    pub fn answer_one(&self, u: &[f64]) -> Vec<u8> {
+        self.answer(br#"{"u":"#, u, u.len())
+    }
+
+    /// The JSON body of the `/control` answer for a batch of states.
+    pub fn answer_batch(&self, us: &[Vec<f64>]) -> Vec<u8> {
+        let numbers = us.iter().map(|u| u.len() + 1).sum();
+        self.answer(br#"{"us":"#, us, numbers)
+    }
+
+    /// `head`, the outputs, then the controller's precomputed fields.
+    /// `numbers` sizes the buffer: a shortest round-trip f64 and its
+    /// separator take at most 25 bytes.
+    fn answer<T: Serialize + ?Sized>(&self, head: &[u8], outputs: &T, numbers: usize) -> Vec<u8> {
+        let mut body = Vec::with_capacity(head.len() + 25 * numbers + 3 + self.answer_tail.len());
+        body.extend_from_slice(head);
+        serde_json::to_writer(&mut body, outputs).expect("floats serialise into memory");
+        body.push(b',');
+        body.extend_from_slice(&self.answer_tail);
+        body
     }
 
     pub fn input_dim(&self) -> usize {

@@ -15,7 +15,6 @@ use std::time::Duration;
 use tokio::sync::{Notify, mpsc, watch};
 use tracing::Instrument;
 
-use crate::engine::certificate::Verdict;
 use crate::engine::{self, Checkpoint, EngineError, Job, Limits, Outcome, Progress, RunControl};
 use crate::service::db::{ClaimedJob, Database, JobStatus, NewController};
 use crate::service::metrics::Metrics;
@@ -364,11 +363,12 @@ async fn store_controller(
     certificate: engine::Certificate,
     final_progress: Option<Progress>,
 ) {
-    let certified = certificate.verdict == Verdict::Certified;
+    let verdict = certificate.verdict;
     let controller_id = uuid::Uuid::new_v4().to_string();
     let loaded = match LoadedController::from_weights(
         controller_id.clone(),
-        certified,
+        verdict,
+        certificate.assumptions.clone(),
         job.state.clone(),
         &weights,
     ) {
@@ -386,7 +386,7 @@ async fn store_controller(
     let record = NewController {
         id: &controller_id,
         job_id: id,
-        certified,
+        verdict,
         input_dim: weights.input_dim,
         output_dim: weights.output_dim,
         state_lower: &job.state.lo,
@@ -402,11 +402,7 @@ async fn store_controller(
     {
         Ok(true) => {
             ctx.snapshot.insert_controller(Arc::new(loaded));
-            let status = if certified {
-                JobStatus::Certified
-            } else {
-                JobStatus::NotCertified
-            };
+            let status = JobStatus::from(verdict);
             ctx.metrics.job_finished(status);
             ctx.metrics.certification_cells(
                 certificate.cells.relevant,

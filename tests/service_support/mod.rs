@@ -9,7 +9,9 @@ use std::sync::atomic::Ordering;
 use std::sync::{Arc, OnceLock};
 use std::time::{Duration, Instant};
 
-use cbc_transfer::engine::certificate::{Bounds, Cells, Certificate, NextStates, Verdict};
+use cbc_transfer::engine::certificate::{
+    Assumption, Bounds, Cells, Certificate, Evidence, NextStates, Verdict,
+};
 use cbc_transfer::engine::mlp::LayerWeights;
 use cbc_transfer::engine::spec::BoxSpec;
 use cbc_transfer::engine::{
@@ -23,7 +25,9 @@ use tokio::sync::oneshot;
 /// - `fail…`: the source check fails;
 /// - otherwise `training.max_iterations` steps of `step` each, a checkpoint
 ///   every `training.check_every`, cancellable at every step, resuming from
-///   a checkpoint; the result is certified unless the name has `uncertified`.
+///   a checkpoint; the result is not certified if the name has
+///   `uncertified`, certified under one assumption (`L_B_hull`) if it has
+///   `assumed`, and certified otherwise.
 ///
 /// The controller is `u = clamp(x1 + … + xn, U)` for each input, so tests
 /// can check `/control` answers exactly.
@@ -67,9 +71,15 @@ impl TransferEngine for ScriptedEngine {
             }
         }
         let controller = sum_controller(job);
-        let certified = !name.contains("uncertified");
+        let verdict = if name.contains("uncertified") {
+            Verdict::NotCertified
+        } else if name.contains("assumed") {
+            Verdict::CertifiedUnderAssumptions
+        } else {
+            Verdict::Certified
+        };
         Ok(Outcome::Finished {
-            certificate: Box::new(certificate(job, &controller, certified, resumed_from)),
+            certificate: Box::new(certificate(job, &controller, verdict, resumed_from)),
             controller,
         })
     }
@@ -104,20 +114,39 @@ fn sum_controller(job: &Job) -> MlpWeights {
     }
 }
 
+/// The assumption of a scripted `certified_under_assumptions` verdict.
+pub fn scripted_assumption() -> Assumption {
+    Assumption {
+        constant: "L_B_hull".into(),
+        path: "/barrier/lipschitz".into(),
+        value: 2.5,
+        evidence: Evidence {
+            pairs: 4096,
+            max_quotient: 2.25,
+            witness: [vec![0.1, -0.05], vec![0.125, -0.05]],
+        },
+    }
+}
+
 fn certificate(
     job: &Job,
     controller: &MlpWeights,
-    certified: bool,
+    verdict: Verdict,
     resumed_from: Option<u64>,
 ) -> Certificate {
     let eta = job.spec.barrier.eta;
-    let bound = if certified { eta / 2.0 } else { eta * 2.0 };
+    let bound = if verdict == Verdict::NotCertified {
+        eta * 2.0
+    } else {
+        eta / 2.0
+    };
+    let assumptions = if verdict == Verdict::CertifiedUnderAssumptions {
+        vec![scripted_assumption()]
+    } else {
+        vec![]
+    };
     Certificate {
-        verdict: if certified {
-            Verdict::Certified
-        } else {
-            Verdict::NotCertified
-        },
+        verdict,
         method: "local".into(),
         condition: json!("invariance"),
         eta,
@@ -146,7 +175,7 @@ fn certificate(
         worst_cell: None,
         rounding: "1e-12 relative".into(),
         reason: None,
-        assumptions: vec![],
+        assumptions,
         warnings: vec![],
         training: json!({ "resumed_from": resumed_from }),
         controller_sha256: controller.sha256(),
