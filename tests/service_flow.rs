@@ -83,5 +83,69 @@ async fn dc_motor_is_certified_queried_and_deployed() {
         .unwrap();
     assert_eq!(through["u"][0], body["us"][1][0]);
     assert_eq!(through["certified"], true);
+    assert_eq!(through["verdict"], "certified");
+    app.stop().await;
+}
+
+/// The real engine on a job whose verdict rests on a declared `L_B`: the
+/// service calls it what it is, deploys it only by opt-in, and every
+/// `/control` answer says so.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_declared_constant_gives_a_conditional_deployment() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), |s| {
+        s.engine = Arc::new(CbcEngine);
+        s.threads = 2;
+    })
+    .await;
+    let id = app.submit(&example("declared-barrier-constant")).await;
+    let job = app.wait_for(&id, is_terminal).await;
+    assert_eq!(job["status"], "certified_under_assumptions", "{job}");
+    let controller_id = job["controller_id"].as_str().unwrap().to_string();
+
+    let certificate: Value = app
+        .get(&format!("/v1/controllers/{controller_id}/certificate"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_schema(&certificate, "Certificate");
+    assert_eq!(certificate["verdict"], "certified_under_assumptions");
+    let assumptions = certificate["assumptions"].clone();
+    assert_eq!(assumptions[0]["constant"], "L_B_hull", "{certificate}");
+
+    let refused = app
+        .put_json(
+            "/v1/deployments/barrier",
+            &json!({"controller_id": controller_id}),
+        )
+        .await;
+    let problem = assert_problem(refused, 409).await;
+    assert_eq!(problem["assumptions"], assumptions);
+
+    let response = app
+        .put_json(
+            "/v1/deployments/barrier",
+            &json!({"controller_id": controller_id, "accept_assumptions": true}),
+        )
+        .await;
+    assert_eq!(response.status(), 201);
+    for path in [
+        format!("/v1/controllers/{controller_id}/control"),
+        "/v1/deployments/barrier/control".to_string(),
+    ] {
+        let body: Value = app
+            .post_json(&path, &json!({"x": [0.3]}))
+            .await
+            .json()
+            .await
+            .unwrap();
+        assert_schema(&body, "ControlResponse");
+        assert_eq!(body["certified"], false, "{body}");
+        assert_eq!(body["verdict"], "certified_under_assumptions");
+        assert_eq!(body["assumptions"], json!(["L_B_hull"]));
+        let u = body["u"][0].as_f64().unwrap();
+        assert!((-1.0..=1.0).contains(&u), "{body}");
+    }
     app.stop().await;
 }

@@ -122,27 +122,14 @@ fn cancellation_in_point_values_cannot_pass_the_source_check() {
 }
 
 /// `B = sqrt(x1²) − 1` has no derivable `L_B` (the slope of `sqrt` at 0 has
-/// no enclosure), so the declared one is used — as an assumption.
+/// no enclosure), so the declared one is used — as an assumption. The job is
+/// the shipped example (the service tests deploy it), with `l_b` declared.
 fn assumed_barrier_job(l_b: f64) -> Value {
-    json!({
-        "name": "declared barrier constant",
-        "state_set": {"lower": [-2.0], "upper": [2.0]},
-        "initial_set": {"boxes": [{"lower": [-0.5], "upper": [0.5]}]},
-        "unsafe_set": {"outside": {"lower": [-1.8], "upper": [1.8]}},
-        "source": {
-            "dynamics": {"expressions": ["0.5*x1 + 0.1*u1"]},
-            "input_set": {"lower": [-1.0], "upper": [1.0]},
-            "controller": {"expression": ["0*x1"]}
-        },
-        "target": {
-            "dynamics": {"expressions": ["0.5*x1 + 0.2*u1"]},
-            "input_set": {"lower": [-1.0], "upper": [1.0]}
-        },
-        "barrier": {"expression": "sqrt(x1^2) - 1", "eta": 0.25, "lipschitz": l_b},
-        "eps": 0.01,
-        "network": {"hidden": [8]},
-        "training": {"max_iterations": 500, "check_every": 100, "batch_size": 256}
-    })
+    let mut doc: Value =
+        serde_json::from_str(include_str!("../examples/declared-barrier-constant.json"))
+            .expect("the example parses");
+    doc["barrier"]["lipschitz"] = json!(l_b);
+    doc
 }
 
 #[test]
