@@ -15,12 +15,13 @@ info:
     `title`, `status`, `detail`; a 422 also lists every `problems` entry with
     its JSON pointer `path`.
 
-    **Auth**: bearer tokens. When `CBC_TRANSFER_API_TOKEN` is set, every
-    state-changing request needs it. When `CBC_TRANSFER_CONTROL_TOKEN` is set,
-    it grants reads and control queries (the API token grants them too); with
-    only an API token set, reads need the API token. With no token at all the
-    server is open and may only listen on loopback (unless `--insecure-no-auth`).
-    `/healthz` and `/readyz` are always public.
+    **Auth**: bearer tokens. With no token configured the server is open and
+    may only listen on loopback (unless `--insecure-no-auth`). With any token
+    configured (`CBC_TRANSFER_API_TOKEN`, `CBC_TRANSFER_CONTROL_TOKEN`, or
+    their `…_FILE` forms, which read it from a file) every operation but
+    `/healthz` and `/readyz` needs one: the API token grants everything, the
+    control token the reads (`GET`) and the control queries only. Empty or
+    blank tokens stop the server at start-up.
 
     **Limits**: bodies larger than `CBC_TRANSFER_MAX_BODY_BYTES` get 413; when
     the queue holds `CBC_TRANSFER_MAX_QUEUED_JOBS` jobs, or too many submissions

@@ -29,7 +29,7 @@ enum Command {
     /// Recompute a certificate from scratch and compare it with a stored one.
     Verify(cli::VerifyArgs),
     /// Run the HTTP service (the default).
-    Serve(ServeArgs),
+    Serve(Box<ServeArgs>),
     /// GET /healthz; exit nonzero unless it answers 2xx.
     Healthcheck(HealthcheckArgs),
     /// Copy the live database with VACUUM INTO.
@@ -59,7 +59,7 @@ fn main() -> ExitCode {
         Some(Command::Check(a)) => cli::check(a),
         Some(Command::Run(a)) => cli::run(a),
         Some(Command::Verify(a)) => cli::verify(a),
-        Some(Command::Serve(a)) => exit(service::serve(a)),
+        Some(Command::Serve(a)) => exit(service::serve(*a)),
         Some(Command::Healthcheck(a)) => exit(service::healthcheck(a)),
         Some(Command::Backup(a)) => exit(service::backup(a)),
         None => exit(service::serve(

@@ -745,6 +745,94 @@ async fn bearer_tokens_guard_writes_and_reads() {
     app.stop().await;
 }
 
+/// A control token alone used to leave submissions, cancels and deployments
+/// open to anyone while reads needed the token.
+#[tokio::test]
+async fn a_control_token_alone_leaves_no_route_open() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), |s| {
+        s.control_token = Some(Secret::new("control-secret"));
+    })
+    .await;
+    let doc = job_document("unguarded?", 5, 5);
+    for token in [None, Some("control-secret"), Some("wrong")] {
+        let with = |request: reqwest::RequestBuilder| match token {
+            Some(t) => request.bearer_auth(t),
+            None => request,
+        };
+        let response = with(app.client.post(app.url("/v1/jobs")).json(&doc))
+            .send()
+            .await
+            .unwrap();
+        assert_problem(response, 401).await;
+        let response = with(
+            app.client
+                .post(app.url("/v1/jobs/some-job/cancel"))
+                .json(&json!({})),
+        )
+        .send()
+        .await
+        .unwrap();
+        assert_problem(response, 401).await;
+        let response = with(
+            app.client
+                .put(app.url("/v1/deployments/d"))
+                .json(&json!({"controller_id": "c"})),
+        )
+        .send()
+        .await
+        .unwrap();
+        assert_problem(response, 401).await;
+    }
+    assert_problem(app.get("/v1/jobs").await, 401).await;
+    let response = app
+        .client
+        .get(app.url("/v1/jobs"))
+        .bearer_auth("control-secret")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), 200);
+    assert_eq!(app.get("/healthz").await.status(), 200);
+    app.stop().await;
+}
+
+/// A blank token used to count as a token (and allow a public address), an
+/// empty one as no token at all.
+#[tokio::test]
+async fn blank_tokens_are_refused_at_start() {
+    let dir = tempfile::tempdir().unwrap();
+    for (blank, public) in [
+        ("", false),
+        (" ", true),
+        ("\t\n", false),
+        (" padded ", true),
+    ] {
+        for control in [false, true] {
+            let mut settings = settings_in(dir.path());
+            if public {
+                settings.bind = "0.0.0.0:0".parse().unwrap();
+            }
+            if control {
+                settings.control_token = Some(Secret::new(blank));
+            } else {
+                settings.api_token = Some(Secret::new(blank));
+            }
+            let error = cbc_transfer::service::Application::build(settings)
+                .await
+                .err()
+                .unwrap_or_else(|| panic!("the token {blank:?} was accepted"));
+            let name = if control { "CONTROL" } else { "API" };
+            assert!(
+                error
+                    .to_string()
+                    .contains(&format!("CBC_TRANSFER_{name}_TOKEN")),
+                "{error}"
+            );
+        }
+    }
+}
+
 #[tokio::test]
 async fn no_token_means_loopback_only() {
     let dir = tempfile::tempdir().unwrap();
@@ -872,3 +960,4 @@ fn openapi_defaults_match_the_engine() {
         assert_schema(&example(name), "JobDocument");
     }
 }
+

@@ -27,8 +27,13 @@ struct Server {
 }
 
 fn start(db: &Path, port: u16) -> Server {
+    start_with(db, port, &[])
+}
+
+fn start_with(db: &Path, port: u16, envs: &[(&str, &str)]) -> Server {
     let child = Command::new(BIN)
         .arg("serve")
+        .envs(envs.iter().copied())
         .env("CBC_TRANSFER_BIND", format!("127.0.0.1:{port}"))
         .env("CBC_TRANSFER_DB", db)
         .env("CBC_TRANSFER_THREADS", "2")
@@ -48,6 +53,17 @@ fn start(db: &Path, port: u16) -> Server {
         std::thread::sleep(Duration::from_millis(50));
     }
     Server { child, base }
+}
+
+/// A failing test must not leave its server running (it would hold the
+/// test harness's output open).
+impl Drop for Server {
+    fn drop(&mut self) {
+        if matches!(self.child.try_wait(), Ok(None)) {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
 }
 
 impl Server {
@@ -113,6 +129,119 @@ fn refuses_a_public_address_without_a_token() {
     assert!(!output.status.success());
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(stderr.contains("refusing to listen"), "{stderr}");
+}
+
+/// `serve` with these settings must exit with an error at once; returns its
+/// stderr. A server that starts instead is killed and the test fails.
+fn refused_to_start(envs: &[(&str, &str)]) -> String {
+    let dir = tempfile::tempdir().unwrap();
+    let mut child = Command::new(BIN)
+        .arg("serve")
+        .env("CBC_TRANSFER_BIND", format!("127.0.0.1:{}", free_port()))
+        .env("CBC_TRANSFER_DB", dir.path().join("db.sqlite"))
+        .envs(envs.iter().copied())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("the binary starts");
+    let started = Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        if started.elapsed() > Duration::from_secs(20) {
+            let _ = child.kill();
+            panic!("the server started with {envs:?}");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let output = child.wait_with_output().unwrap();
+    assert!(!output.status.success());
+    String::from_utf8_lossy(&output.stderr).into_owned()
+}
+
+#[test]
+fn blank_or_doubly_given_tokens_stop_the_start() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("token");
+    std::fs::write(&file, "from-a-file\n").unwrap();
+    let file = file.to_str().unwrap();
+    let blank_file = dir.path().join("blank");
+    std::fs::write(&blank_file, "\n").unwrap();
+    let blank_file = blank_file.to_str().unwrap();
+    for (envs, expected) in [
+        (
+            vec![("CBC_TRANSFER_API_TOKEN", "")],
+            "CBC_TRANSFER_API_TOKEN is set but empty",
+        ),
+        (
+            vec![("CBC_TRANSFER_API_TOKEN", "  ")],
+            "CBC_TRANSFER_API_TOKEN is set but empty",
+        ),
+        (
+            vec![("CBC_TRANSFER_CONTROL_TOKEN", "")],
+            "CBC_TRANSFER_CONTROL_TOKEN is set but empty",
+        ),
+        (
+            vec![("CBC_TRANSFER_API_TOKEN_FILE", blank_file)],
+            "CBC_TRANSFER_API_TOKEN is set but empty",
+        ),
+        (
+            vec![
+                ("CBC_TRANSFER_API_TOKEN", "t"),
+                ("CBC_TRANSFER_API_TOKEN_FILE", file),
+            ],
+            "not both",
+        ),
+        (
+            vec![("CBC_TRANSFER_CONTROL_TOKEN_FILE", "/nonexistent/token")],
+            "/nonexistent/token",
+        ),
+    ] {
+        let stderr = refused_to_start(&envs);
+        assert!(stderr.contains(expected), "{envs:?}: {stderr}");
+    }
+}
+
+#[tokio::test]
+async fn tokens_from_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let api = dir.path().join("api-token");
+    std::fs::write(&api, "api-from-file\n").unwrap();
+    let control = dir.path().join("control-token");
+    std::fs::write(&control, "control-from-file\r\n").unwrap();
+    let server = start_with(
+        &dir.path().join("db.sqlite"),
+        free_port(),
+        &[
+            ("CBC_TRANSFER_API_TOKEN_FILE", api.to_str().unwrap()),
+            ("CBC_TRANSFER_CONTROL_TOKEN_FILE", control.to_str().unwrap()),
+        ],
+    );
+    let client = reqwest::Client::new();
+    let jobs = format!("{}/v1/jobs", server.base);
+    let status = |request: reqwest::RequestBuilder| async move {
+        request.send().await.unwrap().status().as_u16()
+    };
+    assert_eq!(status(client.get(&jobs)).await, 401);
+    assert_eq!(
+        status(client.get(&jobs).bearer_auth("api-from-file")).await,
+        200
+    );
+    assert_eq!(
+        status(client.get(&jobs).bearer_auth("control-from-file")).await,
+        200
+    );
+    let doc = example("dc-motor");
+    assert_eq!(
+        status(
+            client
+                .post(&jobs)
+                .bearer_auth("control-from-file")
+                .json(&doc)
+        )
+        .await,
+        401
+    );
+    server.signal("TERM");
+    assert!(server.wait().success());
 }
 
 #[tokio::test]

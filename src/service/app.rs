@@ -59,6 +59,7 @@ fn lock_database(database: &Path) -> anyhow::Result<File> {
 
 impl Application {
     pub async fn build(settings: Settings) -> anyhow::Result<Application> {
+        settings.check_tokens().map_err(anyhow::Error::msg)?;
         settings.check_exposure().map_err(anyhow::Error::msg)?;
         if let Some(parent) = settings
             .database

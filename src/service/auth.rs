@@ -1,7 +1,9 @@
-//! Bearer-token authorisation. The API token grants everything; the control
-//! token (if set) grants reads and `/control`. Tokens are compared as
-//! SHA-256 digests in constant time, so neither their content nor their
-//! length leaks through timing.
+//! Bearer-token authorisation. With no token configured every route is open
+//! (allowed on loopback only, see [`crate::service::Settings::check_exposure`]).
+//! With any token configured every route but the health probes needs one:
+//! the API token grants everything, the control token reads and `/control`
+//! only. Tokens are compared as SHA-256 digests in constant time, so neither
+//! their content nor their length leaks through timing.
 
 use axum::extract::{Request, State};
 use axum::http::header;
@@ -52,12 +54,14 @@ impl Auth {
         let control_ok = presented
             .as_ref()
             .is_some_and(|p| matches(&self.control, p));
+        // A control token alone must not leave writes open: that would give
+        // strangers more than the holders of the token.
+        let secured = self.api.is_some() || self.control.is_some();
         match access {
             Access::Public => true,
-            // With no API token configured the server is open for writes
-            // (allowed only on loopback or with --insecure-no-auth).
-            Access::Write => self.api.is_none() || api_ok,
-            Access::Read => (self.api.is_none() && self.control.is_none()) || api_ok || control_ok,
+            _ if !secured => true,
+            Access::Write => api_ok,
+            Access::Read => api_ok || control_ok,
         }
     }
 }

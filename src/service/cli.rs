@@ -3,7 +3,7 @@
 
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream, ToSocketAddrs};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use anyhow::{Context, bail};
@@ -40,12 +40,20 @@ pub struct ServeArgs {
     /// Jobs allowed to wait in the queue; further submissions get 503.
     #[arg(long, env = "CBC_TRANSFER_MAX_QUEUED_JOBS", default_value_t = 64)]
     pub max_queued_jobs: usize,
-    /// Bearer token for every state-changing request (also grants reads).
+    /// Bearer token that grants every request. With any token set, every
+    /// route but /healthz and /readyz needs one.
     #[arg(long, env = "CBC_TRANSFER_API_TOKEN", hide_env_values = true)]
     pub api_token: Option<String>,
+    /// A file holding the API token (a trailing newline is ignored), for
+    /// secrets mounted by compose or Kubernetes.
+    #[arg(long, env = "CBC_TRANSFER_API_TOKEN_FILE")]
+    pub api_token_file: Option<PathBuf>,
     /// Bearer token for reads and control queries only.
     #[arg(long, env = "CBC_TRANSFER_CONTROL_TOKEN", hide_env_values = true)]
     pub control_token: Option<String>,
+    /// A file holding the control token (a trailing newline is ignored).
+    #[arg(long, env = "CBC_TRANSFER_CONTROL_TOKEN_FILE")]
+    pub control_token_file: Option<PathBuf>,
     #[arg(
         long,
         env = "CBC_TRANSFER_LOG_FORMAT",
@@ -87,14 +95,37 @@ impl ServeArgs {
         }
         settings.max_body_bytes = self.max_body_bytes;
         settings.max_queued_jobs = self.max_queued_jobs;
-        let token = |t: &Option<String>| t.as_ref().filter(|t| !t.is_empty()).map(Secret::new);
-        settings.api_token = token(&self.api_token);
-        settings.control_token = token(&self.control_token);
+        settings.api_token = token(
+            "CBC_TRANSFER_API_TOKEN",
+            self.api_token.as_deref(),
+            self.api_token_file.as_deref(),
+        )?;
+        settings.control_token = token(
+            "CBC_TRANSFER_CONTROL_TOKEN",
+            self.control_token.as_deref(),
+            self.control_token_file.as_deref(),
+        )?;
         settings.insecure_no_auth = self.insecure_no_auth;
         settings.shutdown_timeout = positive("the shutdown timeout", self.shutdown_timeout_s)?;
         settings.request_timeout = positive("the request timeout", self.request_timeout_s)?;
         settings.lease = positive("the lease", self.lease_s)?;
         Ok(settings)
+    }
+}
+
+/// A token given directly or in a file; blank tokens are refused later, by
+/// [`Settings::check_tokens`], whichever way they came.
+fn token(name: &str, value: Option<&str>, file: Option<&Path>) -> anyhow::Result<Option<Secret>> {
+    match (value, file) {
+        (Some(_), Some(_)) => bail!("set {name} or {name}_FILE, not both"),
+        (Some(value), None) => Ok(Some(Secret::new(value))),
+        (None, Some(path)) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading {name}_FILE {}", path.display()))?;
+            // Editors and `echo` end files with a newline that is not part of the token.
+            Ok(Some(Secret::new(text.trim_end_matches(['\n', '\r']))))
+        }
+        (None, None) => Ok(None),
     }
 }
 

@@ -103,15 +103,40 @@ impl Settings {
         }
     }
 
-    /// Without an API token anyone who can reach the port may submit jobs and
+    /// A token nobody can present (empty, blank, or with whitespace around it,
+    /// which HTTP strips) is a configuration mistake, never "no auth".
+    pub fn check_tokens(&self) -> Result<(), String> {
+        for (name, token) in [
+            ("CBC_TRANSFER_API_TOKEN", &self.api_token),
+            ("CBC_TRANSFER_CONTROL_TOKEN", &self.control_token),
+        ] {
+            let Some(token) = token else { continue };
+            let text = token.expose();
+            if text.trim().is_empty() {
+                return Err(format!(
+                    "{name} is set but empty or blank; set a real token or leave it unset"
+                ));
+            }
+            if text.trim() != text || text.chars().any(char::is_control) {
+                return Err(format!(
+                    "{name} begins or ends with whitespace or holds control characters, \
+                     which no client can send in an Authorization header"
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// Without a token anyone who can reach the port may submit jobs and
     /// deploy controllers, so that is allowed on loopback only, or when the
     /// operator says so explicitly.
     pub fn check_exposure(&self) -> Result<(), String> {
-        if self.api_token.is_none() && !self.bind.ip().is_loopback() {
+        let secured = self.api_token.is_some() || self.control_token.is_some();
+        if !secured && !self.bind.ip().is_loopback() {
             if self.insecure_no_auth {
                 tracing::warn!(
                     bind = %self.bind,
-                    "INSECURE: no CBC_TRANSFER_API_TOKEN and a non-loopback address; \
+                    "INSECURE: no token and a non-loopback address; \
                      anyone who can reach this port can submit jobs and deploy controllers"
                 );
             } else {
