@@ -371,6 +371,96 @@ async fn http_errors_are_problems() {
     app.stop().await;
 }
 
+/// Send raw bytes and read the answer until the server closes. The write runs
+/// beside the read: the server may answer, and stop reading, before a huge
+/// request is all sent. Returns the status, the lower-cased head and the body.
+async fn raw_exchange(app: &TestApp, request: Vec<u8>) -> (u16, String, Vec<u8>) {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let stream = tokio::net::TcpStream::connect(app.addr).await.unwrap();
+    let (mut read, mut write) = stream.into_split();
+    let writer = tokio::spawn(async move {
+        let _ = write.write_all(&request).await;
+        write
+    });
+    let mut answer = Vec::new();
+    let mut chunk = vec![0u8; 64 * 1024];
+    loop {
+        match tokio::time::timeout(Duration::from_secs(30), read.read(&mut chunk)).await {
+            Ok(Ok(0)) | Ok(Err(_)) => break,
+            Ok(Ok(n)) => answer.extend_from_slice(&chunk[..n]),
+            Err(_) => panic!("no end of the answer: {}", String::from_utf8_lossy(&answer)),
+        }
+    }
+    drop(writer.await);
+    let end = answer
+        .windows(4)
+        .position(|w| w == b"\r\n\r\n")
+        .unwrap_or_else(|| panic!("no HTTP answer: {:?}", String::from_utf8_lossy(&answer)));
+    let head = String::from_utf8_lossy(&answer[..end]).to_ascii_lowercase();
+    let status = head[9..12].parse().unwrap();
+    (status, head, answer[end + 4..].to_vec())
+}
+
+/// problem+json with this status and a detail that says more than the
+/// status line; returns the detail.
+fn raw_problem(answer: &(u16, String, Vec<u8>), status: u16) -> String {
+    let (got, head, body) = answer;
+    assert_eq!(*got, status, "{head}");
+    assert!(
+        head.contains("\r\ncontent-type: application/problem+json"),
+        "{head}"
+    );
+    let body: Value = serde_json::from_slice(body).expect("a JSON body");
+    assert_schema(&body, "Problem");
+    assert_eq!(body["status"], status);
+    let detail = body["detail"].as_str().unwrap().to_string();
+    assert_ne!(detail, body["title"].as_str().unwrap(), "{body}");
+    detail
+}
+
+/// These used to be answered by hyper or axum with an empty body, or with
+/// a detail that was only the status line.
+#[tokio::test]
+async fn errors_before_any_handler_are_problems_too() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), |_| {}).await;
+
+    let mut huge = b"GET /healthz HTTP/1.1\r\nhost: x\r\nx-big: ".to_vec();
+    huge.extend(std::iter::repeat_n(b'a', 1 << 20));
+    huge.extend_from_slice(b"\r\n\r\n");
+    let detail = raw_problem(&raw_exchange(&app, huge).await, 431);
+    assert!(detail.contains("too large"), "{detail}");
+
+    let mut many = b"GET /healthz HTTP/1.1\r\nhost: x\r\n".to_vec();
+    for i in 0..150 {
+        many.extend_from_slice(format!("x-h{i}: v\r\n").as_bytes());
+    }
+    many.extend_from_slice(b"\r\n");
+    raw_problem(&raw_exchange(&app, many).await, 431);
+
+    for length in ["-1", "1, 2", "lots"] {
+        let request = format!(
+            "POST /v1/jobs HTTP/1.1\r\nhost: x\r\ncontent-type: application/json\r\n\
+             content-length: {length}\r\n\r\n{{}}"
+        );
+        let detail = raw_problem(&raw_exchange(&app, request.into_bytes()).await, 400);
+        assert!(detail.contains("content-length"), "{detail}");
+    }
+    let detail = raw_problem(
+        &raw_exchange(&app, b"GET /healthz HTTP/9.9\r\nhost: x\r\n\r\n".to_vec()).await,
+        400,
+    );
+    assert!(detail.contains("HTTP/1.1"), "{detail}");
+
+    let request = b"GET /v1/jobs/%ff%fe HTTP/1.1\r\nhost: x\r\nconnection: close\r\n\r\n";
+    let detail = raw_problem(&raw_exchange(&app, request.to_vec()).await, 400);
+    assert!(detail.contains("UTF-8"), "{detail}");
+
+    // The server still answers normally afterwards.
+    assert_eq!(app.get("/healthz").await.status(), 200);
+    app.stop().await;
+}
+
 #[tokio::test]
 async fn cancel_queued_and_running_jobs() {
     let dir = tempfile::tempdir().unwrap();

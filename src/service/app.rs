@@ -17,6 +17,7 @@ use crate::engine::MlpWeights;
 use crate::service::auth::Auth;
 use crate::service::config::Settings;
 use crate::service::db::Database;
+use crate::service::listener::ProblemListener;
 use crate::service::metrics::Metrics;
 use crate::service::routes;
 use crate::service::snapshot::{ControlSnapshot, LoadedController};
@@ -197,9 +198,10 @@ impl Application {
             settings.request_timeout,
         );
         let mut stop_serving = shutdown_tx.subscribe();
-        let server = axum::serve(listener, app).with_graceful_shutdown(async move {
-            let _ = stop_serving.wait_for(|stopping| *stopping).await;
-        });
+        let server =
+            axum::serve(ProblemListener(listener), app).with_graceful_shutdown(async move {
+                let _ = stop_serving.wait_for(|stopping| *stopping).await;
+            });
         let mut server = tokio::spawn(server.into_future());
 
         let server_error = tokio::select! {

@@ -9,6 +9,11 @@ use crate::engine::Problem;
 
 pub const PROBLEM_JSON: &str = "application/problem+json";
 
+/// hyper's limits on a request head (its defaults, which the server keeps):
+/// beyond them hyper answers 431 before any handler runs.
+pub const MAX_HEADERS: usize = 100;
+pub const MAX_HEAD_BYTES: usize = 8192 + 4096 * 100;
+
 #[derive(Debug, thiserror::Error)]
 pub enum ServiceError {
     #[error("{what} {id} does not exist")]
@@ -30,6 +35,20 @@ pub enum ServiceError {
     },
     #[error("{0}")]
     BadRequest(String),
+    #[error(
+        "the request is not valid HTTP/1.1: its request line or a header field could not be \
+         parsed (for example an invalid method, URI or version, or a content-length that is \
+         not a single non-negative integer)"
+    )]
+    MalformedHttp,
+    #[error(
+        "the request head is too large: at most {MAX_HEADERS} header fields and about \
+         {} KiB of request line and headers are read",
+        MAX_HEAD_BYTES / 1024
+    )]
+    HeadTooLarge,
+    #[error("the request URI is too long")]
+    UriTooLong,
     #[error("a valid bearer token is required")]
     Unauthorized,
     #[error("{0}")]
@@ -63,7 +82,9 @@ impl ServiceError {
             ServiceError::PayloadTooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
             ServiceError::UnsupportedMediaType => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             ServiceError::Unprocessable { .. } => StatusCode::UNPROCESSABLE_ENTITY,
-            ServiceError::BadRequest(_) => StatusCode::BAD_REQUEST,
+            ServiceError::BadRequest(_) | ServiceError::MalformedHttp => StatusCode::BAD_REQUEST,
+            ServiceError::HeadTooLarge => StatusCode::REQUEST_HEADER_FIELDS_TOO_LARGE,
+            ServiceError::UriTooLong => StatusCode::URI_TOO_LONG,
             ServiceError::Unauthorized => StatusCode::UNAUTHORIZED,
             ServiceError::Overloaded(_) | ServiceError::Unavailable(_) => {
                 StatusCode::SERVICE_UNAVAILABLE
@@ -83,6 +104,9 @@ impl ServiceError {
             ServiceError::UnsupportedMediaType => "unsupported-media-type",
             ServiceError::Unprocessable { .. } => "invalid-request",
             ServiceError::BadRequest(_) => "bad-request",
+            ServiceError::MalformedHttp => "malformed-http",
+            ServiceError::HeadTooLarge => "head-too-large",
+            ServiceError::UriTooLong => "uri-too-long",
             ServiceError::Unauthorized => "unauthorized",
             ServiceError::Overloaded(_) => "overloaded",
             ServiceError::Unavailable(_) => "unavailable",
@@ -132,8 +156,10 @@ fn problem_response(status: StatusCode, body: &ProblemBody) -> Response {
     response
 }
 
-impl IntoResponse for ServiceError {
-    fn into_response(self) -> Response {
+impl ServiceError {
+    /// The one mapping to a problem body, shared by handler errors and the
+    /// errors the connection layer answers before a request is parsed.
+    pub fn into_problem(self) -> ProblemBody {
         let status = self.status();
         // Server-side failures are logged in full and answered vaguely: the
         // database's message may carry paths and SQL.
@@ -143,7 +169,7 @@ impl IntoResponse for ServiceError {
         } else {
             self.to_string()
         };
-        let body = ProblemBody {
+        ProblemBody {
             kind: format!("urn:cbc-transfer:problem:{}", self.kind()),
             title: status.canonical_reason().unwrap_or("Error").to_string(),
             status: status.as_u16(),
@@ -152,7 +178,14 @@ impl IntoResponse for ServiceError {
                 ServiceError::Unprocessable { problems, .. } => Some(problems),
                 _ => None,
             },
-        };
+        }
+    }
+}
+
+impl IntoResponse for ServiceError {
+    fn into_response(self) -> Response {
+        let status = self.status();
+        let body = self.into_problem();
         let mut response = problem_response(status, &body);
         let headers = response.headers_mut();
         if status == StatusCode::UNAUTHORIZED {

@@ -13,6 +13,7 @@ pub mod config;
 pub mod db;
 pub mod error;
 mod json;
+mod listener;
 mod metrics;
 pub mod routes;
 mod snapshot;

@@ -164,7 +164,8 @@ pub fn router(state: AppState, max_body_bytes: usize, request_timeout: Duration)
 }
 
 /// Error responses made outside our handlers (timeouts, the router's own
-/// rejections) become problem+json too, so clients see one error shape.
+/// rejections such as a path that is not UTF-8) become problem+json too, so
+/// clients see one error shape; the rejection's own text is the detail.
 async fn problems_everywhere(request: Request, next: Next) -> Response {
     let response = next.run(request).await;
     let status = response.status();
@@ -173,11 +174,20 @@ async fn problems_everywhere(request: Request, next: Next) -> Response {
         .get(header::CONTENT_TYPE)
         .is_some_and(|v| v.as_bytes() == PROBLEM_JSON.as_bytes());
     if (status.is_client_error() || status.is_server_error()) && !is_problem {
-        let detail = match status {
-            StatusCode::REQUEST_TIMEOUT => "the request took too long".to_string(),
+        let text = axum::body::to_bytes(response.into_body(), REJECTION_TEXT_LIMIT)
+            .await
+            .ok()
+            .and_then(|bytes| String::from_utf8(bytes.to_vec()).ok())
+            .filter(|text| !text.trim().is_empty());
+        let detail = match (status, text) {
+            (StatusCode::REQUEST_TIMEOUT, _) => "the request took too long".to_string(),
+            (status, Some(text)) if status.is_client_error() => text,
             _ => status.canonical_reason().unwrap_or("error").to_string(),
         };
         return problem_for_status(status, detail);
     }
     response
 }
+
+/// Rejections by axum and tower-http are one short line of text.
+const REJECTION_TEXT_LIMIT: usize = 4096;
