@@ -26,6 +26,12 @@ info:
     **Limits**: bodies larger than `CBC_TRANSFER_MAX_BODY_BYTES` get 413; when
     the queue holds `CBC_TRANSFER_MAX_QUEUED_JOBS` jobs, or too many submissions
     are being validated at once, a submission gets 503 with `Retry-After`.
+    A job is costed when it is submitted (memory, work per training step and
+    per certificate pass, iterations, time limit) and refused with a 422
+    naming the limit when it exceeds one of the server's settings
+    (`CBC_TRANSFER_MAX_JOB_MEMORY_MIB`, `CBC_TRANSFER_MAX_STEP_WORK`,
+    `CBC_TRANSFER_MAX_PASS_WORK`, `CBC_TRANSFER_MAX_ITERATIONS`,
+    `CBC_TRANSFER_MAX_TIME_LIMIT_S`, `CBC_TRANSFER_MAX_CELLS`).
     Requests other than event streams time out with 408 after
     `CBC_TRANSFER_REQUEST_TIMEOUT_S`. Every response carries `x-request-id`
     (the client's, if it sent one).
@@ -524,23 +530,42 @@ components:
           properties:
             hidden:
               type: array
-              items: { type: integer, minimum: 1 }
+              minItems: 1
+              maxItems: 64
+              items: { type: integer, minimum: 1, maximum: 4096 }
               default: [64, 64]
-              description: Widths of the hidden ReLU layers.
+              description: |
+                Widths of the hidden ReLU layers. The network's cost must fit
+                the server's limits: about 320 bytes per weight plus one
+                mini-batch's activations within `CBC_TRANSFER_MAX_JOB_MEMORY_MIB`
+                (default 2048), `3 × weights × batch_size` multiply-adds per
+                training step within `CBC_TRANSFER_MAX_STEP_WORK` (default 1e10),
+                and ε cells × weights within `CBC_TRANSFER_MAX_PASS_WORK`
+                (default 1e13); otherwise 422.
         training:
           type: object
           additionalProperties: false
           properties:
-            max_iterations: { type: integer, minimum: 1, default: 20000 }
+            max_iterations:
+              type: integer
+              minimum: 1
+              maximum: 10000000
+              default: 20000
+              description: At most `CBC_TRANSFER_MAX_ITERATIONS` (default 10 000 000).
             learning_rate: { type: number, exclusiveMinimum: 0, default: 0.001 }
-            batch_size: { type: integer, minimum: 1, default: 1024 }
+            batch_size: { type: integer, minimum: 1, maximum: 1048576, default: 1024 }
             seed: { type: integer, minimum: 0, default: 0 }
             check_every:
               type: integer
               minimum: 1
               default: 500
               description: Iterations between certificate checks (and checkpoints).
-            time_limit_s: { type: number, exclusiveMinimum: 0, default: 600 }
+            time_limit_s:
+              type: number
+              exclusiveMinimum: 0
+              maximum: 86400
+              default: 600
+              description: At most `CBC_TRANSFER_MAX_TIME_LIMIT_S` (default 86 400).
         certification:
           type: object
           additionalProperties: false

@@ -1051,3 +1051,59 @@ fn openapi_defaults_match_the_engine() {
     }
 }
 
+/// Documents that used to be accepted and then took the machine down (RSS
+/// of 4–8 GiB, no answer to cancel) or never ended by themselves.
+#[tokio::test]
+async fn jobs_beyond_the_resource_limits_are_refused_up_front() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), |_| {}).await;
+    let with = |edit: &dyn Fn(&mut Value)| {
+        let mut doc = example("dc-motor");
+        edit(&mut doc);
+        doc
+    };
+    let cases: Vec<(Value, Vec<(&str, &str)>)> = vec![
+        (
+            with(&|d| d["network"] = json!({"hidden": [4096, 4096, 4096, 4096]})),
+            vec![
+                ("/network/hidden", "max_job_memory"),
+                ("/network/hidden", "max_step_work"),
+            ],
+        ),
+        (
+            with(&|d| d["training"] = json!({"batch_size": 1_048_576})),
+            vec![("/training/batch_size", "max_step_work")],
+        ),
+        (
+            with(&|d| d["network"] = json!({"hidden": vec![4096; 16]})),
+            vec![("/network/hidden", "max_job_memory")],
+        ),
+        (
+            with(&|d| d["network"] = json!({"hidden": vec![1; 200_000]})),
+            vec![("/network/hidden", "1..=64 hidden layers")],
+        ),
+        (
+            with(&|d| d["training"] = json!({"max_iterations": u64::MAX, "time_limit_s": 1e308})),
+            vec![
+                ("/training/max_iterations", "max_iterations of 10000000"),
+                ("/training/time_limit_s", "max_time_limit_s of 86400"),
+            ],
+        ),
+    ];
+    for (doc, expected) in cases {
+        let body = assert_problem(app.post_json("/v1/jobs", &doc).await, 422).await;
+        for (path, words) in expected {
+            assert!(
+                body["problems"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .any(|p| p["path"] == path && p["message"].as_str().unwrap().contains(words)),
+                "{path} {words:?}: {body}"
+            );
+        }
+    }
+    let list: Value = app.get("/v1/jobs").await.json().await.unwrap();
+    assert_eq!(list["items"], json!([]));
+    app.stop().await;
+}

@@ -38,18 +38,149 @@ pub fn summarize(problems: &[Problem]) -> String {
     )
 }
 
-/// Resource limits a caller imposes on jobs.
+/// Resource limits a caller imposes on jobs, checked against the cost model
+/// of [`Cost`] before a job is accepted.
 #[derive(Debug, Clone)]
 pub struct Limits {
     /// Largest number of grid cells (of the ε grid and of the source-check grid).
     pub max_cells: u64,
+    /// Memory one job may need, by [`Cost::memory_bytes`].
+    pub max_job_memory_bytes: u64,
+    /// Multiply-adds of one training step ([`Cost::step_work`]). Cancel and
+    /// shutdown are polled between steps, so this bounds how long they wait.
+    pub max_step_work: u64,
+    /// Cell·weights of one certificate pass ([`Cost::pass_work`]).
+    pub max_pass_work: u64,
+    pub max_iterations: u64,
+    pub max_time_limit_s: f64,
 }
 
 impl Default for Limits {
     fn default() -> Self {
         Limits {
             max_cells: 2_000_000_000,
+            max_job_memory_bytes: 2 << 30,
+            // ~0.1 s of the two cores this was measured on (1.7e11 flop/s).
+            max_step_work: 10_000_000_000,
+            // ~100 s for the pass over every cell centre at the measured
+            // 1e11 cell·weights per second.
+            max_pass_work: 10_000_000_000_000,
+            max_iterations: 10_000_000,
+            max_time_limit_s: 86_400.0,
         }
+    }
+}
+
+/// More hidden layers than this are refused outright: the cost of a layer
+/// is not only its weights (per-layer buffers, per-layer passes).
+pub const MAX_HIDDEN_LAYERS: usize = 64;
+
+/// Bytes per network weight over a job's life: the f32 weights, three
+/// gradient buffers, Adam's two moments, the best network, a checkpoint
+/// cloned twice and written as JSON text (four arrays, up to ~15 characters
+/// per number, held by the engine, the worker and SQLite), and the f64
+/// export with its JSON. Measured peaks stay below it.
+const BYTES_PER_WEIGHT: f64 = 320.0;
+/// Grid chunks, expression tapes, certificate documents: independent of the
+/// network.
+const BASE_BYTES: f64 = 64.0 * 1024.0 * 1024.0;
+
+/// What a job costs by the model [`Limits`] bounds. Floating point, so that
+/// absurd documents cannot overflow the arithmetic.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Cost {
+    /// Weights and biases of the trained network.
+    pub weights: f64,
+    /// Bytes for the weights' copies and one mini-batch's activations.
+    pub memory_bytes: f64,
+    /// Multiply-adds of one training step (forward and backward).
+    pub step_work: f64,
+    /// ε cells times weights: one evaluation of the network per cell centre.
+    pub pass_work: f64,
+    /// Share of `memory_bytes` that the batch's activations take.
+    activation_share: f64,
+}
+
+impl Cost {
+    pub fn of(n: usize, m: usize, hidden: &[usize], batch: usize, cells: f64) -> Cost {
+        let dims: Vec<f64> = std::iter::once(n)
+            .chain(hidden.iter().copied())
+            .chain(std::iter::once(m))
+            .map(|d| d as f64)
+            .collect();
+        let weights: f64 = dims.windows(2).map(|w| w[0] * w[1] + w[1]).sum();
+        let widest = dims.iter().copied().fold(0.0, f64::max);
+        let (n, m, batch) = (n as f64, m as f64, batch as f64);
+        // Per batch element: pre-activations and activations of every layer,
+        // the backward pass's two widest buffers, the inputs, targets,
+        // outputs and Jacobian columns of the loss; all f32.
+        let activations = 4.0
+            * batch
+            * (2.0 * dims.iter().sum::<f64>() + 2.0 * widest + 4.0 * n + 3.0 * m + n * m);
+        let memory_bytes = BASE_BYTES + BYTES_PER_WEIGHT * weights + activations;
+        Cost {
+            weights,
+            memory_bytes,
+            step_work: 3.0 * weights * batch,
+            pass_work: cells * weights,
+            activation_share: activations / memory_bytes,
+        }
+    }
+}
+
+fn mib(bytes: f64) -> String {
+    format!("{:.0} MiB", bytes / (1024.0 * 1024.0))
+}
+
+fn check_cost(c: &mut Collector, spec: &JobSpec, n: usize, m: usize, cells: f64, limits: &Limits) {
+    let hidden = &spec.network.hidden;
+    let batch = spec.training.batch_size;
+    let cost = Cost::of(n, m, hidden, batch, cells);
+    let network = format!(
+        "a network of {:.0} weights ({} hidden layers) with batch_size {batch}",
+        cost.weights,
+        hidden.len()
+    );
+    if cost.memory_bytes > limits.max_job_memory_bytes as f64 {
+        let path = if cost.activation_share > 0.5 {
+            "/training/batch_size"
+        } else {
+            "/network/hidden"
+        };
+        c.push(
+            path,
+            format!(
+                "{network} needs about {} of memory, more than the limit max_job_memory of {}",
+                mib(cost.memory_bytes),
+                mib(limits.max_job_memory_bytes as f64)
+            ),
+        );
+    }
+    if cost.step_work > limits.max_step_work as f64 {
+        let path = if batch > TrainingSpec::default().batch_size {
+            "/training/batch_size"
+        } else {
+            "/network/hidden"
+        };
+        c.push(
+            path,
+            format!(
+                "{network} takes {:.3e} multiply-adds per training step, more than the limit \
+                 max_step_work of {:.3e}",
+                cost.step_work, limits.max_step_work as f64
+            ),
+        );
+    }
+    if cost.pass_work > limits.max_pass_work as f64 {
+        c.push(
+            "/eps",
+            format!(
+                "{cells:.3e} cells for a network of {:.0} weights make {:.3e} cell·weights per \
+                 certificate pass, more than the limit max_pass_work of {:.3e}; use a larger \
+                 eps or a smaller network",
+                cost.weights, cost.pass_work, limits.max_pass_work as f64
+            ),
+        );
     }
 }
 
@@ -645,20 +776,36 @@ fn check_spec(spec: JobSpec, limits: &Limits, c: &mut Collector) -> Option<Job> 
             }
         }
     }
-    if spec.network.hidden.is_empty() || spec.network.hidden.iter().any(|h| *h == 0 || *h > 4096) {
+    let hidden = &spec.network.hidden;
+    let network_ok = !hidden.is_empty()
+        && hidden.len() <= MAX_HIDDEN_LAYERS
+        && hidden.iter().all(|h| (1..=4096).contains(h));
+    if !network_ok {
         c.push(
             "/network/hidden",
-            "needs at least one hidden layer, each of 1..=4096 neurons",
+            format!(
+                "needs 1..={MAX_HIDDEN_LAYERS} hidden layers, each of 1..=4096 neurons \
+                 (has {} layers)",
+                hidden.len()
+            ),
         );
     }
     let t = &spec.training;
     if t.max_iterations == 0 {
         c.push("/training/max_iterations", "must be at least 1");
+    } else if t.max_iterations > limits.max_iterations {
+        c.push(
+            "/training/max_iterations",
+            format!(
+                "is more than the limit max_iterations of {}",
+                limits.max_iterations
+            ),
+        );
     }
     if !(t.learning_rate.is_finite() && t.learning_rate > 0.0) {
         c.push("/training/learning_rate", "must be a finite number > 0");
     }
-    if t.batch_size == 0 || t.batch_size > 1 << 20 {
+    if !(1..=1 << 20).contains(&t.batch_size) {
         c.push("/training/batch_size", "must be in 1..=1048576");
     }
     if t.check_every == 0 {
@@ -666,6 +813,18 @@ fn check_spec(spec: JobSpec, limits: &Limits, c: &mut Collector) -> Option<Job> 
     }
     if !(t.time_limit_s.is_finite() && t.time_limit_s > 0.0) {
         c.push("/training/time_limit_s", "must be a finite number > 0");
+    } else if t.time_limit_s > limits.max_time_limit_s {
+        c.push(
+            "/training/time_limit_s",
+            format!(
+                "is more than the limit max_time_limit_s of {} s",
+                limits.max_time_limit_s
+            ),
+        );
+    }
+    let batch_ok = (1..=1 << 20).contains(&t.batch_size);
+    if network_ok && batch_ok && spec.eps.is_finite() && spec.eps > 0.0 && state_ok {
+        check_cost(c, &spec, n, m_target, grid_cells(&state, spec.eps), limits);
     }
     if spec.certification.max_depth > 12 {
         c.push("/certification/max_depth", "must be at most 12");

@@ -34,6 +34,24 @@ pub struct ServeArgs {
     /// Largest grid (cells) a job may ask for.
     #[arg(long, env = "CBC_TRANSFER_MAX_CELLS")]
     pub max_cells: Option<u64>,
+    /// Memory one job may need by the cost model (network weights and their
+    /// copies, one mini-batch's activations), in MiB. With several workers
+    /// the server may need this much per worker.
+    #[arg(long, env = "CBC_TRANSFER_MAX_JOB_MEMORY_MIB", default_value_t = Limits::default().max_job_memory_bytes >> 20)]
+    pub max_job_memory_mib: u64,
+    /// Multiply-adds of one training step (3 × weights × batch_size); a
+    /// cancel waits for at most one step.
+    #[arg(long, env = "CBC_TRANSFER_MAX_STEP_WORK", default_value_t = Limits::default().max_step_work)]
+    pub max_step_work: u64,
+    /// Cells × network weights of one certificate pass.
+    #[arg(long, env = "CBC_TRANSFER_MAX_PASS_WORK", default_value_t = Limits::default().max_pass_work)]
+    pub max_pass_work: u64,
+    /// Largest training.max_iterations a job may ask for.
+    #[arg(long, env = "CBC_TRANSFER_MAX_ITERATIONS", default_value_t = Limits::default().max_iterations)]
+    pub max_iterations: u64,
+    /// Largest training.time_limit_s a job may ask for, in seconds.
+    #[arg(long, env = "CBC_TRANSFER_MAX_TIME_LIMIT_S", default_value_t = Limits::default().max_time_limit_s)]
+    pub max_time_limit_s: f64,
     /// Largest request body, in bytes.
     #[arg(long, env = "CBC_TRANSFER_MAX_BODY_BYTES", default_value_t = 4 * 1024 * 1024)]
     pub max_body_bytes: usize,
@@ -90,9 +108,20 @@ impl ServeArgs {
         if let Some(threads) = self.threads {
             settings.threads = threads.max(1);
         }
-        if let Some(max_cells) = self.max_cells {
-            settings.limits = Limits { max_cells };
+        if !(self.max_time_limit_s.is_finite() && self.max_time_limit_s > 0.0) {
+            bail!(
+                "the largest time limit must be a positive number of seconds, not {}",
+                self.max_time_limit_s
+            );
         }
+        settings.limits = Limits {
+            max_cells: self.max_cells.unwrap_or(settings.limits.max_cells),
+            max_job_memory_bytes: self.max_job_memory_mib.saturating_mul(1 << 20),
+            max_step_work: self.max_step_work,
+            max_pass_work: self.max_pass_work,
+            max_iterations: self.max_iterations,
+            max_time_limit_s: self.max_time_limit_s,
+        };
         settings.max_body_bytes = self.max_body_bytes;
         settings.max_queued_jobs = self.max_queued_jobs;
         settings.api_token = token(
