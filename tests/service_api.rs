@@ -714,7 +714,8 @@ async fn graceful_shutdown_hands_running_jobs_back_and_they_resume() {
 }
 
 /// A crash leaves a job `running`; the next start resumes it from its
-/// checkpoint, and gives up after `max_attempts` crashes.
+/// checkpoint, and gives up on a job with `max_attempts` deaths counted
+/// against it.
 #[tokio::test]
 async fn orphaned_running_jobs_are_recovered_at_start() {
     let dir = tempfile::tempdir().unwrap();
@@ -739,7 +740,7 @@ async fn orphaned_running_jobs_are_recovered_at_start() {
     .execute(&pool)
     .await
     .unwrap();
-    sqlx::query("UPDATE jobs SET status = 'running', attempts = 3 WHERE id = ?1")
+    sqlx::query("UPDATE jobs SET status = 'running', attempts = 3, crashes = 3 WHERE id = ?1")
         .bind(&hopeless)
         .execute(&pool)
         .await

@@ -362,3 +362,105 @@ async fn a_killed_server_finishes_its_job_after_restart() {
     server.signal("TERM");
     assert!(server.wait().success());
 }
+
+async fn job_state(client: &reqwest::Client, base: &str, id: &str) -> Option<Value> {
+    let response = client
+        .get(format!("{base}/v1/jobs/{id}"))
+        .send()
+        .await
+        .ok()?;
+    response.json().await.ok()
+}
+
+/// Operators' kills used to count against the job: the third failed it
+/// ("the run stopped without a result 3 times"). A job that saved a
+/// checkpoint in each run it lost made progress, so it is resumed however
+/// often the server dies.
+#[tokio::test]
+async fn kills_of_a_job_that_makes_progress_never_fail_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("db.sqlite");
+    let client = reqwest::Client::new();
+    let mut server = start(&db, free_port());
+    let mut doc = example("drone");
+    // The paper's bound never certifies the drone, so it trains to the end
+    // of its budget, with a checkpoint every 300 iterations.
+    doc["certification"] = json!({ "method": "paper" });
+    doc["training"] = json!({ "check_every": 300, "max_iterations": 6000 });
+    let id = submit(&client, &server.base, &doc).await;
+    let mut reached = 0;
+    for kill in 0..4 {
+        let started = Instant::now();
+        loop {
+            let job = job_state(&client, &server.base, &id).await;
+            let iteration = job
+                .as_ref()
+                .and_then(|j| j["progress"]["iteration"].as_u64())
+                .unwrap_or(0);
+            if iteration >= reached + 600 {
+                reached = iteration;
+                break;
+            }
+            let status = job.as_ref().map(|j| j["status"].clone());
+            assert!(
+                !job.as_ref()
+                    .is_some_and(|j| is_terminal(j["status"].as_str().unwrap())),
+                "kill {kill}: the job ended early: {status:?} {job:?}"
+            );
+            assert!(started.elapsed() < Duration::from_secs(120), "{job:?}");
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        server.signal("KILL");
+        assert!(!server.wait().success());
+        server = start(&db, free_port());
+    }
+    let job = wait_for_job(
+        &client,
+        &server.base,
+        &id,
+        Duration::from_secs(300),
+        is_terminal,
+    )
+    .await;
+    assert_eq!(job["status"], "not_certified", "{job}");
+    assert_eq!(job["attempts"], 5, "{job}");
+    server.signal("TERM");
+    assert!(server.wait().success());
+}
+
+/// The other side of the rule: a job that brings the server down before it
+/// saves anything is failed after three such deaths instead of taking the
+/// service down for ever.
+#[tokio::test]
+async fn a_job_that_dies_before_any_checkpoint_fails_after_three_deaths() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("db.sqlite");
+    let client = reqwest::Client::new();
+    let mut server = start(&db, free_port());
+    // The pendulum's source check takes seconds; each kill lands inside it.
+    let id = submit(&client, &server.base, &example("pendulum")).await;
+    for _ in 0..3 {
+        let started = Instant::now();
+        loop {
+            let job = job_state(&client, &server.base, &id).await;
+            if job.as_ref().is_some_and(|j| {
+                j["status"] == "running" && j["progress"]["phase"] == "source_check"
+            }) {
+                break;
+            }
+            assert!(started.elapsed() < Duration::from_secs(60), "{job:?}");
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+        server.signal("KILL");
+        assert!(!server.wait().success());
+        server = start(&db, free_port());
+    }
+    let job = job_state(&client, &server.base, &id).await.unwrap();
+    assert_eq!(job["status"], "failed", "{job}");
+    assert!(
+        job["error"].as_str().unwrap().contains("giving up"),
+        "{job}"
+    );
+    server.signal("TERM");
+    assert!(server.wait().success());
+}

@@ -53,7 +53,8 @@ pub struct Settings {
     pub lease: Duration,
     /// Bound on every request except the event stream.
     pub request_timeout: Duration,
-    /// Claims of one job that may end without a result before it is failed.
+    /// Deaths of the server counted against one job before it is failed
+    /// (which count: [`crate::service::db::Database::recover_orphans`]).
     pub max_attempts: u32,
     /// The pipeline the workers run; tests substitute a scripted one.
     pub engine: Arc<dyn TransferEngine>,

@@ -338,7 +338,7 @@ impl Database {
     /// never take the same one.
     pub async fn claim_next(&self, lease: Duration) -> Result<Option<ClaimedJob>, sqlx::Error> {
         let sql = format!(
-            "UPDATE jobs SET status = 'running', attempts = attempts + 1,
+            "UPDATE jobs SET status = 'running', attempts = attempts + 1, run_checkpoints = 0,
                  lease_until_ms = ?1, updated_at = {NOW}
              WHERE seq = (SELECT seq FROM jobs WHERE status = 'queued' ORDER BY seq LIMIT 1)
              RETURNING id, spec, checkpoint, attempts, cancel_requested"
@@ -389,7 +389,8 @@ impl Database {
         checkpoint: Option<&str>,
     ) -> Result<(), sqlx::Error> {
         let sql = format!(
-            "UPDATE jobs SET progress = ?1, checkpoint = COALESCE(?2, checkpoint), updated_at = {NOW}
+            "UPDATE jobs SET progress = ?1, checkpoint = COALESCE(?2, checkpoint),
+                 run_checkpoints = run_checkpoints + (?2 IS NOT NULL), updated_at = {NOW}
              WHERE id = ?3 AND attempts = ?4 AND status = 'running'"
         );
         sqlx::query(sqlx::AssertSqlSafe(sql))
@@ -499,54 +500,46 @@ impl Database {
 
     /// At start-up, with the database lock held: every job still `running`
     /// belongs to a process that died. Resume it (its checkpoint is kept),
-    /// unless it has used up its attempts or was being cancelled.
+    /// unless it was being cancelled, or the death counts against it and it
+    /// has used up its attempts.
+    ///
+    /// A death counts against a job only when the job looks like its cause:
+    /// it was the only job running, and its run had saved no checkpoint. A
+    /// run that made progress is not what kills the server (resuming it only
+    /// gets further), and with several jobs running the culprit is unknown;
+    /// so operators' restarts and kills do not fail jobs, while a job that
+    /// brings the server down before it gets anywhere is failed after
+    /// `max_attempts` such deaths.
     pub async fn recover_orphans(&self, max_attempts: u32) -> Result<Recovered, sqlx::Error> {
-        self.take_back("status = 'running'", None, max_attempts)
-            .await
+        let mut tx: Transaction<'_, Sqlite> = self.writer.begin().await?;
+        let running: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE status = 'running'")
+            .fetch_one(&mut *tx)
+            .await?;
+        let strike = if running == 1 {
+            "run_checkpoints = 0"
+        } else {
+            "0"
+        };
+        let recovered =
+            take_back(&mut tx, "status = 'running'", strike, None, max_attempts).await?;
+        tx.commit().await?;
+        Ok(recovered)
     }
 
-    /// Take back running jobs whose lease expired (a worker that hung).
+    /// Take back running jobs whose lease expired: the process lives, but the
+    /// run stopped renewing its lease. It counts against the job like a
+    /// death, when the run had saved no checkpoint.
     pub async fn reap_expired(&self, max_attempts: u32) -> Result<Recovered, sqlx::Error> {
-        self.take_back(
+        let mut tx: Transaction<'_, Sqlite> = self.writer.begin().await?;
+        let recovered = take_back(
+            &mut tx,
             "status = 'running' AND lease_until_ms < ?2",
+            "run_checkpoints = 0",
             Some(now_ms()),
             max_attempts,
         )
-        .await
-    }
-
-    async fn take_back(
-        &self,
-        condition: &str,
-        now: Option<i64>,
-        max_attempts: u32,
-    ) -> Result<Recovered, sqlx::Error> {
-        let sql = format!(
-            "UPDATE jobs SET
-                 status = CASE WHEN cancel_requested = 1 THEN 'cancelled'
-                               WHEN attempts >= ?1 THEN 'failed'
-                               ELSE 'queued' END,
-                 error = CASE WHEN cancel_requested = 0 AND attempts >= ?1
-                              THEN 'the run stopped without a result ' || attempts ||
-                                   ' times (the server crashed or was killed); giving up'
-                              ELSE error END,
-                 lease_until_ms = NULL, updated_at = {NOW}
-             WHERE {condition}
-             RETURNING status"
-        );
-        let statuses: Vec<String> = sqlx::query_scalar(sqlx::AssertSqlSafe(sql))
-            .bind(max_attempts as i64)
-            .bind(now)
-            .fetch_all(&self.writer)
-            .await?;
-        let mut recovered = Recovered::default();
-        for status in statuses {
-            match status.as_str() {
-                "queued" => recovered.requeued += 1,
-                "failed" => recovered.failed += 1,
-                _ => recovered.cancelled += 1,
-            }
-        }
+        .await?;
+        tx.commit().await?;
         Ok(recovered)
     }
 
@@ -648,6 +641,46 @@ impl Database {
             .map(|r| Ok((r.try_get(0)?, r.try_get(1)?, r.try_get(2)?)))
             .collect()
     }
+}
+
+/// Requeue (or fail, or cancel) the running jobs matching `condition`;
+/// `strike` is the SQL condition under which this counts against a job.
+async fn take_back(
+    tx: &mut Transaction<'_, Sqlite>,
+    condition: &str,
+    strike: &str,
+    now: Option<i64>,
+    max_attempts: u32,
+) -> Result<Recovered, sqlx::Error> {
+    let crashes = format!("(crashes + CASE WHEN {strike} THEN 1 ELSE 0 END)");
+    let sql = format!(
+        "UPDATE jobs SET
+             status = CASE WHEN cancel_requested = 1 THEN 'cancelled'
+                           WHEN {crashes} >= ?1 THEN 'failed'
+                           ELSE 'queued' END,
+             error = CASE WHEN cancel_requested = 0 AND {crashes} >= ?1
+                          THEN 'the server died ' || {crashes} || ' times while this job ran \
+                                alone without saving a checkpoint; giving up'
+                          ELSE error END,
+             crashes = {crashes},
+             lease_until_ms = NULL, updated_at = {NOW}
+         WHERE {condition}
+         RETURNING status"
+    );
+    let statuses: Vec<String> = sqlx::query_scalar(sqlx::AssertSqlSafe(sql))
+        .bind(max_attempts as i64)
+        .bind(now)
+        .fetch_all(&mut **tx)
+        .await?;
+    let mut recovered = Recovered::default();
+    for status in statuses {
+        match status.as_str() {
+            "queued" => recovered.requeued += 1,
+            "failed" => recovered.failed += 1,
+            _ => recovered.cancelled += 1,
+        }
+    }
+    Ok(recovered)
 }
 
 #[derive(Debug, Clone, Copy)]
