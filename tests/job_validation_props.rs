@@ -1,0 +1,145 @@
+//! Job validation never panics, whatever JSON it is given, and refuses with
+//! located problems: arbitrary values, and valid examples with one value
+//! anywhere in them replaced by an arbitrary one.
+
+use std::path::Path;
+
+use cbc_transfer::engine::{Job, Limits};
+use proptest::prelude::*;
+use serde_json::Value;
+
+fn example(name: &str) -> Value {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("examples/{name}.json"));
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+/// Keys the validator knows, so that objects often look like job sections.
+const KEYS: &[&str] = &[
+    "name",
+    "state_set",
+    "initial_set",
+    "unsafe_set",
+    "source",
+    "target",
+    "barrier",
+    "eps",
+    "source_check",
+    "network",
+    "training",
+    "certification",
+    "lower",
+    "upper",
+    "boxes",
+    "outside",
+    "dynamics",
+    "expressions",
+    "params",
+    "linear",
+    "A",
+    "B",
+    "input_set",
+    "controller",
+    "gain",
+    "quadratic",
+    "P",
+    "r",
+    "eta",
+    "hidden",
+    "batch_size",
+    "max_iterations",
+    "time_limit_s",
+    "method",
+    "mlp",
+    "layers",
+];
+
+fn json_value() -> impl Strategy<Value = Value> {
+    let leaf = prop_oneof![
+        Just(Value::Null),
+        any::<bool>().prop_map(Value::from),
+        any::<i64>().prop_map(Value::from),
+        any::<u64>().prop_map(Value::from),
+        any::<f64>().prop_filter_map("JSON numbers are finite", |f| {
+            serde_json::Number::from_f64(f).map(Value::Number)
+        }),
+        prop_oneof![
+            Just(0.0),
+            Just(1e-300),
+            Just(1e300),
+            Just(-1.0),
+            Just(4096.0)
+        ]
+        .prop_map(Value::from),
+        "[a-z0-9_+*/()^ .-]{0,12}".prop_map(Value::from),
+    ];
+    leaf.prop_recursive(4, 48, 6, |inner| {
+        let key = prop_oneof![
+            prop::sample::select(KEYS).prop_map(str::to_string),
+            "[a-z_]{1,6}",
+        ];
+        prop_oneof![
+            prop::collection::vec(inner.clone(), 0..6).prop_map(Value::Array),
+            prop::collection::btree_map(key, inner, 0..6)
+                .prop_map(|m| Value::Object(m.into_iter().collect())),
+        ]
+    })
+}
+
+/// Every JSON pointer in `value`, the root included.
+fn pointers(value: &Value, at: String, out: &mut Vec<String>) {
+    match value {
+        Value::Object(map) => {
+            for (key, child) in map {
+                pointers(child, format!("{at}/{key}"), out);
+            }
+        }
+        Value::Array(items) => {
+            for (i, child) in items.iter().enumerate() {
+                pointers(child, format!("{at}/{i}"), out);
+            }
+        }
+        _ => {}
+    }
+    out.push(at);
+}
+
+fn assert_refused_properly(doc: &Value) -> Result<(), TestCaseError> {
+    if let Err(problems) = Job::from_json(doc, &Limits::default()) {
+        prop_assert!(!problems.is_empty(), "refused without a problem: {doc}");
+        for problem in &problems {
+            prop_assert!(
+                problem.path.is_empty() || problem.path.starts_with('/'),
+                "{problem:?}"
+            );
+            prop_assert!(!problem.message.is_empty(), "{problem:?}");
+        }
+    }
+    Ok(())
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(256))]
+
+    #[test]
+    fn arbitrary_json_is_refused_with_problems(doc in json_value()) {
+        prop_assert!(Job::from_json(&doc, &Limits::default()).is_err());
+        assert_refused_properly(&doc)?;
+    }
+
+    #[test]
+    fn one_arbitrary_value_in_a_valid_job_never_panics(
+        example_name in prop::sample::select(&["dc-motor", "pendulum", "drone"][..]),
+        at in any::<prop::sample::Index>(),
+        value in json_value(),
+    ) {
+        let mut doc = example(example_name);
+        let mut all = Vec::new();
+        pointers(&doc, String::new(), &mut all);
+        let pointer = at.get(&all).clone();
+        match doc.pointer_mut(&pointer) {
+            Some(slot) => *slot = value,
+            None => unreachable!("{pointer} was listed from the document"),
+        }
+        assert_refused_properly(&doc)?;
+    }
+}
