@@ -538,8 +538,8 @@ components:
                 Widths of the hidden ReLU layers. The network's cost must fit
                 the server's limits: about 320 bytes per weight plus one
                 mini-batch's activations within `CBC_TRANSFER_MAX_JOB_MEMORY_MIB`
-                (default 2048), `3 × weights × batch_size` multiply-adds per
-                training step within `CBC_TRANSFER_MAX_STEP_WORK` (default 1e10),
+                (default 2048), `(3 × weights + 20000) × batch_size` multiply-adds
+                per training step within `CBC_TRANSFER_MAX_STEP_WORK` (default 5e9),
                 and ε cells × weights within `CBC_TRANSFER_MAX_PASS_WORK`
                 (default 1e13); otherwise 422.
         training:

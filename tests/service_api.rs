@@ -1108,3 +1108,45 @@ async fn jobs_beyond_the_resource_limits_are_refused_up_front() {
     assert_eq!(list["items"], json!([]));
     app.stop().await;
 }
+
+/// The heaviest network the default limits allow, on the real engine: it is
+/// accepted, `/healthz` answers at once while it trains, and a cancel ends
+/// it promptly (a training step is bounded by `max_step_work`, and a
+/// cancelled run's checkpoint is not written).
+#[tokio::test]
+async fn the_heaviest_allowed_job_answers_health_and_cancel_promptly() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), |s| {
+        s.engine = std::sync::Arc::new(cbc_transfer::service::CbcEngine);
+        s.threads = 2;
+    })
+    .await;
+    let mut doc = example("dc-motor");
+    doc["network"] = json!({"hidden": [1200, 1200]});
+    doc["training"] = json!({"max_iterations": 100_000, "check_every": 100_000});
+    let id = app.submit(&doc).await;
+    app.wait_for(&id, |s| s == "running").await;
+    // Past the network's initialisation, into the training steps.
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    let mut latencies = Vec::new();
+    for _ in 0..20 {
+        let asked = std::time::Instant::now();
+        assert_eq!(app.get("/healthz").await.status(), 200);
+        latencies.push(asked.elapsed());
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    latencies.sort();
+    assert!(latencies[10] < Duration::from_millis(10), "{latencies:?}");
+
+    let asked = std::time::Instant::now();
+    let response = app
+        .post_json(&format!("/v1/jobs/{id}/cancel"), &json!({}))
+        .await;
+    assert_eq!(response.status(), 202);
+    let job = app.wait_for(&id, is_terminal).await;
+    let waited = asked.elapsed();
+    assert_eq!(job["status"], "cancelled", "{job}");
+    // About a second of work at most; the rest is slack for a shared machine.
+    assert!(waited < Duration::from_secs(3), "cancel took {waited:?}");
+    app.stop().await;
+}

@@ -60,8 +60,9 @@ impl Default for Limits {
         Limits {
             max_cells: 2_000_000_000,
             max_job_memory_bytes: 2 << 30,
-            // ~0.1 s of the two cores this was measured on (1.7e11 flop/s).
-            max_step_work: 10_000_000_000,
+            // ~0.2 s on the two shared cores this was measured on (2.2e10
+            // multiply-adds per second while other builds ran).
+            max_step_work: 5_000_000_000,
             // ~100 s for the pass over every cell centre at the measured
             // 1e11 cell·weights per second.
             max_pass_work: 10_000_000_000_000,
@@ -81,6 +82,11 @@ pub const MAX_HIDDEN_LAYERS: usize = 64;
 /// per number, held by the engine, the worker and SQLite), and the f64
 /// export with its JSON. Measured peaks stay below it.
 const BYTES_PER_WEIGHT: f64 = 320.0;
+/// Work of one batch element besides the network, in multiply-add
+/// equivalents: sampling a relevant cell, the source system and controller,
+/// the target's Jacobian in forward mode. Measured: a batch of 700 000 on the
+/// default network took ~1 s a step, ~0.4 s of it in the network.
+const SAMPLE_WORK: f64 = 20_000.0;
 /// Grid chunks, expression tapes, certificate documents: independent of the
 /// network.
 const BASE_BYTES: f64 = 64.0 * 1024.0 * 1024.0;
@@ -93,7 +99,8 @@ pub struct Cost {
     pub weights: f64,
     /// Bytes for the weights' copies and one mini-batch's activations.
     pub memory_bytes: f64,
-    /// Multiply-adds of one training step (forward and backward).
+    /// Multiply-adds of one training step: the network forward and backward,
+    /// and the loss of each batch element.
     pub step_work: f64,
     /// ε cells times weights: one evaluation of the network per cell centre.
     pub pass_work: f64,
@@ -121,7 +128,7 @@ impl Cost {
         Cost {
             weights,
             memory_bytes,
-            step_work: 3.0 * weights * batch,
+            step_work: (3.0 * weights + SAMPLE_WORK) * batch,
             pass_work: cells * weights,
             activation_share: activations / memory_bytes,
         }

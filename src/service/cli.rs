@@ -39,7 +39,7 @@ pub struct ServeArgs {
     /// the server may need this much per worker.
     #[arg(long, env = "CBC_TRANSFER_MAX_JOB_MEMORY_MIB", default_value_t = Limits::default().max_job_memory_bytes >> 20)]
     pub max_job_memory_mib: u64,
-    /// Multiply-adds of one training step (3 × weights × batch_size); a
+    /// Multiply-adds of one training step ((3 × weights + 20 000) × batch_size); a
     /// cancel waits for at most one step.
     #[arg(long, env = "CBC_TRANSFER_MAX_STEP_WORK", default_value_t = Limits::default().max_step_work)]
     pub max_step_work: u64,

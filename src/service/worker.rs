@@ -211,7 +211,8 @@ async fn run_claimed(ctx: &WorkerContext, claim: ClaimedJob, mut shutdown: watch
             event = events.recv() => match event {
                 Some(EngineEvent::Checkpoint(checkpoint)) => {
                     let progress = progress_rx.borrow().clone();
-                    save(ctx, &id, attempt, progress.as_ref(), Some(&checkpoint), &mut flushed, &mut last_iteration).await;
+                    let checkpoint = resumable(&cancel, stop).then_some(&*checkpoint);
+                    save(ctx, &id, attempt, progress.as_ref(), checkpoint, &mut flushed, &mut last_iteration).await;
                 }
                 Some(EngineEvent::Done(result)) => break result,
                 None => break Err(EngineError::Internal("the engine thread ended without a result".into())),
@@ -250,7 +251,7 @@ async fn run_claimed(ctx: &WorkerContext, claim: ClaimedJob, mut shutdown: watch
             &id,
             attempt,
             progress.as_ref(),
-            Some(&checkpoint),
+            resumable(&cancel, stop).then_some(&*checkpoint),
             &mut flushed,
             &mut last_iteration,
         )
@@ -303,6 +304,14 @@ async fn run_claimed(ctx: &WorkerContext, claim: ClaimedJob, mut shutdown: watch
             .await;
         }
     }
+}
+
+/// Whether a checkpoint may still be resumed from. The engine checkpoints
+/// whenever it stops early, since it cannot tell a shutdown (which resumes)
+/// from a cancel (which never does); writing a large network's checkpoint
+/// as JSON took longer than the cancel itself.
+fn resumable(cancel: &AtomicBool, stop: Option<StopReason>) -> bool {
+    !cancel.load(Ordering::Relaxed) || stop == Some(StopReason::Shutdown)
 }
 
 fn count_iterations(ctx: &WorkerContext, progress: &Progress, last_iteration: &mut u64) {
