@@ -91,6 +91,7 @@ paths:
           schema: { type: integer, minimum: 1, maximum: 100, default: 20 }
         - name: cursor
           in: query
+          description: The `next_cursor` of the previous page; empty or absent for the first.
           schema: { type: string }
         - name: status
           in: query
@@ -158,7 +159,9 @@ paths:
       description: |
         A `progress` event (data: a Job) whenever the job's view changes, and
         a final `end` event (data: the Job in its terminal status) after which
-        the stream closes. No request timeout applies.
+        the stream closes; if the job can no longer be read, an `error` event
+        (data: a Problem) ends it instead. The stream also ends, without an
+        `end` event, when the server shuts down. No request timeout applies.
       parameters: [{ $ref: "#/components/parameters/JobId" }]
       responses:
         "200":
@@ -167,7 +170,7 @@ paths:
             text/event-stream:
               schema:
                 type: string
-                description: "`event: progress|end` lines with `data:` a Job as JSON."
+                description: "`event: progress|end` lines with `data:` a Job as JSON, or `event: error` with a Problem."
               example: |
                 event: progress
                 data: {"id":"…","status":"running",…}
@@ -281,7 +284,8 @@ paths:
       operationId: putDeployment
       summary: Point a name at a certified controller (atomic swap).
       description: |
-        Only a certified controller can be deployed (409 otherwise). Control
+        Only an existing (404 otherwise), certified (409 otherwise) controller
+        can be deployed. Control
         queries through the name see either the old or the new controller,
         never a mix. `revision` counts the swaps. Needs the API token.
       parameters: [{ $ref: "#/components/parameters/DeploymentName" }]
@@ -303,6 +307,7 @@ paths:
             application/json:
               schema: { $ref: "#/components/schemas/Deployment" }
         "401": { $ref: "#/components/responses/Unauthorized" }
+        "404": { $ref: "#/components/responses/NotFound" }
         "409": { $ref: "#/components/responses/Conflict" }
         "413": { $ref: "#/components/responses/PayloadTooLarge" }
         "415": { $ref: "#/components/responses/UnsupportedMediaType" }
@@ -503,7 +508,7 @@ components:
       additionalProperties: false
       required: [name, state_set, initial_set, unsafe_set, source, target, barrier, eps]
       properties:
-        name: { type: string, minLength: 1 }
+        name: { type: string, minLength: 1, maxLength: 200 }
         state_set:
           $ref: "#/components/schemas/Box"
           description: The state set X.

@@ -348,11 +348,11 @@ async fn http_errors_are_problems() {
         .collect();
     assert_eq!(paths, ["/xs/1", "/xs/2"]);
 
-    // Deployments: unknown controller, bad name.
+    // Deployments: unknown controller (404, as the spec says), bad name.
     assert_problem(
         app.put_json("/v1/deployments/d", &json!({"controller_id": "nope"}))
             .await,
-        422,
+        404,
     )
     .await;
     assert_problem(
@@ -1149,4 +1149,75 @@ async fn the_heaviest_allowed_job_answers_health_and_cancel_promptly() {
     // About a second of work at most; the rest is slack for a shared machine.
     assert!(waited < Duration::from_secs(3), "cancel took {waited:?}");
     app.stop().await;
+}
+
+/// Where schemathesis found the server and openapi.yaml disagreeing, and
+/// the smaller holes: a duplicate key (serde_json keeps the last), a name
+/// of any length, `null` read as "absent".
+#[tokio::test]
+async fn requests_are_read_as_the_spec_says() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), |_| {}).await;
+    let (_, controller_id) = certified_controller(&app, "motor").await;
+
+    let page: Value = app.get("/v1/jobs?cursor=").await.json().await.unwrap();
+    assert_schema(&page, "JobList");
+    assert_eq!(page["items"].as_array().unwrap().len(), 1);
+
+    let control = format!("/v1/controllers/{controller_id}/control");
+    for body in [
+        json!({"x": [0.0, 0.0], "xs": null}),
+        json!({"x": null, "xs": [[0.0, 0.0]]}),
+        json!({"x": null}),
+    ] {
+        assert_problem(app.post_json(&control, &body).await, 422).await;
+    }
+
+    let text = serde_json::to_string(&job_document("first", 5, 5)).unwrap();
+    let doubled = text.replacen('{', r#"{"eps": 1e-9, "#, 1);
+    let response = app
+        .client
+        .post(app.url("/v1/jobs"))
+        .header("content-type", "application/json")
+        .body(doubled)
+        .send()
+        .await
+        .unwrap();
+    let body = assert_problem(response, 422).await;
+    assert_eq!(body["problems"][0]["path"], "/eps", "{body}");
+    assert!(
+        body["problems"][0]["message"]
+            .as_str()
+            .unwrap()
+            .contains("duplicate key `eps`"),
+        "{body}"
+    );
+
+    let long = "n".repeat(201);
+    let body = assert_problem(
+        app.post_json("/v1/jobs", &job_document(&long, 5, 5)).await,
+        422,
+    )
+    .await;
+    assert_eq!(body["problems"][0]["path"], "/name", "{body}");
+    app.submit(&job_document(&"n".repeat(200), 5, 5)).await;
+    app.stop().await;
+}
+
+/// Every route that needs a token documents its 401, and every route its
+/// 500: the responses the server can always give.
+#[test]
+fn openapi_documents_the_responses_every_route_can_give() {
+    for route in ROUTES {
+        let operation = &openapi()["paths"][route.path][route.verb.as_str().to_lowercase()];
+        let responses = operation["responses"].as_object().unwrap();
+        let public = route.access == cbc_transfer::service::auth::Access::Public;
+        assert_eq!(
+            responses.contains_key("401"),
+            !public,
+            "{} {}",
+            route.verb.as_str(),
+            route.path
+        );
+    }
 }

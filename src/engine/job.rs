@@ -72,6 +72,9 @@ impl Default for Limits {
     }
 }
 
+/// Longest job name, in characters.
+pub const MAX_NAME_CHARS: usize = 200;
+
 /// More hidden layers than this are refused outright: the cost of a layer
 /// is not only its weights (per-layer buffers, per-layer passes).
 pub const MAX_HIDDEN_LAYERS: usize = 64;
@@ -541,6 +544,12 @@ fn check_positive_definite(c: &mut Collector, path: &str, p: &[Vec<f64>], n: usi
 fn check_spec(spec: JobSpec, limits: &Limits, c: &mut Collector) -> Option<Job> {
     if spec.name.trim().is_empty() {
         c.push("/name", "must not be empty");
+    } else if spec.name.chars().count() > MAX_NAME_CHARS {
+        // The name is returned in every listing of jobs.
+        c.push(
+            "/name",
+            format!("must be at most {MAX_NAME_CHARS} characters"),
+        );
     }
     let state_checked = check_box(c, "/state_set", &spec.state_set, None);
     let n = spec.state_set.lower.len();

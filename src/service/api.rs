@@ -216,8 +216,10 @@ pub async fn list_jobs(
             "limit must be between 1 and {MAX_PAGE}"
         )));
     }
+    // An empty `cursor=` is what a client sends for "from the start".
     let before = params
         .cursor
+        .filter(|c| !c.is_empty())
         .map(|c| {
             c.parse::<i64>()
                 .map_err(|_| ServiceError::BadRequest(format!("invalid cursor {c:?}")))
@@ -306,7 +308,10 @@ pub async fn job_events(
                         match job_view(&state, &id).await {
                             Ok(view) => view,
                             Err(error) => {
-                                let event = Event::default().event("error").data(error.to_string());
+                                let event = Event::default()
+                                    .event("error")
+                                    .json_data(error.into_problem())
+                                    .expect("a problem body serialises");
                                 return Some((Ok(event), (state, id, None, last, true)));
                             }
                         }
@@ -437,11 +442,23 @@ async fn loaded_controller(
     Ok(controller)
 }
 
+/// Exactly one of `x` and `xs`; `null` is neither (the spec has no
+/// nullable fields), so it is refused rather than read as absent.
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ControlRequest {
+    #[serde(default, deserialize_with = "present")]
     x: Option<Vec<f64>>,
+    #[serde(default, deserialize_with = "present")]
     xs: Option<Vec<Vec<f64>>>,
+}
+
+fn present<'de, D, T>(deserializer: D) -> Result<Option<T>, D::Error>
+where
+    D: serde::Deserializer<'de>,
+    T: Deserialize<'de>,
+{
+    T::deserialize(deserializer).map(Some)
 }
 
 #[derive(Debug, Serialize)]
@@ -595,15 +612,7 @@ pub async fn put_deployment(
     ApiJson(request): ApiJson<DeploymentRequest>,
 ) -> Result<Response, ServiceError> {
     check_deployment_name(&name)?;
-    let controller = match loaded_controller(&state, &request.controller_id).await {
-        Err(ServiceError::NotFound { .. }) => {
-            return Err(ServiceError::invalid(
-                "/controller_id",
-                format!("controller {} does not exist", request.controller_id),
-            ));
-        }
-        other => other?,
-    };
+    let controller = loaded_controller(&state, &request.controller_id).await?;
     if !controller.certified {
         return Err(ServiceError::Conflict(format!(
             "controller {} is not certified; only certified controllers can be deployed",
