@@ -464,3 +464,48 @@ async fn a_job_that_dies_before_any_checkpoint_fails_after_three_deaths() {
     server.signal("TERM");
     assert!(server.wait().success());
 }
+
+/// Back-pressure used to be logged as an ERROR ("response failed"), and
+/// the text log carried colour codes into files.
+#[tokio::test]
+async fn back_pressure_is_no_error_and_a_log_file_has_no_colours() {
+    let dir = tempfile::tempdir().unwrap();
+    let log_path = dir.path().join("server.log");
+    let port = free_port();
+    let child = Command::new(BIN)
+        .arg("serve")
+        .env("CBC_TRANSFER_BIND", format!("127.0.0.1:{port}"))
+        .env("CBC_TRANSFER_DB", dir.path().join("db.sqlite"))
+        .env("CBC_TRANSFER_WORKERS", "0")
+        .env("CBC_TRANSFER_MAX_QUEUED_JOBS", "1")
+        .env("RUST_LOG", "info")
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(&log_path).unwrap())
+        .spawn()
+        .unwrap();
+    let server = Server {
+        child,
+        base: format!("http://127.0.0.1:{port}"),
+    };
+    let started = Instant::now();
+    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+        assert!(started.elapsed() < Duration::from_secs(30));
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let client = reqwest::Client::new();
+    let doc = example("dc-motor");
+    submit(&client, &server.base, &doc).await;
+    let response = client
+        .post(format!("{}/v1/jobs", server.base))
+        .json(&doc)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), 503);
+    server.signal("TERM");
+    assert!(server.wait().success());
+    let log = std::fs::read_to_string(&log_path).unwrap();
+    assert!(log.contains("refused with 503"), "{log}");
+    assert!(!log.contains("ERROR"), "{log}");
+    assert!(!log.contains('\u{1b}'), "{log:?}");
+}
