@@ -92,7 +92,7 @@ paths:
         - name: cursor
           in: query
           description: The `next_cursor` of the previous page; empty or absent for the first.
-          schema: { type: string }
+          schema: { type: string, pattern: "^[0-9]{0,18}$" }
         - name: status
           in: query
           schema: { $ref: "#/components/schemas/JobStatus" }
@@ -169,8 +169,14 @@ paths:
           content:
             text/event-stream:
               schema:
-                type: string
-                description: "`event: progress|end` lines with `data:` a Job as JSON, or `event: error` with a Problem."
+                description: One server-sent event.
+                type: object
+                required: [event, data]
+                properties:
+                  event: { type: string, enum: [progress, end, error] }
+                  data:
+                    type: string
+                    description: A Job as JSON (`progress`, `end`) or a Problem (`error`).
               example: |
                 event: progress
                 data: {"id":"…","status":"running",…}
