@@ -24,16 +24,23 @@ info:
     `title`, `status`, `detail`; a 422 also lists every `problems` entry with
     its JSON pointer `path`.
 
-    **Auth**: bearer tokens. When `CBC_TRANSFER_API_TOKEN` is set, every
-    state-changing request needs it. When `CBC_TRANSFER_CONTROL_TOKEN` is set,
-    it grants reads and control queries (the API token grants them too); with
-    only an API token set, reads need the API token. With no token at all the
-    server is open and may only listen on loopback (unless `--insecure-no-auth`).
-    `/healthz` and `/readyz` are always public.
+    **Auth**: bearer tokens. With no token configured the server is open and
+    may only listen on loopback (unless `--insecure-no-auth`). With any token
+    configured (`CBC_TRANSFER_API_TOKEN`, `CBC_TRANSFER_CONTROL_TOKEN`, or
+    their `…_FILE` forms, which read it from a file) every operation but
+    `/healthz` and `/readyz` needs one: the API token grants everything, the
+    control token the reads (`GET`) and the control queries only. Empty or
+    blank tokens stop the server at start-up.
 
     **Limits**: bodies larger than `CBC_TRANSFER_MAX_BODY_BYTES` get 413; when
     the queue holds `CBC_TRANSFER_MAX_QUEUED_JOBS` jobs, or too many submissions
     are being validated at once, a submission gets 503 with `Retry-After`.
+    A job is costed when it is submitted (memory, work per training step and
+    per certificate pass, iterations, time limit) and refused with a 422
+    naming the limit when it exceeds one of the server's settings
+    (`CBC_TRANSFER_MAX_JOB_MEMORY_MIB`, `CBC_TRANSFER_MAX_STEP_WORK`,
+    `CBC_TRANSFER_MAX_PASS_WORK`, `CBC_TRANSFER_MAX_ITERATIONS`,
+    `CBC_TRANSFER_MAX_TIME_LIMIT_S`, `CBC_TRANSFER_MAX_CELLS`).
     Requests other than event streams time out with 408 after
     `CBC_TRANSFER_REQUEST_TIMEOUT_S`. Every response carries `x-request-id`
     (the client's, if it sent one).
@@ -93,7 +100,8 @@ paths:
           schema: { type: integer, minimum: 1, maximum: 100, default: 20 }
         - name: cursor
           in: query
-          schema: { type: string }
+          description: The `next_cursor` of the previous page; empty or absent for the first.
+          schema: { type: string, pattern: "^[0-9]{0,18}$" }
         - name: status
           in: query
           schema: { $ref: "#/components/schemas/JobStatus" }
@@ -186,7 +194,9 @@ paths:
       description: |
         A `progress` event (data: a Job) whenever the job's view changes, and
         a final `end` event (data: the Job in its terminal status) after which
-        the stream closes. No request timeout applies.
+        the stream closes; if the job can no longer be read, an `error` event
+        (data: a Problem) ends it instead. The stream also ends, without an
+        `end` event, when the server shuts down. No request timeout applies.
       parameters: [{ $ref: "#/components/parameters/JobId" }]
       responses:
         "200":
@@ -194,8 +204,14 @@ paths:
           content:
             text/event-stream:
               schema:
-                type: string
-                description: "`event: progress|end` lines with `data:` a Job as JSON."
+                description: One server-sent event.
+                type: object
+                required: [event, data]
+                properties:
+                  event: { type: string, enum: [progress, end, error] }
+                  data:
+                    type: string
+                    description: A Job as JSON (`progress`, `end`) or a Problem (`error`).
               example: |
                 event: progress
                 data: {"id":"…","status":"running",…}
@@ -416,12 +432,13 @@ paths:
       operationId: putDeployment
       summary: Point a name at a certified controller (atomic swap).
       description: |
-        A `certified` controller can be deployed; a `not_certified` one never
-        (409). A controller `certified_under_assumptions` only with
-        `accept_assumptions: true` in the body: without it the answer is a 409
-        whose `assumptions` lists what the verdict rests on. Control queries
-        through the name see either the old or the new controller, never a
-        mix. `revision` counts the swaps. Needs the API token.
+        An existing (404 otherwise) controller can be deployed when it is
+        `certified`; a `not_certified` one never (409). A controller
+        `certified_under_assumptions` only with `accept_assumptions: true` in
+        the body: without it the answer is a 409 whose `assumptions` lists what
+        the verdict rests on. Control queries through the name see either the
+        old or the new controller, never a mix. `revision` counts the swaps.
+        Needs the API token.
       parameters: [{ $ref: "#/components/parameters/DeploymentName" }]
       requestBody:
         required: true
@@ -444,6 +461,7 @@ paths:
             application/json:
               schema: { $ref: "#/components/schemas/Deployment" }
         "401": { $ref: "#/components/responses/Unauthorized" }
+        "404": { $ref: "#/components/responses/NotFound" }
         "409": { $ref: "#/components/responses/DeployConflict" }
         "413": { $ref: "#/components/responses/PayloadTooLarge" }
         "415": { $ref: "#/components/responses/UnsupportedMediaType" }
@@ -694,7 +712,7 @@ components:
       additionalProperties: false
       required: [name, state_set, initial_set, unsafe_set, source, target, barrier, eps]
       properties:
-        name: { type: string, minLength: 1 }
+        name: { type: string, minLength: 1, maxLength: 200 }
         state_set:
           $ref: "#/components/schemas/Box"
           description: The state set X.
@@ -721,23 +739,42 @@ components:
           properties:
             hidden:
               type: array
-              items: { type: integer, minimum: 1 }
+              minItems: 1
+              maxItems: 64
+              items: { type: integer, minimum: 1, maximum: 4096 }
               default: [64, 64]
-              description: Widths of the hidden ReLU layers.
+              description: |
+                Widths of the hidden ReLU layers. The network's cost must fit
+                the server's limits: about 320 bytes per weight plus one
+                mini-batch's activations within `CBC_TRANSFER_MAX_JOB_MEMORY_MIB`
+                (default 2048), `(3 × weights + 20000) × batch_size` multiply-adds
+                per training step within `CBC_TRANSFER_MAX_STEP_WORK` (default 5e9),
+                and ε cells × weights within `CBC_TRANSFER_MAX_PASS_WORK`
+                (default 1e13); otherwise 422.
         training:
           type: object
           additionalProperties: false
           properties:
-            max_iterations: { type: integer, minimum: 1, default: 20000 }
+            max_iterations:
+              type: integer
+              minimum: 1
+              maximum: 10000000
+              default: 20000
+              description: At most `CBC_TRANSFER_MAX_ITERATIONS` (default 10 000 000).
             learning_rate: { type: number, exclusiveMinimum: 0, default: 0.001 }
-            batch_size: { type: integer, minimum: 1, default: 1024 }
+            batch_size: { type: integer, minimum: 1, maximum: 1048576, default: 1024 }
             seed: { type: integer, minimum: 0, default: 0 }
             check_every:
               type: integer
               minimum: 1
               default: 500
               description: Iterations between certificate checks (and checkpoints).
-            time_limit_s: { type: number, exclusiveMinimum: 0, default: 600 }
+            time_limit_s:
+              type: number
+              exclusiveMinimum: 0
+              maximum: 86400
+              default: 600
+              description: At most `CBC_TRANSFER_MAX_TIME_LIMIT_S` (default 86 400).
         certification:
           type: object
           additionalProperties: false

@@ -41,7 +41,7 @@ enum Command {
     /// Ask a deployment of a running service for the control input at a state.
     Control(cli::client::ControlArgs),
     /// Run the HTTP service (the default).
-    Serve(ServeArgs),
+    Serve(Box<ServeArgs>),
     /// GET /healthz; exit nonzero unless it answers 2xx.
     Healthcheck(HealthcheckArgs),
     /// Copy the live database with VACUUM INTO.
@@ -90,7 +90,7 @@ fn main() -> ExitCode {
         Some(Command::Status(a)) => cli::client::status(a),
         Some(Command::Deploy(a)) => cli::client::deploy(a),
         Some(Command::Control(a)) => cli::client::control(a),
-        Some(Command::Serve(a)) => exit(service::serve(a)),
+        Some(Command::Serve(a)) => exit(service::serve(*a)),
         Some(Command::Healthcheck(a)) => exit(service::healthcheck(a)),
         Some(Command::Backup(a)) => exit(service::backup(a)),
         None => exit(service::serve(

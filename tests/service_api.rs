@@ -762,11 +762,11 @@ async fn http_errors_are_problems() {
         .collect();
     assert_eq!(paths, ["/xs/1", "/xs/2"]);
 
-    // Deployments: unknown controller, bad name.
+    // Deployments: unknown controller (404, as the spec says), bad name.
     assert_problem(
         app.put_json("/v1/deployments/d", &json!({"controller_id": "nope"}))
             .await,
-        422,
+        404,
     )
     .await;
     assert_problem(
@@ -782,6 +782,96 @@ async fn http_errors_are_problems() {
     assert_problem(app.get("/v1/jobs?limit=0").await, 400).await;
     assert_problem(app.get("/v1/jobs?cursor=abc").await, 400).await;
     assert_problem(app.get("/v1/jobs?status=done").await, 400).await;
+    app.stop().await;
+}
+
+/// Send raw bytes and read the answer until the server closes. The write runs
+/// beside the read: the server may answer, and stop reading, before a huge
+/// request is all sent. Returns the status, the lower-cased head and the body.
+async fn raw_exchange(app: &TestApp, request: Vec<u8>) -> (u16, String, Vec<u8>) {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let stream = tokio::net::TcpStream::connect(app.addr).await.unwrap();
+    let (mut read, mut write) = stream.into_split();
+    let writer = tokio::spawn(async move {
+        let _ = write.write_all(&request).await;
+        write
+    });
+    let mut answer = Vec::new();
+    let mut chunk = vec![0u8; 64 * 1024];
+    loop {
+        match tokio::time::timeout(Duration::from_secs(30), read.read(&mut chunk)).await {
+            Ok(Ok(0)) | Ok(Err(_)) => break,
+            Ok(Ok(n)) => answer.extend_from_slice(&chunk[..n]),
+            Err(_) => panic!("no end of the answer: {}", String::from_utf8_lossy(&answer)),
+        }
+    }
+    drop(writer.await);
+    let end = answer
+        .windows(4)
+        .position(|w| w == b"\r\n\r\n")
+        .unwrap_or_else(|| panic!("no HTTP answer: {:?}", String::from_utf8_lossy(&answer)));
+    let head = String::from_utf8_lossy(&answer[..end]).to_ascii_lowercase();
+    let status = head[9..12].parse().unwrap();
+    (status, head, answer[end + 4..].to_vec())
+}
+
+/// problem+json with this status and a detail that says more than the
+/// status line; returns the detail.
+fn raw_problem(answer: &(u16, String, Vec<u8>), status: u16) -> String {
+    let (got, head, body) = answer;
+    assert_eq!(*got, status, "{head}");
+    assert!(
+        head.contains("\r\ncontent-type: application/problem+json"),
+        "{head}"
+    );
+    let body: Value = serde_json::from_slice(body).expect("a JSON body");
+    assert_schema(&body, "Problem");
+    assert_eq!(body["status"], status);
+    let detail = body["detail"].as_str().unwrap().to_string();
+    assert_ne!(detail, body["title"].as_str().unwrap(), "{body}");
+    detail
+}
+
+/// These used to be answered by hyper or axum with an empty body, or with
+/// a detail that was only the status line.
+#[tokio::test]
+async fn errors_before_any_handler_are_problems_too() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), |_| {}).await;
+
+    let mut huge = b"GET /healthz HTTP/1.1\r\nhost: x\r\nx-big: ".to_vec();
+    huge.extend(std::iter::repeat_n(b'a', 1 << 20));
+    huge.extend_from_slice(b"\r\n\r\n");
+    let detail = raw_problem(&raw_exchange(&app, huge).await, 431);
+    assert!(detail.contains("too large"), "{detail}");
+
+    let mut many = b"GET /healthz HTTP/1.1\r\nhost: x\r\n".to_vec();
+    for i in 0..150 {
+        many.extend_from_slice(format!("x-h{i}: v\r\n").as_bytes());
+    }
+    many.extend_from_slice(b"\r\n");
+    raw_problem(&raw_exchange(&app, many).await, 431);
+
+    for length in ["-1", "1, 2", "lots"] {
+        let request = format!(
+            "POST /v1/jobs HTTP/1.1\r\nhost: x\r\ncontent-type: application/json\r\n\
+             content-length: {length}\r\n\r\n{{}}"
+        );
+        let detail = raw_problem(&raw_exchange(&app, request.into_bytes()).await, 400);
+        assert!(detail.contains("content-length"), "{detail}");
+    }
+    let detail = raw_problem(
+        &raw_exchange(&app, b"GET /healthz HTTP/9.9\r\nhost: x\r\n\r\n".to_vec()).await,
+        400,
+    );
+    assert!(detail.contains("HTTP/1.1"), "{detail}");
+
+    let request = b"GET /v1/jobs/%ff%fe HTTP/1.1\r\nhost: x\r\nconnection: close\r\n\r\n";
+    let detail = raw_problem(&raw_exchange(&app, request.to_vec()).await, 400);
+    assert!(detail.contains("UTF-8"), "{detail}");
+
+    // The server still answers normally afterwards.
+    assert_eq!(app.get("/healthz").await.status(), 200);
     app.stop().await;
 }
 
@@ -1038,7 +1128,8 @@ async fn graceful_shutdown_hands_running_jobs_back_and_they_resume() {
 }
 
 /// A crash leaves a job `running`; the next start resumes it from its
-/// checkpoint, and gives up after `max_attempts` crashes.
+/// checkpoint, and gives up on a job with `max_attempts` deaths counted
+/// against it.
 #[tokio::test]
 async fn orphaned_running_jobs_are_recovered_at_start() {
     let dir = tempfile::tempdir().unwrap();
@@ -1063,7 +1154,7 @@ async fn orphaned_running_jobs_are_recovered_at_start() {
     .execute(&pool)
     .await
     .unwrap();
-    sqlx::query("UPDATE jobs SET status = 'running', attempts = 3 WHERE id = ?1")
+    sqlx::query("UPDATE jobs SET status = 'running', attempts = 3, crashes = 3 WHERE id = ?1")
         .bind(&hopeless)
         .execute(&pool)
         .await
@@ -1157,6 +1248,94 @@ async fn bearer_tokens_guard_writes_and_reads() {
     assert_eq!(app.get("/healthz").await.status(), 200);
     assert_eq!(app.get("/readyz").await.status(), 200);
     app.stop().await;
+}
+
+/// A control token alone used to leave submissions, cancels and deployments
+/// open to anyone while reads needed the token.
+#[tokio::test]
+async fn a_control_token_alone_leaves_no_route_open() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), |s| {
+        s.control_token = Some(Secret::new("control-secret"));
+    })
+    .await;
+    let doc = job_document("unguarded?", 5, 5);
+    for token in [None, Some("control-secret"), Some("wrong")] {
+        let with = |request: reqwest::RequestBuilder| match token {
+            Some(t) => request.bearer_auth(t),
+            None => request,
+        };
+        let response = with(app.client.post(app.url("/v1/jobs")).json(&doc))
+            .send()
+            .await
+            .unwrap();
+        assert_problem(response, 401).await;
+        let response = with(
+            app.client
+                .post(app.url("/v1/jobs/some-job/cancel"))
+                .json(&json!({})),
+        )
+        .send()
+        .await
+        .unwrap();
+        assert_problem(response, 401).await;
+        let response = with(
+            app.client
+                .put(app.url("/v1/deployments/d"))
+                .json(&json!({"controller_id": "c"})),
+        )
+        .send()
+        .await
+        .unwrap();
+        assert_problem(response, 401).await;
+    }
+    assert_problem(app.get("/v1/jobs").await, 401).await;
+    let response = app
+        .client
+        .get(app.url("/v1/jobs"))
+        .bearer_auth("control-secret")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), 200);
+    assert_eq!(app.get("/healthz").await.status(), 200);
+    app.stop().await;
+}
+
+/// A blank token used to count as a token (and allow a public address), an
+/// empty one as no token at all.
+#[tokio::test]
+async fn blank_tokens_are_refused_at_start() {
+    let dir = tempfile::tempdir().unwrap();
+    for (blank, public) in [
+        ("", false),
+        (" ", true),
+        ("\t\n", false),
+        (" padded ", true),
+    ] {
+        for control in [false, true] {
+            let mut settings = settings_in(dir.path());
+            if public {
+                settings.bind = "0.0.0.0:0".parse().unwrap();
+            }
+            if control {
+                settings.control_token = Some(Secret::new(blank));
+            } else {
+                settings.api_token = Some(Secret::new(blank));
+            }
+            let error = cbc_transfer::service::Application::build(settings)
+                .await
+                .err()
+                .unwrap_or_else(|| panic!("the token {blank:?} was accepted"));
+            let name = if control { "CONTROL" } else { "API" };
+            assert!(
+                error
+                    .to_string()
+                    .contains(&format!("CBC_TRANSFER_{name}_TOKEN")),
+                "{error}"
+            );
+        }
+    }
 }
 
 #[tokio::test]
@@ -1465,4 +1644,174 @@ async fn a_database_of_the_first_schema_keeps_its_data_when_migrated() {
     }
     pool.close().await;
     app.stop().await;
+}
+
+/// Documents that used to be accepted and then took the machine down (RSS
+/// of 4–8 GiB, no answer to cancel) or never ended by themselves.
+#[tokio::test]
+async fn jobs_beyond_the_resource_limits_are_refused_up_front() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), |_| {}).await;
+    let with = |edit: &dyn Fn(&mut Value)| {
+        let mut doc = example("dc-motor");
+        edit(&mut doc);
+        doc
+    };
+    let cases: Vec<(Value, Vec<(&str, &str)>)> = vec![
+        (
+            with(&|d| d["network"] = json!({"hidden": [4096, 4096, 4096, 4096]})),
+            vec![
+                ("/network/hidden", "max_job_memory"),
+                ("/network/hidden", "max_step_work"),
+            ],
+        ),
+        (
+            with(&|d| d["training"] = json!({"batch_size": 1_048_576})),
+            vec![("/training/batch_size", "max_step_work")],
+        ),
+        (
+            with(&|d| d["network"] = json!({"hidden": vec![4096; 16]})),
+            vec![("/network/hidden", "max_job_memory")],
+        ),
+        (
+            with(&|d| d["network"] = json!({"hidden": vec![1; 200_000]})),
+            vec![("/network/hidden", "1..=64 hidden layers")],
+        ),
+        (
+            with(&|d| d["training"] = json!({"max_iterations": u64::MAX, "time_limit_s": 1e308})),
+            vec![
+                ("/training/max_iterations", "max_iterations of 10000000"),
+                ("/training/time_limit_s", "max_time_limit_s of 86400"),
+            ],
+        ),
+    ];
+    for (doc, expected) in cases {
+        let body = assert_problem(app.post_json("/v1/jobs", &doc).await, 422).await;
+        for (path, words) in expected {
+            assert!(
+                body["problems"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .any(|p| p["path"] == path && p["message"].as_str().unwrap().contains(words)),
+                "{path} {words:?}: {body}"
+            );
+        }
+    }
+    let list: Value = app.get("/v1/jobs").await.json().await.unwrap();
+    assert_eq!(list["items"], json!([]));
+    app.stop().await;
+}
+
+/// The heaviest network the default limits allow, on the real engine: it is
+/// accepted, `/healthz` answers at once while it trains, and a cancel ends
+/// it promptly (a training step is bounded by `max_step_work`, and a
+/// cancelled run's checkpoint is not written).
+#[tokio::test]
+async fn the_heaviest_allowed_job_answers_health_and_cancel_promptly() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), |s| {
+        s.engine = std::sync::Arc::new(cbc_transfer::service::CbcEngine);
+        s.threads = 2;
+    })
+    .await;
+    let mut doc = example("dc-motor");
+    doc["network"] = json!({"hidden": [1200, 1200]});
+    doc["training"] = json!({"max_iterations": 100_000, "check_every": 100_000});
+    let id = app.submit(&doc).await;
+    app.wait_for(&id, |s| s == "running").await;
+    // Past the network's initialisation, into the training steps.
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    let mut latencies = Vec::new();
+    for _ in 0..20 {
+        let asked = std::time::Instant::now();
+        assert_eq!(app.get("/healthz").await.status(), 200);
+        latencies.push(asked.elapsed());
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    latencies.sort();
+    assert!(latencies[10] < Duration::from_millis(10), "{latencies:?}");
+
+    let asked = std::time::Instant::now();
+    let response = app
+        .post_json(&format!("/v1/jobs/{id}/cancel"), &json!({}))
+        .await;
+    assert_eq!(response.status(), 202);
+    let job = app.wait_for(&id, is_terminal).await;
+    let waited = asked.elapsed();
+    assert_eq!(job["status"], "cancelled", "{job}");
+    // About a second of work at most; the rest is slack for a shared machine.
+    assert!(waited < Duration::from_secs(3), "cancel took {waited:?}");
+    app.stop().await;
+}
+
+/// Where schemathesis found the server and openapi.yaml disagreeing, and
+/// the smaller holes: a duplicate key (serde_json keeps the last), a name
+/// of any length, `null` read as "absent".
+#[tokio::test]
+async fn requests_are_read_as_the_spec_says() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), |_| {}).await;
+    let (_, controller_id) = certified_controller(&app, "motor").await;
+
+    let page: Value = app.get("/v1/jobs?cursor=").await.json().await.unwrap();
+    assert_schema(&page, "JobList");
+    assert_eq!(page["items"].as_array().unwrap().len(), 1);
+
+    let control = format!("/v1/controllers/{controller_id}/control");
+    for body in [
+        json!({"x": [0.0, 0.0], "xs": null}),
+        json!({"x": null, "xs": [[0.0, 0.0]]}),
+        json!({"x": null}),
+    ] {
+        assert_problem(app.post_json(&control, &body).await, 422).await;
+    }
+
+    let text = serde_json::to_string(&job_document("first", 5, 5)).unwrap();
+    let doubled = text.replacen('{', r#"{"eps": 1e-9, "#, 1);
+    let response = app
+        .client
+        .post(app.url("/v1/jobs"))
+        .header("content-type", "application/json")
+        .body(doubled)
+        .send()
+        .await
+        .unwrap();
+    let body = assert_problem(response, 422).await;
+    assert_eq!(body["problems"][0]["path"], "/eps", "{body}");
+    assert!(
+        body["problems"][0]["message"]
+            .as_str()
+            .unwrap()
+            .contains("duplicate key `eps`"),
+        "{body}"
+    );
+
+    let long = "n".repeat(201);
+    let body = assert_problem(
+        app.post_json("/v1/jobs", &job_document(&long, 5, 5)).await,
+        422,
+    )
+    .await;
+    assert_eq!(body["problems"][0]["path"], "/name", "{body}");
+    app.submit(&job_document(&"n".repeat(200), 5, 5)).await;
+    app.stop().await;
+}
+
+/// Every route that needs a token documents its 401, and every route its
+/// 500: the responses the server can always give.
+#[test]
+fn openapi_documents_the_responses_every_route_can_give() {
+    for route in ROUTES {
+        let operation = &openapi()["paths"][route.path][route.verb.as_str().to_lowercase()];
+        let responses = operation["responses"].as_object().unwrap();
+        let public = route.access == cbc_transfer::service::auth::Access::Public;
+        assert_eq!(
+            responses.contains_key("401"),
+            !public,
+            "{} {}",
+            route.verb.as_str(),
+            route.path
+        );
+    }
 }

@@ -27,8 +27,13 @@ struct Server {
 }
 
 fn start(db: &Path, port: u16) -> Server {
+    start_with(db, port, &[])
+}
+
+fn start_with(db: &Path, port: u16, envs: &[(&str, &str)]) -> Server {
     let child = Command::new(BIN)
         .arg("serve")
+        .envs(envs.iter().copied())
         .env("CBC_TRANSFER_BIND", format!("127.0.0.1:{port}"))
         .env("CBC_TRANSFER_DB", db)
         .env("CBC_TRANSFER_THREADS", "2")
@@ -48,6 +53,17 @@ fn start(db: &Path, port: u16) -> Server {
         std::thread::sleep(Duration::from_millis(50));
     }
     Server { child, base }
+}
+
+/// A failing test must not leave its server running (it would hold the
+/// test harness's output open).
+impl Drop for Server {
+    fn drop(&mut self) {
+        if matches!(self.child.try_wait(), Ok(None)) {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
 }
 
 impl Server {
@@ -113,6 +129,119 @@ fn refuses_a_public_address_without_a_token() {
     assert!(!output.status.success());
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(stderr.contains("refusing to listen"), "{stderr}");
+}
+
+/// `serve` with these settings must exit with an error at once; returns its
+/// stderr. A server that starts instead is killed and the test fails.
+fn refused_to_start(envs: &[(&str, &str)]) -> String {
+    let dir = tempfile::tempdir().unwrap();
+    let mut child = Command::new(BIN)
+        .arg("serve")
+        .env("CBC_TRANSFER_BIND", format!("127.0.0.1:{}", free_port()))
+        .env("CBC_TRANSFER_DB", dir.path().join("db.sqlite"))
+        .envs(envs.iter().copied())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("the binary starts");
+    let started = Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        if started.elapsed() > Duration::from_secs(20) {
+            let _ = child.kill();
+            panic!("the server started with {envs:?}");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let output = child.wait_with_output().unwrap();
+    assert!(!output.status.success());
+    String::from_utf8_lossy(&output.stderr).into_owned()
+}
+
+#[test]
+fn blank_or_doubly_given_tokens_stop_the_start() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("token");
+    std::fs::write(&file, "from-a-file\n").unwrap();
+    let file = file.to_str().unwrap();
+    let blank_file = dir.path().join("blank");
+    std::fs::write(&blank_file, "\n").unwrap();
+    let blank_file = blank_file.to_str().unwrap();
+    for (envs, expected) in [
+        (
+            vec![("CBC_TRANSFER_API_TOKEN", "")],
+            "CBC_TRANSFER_API_TOKEN is set but empty",
+        ),
+        (
+            vec![("CBC_TRANSFER_API_TOKEN", "  ")],
+            "CBC_TRANSFER_API_TOKEN is set but empty",
+        ),
+        (
+            vec![("CBC_TRANSFER_CONTROL_TOKEN", "")],
+            "CBC_TRANSFER_CONTROL_TOKEN is set but empty",
+        ),
+        (
+            vec![("CBC_TRANSFER_API_TOKEN_FILE", blank_file)],
+            "CBC_TRANSFER_API_TOKEN is set but empty",
+        ),
+        (
+            vec![
+                ("CBC_TRANSFER_API_TOKEN", "t"),
+                ("CBC_TRANSFER_API_TOKEN_FILE", file),
+            ],
+            "not both",
+        ),
+        (
+            vec![("CBC_TRANSFER_CONTROL_TOKEN_FILE", "/nonexistent/token")],
+            "/nonexistent/token",
+        ),
+    ] {
+        let stderr = refused_to_start(&envs);
+        assert!(stderr.contains(expected), "{envs:?}: {stderr}");
+    }
+}
+
+#[tokio::test]
+async fn tokens_from_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let api = dir.path().join("api-token");
+    std::fs::write(&api, "api-from-file\n").unwrap();
+    let control = dir.path().join("control-token");
+    std::fs::write(&control, "control-from-file\r\n").unwrap();
+    let server = start_with(
+        &dir.path().join("db.sqlite"),
+        free_port(),
+        &[
+            ("CBC_TRANSFER_API_TOKEN_FILE", api.to_str().unwrap()),
+            ("CBC_TRANSFER_CONTROL_TOKEN_FILE", control.to_str().unwrap()),
+        ],
+    );
+    let client = reqwest::Client::new();
+    let jobs = format!("{}/v1/jobs", server.base);
+    let status = |request: reqwest::RequestBuilder| async move {
+        request.send().await.unwrap().status().as_u16()
+    };
+    assert_eq!(status(client.get(&jobs)).await, 401);
+    assert_eq!(
+        status(client.get(&jobs).bearer_auth("api-from-file")).await,
+        200
+    );
+    assert_eq!(
+        status(client.get(&jobs).bearer_auth("control-from-file")).await,
+        200
+    );
+    let doc = example("dc-motor");
+    assert_eq!(
+        status(
+            client
+                .post(&jobs)
+                .bearer_auth("control-from-file")
+                .json(&doc)
+        )
+        .await,
+        401
+    );
+    server.signal("TERM");
+    assert!(server.wait().success());
 }
 
 #[tokio::test]
@@ -232,4 +361,151 @@ async fn a_killed_server_finishes_its_job_after_restart() {
     assert!(certificate["verdict"].is_string());
     server.signal("TERM");
     assert!(server.wait().success());
+}
+
+async fn job_state(client: &reqwest::Client, base: &str, id: &str) -> Option<Value> {
+    let response = client
+        .get(format!("{base}/v1/jobs/{id}"))
+        .send()
+        .await
+        .ok()?;
+    response.json().await.ok()
+}
+
+/// Operators' kills used to count against the job: the third failed it
+/// ("the run stopped without a result 3 times"). A job that saved a
+/// checkpoint in each run it lost made progress, so it is resumed however
+/// often the server dies.
+#[tokio::test]
+async fn kills_of_a_job_that_makes_progress_never_fail_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("db.sqlite");
+    let client = reqwest::Client::new();
+    let mut server = start(&db, free_port());
+    let mut doc = example("drone");
+    // The paper's bound never certifies the drone, so it trains to the end
+    // of its budget, with a checkpoint every 300 iterations.
+    doc["certification"] = json!({ "method": "paper" });
+    doc["training"] = json!({ "check_every": 300, "max_iterations": 6000 });
+    let id = submit(&client, &server.base, &doc).await;
+    let mut reached = 0;
+    for kill in 0..4 {
+        let started = Instant::now();
+        loop {
+            let job = job_state(&client, &server.base, &id).await;
+            let iteration = job
+                .as_ref()
+                .and_then(|j| j["progress"]["iteration"].as_u64())
+                .unwrap_or(0);
+            if iteration >= reached + 600 {
+                reached = iteration;
+                break;
+            }
+            let status = job.as_ref().map(|j| j["status"].clone());
+            assert!(
+                !job.as_ref()
+                    .is_some_and(|j| is_terminal(j["status"].as_str().unwrap())),
+                "kill {kill}: the job ended early: {status:?} {job:?}"
+            );
+            assert!(started.elapsed() < Duration::from_secs(120), "{job:?}");
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        server.signal("KILL");
+        assert!(!server.wait().success());
+        server = start(&db, free_port());
+    }
+    let job = wait_for_job(
+        &client,
+        &server.base,
+        &id,
+        Duration::from_secs(300),
+        is_terminal,
+    )
+    .await;
+    assert_eq!(job["status"], "not_certified", "{job}");
+    assert_eq!(job["attempts"], 5, "{job}");
+    server.signal("TERM");
+    assert!(server.wait().success());
+}
+
+/// The other side of the rule: a job that brings the server down before it
+/// saves anything is failed after three such deaths instead of taking the
+/// service down for ever.
+#[tokio::test]
+async fn a_job_that_dies_before_any_checkpoint_fails_after_three_deaths() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("db.sqlite");
+    let client = reqwest::Client::new();
+    let mut server = start(&db, free_port());
+    // The pendulum's source check takes seconds; each kill lands inside it.
+    let id = submit(&client, &server.base, &example("pendulum")).await;
+    for _ in 0..3 {
+        let started = Instant::now();
+        loop {
+            let job = job_state(&client, &server.base, &id).await;
+            if job.as_ref().is_some_and(|j| {
+                j["status"] == "running" && j["progress"]["phase"] == "source_check"
+            }) {
+                break;
+            }
+            assert!(started.elapsed() < Duration::from_secs(60), "{job:?}");
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+        server.signal("KILL");
+        assert!(!server.wait().success());
+        server = start(&db, free_port());
+    }
+    let job = job_state(&client, &server.base, &id).await.unwrap();
+    assert_eq!(job["status"], "failed", "{job}");
+    assert!(
+        job["error"].as_str().unwrap().contains("giving up"),
+        "{job}"
+    );
+    server.signal("TERM");
+    assert!(server.wait().success());
+}
+
+/// Back-pressure used to be logged as an ERROR ("response failed"), and
+/// the text log carried colour codes into files.
+#[tokio::test]
+async fn back_pressure_is_no_error_and_a_log_file_has_no_colours() {
+    let dir = tempfile::tempdir().unwrap();
+    let log_path = dir.path().join("server.log");
+    let port = free_port();
+    let child = Command::new(BIN)
+        .arg("serve")
+        .env("CBC_TRANSFER_BIND", format!("127.0.0.1:{port}"))
+        .env("CBC_TRANSFER_DB", dir.path().join("db.sqlite"))
+        .env("CBC_TRANSFER_WORKERS", "0")
+        .env("CBC_TRANSFER_MAX_QUEUED_JOBS", "1")
+        .env("RUST_LOG", "info")
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(&log_path).unwrap())
+        .spawn()
+        .unwrap();
+    let server = Server {
+        child,
+        base: format!("http://127.0.0.1:{port}"),
+    };
+    let started = Instant::now();
+    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+        assert!(started.elapsed() < Duration::from_secs(30));
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let client = reqwest::Client::new();
+    let doc = example("dc-motor");
+    submit(&client, &server.base, &doc).await;
+    let response = client
+        .post(format!("{}/v1/jobs", server.base))
+        .json(&doc)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), 503);
+    server.signal("TERM");
+    assert!(server.wait().success());
+    let log = std::fs::read_to_string(&log_path).unwrap();
+    assert!(log.contains("refused with 503"), "{log}");
+    assert!(!log.contains("ERROR"), "{log}");
+    assert!(!log.contains('\u{1b}'), "{log:?}");
 }

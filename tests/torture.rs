@@ -317,10 +317,10 @@ proptest! {
     #[test]
     fn whatever_the_engine_certifies_holds_at_dense_samples(seed in any::<u64>()) {
         let case = generate(seed);
-        if let Some((job, true)) = engine_verdict(&case) {
-            if let Some(why) = violation(&case, &job, seed) {
-                prop_assert!(false, "seed {seed}: {why}\njob: {}", case.doc);
-            }
+        if let Some((job, true)) = engine_verdict(&case)
+            && let Some(why) = violation(&case, &job, seed)
+        {
+            prop_assert!(false, "seed {seed}: {why}\njob: {}", case.doc);
         }
     }
 }

@@ -3,7 +3,7 @@
 
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream, ToSocketAddrs};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use anyhow::{Context, bail};
@@ -34,18 +34,44 @@ pub struct ServeArgs {
     /// Largest grid (cells) a job may ask for.
     #[arg(long, env = "CBC_TRANSFER_MAX_CELLS")]
     pub max_cells: Option<u64>,
+    /// Memory one job may need by the cost model (network weights and their
+    /// copies, one mini-batch's activations), in MiB. With several workers
+    /// the server may need this much per worker.
+    #[arg(long, env = "CBC_TRANSFER_MAX_JOB_MEMORY_MIB", default_value_t = Limits::default().max_job_memory_bytes >> 20)]
+    pub max_job_memory_mib: u64,
+    /// Multiply-adds of one training step ((3 × weights + 20 000) × batch_size); a
+    /// cancel waits for at most one step.
+    #[arg(long, env = "CBC_TRANSFER_MAX_STEP_WORK", default_value_t = Limits::default().max_step_work)]
+    pub max_step_work: u64,
+    /// Cells × network weights of one certificate pass.
+    #[arg(long, env = "CBC_TRANSFER_MAX_PASS_WORK", default_value_t = Limits::default().max_pass_work)]
+    pub max_pass_work: u64,
+    /// Largest training.max_iterations a job may ask for.
+    #[arg(long, env = "CBC_TRANSFER_MAX_ITERATIONS", default_value_t = Limits::default().max_iterations)]
+    pub max_iterations: u64,
+    /// Largest training.time_limit_s a job may ask for, in seconds.
+    #[arg(long, env = "CBC_TRANSFER_MAX_TIME_LIMIT_S", default_value_t = Limits::default().max_time_limit_s)]
+    pub max_time_limit_s: f64,
     /// Largest request body, in bytes.
     #[arg(long, env = "CBC_TRANSFER_MAX_BODY_BYTES", default_value_t = 4 * 1024 * 1024)]
     pub max_body_bytes: usize,
     /// Jobs allowed to wait in the queue; further submissions get 503.
     #[arg(long, env = "CBC_TRANSFER_MAX_QUEUED_JOBS", default_value_t = 64)]
     pub max_queued_jobs: usize,
-    /// Bearer token for every state-changing request (also grants reads).
+    /// Bearer token that grants every request. With any token set, every
+    /// route but /healthz and /readyz needs one.
     #[arg(long, env = "CBC_TRANSFER_API_TOKEN", hide_env_values = true)]
     pub api_token: Option<String>,
+    /// A file holding the API token (a trailing newline is ignored), for
+    /// secrets mounted by compose or Kubernetes.
+    #[arg(long, env = "CBC_TRANSFER_API_TOKEN_FILE")]
+    pub api_token_file: Option<PathBuf>,
     /// Bearer token for reads and control queries only.
     #[arg(long, env = "CBC_TRANSFER_CONTROL_TOKEN", hide_env_values = true)]
     pub control_token: Option<String>,
+    /// A file holding the control token (a trailing newline is ignored).
+    #[arg(long, env = "CBC_TRANSFER_CONTROL_TOKEN_FILE")]
+    pub control_token_file: Option<PathBuf>,
     #[arg(
         long,
         env = "CBC_TRANSFER_LOG_FORMAT",
@@ -82,19 +108,53 @@ impl ServeArgs {
         if let Some(threads) = self.threads {
             settings.threads = threads.max(1);
         }
-        if let Some(max_cells) = self.max_cells {
-            settings.limits = Limits { max_cells };
+        if !(self.max_time_limit_s.is_finite() && self.max_time_limit_s > 0.0) {
+            bail!(
+                "the largest time limit must be a positive number of seconds, not {}",
+                self.max_time_limit_s
+            );
         }
+        settings.limits = Limits {
+            max_cells: self.max_cells.unwrap_or(settings.limits.max_cells),
+            max_job_memory_bytes: self.max_job_memory_mib.saturating_mul(1 << 20),
+            max_step_work: self.max_step_work,
+            max_pass_work: self.max_pass_work,
+            max_iterations: self.max_iterations,
+            max_time_limit_s: self.max_time_limit_s,
+        };
         settings.max_body_bytes = self.max_body_bytes;
         settings.max_queued_jobs = self.max_queued_jobs;
-        let token = |t: &Option<String>| t.as_ref().filter(|t| !t.is_empty()).map(Secret::new);
-        settings.api_token = token(&self.api_token);
-        settings.control_token = token(&self.control_token);
+        settings.api_token = token(
+            "CBC_TRANSFER_API_TOKEN",
+            self.api_token.as_deref(),
+            self.api_token_file.as_deref(),
+        )?;
+        settings.control_token = token(
+            "CBC_TRANSFER_CONTROL_TOKEN",
+            self.control_token.as_deref(),
+            self.control_token_file.as_deref(),
+        )?;
         settings.insecure_no_auth = self.insecure_no_auth;
         settings.shutdown_timeout = positive("the shutdown timeout", self.shutdown_timeout_s)?;
         settings.request_timeout = positive("the request timeout", self.request_timeout_s)?;
         settings.lease = positive("the lease", self.lease_s)?;
         Ok(settings)
+    }
+}
+
+/// A token given directly or in a file; blank tokens are refused later, by
+/// [`Settings::check_tokens`], whichever way they came.
+fn token(name: &str, value: Option<&str>, file: Option<&Path>) -> anyhow::Result<Option<Secret>> {
+    match (value, file) {
+        (Some(_), Some(_)) => bail!("set {name} or {name}_FILE, not both"),
+        (Some(value), None) => Ok(Some(Secret::new(value))),
+        (None, Some(path)) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading {name}_FILE {}", path.display()))?;
+            // Editors and `echo` end files with a newline that is not part of the token.
+            Ok(Some(Secret::new(text.trim_end_matches(['\n', '\r']))))
+        }
+        (None, None) => Ok(None),
     }
 }
 

@@ -11,6 +11,7 @@ use axum::response::Response;
 use axum::routing::{MethodRouter, get, post, put};
 use tower::ServiceBuilder;
 use tower_http::catch_panic::CatchPanicLayer;
+use tower_http::classify::ServerErrorsFailureClass;
 use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
 use tower_http::timeout::TimeoutLayer;
 use tower_http::trace::TraceLayer;
@@ -139,20 +140,22 @@ pub fn router(state: AppState, max_body_bytes: usize, request_timeout: Duration)
             ServiceBuilder::new()
                 .layer(SetRequestIdLayer::new(request_id.clone(), MakeRequestUuid))
                 .layer(
-                    TraceLayer::new_for_http().make_span_with(|request: &Request| {
-                        let request_id = request
-                            .headers()
-                            .get("x-request-id")
-                            .and_then(|v| v.to_str().ok())
-                            .unwrap_or("-");
-                        // Headers are not recorded: they carry bearer tokens.
-                        tracing::info_span!(
-                            "request",
-                            method = %request.method(),
-                            path = %request.uri().path(),
-                            request_id = %request_id,
-                        )
-                    }),
+                    TraceLayer::new_for_http()
+                        .make_span_with(|request: &Request| {
+                            let request_id = request
+                                .headers()
+                                .get("x-request-id")
+                                .and_then(|v| v.to_str().ok())
+                                .unwrap_or("-");
+                            // Headers are not recorded: they carry bearer tokens.
+                            tracing::info_span!(
+                                "request",
+                                method = %request.method(),
+                                path = %request.uri().path(),
+                                request_id = %request_id,
+                            )
+                        })
+                        .on_failure(log_failure),
                 )
                 .layer(PropagateRequestIdLayer::new(request_id))
                 .layer(CatchPanicLayer::custom(|_panic| {
@@ -170,7 +173,8 @@ pub fn router(state: AppState, max_body_bytes: usize, request_timeout: Duration)
 }
 
 /// Error responses made outside our handlers (timeouts, the router's own
-/// rejections) become problem+json too, so clients see one error shape.
+/// rejections such as a path that is not UTF-8) become problem+json too, so
+/// clients see one error shape; the rejection's own text is the detail.
 async fn problems_everywhere(request: Request, next: Next) -> Response {
     let response = next.run(request).await;
     let status = response.status();
@@ -179,11 +183,32 @@ async fn problems_everywhere(request: Request, next: Next) -> Response {
         .get(header::CONTENT_TYPE)
         .is_some_and(|v| v.as_bytes() == PROBLEM_JSON.as_bytes());
     if (status.is_client_error() || status.is_server_error()) && !is_problem {
-        let detail = match status {
-            StatusCode::REQUEST_TIMEOUT => "the request took too long".to_string(),
+        let text = axum::body::to_bytes(response.into_body(), REJECTION_TEXT_LIMIT)
+            .await
+            .ok()
+            .and_then(|bytes| String::from_utf8(bytes.to_vec()).ok())
+            .filter(|text| !text.trim().is_empty());
+        let detail = match (status, text) {
+            (StatusCode::REQUEST_TIMEOUT, _) => "the request took too long".to_string(),
+            (status, Some(text)) if status.is_client_error() => text,
             _ => status.canonical_reason().unwrap_or("error").to_string(),
         };
         return problem_for_status(status, detail);
     }
     response
 }
+
+/// A 503 is back-pressure (a full queue, too many submissions, not ready
+/// yet), which the server answers on purpose: a warning, not an error.
+fn log_failure(class: ServerErrorsFailureClass, latency: Duration, _span: &tracing::Span) {
+    let latency_ms = latency.as_millis();
+    match class {
+        ServerErrorsFailureClass::StatusCode(StatusCode::SERVICE_UNAVAILABLE) => {
+            tracing::warn!(latency_ms, "refused with 503 (back-pressure or not ready)")
+        }
+        class => tracing::error!(%class, latency_ms, "response failed"),
+    }
+}
+
+/// Rejections by axum and tower-http are one short line of text.
+const REJECTION_TEXT_LIMIT: usize = 4096;
