@@ -706,7 +706,7 @@ components:
         eps: 0.0004
 
   schemas:
-    # ----- the job document (DESIGN §2) ---------------------------------
+    # ----- the job document (docs/design.md §2) ---------------------------------
     JobDocument:
       type: object
       additionalProperties: false
@@ -1083,7 +1083,7 @@ components:
         value: { type: number }
         provenance: { type: string, enum: [exact, derived, declared] }
     Certificate:
-      description: What was proven, how, and with which constants (DESIGN §2).
+      description: What was proven, how, and with which constants (docs/design.md §2).
       type: object
       required: [verdict, method, condition, eta, bound, margin, bounds, E, eps, cells, bound_form,
                  lipschitz, source_check, next_states, worst_cell, rounding, reason, training,

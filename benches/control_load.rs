@@ -1,4 +1,4 @@
-//! Load benchmark of `/control` (DESIGN §4): requests/s, p50 and p99 over
+//! Load benchmark of `/control` (docs/design.md §4): requests/s, p50 and p99 over
 //! keep-alive HTTP/1.1 connections on loopback, first idle, then while a
 //! job trains. `cargo bench --bench control_load` prints the figures.
 //!

@@ -1,4 +1,4 @@
-//! End-to-end and kernel figures of the engine (DESIGN §4), printed as a
+//! End-to-end and kernel figures of the engine (docs/design.md §4), printed as a
 //! table: `cargo bench --bench engine`. Per case study: wall time to the
 //! certificate, training iterations per second, the `E` pass and the local
 //! pass in cells (boxes) per second, and peak RSS. The pendulum is also run

@@ -46,7 +46,7 @@ fn case_studies_pass_their_source_checks_with_the_stated_eta() {
 
 #[test]
 fn derived_constants_agree_with_the_reference() {
-    // shared/cases/README.md; interval-derived values may only be larger.
+    // the reference values (docs/design.md §1.4); interval-derived values may only be larger.
     let (_, out, _) = check("examples/pendulum.json");
     let constant = |name: &str| -> f64 {
         let line = out

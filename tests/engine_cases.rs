@@ -162,7 +162,7 @@ fn dc_motor_certifies_and_the_bound_holds_on_dense_samples() {
     let job = job("examples/dc-motor.json", |_| {});
     let (w, cert) = transfer(&job);
     assert_certified(&job, &w, &cert);
-    // the paper's global bound certifies the motor too (cases/README.md).
+    // the global bounds certify the motor too (docs/design.md §1.4).
     assert!(cert.bounds.paper < cert.eta);
 }
 

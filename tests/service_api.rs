@@ -1469,12 +1469,13 @@ fn openapi_defaults_match_the_engine() {
 /// Each row of `table` as the SQL literals of its columns (`quote` keeps
 /// `1`, `1.0` and `'1'` apart), sorted.
 async fn dump(pool: &sqlx::SqlitePool, table: &str) -> Vec<String> {
-    let columns: Vec<String> =
-        sqlx::query_scalar("SELECT name FROM pragma_table_info(?1) ORDER BY cid")
-            .bind(table)
-            .fetch_all(pool)
-            .await
-            .unwrap();
+    let columns: Vec<String> = sqlx::query_scalar(sqlx::AssertSqlSafe(format!(
+        "SELECT name FROM pragma_table_info(?1) WHERE name NOT IN ({ADDED_LATER}) ORDER BY cid"
+    )))
+    .bind(table)
+    .fetch_all(pool)
+    .await
+    .unwrap();
     let row = columns
         .iter()
         .map(|c| format!("quote({c})"))
@@ -1491,16 +1492,20 @@ async fn dump(pool: &sqlx::SqlitePool, table: &str) -> Vec<String> {
 
 /// Rows, column definitions (types, NOT NULL, defaults, keys), indexes and
 /// the AUTOINCREMENT counter: everything a rebuild of the tables could lose.
+/// Columns that migrations after the verdict rebuild add (with defaults):
+/// left out of the comparison, checked on their own.
+const ADDED_LATER: &str = "'crashes', 'run_checkpoints'";
+
 async fn database_contents(pool: &sqlx::SqlitePool) -> Vec<Vec<String>> {
     let mut contents = Vec::new();
     for table in ["jobs", "controllers", "deployments"] {
         contents.push(dump(pool, table).await);
         contents.push(
-            sqlx::query_scalar(
+            sqlx::query_scalar(sqlx::AssertSqlSafe(format!(
                 "SELECT name || ' ' || type || ' ' || \"notnull\" || ' ' ||
                         ifnull(dflt_value, 'no default') || ' ' || pk
-                 FROM pragma_table_info(?1) ORDER BY cid",
-            )
+                 FROM pragma_table_info(?1) WHERE name NOT IN ({ADDED_LATER}) ORDER BY cid"
+            )))
             .bind(table)
             .fetch_all(pool)
             .await
@@ -1582,6 +1587,11 @@ async fn a_database_of_the_first_schema_keeps_its_data_when_migrated() {
         .await
         .unwrap();
     assert_eq!(database_contents(&pool).await, before);
+    let added: Vec<i64> = sqlx::query_scalar("SELECT crashes + run_checkpoints FROM jobs")
+        .fetch_all(&pool)
+        .await
+        .unwrap();
+    assert_eq!(added, vec![0, 0, 0]);
     let violations: Vec<String> =
         sqlx::query_scalar("SELECT \"table\" FROM pragma_foreign_key_check")
             .fetch_all(&pool)

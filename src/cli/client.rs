@@ -56,6 +56,10 @@ pub struct DeployArgs {
     pub name: String,
     /// The id of a certified controller.
     pub controller: String,
+    /// Deploy a controller that is certified only under assumptions
+    /// (declared constants); without this the service refuses it.
+    #[arg(long)]
+    pub accept_assumptions: bool,
     #[command(flatten)]
     pub client: ClientArgs,
 }
@@ -102,7 +106,8 @@ impl ClientError {
             ClientError::Unreachable { .. } => INTERNAL,
             ClientError::Service { status, .. } => match *status {
                 StatusCode::BAD_REQUEST | StatusCode::UNPROCESSABLE_ENTITY => INVALID,
-                // Only certified controllers can be deployed.
+                // Not certified, or certified only under assumptions that
+                // were not accepted.
                 StatusCode::CONFLICT => NOT_CERTIFIED,
                 _ => INTERNAL,
             },
@@ -318,13 +323,24 @@ pub fn deploy(args: DeployArgs) -> ExitCode {
     let json_out = args.client.json;
     execute(json_out, async move {
         let client = Client::new(&args.client);
+        let body = json!({
+            "controller_id": args.controller,
+            "accept_assumptions": args.accept_assumptions,
+        });
         let deployment = client
             .call(
                 Method::PUT,
                 &format!("/v1/deployments/{}", args.name),
-                Some(&json!({ "controller_id": args.controller })),
+                Some(&body),
             )
-            .await?;
+            .await
+            .map_err(|e| match e {
+                // The named controller does not exist: the request is at fault.
+                ClientError::Service { status, detail, .. } if status == StatusCode::NOT_FOUND => {
+                    ClientError::Input(detail)
+                }
+                other => other,
+            })?;
         if json_out {
             println!("{deployment}");
         } else {

@@ -1,4 +1,4 @@
-//! The certificate document (DESIGN §2): what was proven, how, and with which
+//! The certificate document (docs/design.md §2): what was proven, how, and with which
 //! constants. It pins the job and the controller by SHA-256 so that
 //! `cbc-transfer verify` can recompute it from scratch.
 
@@ -62,7 +62,7 @@ pub struct Evidence {
     pub witness: [Vec<f64>; 2],
 }
 
-/// How a constant was obtained (DESIGN §1.5).
+/// How a constant was obtained (docs/design.md §1.5).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Provenance {

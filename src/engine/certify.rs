@@ -1,4 +1,4 @@
-//! Certification of a trained controller (DESIGN §1.2–§1.4, §1.8).
+//! Certification of a trained controller (docs/design.md §1.2–§1.4, §1.8).
 //!
 //! With `d(x) = f(x,k(x)) − f̂(x,k̂(x))`, the target condition holds on `R`
 //! when `B(f̂) − B(f) < η` there, which `L_B·‖d(x)‖ < η` implies. Three
@@ -321,6 +321,13 @@ fn signed_enclosure(s: &[f64], delta: &[f64]) -> Vec<Interval> {
         .collect()
 }
 
+/// Whether a box whose lower bound of `B` is `lower` may meet `{B ≤ 0}`. A
+/// NaN bound (B undefined somewhere) keeps the box: only a proof that
+/// `B > 0` on all of it may drop it (`NaN <= 0.0` is false).
+fn may_meet_sublevel(lower: f64) -> bool {
+    lower.is_nan() || lower <= 0.0
+}
+
 /// Split a box in two halves along dimension `j`.
 fn bisect_at(b: &BoxN, j: usize) -> (BoxN, BoxN) {
     let m = 0.5 * b.lo[j] + 0.5 * b.hi[j];
@@ -378,7 +385,7 @@ impl<'a> Certifier<'a> {
     }
 
     /// A bound on `B(f̂(x,k̂(x))) − B(f(x,k(x)))` over a box where
-    /// `|d_i| ≤ delta[i]`: `L_B·max δ_i` (DESIGN §1.2), and for invariance
+    /// `|d_i| ≤ delta[i]`: `L_B·max δ_i` (docs/design.md §1.2), and for invariance
     /// with `B = (x−c)ᵀP(x−c) − r` also the directional form
     /// `sup_{B(y)≤0} |∇B(y)·d| = 2·sqrt(r·dᵀPd) ≤ 2·sqrt(r·Σ|P_ij|δ_iδ_j)`
     /// (Cauchy–Schwarz in the `P` inner product; the first-crossing argument
@@ -474,17 +481,14 @@ impl<'a> Certifier<'a> {
             return true;
         }
         grad.resize(c.len(), 0.0);
-        // A NaN lower bound (B undefined somewhere) keeps the cell: only a
-        // proof that B > 0 on the whole cell may drop it.
-        let lower = barrier_lower_near(
+        may_meet_sublevel(barrier_lower_near(
             &self.job.model.barrier,
             grad,
             c,
             r,
             self.consts.l_b_hull.value,
             self.point.barrier,
-        );
-        lower.is_nan() || lower <= 0.0
+        ))
     }
 
     /// Bounds on `|d_i(x)|` at points `xs` (`n × batch`), into `out` as
@@ -1159,7 +1163,14 @@ impl<'a> Certifier<'a> {
 
 #[cfg(test)]
 mod tests {
-    use super::sup;
+    use super::{may_meet_sublevel, sup};
+
+    #[test]
+    fn an_undefined_lower_bound_keeps_a_cell_relevant() {
+        assert!(may_meet_sublevel(f64::NAN));
+        assert!(may_meet_sublevel(-1.0) && may_meet_sublevel(0.0));
+        assert!(!may_meet_sublevel(1e-300));
+    }
 
     #[test]
     fn an_undefined_value_makes_the_supremum_unbounded() {

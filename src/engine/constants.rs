@@ -1,4 +1,4 @@
-//! Sound Lipschitz constants (∞-norm) with their provenance (DESIGN §1.5):
+//! Sound Lipschitz constants (∞-norm) with their provenance (docs/design.md §1.5):
 //! derived by interval arithmetic with branch-and-bound subdivision, exact
 //! for quadratics and linear maps, or declared by the user and tested by
 //! sampled difference quotients.
@@ -307,7 +307,7 @@ pub struct Constants {
 }
 
 impl Constants {
-    /// The `L_B` the argument of DESIGN §1.2 may use for this condition.
+    /// The `L_B` the argument of docs/design.md §1.2 may use for this condition.
     pub fn l_b(&self, invariance: bool) -> Constant {
         match (&self.l_b_sublevel, invariance) {
             (Some(s), true) if s.value < self.l_b_hull.value => *s,

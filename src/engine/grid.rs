@@ -1,4 +1,4 @@
-//! The ε grid over the state set (DESIGN §1.3), never materialised: a cell is
+//! The ε grid over the state set (docs/design.md §1.3), never materialised: a cell is
 //! an index, turned into its centre or box on demand, and work is spread over
 //! chunks of indices with rayon.
 

@@ -1,4 +1,4 @@
-//! ReLU multilayer perceptrons: the weights format of DESIGN §2 and exact f64
+//! ReLU multilayer perceptrons: the weights format of docs/design.md §2 and exact f64
 //! evaluation (what `/control` answers and what certification reasons about).
 
 use serde::{Deserialize, Serialize};

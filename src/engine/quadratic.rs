@@ -1,5 +1,5 @@
 //! Exact computations for a quadratic barrier `B(x) = (x−c)ᵀP(x−c) − r`
-//! (DESIGN §1.5): vertex maxima, an exact box QP, gradient norms over the
+//! (docs/design.md §1.5): vertex maxima, an exact box QP, gradient norms over the
 //! sublevel set, ellipsoid extents and the generalised-eigenvalue check for
 //! linear closed loops. These are what make 4-D cases possible.
 //!
@@ -435,7 +435,7 @@ mod tests {
     #[test]
     fn case_study_constants_match_the_reference() {
         let q = pendulum();
-        // cases/README.md: L_B over S = 9.480 (pendulum).
+        // docs/design.md §1.4: L_B over S = 9.480 (pendulum).
         assert!((q.grad_l1_on_sublevel() - 9.480).abs() < 5e-3);
         let x0 = BoxN::new(
             vec![-std::f64::consts::PI / 15.0; 2],

@@ -1,4 +1,4 @@
-//! The source certificate is checked before anything is trained (DESIGN §1.6):
+//! The source certificate is checked before anything is trained (docs/design.md §1.6):
 //! (1) `B ≤ −η` on `X0`, (2) `B > η` on `Xu`, (3) the source condition on `R`,
 //! and that next states of `R` stay in `X`. Exact where a quadratic barrier
 //! and a linear closed loop allow, otherwise on a sound grid.

@@ -1,4 +1,4 @@
-//! The job document of DESIGN §2 as serde types: exactly what a user writes.
+//! The job document of docs/design.md §2 as serde types: exactly what a user writes.
 //!
 //! These types only describe shape; [`crate::engine::job::Job::from_json`]
 //! turns a document into a validated [`crate::engine::job::Job`], reporting
@@ -133,7 +133,7 @@ pub struct ContractionSpec {
     pub region: RegionSpec,
 }
 
-/// `"decrease"`, `"invariance"` or `{"contraction": {gamma, region}}` (DESIGN §1.1).
+/// `"decrease"`, `"invariance"` or `{"contraction": {gamma, region}}` (docs/design.md §1.1).
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
 #[serde(rename_all = "snake_case")]
 #[derive(Default)]

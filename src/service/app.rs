@@ -257,7 +257,7 @@ impl Drop for AliveGuard {
 }
 
 /// Training threads yield the CPU to the HTTP runtime, so that `/control`
-/// answers do not queue behind certificate passes (DESIGN §4: p99 ≤ 5 ms
+/// answers do not queue behind certificate passes (docs/design.md §4: p99 ≤ 5 ms
 /// while a job trains). On Linux the nice value is per thread.
 fn lower_thread_priority() {
     #[cfg(target_os = "linux")]

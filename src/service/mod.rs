@@ -1,4 +1,4 @@
-//! The network service around the engine (DESIGN §3): HTTP API (axum),
+//! The network service around the engine (docs/design.md §3): HTTP API (axum),
 //! SQLite storage and job queue (sqlx), workers that run the engine on a
 //! dedicated CPU pool, and an in-memory snapshot that answers `/control`.
 //!
