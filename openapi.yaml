@@ -235,7 +235,8 @@ paths:
           schema: { type: integer, minimum: 1, maximum: 100, default: 20 }
         - name: cursor
           in: query
-          schema: { type: string }
+          description: The `next_cursor` of the previous page; empty or absent for the first.
+          schema: { type: string, pattern: "^[0-9]{0,18}$" }
         - name: job_id
           in: query
           schema: { type: string }
