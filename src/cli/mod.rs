@@ -353,23 +353,9 @@ pub fn verify(args: VerifyArgs) -> ExitCode {
         Ok(j) => j,
         Err(code) => return code,
     };
-    let load = |p: &Path| read_json(p);
-    let (weights, stored) = match (load(&args.controller), load(&args.certificate)) {
-        (Ok(w), Ok(c)) => (w, c),
-        (Err(e), _) | (_, Err(e)) => {
-            eprintln!("error: {e}");
-            return ExitCode::from(INVALID);
-        }
-    };
-    let weights: MlpWeights = match serde_json::from_value(weights) {
-        Ok(w) => w,
-        Err(e) => {
-            eprintln!(
-                "error: {}: not a weights document: {e}",
-                args.controller.display()
-            );
-            return ExitCode::from(INVALID);
-        }
+    let (weights, stored) = match load_controller(&args.controller, &args.certificate) {
+        Ok(loaded) => loaded,
+        Err(code) => return code,
     };
     let written_by = stored["version"].as_str().map(str::to_owned);
     let stored: Certificate = match serde_json::from_value(stored) {
@@ -462,23 +448,31 @@ pub fn verify(args: VerifyArgs) -> ExitCode {
     }
 }
 
-pub fn export(args: ExportArgs) -> ExitCode {
-    let (weights, certificate) = match (read_json(&args.controller), read_json(&args.certificate)) {
-        (Ok(w), Ok(c)) => (w, c),
-        (Err(e), _) | (_, Err(e)) => {
-            eprintln!("error: {e}");
-            return ExitCode::from(INVALID);
-        }
+/// A weights document and a certificate (still as JSON: its readers differ
+/// in what they need of it), or the error printed and exit code 2.
+fn load_controller(
+    controller: &Path,
+    certificate: &Path,
+) -> Result<(MlpWeights, serde_json::Value), ExitCode> {
+    let invalid = |message: String| {
+        eprintln!("error: {message}");
+        ExitCode::from(INVALID)
     };
-    let weights: MlpWeights = match serde_json::from_value(weights) {
-        Ok(w) => w,
-        Err(e) => {
-            eprintln!(
-                "error: {}: not a weights document: {e}",
-                args.controller.display()
-            );
-            return ExitCode::from(INVALID);
-        }
+    let weights = read_json(controller).map_err(invalid)?;
+    let certificate = read_json(certificate).map_err(invalid)?;
+    let weights = serde_json::from_value(weights).map_err(|e| {
+        invalid(format!(
+            "{}: not a weights document: {e}",
+            controller.display()
+        ))
+    })?;
+    Ok((weights, certificate))
+}
+
+pub fn export(args: ExportArgs) -> ExitCode {
+    let (weights, certificate) = match load_controller(&args.controller, &args.certificate) {
+        Ok(loaded) => loaded,
+        Err(code) => return code,
     };
     let format = Format::parse(&args.format).expect("clap admits only known formats");
     let exported = match export::export(&weights, &certificate, format) {
