@@ -21,11 +21,6 @@ impl Verdict {
         Verdict::NotCertified,
     ];
 
-    /// Whether the bound closed (plainly or under assumptions).
-    pub fn holds(self) -> bool {
-        self != Verdict::NotCertified
-    }
-
     /// The serialised name (what the certificate says, and what the service
     /// stores and answers).
     pub fn as_str(self) -> &'static str {
