@@ -1,58 +1,22 @@
 //! The client subcommands (`submit`, `status`, `deploy`, `control`) against
 //! the real service binary with the real engine and a token.
 
-use std::net::TcpListener;
 use std::path::Path;
-use std::process::{Child, Command, Output, Stdio};
-use std::time::{Duration, Instant};
+use std::process::{Command, Output};
 
 use serde_json::{Value, json};
+use service_support::binary::{BIN, Server, free_port, start_with};
 
-const BIN: &str = env!("CARGO_BIN_EXE_cbc-transfer");
+mod service_support;
+
 const TOKEN: &str = "client-test-token";
 
-struct Server {
-    child: Child,
-    base: String,
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
 fn start_server(dir: &Path) -> Server {
-    let port = free_port();
-    let child = Command::new(BIN)
-        .arg("serve")
-        .env("CBC_TRANSFER_BIND", format!("127.0.0.1:{port}"))
-        .env("CBC_TRANSFER_DB", dir.join("db.sqlite"))
-        .env("CBC_TRANSFER_THREADS", "2")
-        .env("CBC_TRANSFER_API_TOKEN", TOKEN)
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::null())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .expect("the binary starts");
-    let started = Instant::now();
-    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
-        assert!(started.elapsed() < Duration::from_secs(30), "no listener");
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    Server {
-        child,
-        base: format!("http://127.0.0.1:{port}"),
-    }
+    start_with(
+        &dir.join("db.sqlite"),
+        free_port(),
+        &[("CBC_TRANSFER_API_TOKEN", TOKEN)],
+    )
 }
 
 fn example(name: &str) -> String {

@@ -7,11 +7,10 @@
 mod service_support;
 
 use std::io::Write;
-use std::net::TcpListener;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::sync::OnceLock;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use cbc_transfer::engine::mlp::LayerWeights;
 use cbc_transfer::engine::spec::BoxSpec;
@@ -20,52 +19,15 @@ use cbc_transfer::export::{self, Format};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde_json::{Value, json};
+use service_support::binary::{BIN, Server, free_port, start_with};
 use service_support::{example, is_terminal, wait_for_job};
-
-const BIN: &str = env!("CARGO_BIN_EXE_cbc-transfer");
 
 /// The packages the ONNX comparison installs, pinned so that CI runs the
 /// runtime it ran before.
 const PYTHON_PACKAGES: [&str; 3] = ["onnxruntime==1.32.0", "onnx==1.23.2", "numpy<3"];
 
-struct Server {
-    child: Child,
-    base: String,
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
 fn start_server(dir: &Path) -> Server {
-    let port = TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
-    let child = Command::new(BIN)
-        .arg("serve")
-        .env("CBC_TRANSFER_BIND", format!("127.0.0.1:{port}"))
-        .env("CBC_TRANSFER_DB", dir.join("db.sqlite"))
-        .env("CBC_TRANSFER_THREADS", "2")
-        .env_remove("CBC_TRANSFER_API_TOKEN")
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::null())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .expect("the binary starts");
-    let started = Instant::now();
-    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
-        assert!(started.elapsed() < Duration::from_secs(30), "no listener");
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    Server {
-        child,
-        base: format!("http://127.0.0.1:{port}"),
-    }
+    start_with(&dir.join("db.sqlite"), free_port(), &[])
 }
 
 /// A certified DC-motor controller on a running server: (server, controller id).

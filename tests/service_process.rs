@@ -3,67 +3,16 @@
 
 mod service_support;
 
-use std::net::TcpListener;
 use std::path::Path;
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 use serde_json::{Value, json};
+use service_support::binary::{BIN, Server, free_port, start_with};
 use service_support::{example, is_terminal, wait_for_job};
-
-const BIN: &str = env!("CARGO_BIN_EXE_cbc-transfer");
-
-fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
-struct Server {
-    child: Child,
-    base: String,
-}
 
 fn start(db: &Path, port: u16) -> Server {
     start_with(db, port, &[])
-}
-
-fn start_with(db: &Path, port: u16, envs: &[(&str, &str)]) -> Server {
-    let child = Command::new(BIN)
-        .arg("serve")
-        .envs(envs.iter().copied())
-        .env("CBC_TRANSFER_BIND", format!("127.0.0.1:{port}"))
-        .env("CBC_TRANSFER_DB", db)
-        .env("CBC_TRANSFER_THREADS", "2")
-        .env("CBC_TRANSFER_SHUTDOWN_TIMEOUT_S", "10")
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::null())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .expect("the binary starts");
-    let base = format!("http://127.0.0.1:{port}");
-    let started = Instant::now();
-    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
-        assert!(
-            started.elapsed() < Duration::from_secs(30),
-            "the server did not start listening"
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    Server { child, base }
-}
-
-/// A failing test must not leave its server running (it would hold the
-/// test harness's output open).
-impl Drop for Server {
-    fn drop(&mut self) {
-        if matches!(self.child.try_wait(), Ok(None)) {
-            let _ = self.child.kill();
-            let _ = self.child.wait();
-        }
-    }
 }
 
 impl Server {

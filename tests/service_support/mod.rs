@@ -3,6 +3,8 @@
 //! responses against `openapi.yaml`.
 #![allow(dead_code)] // each test crate uses a different subset
 
+pub mod binary;
+
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::Ordering;
