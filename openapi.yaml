@@ -840,7 +840,11 @@ components:
       type: array
       items: { type: array, items: { type: number } }
     SystemLipschitz:
-      description: Declared Lipschitz constants (∞-norm); checked by sampling. Default derived.
+      description: >-
+        Declared Lipschitz constants (∞-norm), checked by sampling over the whole domain. A
+        derived constant is always used where one exists (a smaller declaration is only a
+        warning); a declaration is used only where none can be derived, and the verdict is then
+        certified_under_assumptions.
       type: object
       additionalProperties: false
       properties:
@@ -891,7 +895,7 @@ components:
         expression: { type: array, items: { type: string } }
         params: { type: object, additionalProperties: { type: number }, default: {} }
         mlp: { $ref: "#/components/schemas/Weights" }
-        lipschitz: { type: number, minimum: 0, description: Declared; checked by sampling. }
+        lipschitz: { type: number, minimum: 0, description: "Declared; checked by sampling, used only where none can be derived (see SystemLipschitz)." }
     Source:
       type: object
       additionalProperties: false
@@ -947,7 +951,7 @@ components:
         mlp: { $ref: "#/components/schemas/Weights" }
         eta: { type: number, exclusiveMinimum: 0 }
         condition: { $ref: "#/components/schemas/Condition" }
-        lipschitz: { type: number, minimum: 0, description: Declared; checked by sampling. }
+        lipschitz: { type: number, minimum: 0, description: "Declared; checked by sampling, used only where none can be derived (see SystemLipschitz)." }
     Weights:
       description: A ReLU MLP, `clamp(W_L σ(… σ(W_1 x + b_1) …) + b_L, output_bounds)`.
       type: object
@@ -1157,6 +1161,22 @@ components:
           type: array
           items: { type: string }
           description: Declared constants that were checked but not used, in words.
+        tightening:
+          description: >-
+            The refinement of the worst accepted boxes after the verdict, which brings the
+            reported bound near what the network does; null when the local pass did not certify
+            (absent in certificates older than this field).
+          oneOf:
+            - type: "null"
+            - type: object
+              required: [before, after, bisections, boxes, seconds, stopped]
+              properties:
+                before: { type: number }
+                after: { type: number }
+                bisections: { type: integer, minimum: 0 }
+                boxes: { type: integer, minimum: 0 }
+                seconds: { type: number, minimum: 0 }
+                stopped: { type: string, enum: [stopped_falling, unkept_leaves, budget, cancelled] }
         training: {}
         controller_sha256: { type: string }
         job_sha256: { type: string }

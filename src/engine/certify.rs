@@ -81,8 +81,10 @@ struct BoxEval {
     /// gradient form (a bound of the rise at every point of the box).
     global: f64,
     gradient: f64,
-    /// The same bound at the box's centre alone: every box containing the
-    /// centre has a bound at least this large (up to the point widening).
+    /// The same bound with the box's `δ` replaced by the centre's own
+    /// (still over the box's next-state enclosure): what refinement around
+    /// the centre can at best reach, used to stop refining hopeless boxes —
+    /// a heuristic for effort, never for soundness.
     centre_bound: f64,
     next_ok: bool,
     split: usize,
