@@ -1,7 +1,7 @@
 openapi: 3.1.0
 info:
   title: cbc-transfer
-  version: 0.2.0
+  version: 0.3.0
   summary: Transfer certified safety controllers to changed systems.
   description: |
     Submit a transfer job (a source system with a controller proven safe by a
