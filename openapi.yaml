@@ -166,6 +166,28 @@ paths:
         "401": { $ref: "#/components/responses/Unauthorized" }
         "404": { $ref: "#/components/responses/NotFound" }
         "500": { $ref: "#/components/responses/Internal" }
+  /v1/jobs/{id}/history:
+    get:
+      tags: [jobs]
+      operationId: getJobHistory
+      summary: The training history of a job — loss, E and the bound at each certificate check.
+      description: |
+        While the job runs, the checks up to its last checkpoint; once it has
+        a controller, the history stored in its certificate (it outlives the
+        job). Empty before the first check, for a job that failed before
+        training, and for certificates written by 0.3.0 or older. At most 512 points:
+        a longer run keeps every other point.
+      parameters:
+        - { $ref: "#/components/parameters/JobId" }
+      responses:
+        "200":
+          description: The history.
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/JobHistory" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "404": { $ref: "#/components/responses/NotFound" }
+        "500": { $ref: "#/components/responses/Internal" }
   /v1/jobs/{id}/cancel:
     post:
       tags: [jobs]
@@ -320,6 +342,30 @@ paths:
           content:
             application/json:
               schema: { $ref: "#/components/schemas/Weights" }
+        "304": { $ref: "#/components/responses/NotModified" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "404": { $ref: "#/components/responses/NotFound" }
+        "500": { $ref: "#/components/responses/Internal" }
+  /v1/controllers/{id}/map:
+    get:
+      tags: [controllers]
+      operationId: getCertificationMap
+      summary: Where the final local pass accepted and failed, over two coordinates.
+      description: |
+        The certificate's `map` field on its own. 404 for a certificate
+        written before maps were kept (0.3.0 and older).
+      parameters:
+        - { $ref: "#/components/parameters/ControllerId" }
+        - { $ref: "#/components/parameters/IfNoneMatch" }
+      responses:
+        "200":
+          description: The certification map.
+          headers:
+            ETag: { $ref: "#/components/headers/ETag" }
+            Cache-Control: { $ref: "#/components/headers/CacheControl" }
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/CertificationMap" }
         "304": { $ref: "#/components/responses/NotModified" }
         "401": { $ref: "#/components/responses/Unauthorized" }
         "404": { $ref: "#/components/responses/NotFound" }
@@ -1178,9 +1224,73 @@ components:
                 seconds: { type: number, minimum: 0 }
                 stopped: { type: string, enum: [stopped_falling, unkept_leaves, budget, cancelled] }
         training: {}
+        history:
+          type: array
+          maxItems: 512
+          items: { $ref: "#/components/schemas/HistoryPoint" }
+          description: >-
+            Loss, E and the bound at each certificate check of training (empty in certificates
+            written by 0.3.0 or older and in those `verify` recomputes).
+        map: { $ref: "#/components/schemas/CertificationMap" }
         controller_sha256: { type: string }
         job_sha256: { type: string }
         version: { type: string }
+    JobHistory:
+      type: object
+      additionalProperties: false
+      required: [job_id, eta, points]
+      properties:
+        job_id: { type: string }
+        eta: { type: number }
+        points:
+          type: array
+          maxItems: 512
+          items: { $ref: "#/components/schemas/HistoryPoint" }
+    HistoryPoint:
+      type: object
+      required: [iteration, loss, E, bound]
+      properties:
+        iteration: { type: integer, minimum: 0 }
+        loss: { type: [number, "null"], description: "The mini-batch loss of the last iteration." }
+        E: { type: number, description: "E of the check (on its sample, or on all relevant cells)." }
+        bound: { type: number, description: "The check's bound; at least η where its sample failed." }
+    MapBox:
+      type: object
+      required: [lower, upper, ratio]
+      properties:
+        lower: { type: array, minItems: 2, maxItems: 2, items: { type: number } }
+        upper: { type: array, minItems: 2, maxItems: 2, items: { type: number } }
+        ratio: { type: [number, "null"], description: "bound ÷ η; null where unbounded or undefined." }
+    CertificationMap:
+      description: >-
+        A raster of columns × rows pixels over two coordinates (`axes`, 0-based) of the state set,
+        row by row from lower[1] up: for more than two dimensions the projection (each pixel holds
+        the largest value over the other coordinates). Its size does not grow with the number of
+        cells (64 × 64 pixels, at most 256 failed boxes); absent in certificates written by 0.3.0 or older.
+      type: object
+      required: [axes, lower, upper, columns, rows, accepted, failed, failed_boxes, failed_total]
+      properties:
+        axes: { type: array, minItems: 2, maxItems: 2, items: { type: integer, minimum: 0 } }
+        lower: { type: array, minItems: 2, maxItems: 2, items: { type: number } }
+        upper: { type: array, minItems: 2, maxItems: 2, items: { type: number } }
+        columns: { type: integer, minimum: 1 }
+        rows: { type: integer, minimum: 1 }
+        accepted:
+          type: array
+          items: { type: [number, "null"] }
+          description: >-
+            Per pixel the largest bound ÷ η of the accepted boxes meeting it, rounded up to 1/1000,
+            as the pass accepted them (tightening lowers the worst further); null where none does.
+        failed:
+          type: array
+          items: { type: integer, minimum: 0 }
+          description: Per pixel the number of failed boxes meeting it.
+        failed_boxes:
+          type: array
+          maxItems: 256
+          items: { $ref: "#/components/schemas/MapBox" }
+          description: The failed boxes with the largest bounds, worst first.
+        failed_total: { type: integer, minimum: 0 }
     ControlRequest:
       description: Exactly one of `x` (a state) or `xs` (up to 10000 states).
       type: object

@@ -159,6 +159,22 @@ fn verify_accepts_a_run_and_refuses_tampered_weights() {
         String::from_utf8_lossy(&ok.stderr)
     );
 
+    // a certificate written before maps and histories were kept still verifies
+    let path = dir.path().join("certificate.json");
+    let mut certificate: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    assert!(certificate["map"]["accepted"].is_array() && certificate["history"].is_array());
+    certificate.as_object_mut().unwrap().remove("map");
+    certificate.as_object_mut().unwrap().remove("history");
+    std::fs::write(&path, certificate.to_string()).unwrap();
+    let old = verify("examples/dc-motor.json");
+    assert_eq!(
+        old.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&old.stderr)
+    );
+
     // a changed job is refused
     let other = dir.path().join("job.json");
     let mut doc: serde_json::Value =

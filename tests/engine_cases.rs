@@ -7,6 +7,7 @@
 use std::sync::atomic::AtomicBool;
 
 use cbc_transfer::engine::certificate::{Certificate, Verdict};
+use cbc_transfer::engine::map::CertificationMap;
 use cbc_transfer::engine::system::Barrier;
 use cbc_transfer::engine::{
     self, Job, Limits, Mlp, MlpWeights, Outcome, RunControl, constants, source_check,
@@ -126,10 +127,16 @@ fn assert_holds_on_samples(job: &Job, weights: &MlpWeights, cert: &Certificate, 
     let model = &job.model;
     let gamma = model.condition.gamma;
     let mut worst: f64 = 0.0;
+    let map = cert.map.as_ref().expect("a certificate keeps its map");
     for x in sample_region(job, count, 11) {
         let (f, fh) = next_states(job, &khat, &x);
         let covered = covered_quantity(job, &f, &fh);
         worst = worst.max(covered);
+        let pixel = map_ratio(map, &x).unwrap_or_else(|| panic!("{x:?} in R has no map value"));
+        assert!(
+            covered <= pixel * cert.eta,
+            "at {x:?}: the bounded quantity {covered} exceeds the map's {pixel} × η"
+        );
         assert!(
             covered <= cert.bound,
             "at {x:?}: the bounded quantity {covered} exceeds the certified bound {}",
@@ -148,12 +155,35 @@ fn assert_holds_on_samples(job: &Job, weights: &MlpWeights, cert: &Certificate, 
     assert!(worst > 0.0);
 }
 
+/// The map's bound ÷ η at a state (the largest over the pixels whose
+/// closure holds it: a state on a pixel edge belongs to both).
+fn map_ratio(map: &CertificationMap, x: &[f64]) -> Option<f64> {
+    let near = |k: usize, count: usize| {
+        let t = (x[map.axes[k]] - map.lower[k]) / (map.upper[k] - map.lower[k]) * count as f64;
+        let first = (t.ceil() as usize).saturating_sub(1);
+        first..(t.floor() as usize + 1).min(count)
+    };
+    let mut best = None;
+    for row in near(1, map.rows) {
+        for column in near(0, map.columns) {
+            best = match (best, map.accepted[row * map.columns + column]) {
+                (Some(a), Some(b)) => Some(f64::max(a, b)),
+                (a, b) => a.or(b),
+            };
+        }
+    }
+    best
+}
+
 fn assert_certified(job: &Job, weights: &MlpWeights, cert: &Certificate) {
     assert_eq!(cert.verdict, Verdict::Certified, "{cert:#?}");
     assert!(cert.margin > 0.0 && cert.bound < cert.eta);
     assert_eq!(cert.controller_sha256, weights.sha256());
     assert_eq!(cert.job_sha256, job.sha256());
     assert!(cert.cells.relevant > 0 && cert.cells.relevant < cert.cells.total);
+    let history = cert.history.last().expect("training checked at least once");
+    assert!(history.bound < cert.eta && history.e > 0.0);
+    assert_eq!(cert.map.as_ref().unwrap().failed_total, 0);
     assert_holds_on_samples(job, weights, cert, 100_000);
 }
 
@@ -193,6 +223,16 @@ fn a_too_heavy_pendulum_ends_not_certified_with_its_worst_cell() {
     assert!(cert.eta <= worst.bound);
     assert!(worst.bound <= cert.lipschitz["L_B"]["value"].as_f64().unwrap() * worst.delta);
     assert!(cert.reason.is_some());
+    // The map shows where it fails, and by how much.
+    let map = cert
+        .map
+        .as_ref()
+        .expect("a not-certified certificate keeps its map");
+    assert!(map.failed_total > 0 && !map.failed_boxes.is_empty());
+    assert!(map.failed_boxes.len() <= cbc_transfer::engine::map::MAP_FAILED_BOXES);
+    assert!(map.failed_boxes[0].ratio.is_none_or(|r| r >= 1.0));
+    assert!(map.failed.iter().any(|&n| n > 0));
+    assert_eq!(cert.history.len(), 2);
 }
 
 /// The core of the local bound: on random boxes of many sizes, at random

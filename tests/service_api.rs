@@ -269,6 +269,29 @@ async fn controller_documents_are_immutable_and_exported() {
 }
 
 #[tokio::test]
+async fn a_jobs_history_outlives_it_and_an_old_certificate_has_no_map() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), |_| {}).await;
+    let (job_id, controller_id) = certified_controller(&app, "motor").await;
+    let response = app.get(&format!("/v1/jobs/{job_id}/history")).await;
+    assert_eq!(response.status(), 200);
+    let history: Value = response.json().await.unwrap();
+    assert_schema(&history, "JobHistory");
+    // The scripted certificate's history: one check at the last iteration.
+    assert_eq!(history["points"][0]["iteration"], 20, "{history}");
+    assert_eq!(history["job_id"], job_id.as_str());
+
+    // The scripted engine keeps no map, as certificates of 0.3.0 did not.
+    let response = app
+        .get(&format!("/v1/controllers/{controller_id}/map"))
+        .await;
+    assert_problem(response, 404).await;
+    let response = app.get("/v1/jobs/no-such-job/history").await;
+    assert_problem(response, 404).await;
+    app.stop().await;
+}
+
+#[tokio::test]
 async fn listing_controllers_and_reading_job_documents() {
     let dir = tempfile::tempdir().unwrap();
     let app = spawn_app_in(dir.path(), |_| {}).await;

@@ -152,6 +152,14 @@ pub struct Certificate {
     #[serde(default)]
     pub tightening: Option<crate::engine::certify::Tightening>,
     pub training: serde_json::Value,
+    /// Loss, `E` and the bound at each certificate check of training
+    /// (empty in certificates of 0.3.0 and for `verify`'s recomputation).
+    #[serde(default)]
+    pub history: Vec<crate::engine::history::HistoryPoint>,
+    /// Where the final local pass accepted and failed, over two
+    /// coordinates (absent in certificates of 0.3.0).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub map: Option<crate::engine::map::CertificationMap>,
     pub controller_sha256: String,
     pub job_sha256: String,
     pub version: String,

@@ -26,6 +26,7 @@ use crate::engine::grid::Grid;
 use crate::engine::interval::Interval;
 use crate::engine::interval::{mul_up, sum_up};
 use crate::engine::job::Job;
+use crate::engine::map::{MapFrame, MapRaster};
 use crate::engine::mlp::{EncloseWs, Mlp};
 use crate::engine::model::Region;
 use crate::engine::sets::BoxN;
@@ -67,6 +68,8 @@ struct Pass<'p> {
     cancel: &'p AtomicBool,
     splits: &'p AtomicU64,
     budget: u64,
+    /// Record the leaves in a [`MapRaster`] (full passes only).
+    map: bool,
 }
 
 /// The local bound of one box, and the dimension whose half-width
@@ -122,6 +125,8 @@ pub struct LocalResult {
     top: Vec<Leaf>,
     /// The accepted leaf with the largest bound not in `top`.
     rest_worst: Option<Leaf>,
+    /// Where leaves were accepted and failed (full passes only).
+    pub map: Option<MapRaster>,
 }
 
 /// An accepted leaf of the local pass, kept for tightening.
@@ -225,6 +230,13 @@ impl LocalResult {
         self.top.extend(o.top);
         self.top.extend(o.rest_worst);
         self.prune_leaves();
+        self.map = match (self.map, o.map) {
+            (Some(mut a), Some(b)) => {
+                a.merge(b);
+                Some(a)
+            }
+            (a, b) => a.or(b),
+        };
         self
     }
 }
@@ -249,6 +261,8 @@ pub struct Certifier<'a> {
     /// Bisections allowed below a cell: `max_depth · n`, the resolution of
     /// `max_depth` rounds of splitting every dimension.
     max_bisections: u32,
+    /// The raster of the certification map.
+    pub map_frame: MapFrame,
     /// Index ranges of the cells that can be relevant (the cells meeting the
     /// bounding box of `{B ≤ 0}` for a quadratic barrier); sampling draws here.
     sample_lo: Vec<u64>,
@@ -373,6 +387,7 @@ impl<'a> Certifier<'a> {
         };
         Certifier {
             point: PointErrors::new(job, consts),
+            map_frame: MapFrame::new(&job.state),
             directional,
             sample_lo,
             sample_hi,
@@ -842,6 +857,10 @@ impl<'a> Certifier<'a> {
                 };
                 let accept = next_ok && bound < headroom * eta;
                 if accept {
+                    if pass.map {
+                        self.map_of(&mut res)
+                            .accept(&self.map_frame, &b, bound / eta);
+                    }
                     if res.worst.as_ref().is_none_or(|w| bound > w.2) {
                         res.worst = Some((b.clone(), delta, bound));
                     }
@@ -882,6 +901,9 @@ impl<'a> Certifier<'a> {
                     }
                     continue;
                 }
+                if pass.map {
+                    self.map_of(&mut res).fail(&self.map_frame, &b, bound, eta);
+                }
                 res.failed += 1;
                 res.next_failed += u64::from(!next_ok);
                 res.failed_at_centre += u64::from(ev.centre_bound >= eta);
@@ -895,6 +917,11 @@ impl<'a> Certifier<'a> {
             }
         }
         res
+    }
+
+    fn map_of<'r>(&self, res: &'r mut LocalResult) -> &'r mut MapRaster {
+        res.map
+            .get_or_insert_with(|| MapRaster::new(&self.map_frame))
     }
 
     /// Top-level blocks: aligned blocks of up to `2^k` cells per dimension,
@@ -1036,6 +1063,7 @@ impl<'a> Certifier<'a> {
             cancel,
             splits: &splits,
             budget: Self::split_budget(khat),
+            map: true,
         };
         // Tasks start with many blocks so that batches of boxes stay full.
         let blocks = self.top_blocks();
@@ -1063,6 +1091,7 @@ impl<'a> Certifier<'a> {
             cancel,
             splits: &splits,
             budget: Self::split_budget(khat),
+            map: false,
         };
         cells
             .par_chunks(BATCH)

@@ -12,8 +12,10 @@ pub mod constants;
 pub mod expr;
 pub mod gemm;
 pub mod grid;
+pub mod history;
 pub mod interval;
 pub mod job;
+pub mod map;
 pub mod mlp;
 pub mod model;
 pub mod network;
@@ -69,6 +71,9 @@ pub struct Checkpoint {
     pub rng_state: Vec<u8>,
     pub best: Option<BestSoFar>,
     pub elapsed_s: f64,
+    /// The certificate checks so far (absent in checkpoints of 0.3.0).
+    #[serde(default)]
+    pub history: Vec<history::HistoryPoint>,
 }
 
 /// The best network seen at a certificate check, with its bound.

@@ -14,6 +14,7 @@ use crate::engine::certificate::{Bounds, Cells, Certificate, NextStates, Verdict
 use crate::engine::certify::{CentrePass, Certifier, LocalResult};
 use crate::engine::constants::Constants;
 use crate::engine::expr::Scratch as ExprScratch;
+use crate::engine::history::{self, HistoryPoint};
 use crate::engine::job::Job;
 use crate::engine::mlp::Mlp;
 use crate::engine::network::{Adam, Network, Workspace};
@@ -390,6 +391,8 @@ impl<'a> Trainer<'a> {
             tightening,
             warnings: self.cert.consts.warnings.clone(),
             training,
+            history: Vec::new(),
+            map: local.map.take().map(|m| m.finish(&self.cert.map_frame)),
             controller_sha256: controller.sha256(),
             job_sha256: job.sha256().into(),
             version: env!("CARGO_PKG_VERSION").into(),
@@ -439,6 +442,7 @@ impl<'a> Trainer<'a> {
         let mut start_iter = 0;
         let mut elapsed0 = 0.0;
         let mut best: Option<BestSoFar> = None;
+        let mut history = Vec::new();
         if let Some(cp) = &run.resume
             && cp.params.len() == net.params.len()
             && cp.adam_m.len() == net.params.len()
@@ -450,6 +454,7 @@ impl<'a> Trainer<'a> {
             start_iter = cp.iteration;
             elapsed0 = cp.elapsed_s;
             best = cp.best.clone();
+            history.clone_from(&cp.history);
             if let Ok(seed) = <[u8; 32]>::try_from(cp.rng_state.as_slice()) {
                 rng = ChaCha8Rng::from_seed(seed);
             }
@@ -461,24 +466,29 @@ impl<'a> Trainer<'a> {
         let mut certified_at = None;
         let mut certified_passes = None;
         let mut stop_reason = "iteration budget spent";
-        let checkpoint =
-            |net: &Network, adam: &Adam, iteration, best: &Option<BestSoFar>, seed: [u8; 32]| {
-                (run.on_checkpoint)(&Checkpoint {
-                    iteration,
-                    params: net.params.clone(),
-                    adam_m: adam.m.clone(),
-                    adam_v: adam.v.clone(),
-                    rng_state: seed.to_vec(),
-                    best: best.clone(),
-                    elapsed_s: elapsed(),
-                })
-            };
+        let checkpoint = |net: &Network,
+                          adam: &Adam,
+                          iteration,
+                          best: &Option<BestSoFar>,
+                          history: &Vec<HistoryPoint>,
+                          seed: [u8; 32]| {
+            (run.on_checkpoint)(&Checkpoint {
+                iteration,
+                params: net.params.clone(),
+                adam_m: adam.m.clone(),
+                adam_v: adam.v.clone(),
+                rng_state: seed.to_vec(),
+                best: best.clone(),
+                elapsed_s: elapsed(),
+                history: history.clone(),
+            })
+        };
         while iteration < t.max_iterations {
             if run.cancel.load(Ordering::Relaxed) {
                 // A cancel may be a shutdown that will resume: keep the work.
                 let mut seed = [0u8; 32];
                 rng.fill(&mut seed);
-                checkpoint(&net, &adam, iteration, &best, seed);
+                checkpoint(&net, &adam, iteration, &best, &history, seed);
                 return Ok(Outcome::Cancelled);
             }
             if elapsed() > t.time_limit_s {
@@ -529,10 +539,19 @@ impl<'a> Trainer<'a> {
                     elapsed_s: elapsed(),
                     fraction: Some(iteration as f64 / t.max_iterations as f64),
                 });
+                history::record(
+                    &mut history,
+                    HistoryPoint {
+                        iteration,
+                        loss: last_loss,
+                        e: check.e,
+                        bound: check.bound,
+                    },
+                );
                 let mut seed = [0u8; 32];
                 rng.fill(&mut seed);
                 rng = ChaCha8Rng::from_seed(seed);
-                checkpoint(&net, &adam, iteration, &best, seed);
+                checkpoint(&net, &adam, iteration, &best, &history, seed);
                 if check.certified {
                     certified_at = Some(iteration);
                     certified_passes = check.passes;
@@ -573,13 +592,14 @@ impl<'a> Trainer<'a> {
             "seed": t.seed,
             "network": job.spec.network.hidden,
         });
-        let certificate =
+        let mut certificate =
             self.certificate_with(&mlp, training, run.cancel, certified_passes, &|fraction| {
                 certifying(Some(fraction))
             });
         if run.cancel.load(Ordering::Relaxed) {
             return Ok(Outcome::Cancelled);
         }
+        certificate.history = history;
         Ok(Outcome::Finished {
             controller: mlp.to_weights(),
             certificate: Box::new(certificate),

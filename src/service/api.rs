@@ -487,7 +487,7 @@ async fn controller_document(
 /// controller's weights, certificate and exports are fixed when its job
 /// ends): `ETag` is the sha256 of the body, so a client that has it gets
 /// 304 without the body, and caches may keep it for good.
-fn immutable(
+pub(crate) fn immutable(
     request: &HeaderMap,
     content_type: &'static str,
     body: Vec<u8>,

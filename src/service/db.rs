@@ -631,6 +631,17 @@ impl Database {
             .await
     }
 
+    /// The checkpoint of a job that has not ended (`None` before its first
+    /// certificate check and once it has ended).
+    pub async fn job_checkpoint(&self, id: &str) -> Result<Option<String>, sqlx::Error> {
+        let checkpoint: Option<Option<String>> =
+            sqlx::query_scalar("SELECT checkpoint FROM jobs WHERE id = ?1")
+                .bind(id)
+                .fetch_optional(&self.reader)
+                .await?;
+        Ok(checkpoint.flatten())
+    }
+
     /// `certificate` or `weights` text of a controller.
     pub async fn controller_document(
         &self,

@@ -12,6 +12,7 @@ pub mod cli;
 pub mod config;
 pub mod db;
 pub mod error;
+mod inspect;
 mod json;
 mod listener;
 mod metrics;

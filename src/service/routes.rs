@@ -19,6 +19,7 @@ use tower_http::trace::TraceLayer;
 use crate::service::api;
 use crate::service::auth::{self, Access};
 use crate::service::error::{PROBLEM_JSON, ServiceError, problem_for_status};
+use crate::service::inspect;
 use crate::service::json::BodyLimit;
 use crate::service::state::AppState;
 
@@ -64,6 +65,7 @@ pub const ROUTES: &[RouteSpec] = &[
     route(Verb::Get, "/v1/jobs", Access::Read),
     route(Verb::Get, "/v1/jobs/{id}", Access::Read),
     route(Verb::Get, "/v1/jobs/{id}/document", Access::Read),
+    route(Verb::Get, "/v1/jobs/{id}/history", Access::Read),
     route(Verb::Post, "/v1/jobs/{id}/cancel", Access::Write),
     RouteSpec {
         streaming: true,
@@ -73,6 +75,7 @@ pub const ROUTES: &[RouteSpec] = &[
     route(Verb::Get, "/v1/controllers/{id}", Access::Read),
     route(Verb::Get, "/v1/controllers/{id}/certificate", Access::Read),
     route(Verb::Get, "/v1/controllers/{id}/weights", Access::Read),
+    route(Verb::Get, "/v1/controllers/{id}/map", Access::Read),
     route(Verb::Get, "/v1/controllers/{id}/export", Access::Read),
     route(Verb::Post, "/v1/controllers/{id}/control", Access::Read),
     route(Verb::Get, "/v1/deployments", Access::Read),
@@ -92,12 +95,14 @@ fn handler(spec: &RouteSpec) -> MethodRouter<AppState> {
         (Verb::Get, "/v1/jobs") => get(api::list_jobs),
         (Verb::Get, "/v1/jobs/{id}") => get(api::get_job),
         (Verb::Get, "/v1/jobs/{id}/document") => get(api::get_job_document),
+        (Verb::Get, "/v1/jobs/{id}/history") => get(inspect::get_history),
         (Verb::Post, "/v1/jobs/{id}/cancel") => post(api::cancel_job),
         (Verb::Get, "/v1/jobs/{id}/events") => get(api::job_events),
         (Verb::Get, "/v1/controllers") => get(api::list_controllers),
         (Verb::Get, "/v1/controllers/{id}") => get(api::get_controller),
         (Verb::Get, "/v1/controllers/{id}/certificate") => get(api::get_certificate),
         (Verb::Get, "/v1/controllers/{id}/weights") => get(api::get_weights),
+        (Verb::Get, "/v1/controllers/{id}/map") => get(inspect::get_map),
         (Verb::Get, "/v1/controllers/{id}/export") => get(api::export_controller),
         (Verb::Post, "/v1/controllers/{id}/control") => post(api::control_controller),
         (Verb::Get, "/v1/deployments") => get(api::list_deployments),

@@ -14,6 +14,7 @@ use std::time::{Duration, Instant};
 use cbc_transfer::engine::certificate::{
     Assumption, Bounds, Cells, Certificate, Evidence, NextStates, Verdict,
 };
+use cbc_transfer::engine::history::HistoryPoint;
 use cbc_transfer::engine::mlp::LayerWeights;
 use cbc_transfer::engine::spec::BoxSpec;
 use cbc_transfer::engine::{
@@ -96,6 +97,12 @@ fn checkpoint(iteration: u64) -> Checkpoint {
         rng_state: vec![1, 2, 3],
         best: None,
         elapsed_s: 0.0,
+        history: vec![HistoryPoint {
+            iteration,
+            loss: Some(1.0 / (1.0 + iteration as f64)),
+            e: 0.01,
+            bound: 0.05,
+        }],
     }
 }
 
@@ -181,6 +188,8 @@ fn certificate(
         warnings: vec![],
         tightening: None,
         training: json!({ "resumed_from": resumed_from }),
+        history: checkpoint(job.spec.training.max_iterations).history,
+        map: None,
         controller_sha256: controller.sha256(),
         job_sha256: job.sha256().to_string(),
         version: "scripted".into(),

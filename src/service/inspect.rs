@@ -1,0 +1,94 @@
+//! What a job and a controller leave to look at: the training history of a
+//! job (while it runs from its last checkpoint, after it ends from its
+//! certificate) and the certification map of a controller.
+
+use axum::Json;
+use axum::extract::{Path, State};
+use axum::http::HeaderMap;
+use axum::response::Response;
+use serde::{Deserialize, Serialize};
+
+use crate::engine::history::HistoryPoint;
+use crate::engine::map::CertificationMap;
+use crate::service::db::{ControllerDocument, not_found};
+use crate::service::error::ServiceError;
+use crate::service::state::AppState;
+
+#[derive(Debug, Serialize)]
+pub struct HistoryView {
+    pub job_id: String,
+    pub eta: f64,
+    /// One point per certificate check, oldest first.
+    pub points: Vec<HistoryPoint>,
+}
+
+/// The parts of a stored checkpoint or certificate that pictures need;
+/// serde skips the rest (the weights, the network's parameters).
+#[derive(Debug, Default, Deserialize)]
+pub struct Pictured {
+    #[serde(default)]
+    pub history: Vec<HistoryPoint>,
+    #[serde(default)]
+    pub map: Option<CertificationMap>,
+}
+
+fn pictured(text: &str, what: &str) -> Result<Pictured, ServiceError> {
+    serde_json::from_str(text)
+        .map_err(|e| ServiceError::Internal(format!("the stored {what} does not parse: {e}")))
+}
+
+/// The history of a job: from its certificate once it has a controller,
+/// else from its checkpoint (empty before the first certificate check).
+pub async fn history_of(state: &AppState, id: &str) -> Result<HistoryView, ServiceError> {
+    let row = state
+        .db
+        .job(id)
+        .await?
+        .ok_or_else(|| not_found("job", id))?;
+    let points = match &row.controller_id {
+        Some(controller) => certificate_parts(state, controller).await?.history,
+        None => match state.db.job_checkpoint(id).await? {
+            Some(text) => pictured(&text, "checkpoint")?.history,
+            None => Vec::new(),
+        },
+    };
+    Ok(HistoryView {
+        job_id: row.id,
+        eta: row.eta,
+        points,
+    })
+}
+
+pub async fn certificate_parts(state: &AppState, id: &str) -> Result<Pictured, ServiceError> {
+    let text = state
+        .db
+        .controller_document(id, ControllerDocument::Certificate)
+        .await?
+        .ok_or_else(|| not_found("controller", id))?;
+    pictured(&text, "certificate")
+}
+
+pub async fn get_history(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<HistoryView>, ServiceError> {
+    history_of(&state, &id).await.map(Json)
+}
+
+pub async fn get_map(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+    request: HeaderMap,
+) -> Result<Response, ServiceError> {
+    let map = certificate_parts(&state, &id)
+        .await?
+        .map
+        .ok_or_else(|| not_found("certification map of controller", &id))?;
+    let body = serde_json::to_vec(&map).map_err(|e| ServiceError::Internal(e.to_string()))?;
+    Ok(crate::service::api::immutable(
+        &request,
+        "application/json",
+        body,
+        None,
+    ))
+}
