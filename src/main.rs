@@ -1,4 +1,4 @@
-//! The `cbc-transfer` command line: `check`, `run`, `verify` and `export`
+//! The `cbc-transfer` command line: `check`, `run`, `verify`, `plot` and `export`
 //! on job documents and controllers; `serve` (the default) runs the HTTP
 //! service, `healthcheck` probes it and `backup` copies its database;
 //! `submit`, `status`, `deploy` and `control` are its client. Usage errors
@@ -30,6 +30,8 @@ enum Command {
     Run(cli::RunArgs),
     /// Recompute a certificate from scratch and compare it with a stored one.
     Verify(cli::VerifyArgs),
+    /// Write the SVG figures (state set and map, trajectories, training) of a controller.
+    Plot(cli::PlotArgs),
     /// Write a certified controller as C99 source or an ONNX model.
     Export(cli::ExportArgs),
     /// Submit a job document to a running service (and with --wait, follow it to its end).
@@ -85,6 +87,7 @@ fn main() -> ExitCode {
         Some(Command::Check(a)) => cli::check(a),
         Some(Command::Run(a)) => cli::run(a),
         Some(Command::Verify(a)) => cli::verify(a),
+        Some(Command::Plot(a)) => cli::plot(a),
         Some(Command::Export(a)) => cli::export(a),
         Some(Command::Submit(a)) => cli::client::submit(a),
         Some(Command::Status(a)) => cli::client::status(a),

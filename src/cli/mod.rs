@@ -1,4 +1,4 @@
-//! Subcommands that work on files: `check`, `run`, `verify`, `export`. Exit codes:
+//! Subcommands that work on files: `check`, `run`, `verify`, `plot`, `export`. Exit codes:
 //! 0 success (certified), 1 internal error, 2 invalid job (or a source
 //! certificate that does not hold), 3 not certified, 4 verification
 //! mismatch, 5 certified only under assumptions (declared constants), 64
@@ -18,6 +18,7 @@ use cbc_transfer::engine::{
     constants, source_check,
 };
 use cbc_transfer::export::{self, ExportError, Format};
+use cbc_transfer::plot;
 
 #[derive(clap::Args)]
 pub struct CheckArgs {
@@ -29,8 +30,27 @@ pub struct CheckArgs {
 pub struct RunArgs {
     /// The job document (JSON).
     pub job: PathBuf,
-    /// Directory for controller.json and certificate.json (created if missing).
+    /// Directory for controller.json, certificate.json and the figures (created if missing).
     #[arg(long, default_value = "out")]
+    pub out: PathBuf,
+    /// Do not write the SVG figures.
+    #[arg(long)]
+    pub no_figures: bool,
+}
+
+#[derive(clap::Args)]
+pub struct PlotArgs {
+    /// The job document the certificate was computed for (JSON).
+    #[arg(long)]
+    pub job: PathBuf,
+    /// The controller's weights document (controller.json from `run`).
+    #[arg(long)]
+    pub controller: PathBuf,
+    /// Its certificate (certificate.json from `run`).
+    #[arg(long)]
+    pub certificate: PathBuf,
+    /// Directory for the SVG figures (created if missing).
+    #[arg(long, default_value = ".")]
     pub out: PathBuf,
 }
 
@@ -283,6 +303,14 @@ pub fn run(args: RunArgs) -> ExitCode {
                 kpath.display(),
                 started.elapsed().as_secs_f64()
             );
+            if !args.no_figures {
+                let khat = Mlp::from_weights(&controller, Some(&job.spec.target.input_set))
+                    .expect("the engine's own controller is valid");
+                if let Err(e) = write_figures(&job, &khat, &certificate, &args.out) {
+                    eprintln!("error: {e}");
+                    return ExitCode::from(INTERNAL);
+                }
+            }
             match certificate.verdict {
                 Verdict::Certified => ExitCode::SUCCESS,
                 Verdict::CertifiedUnderAssumptions => ExitCode::from(UNDER_ASSUMPTIONS),
@@ -467,6 +495,66 @@ fn load_controller(
         ))
     })?;
     Ok((weights, certificate))
+}
+
+/// The figures of `cbc_transfer::plot` as files in `out`.
+fn write_figures(
+    job: &Job,
+    khat: &Mlp,
+    certificate: &Certificate,
+    out: &Path,
+) -> Result<(), String> {
+    std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
+    for figure in plot::figures(job, khat, certificate).map_err(|e| e.to_string())? {
+        let path = out.join(figure.file_name);
+        std::fs::write(&path, &figure.svg).map_err(|e| format!("{}: {e}", path.display()))?;
+        println!("wrote {}", path.display());
+    }
+    Ok(())
+}
+
+/// `plot`: the figures of a controller and its certificate, from files.
+pub fn plot(args: PlotArgs) -> ExitCode {
+    let job = match load_job(&args.job) {
+        Ok(j) => j,
+        Err(code) => return code,
+    };
+    let (weights, certificate) = match load_controller(&args.controller, &args.certificate) {
+        Ok(loaded) => loaded,
+        Err(code) => return code,
+    };
+    let certificate: Certificate = match serde_json::from_value(certificate) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!(
+                "error: {}: not a certificate: {e}",
+                args.certificate.display()
+            );
+            return ExitCode::from(INVALID);
+        }
+    };
+    // Pictures of one controller captioned with another's certificate would mislead.
+    if certificate.controller_sha256 != weights.sha256() || certificate.job_sha256 != job.sha256() {
+        eprintln!(
+            "mismatch: {} is not the certificate of this job and controller (its sha256s differ)",
+            args.certificate.display()
+        );
+        return ExitCode::from(MISMATCH);
+    }
+    let khat = match Mlp::from_weights(&weights, Some(&job.spec.target.input_set)) {
+        Ok(m) if m.input_dim() == job.n && m.output_dim() == job.m_target => m,
+        _ => {
+            eprintln!("error: the controller does not fit the job");
+            return ExitCode::from(INVALID);
+        }
+    };
+    match write_figures(&job, &khat, &certificate, &args.out) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::from(INTERNAL)
+        }
+    }
 }
 
 pub fn export(args: ExportArgs) -> ExitCode {

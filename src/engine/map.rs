@@ -102,9 +102,16 @@ pub struct MapRaster {
 /// A bound ÷ η for a picture: rounded up to 1/1000, unbounded as `None`.
 fn display_ratio(bound: f64, eta: f64) -> Option<f64> {
     let ratio = bound / eta;
-    ratio
-        .is_finite()
-        .then(|| (ratio * 1000.0).next_up().ceil() / 1000.0)
+    ratio.is_finite().then(|| {
+        let thousandths = (ratio * 1000.0).ceil();
+        // The product may have rounded down onto an integer: never below the ratio.
+        let rounded = thousandths / 1000.0;
+        if rounded < ratio {
+            (thousandths + 1.0) / 1000.0
+        } else {
+            rounded
+        }
+    })
 }
 
 /// Largest first, unbounded (`None`) before all.
@@ -231,6 +238,10 @@ mod tests {
         assert_eq!(display_ratio(0.5, 1.0), Some(0.5));
         assert_eq!(display_ratio(f64::NAN, 1.0), None);
         assert_eq!(display_ratio(1.0, 0.0), None);
+        for k in 1..100_000 {
+            let ratio = k as f64 / 99_991.0;
+            assert!(display_ratio(ratio, 1.0).unwrap() >= ratio, "{ratio}");
+        }
     }
 
     #[test]
