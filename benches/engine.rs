@@ -8,9 +8,11 @@
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
-use cbc_transfer::engine::system::Barrier;
+use cbc_transfer::engine::model::system::Barrier;
 use cbc_transfer::engine::{
-    self, Job, Limits, Mlp, Outcome, RunControl, constants, source_check, train::Trainer,
+    self, Job, Limits, Mlp, Outcome, RunControl,
+    learn::train::Trainer,
+    verify::{constants, source_check},
 };
 use rand::{Rng, SeedableRng};
 

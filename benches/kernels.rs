@@ -7,7 +7,7 @@
 use std::collections::BTreeMap;
 
 use cbc_transfer::engine::expr::{Program, Scratch};
-use cbc_transfer::engine::mlp::{EncloseWs, Layer, Mlp};
+use cbc_transfer::engine::nn::mlp::{EncloseWs, Layer, Mlp};
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use rand::{Rng, SeedableRng};
 

@@ -6,10 +6,11 @@
 
 use std::sync::atomic::AtomicBool;
 
-use cbc_transfer::engine::certificate::{Certificate, Verdict};
-use cbc_transfer::engine::system::Barrier;
+use cbc_transfer::engine::model::system::Barrier;
+use cbc_transfer::engine::verify::certificate::{Certificate, Verdict};
 use cbc_transfer::engine::{
-    self, Job, Limits, Mlp, MlpWeights, Outcome, RunControl, constants, source_check,
+    self, Job, Limits, Mlp, MlpWeights, Outcome, RunControl,
+    verify::{constants, source_check},
 };
 use rand::{Rng, SeedableRng};
 
@@ -207,7 +208,7 @@ fn assert_box_bounds_hold(case: &str, centre_half_width: f64, sizes: std::ops::R
     let consts = constants::compute(&job).unwrap();
     let cancel = AtomicBool::new(false);
     let source = source_check::check(&job, &consts, &|_| {}, &cancel);
-    let trainer = engine::train::Trainer::new(&job, &consts, &source);
+    let trainer = engine::learn::train::Trainer::new(&job, &consts, &source);
     let cert = trainer.certifier();
     let l_b = cert.l_b.value;
     let n = job.n;
@@ -218,7 +219,7 @@ fn assert_box_bounds_hold(case: &str, centre_half_width: f64, sizes: std::ops::R
         let c: Vec<f64> = (0..n)
             .map(|_| rng.random_range(-centre_half_width..centre_half_width))
             .collect();
-        let b = cbc_transfer::engine::sets::BoxN::new(
+        let b = cbc_transfer::engine::num::sets::BoxN::new(
             c.iter().map(|v| v - half).collect(),
             c.iter().map(|v| v + half).collect(),
         );
@@ -272,7 +273,7 @@ fn a_perturbed_network_loses_its_certificate() {
     let consts = constants::compute(&job).unwrap();
     let cancel = AtomicBool::new(false);
     let source = source_check::check(&job, &consts, &|_| {}, &cancel);
-    let trainer = engine::train::Trainer::new(&job, &consts, &source);
+    let trainer = engine::learn::train::Trainer::new(&job, &consts, &source);
     let gamma = job.model.condition.gamma;
     let samples = sample_region(&job, 20_000, 3);
     for shift in [0.1, 0.2, 0.5, 1.0, 2.0, 5.0] {

@@ -12,8 +12,8 @@ use std::process::{Command, Stdio};
 use std::sync::OnceLock;
 use std::time::Duration;
 
-use cbc_transfer::engine::mlp::LayerWeights;
-use cbc_transfer::engine::spec::BoxSpec;
+use cbc_transfer::engine::model::spec::BoxSpec;
+use cbc_transfer::engine::nn::mlp::LayerWeights;
 use cbc_transfer::engine::{Mlp, MlpWeights};
 use cbc_transfer::export::{self, Format};
 use rand::{Rng, SeedableRng};

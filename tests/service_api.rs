@@ -1445,7 +1445,7 @@ fn openapi_defaults_match_the_engine() {
     let training =
         &openapi()["components"]["schemas"]["JobDocument"]["properties"]["training"]["properties"];
     let defaults =
-        serde_json::to_value(cbc_transfer::engine::spec::TrainingSpec::default()).unwrap();
+        serde_json::to_value(cbc_transfer::engine::model::spec::TrainingSpec::default()).unwrap();
     for (key, value) in defaults.as_object().unwrap() {
         assert_eq!(
             training[key]["default"].as_f64(),
@@ -1457,7 +1457,8 @@ fn openapi_defaults_match_the_engine() {
     let certification = &openapi()["components"]["schemas"]["JobDocument"]["properties"]["certification"]
         ["properties"];
     let defaults =
-        serde_json::to_value(cbc_transfer::engine::spec::CertificationSpec::default()).unwrap();
+        serde_json::to_value(cbc_transfer::engine::model::spec::CertificationSpec::default())
+            .unwrap();
     assert_eq!(certification["method"]["default"], defaults["method"]);
     assert_eq!(certification["max_depth"]["default"], defaults["max_depth"]);
     // Every example job document is valid against the schema.

@@ -5,8 +5,10 @@
 
 use std::sync::atomic::AtomicBool;
 
-use cbc_transfer::engine::certificate::{Certificate, Verdict};
-use cbc_transfer::engine::{self, EngineError, Job, Limits, Outcome, RunControl, constants};
+use cbc_transfer::engine::verify::certificate::{Certificate, Verdict};
+use cbc_transfer::engine::{
+    self, EngineError, Job, Limits, Outcome, RunControl, verify::constants,
+};
 use serde_json::{Value, json};
 
 fn one_dimensional(source: &str, target: &str, controller: Value, barrier: Value) -> Value {
@@ -91,7 +93,7 @@ fn a_true_declared_constant_below_the_derived_one_is_only_a_warning() {
     let consts = constants::compute(&job).expect("1.25 holds");
     assert_eq!(
         consts.l_u.provenance,
-        engine::certificate::Provenance::Derived
+        engine::verify::certificate::Provenance::Derived
     );
     assert!(consts.l_u.value >= 1.2, "{}", consts.l_u.value);
     assert!(consts.assumptions.is_empty());

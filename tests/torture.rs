@@ -10,9 +10,12 @@
 
 use std::sync::atomic::AtomicBool;
 
-use cbc_transfer::engine::certificate::Verdict;
-use cbc_transfer::engine::train::Trainer;
-use cbc_transfer::engine::{Job, Limits, Mlp, MlpWeights, constants, source_check};
+use cbc_transfer::engine::learn::train::Trainer;
+use cbc_transfer::engine::verify::certificate::Verdict;
+use cbc_transfer::engine::{
+    Job, Limits, Mlp, MlpWeights,
+    verify::{constants, source_check},
+};
 use proptest::prelude::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

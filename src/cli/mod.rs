@@ -12,10 +12,10 @@ use std::process::ExitCode;
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
-use cbc_transfer::engine::certificate::{Certificate, Verdict};
+use cbc_transfer::engine::verify::certificate::{Certificate, Verdict};
 use cbc_transfer::engine::{
     self, EngineError, Job, Limits, Mlp, MlpWeights, Outcome, Phase, Progress, RunControl,
-    constants, source_check,
+    verify::{constants, source_check},
 };
 use cbc_transfer::export::{self, ExportError, Format};
 
@@ -167,7 +167,7 @@ pub fn check(args: CheckArgs) -> ExitCode {
         );
     }
     print_assumptions(&consts.assumptions, &consts.warnings);
-    let relevant = engine::certify::Certifier::new(&job, &consts).count_relevant();
+    let relevant = engine::verify::certify::Certifier::new(&job, &consts).count_relevant();
     println!(
         "relevant     {relevant} of {cells:.0} cells may meet the region R ({:.1} %)",
         100.0 * relevant as f64 / cells
@@ -336,7 +336,7 @@ fn print_certificate(c: &Certificate) {
     print_assumptions(&c.assumptions, &c.warnings);
 }
 
-fn print_assumptions(assumptions: &[engine::certificate::Assumption], warnings: &[String]) {
+fn print_assumptions(assumptions: &[engine::verify::certificate::Assumption], warnings: &[String]) {
     for a in assumptions {
         println!(
             "ASSUMPTION   {} = {} (declared at {}; nothing could be derived): largest sampled quotient {:.6} over {} pairs",
@@ -422,7 +422,7 @@ pub fn verify(args: VerifyArgs) -> ExitCode {
         eprintln!("error: the source certificate does not hold: {why}");
         return ExitCode::from(INVALID);
     }
-    let trainer = engine::train::Trainer::new(&job, &consts, &source);
+    let trainer = engine::learn::train::Trainer::new(&job, &consts, &source);
     let fresh = trainer.certificate(&mlp, stored.training.clone(), &AtomicBool::new(false));
     print_certificate(&fresh);
     if fresh.verdict != stored.verdict {

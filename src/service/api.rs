@@ -16,8 +16,8 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 use sha2::{Digest, Sha256};
 
-use crate::engine::certificate::{Assumption, Verdict};
-use crate::engine::sets::BoxN;
+use crate::engine::num::sets::BoxN;
+use crate::engine::verify::certificate::{Assumption, Verdict};
 use crate::engine::{Job, MlpWeights, Phase, Progress};
 use crate::export::{self, Format};
 use crate::service::db::{
@@ -129,7 +129,7 @@ pub async fn submit_job(
         .await
         .map_err(|e| ServiceError::Internal(format!("validation task failed: {e}")))?
         .map_err(|problems| ServiceError::Unprocessable {
-            summary: crate::engine::job::summarize(&problems),
+            summary: crate::engine::model::problem::summarize(&problems),
             problems,
         })?;
     let id = uuid::Uuid::new_v4().to_string();

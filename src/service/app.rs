@@ -92,7 +92,7 @@ impl Application {
                 .controller(&controller_id)
                 .await?
                 .with_context(|| format!("deployed controller {controller_id} is missing"))?;
-            let state = crate::engine::sets::BoxN::new(row.state_lower, row.state_upper);
+            let state = crate::engine::num::sets::BoxN::new(row.state_lower, row.state_upper);
             let controller = LoadedController::from_weights(
                 controller_id,
                 row.verdict,

@@ -15,7 +15,7 @@ use sqlx::sqlite::{
 };
 use sqlx::{Row, Sqlite, Transaction};
 
-use crate::engine::certificate::{Assumption, Verdict};
+use crate::engine::verify::certificate::{Assumption, Verdict};
 use crate::service::error::ServiceError;
 
 /// The embedded migrations, applied at start.

@@ -6,7 +6,7 @@ use axum::response::{IntoResponse, Response};
 use serde::Serialize;
 
 use crate::engine::Problem;
-use crate::engine::certificate::Assumption;
+use crate::engine::verify::certificate::Assumption;
 
 pub const PROBLEM_JSON: &str = "application/problem+json";
 

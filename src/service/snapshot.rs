@@ -10,8 +10,8 @@ use std::sync::{Arc, RwLock};
 
 use serde::Serialize;
 
-use crate::engine::certificate::{Assumption, Verdict};
-use crate::engine::sets::BoxN;
+use crate::engine::num::sets::BoxN;
+use crate::engine::verify::certificate::{Assumption, Verdict};
 use crate::engine::{Mlp, MlpWeights};
 use crate::service::error::ServiceError;
 
@@ -137,7 +137,7 @@ impl LoadedController {
         }
         if !problems.is_empty() {
             return Err(ServiceError::Unprocessable {
-                summary: crate::engine::job::summarize(&problems),
+                summary: crate::engine::model::problem::summarize(&problems),
                 problems,
             });
         }

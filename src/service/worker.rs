@@ -134,8 +134,9 @@ async fn run_claimed(ctx: &WorkerContext, claim: ClaimedJob, mut shutdown: watch
     let attempt = claim.attempt;
     let job = match serde_json::from_str(&claim.spec)
         .map_err(|e| e.to_string())
-        .and_then(|doc| Job::from_json(&doc, &ctx.limits).map_err(|p| engine::job::summarize(&p)))
-    {
+        .and_then(|doc| {
+            Job::from_json(&doc, &ctx.limits).map_err(|p| engine::model::problem::summarize(&p))
+        }) {
         Ok(job) => job,
         Err(message) => {
             // The document was valid at submission; limits may have changed since.

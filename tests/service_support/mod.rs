@@ -11,11 +11,11 @@ use std::sync::atomic::Ordering;
 use std::sync::{Arc, OnceLock};
 use std::time::{Duration, Instant};
 
-use cbc_transfer::engine::certificate::{
+use cbc_transfer::engine::model::spec::BoxSpec;
+use cbc_transfer::engine::nn::mlp::LayerWeights;
+use cbc_transfer::engine::verify::certificate::{
     Assumption, Bounds, Cells, Certificate, Evidence, NextStates, Verdict,
 };
-use cbc_transfer::engine::mlp::LayerWeights;
-use cbc_transfer::engine::spec::BoxSpec;
 use cbc_transfer::engine::{
     Checkpoint, EngineError, Job, MlpWeights, Outcome, Phase, Progress, RunControl,
 };

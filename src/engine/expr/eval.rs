@@ -22,7 +22,7 @@ use super::ops::{
 };
 use super::tape::Op;
 use super::{DomainError, Program};
-use crate::engine::interval::Interval;
+use crate::engine::num::interval::Interval;
 
 /// Reusable buffers for the batch evaluators.
 ///

@@ -9,7 +9,7 @@
 use std::collections::HashMap;
 
 use super::ops::{self, Func, iv_div, iv_pow, iv_powi, iv_unary};
-use crate::engine::interval::Interval;
+use crate::engine::num::interval::Interval;
 
 pub(super) type NodeId = u32;
 

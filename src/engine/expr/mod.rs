@@ -48,7 +48,7 @@ mod tests;
 use std::collections::BTreeMap;
 use std::fmt;
 
-use crate::engine::interval::Interval;
+use crate::engine::num::interval::Interval;
 pub use eval::Scratch;
 use graph::{Constant, Graph};
 use ops::Num;

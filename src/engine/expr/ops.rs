@@ -9,7 +9,7 @@
 use std::fmt;
 use std::ops::{Add, Div, Mul, Neg, Sub};
 
-use crate::engine::interval::Interval;
+use crate::engine::num::interval::Interval;
 
 /// A floating-point lane type for the point evaluators (`f32` and `f64`).
 ///

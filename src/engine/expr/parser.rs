@@ -24,7 +24,7 @@ use super::graph::{BinOp, Constant, Graph, NodeId};
 use super::lexer::{Lexer, Tok, Token};
 use super::ops::Func;
 use super::{ExprError, MAX_DEPTH, MAX_NODES, MAX_SOURCE_CHARS};
-use crate::engine::interval::Interval;
+use crate::engine::num::interval::Interval;
 
 #[derive(Clone, Copy, Debug)]
 enum Callee {

@@ -21,7 +21,7 @@
 use super::ops::{Fault, Func, iv_div, iv_pow, iv_powi, iv_powi_slope, iv_slope, iv_unary};
 use super::tape::Op;
 use super::{DomainError, Program};
-use crate::engine::interval::{Interval, LIBM_ULPS};
+use crate::engine::num::interval::{Interval, LIBM_ULPS};
 
 /// Unit roundoff of f64 (2⁻⁵³).
 const UNIT: f64 = f64::EPSILON / 2.0;

@@ -9,13 +9,13 @@ use std::collections::BinaryHeap;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::engine::certificate::{Assumption, Constant, Evidence, Provenance};
-use crate::engine::interval::Interval;
-use crate::engine::job::{Job, Problem};
-use crate::engine::mlp::EncloseWs;
 use crate::engine::model::Model;
-use crate::engine::sets::BoxN;
-use crate::engine::system::{Barrier, Controller, Dynamics, children};
+use crate::engine::model::system::{Barrier, Controller, Dynamics, children};
+use crate::engine::model::{job::Job, problem::Problem};
+use crate::engine::nn::mlp::EncloseWs;
+use crate::engine::num::interval::Interval;
+use crate::engine::num::sets::BoxN;
+use crate::engine::verify::certificate::{Assumption, Constant, Evidence, Provenance};
 
 struct Node {
     upper: f64,

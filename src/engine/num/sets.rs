@@ -1,6 +1,8 @@
 //! Boxes, unions of boxes, and "the state set minus the interior of a box".
 
-use crate::engine::interval::Interval;
+use serde::{Deserialize, Serialize};
+
+use crate::engine::num::interval::Interval;
 
 /// An axis-aligned box `[lo, hi]` in `R^n`.
 #[derive(Debug, Clone, PartialEq)]
@@ -134,6 +136,14 @@ impl UnsafeSet {
                 .any(|(v, (a, b))| *v <= *a || *v >= *b),
         }
     }
+}
+
+/// A box as the job document and the weights file write it.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct BoxSpec {
+    pub lower: Vec<f64>,
+    pub upper: Vec<f64>,
 }
 
 #[cfg(test)]

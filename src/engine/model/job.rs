@@ -5,38 +5,10 @@ use serde::de::DeserializeOwned;
 use serde_json::Value;
 use sha2::{Digest, Sha256};
 
-use crate::engine::model::{self, Model};
-use crate::engine::sets::{BoxN, UnsafeSet};
-use crate::engine::spec::*;
-
-/// One thing wrong with a job document, located by a JSON pointer.
-#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-pub struct Problem {
-    pub path: String,
-    pub message: String,
-}
-
-impl std::fmt::Display for Problem {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let path = if self.path.is_empty() {
-            "/"
-        } else {
-            &self.path
-        };
-        write!(f, "{path}: {}", self.message)
-    }
-}
-
-/// `"3 problems: /eps: …; /barrier/P: …"`.
-pub fn summarize(problems: &[Problem]) -> String {
-    let list: Vec<String> = problems.iter().map(|p| p.to_string()).collect();
-    format!(
-        "{} problem{}: {}",
-        problems.len(),
-        if problems.len() == 1 { "" } else { "s" },
-        list.join("; ")
-    )
-}
+use crate::engine::model::compiled::{self, Model};
+use crate::engine::model::problem::Problem;
+use crate::engine::model::spec::*;
+use crate::engine::num::sets::{BoxN, UnsafeSet};
 
 /// Resource limits a caller imposes on jobs, checked against the cost model
 /// of [`Cost`] before a job is accepted.
@@ -853,7 +825,7 @@ fn check_spec(spec: JobSpec, limits: &Limits, c: &mut Collector) -> Option<Job> 
     if !c.problems.is_empty() {
         return None;
     }
-    let model = model::build(&spec, &state, &source_input, &target_input, &mut c.problems)?;
+    let model = compiled::build(&spec, &state, &source_input, &target_input, &mut c.problems)?;
     if !c.problems.is_empty() {
         return None;
     }

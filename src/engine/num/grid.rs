@@ -4,7 +4,7 @@
 
 use rayon::prelude::*;
 
-use crate::engine::sets::BoxN;
+use crate::engine::num::sets::BoxN;
 
 #[derive(Debug, Clone)]
 pub struct Grid {

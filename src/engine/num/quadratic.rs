@@ -13,8 +13,8 @@
 
 use nalgebra::{DMatrix, DVector};
 
-use crate::engine::interval::{Interval, mul_up, sum_down, sum_up};
-use crate::engine::sets::BoxN;
+use crate::engine::num::interval::{Interval, mul_up, sum_down, sum_up};
+use crate::engine::num::sets::BoxN;
 
 fn sqrt_up(x: f64) -> f64 {
     x.max(0.0).sqrt().next_up()
@@ -136,10 +136,10 @@ impl Quadratic {
     /// A bound on `|computed value(x) − exact B(x)|` over the box `x`:
     /// `y_j = x_j − c_j` is rounded once, then `Σ_i y_i·(Σ_j p_ij·y_j) − r`
     /// has `n + 3` roundings per term, relative to `Σ|p_ij||y_i||y_j| + r`.
-    pub fn rounding_bound(&self, x: &[crate::engine::interval::Interval]) -> f64 {
+    pub fn rounding_bound(&self, x: &[crate::engine::num::interval::Interval]) -> f64 {
         let n = self.dim();
         let y: Vec<f64> = (0..n)
-            .map(|j| (x[j] - crate::engine::interval::Interval::point(self.c[j])).mag())
+            .map(|j| (x[j] - crate::engine::num::interval::Interval::point(self.c[j])).mag())
             .collect();
         let mut magnitude = self.r.abs();
         for i in 0..n {

@@ -4,13 +4,13 @@
 use nalgebra::{DMatrix, DVector};
 
 use crate::engine::expr::{DomainError, Program};
-use crate::engine::interval::Interval;
-use crate::engine::job::Problem;
-use crate::engine::mlp::Mlp;
-use crate::engine::quadratic::Quadratic;
-use crate::engine::sets::BoxN;
-use crate::engine::spec::{ConditionSpec, DynamicsSpec, JobSpec, RegionSpec};
-use crate::engine::system::{Barrier, Controller, Dynamics, children, state_vars};
+use crate::engine::model::problem::Problem;
+use crate::engine::model::spec::{ConditionSpec, DynamicsSpec, JobSpec, RegionSpec};
+use crate::engine::model::system::{Barrier, Controller, Dynamics, children, state_vars};
+use crate::engine::nn::mlp::Mlp;
+use crate::engine::num::interval::Interval;
+use crate::engine::num::quadratic::Quadratic;
+use crate::engine::num::sets::BoxN;
 
 /// Where the condition must hold.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -195,14 +195,14 @@ pub fn build(
             }
         }
     } else if let Some(w) = &ctl.mlp {
-        let bounds = crate::engine::spec::BoxSpec {
+        let bounds = crate::engine::model::spec::BoxSpec {
             lower: source_input.lo.clone(),
             upper: source_input.hi.clone(),
         };
         // The source controller is saturated to U whatever its own bounds say.
         let mut w = w.clone();
         w.output_bounds = Some(match &w.output_bounds {
-            Some(b) => crate::engine::spec::BoxSpec {
+            Some(b) => crate::engine::model::spec::BoxSpec {
                 lower: b
                     .lower
                     .iter()

@@ -10,16 +10,18 @@ use std::time::Instant;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::engine::certificate::{Bounds, Cells, Certificate, NextStates, Verdict, WorstCell};
-use crate::engine::certify::{CentrePass, Certifier, LocalResult};
-use crate::engine::constants::Constants;
 use crate::engine::expr::Scratch as ExprScratch;
-use crate::engine::job::Job;
-use crate::engine::mlp::Mlp;
-use crate::engine::network::{Adam, Network, Workspace};
-use crate::engine::source_check::SourceReport;
-use crate::engine::spec::MethodSpec;
-use crate::engine::{BestSoFar, Checkpoint, EngineError, Outcome, Phase, Progress, RunControl};
+use crate::engine::learn::run::{BestSoFar, Checkpoint, Outcome, Phase, Progress, RunControl};
+use crate::engine::model::job::Job;
+use crate::engine::model::spec::MethodSpec;
+use crate::engine::nn::mlp::Mlp;
+use crate::engine::nn::network::{Adam, Network, Workspace};
+use crate::engine::verify::certificate::{
+    Bounds, Cells, Certificate, NextStates, Verdict, WorstCell,
+};
+use crate::engine::verify::certify::{CentrePass, Certifier, LocalResult};
+use crate::engine::verify::constants::Constants;
+use crate::engine::verify::source_check::SourceReport;
 
 /// Cells in the sample a certificate check starts with.
 const SAMPLE_CELLS: usize = 1024;
@@ -359,7 +361,7 @@ impl<'a> Trainer<'a> {
                 .expect("condition serialises"),
             eta,
             bound,
-            margin: crate::engine::interval::sum_down(&[eta, -bound]),
+            margin: crate::engine::num::interval::sum_down(&[eta, -bound]),
             bounds: Bounds {
                 paper,
                 mismatch,
@@ -383,7 +385,7 @@ impl<'a> Trainer<'a> {
             worst_cell: worst,
             rounding: format!(
                 "interval ends rounded outward by one ulp per operation (libm results by {} ulps); point values of f, f̂, k, k̂ and B carry a bound on their rounding error over the whole box (a forward error analysis relative to the magnitudes of the terms); closed forms of the quadratic barrier in interval arithmetic with a verified inverse of P, its largest generalised eigenvalue widened by a slack scaled by the condition of P; bounds rounded up, margins down",
-                crate::engine::interval::LIBM_ULPS,
+                crate::engine::num::interval::LIBM_ULPS,
             ),
             reason,
             assumptions: self.cert.consts.assumptions.clone(),
@@ -424,7 +426,7 @@ impl<'a> Trainer<'a> {
     /// Train until certified, out of budget, or cancelled.
     /// `started` is when the transfer began: progress times include the
     /// source check (and, after a resume, the time of earlier attempts).
-    pub fn run(&self, run: &RunControl, started: Instant) -> Result<Outcome, EngineError> {
+    pub fn run(&self, run: &RunControl, started: Instant) -> Outcome {
         let job = self.job;
         let t = &job.spec.training;
         let eta = job.spec.barrier.eta;
@@ -479,7 +481,7 @@ impl<'a> Trainer<'a> {
                 let mut seed = [0u8; 32];
                 rng.fill(&mut seed);
                 checkpoint(&net, &adam, iteration, &best, seed);
-                return Ok(Outcome::Cancelled);
+                return Outcome::Cancelled;
             }
             if elapsed() > t.time_limit_s {
                 stop_reason = "time limit reached";
@@ -541,7 +543,7 @@ impl<'a> Trainer<'a> {
             }
         }
         if run.cancel.load(Ordering::Relaxed) {
-            return Ok(Outcome::Cancelled);
+            return Outcome::Cancelled;
         }
         if certified_at.is_none()
             && let Some(b) = &best
@@ -578,11 +580,11 @@ impl<'a> Trainer<'a> {
                 certifying(Some(fraction))
             });
         if run.cancel.load(Ordering::Relaxed) {
-            return Ok(Outcome::Cancelled);
+            return Outcome::Cancelled;
         }
-        Ok(Outcome::Finished {
+        Outcome::Finished {
             controller: mlp.to_weights(),
             certificate: Box::new(certificate),
-        })
+        }
     }
 }

@@ -150,11 +150,37 @@ pub struct Certificate {
     /// the reported bound near what the network does (absent when the local
     /// pass did not certify).
     #[serde(default)]
-    pub tightening: Option<crate::engine::certify::Tightening>,
+    pub tightening: Option<Tightening>,
     pub training: serde_json::Value,
     pub controller_sha256: String,
     pub job_sha256: String,
     pub version: String,
+}
+
+/// What tightening did (`verify::certify::Certifier::tighten`).
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+pub struct Tightening {
+    /// The local bound before and after.
+    pub before: f64,
+    pub after: f64,
+    /// Leaves bisected and boxes evaluated.
+    pub bisections: u64,
+    pub boxes: u64,
+    pub seconds: f64,
+    /// Why it stopped.
+    pub stopped: TighteningStop,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TighteningStop {
+    /// Bisecting the worst leaves no longer lowered their bounds.
+    #[default]
+    StoppedFalling,
+    /// The leaves not kept for tightening already reach the maximum.
+    UnkeptLeaves,
+    Budget,
+    Cancelled,
 }
 
 #[cfg(test)]

@@ -7,11 +7,11 @@
 //! for `k̂`) by a forward error analysis over the box, so the batched f64
 //! passes keep their speed; see `Program::rounding_bound`, `Mlp::rounding_bound`.
 
-use crate::engine::constants::Constants;
-use crate::engine::interval::{Interval, mul_up, sum_up};
-use crate::engine::job::Job;
-use crate::engine::mlp::Mlp;
-use crate::engine::sets::BoxN;
+use crate::engine::model::job::Job;
+use crate::engine::nn::mlp::Mlp;
+use crate::engine::num::interval::{Interval, mul_up, sum_up};
+use crate::engine::num::sets::BoxN;
+use crate::engine::verify::constants::Constants;
 
 #[derive(Debug, Clone)]
 pub struct PointErrors {

@@ -1,21 +1,15 @@
 //! The job document of docs/design.md §2 as serde types: exactly what a user writes.
 //!
-//! These types only describe shape; [`crate::engine::job::Job::from_json`]
-//! turns a document into a validated [`crate::engine::job::Job`], reporting
+//! These types only describe shape; [`crate::engine::model::job::Job::from_json`]
+//! turns a document into a validated [`crate::engine::model::job::Job`], reporting
 //! every problem with its JSON path.
 
 use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
-use crate::engine::mlp::MlpWeights;
-
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-#[serde(deny_unknown_fields)]
-pub struct BoxSpec {
-    pub lower: Vec<f64>,
-    pub upper: Vec<f64>,
-}
+use crate::engine::nn::mlp::MlpWeights;
+pub use crate::engine::num::sets::BoxSpec;
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]

@@ -6,10 +6,10 @@ use std::collections::BTreeMap;
 use nalgebra::{DMatrix, DVector};
 
 use crate::engine::expr::{DomainError, ExprError, Program, Scratch};
-use crate::engine::interval::Interval;
-use crate::engine::mlp::{EncloseWs, Mlp};
-use crate::engine::quadratic::Quadratic;
-use crate::engine::sets::BoxN;
+use crate::engine::nn::mlp::{EncloseWs, Mlp};
+use crate::engine::num::interval::Interval;
+use crate::engine::num::quadratic::Quadratic;
+use crate::engine::num::sets::BoxN;
 
 pub fn state_vars(n: usize) -> Vec<String> {
     (1..=n).map(|i| format!("x{i}")).collect()

@@ -7,17 +7,17 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use serde::Serialize;
 
-use crate::engine::constants::{Constants, sup_bound};
 use crate::engine::expr::Scratch as ExprScratch;
-use crate::engine::grid::Grid;
-use crate::engine::interval::Interval;
-use crate::engine::interval::{mul_up, sum_down, sum_up};
-use crate::engine::job::Job;
+use crate::engine::model::job::Job;
+use crate::engine::model::system::{Barrier, Controller};
 use crate::engine::model::{Model, Region};
-pub use crate::engine::precision::PointErrors;
-use crate::engine::quadratic::Quadratic;
-use crate::engine::sets::BoxN;
-use crate::engine::system::{Barrier, Controller};
+use crate::engine::num::grid::Grid;
+use crate::engine::num::interval::Interval;
+use crate::engine::num::interval::{mul_up, sum_down, sum_up};
+use crate::engine::num::quadratic::Quadratic;
+use crate::engine::num::sets::BoxN;
+use crate::engine::verify::constants::{Constants, sup_bound};
+pub use crate::engine::verify::precision::PointErrors;
 
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct Worst {
@@ -192,11 +192,11 @@ fn exact_condition(model: &Model, job: &Job) -> Option<(f64, String)> {
 fn fixed_point_residual_term(
     q: &Quadratic,
     a_cl: &nalgebra::DMatrix<f64>,
-    aff: &crate::engine::system::Affine,
+    aff: &crate::engine::model::system::Affine,
     gain: &nalgebra::DMatrix<f64>,
     offset: &nalgebra::DVector<f64>,
 ) -> f64 {
-    use crate::engine::interval::Interval;
+    use crate::engine::num::interval::Interval;
     let n = q.dim();
     let (m, pt) = (gain.nrows(), Interval::point);
     let res: Vec<Interval> = (0..n)
@@ -515,5 +515,5 @@ fn grid_condition(
 
 /// Report progress about every 2^22 cells.
 fn cell_chunk_boundary(done: u64) -> bool {
-    done % (1 << 22) < crate::engine::grid::CHUNK
+    done % (1 << 22) < crate::engine::num::grid::CHUNK
 }

@@ -20,17 +20,17 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 use rayon::prelude::*;
 
-use crate::engine::certificate::Constant;
-use crate::engine::constants::Constants;
-use crate::engine::grid::Grid;
-use crate::engine::interval::Interval;
-use crate::engine::interval::{mul_up, sum_up};
-use crate::engine::job::Job;
-use crate::engine::mlp::{EncloseWs, Mlp};
 use crate::engine::model::Region;
-use crate::engine::sets::BoxN;
-use crate::engine::source_check::{PointErrors, barrier_lower_near, sublevel_inside};
-use crate::engine::system::Barrier;
+use crate::engine::model::job::Job;
+use crate::engine::model::system::Barrier;
+use crate::engine::nn::mlp::{EncloseWs, Mlp};
+use crate::engine::num::grid::Grid;
+use crate::engine::num::interval::Interval;
+use crate::engine::num::interval::{mul_up, sum_up};
+use crate::engine::num::sets::BoxN;
+use crate::engine::verify::certificate::{Constant, Tightening, TighteningStop};
+use crate::engine::verify::constants::Constants;
+use crate::engine::verify::source_check::{PointErrors, barrier_lower_near, sublevel_inside};
 
 /// Boxes evaluated together in one batched enclosure.
 const BATCH: usize = 64;
@@ -155,32 +155,6 @@ impl Ord for Leaf {
 /// this many (a few MiB whatever the number of cells); every other leaf's
 /// bound is at most that of [`LocalResult::rest_worst`].
 const TOP_LEAVES: usize = 1 << 16;
-
-/// What tightening did (see [`Certifier::tighten`]).
-#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
-pub struct Tightening {
-    /// The local bound before and after.
-    pub before: f64,
-    pub after: f64,
-    /// Leaves bisected and boxes evaluated.
-    pub bisections: u64,
-    pub boxes: u64,
-    pub seconds: f64,
-    /// Why it stopped.
-    pub stopped: TighteningStop,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum TighteningStop {
-    /// Bisecting the worst leaves no longer lowered their bounds.
-    #[default]
-    StoppedFalling,
-    /// The leaves not kept for tightening already reach the maximum.
-    UnkeptLeaves,
-    Budget,
-    Cancelled,
-}
 
 impl LocalResult {
     fn keep_leaf(&mut self, leaf: Leaf) {

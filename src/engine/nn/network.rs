@@ -10,9 +10,9 @@ use rand::Rng;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::engine::gemm::sgemm;
-use crate::engine::mlp::{Layer, Mlp};
-use crate::engine::sets::BoxN;
+use crate::engine::nn::mlp::{Layer, Mlp};
+use crate::engine::num::gemm::sgemm;
+use crate::engine::num::sets::BoxN;
 
 #[derive(Debug, Clone)]
 pub struct Network {

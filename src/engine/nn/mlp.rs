@@ -4,9 +4,9 @@
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use crate::engine::gemm::dgemm;
-use crate::engine::interval::Interval;
-use crate::engine::spec::BoxSpec;
+use crate::engine::num::gemm::dgemm;
+use crate::engine::num::interval::Interval;
+use crate::engine::num::sets::BoxSpec;
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]

@@ -1,0 +1,76 @@
+//! What a caller hands a transfer (hooks for progress, checkpoints and
+//! cancellation) and what it gets back.
+
+use std::sync::atomic::AtomicBool;
+
+use serde::{Deserialize, Serialize};
+
+use crate::engine::nn::mlp::MlpWeights;
+use crate::engine::verify::certificate::Certificate;
+
+/// Which stage a transfer is in, for progress reports.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Phase {
+    SourceCheck,
+    Training,
+    Certifying,
+}
+
+/// A progress report; `E` and `bound` are known only after a certificate check.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Progress {
+    pub phase: Phase,
+    pub iteration: u64,
+    pub max_iterations: u64,
+    pub loss: Option<f64>,
+    #[serde(rename = "E")]
+    pub e: Option<f64>,
+    pub bound: Option<f64>,
+    pub eta: f64,
+    pub elapsed_s: f64,
+    /// Fraction of the current phase done, where it is known.
+    pub fraction: Option<f64>,
+}
+
+/// Everything needed to continue training where it stopped: the f32
+/// parameters, Adam's moments, the iteration and the best network so far.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Checkpoint {
+    pub iteration: u64,
+    pub params: Vec<f32>,
+    pub adam_m: Vec<f32>,
+    pub adam_v: Vec<f32>,
+    pub rng_state: Vec<u8>,
+    pub best: Option<BestSoFar>,
+    pub elapsed_s: f64,
+}
+
+/// The best network seen at a certificate check, with its bound.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct BestSoFar {
+    pub iteration: u64,
+    pub params: Vec<f32>,
+    pub bound: f64,
+}
+
+/// Hooks the caller gives a transfer: progress, checkpoints and cancellation.
+/// All are called from the engine's worker threads.
+pub struct RunControl<'a> {
+    pub cancel: &'a AtomicBool,
+    pub on_progress: &'a (dyn Fn(&Progress) + Sync),
+    /// Called at every certificate check with a state to resume from.
+    pub on_checkpoint: &'a (dyn Fn(&Checkpoint) + Sync),
+    pub resume: Option<Checkpoint>,
+}
+
+/// How a transfer ended when it did not fail.
+#[derive(Debug, Clone)]
+pub enum Outcome {
+    /// A certificate was computed; its `verdict` says whether it certifies.
+    Finished {
+        controller: MlpWeights,
+        certificate: Box<Certificate>,
+    },
+    Cancelled,
+}

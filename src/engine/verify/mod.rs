@@ -1,0 +1,10 @@
+//! Everything that proves: the Lipschitz constants and their provenance, the
+//! source check, rounding bounds of point values, the E pass and the three
+//! bounds with the top-down local pass, and the certificate document.
+//! Imports `num`, `expr`, `nn` and `model`.
+
+pub mod certificate;
+pub mod certify;
+pub mod constants;
+pub mod precision;
+pub mod source_check;
