@@ -370,6 +370,38 @@ paths:
         "401": { $ref: "#/components/responses/Unauthorized" }
         "404": { $ref: "#/components/responses/NotFound" }
         "500": { $ref: "#/components/responses/Internal" }
+  /v1/controllers/{id}/figures/{name}:
+    get:
+      tags: [controllers]
+      operationId: getFigure
+      summary: A figure of the controller as SVG (800 × 640).
+      description: |
+        `state-set.svg`: X0, Xu and the zero level set of B on the x1–x2 plane
+        over the certification map coloured by bound ÷ η, failed boxes and the
+        worst box marked; `trajectories.svg`: closed-loop trajectories from X0
+        (source under k, target under k, target under k̂); `training.svg`:
+        loss, E and the bound against iterations with η. The same figures as
+        `cbc-transfer plot` writes.
+      parameters:
+        - { $ref: "#/components/parameters/ControllerId" }
+        - name: name
+          in: path
+          required: true
+          schema: { type: string, enum: [state-set.svg, trajectories.svg, training.svg] }
+        - { $ref: "#/components/parameters/IfNoneMatch" }
+      responses:
+        "200":
+          description: The figure.
+          headers:
+            ETag: { $ref: "#/components/headers/ETag" }
+            Cache-Control: { $ref: "#/components/headers/CacheControl" }
+          content:
+            image/svg+xml:
+              schema: { type: string }
+        "304": { $ref: "#/components/responses/NotModified" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "404": { $ref: "#/components/responses/NotFound" }
+        "500": { $ref: "#/components/responses/Internal" }
   /v1/controllers/{id}/export:
     get:
       tags: [controllers]

@@ -1468,7 +1468,7 @@ fn openapi_defaults_match_the_engine() {
     let training =
         &openapi()["components"]["schemas"]["JobDocument"]["properties"]["training"]["properties"];
     let defaults =
-        serde_json::to_value(cbc_transfer::engine::spec::TrainingSpec::default()).unwrap();
+        serde_json::to_value(cbc_transfer::engine::model::spec::TrainingSpec::default()).unwrap();
     for (key, value) in defaults.as_object().unwrap() {
         assert_eq!(
             training[key]["default"].as_f64(),
@@ -1480,7 +1480,8 @@ fn openapi_defaults_match_the_engine() {
     let certification = &openapi()["components"]["schemas"]["JobDocument"]["properties"]["certification"]
         ["properties"];
     let defaults =
-        serde_json::to_value(cbc_transfer::engine::spec::CertificationSpec::default()).unwrap();
+        serde_json::to_value(cbc_transfer::engine::model::spec::CertificationSpec::default())
+            .unwrap();
     assert_eq!(certification["method"]["default"], defaults["method"]);
     assert_eq!(certification["max_depth"]["default"], defaults["max_depth"]);
     // Every example job document is valid against the schema.
@@ -1847,4 +1848,77 @@ fn openapi_documents_the_responses_every_route_can_give() {
             route.path
         );
     }
+}
+
+/// The pages' cookie grants exactly what its token grants as a bearer.
+#[tokio::test]
+async fn the_login_cookie_grants_what_its_token_grants() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), |s| {
+        s.api_token = Some(Secret::new("api-secret"));
+        s.control_token = Some(Secret::new("control-secret"));
+    })
+    .await;
+    let plain = reqwest::Client::builder()
+        .redirect(reqwest::redirect::Policy::none())
+        .build()
+        .unwrap();
+    let page = plain.get(app.url("/")).send().await.unwrap();
+    assert_eq!(page.status(), 401);
+    assert!(page.text().await.unwrap().contains("name=\"token\""));
+
+    let login = |token: &'static str| {
+        plain
+            .post(app.url("/login"))
+            .header("content-type", "application/x-www-form-urlencoded")
+            .body(format!("token={token}"))
+            .send()
+    };
+    assert_eq!(login("wrong").await.unwrap().status(), 401);
+    let cookie_of = |response: &reqwest::Response| {
+        let set = response.headers()["set-cookie"]
+            .to_str()
+            .unwrap()
+            .to_string();
+        assert!(
+            set.contains("HttpOnly") && set.contains("SameSite=Strict"),
+            "{set}"
+        );
+        assert!(
+            !response.headers()["location"]
+                .to_str()
+                .unwrap()
+                .contains("secret")
+        );
+        set.split(';').next().unwrap().to_string()
+    };
+    let control = login("control-secret").await.unwrap();
+    assert_eq!(control.status(), 303);
+    let control = cookie_of(&control);
+    let api = cookie_of(&login("api-secret").await.unwrap());
+
+    let with = |cookie: &str, request: reqwest::RequestBuilder| {
+        request.header("cookie", cookie.to_string()).send()
+    };
+    assert_eq!(
+        with(&control, plain.get(app.url("/")))
+            .await
+            .unwrap()
+            .status(),
+        200
+    );
+    assert_eq!(
+        with(&control, plain.get(app.url("/v1/jobs")))
+            .await
+            .unwrap()
+            .status(),
+        200
+    );
+    // A control token reads but never writes, in a cookie as in a header.
+    let job = job_document("cookie", 20, 10);
+    let submit = |cookie: &str| with(cookie, plain.post(app.url("/v1/jobs")).json(&job));
+    assert_eq!(submit(&control).await.unwrap().status(), 401);
+    assert_eq!(submit(&api).await.unwrap().status(), 202);
+    assert_eq!(submit("cbc_token=forged").await.unwrap().status(), 401);
+    app.stop().await;
 }

@@ -7,8 +7,8 @@ use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 
 use crate::engine::Job;
-use crate::engine::certificate::Certificate;
-use crate::engine::map::CertificationMap;
+use crate::engine::verify::certificate::Certificate;
+use crate::engine::verify::map::CertificationMap;
 use crate::plot::{FONT, PlotError, Slice, contour, render, text};
 
 /// Cells per side of the grid the level set is traced on.

@@ -3,7 +3,8 @@
 //! With any token configured every route but the health probes needs one:
 //! the API token grants everything, the control token reads and `/control`
 //! only. Tokens are compared as SHA-256 digests in constant time, so neither
-//! their content nor their length leaks through timing.
+//! their content nor their length leaks through timing. The browser pages
+//! present the same token in a cookie (see [`TOKEN_COOKIE`]).
 
 use axum::extract::{Request, State};
 use axum::http::header;
@@ -66,6 +67,11 @@ impl Auth {
     }
 }
 
+/// The cookie the browser pages' login form sets: it holds the token
+/// itself and is checked exactly as a bearer token is, so it grants what
+/// the token grants and no more (HttpOnly, SameSite=Strict).
+pub const TOKEN_COOKIE: &str = "cbc_token";
+
 fn bearer(request: &Request) -> Option<&str> {
     let value = request
         .headers()
@@ -76,12 +82,28 @@ fn bearer(request: &Request) -> Option<&str> {
     scheme.eq_ignore_ascii_case("bearer").then(|| token.trim())
 }
 
+/// The token of the [`TOKEN_COOKIE`] cookie, if the request carries one.
+pub fn cookie_token(headers: &axum::http::HeaderMap) -> Option<&str> {
+    headers
+        .get_all(header::COOKIE)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(';'))
+        .filter_map(|pair| pair.trim().split_once('='))
+        .find_map(|(name, value)| (name == TOKEN_COOKIE).then_some(value))
+}
+
+/// A bearer token first; a browser's cookie otherwise.
+pub fn presented_token(request: &Request) -> Option<&str> {
+    bearer(request).or_else(|| cookie_token(request.headers()))
+}
+
 pub async fn require(
     State((state, access)): State<(AppState, Access)>,
     request: Request,
     next: Next,
 ) -> Result<Response, ServiceError> {
-    if state.auth.allows(access, bearer(&request)) {
+    if state.auth.allows(access, presented_token(&request)) {
         Ok(next.run(request).await)
     } else {
         Err(ServiceError::Unauthorized)

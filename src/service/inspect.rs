@@ -1,6 +1,6 @@
 //! What a job and a controller leave to look at: the training history of a
 //! job (while it runs from its last checkpoint, after it ends from its
-//! certificate) and the certification map of a controller.
+//! certificate), the certification map of a controller, and its figures.
 
 use axum::Json;
 use axum::extract::{Path, State};
@@ -8,8 +8,10 @@ use axum::http::HeaderMap;
 use axum::response::Response;
 use serde::{Deserialize, Serialize};
 
-use crate::engine::history::HistoryPoint;
-use crate::engine::map::CertificationMap;
+use crate::engine::verify::history::HistoryPoint;
+use crate::engine::verify::map::CertificationMap;
+use crate::engine::{Certificate, Job, Limits, Mlp, MlpWeights};
+use crate::plot;
 use crate::service::db::{ControllerDocument, not_found};
 use crate::service::error::ServiceError;
 use crate::service::state::AppState;
@@ -91,4 +93,75 @@ pub async fn get_map(
         body,
         None,
     ))
+}
+
+/// The figure `name` (one of [`plot::FIGURE_FILES`]) of a controller,
+/// drawn from its job, weights and certificate.
+pub async fn get_figure(
+    State(state): State<AppState>,
+    Path((id, name)): Path<(String, String)>,
+    request: HeaderMap,
+) -> Result<Response, ServiceError> {
+    let Some(index) = plot::FIGURE_FILES.iter().position(|f| *f == name) else {
+        return Err(not_found("figure", &name));
+    };
+    let row = state
+        .db
+        .controller(&id)
+        .await?
+        .ok_or_else(|| not_found("controller", &id))?;
+    let stored = |what: &str, text: Option<String>| {
+        text.ok_or_else(|| ServiceError::Internal(format!("controller {id} has no stored {what}")))
+    };
+    let spec = stored("job", state.db.job_document(&row.job_id).await?)?;
+    let weights = stored(
+        "weights",
+        state
+            .db
+            .controller_document(&id, ControllerDocument::Weights)
+            .await?,
+    )?;
+    let certificate = stored(
+        "certificate",
+        state
+            .db
+            .controller_document(&id, ControllerDocument::Certificate)
+            .await?,
+    )?;
+    let limits = state.limits.clone();
+    // Tracing the level set and simulating trajectories is CPU work.
+    let svg = tokio::task::spawn_blocking(move || {
+        draw_figure(&spec, &weights, &certificate, &limits, index)
+    })
+    .await
+    .map_err(|e| ServiceError::Internal(format!("figure task failed: {e}")))??;
+    Ok(crate::service::api::immutable(
+        &request,
+        "image/svg+xml",
+        svg.into_bytes(),
+        None,
+    ))
+}
+
+fn draw_figure(
+    spec: &str,
+    weights: &str,
+    certificate: &str,
+    limits: &Limits,
+    index: usize,
+) -> Result<String, ServiceError> {
+    let internal = |what: &str, e: String| ServiceError::Internal(format!("stored {what}: {e}"));
+    let spec: serde_json::Value =
+        serde_json::from_str(spec).map_err(|e| internal("job", e.to_string()))?;
+    let job = Job::from_json(&spec, limits)
+        .map_err(|p| internal("job", crate::engine::model::problem::summarize(&p)))?;
+    let weights: MlpWeights =
+        serde_json::from_str(weights).map_err(|e| internal("weights", e.to_string()))?;
+    let khat = Mlp::from_weights(&weights, Some(&job.spec.target.input_set))
+        .map_err(|_| internal("weights", "not a valid network".into()))?;
+    let certificate: Certificate =
+        serde_json::from_str(certificate).map_err(|e| internal("certificate", e.to_string()))?;
+    let mut figures = plot::figures(&job, &khat, &certificate)
+        .map_err(|e| ServiceError::Internal(e.to_string()))?;
+    Ok(figures.swap_remove(index).svg)
 }

@@ -16,6 +16,7 @@ mod inspect;
 mod json;
 mod listener;
 mod metrics;
+mod pages;
 pub mod routes;
 mod snapshot;
 mod state;

@@ -21,6 +21,7 @@ use crate::service::auth::{self, Access};
 use crate::service::error::{PROBLEM_JSON, ServiceError, problem_for_status};
 use crate::service::inspect;
 use crate::service::json::BodyLimit;
+use crate::service::pages;
 use crate::service::state::AppState;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -76,6 +77,11 @@ pub const ROUTES: &[RouteSpec] = &[
     route(Verb::Get, "/v1/controllers/{id}/certificate", Access::Read),
     route(Verb::Get, "/v1/controllers/{id}/weights", Access::Read),
     route(Verb::Get, "/v1/controllers/{id}/map", Access::Read),
+    route(
+        Verb::Get,
+        "/v1/controllers/{id}/figures/{name}",
+        Access::Read,
+    ),
     route(Verb::Get, "/v1/controllers/{id}/export", Access::Read),
     route(Verb::Post, "/v1/controllers/{id}/control", Access::Read),
     route(Verb::Get, "/v1/deployments", Access::Read),
@@ -103,6 +109,7 @@ fn handler(spec: &RouteSpec) -> MethodRouter<AppState> {
         (Verb::Get, "/v1/controllers/{id}/certificate") => get(api::get_certificate),
         (Verb::Get, "/v1/controllers/{id}/weights") => get(api::get_weights),
         (Verb::Get, "/v1/controllers/{id}/map") => get(inspect::get_map),
+        (Verb::Get, "/v1/controllers/{id}/figures/{name}") => get(inspect::get_figure),
         (Verb::Get, "/v1/controllers/{id}/export") => get(api::export_controller),
         (Verb::Post, "/v1/controllers/{id}/control") => post(api::control_controller),
         (Verb::Get, "/v1/deployments") => get(api::list_deployments),
@@ -134,7 +141,7 @@ pub fn router(state: AppState, max_body_bytes: usize, request_timeout: Duration)
         router = router.route(spec.path, method_router);
     }
     let request_id = HeaderName::from_static("x-request-id");
-    router
+    pages(router, &state, request_timeout)
         .fallback(|request: Request| async move {
             ServiceError::RouteNotFound(request.uri().path().to_string())
         })
@@ -177,16 +184,43 @@ pub fn router(state: AppState, max_body_bytes: usize, request_timeout: Duration)
         .with_state(state)
 }
 
+/// The browser pages (not part of the JSON API, so not in [`ROUTES`]): the
+/// login form is open, the rest needs read access (see `pages::require_read`).
+fn pages(
+    router: Router<AppState>,
+    state: &AppState,
+    request_timeout: Duration,
+) -> Router<AppState> {
+    let read = Router::new()
+        .route("/", get(pages::index))
+        .route("/jobs/{id}", get(pages::job_page))
+        .route("/controllers/{id}", get(pages::controller_page))
+        .layer(middleware::from_fn_with_state(
+            state.clone(),
+            pages::require_read,
+        ));
+    let open = Router::new()
+        .route("/login", get(pages::get_login).post(pages::post_login))
+        .route("/logout", post(pages::post_logout));
+    router.merge(read.merge(open).layer(TimeoutLayer::with_status_code(
+        StatusCode::REQUEST_TIMEOUT,
+        request_timeout,
+    )))
+}
+
 /// Error responses made outside our handlers (timeouts, the router's own
 /// rejections such as a path that is not UTF-8) become problem+json too, so
 /// clients see one error shape; the rejection's own text is the detail.
+/// The pages' own HTML answers (the login form's 401) stay as they are.
 async fn problems_everywhere(request: Request, next: Next) -> Response {
     let response = next.run(request).await;
     let status = response.status();
     let is_problem = response
         .headers()
         .get(header::CONTENT_TYPE)
-        .is_some_and(|v| v.as_bytes() == PROBLEM_JSON.as_bytes());
+        .is_some_and(|v| {
+            v.as_bytes() == PROBLEM_JSON.as_bytes() || v.as_bytes().starts_with(b"text/html")
+        });
     if (status.is_client_error() || status.is_server_error()) && !is_problem {
         let text = axum::body::to_bytes(response.into_body(), REJECTION_TEXT_LIMIT)
             .await

@@ -10,7 +10,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::engine::sets::BoxN;
+use crate::engine::num::sets::BoxN;
 
 /// Pixels per side of the raster.
 pub const MAP_PIXELS: usize = 64;
