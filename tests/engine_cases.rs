@@ -210,7 +210,7 @@ fn assert_box_bounds_hold(case: &str, centre_half_width: f64, sizes: std::ops::R
     let source = source_check::check(&job, &consts, &|_| {}, &cancel);
     let trainer = engine::learn::train::Trainer::new(&job, &consts, &source);
     let cert = trainer.certifier();
-    let l_b = cert.l_b.value;
+    let l_b = cert.l_b.value.get();
     let n = job.n;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
     let mut checked = 0;

@@ -95,7 +95,7 @@ fn a_true_declared_constant_below_the_derived_one_is_only_a_warning() {
         consts.l_u.provenance,
         engine::verify::certificate::Provenance::Derived
     );
-    assert!(consts.l_u.value >= 1.2, "{}", consts.l_u.value);
+    assert!(consts.l_u.value.get() >= 1.2, "{}", consts.l_u.value.get());
     assert!(consts.assumptions.is_empty());
     // With the derived L_u = 1.2 the source condition fails, as it should.
     assert!(matches!(

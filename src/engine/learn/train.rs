@@ -16,10 +16,11 @@ use crate::engine::model::job::Job;
 use crate::engine::model::spec::MethodSpec;
 use crate::engine::nn::mlp::Mlp;
 use crate::engine::nn::network::{Adam, Network, Workspace};
+use crate::engine::num::bound::Bound;
 use crate::engine::verify::certificate::{
     Bounds, Cells, Certificate, NextStates, Verdict, WorstCell,
 };
-use crate::engine::verify::certify::{CentrePass, Certifier, LocalResult};
+use crate::engine::verify::certify::{CentrePass, Certifier, GlobalBounds, LocalResult};
 use crate::engine::verify::constants::Constants;
 use crate::engine::verify::source_check::SourceReport;
 
@@ -80,7 +81,7 @@ impl Batch {
 /// The outcome of one certificate check; a certified check keeps its
 /// complete passes so that the certificate need not repeat them.
 struct Check {
-    bound: f64,
+    bound: Bound,
     e: f64,
     certified: bool,
     passes: Option<(CentrePass, LocalResult)>,
@@ -203,7 +204,7 @@ impl<'a> Trainer<'a> {
                 let bound = sample.max_bound;
                 // An aborted sample failed somewhere: it is at least η.
                 let bound = if sample.failed > 0 || sample.aborted {
-                    bound.max(eta)
+                    bound.max(Bound::new(eta))
                 } else {
                     bound
                 };
@@ -213,16 +214,11 @@ impl<'a> Trainer<'a> {
                 (bound, predicted_splits <= PREDICTED_BUDGET_SHARE * budget)
             }
             _ => {
-                let (paper, mismatch, _) = self.cert.global_bounds(mlp, e_sample);
-                let bound = if method == MethodSpec::Paper {
-                    paper
-                } else {
-                    mismatch
-                };
-                (bound, true)
+                let global = self.cert.global_bounds(mlp, e_sample);
+                (global.of(method), true)
             }
         };
-        if sample_bound >= eta || !(affordable || last_chance) {
+        if !sample_bound.is_below(eta) || !(affordable || last_chance) {
             return Check {
                 bound: sample_bound,
                 e: e_sample,
@@ -231,14 +227,9 @@ impl<'a> Trainer<'a> {
             };
         }
         let centre = self.cert.centre_pass(mlp, cancel);
-        let (paper, mismatch, _) = self.cert.global_bounds(mlp, centre.e);
+        let global = self.cert.global_bounds(mlp, centre.e).of(method);
         let needs_local = method == MethodSpec::Local || self.cert.checks_next_states();
-        let global = if method == MethodSpec::Paper {
-            paper
-        } else {
-            mismatch
-        };
-        if method != MethodSpec::Local && global >= eta {
+        if method != MethodSpec::Local && !global.is_below(eta) {
             return Check {
                 bound: global,
                 e: centre.e,
@@ -264,7 +255,7 @@ impl<'a> Trainer<'a> {
         Check {
             bound: bound.max(sample_bound),
             e: centre.e,
-            certified: complete && bound < eta,
+            certified: complete && bound.is_below(eta),
             passes: complete.then_some((centre, local)),
         }
     }
@@ -300,7 +291,11 @@ impl<'a> Trainer<'a> {
         };
         let tightening = (local.failed == 0 && !local.aborted)
             .then(|| self.cert.tighten(mlp, &mut local, cancel));
-        let (paper, mismatch, l_kh) = self.cert.global_bounds(mlp, centre.e);
+        let GlobalBounds {
+            paper,
+            mismatch,
+            l_khat: l_kh,
+        } = self.cert.global_bounds(mlp, centre.e);
         let local_bound = local.max_bound;
         let local_ok = local.failed == 0 && !local.aborted;
         let method = job.spec.certification.method;
@@ -308,10 +303,11 @@ impl<'a> Trainer<'a> {
         // with no failed leaf shows them inside X.
         let next_ok = !self.cert.checks_next_states() || local_ok;
         let (bound, ok, name) = match method {
-            MethodSpec::Paper => (paper, paper < eta && next_ok, "paper"),
-            MethodSpec::Mismatch => (mismatch, mismatch < eta && next_ok, "mismatch"),
-            MethodSpec::Local => (local_bound, local_ok && local_bound < eta, "local"),
+            MethodSpec::Paper => (paper, paper.is_below(eta) && next_ok, "paper"),
+            MethodSpec::Mismatch => (mismatch, mismatch.is_below(eta) && next_ok, "mismatch"),
+            MethodSpec::Local => (local_bound, local_ok && local_bound.is_below(eta), "local"),
         };
+        let bound = bound.get();
         let mut lipschitz = self.cert.consts.to_json(&job.model);
         lipschitz.insert(
             "L_k_hat".into(),
@@ -343,11 +339,11 @@ impl<'a> Trainer<'a> {
                 "the {name} bound {bound:.6e} is not below eta {eta:.6e}"
             ))
         };
-        let worst = local.worst.as_ref().map(|(b, d, bound)| WorstCell {
-            lower: b.lo.clone(),
-            upper: b.hi.clone(),
-            delta: *d,
-            bound: *bound,
+        let worst = local.worst.as_ref().map(|w| WorstCell {
+            lower: w.b.lo.clone(),
+            upper: w.b.hi.clone(),
+            delta: w.delta,
+            bound: w.bound.get(),
         });
         let controller = mlp.to_weights();
         Certificate {
@@ -363,9 +359,9 @@ impl<'a> Trainer<'a> {
             bound,
             margin: crate::engine::num::interval::sum_down(&[eta, -bound]),
             bounds: Bounds {
-                paper,
-                mismatch,
-                local: Some(local_bound),
+                paper: paper.get(),
+                mismatch: mismatch.get(),
+                local: Some(local_bound.get()),
             },
             e: centre.e,
             eps: job.spec.eps,
@@ -513,11 +509,11 @@ impl<'a> Trainer<'a> {
                             * t.check_every as f64
                         > t.time_limit_s;
                 let check = self.check(&mlp, &mut rng, run.cancel, last_chance);
-                if best.as_ref().is_none_or(|b| check.bound < b.bound) {
+                if best.as_ref().is_none_or(|b| check.bound.is_below(b.bound)) {
                     best = Some(BestSoFar {
                         iteration,
                         params: net.params.clone(),
-                        bound: check.bound,
+                        bound: check.bound.get(),
                     });
                 }
                 (run.on_progress)(&Progress {
@@ -526,7 +522,7 @@ impl<'a> Trainer<'a> {
                     max_iterations: t.max_iterations,
                     loss: last_loss,
                     e: Some(check.e),
-                    bound: Some(check.bound),
+                    bound: Some(check.bound.get()),
                     eta,
                     elapsed_s: elapsed(),
                     fraction: Some(iteration as f64 / t.max_iterations as f64),

@@ -7,6 +7,7 @@ use nalgebra::{DMatrix, DVector};
 
 use crate::engine::expr::{DomainError, ExprError, Program, Scratch};
 use crate::engine::nn::mlp::{EncloseWs, Mlp};
+use crate::engine::num::bound::Bound;
 use crate::engine::num::interval::Interval;
 use crate::engine::num::quadratic::Quadratic;
 use crate::engine::num::sets::BoxN;
@@ -330,10 +331,9 @@ impl Controller {
     /// point of the box; the saturation is exact and 1-Lipschitz.
     pub fn rounding_bound(&self, x: &[Interval]) -> Result<f64, DomainError> {
         let worst = |v: Vec<f64>| {
-            v.into_iter().fold(
-                0.0,
-                |a: f64, e| if e.is_nan() { f64::INFINITY } else { a.max(e) },
-            )
+            v.into_iter()
+                .fold(Bound::ZERO, |acc, v| acc.max(Bound::new(v)))
+                .get()
         };
         Ok(match self {
             Controller::Linear { gain, offset, .. } => worst(

@@ -4,8 +4,9 @@
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
+use crate::engine::num::bound::Bound;
 use crate::engine::num::gemm::dgemm;
-use crate::engine::num::interval::Interval;
+use crate::engine::num::interval::{Interval, inf_norm_rows, mul_up};
 use crate::engine::num::sets::BoxSpec;
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -295,10 +296,9 @@ impl Mlp {
             mag = next_mag;
             err = next_err;
         }
-        err.into_iter().fold(
-            0.0,
-            |a, e| if e.is_nan() { f64::INFINITY } else { a.max(e) },
-        )
+        err.into_iter()
+            .fold(Bound::ZERO, |acc, v| acc.max(Bound::new(v)))
+            .get()
     }
 
     /// Product of the layers' induced ∞-norms (max absolute row sum): a true
@@ -308,15 +308,8 @@ impl Mlp {
     pub fn lipschitz_inf(&self) -> f64 {
         self.layers
             .iter()
-            .map(|l| {
-                (0..l.rows)
-                    .map(|r| l.row(r).iter().map(|w| w.abs()).sum::<f64>())
-                    .fold(0.0, f64::max)
-            })
-            .product::<f64>()
-            // The sums and products above are rounded to nearest; a relative
-            // slack far above their accumulated error keeps the bound upward.
-            * (1.0 + 1e-12)
+            .map(|l| inf_norm_rows((0..l.rows).map(|r| l.row(r).iter().copied())))
+            .fold(1.0, mul_up)
     }
 }
 
@@ -425,9 +418,21 @@ impl Mlp {
     /// a ReLU or clamp whose input interval straddles its kink has slope
     /// `[0, 1]`.
     pub fn enclose_batch(&self, centers: &[f64], radii: &[f64], batch: usize, ws: &mut EncloseWs) {
+        self.forward_affine(centers, radii, batch, ws);
+        self.backward_jacobian(batch, ws);
         let n = self.input_dim();
         let m = self.output_dim();
-        let layers = self.layers.len();
+        ws.jac_mid.clear();
+        ws.jac_mid.extend_from_slice(&ws.gmid[..batch * m * n]);
+        ws.jac_rad.clear();
+        ws.jac_rad.extend_from_slice(&ws.grad[..batch * m * n]);
+    }
+
+    /// The forward pass of [`Mlp::enclose_batch`]: each layer's pre-activations
+    /// as affine forms, their slopes recorded in `ws.slopes`, and the output
+    /// enclosure in `ws.out_lo`/`ws.out_hi`.
+    fn forward_affine(&self, centers: &[f64], radii: &[f64], batch: usize, ws: &mut EncloseWs) {
+        let n = self.input_dim();
         let bn = batch * n;
         // The layer input: `sym` is `cols × (batch·n)`, `cst` and `err` are `cols × batch`.
         ws.sym.clear();
@@ -441,151 +446,173 @@ impl Mlp {
         ws.cst.extend_from_slice(&centers[..n * batch]);
         ws.err.clear();
         ws.err.resize(n * batch, 0.0);
-        ws.slopes.resize_with(layers, Vec::new);
-        for (l, layer) in self.layers.iter().enumerate() {
-            let (rows, cols) = (layer.rows, layer.cols);
-            let g = gamma(cols + 1);
-            let g_n = gamma(n);
-            // Per box: a bound on |a_j(x)| over the box and the layer's inputs,
-            // for the rounding bound of the products.
-            ws.colmax.clear();
-            ws.colmax.resize(batch, 0.0);
-            for j in 0..cols {
-                for b in 0..batch {
-                    let reach: f64 = (0..n)
-                        .map(|k| ws.sym[j * bn + b * n + k].abs() * radii[k * batch + b])
-                        .sum();
-                    let v =
-                        (reach + ws.cst[j * batch + b].abs() + ws.err[j * batch + b]) * (1.0 + g_n);
-                    ws.colmax[b] = ws.colmax[b].max(v);
-                }
-            }
-            ws.zsym.resize(rows * bn, 0.0);
-            ws.zcst.resize(rows * batch, 0.0);
-            ws.zerr.resize(rows * batch, 0.0);
-            dgemm(
-                rows,
-                cols,
-                bn,
-                &layer.w,
-                (cols as isize, 1),
-                &ws.sym,
-                (bn as isize, 1),
-                0.0,
-                &mut ws.zsym,
-            );
-            for r in 0..rows {
-                ws.zcst[r * batch..(r + 1) * batch].fill(layer.b[r]);
-            }
-            dgemm(
-                rows,
-                cols,
-                batch,
-                &layer.w,
-                (cols as isize, 1),
-                &ws.cst,
-                (batch as isize, 1),
-                1.0,
-                &mut ws.zcst,
-            );
-            dgemm(
-                rows,
-                cols,
-                batch,
-                &layer.abs_w,
-                (cols as isize, 1),
-                &ws.err,
-                (batch as isize, 1),
-                0.0,
-                &mut ws.zerr,
-            );
-            let slopes = &mut ws.slopes[l];
-            slopes.clear();
-            let is_last = l + 1 == layers;
-            if is_last {
-                ws.out_lo.resize(m * batch, 0.0);
-                ws.out_hi.resize(m * batch, 0.0);
-            } else {
-                ws.sym.resize(rows * bn, 0.0);
-                ws.cst.resize(rows * batch, 0.0);
-                ws.err.resize(rows * batch, 0.0);
-            }
-            for r in 0..rows {
-                let row_sum = layer.row_sums[r];
-                // ReLU on hidden layers, the clamp to Û on the output.
-                let (floor, ceil) = if is_last {
-                    (self.lower[r], self.upper[r])
-                } else {
-                    (0.0, f64::INFINITY)
-                };
-                for b in 0..batch {
-                    let i = r * batch + b;
-                    let zs = &ws.zsym[r * bn + b * n..r * bn + (b + 1) * n];
-                    // The products W·A, W·a₀ + b and |W|·e, each off by at
-                    // most γ·|W|·(their operands) ≤ γ·row_sum·colmax.
-                    let e =
-                        rad_up(ws.zerr[i] + 3.0 * g * (row_sum * ws.colmax[b] + layer.b[r].abs()));
-                    let reach: f64 = zs
-                        .iter()
-                        .enumerate()
-                        .map(|(k, v)| v.abs() * radii[k * batch + b])
-                        .sum();
-                    let rad = rad_up((reach + e) * (1.0 + g_n));
-                    let zc = ws.zcst[i];
-                    let lo = (zc - rad).next_down();
-                    let hi = (zc + rad).next_up();
-                    let slope = if lo >= floor && hi <= ceil {
-                        Slope::One
-                    } else if hi <= floor || lo >= ceil {
-                        Slope::Zero
-                    } else {
-                        Slope::Unknown
-                    };
-                    slopes.push(slope);
-                    if is_last {
-                        ws.out_lo[i] = lo.clamp(floor, ceil);
-                        ws.out_hi[i] = hi.clamp(floor, ceil);
-                        continue;
-                    }
-                    let out = &mut ws.sym[r * bn + b * n..r * bn + (b + 1) * n];
-                    match slope {
-                        Slope::One => {
-                            out.copy_from_slice(zs);
-                            ws.cst[i] = zc;
-                            ws.err[i] = e;
-                        }
-                        Slope::Zero => {
-                            out.fill(0.0);
-                            ws.cst[i] = 0.0;
-                            ws.err[i] = 0.0;
-                        }
-                        Slope::Unknown => {
-                            // relu(z) − λz ∈ [0, top] on [lo, hi] for any λ in [0, 1].
-                            let lambda = (hi / (hi - lo)).clamp(0.0, 1.0);
-                            let top = (-lambda * lo)
-                                .next_up()
-                                .max(((1.0 - lambda) * hi).next_up());
-                            for (o, v) in out.iter_mut().zip(zs) {
-                                *o = lambda * v;
-                            }
-                            ws.cst[i] = lambda * zc + 0.5 * top;
-                            // λ·e, half the relaxation's width, and the
-                            // rounding of the products by λ just made.
-                            let slack =
-                                4.0 * f64::EPSILON * (lambda * (reach + zc.abs() + e) + top);
-                            ws.err[i] = rad_up((lambda * e + 0.5 * top + slack) * (1.0 + g_n));
-                        }
-                    }
-                }
+        ws.slopes.resize_with(self.layers.len(), Vec::new);
+        for l in 0..self.layers.len() {
+            self.layer_products(l, radii, batch, ws);
+            self.activate_layer(l, radii, batch, ws);
+        }
+    }
+
+    /// `z = W·a + b` as an affine form (`zsym`, `zcst`, `zerr`), and in
+    /// `colmax` per box a bound on the layer inputs' magnitudes for the
+    /// products' rounding bound.
+    fn layer_products(&self, l: usize, radii: &[f64], batch: usize, ws: &mut EncloseWs) {
+        let layer = &self.layers[l];
+        let (rows, cols) = (layer.rows, layer.cols);
+        let n = self.input_dim();
+        let bn = batch * n;
+        let g_n = gamma(n);
+        ws.colmax.clear();
+        ws.colmax.resize(batch, 0.0);
+        for j in 0..cols {
+            for b in 0..batch {
+                let reach: f64 = (0..n)
+                    .map(|k| ws.sym[j * bn + b * n + k].abs() * radii[k * batch + b])
+                    .sum();
+                let v = (reach + ws.cst[j * batch + b].abs() + ws.err[j * batch + b]) * (1.0 + g_n);
+                ws.colmax[b] = ws.colmax[b].max(v);
             }
         }
+        ws.zsym.resize(rows * bn, 0.0);
+        ws.zcst.resize(rows * batch, 0.0);
+        ws.zerr.resize(rows * batch, 0.0);
+        let lda = (cols as isize, 1);
+        dgemm(
+            rows,
+            cols,
+            bn,
+            &layer.w,
+            lda,
+            &ws.sym,
+            (bn as isize, 1),
+            0.0,
+            &mut ws.zsym,
+        );
+        for r in 0..rows {
+            ws.zcst[r * batch..(r + 1) * batch].fill(layer.b[r]);
+        }
+        let ldb = (batch as isize, 1);
+        dgemm(
+            rows,
+            cols,
+            batch,
+            &layer.w,
+            lda,
+            &ws.cst,
+            ldb,
+            1.0,
+            &mut ws.zcst,
+        );
+        dgemm(
+            rows,
+            cols,
+            batch,
+            &layer.abs_w,
+            lda,
+            &ws.err,
+            ldb,
+            0.0,
+            &mut ws.zerr,
+        );
+    }
 
-        // Jacobian, from the output side: G ← G · D_l · W_l, G stacked over boxes.
-        let last = &self.layers[layers - 1];
+    /// Each unit of layer `l` through its ReLU (or, on the output, the clamp
+    /// to Û): its slope over the box, and either the next layer's input form
+    /// or the output enclosure.
+    fn activate_layer(&self, l: usize, radii: &[f64], batch: usize, ws: &mut EncloseWs) {
+        let layer = &self.layers[l];
+        let rows = layer.rows;
+        let n = self.input_dim();
+        let bn = batch * n;
+        let g = gamma(layer.cols + 1);
+        let g_n = gamma(n);
+        let is_last = l + 1 == self.layers.len();
+        let mut slopes = std::mem::take(&mut ws.slopes[l]);
+        slopes.clear();
+        if is_last {
+            ws.out_lo.resize(rows * batch, 0.0);
+            ws.out_hi.resize(rows * batch, 0.0);
+        } else {
+            ws.sym.resize(rows * bn, 0.0);
+            ws.cst.resize(rows * batch, 0.0);
+            ws.err.resize(rows * batch, 0.0);
+        }
+        for r in 0..rows {
+            let row_sum = layer.row_sums[r];
+            let (floor, ceil) = if is_last {
+                (self.lower[r], self.upper[r])
+            } else {
+                (0.0, f64::INFINITY)
+            };
+            for b in 0..batch {
+                let i = r * batch + b;
+                let zs = &ws.zsym[r * bn + b * n..r * bn + (b + 1) * n];
+                // The products W·A, W·a₀ + b and |W|·e, each off by at
+                // most γ·|W|·(their operands) ≤ γ·row_sum·colmax.
+                let e = rad_up(ws.zerr[i] + 3.0 * g * (row_sum * ws.colmax[b] + layer.b[r].abs()));
+                let reach: f64 = zs
+                    .iter()
+                    .enumerate()
+                    .map(|(k, v)| v.abs() * radii[k * batch + b])
+                    .sum();
+                let rad = rad_up((reach + e) * (1.0 + g_n));
+                let zc = ws.zcst[i];
+                let lo = (zc - rad).next_down();
+                let hi = (zc + rad).next_up();
+                let slope = Slope::over(lo, hi, floor, ceil);
+                slopes.push(slope);
+                if is_last {
+                    ws.out_lo[i] = lo.clamp(floor, ceil);
+                    ws.out_hi[i] = hi.clamp(floor, ceil);
+                    continue;
+                }
+                let unit = Unit {
+                    zc,
+                    lo,
+                    hi,
+                    e,
+                    reach,
+                    g_n,
+                };
+                let out = &mut ws.sym[r * bn + b * n..r * bn + (b + 1) * n];
+                (ws.cst[i], ws.err[i]) = unit.relu(slope, zs, out);
+            }
+        }
+        ws.slopes[l] = slopes;
+    }
+
+    /// The backward pass of [`Mlp::enclose_batch`]: the interval Jacobian
+    /// `G ← G · D_l · W_l` from the output side, `G` stacked over boxes, left
+    /// in `ws.gmid`/`ws.grad` (`(batch·m) × n`).
+    fn backward_jacobian(&self, batch: usize, ws: &mut EncloseWs) {
+        self.seed_output_gradient(batch, ws);
+        for l in (0..self.layers.len() - 1).rev() {
+            let rows = self.layers[l].rows;
+            let m = self.output_dim();
+            for b in 0..batch {
+                for i in 0..m {
+                    let row = (b * m + i) * rows;
+                    for j in 0..rows {
+                        hull_with_zero(
+                            ws.slopes[l][j * batch + b],
+                            &mut ws.gmid[row + j],
+                            &mut ws.grad[row + j],
+                        );
+                    }
+                }
+            }
+            self.propagate_gradient(l, batch, ws);
+        }
+    }
+
+    /// `G = D_out · W_last`: the output layer's weights through the clamp's slopes.
+    fn seed_output_gradient(&self, batch: usize, ws: &mut EncloseWs) {
+        let m = self.output_dim();
+        let last = &self.layers[self.layers.len() - 1];
         let h = last.cols;
         ws.gmid.resize(batch * m * h, 0.0);
         ws.grad.resize(batch * m * h, 0.0);
-        let out_slopes = &ws.slopes[layers - 1];
+        let out_slopes = &ws.slopes[self.layers.len() - 1];
         for b in 0..batch {
             for i in 0..m {
                 let s = out_slopes[i * batch + b];
@@ -602,76 +629,135 @@ impl Mlp {
                 }
             }
         }
-        for l in (0..layers - 1).rev() {
-            let layer = &self.layers[l];
-            let (rows, cols) = (layer.rows, layer.cols);
-            let slopes = &ws.slopes[l];
-            // G · D_l: the hull of 0 and G where the slope is unknown.
-            for b in 0..batch {
-                for i in 0..m {
-                    let row = (b * m + i) * rows;
-                    for j in 0..rows {
-                        match slopes[j * batch + b] {
-                            Slope::One => {}
-                            Slope::Zero => {
-                                ws.gmid[row + j] = 0.0;
-                                ws.grad[row + j] = 0.0;
-                            }
-                            Slope::Unknown => {
-                                let lo = (ws.gmid[row + j] - ws.grad[row + j]).min(0.0);
-                                let hi = (ws.gmid[row + j] + ws.grad[row + j]).max(0.0);
-                                let mid = 0.5 * lo + 0.5 * hi;
-                                ws.gmid[row + j] = mid;
-                                ws.grad[row + j] = rad_up((hi - mid).max(mid - lo));
-                            }
-                        }
-                    }
-                }
+    }
+
+    /// `G ← G · W_l` in midpoint–radius form, with the products' rounding bound.
+    fn propagate_gradient(&self, l: usize, batch: usize, ws: &mut EncloseWs) {
+        let layer = &self.layers[l];
+        let (rows, cols) = (layer.rows, layer.cols);
+        let k = batch * self.output_dim();
+        ws.gmid2.resize(k * cols, 0.0);
+        ws.grad2.resize(k * cols, 0.0);
+        let (lda, ldb) = ((rows as isize, 1), (cols as isize, 1));
+        dgemm(
+            k,
+            rows,
+            cols,
+            &ws.gmid,
+            lda,
+            &layer.w,
+            ldb,
+            0.0,
+            &mut ws.gmid2,
+        );
+        dgemm(
+            k,
+            rows,
+            cols,
+            &ws.grad,
+            lda,
+            &layer.abs_w,
+            ldb,
+            0.0,
+            &mut ws.grad2,
+        );
+        let g = gamma(rows);
+        for q in 0..k {
+            let gmax = ws.gmid[q * rows..(q + 1) * rows]
+                .iter()
+                .fold(0.0f64, |a, v| a.max(v.abs()));
+            for c in 0..cols {
+                let i = q * cols + c;
+                let err = g * (gmax * layer.col_sums[c] + ws.grad2[i]);
+                ws.grad2[i] = rad_up(ws.grad2[i] + err);
             }
-            let k = batch * m;
-            ws.gmid2.resize(k * cols, 0.0);
-            ws.grad2.resize(k * cols, 0.0);
-            dgemm(
-                k,
-                rows,
-                cols,
-                &ws.gmid,
-                (rows as isize, 1),
-                &layer.w,
-                (cols as isize, 1),
-                0.0,
-                &mut ws.gmid2,
-            );
-            dgemm(
-                k,
-                rows,
-                cols,
-                &ws.grad,
-                (rows as isize, 1),
-                &layer.abs_w,
-                (cols as isize, 1),
-                0.0,
-                &mut ws.grad2,
-            );
-            let g = gamma(rows);
-            let col_sums = &layer.col_sums;
-            for q in 0..k {
-                let gmax = ws.gmid[q * rows..(q + 1) * rows]
-                    .iter()
-                    .fold(0.0f64, |a, v| a.max(v.abs()));
-                for c in 0..cols {
-                    let i = q * cols + c;
-                    let err = g * (gmax * col_sums[c] + ws.grad2[i]);
-                    ws.grad2[i] = rad_up(ws.grad2[i] + err);
-                }
-            }
-            std::mem::swap(&mut ws.gmid, &mut ws.gmid2);
-            std::mem::swap(&mut ws.grad, &mut ws.grad2);
         }
-        ws.jac_mid.clear();
-        ws.jac_mid.extend_from_slice(&ws.gmid[..batch * m * n]);
-        ws.jac_rad.clear();
-        ws.jac_rad.extend_from_slice(&ws.grad[..batch * m * n]);
+        std::mem::swap(&mut ws.gmid, &mut ws.gmid2);
+        std::mem::swap(&mut ws.grad, &mut ws.grad2);
+    }
+}
+
+/// `G · D`: where the slope is unknown, the hull of 0 and the entry.
+fn hull_with_zero(slope: Slope, mid: &mut f64, rad: &mut f64) {
+    match slope {
+        Slope::One => {}
+        Slope::Zero => {
+            *mid = 0.0;
+            *rad = 0.0;
+        }
+        Slope::Unknown => {
+            let lo = (*mid - *rad).min(0.0);
+            let hi = (*mid + *rad).max(0.0);
+            let m = 0.5 * lo + 0.5 * hi;
+            *mid = m;
+            *rad = rad_up((hi - m).max(m - lo));
+        }
+    }
+}
+
+/// One hidden unit's pre-activation over a box: centre `zc`, enclosure
+/// `[lo, hi]`, error radius `e`, the reach `reach` of its linear part.
+struct Unit {
+    zc: f64,
+    lo: f64,
+    hi: f64,
+    e: f64,
+    reach: f64,
+    g_n: f64,
+}
+
+impl Unit {
+    /// The ReLU's output as an affine form: its linear part written to
+    /// `out`, and its constant and error radius returned.
+    fn relu(&self, slope: Slope, zs: &[f64], out: &mut [f64]) -> (f64, f64) {
+        let Unit {
+            zc,
+            lo,
+            hi,
+            e,
+            reach,
+            g_n,
+        } = *self;
+        match slope {
+            Slope::One => {
+                out.copy_from_slice(zs);
+                (zc, e)
+            }
+            Slope::Zero => {
+                out.fill(0.0);
+                (0.0, 0.0)
+            }
+            Slope::Unknown => {
+                // relu(z) − λz ∈ [0, top] on [lo, hi] for any λ in [0, 1].
+                let lambda = (hi / (hi - lo)).clamp(0.0, 1.0);
+                let top = (-lambda * lo)
+                    .next_up()
+                    .max(((1.0 - lambda) * hi).next_up());
+                for (o, v) in out.iter_mut().zip(zs) {
+                    *o = lambda * v;
+                }
+                // λ·e, half the relaxation's width, and the rounding of the
+                // products by λ just made.
+                let slack = 4.0 * f64::EPSILON * (lambda * (reach + zc.abs() + e) + top);
+                (
+                    lambda * zc + 0.5 * top,
+                    rad_up((lambda * e + 0.5 * top + slack) * (1.0 + g_n)),
+                )
+            }
+        }
+    }
+}
+
+impl Slope {
+    /// The slope of `clamp(·, floor, ceil)` over `[lo, hi]`.
+    fn over(lo: f64, hi: f64, floor: f64, ceil: f64) -> Slope {
+        if lo >= floor && hi <= ceil {
+            Slope::One
+        } else if hi <= floor || lo >= ceil {
+            Slope::Zero
+        } else {
+            Slope::Unknown
+        }
     }
 }
 

@@ -14,6 +14,8 @@
 use std::fmt;
 use std::ops::{Add, Div, Mul, Neg, Sub};
 
+use crate::engine::num::bound::Bound;
+
 /// Outward slack, in ulps, applied to the ends of transcendental functions.
 pub const LIBM_ULPS: u32 = 4;
 
@@ -49,6 +51,15 @@ fn up_n(mut x: f64, n: u32) -> f64 {
         x = up(x);
     }
     x
+}
+
+/// `‖A‖_∞ = max_i Σ_j |a_ij|` of a matrix given row by row, each addition
+/// rounded up, so the result is an upper bound of the exact norm; a NaN
+/// entry makes it +∞. The one place the engine computes this norm: of
+/// weights, Jacobian enclosures (by their magnitudes) and gains.
+pub fn inf_norm_rows<R: IntoIterator<Item = f64>>(rows: impl IntoIterator<Item = R>) -> f64 {
+    let row_sum = |row: R| row.into_iter().fold(0.0f64, |acc, v| up(acc + v.abs()));
+    Bound::sup(rows.into_iter().map(row_sum)).get()
 }
 
 /// `Σ terms` rounded upward: a naive sum of `k` terms is within

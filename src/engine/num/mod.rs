@@ -2,6 +2,7 @@
 //! boxes and sets, the ε grid, bounds-checked matrix products, and the exact
 //! results for a quadratic barrier. Imports nothing else of the engine.
 
+pub mod bound;
 pub mod gemm;
 pub mod grid;
 pub mod interval;

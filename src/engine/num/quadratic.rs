@@ -13,20 +13,11 @@
 
 use nalgebra::{DMatrix, DVector};
 
-use crate::engine::num::interval::{Interval, mul_up, sum_down, sum_up};
+use crate::engine::num::interval::{Interval, inf_norm_rows, mul_up, sum_down, sum_up};
 use crate::engine::num::sets::BoxN;
 
 fn sqrt_up(x: f64) -> f64 {
     x.max(0.0).sqrt().next_up()
-}
-
-/// Row-sum (∞-) norm of an interval matrix given row by row, rounded up.
-fn inf_norm_upper(rows: impl Iterator<Item = Vec<Interval>>) -> f64 {
-    rows.map(|row| sum_up(&row.iter().map(|v| v.mag()).collect::<Vec<_>>()))
-        .fold(
-            0.0,
-            |a: f64, v| if v.is_nan() { f64::INFINITY } else { a.max(v) },
-        )
 }
 
 #[derive(Debug, Clone)]
@@ -360,7 +351,12 @@ impl Quadratic {
         // The solver's error, and that of forming M through L⁻¹, grow with
         // the size of M's entries and the condition of P: the slack is
         // relative to both, not to λ (which may be near 0).
-        let condition = mul_up(self.p.abs().row_sum().max(), self.inverse_norm);
+        let p_norm = inf_norm_rows(
+            self.p
+                .row_iter()
+                .map(|row| row.iter().copied().collect::<Vec<_>>()),
+        );
+        let condition = mul_up(p_norm, self.inverse_norm);
         let n = self.dim() as f64;
         let slack = mul_up(64.0 * (n + 1.0) * f64::EPSILON * condition, m.norm());
         let lambda = sum_up(&[lambda, slack]);
@@ -375,18 +371,15 @@ impl Quadratic {
 fn verified_inverse_norm(p: &DMatrix<f64>, z: &DMatrix<f64>) -> f64 {
     let n = p.nrows();
     let residual_rows = (0..n).map(|i| {
-        (0..n)
-            .map(|j| {
-                let pz = (0..n).fold(Interval::ZERO, |s, k| {
-                    s + Interval::point(p[(i, k)]) * z[(k, j)]
-                });
-                Interval::point(f64::from(u8::from(i == j))) - pz
-            })
-            .collect()
+        (0..n).map(move |j| {
+            let pz = (0..n).fold(Interval::ZERO, |s, k| {
+                s + Interval::point(p[(i, k)]) * z[(k, j)]
+            });
+            (Interval::point(f64::from(u8::from(i == j))) - pz).mag()
+        })
     });
-    let theta = inf_norm_upper(residual_rows);
-    let z_norm =
-        inf_norm_upper((0..n).map(|i| (0..n).map(|j| Interval::point(z[(i, j)])).collect()));
+    let theta = inf_norm_rows(residual_rows);
+    let z_norm = inf_norm_rows((0..n).map(|i| (0..n).map(move |j| z[(i, j)])));
     if theta < 1.0 {
         (z_norm / (1.0 - theta).next_down()).next_up()
     } else {

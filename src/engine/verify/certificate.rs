@@ -4,6 +4,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::engine::num::bound::Bound;
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Verdict {
@@ -71,7 +73,8 @@ pub enum Provenance {
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Constant {
-    pub value: f64,
+    /// A sound upper bound (an undefined one is +∞).
+    pub value: Bound,
     pub provenance: Provenance,
 }
 

@@ -22,8 +22,10 @@ use rayon::prelude::*;
 
 use crate::engine::model::Region;
 use crate::engine::model::job::Job;
+use crate::engine::model::spec::MethodSpec;
 use crate::engine::model::system::Barrier;
 use crate::engine::nn::mlp::{EncloseWs, Mlp};
+use crate::engine::num::bound::Bound;
 use crate::engine::num::grid::Grid;
 use crate::engine::num::interval::Interval;
 use crate::engine::num::interval::{mul_up, sum_up};
@@ -75,7 +77,7 @@ struct Pass<'p> {
 struct BoxEval {
     delta: f64,
     /// The box's bound on `B(f̂) − B(f)`, see [`Certifier::barrier_bound`].
-    bound: f64,
+    bound: Bound,
     /// Its two parts: the global form (`L_B·δ` or the directional one; they
     /// bound the rise on `R` by the first-crossing argument) and the
     /// gradient form (a bound of the rise at every point of the box).
@@ -85,9 +87,30 @@ struct BoxEval {
     /// (still over the box's next-state enclosure): what refinement around
     /// the centre can at best reach, used to stop refining hopeless boxes —
     /// a heuristic for effort, never for soundness.
-    centre_bound: f64,
+    centre_bound: Bound,
     next_ok: bool,
     split: usize,
+}
+
+/// The two bounds from `E` and the global constants (docs/design.md §1.4).
+#[derive(Debug, Clone, Copy)]
+pub struct GlobalBounds {
+    pub paper: Bound,
+    pub mismatch: Bound,
+    /// The network's Lipschitz constant (product of induced ∞-norms) they use.
+    pub l_khat: f64,
+}
+
+impl GlobalBounds {
+    /// The bound a global method reports (`mismatch` for `local`, whose
+    /// own bound comes from the local pass).
+    pub fn of(&self, method: MethodSpec) -> Bound {
+        if method == MethodSpec::Paper {
+            self.paper
+        } else {
+            self.mismatch
+        }
+    }
 }
 
 /// The bounds of one box, as [`Certifier::box_bound`] reports them.
@@ -105,9 +128,9 @@ pub struct BoxBounds {
 #[derive(Debug, Clone, Default)]
 pub struct LocalResult {
     /// The largest barrier-side bound over the leaves: the `local` bound.
-    pub max_bound: f64,
-    /// The leaf with the largest barrier-side bound: (box, δ, bound).
-    pub worst: Option<(BoxN, f64, f64)>,
+    pub max_bound: Bound,
+    /// The leaf with the largest barrier-side bound.
+    pub worst: Option<WorstBox>,
     pub failed: u64,
     /// Failed leaves whose next-state enclosure left `X`.
     pub next_failed: u64,
@@ -124,10 +147,73 @@ pub struct LocalResult {
     rest_worst: Option<Leaf>,
 }
 
+/// The leaf with the largest bound a pass met, accepted or failed.
+#[derive(Debug, Clone)]
+pub struct WorstBox {
+    pub b: BoxN,
+    /// `‖d‖ ≤ delta` on the box.
+    pub delta: f64,
+    pub bound: Bound,
+}
+
+/// What the local pass does with an evaluated box (see [`decide`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Decision {
+    /// A leaf: its bound is below its acceptance threshold.
+    Accept,
+    /// A block of cells that failed: split it into smaller blocks or cells.
+    SplitBlock,
+    /// A box at or below cell size that failed but may pass when bisected,
+    /// if the split budget allows.
+    Bisect,
+    /// A failed leaf: no refinement can help, or none is allowed.
+    Fail,
+}
+
+/// The facts about one evaluated box that decide what happens to it.
+#[derive(Debug, Clone, Copy)]
+struct BoxFacts {
+    /// A block of more than one cell (not yet below cell size).
+    is_block: bool,
+    /// Bisections below cell size that made this box, and the most allowed.
+    depth: u32,
+    max_depth: u32,
+    bound: Bound,
+    /// The bound of the box's centre point alone: a lower bound of the bound
+    /// of every box that contains it.
+    centre_bound: Bound,
+    next_ok: bool,
+    eta: f64,
+}
+
+/// Accept a box only with headroom left where it can still be refined, so
+/// that coarse boxes do not press the reported bound against η; split a
+/// failing block always (that work is bounded by the cell count); bisect a
+/// failing smaller box while its centre alone stays below η.
+fn decide(f: BoxFacts) -> Decision {
+    let can_bisect = f.depth < f.max_depth;
+    let headroom = if f.is_block {
+        BLOCK_ACCEPT
+    } else if can_bisect {
+        CELL_ACCEPT
+    } else {
+        1.0
+    };
+    if f.next_ok && f.bound.is_below(headroom * f.eta) {
+        Decision::Accept
+    } else if f.is_block {
+        Decision::SplitBlock
+    } else if can_bisect && f.centre_bound.is_below(f.eta) {
+        Decision::Bisect
+    } else {
+        Decision::Fail
+    }
+}
+
 /// An accepted leaf of the local pass, kept for tightening.
 #[derive(Debug, Clone)]
 pub struct Leaf {
-    pub bound: f64,
+    pub bound: Bound,
     pub delta: f64,
     /// The dimension whose bisection helps this box most.
     split: usize,
@@ -136,7 +222,7 @@ pub struct Leaf {
 
 impl PartialEq for Leaf {
     fn eq(&self, o: &Self) -> bool {
-        self.bound.total_cmp(&o.bound).is_eq()
+        self.bound == o.bound
     }
 }
 impl Eq for Leaf {}
@@ -147,7 +233,7 @@ impl PartialOrd for Leaf {
 }
 impl Ord for Leaf {
     fn cmp(&self, o: &Self) -> std::cmp::Ordering {
-        self.bound.total_cmp(&o.bound)
+        self.bound.cmp(&o.bound)
     }
 }
 
@@ -170,7 +256,7 @@ impl LocalResult {
             return;
         }
         self.top
-            .select_nth_unstable_by(TOP_LEAVES, |a, b| b.bound.total_cmp(&a.bound));
+            .select_nth_unstable_by(TOP_LEAVES, |a, b| b.bound.cmp(&a.bound));
         for dropped in self.top.drain(TOP_LEAVES..) {
             if self
                 .rest_worst
@@ -182,12 +268,16 @@ impl LocalResult {
         }
     }
 
+    fn note_worst(&mut self, w: WorstBox) {
+        if self.worst.as_ref().is_none_or(|old| w.bound > old.bound) {
+            self.worst = Some(w);
+        }
+    }
+
     fn merge(mut self, o: LocalResult) -> LocalResult {
         self.max_bound = self.max_bound.max(o.max_bound);
-        match (&self.worst, &o.worst) {
-            (None, Some(_)) => self.worst = o.worst,
-            (Some(a), Some(b)) if b.2 > a.2 => self.worst = o.worst,
-            _ => {}
+        if let Some(w) = o.worst {
+            self.note_worst(w);
         }
         self.failed += o.failed;
         self.next_failed += o.next_failed;
@@ -267,16 +357,6 @@ impl Scratch {
             expr: Default::default(),
         }
     }
-}
-
-/// The largest of non-negative bounds, where a NaN (an undefined value, as
-/// from an expression outside its domain) counts as unbounded: `f64::max`
-/// would silently drop it.
-fn sup(values: impl IntoIterator<Item = f64>) -> f64 {
-    values.into_iter().fold(
-        0.0,
-        |a, v| if v.is_nan() { f64::INFINITY } else { a.max(v) },
-    )
 }
 
 /// The signed enclosure `D_r = s_r ± (δ_r − |s_r|)` of `d` on a box from the
@@ -368,7 +448,7 @@ impl<'a> Certifier<'a> {
     /// of §1.2 holds with it unchanged), whichever is smaller. The directional
     /// form wins where `d` is small in some coordinates, as when only the
     /// actuated rows of `f` change.
-    pub fn barrier_bound(&self, delta: &[f64], next: &[Interval], d: &[Interval]) -> f64 {
+    pub fn barrier_bound(&self, delta: &[f64], next: &[Interval], d: &[Interval]) -> Bound {
         self.global_barrier_bound(delta)
             .min(self.gradient_bound(delta, next, d))
     }
@@ -381,7 +461,7 @@ impl<'a> Certifier<'a> {
     /// only the rise that matters (not its absolute value) and, on small
     /// boxes, tends to the actual `−∇B(f)·d` instead of a supremum over `S`:
     /// this is what lets refinement bring the reported bound near the truth.
-    fn gradient_bound(&self, delta: &[f64], next: &[Interval], d: &[Interval]) -> f64 {
+    fn gradient_bound(&self, delta: &[f64], next: &[Interval], d: &[Interval]) -> Bound {
         let widened: Vec<Interval> = next
             .iter()
             .zip(delta)
@@ -394,26 +474,25 @@ impl<'a> Certifier<'a> {
                 .barrier
                 .enclose_gradient(&widened, &mut grad, &mut EncloseWs::default());
         if ok.is_err() {
-            return f64::INFINITY;
+            return Bound::INFINITY;
         }
         let rise = grad
             .iter()
             .zip(d)
             .fold(Interval::ZERO, |s, (g, d)| s - *g * *d);
-        if rise.hi.is_nan() {
-            f64::INFINITY
-        } else {
-            rise.hi.max(0.0)
-        }
+        Bound::new(rise.hi).max(Bound::ZERO)
     }
 
     /// `L_B·max δ_i`, or the directional form; see [`Certifier::barrier_bound`].
-    fn global_barrier_bound(&self, delta: &[f64]) -> f64 {
-        let inf = mul_up(self.l_b.value, sup(delta.iter().copied()));
+    fn global_barrier_bound(&self, delta: &[f64]) -> Bound {
+        let inf = Bound::new(mul_up(
+            self.l_b.value.get(),
+            Bound::sup(delta.iter().copied()).get(),
+        ));
         let Some((abs_p, r)) = &self.directional else {
             return inf;
         };
-        if inf.is_infinite() {
+        if !inf.is_finite() {
             return inf;
         }
         let n = delta.len();
@@ -427,7 +506,7 @@ impl<'a> Certifier<'a> {
         // within a relative (n² + 2)·u; a relative (n² + 2)·EPSILON covers them.
         let q = mul_up(q, 1.0 + (n * n + 2) as f64 * f64::EPSILON);
         let directional = 2.0 * mul_up(*r, q).sqrt().next_up();
-        inf.min(directional)
+        inf.min(Bound::new(directional))
     }
 
     /// How [`Certifier::barrier_bound`] bounds a box, for the certificate.
@@ -462,7 +541,7 @@ impl<'a> Certifier<'a> {
             grad,
             c,
             r,
-            self.consts.l_b_hull.value,
+            self.consts.l_b_hull.value.get(),
             self.point.barrier,
         ))
     }
@@ -505,7 +584,7 @@ impl<'a> Certifier<'a> {
         model.target.eval_batch(&xv, &mut fh, &mut s.expr);
         let khat_err = self
             .point
-            .khat(khat, &self.job.state, self.consts.l_uh.value);
+            .khat(khat, &self.job.state, self.consts.l_uh.value.get());
         let row_err: Vec<f64> = (0..n)
             .map(|i| sum_up(&[self.point.source[i], self.point.target[i], khat_err]))
             .collect();
@@ -536,7 +615,7 @@ impl<'a> Certifier<'a> {
         let mut rows = vec![0.0; n * batch];
         self.mismatch_at(khat, xs, batch, s, &mut rows);
         for (o, r) in out.iter_mut().zip(rows.chunks_exact(n)) {
-            *o = sup(r.iter().copied());
+            *o = Bound::sup(r.iter().copied()).get();
         }
     }
 
@@ -648,10 +727,10 @@ impl<'a> Certifier<'a> {
             if !ok {
                 out.push(BoxEval {
                     delta: f64::INFINITY,
-                    bound: f64::INFINITY,
+                    bound: Bound::INFINITY,
                     global: f64::INFINITY,
                     gradient: f64::INFINITY,
-                    centre_bound: 0.0,
+                    centre_bound: Bound::ZERO,
                     next_ok: false,
                     split: 0,
                 });
@@ -702,8 +781,8 @@ impl<'a> Certifier<'a> {
             out.push(BoxEval {
                 delta,
                 bound: global.min(gradient),
-                global,
-                gradient,
+                global: global.get(),
+                gradient: gradient.get(),
                 centre_bound: self.barrier_bound(centre, &fo, &signed_enclosure(signed, centre)),
                 next_ok,
                 split,
@@ -804,65 +883,64 @@ impl<'a> Certifier<'a> {
             res.boxes += boxes.len() as u64;
             let evals = self.evaluate(khat, &boxes, &mut s);
             for ((t, b), ev) in kept.into_iter().zip(boxes).zip(evals) {
-                let (delta, bound, next_ok) = (ev.delta, ev.bound, ev.next_ok);
-                let is_block = t.sub.is_none() && t.lo_idx != t.hi_idx;
                 let depth = t.sub.as_ref().map(|(_, d)| *d).unwrap_or(0);
-                let headroom = if is_block {
-                    BLOCK_ACCEPT
-                } else if depth < self.max_bisections {
-                    CELL_ACCEPT
-                } else {
-                    1.0
+                let facts = BoxFacts {
+                    is_block: t.sub.is_none() && t.lo_idx != t.hi_idx,
+                    depth,
+                    max_depth: self.max_bisections,
+                    bound: ev.bound,
+                    centre_bound: ev.centre_bound,
+                    next_ok: ev.next_ok,
+                    eta,
                 };
-                let accept = next_ok && bound < headroom * eta;
-                if accept {
-                    if res.worst.as_ref().is_none_or(|w| bound > w.2) {
-                        res.worst = Some((b.clone(), delta, bound));
-                    }
-                    res.max_bound = res.max_bound.max(bound);
-                    res.keep_leaf(Leaf {
-                        bound,
-                        delta,
-                        split: ev.split,
-                        b,
-                    });
-                    continue;
-                }
-                // Blocks always split: that work is bounded by the number of
-                // cells. Bisections below cell size draw on the budget; past
-                // it a failing box is a failed leaf as it is: its δ still
-                // bounds ‖d‖ on it, so the bound stays sound.
-                if is_block {
-                    stack.extend(self.split_block(&t));
-                    continue;
-                }
-                // Where the centre alone reaches η no refinement can help:
-                // the box is a failed leaf as it is.
-                let may_split = depth < self.max_bisections
-                    && ev.centre_bound < eta
-                    && pass.splits.fetch_add(1, Ordering::Relaxed) < pass.budget;
-                if depth < self.max_bisections && ev.centre_bound < eta && !may_split {
+                let mut decision = decide(facts);
+                // Bisections below cell size draw on the budget; past it a
+                // failing box is a failed leaf as it is: its δ still bounds
+                // ‖d‖ on it, so the bound stays sound.
+                if decision == Decision::Bisect
+                    && pass.splits.fetch_add(1, Ordering::Relaxed) >= pass.budget
+                {
                     res.budget_exhausted = true;
+                    decision = Decision::Fail;
                 }
-                if may_split {
-                    res.refined += 1;
-                    let (lo, hi) = bisect_at(&b, ev.split);
-                    for c in [lo, hi] {
-                        stack.push(Task {
+                let (delta, bound) = (ev.delta, ev.bound);
+                match decision {
+                    Decision::Accept => {
+                        res.note_worst(WorstBox {
+                            b: b.clone(),
+                            delta,
+                            bound,
+                        });
+                        res.max_bound = res.max_bound.max(bound);
+                        res.keep_leaf(Leaf {
+                            bound,
+                            delta,
+                            split: ev.split,
+                            b,
+                        });
+                        continue;
+                    }
+                    Decision::SplitBlock => {
+                        stack.extend(self.split_block(&t));
+                        continue;
+                    }
+                    Decision::Bisect => {
+                        res.refined += 1;
+                        let (lo, hi) = bisect_at(&b, ev.split);
+                        stack.extend([lo, hi].map(|c| Task {
                             lo_idx: t.lo_idx.clone(),
                             hi_idx: t.hi_idx.clone(),
                             sub: Some((c, depth + 1)),
-                        });
+                        }));
+                        continue;
                     }
-                    continue;
+                    Decision::Fail => {}
                 }
                 res.failed += 1;
-                res.next_failed += u64::from(!next_ok);
-                res.failed_at_centre += u64::from(ev.centre_bound >= eta);
+                res.next_failed += u64::from(!ev.next_ok);
+                res.failed_at_centre += u64::from(!ev.centre_bound.is_below(eta));
                 res.max_bound = res.max_bound.max(bound);
-                if res.worst.as_ref().is_none_or(|w| bound > w.2) {
-                    res.worst = Some((b, delta, bound));
-                }
+                res.note_worst(WorstBox { b, delta, bound });
                 if let Some(stop) = stop {
                     stop.store(true, Ordering::Relaxed);
                 }
@@ -915,10 +993,10 @@ impl<'a> Certifier<'a> {
     pub fn tighten(&self, khat: &Mlp, res: &mut LocalResult, cancel: &AtomicBool) -> Tightening {
         let started = std::time::Instant::now();
         let mut heap: std::collections::BinaryHeap<Leaf> = std::mem::take(&mut res.top).into();
-        let floor = res.rest_worst.as_ref().map_or(0.0, |l| l.bound);
+        let floor = res.rest_worst.as_ref().map_or(Bound::ZERO, |l| l.bound);
         let budget = Self::split_budget(khat) / 3;
         let mut t = Tightening {
-            before: res.max_bound,
+            before: res.max_bound.get(),
             ..Tightening::default()
         };
         let (mut s1, mut s2) = (Scratch::new(), Scratch::new());
@@ -958,7 +1036,7 @@ impl<'a> Certifier<'a> {
             for (i, (child, ev)) in children.into_iter().zip(evals).enumerate() {
                 let parent = &parents[i / 2];
                 let bound = ev.bound.min(parent.bound);
-                ratio = ratio.max(bound / parent.bound);
+                ratio = ratio.max(bound.get() / parent.bound.get());
                 heap.push(Leaf {
                     bound,
                     delta: ev.delta.min(parent.delta),
@@ -981,9 +1059,13 @@ impl<'a> Certifier<'a> {
             (None, None) => return t,
         };
         res.max_bound = worst.bound;
-        res.worst = Some((worst.b.clone(), worst.delta, worst.bound));
+        res.worst = Some(WorstBox {
+            b: worst.b.clone(),
+            delta: worst.delta,
+            bound: worst.bound,
+        });
         res.top = heap.into_vec();
-        t.after = res.max_bound;
+        t.after = res.max_bound.get();
         t.seconds = started.elapsed().as_secs_f64();
         t
     }
@@ -1073,7 +1155,7 @@ impl<'a> Certifier<'a> {
         }
         let mut d = vec![0.0; batch];
         self.mismatch_norm_at(khat, &xs, batch, &mut s, &mut d);
-        sup(d.iter().copied())
+        Bound::sup(d.iter().copied()).get()
     }
 
     /// The number of ε cells that may meet the region `R`.
@@ -1113,46 +1195,133 @@ impl<'a> Certifier<'a> {
         out
     }
 
-    /// `(paper, mismatch)` bounds from `E` and the global constants.
-    pub fn global_bounds(&self, khat: &Mlp, e: f64) -> (f64, f64, f64) {
+    /// The `paper` and `mismatch` bounds from `E` and the global constants.
+    pub fn global_bounds(&self, khat: &Mlp, e: f64) -> GlobalBounds {
         let k = self.consts;
         // Cells reach a little past h/2 around their rounded centres.
-        let half = sup(self.radius.iter().copied());
+        let half = Bound::sup(self.radius.iter().copied()).get();
         let l_kh = khat.lipschitz_inf();
-        let l_b = self.l_b.value;
+        let l_b = self.l_b.value.get();
         let dagger = sum_up(&[
-            k.l_x.value,
-            mul_up(k.l_u.value, k.l_k.value),
-            k.l_xh.value,
-            mul_up(k.l_uh.value, l_kh),
+            k.l_x.value.get(),
+            mul_up(k.l_u.value.get(), k.l_k.value.get()),
+            k.l_xh.value.get(),
+            mul_up(k.l_uh.value.get(), l_kh),
         ]);
         let paper = mul_up(l_b, sum_up(&[mul_up(dagger, half), e]));
         let slope = sum_up(&[
-            k.l_dx.value,
-            mul_up(k.l_u.value, k.l_k.value),
-            mul_up(k.l_uh.value, l_kh),
+            k.l_dx.value.get(),
+            mul_up(k.l_u.value.get(), k.l_k.value.get()),
+            mul_up(k.l_uh.value.get(), l_kh),
         ]);
         let mismatch = mul_up(l_b, sum_up(&[mul_up(slope, half), e]));
-        (paper, mismatch, l_kh)
+        GlobalBounds {
+            paper: Bound::new(paper),
+            mismatch: Bound::new(mismatch),
+            l_khat: l_kh,
+        }
     }
 }
 
 #[cfg(test)]
 mod tests {
-    use super::{may_meet_sublevel, sup};
+    use super::{BoxFacts, Decision, decide, may_meet_sublevel};
+    use crate::engine::num::bound::Bound;
+
+    fn cell(bound: f64) -> BoxFacts {
+        BoxFacts {
+            is_block: false,
+            depth: 0,
+            max_depth: 8,
+            bound: Bound::new(bound),
+            centre_bound: Bound::new(0.1),
+            next_ok: true,
+            eta: 1.0,
+        }
+    }
+
+    #[test]
+    fn a_box_is_accepted_only_below_its_headroom() {
+        assert_eq!(decide(cell(0.96)), Decision::Accept);
+        // Refinable: 3 % of η must be left.
+        assert_eq!(decide(cell(0.98)), Decision::Bisect);
+        let deepest = BoxFacts {
+            depth: 8,
+            ..cell(0.98)
+        };
+        assert_eq!(decide(deepest), Decision::Accept);
+        assert_eq!(
+            decide(BoxFacts {
+                bound: Bound::new(1.0),
+                ..deepest
+            }),
+            Decision::Fail
+        );
+        // A block needs half of η to spare, and always splits otherwise.
+        let block = BoxFacts {
+            is_block: true,
+            ..cell(0.6)
+        };
+        assert_eq!(decide(block), Decision::SplitBlock);
+        assert_eq!(
+            decide(BoxFacts {
+                bound: Bound::new(0.4),
+                ..block
+            }),
+            Decision::Accept
+        );
+        assert_eq!(
+            decide(BoxFacts {
+                centre_bound: Bound::new(2.0),
+                ..block
+            }),
+            Decision::SplitBlock
+        );
+    }
+
+    #[test]
+    fn a_box_is_never_accepted_when_its_bound_is_undefined_or_its_next_states_leave() {
+        assert_eq!(decide(cell(f64::NAN)), Decision::Bisect);
+        assert_eq!(
+            decide(BoxFacts {
+                depth: 8,
+                ..cell(f64::NAN)
+            }),
+            Decision::Fail
+        );
+        assert_eq!(
+            decide(BoxFacts {
+                next_ok: false,
+                ..cell(0.0)
+            }),
+            Decision::Bisect
+        );
+        let leaving = BoxFacts {
+            next_ok: false,
+            depth: 8,
+            ..cell(0.0)
+        };
+        assert_eq!(decide(leaving), Decision::Fail);
+    }
+
+    #[test]
+    fn a_box_whose_centre_reaches_eta_is_not_refined() {
+        let hopeless = BoxFacts {
+            centre_bound: Bound::new(1.0),
+            ..cell(1.5)
+        };
+        assert_eq!(decide(hopeless), Decision::Fail);
+        let undefined_centre = BoxFacts {
+            centre_bound: Bound::new(f64::NAN),
+            ..cell(1.5)
+        };
+        assert_eq!(decide(undefined_centre), Decision::Fail);
+    }
 
     #[test]
     fn an_undefined_lower_bound_keeps_a_cell_relevant() {
         assert!(may_meet_sublevel(f64::NAN));
         assert!(may_meet_sublevel(-1.0) && may_meet_sublevel(0.0));
         assert!(!may_meet_sublevel(1e-300));
-    }
-
-    #[test]
-    fn an_undefined_value_makes_the_supremum_unbounded() {
-        assert_eq!(sup([0.5, 2.0, 1.0]), 2.0);
-        assert_eq!(sup([0.5, f64::NAN, 1.0]), f64::INFINITY);
-        assert_eq!(sup([f64::NAN]), f64::INFINITY);
-        assert_eq!(sup([]), 0.0);
     }
 }

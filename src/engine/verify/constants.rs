@@ -13,7 +13,8 @@ use crate::engine::model::Model;
 use crate::engine::model::system::{Barrier, Controller, Dynamics, children};
 use crate::engine::model::{job::Job, problem::Problem};
 use crate::engine::nn::mlp::EncloseWs;
-use crate::engine::num::interval::Interval;
+use crate::engine::num::bound::Bound;
+use crate::engine::num::interval::{Interval, inf_norm_rows};
 use crate::engine::num::sets::BoxN;
 use crate::engine::verify::certificate::{Assumption, Constant, Evidence, Provenance};
 
@@ -107,15 +108,11 @@ const TOL: f64 = 1e-3;
 
 /// Row-sum norm of columns `cols` of an interval Jacobian with `width` columns.
 fn row_norm(jac: &[Interval], rows: usize, width: usize, cols: std::ops::Range<usize>) -> f64 {
-    (0..rows)
-        .map(|i| cols.clone().map(|j| jac[i * width + j].mag()).sum::<f64>())
-        .fold(0.0, f64::max)
+    inf_norm_rows((0..rows).map(|i| cols.clone().map(move |j| jac[i * width + j].mag())))
 }
 
 fn point_row_norm(jac: &[f64], rows: usize, width: usize, cols: std::ops::Range<usize>) -> f64 {
-    (0..rows)
-        .map(|i| cols.clone().map(|j| jac[i * width + j].abs()).sum::<f64>())
-        .fold(0.0, f64::max)
+    inf_norm_rows((0..rows).map(|i| cols.clone().map(move |j| jac[i * width + j])))
 }
 
 /// `(L_x, L_u)` of dynamics over `X × U`.
@@ -141,7 +138,7 @@ fn dynamics_constants(d: &Dynamics, xu: &BoxN) -> (Constant, Constant) {
         };
         let (ub, _) = sup_bound(xu, &upper, &at, BUDGET, TOL);
         Constant {
-            value: ub,
+            value: Bound::new(ub),
             provenance: if exact {
                 Provenance::Exact
             } else {
@@ -172,13 +169,10 @@ fn mismatch_constant(f: &Dynamics, fh: &Dynamics, x: &BoxN, u: &BoxN, v: &BoxN) 
         {
             return f64::INFINITY;
         }
-        (0..n)
-            .map(|i| {
-                (0..n)
-                    .map(|j| (j1[i * (n + m) + j] - j2[i * (n + mh) + j]).mag())
-                    .sum::<f64>()
-            })
-            .fold(0.0, f64::max)
+        let (j1, j2) = (&j1, &j2);
+        inf_norm_rows(
+            (0..n).map(|i| (0..n).map(move |j| (j1[i * (n + m) + j] - j2[i * (n + mh) + j]).mag())),
+        )
     };
     let at = |p: &[f64]| {
         let mut xu = p[..n + m].to_vec();
@@ -190,18 +184,15 @@ fn mismatch_constant(f: &Dynamics, fh: &Dynamics, x: &BoxN, u: &BoxN, v: &BoxN) 
         f.jacobian(&xu, &mut o, &mut j1);
         fh.jacobian(&xv, &mut o, &mut j2);
         xu.clear();
-        (0..n)
-            .map(|i| {
-                (0..n)
-                    .map(|j| (j1[i * (n + m) + j] - j2[i * (n + mh) + j]).abs())
-                    .sum::<f64>()
-            })
-            .fold(0.0, f64::max)
+        let (j1, j2) = (&j1, &j2);
+        inf_norm_rows(
+            (0..n).map(|i| (0..n).map(move |j| j1[i * (n + m) + j] - j2[i * (n + mh) + j])),
+        )
     };
     let (ub, _) = sup_bound(&b, &upper, &at, BUDGET, TOL);
     let exact = matches!(f, Dynamics::Linear { .. }) && matches!(fh, Dynamics::Linear { .. });
     Constant {
-        value: ub,
+        value: Bound::new(ub),
         provenance: if exact {
             Provenance::Exact
         } else {
@@ -214,16 +205,17 @@ fn controller_constant(k: &Controller, x: &BoxN) -> Constant {
     match k {
         Controller::Linear { gain, .. } => {
             // Saturation is 1-Lipschitz per coordinate: ‖G‖_∞ bounds sat(Gx + o).
-            let v = (0..gain.nrows())
-                .map(|i| (0..gain.ncols()).map(|j| gain[(i, j)].abs()).sum::<f64>())
-                .fold(0.0, f64::max);
+            let v = inf_norm_rows(
+                gain.row_iter()
+                    .map(|row| row.iter().copied().collect::<Vec<_>>()),
+            );
             Constant {
-                value: v * (1.0 + 1e-12),
+                value: Bound::new(v),
                 provenance: Provenance::Exact,
             }
         }
         Controller::Mlp(net) => Constant {
-            value: net.lipschitz_inf(),
+            value: Bound::new(net.lipschitz_inf()),
             provenance: Provenance::Derived,
         },
         Controller::Expr { program, .. } => {
@@ -245,7 +237,7 @@ fn controller_constant(k: &Controller, x: &BoxN) -> Constant {
                 point_row_norm(&j, m, n, 0..n)
             };
             Constant {
-                value: sup_bound(x, &upper, &at, BUDGET, TOL).0,
+                value: Bound::new(sup_bound(x, &upper, &at, BUDGET, TOL).0),
                 provenance: Provenance::Derived,
             }
         }
@@ -256,11 +248,11 @@ fn controller_constant(k: &Controller, x: &BoxN) -> Constant {
 pub fn barrier_constant_on_box(b: &Barrier, over: &BoxN) -> Constant {
     match b {
         Barrier::Quadratic(q) => Constant {
-            value: q.grad_l1_on_box(over),
+            value: Bound::new(q.grad_l1_on_box(over)),
             provenance: Provenance::Exact,
         },
         Barrier::Mlp(net) => Constant {
-            value: net.lipschitz_inf(),
+            value: Bound::new(net.lipschitz_inf()),
             provenance: Provenance::Derived,
         },
         Barrier::Expr(_) => {
@@ -278,7 +270,7 @@ pub fn barrier_constant_on_box(b: &Barrier, over: &BoxN) -> Constant {
                 upper(&iv)
             };
             Constant {
-                value: sup_bound(over, &upper, &at, BUDGET, TOL).0,
+                value: Bound::new(sup_bound(over, &upper, &at, BUDGET, TOL).0),
                 provenance: Provenance::Derived,
             }
         }
@@ -391,10 +383,8 @@ fn sampled_quotient(
             .iter()
             .zip(&g(&q))
             .map(|(a, c)| (a - c).abs())
-            .fold(
-                0.0,
-                |m: f64, v| if v.is_nan() { f64::INFINITY } else { m.max(v) },
-            );
+            .fold(Bound::ZERO, |acc, v| acc.max(Bound::new(v)))
+            .get();
         let quotient = num / den;
         if quotient > best.max_quotient {
             best.max_quotient = quotient;
@@ -444,11 +434,13 @@ fn reconcile(
         });
         return derived;
     }
-    if derived.value.is_finite() {
-        if value < derived.value {
+    if derived.value.get().is_finite() {
+        if value < derived.value.get() {
             out.warnings.push(format!(
                 "{} (at {}): declared {value} < derived {}; the derived one is used",
-                d.name, d.path, derived.value
+                d.name,
+                d.path,
+                derived.value.get()
             ));
         }
         return derived;
@@ -460,7 +452,7 @@ fn reconcile(
         evidence,
     });
     Constant {
-        value,
+        value: Bound::new(value),
         provenance: Provenance::Declared,
     }
 }
@@ -578,7 +570,7 @@ pub fn compute(job: &Job) -> Result<Constants, Vec<Problem>> {
     );
     let l_b_sublevel = match &model.barrier {
         Barrier::Quadratic(q) => Some(Constant {
-            value: q.grad_l1_on_sublevel(),
+            value: Bound::new(q.grad_l1_on_sublevel()),
             provenance: Provenance::Exact,
         }),
         _ => None,

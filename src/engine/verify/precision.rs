@@ -43,7 +43,7 @@ impl PointErrors {
         let xv = job.state.product(&job.target_input).intervals();
         let n = job.n;
         let k_err = or_unbounded(model.controller.rounding_bound(&x), f64::INFINITY);
-        let k_effect = times(consts.l_u.value, k_err);
+        let k_effect = times(consts.l_u.value.get(), k_err);
         let source: Vec<f64> =
             or_unbounded(model.source.rounding_bound(&xu), vec![f64::INFINITY; n])
                 .into_iter()

@@ -381,9 +381,12 @@ fn grid_condition(
     let grid = Grid::new(&job.state, job.source_eps());
     let r = grid.radius();
     let rmax = r.iter().copied().fold(0.0, f64::max);
-    let l_b = k.l_b(model.condition.is_invariance()).value;
-    let l_b_rel = k.l_b_hull.value;
-    let step = sum_up(&[k.l_x.value, mul_up(k.l_u.value, k.l_k.value)]);
+    let l_b = k.l_b(model.condition.is_invariance()).value.get();
+    let l_b_rel = k.l_b_hull.value.get();
+    let step = sum_up(&[
+        k.l_x.value.get(),
+        mul_up(k.l_u.value.get(), k.l_k.value.get()),
+    ]);
     let lipschitz = sum_up(&[mul_up(l_b, step), mul_up(1.0 - gamma, l_b_rel)]);
     let points = PointErrors::new(job, k);
     // The computed next state is within `reach` of the exact one: its
@@ -408,7 +411,13 @@ fn grid_condition(
         relevant: u64,
         failed: u64,
         next_bad: u64,
-        worst: Option<(f64, u64)>,
+        worst: Option<WorstCell>,
+    }
+    /// The cell with the largest value of the condition's left side.
+    #[derive(Clone, Copy)]
+    struct WorstCell {
+        value: f64,
+        cell: u64,
     }
     let accs = grid.par_chunks(|range| {
         let mut acc = Acc::default();
@@ -461,8 +470,8 @@ fn grid_condition(
                 if bound > -eta {
                     acc.failed += 1;
                 }
-                if acc.worst.is_none_or(|w| bound > w.0) {
-                    acc.worst = Some((bound, cell));
+                if acc.worst.is_none_or(|w| bound > w.value) {
+                    acc.worst = Some(WorstCell { value: bound, cell });
                 }
                 if (0..n).any(|j| {
                     fx[j] - next_rad < job.state.lo[j] || fx[j] + next_rad > job.state.hi[j]
@@ -484,13 +493,13 @@ fn grid_condition(
         all.failed += a.failed;
         all.next_bad += a.next_bad;
         if let Some(w) = a.worst
-            && all.worst.is_none_or(|x| w.0 > x.0)
+            && all.worst.is_none_or(|x| w.value > x.value)
         {
             all.worst = Some(w);
         }
     }
     let (verified, worst) = match all.worst {
-        Some((v, cell)) => {
+        Some(WorstCell { value: v, cell }) => {
             let b = grid.cell(cell);
             (
                 -v,
