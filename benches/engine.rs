@@ -3,7 +3,8 @@
 //! certificate, training iterations per second, the `E` pass and the local
 //! pass in cells (boxes) per second, and peak RSS. The pendulum is also run
 //! with the paper's 4×200 network. Figures, not assertions: this machine is
-//! shared and noisy.
+//! shared and noisy. `-- rates` prints the kernels' rates alone, `-- relevance`
+//! the relevant-cell counts of the first-order and the box bound.
 
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
@@ -172,9 +173,53 @@ fn rates() {
     }
 }
 
+/// Relevant cells of each case's ε grid by the first-order lower bound of
+/// `B` and by the box bound the engine uses (`Quadratic::lower_bound_on_box`,
+/// which decides as the box QP does): the first-order test's over-count.
+fn relevance() {
+    println!("| case | cells | relevant, first-order | relevant, box bound | over-count | s first-order / box |");
+    println!("|---|---|---|---|---|---|");
+    for case in ["dc-motor", "pendulum", "drone"] {
+        let job = job(case, |_| {});
+        let Barrier::Quadratic(q) = &job.model.barrier else {
+            continue;
+        };
+        let grid = cbc_transfer::engine::num::grid::Grid::new(&job.state, job.spec.eps);
+        let radius = grid.radius();
+        let count = |box_bound: bool| {
+            let started = Instant::now();
+            let counts = grid.par_chunks(|range| {
+                let mut g = vec![0.0; job.n];
+                let mut count = 0u64;
+                grid.for_each_center(range, |_, c| {
+                    let lower = if box_bound {
+                        q.lower_bound_on_box(c, &radius, &mut g)
+                    } else {
+                        q.lower_bound_near(c, &radius, &mut g)
+                    };
+                    count += u64::from(!(lower > 0.0));
+                });
+                count
+            });
+            (counts.into_iter().sum::<u64>(), started.elapsed().as_secs_f64())
+        };
+        let (first, t_first) = count(false);
+        let (exact, t_exact) = count(true);
+        println!(
+            "| {case} | {} | {first} | {exact} | {:.2} % | {t_first:.2} / {t_exact:.2} |",
+            grid.total(),
+            100.0 * (first as f64 / exact as f64 - 1.0)
+        );
+    }
+}
+
 fn main() {
     if std::env::args().any(|a| a == "rates") {
         rates();
+        return;
+    }
+    if std::env::args().any(|a| a == "relevance") {
+        relevance();
         return;
     }
     println!(

@@ -271,6 +271,66 @@ impl Quadratic {
         (quad - self.r - lin - slack).next_down()
     }
 
+    /// A sound lower bound of `B` over the box `center ± radius` that
+    /// decides whether the box meets `{B ≤ 0}` as the box QP would: where
+    /// the cheap first-order bound ([`Quadratic::lower_bound_near`]) is not
+    /// positive although `B(center) > 0`, projected coordinate descent finds
+    /// the box's minimiser `x̃` approximately, and the convexity bound at `x̃`
+    /// (rigorous whatever the descent's accuracy) replaces it when larger.
+    /// `grad` receives `∇B(center)`.
+    pub fn lower_bound_on_box(&self, center: &[f64], radius: &[f64], grad: &mut [f64]) -> f64 {
+        let first = self.lower_bound_near(center, radius, grad);
+        if first > 0.0 || self.value(center) <= 0.0 {
+            return first;
+        }
+        // Rounded outward, so the box bounded is never smaller than the one asked about.
+        let b = BoxN::new(
+            center
+                .iter()
+                .zip(radius)
+                .map(|(c, r)| (c - r).next_down())
+                .collect(),
+            center
+                .iter()
+                .zip(radius)
+                .map(|(c, r)| (c + r).next_up())
+                .collect(),
+        );
+        let minimiser = self.descend_on_box(&b, center);
+        first.max(self.lower_bound_from(&b, &minimiser))
+    }
+
+    /// Projected coordinate descent for `min_{x ∈ b} B(x)` from `start`:
+    /// each step minimises `B` exactly along one coordinate and clamps to the
+    /// box; `P(x − c)` is updated by a column per step. An approximation —
+    /// callers bound the minimum from its result by convexity.
+    fn descend_on_box(&self, b: &BoxN, start: &[f64]) -> Vec<f64> {
+        const SWEEPS: usize = 8;
+        let n = self.dim();
+        let mut x = start.to_vec();
+        let mut py: Vec<f64> = (0..n)
+            .map(|i| {
+                (0..n)
+                    .map(|j| self.p_rows[i * n + j] * (x[j] - self.c[j]))
+                    .sum()
+            })
+            .collect();
+        for _ in 0..SWEEPS {
+            for i in 0..n {
+                let pii = self.p_rows[i * n + i];
+                let step = (x[i] - py[i] / pii).clamp(b.lo[i], b.hi[i]) - x[i];
+                if step == 0.0 {
+                    continue;
+                }
+                x[i] += step;
+                for (k, v) in py.iter_mut().enumerate() {
+                    *v += self.p_rows[k * n + i] * step;
+                }
+            }
+        }
+        x
+    }
+
     /// `sup ‖∇B‖₁` over the ellipsoid `{B ≤ 0}`: `max_s 2·sqrt(r·sᵀPs)` over
     /// sign vectors `s` (the dual of the ∞-norm is the 1-norm).
     pub fn grad_l1_on_sublevel(&self) -> f64 {
@@ -452,5 +512,39 @@ mod tests {
         let lb = q.lower_bound_near(&[0.3, -0.1], &[0.05, 0.05], &mut g);
         let (min, _) = q.min_over_box(&BoxN::new(vec![0.25, -0.15], vec![0.35, -0.05]));
         assert!(lb <= min);
+    }
+
+    /// Boxes of a grid around the ellipsoid's boundary: the box bound never
+    /// exceeds the exact box minimum (3^n active sets), and it decides like
+    /// it — a box is counted as meeting `{B ≤ 0}` exactly when the exact
+    /// minimum is ≤ 0, up to a margin of 1e-9 — while the first-order bound
+    /// counts boxes that do not.
+    #[test]
+    fn the_box_bound_decides_relevance_as_the_box_qp_does() {
+        let q = pendulum();
+        let h = 0.02;
+        let (mut exact, mut first_order, mut ours) = (0, 0, 0);
+        let mut g = [0.0; 2];
+        for i in 0..60 {
+            for j in 0..100 {
+                let c = [-0.6 + h * (i as f64 + 0.5), -1.0 + h * (j as f64 + 0.5)];
+                let r = [0.5 * h; 2];
+                let cell = BoxN::new(
+                    vec![c[0] - r[0], c[1] - r[1]],
+                    vec![c[0] + r[0], c[1] + r[1]],
+                );
+                let (min, _) = q.min_over_box(&cell);
+                let bound = q.lower_bound_on_box(&c, &r, &mut g);
+                assert!(bound <= min + 1e-12, "{c:?}: {bound} > {min}");
+                if min.abs() > 1e-9 {
+                    assert_eq!(bound <= 0.0, min <= 0.0, "{c:?}: {bound} vs {min}");
+                }
+                exact += u32::from(min <= 0.0);
+                first_order += u32::from(q.lower_bound_near(&c, &r, &mut g) <= 0.0);
+                ours += u32::from(bound <= 0.0);
+            }
+        }
+        assert!(first_order > exact, "{first_order} vs {exact}");
+        assert!(ours.abs_diff(exact) <= 2, "{ours} vs {exact}");
     }
 }
