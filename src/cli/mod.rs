@@ -167,7 +167,9 @@ pub fn check(args: CheckArgs) -> ExitCode {
         );
     }
     print_assumptions(&consts.assumptions, &consts.warnings);
-    let relevant = engine::verify::certify::Certifier::new(&job, &consts).count_relevant();
+    let relevant = engine::verify::certify::Certifier::new(&job, &consts)
+        .count_relevant(&AtomicBool::new(false))
+        .expect("never cancelled");
     println!(
         "relevant     {relevant} of {cells:.0} cells may meet the region R ({:.1} %)",
         100.0 * relevant as f64 / cells

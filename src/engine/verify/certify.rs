@@ -1159,18 +1159,21 @@ impl<'a> Certifier<'a> {
     }
 
     /// The number of ε cells that may meet the region `R`.
-    pub fn count_relevant(&self) -> u64 {
-        self.grid
-            .par_chunks(|range| {
-                let mut grad = Vec::new();
-                let mut count = 0;
-                self.grid.for_each_center(range, |_, c| {
-                    count += u64::from(self.relevant(c, &self.radius, &mut grad));
-                });
-                count
-            })
-            .into_iter()
-            .sum()
+    /// `None` when cancelled: the flag is polled per chunk of cells, so a
+    /// count over 10⁸ cells stops within a chunk's time.
+    pub fn count_relevant(&self, cancel: &AtomicBool) -> Option<u64> {
+        let counts = self.grid.par_chunks(|range| {
+            if cancel.load(Ordering::Relaxed) {
+                return 0;
+            }
+            let mut grad = Vec::new();
+            let mut count = 0;
+            self.grid.for_each_center(range, |_, c| {
+                count += u64::from(self.relevant(c, &self.radius, &mut grad));
+            });
+            count
+        });
+        (!cancel.load(Ordering::Relaxed)).then(|| counts.into_iter().sum())
     }
 
     /// Random relevant cells, drawn by rejection from the whole grid.
