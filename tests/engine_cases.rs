@@ -294,3 +294,50 @@ fn a_perturbed_network_loses_its_certificate() {
     }
     panic!("no shift of the output made the network unsafe on the samples");
 }
+
+/// A resumed run reuses the source check's report kept in its checkpoint,
+/// but only one written by this engine version: the tampered report below
+/// decides the run when it is reused, and is ignored (the check runs again
+/// and passes) when it claims another version.
+#[test]
+fn a_resumed_run_reuses_its_source_report_only_from_the_same_engine() {
+    let job = job("examples/dc-motor.json", |_| {});
+    let kept = std::sync::Mutex::new(None);
+    let cancel = AtomicBool::new(false);
+    let control = RunControl {
+        cancel: &cancel,
+        on_progress: &|_| {},
+        on_checkpoint: &|c| *kept.lock().unwrap() = Some(c.clone()),
+        resume: None,
+    };
+    engine::transfer(&job, &control).expect("transfer runs");
+    let mut checkpoint = kept
+        .into_inner()
+        .unwrap()
+        .expect("a checkpoint was written");
+    let source = checkpoint
+        .source
+        .as_mut()
+        .expect("the checkpoint keeps the source report");
+    assert!(source.report.passed);
+    source.report.passed = false;
+    source.report.condition.passed = false;
+
+    let resume_from = |checkpoint: engine::Checkpoint| {
+        let control = RunControl {
+            cancel: &cancel,
+            on_progress: &|_| {},
+            on_checkpoint: &|_| {},
+            resume: Some(checkpoint),
+        };
+        engine::transfer(&job, &control)
+    };
+    let reused = resume_from(checkpoint.clone());
+    assert!(
+        matches!(reused, Err(engine::EngineError::SourceCheckFailed(_))),
+        "{reused:?}"
+    );
+    checkpoint.source.as_mut().unwrap().engine_version = "0.0.0-elsewhere".into();
+    let rechecked = resume_from(checkpoint).expect("the source check runs again and passes");
+    assert!(matches!(rechecked, Outcome::Finished { .. }));
+}

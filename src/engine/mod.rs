@@ -17,7 +17,9 @@ pub mod nn;
 pub mod num;
 pub mod verify;
 
-pub use learn::run::{BestSoFar, Checkpoint, Outcome, Phase, Progress, RunControl};
+pub use learn::run::{
+    BestSoFar, Checkpoint, KeptSourceReport, Outcome, Phase, Progress, RunControl,
+};
 pub use model::job::{Job, Limits};
 pub use model::problem::Problem;
 pub use nn::mlp::{Mlp, MlpWeights};
@@ -53,12 +55,16 @@ pub fn transfer(job: &Job, run: &RunControl) -> Result<Outcome, EngineError> {
     };
     report(Phase::SourceCheck, Some(0.0));
     let consts = verify::constants::compute(job).map_err(EngineError::Invalid)?;
-    let source = verify::source_check::check(
-        job,
-        &consts,
-        &|f| report(Phase::SourceCheck, Some(f)),
-        run.cancel,
-    );
+    let kept = run.resume.as_ref().and_then(|c| c.source.as_ref());
+    let source = match kept.and_then(|k| k.reusable()) {
+        Some(report) => report.clone(),
+        None => verify::source_check::check(
+            job,
+            &consts,
+            &|f| report(Phase::SourceCheck, Some(f)),
+            run.cancel,
+        ),
+    };
     if run.cancel.load(std::sync::atomic::Ordering::Relaxed) {
         return Ok(Outcome::Cancelled);
     }

@@ -96,6 +96,7 @@ fn checkpoint(iteration: u64) -> Checkpoint {
         rng_state: vec![1, 2, 3],
         best: None,
         elapsed_s: 0.0,
+        source: None,
     }
 }
 

@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::engine::nn::mlp::MlpWeights;
 use crate::engine::verify::certificate::Certificate;
+use crate::engine::verify::source_check::SourceReport;
 
 /// Which stage a transfer is in, for progress reports.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -44,7 +45,37 @@ pub struct Checkpoint {
     pub rng_state: Vec<u8>,
     pub best: Option<BestSoFar>,
     pub elapsed_s: f64,
+    /// The source check's report, so that a resumed run does not redo it
+    /// (checkpoints written before it existed have none).
+    #[serde(default)]
+    pub source: Option<KeptSourceReport>,
 }
+
+/// A source-check report with the engine version that computed it: a
+/// resumed run reuses it only from the same version, so an upgrade that
+/// changes the check (a soundness fix, say) always runs it again.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct KeptSourceReport {
+    pub engine_version: String,
+    pub report: SourceReport,
+}
+
+impl KeptSourceReport {
+    pub fn new(report: &SourceReport) -> KeptSourceReport {
+        KeptSourceReport {
+            engine_version: ENGINE_VERSION.to_string(),
+            report: report.clone(),
+        }
+    }
+
+    /// The report, if this engine may reuse it.
+    pub fn reusable(&self) -> Option<&SourceReport> {
+        (self.engine_version == ENGINE_VERSION).then_some(&self.report)
+    }
+}
+
+/// The version of the engine that writes checkpoints (the crate's).
+pub const ENGINE_VERSION: &str = env!("CARGO_PKG_VERSION");
 
 /// The best network seen at a certificate check, with its bound.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]

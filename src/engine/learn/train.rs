@@ -4,14 +4,16 @@
 //! fully when the sample may pass. Stops at the first certified network, at
 //! the iteration or time budget, or on cancel; keeps the best network.
 
-use std::sync::atomic::Ordering;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::engine::expr::Scratch as ExprScratch;
-use crate::engine::learn::run::{BestSoFar, Checkpoint, Outcome, Phase, Progress, RunControl};
+use crate::engine::learn::run::{
+    BestSoFar, Checkpoint, KeptSourceReport, Outcome, Phase, Progress, RunControl,
+};
 use crate::engine::model::job::Job;
 use crate::engine::model::spec::MethodSpec;
 use crate::engine::nn::mlp::Mlp;
@@ -105,8 +107,16 @@ impl<'a> Trainer<'a> {
         }
     }
 
-    fn relevant_cells(&self) -> u64 {
-        *self.relevant.get_or_init(|| self.cert.count_relevant())
+    /// The count is kept once complete; a cancelled count is not kept (the
+    /// run ends at its next poll of the flag) and reads as all cells.
+    fn relevant_cells(&self, cancel: &AtomicBool) -> u64 {
+        if let Some(&count) = self.relevant.get() {
+            return count;
+        }
+        match self.cert.count_relevant(cancel) {
+            Some(count) => *self.relevant.get_or_init(|| count),
+            None => self.cert.grid.total(),
+        }
     }
 
     /// One mini-batch: each half samples its relevant centres (from its own
@@ -209,7 +219,7 @@ impl<'a> Trainer<'a> {
                     bound
                 };
                 let predicted_splits = sample.refined as f64 / cells.len().max(1) as f64
-                    * self.relevant_cells() as f64;
+                    * self.relevant_cells(cancel) as f64;
                 let budget = Certifier::split_budget(mlp) as f64;
                 (bound, predicted_splits <= PREDICTED_BUDGET_SHARE * budget)
             }
@@ -469,6 +479,7 @@ impl<'a> Trainer<'a> {
                     rng_state: seed.to_vec(),
                     best: best.clone(),
                     elapsed_s: elapsed(),
+                    source: Some(KeptSourceReport::new(self.source)),
                 })
             };
         while iteration < t.max_iterations {

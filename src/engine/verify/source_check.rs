@@ -5,7 +5,7 @@
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::engine::expr::Scratch as ExprScratch;
 use crate::engine::model::job::Job;
@@ -19,7 +19,7 @@ use crate::engine::num::sets::BoxN;
 use crate::engine::verify::constants::{Constants, sup_bound};
 pub use crate::engine::verify::precision::PointErrors;
 
-#[derive(Debug, Clone, Serialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct Worst {
     pub lower: Vec<f64>,
     pub upper: Vec<f64>,
@@ -27,7 +27,7 @@ pub struct Worst {
     pub value: f64,
 }
 
-#[derive(Debug, Clone, Serialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct ConditionReport {
     pub passed: bool,
     /// The largest `η` this condition verifies (e.g. `−max B` over `X0`).
@@ -40,7 +40,7 @@ pub struct ConditionReport {
     pub worst: Option<Worst>,
 }
 
-#[derive(Debug, Clone, Serialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct SourceReport {
     pub passed: bool,
     pub initial: ConditionReport,
@@ -239,7 +239,7 @@ pub fn barrier_lower_near(
     b_err: f64,
 ) -> f64 {
     match b {
-        Barrier::Quadratic(q) => q.lower_bound_near(c, r, q_grad),
+        Barrier::Quadratic(q) => q.lower_bound_on_box(c, r, q_grad),
         _ => {
             let rmax = r.iter().copied().fold(0.0, f64::max);
             sum_down(&[b.value(c), -mul_up(l_b, rmax), -b_err])
