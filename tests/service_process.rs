@@ -458,3 +458,127 @@ async fn back_pressure_is_no_error_and_a_log_file_has_no_colours() {
     assert!(!log.contains("ERROR"), "{log}");
     assert!(!log.contains('\u{1b}'), "{log:?}");
 }
+
+async fn get_json(client: &reqwest::Client, url: String) -> Value {
+    let response = client.get(&url).send().await.unwrap();
+    assert_eq!(response.status(), 200, "{url}");
+    response.json().await.unwrap()
+}
+
+/// Wait until some job runs in `phase`; false when every job ended first.
+async fn wait_for_phase(client: &reqwest::Client, base: &str, ids: &[String], phase: &str) -> bool {
+    let started = Instant::now();
+    while started.elapsed() < Duration::from_secs(120) {
+        let mut all_ended = true;
+        for id in ids {
+            let Some(job) = job_state(client, base, id).await else {
+                all_ended = false;
+                continue;
+            };
+            if job["status"] == "running" && job["progress"]["phase"] == phase {
+                return true;
+            }
+            all_ended &= is_terminal(job["status"].as_str().unwrap_or("queued"));
+        }
+        if all_ended {
+            return false;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    panic!("no job reached {phase} within 120 s");
+}
+
+/// The operator's worst day over a queue of jobs: SIGKILL lands in the
+/// source check, in training and in the final certificate pass, with a
+/// restart after each. Afterwards every job has ended with a verdict (none
+/// failed, none lost), each has exactly one controller (none duplicated),
+/// and every certificate verifies from files with `cbc-transfer verify`.
+#[tokio::test]
+async fn sigkill_in_every_phase_over_a_queue_of_jobs_loses_and_duplicates_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("db.sqlite");
+    let client = reqwest::Client::new();
+    let mut server = start(&db, free_port());
+    let mut long_training = example("dc-motor");
+    long_training["name"] = json!("dc-motor, long training");
+    long_training["training"] = json!({ "check_every": 500, "max_iterations": 4000 });
+    let docs = [example("pendulum"), long_training, example("dc-motor")];
+    let mut ids = Vec::new();
+    for doc in &docs {
+        ids.push(submit(&client, &server.base, doc).await);
+    }
+    let mut kills = 0;
+    for phase in ["source_check", "training", "certifying"] {
+        if !wait_for_phase(&client, &server.base, &ids, phase).await {
+            break;
+        }
+        server.signal("KILL");
+        assert!(!server.wait().success());
+        kills += 1;
+        server = start(&db, free_port());
+    }
+    assert!(kills >= 2, "the kills must land while jobs run ({kills})");
+
+    let mut controllers = Vec::new();
+    for id in &ids {
+        let job = wait_for_job(
+            &client,
+            &server.base,
+            id,
+            Duration::from_secs(300),
+            is_terminal,
+        )
+        .await;
+        let status = job["status"].as_str().unwrap();
+        assert!(
+            ["certified", "not_certified", "certified_under_assumptions"].contains(&status),
+            "{job}"
+        );
+        controllers.push(job["controller_id"].as_str().unwrap().to_string());
+    }
+    let listed = get_json(&client, format!("{}/v1/controllers", server.base)).await;
+    let listed = listed["items"].as_array().unwrap();
+    assert_eq!(
+        listed.len(),
+        ids.len(),
+        "one controller per job: {listed:?}"
+    );
+    for (id, controller) in ids.iter().zip(&controllers) {
+        let base = &server.base;
+        let files = [
+            ("job.json", format!("{base}/v1/jobs/{id}/document")),
+            (
+                "controller.json",
+                format!("{base}/v1/controllers/{controller}/weights"),
+            ),
+            (
+                "certificate.json",
+                format!("{base}/v1/controllers/{controller}/certificate"),
+            ),
+        ];
+        for (name, url) in files {
+            let body = get_json(&client, url).await;
+            std::fs::write(dir.path().join(name), body.to_string()).unwrap();
+        }
+        let path = |name: &str| dir.path().join(name).display().to_string();
+        let verified = run(
+            &[
+                "verify",
+                "--job",
+                &path("job.json"),
+                "--controller",
+                &path("controller.json"),
+                "--certificate",
+                &path("certificate.json"),
+            ],
+            &[],
+        );
+        assert!(
+            verified.status.success(),
+            "job {id}: {}",
+            String::from_utf8_lossy(&verified.stdout)
+        );
+    }
+    server.signal("TERM");
+    assert!(server.wait().success());
+}
