@@ -1,6 +1,9 @@
 //! Load benchmark of `/control` (docs/design.md §4): requests/s, p50 and p99 over
 //! keep-alive HTTP/1.1 connections on loopback, first idle, then while a
-//! job trains. `cargo bench --bench control_load` prints the figures.
+//! job trains, and `/healthz` on one connection while the pendulum and then
+//! a 3×1024 network with a batch of 512 (near the default
+//! limit of 5·10⁹ multiply-adds per step) train. `cargo bench --bench
+//! control_load` prints the figures.
 //!
 //! The client is a minimal raw-TCP HTTP/1.1 client so that its own cost
 //! stays small next to the server's (both share the machine's cores).
@@ -71,13 +74,21 @@ fn complete_response(data: &[u8]) -> Option<usize> {
 
 async fn phase(label: &str, addr: SocketAddr, path: &str, connections: usize) {
     let body = r#"{"x":[0.05,-0.01]}"#;
-    let request = Arc::new(
-        format!(
-            "POST {path} HTTP/1.1\r\nHost: bench\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}",
-            body.len()
-        )
-        .into_bytes(),
+    let request = format!(
+        "POST {path} HTTP/1.1\r\nHost: bench\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}",
+        body.len()
     );
+    measure(label, addr, request, connections).await;
+}
+
+/// `GET /healthz` on one connection: what a load balancer's probe sees.
+async fn health_phase(label: &str, addr: SocketAddr) {
+    let request = "GET /healthz HTTP/1.1\r\nHost: bench\r\n\r\n".to_string();
+    measure(label, addr, request, 1).await;
+}
+
+async fn measure(label: &str, addr: SocketAddr, request: String, connections: usize) {
+    let request = Arc::new(request.into_bytes());
     let stop = Arc::new(AtomicBool::new(false));
     let started = Instant::now();
     let clients: Vec<_> = (0..connections)
@@ -143,7 +154,10 @@ fn main() {
                     .json()
                     .await
                     .unwrap();
-                r["id"].as_str().unwrap().to_string()
+                r["id"]
+                    .as_str()
+                    .unwrap_or_else(|| panic!("refused: {r}"))
+                    .to_string()
             }
         };
         let id = submit(example("dc-motor")).await;
@@ -204,6 +218,7 @@ fn main() {
             )
             .await;
         }
+        health_phase("training, /healthz", addr).await;
         let job = get_json(&client, format!("{base}/v1/jobs/{busy}")).await;
         println!(
             "  (the job was {} in phase {} throughout)",
@@ -211,6 +226,35 @@ fn main() {
         );
         client
             .post(format!("{base}/v1/jobs/{busy}/cancel"))
+            .send()
+            .await
+            .unwrap();
+
+        // The heaviest network the default limits accept on the pendulum,
+        // with a large batch: /healthz must stay fast while it trains.
+        let mut heavy = example("pendulum");
+        heavy["network"] = serde_json::json!({"hidden": [1024, 1024, 1024]});
+        heavy["training"] =
+            serde_json::json!({"max_iterations": 200000, "check_every": 100000, "batch_size": 512});
+        let heavy = submit(heavy).await;
+        loop {
+            let job = get_json(&client, format!("{base}/v1/jobs/{heavy}")).await;
+            if job["status"] == "running" && job["progress"]["phase"] == "training" {
+                break;
+            }
+            assert!(job["status"] != "failed", "{job}");
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+        health_phase("heavy job, /healthz", addr).await;
+        phase(
+            "heavy job, deployment",
+            addr,
+            "/v1/deployments/bench/control",
+            4,
+        )
+        .await;
+        client
+            .post(format!("{base}/v1/jobs/{heavy}/cancel"))
             .send()
             .await
             .unwrap();

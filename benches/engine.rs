@@ -177,7 +177,9 @@ fn rates() {
 /// `B` and by the box bound the engine uses (`Quadratic::lower_bound_on_box`,
 /// which decides as the box QP does): the first-order test's over-count.
 fn relevance() {
-    println!("| case | cells | relevant, first-order | relevant, box bound | over-count | s first-order / box |");
+    println!(
+        "| case | cells | relevant, first-order | relevant, box bound | over-count | s first-order / box |"
+    );
     println!("|---|---|---|---|---|---|");
     for case in ["dc-motor", "pendulum", "drone"] {
         let job = job(case, |_| {});
@@ -201,7 +203,10 @@ fn relevance() {
                 });
                 count
             });
-            (counts.into_iter().sum::<u64>(), started.elapsed().as_secs_f64())
+            (
+                counts.into_iter().sum::<u64>(),
+                started.elapsed().as_secs_f64(),
+            )
         };
         let (first, t_first) = count(false);
         let (exact, t_exact) = count(true);
