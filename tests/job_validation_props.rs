@@ -143,3 +143,35 @@ proptest! {
         assert_refused_properly(&doc)?;
     }
 }
+
+/// The expressions' evaluation scratch counts against the memory limit.
+/// Registers are reused once dead, so a long sum needs few; what needs many
+/// is values that stay live: 3 000 terms computed for the first output and
+/// used again, in reverse order, by the second. That target is refused where
+/// the same job with the paper's two-term dynamics fits, and the problem
+/// points at the expressions.
+#[test]
+fn expressions_that_keep_many_values_live_count_against_the_memory_limit() {
+    let limits = Limits {
+        max_job_memory_bytes: 100 << 20,
+        ..Limits::default()
+    };
+    let small = example("pendulum");
+    assert!(Job::from_json(&small, &limits).is_ok());
+    let mut large = small.clone();
+    let terms: Vec<String> = (1..=3000)
+        .map(|i| format!("sin(x1*{})", 1.0 + i as f64 * 1e-4))
+        .collect();
+    let forward = terms.join(" + ");
+    let backward: Vec<&str> = terms.iter().rev().map(String::as_str).collect();
+    large["target"]["dynamics"]["expressions"] =
+        serde_json::json!([forward, format!("x2 + 1e-9*({})", backward.join(" + "))]);
+    let problems = Job::from_json(&large, &limits).expect_err("the scratch does not fit");
+    assert_eq!(problems.len(), 1, "{problems:?}");
+    assert_eq!(problems[0].path, "/target/dynamics", "{problems:?}");
+    assert!(
+        problems[0].message.contains("max_job_memory"),
+        "{problems:?}"
+    );
+    assert!(Job::from_json(&large, &Limits::default()).is_ok());
+}

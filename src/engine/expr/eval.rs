@@ -205,6 +205,17 @@ fn check_wrt(wrt: &[usize], n_vars: usize) {
 }
 
 impl Program {
+    /// Bytes of the registers one batched pass of this program holds with
+    /// `k` derivative directions, in its widest mode (interval values and
+    /// derivatives): what a thread's scratch for it grows to, whatever the
+    /// batch size (batches run in passes of at most `MAX_LANES` lanes).
+    pub fn scratch_bytes(&self, k: usize) -> f64 {
+        let stride = (WORKING_SET / (self.n_regs * (1 + k)).max(1)).clamp(MIN_LANES, MAX_LANES);
+        (self.n_regs * (1 + k) * stride) as f64 * std::mem::size_of::<Interval>() as f64
+    }
+}
+
+impl Program {
     /// Evaluates all outputs at one point; `out.len() == n_outputs`.
     ///
     /// A scalar loop rather than the column kernel with one lane: slicing

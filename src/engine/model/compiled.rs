@@ -122,6 +122,38 @@ fn push_domain(
     }
 }
 
+impl Model {
+    /// The expression programs of the job with their document paths and the
+    /// bytes one thread's scratch for each takes (derivatives with respect to
+    /// every state and input).
+    pub fn expression_scratch(&self) -> Vec<(&'static str, f64)> {
+        let dynamics = |path, d: &Dynamics| match d {
+            Dynamics::Expr(p) => Some((path, p.scratch_bytes(p.n_vars()))),
+            Dynamics::Linear { .. } => None,
+        };
+        let controller = match &self.controller {
+            Controller::Expr { program, .. } => Some((
+                "/source/controller",
+                program.scratch_bytes(program.n_vars()),
+            )),
+            _ => None,
+        };
+        let barrier = match &self.barrier {
+            Barrier::Expr(p) => Some(("/barrier", p.scratch_bytes(p.n_vars()))),
+            _ => None,
+        };
+        [
+            dynamics("/source/dynamics", &self.source),
+            dynamics("/target/dynamics", &self.target),
+            controller,
+            barrier,
+        ]
+        .into_iter()
+        .flatten()
+        .collect()
+    }
+}
+
 /// Build the model; `problems` receives compile and domain errors.
 pub fn build(
     spec: &JobSpec,

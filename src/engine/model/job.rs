@@ -166,6 +166,40 @@ fn check_cost(c: &mut Collector, spec: &JobSpec, n: usize, m: usize, cells: f64,
     }
 }
 
+/// Threads that each hold their own expression scratch: the engine's pool
+/// plus the two halves of a training batch.
+fn scratch_threads() -> f64 {
+    (std::thread::available_parallelism().map_or(1, |n| n.get()) + 2) as f64
+}
+
+/// The expressions' scratch comes on top of the network's memory: a
+/// program of 10⁵ nodes differentiated in 20 directions holds about 2 GiB
+/// per thread, whatever the batch size.
+fn check_scratch(c: &mut Collector, model: &Model, network_bytes: f64, limits: &Limits) {
+    let scratch = model.expression_scratch();
+    let per_thread: f64 = scratch.iter().map(|(_, bytes)| bytes).sum();
+    let total = network_bytes + per_thread * scratch_threads();
+    if total <= limits.max_job_memory_bytes as f64 {
+        return;
+    }
+    let (path, largest) = scratch
+        .iter()
+        .copied()
+        .fold(("/", 0.0), |a, b| if b.1 > a.1 { b } else { a });
+    c.push(
+        path,
+        format!(
+            "the expressions' evaluation scratch ({} per thread, {} of it here) and the \
+             network need about {} of memory, more than the limit max_job_memory of {}; \
+             simplify the expressions",
+            mib(per_thread),
+            mib(largest),
+            mib(total),
+            mib(limits.max_job_memory_bytes as f64)
+        ),
+    );
+}
+
 /// A validated job: the document with defaults filled in, and its sets.
 #[derive(Debug, Clone)]
 pub struct Job {
@@ -826,6 +860,15 @@ fn check_spec(spec: JobSpec, limits: &Limits, c: &mut Collector) -> Option<Job> 
         return None;
     }
     let model = compiled::build(&spec, &state, &source_input, &target_input, &mut c.problems)?;
+    let cells = grid_cells(&state, spec.eps);
+    let network_memory = Cost::of(
+        n,
+        m_target,
+        &spec.network.hidden,
+        spec.training.batch_size,
+        cells,
+    );
+    check_scratch(c, &model, network_memory.memory_bytes, limits);
     if !c.problems.is_empty() {
         return None;
     }
