@@ -199,7 +199,7 @@ fn relevance() {
                     } else {
                         q.lower_bound_near(c, &radius, &mut g)
                     };
-                    count += u64::from(!(lower > 0.0));
+                    count += u64::from(lower.is_nan() || lower <= 0.0);
                 });
                 count
             });
