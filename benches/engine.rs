@@ -84,7 +84,12 @@ fn sampled_rise(job: &Job, khat: &Mlp, count: usize) -> f64 {
         let mut xv = x.clone();
         xv.extend(khat.eval(&x));
         debug_assert_eq!(xv.len(), n + mh);
-        job.model.target.eval(&xv, &mut fh);
+        let target = job
+            .model
+            .target
+            .as_ref()
+            .expect("the benchmarked cases have known targets");
+        target.eval(&xv, &mut fh);
         worst = worst.max(q.value(&fh) - q.value(&f));
     }
     worst
@@ -107,6 +112,7 @@ fn bench(label: &str, job: &Job) {
         on_progress: &|_| {},
         on_checkpoint: &|_| {},
         resume: None,
+        simulator: None,
     };
     let started = Instant::now();
     let outcome = engine::transfer(job, &control).expect("transfer");

@@ -1,5 +1,5 @@
 //! The `cbc-transfer` command line: `check`, `run`, `verify` and `export`
-//! on job documents and controllers; `serve` (the default) runs the HTTP
+//! on job documents and controllers, `simulate` (a reference simulator); `serve` (the default) runs the HTTP
 //! service, `healthcheck` probes it and `backup` copies its database;
 //! `submit`, `status`, `deploy` and `control` are its client. Usage errors
 //! exit 64, every other code is `run`'s (see `cli`).
@@ -30,6 +30,8 @@ enum Command {
     Run(cli::RunArgs),
     /// Recompute a certificate from scratch and compare it with a stored one.
     Verify(cli::VerifyArgs),
+    /// Serve a job's source or target dynamics over the simulator protocol.
+    Simulate(cli::SimulateArgs),
     /// Write a certified controller as C99 source or an ONNX model.
     Export(cli::ExportArgs),
     /// Submit a job document to a running service (and with --wait, follow it to its end).
@@ -85,6 +87,7 @@ fn main() -> ExitCode {
         Some(Command::Check(a)) => cli::check(a),
         Some(Command::Run(a)) => cli::run(a),
         Some(Command::Verify(a)) => cli::verify(a),
+        Some(Command::Simulate(a)) => cli::simulate(a),
         Some(Command::Export(a)) => cli::export(a),
         Some(Command::Submit(a)) => cli::client::submit(a),
         Some(Command::Status(a)) => cli::client::status(a),

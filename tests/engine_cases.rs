@@ -28,6 +28,7 @@ fn transfer(job: &Job) -> (MlpWeights, Certificate) {
         on_progress: &|_| {},
         on_checkpoint: &|_| {},
         resume: None,
+        simulator: None,
     };
     match engine::transfer(job, &control).expect("transfer runs") {
         Outcome::Finished {
@@ -85,7 +86,8 @@ fn next_states(job: &Job, khat: &Mlp, x: &[f64]) -> (Vec<f64>, Vec<f64>) {
     let mut xv = x.to_vec();
     xv.extend(khat.eval(x));
     let mut fh = vec![0.0; n];
-    model.target.eval(&xv, &mut fh);
+    let target = model.target.as_ref().expect("the cases have known targets");
+    target.eval(&xv, &mut fh);
     (f, fh)
 }
 

@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 const LAYERS: [&str; 6] = ["num", "expr", "nn", "model", "verify", "learn"];
 
 /// The crate's other top-level modules; the engine must import none of them.
-const OUTSIDE_ENGINE: [&str; 4] = ["cli", "export", "service", "plot"];
+const OUTSIDE_ENGINE: [&str; 5] = ["cli", "export", "service", "plot", "sim"];
 
 /// A module of the engine as a path below `engine`: `["verify", "certify"]`,
 /// `["verify"]` for a folder's `mod.rs`, `[]` for the engine's own `mod.rs`.

@@ -44,6 +44,7 @@ fn transfer(job: &Job) -> Result<Certificate, EngineError> {
         on_progress: &|_| {},
         on_checkpoint: &|_| {},
         resume: None,
+        simulator: None,
     };
     match engine::transfer(job, &control)? {
         Outcome::Finished { certificate, .. } => Ok(*certificate),

@@ -13,11 +13,13 @@ use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
 use cbc_transfer::engine::verify::certificate::{Certificate, Verdict};
+use cbc_transfer::engine::verify::target::Target;
 use cbc_transfer::engine::{
     self, EngineError, Job, Limits, Mlp, MlpWeights, Outcome, Phase, Progress, RunControl,
     verify::{constants, source_check},
 };
 use cbc_transfer::export::{self, ExportError, Format};
+use cbc_transfer::sim::{self, HttpSimulator};
 
 #[derive(clap::Args)]
 pub struct CheckArgs {
@@ -45,6 +47,24 @@ pub struct VerifyArgs {
     /// The certificate to check (certificate.json from `run`).
     #[arg(long)]
     pub certificate: PathBuf,
+}
+
+#[derive(clap::Args)]
+pub struct SimulateArgs {
+    /// A job document whose chosen system is written as expressions.
+    pub job: PathBuf,
+    /// Which of the job's systems to serve.
+    #[arg(long, value_parser = ["source", "target"], default_value = "target")]
+    pub system: String,
+    /// Address to listen on (port 0: any free port; the address is printed).
+    #[arg(long, default_value = "127.0.0.1:9100")]
+    pub bind: std::net::SocketAddr,
+    /// Answer 503 to every k-th call (to test a client's retries).
+    #[arg(long)]
+    pub fail_every: Option<u64>,
+    /// Exit after answering this many calls (to test a client's failure handling).
+    #[arg(long)]
+    pub stop_after: Option<u64>,
 }
 
 #[derive(clap::Args)]
@@ -100,6 +120,87 @@ fn load_job(path: &Path) -> Result<Job, ExitCode> {
     })
 }
 
+/// The job's simulator over HTTP when its target is one (the CLI calls
+/// whatever the job names), or the error printed and exit code 1.
+fn connect(job: &Job) -> Result<Option<HttpSimulator>, ExitCode> {
+    let Some(spec) = &job.spec.target.dynamics.simulator else {
+        return Ok(None);
+    };
+    HttpSimulator::new(spec, job.n, job.m_target)
+        .map(Some)
+        .map_err(|e| {
+            eprintln!("error: cannot start the simulator client: {e}");
+            ExitCode::from(INTERNAL)
+        })
+}
+
+fn target_of<'a>(job: &'a Job, sim: &'a Option<HttpSimulator>) -> Target<'a> {
+    match sim {
+        Some(sim) => Target::simulated(sim),
+        None => Target::of_job(&job.model),
+    }
+}
+
+/// Constants through the job's target; a failed simulator call is an
+/// internal error (exit 1), a refuted declaration an invalid job (exit 2).
+fn constants_of(job: &Job, target: &Target) -> Result<constants::Constants, ExitCode> {
+    let consts = constants::compute_with(job, target);
+    if let Some(e) = target.failure() {
+        eprintln!("error: {e}");
+        return Err(ExitCode::from(INTERNAL));
+    }
+    consts.map_err(|problems| {
+        eprintln!("error: declared constants do not hold:");
+        for p in problems {
+            eprintln!("  {p}");
+        }
+        ExitCode::from(INVALID)
+    })
+}
+
+/// Serve one of a job's systems over the simulator protocol.
+pub fn simulate(args: SimulateArgs) -> ExitCode {
+    let job = match load_job(&args.job) {
+        Ok(j) => j,
+        Err(code) => return code,
+    };
+    let dynamics = if args.system == "source" {
+        Some(job.model.source.clone())
+    } else {
+        job.model.target.clone()
+    };
+    let Some(dynamics) = dynamics else {
+        eprintln!("error: the job's {} is itself a simulator", args.system);
+        return ExitCode::from(INVALID);
+    };
+    let behaviour = sim::serve::Behaviour {
+        fail_every: args.fail_every,
+        stop_after: args.stop_after,
+    };
+    let runtime = match tokio::runtime::Runtime::new() {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return ExitCode::from(INTERNAL);
+        }
+    };
+    let served = runtime.block_on(sim::serve::run(dynamics, behaviour, args.bind, |addr| {
+        println!(
+            "simulating the {} of {:?} at http://{addr}/step",
+            args.system, job.spec.name
+        );
+        use std::io::Write;
+        let _ = std::io::stdout().flush();
+    }));
+    match served {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {}: {e}", args.bind);
+            ExitCode::from(INTERNAL)
+        }
+    }
+}
+
 fn print_condition(name: &str, r: &source_check::ConditionReport) {
     println!(
         "  {name:<28} {}  verified eta {:.6e}  margin {:+.3e}  ({}; {} cells)",
@@ -148,15 +249,13 @@ pub fn check(args: CheckArgs) -> ExitCode {
         cells / 2.0e6,
         16 + job.spec.training.batch_size * 64 * 4 * 8 / (1 << 20)
     );
-    let consts = match constants::compute(&job) {
+    let sim = match connect(&job) {
+        Ok(s) => s,
+        Err(code) => return code,
+    };
+    let consts = match constants_of(&job, &target_of(&job, &sim)) {
         Ok(c) => c,
-        Err(problems) => {
-            eprintln!("error: declared constants do not hold:");
-            for p in problems {
-                eprintln!("  {p}");
-            }
-            return ExitCode::from(INVALID);
-        }
+        Err(code) => return code,
     };
     println!("constants (inf-norm):");
     for (k, v) in consts.to_json(&job.model) {
@@ -252,11 +351,18 @@ pub fn run(args: RunArgs) -> ExitCode {
         }
     };
     let cancel = AtomicBool::new(false);
+    let sim = match connect(&job) {
+        Ok(s) => s,
+        Err(code) => return code,
+    };
     let control = RunControl {
         cancel: &cancel,
         on_progress: &on_progress,
         on_checkpoint: &|_| {},
         resume: None,
+        simulator: sim
+            .as_ref()
+            .map(|s| s as &dyn engine::model::simulator::Simulator),
     };
     let started = Instant::now();
     let outcome = engine::transfer(&job, &control);
@@ -408,22 +514,28 @@ pub fn verify(args: VerifyArgs) -> ExitCode {
             return ExitCode::from(INVALID);
         }
     };
-    let consts = match constants::compute(&job) {
+    // A simulated target is asked again: the recomputed certificate rests
+    // on the simulator's answers now, not on the stored ones.
+    let sim = match connect(&job) {
+        Ok(s) => s,
+        Err(code) => return code,
+    };
+    let consts = match constants_of(&job, &target_of(&job, &sim)) {
         Ok(c) => c,
-        Err(problems) => {
-            for p in problems {
-                eprintln!("error: {p}");
-            }
-            return ExitCode::from(INVALID);
-        }
+        Err(code) => return code,
     };
     let source = source_check::check(&job, &consts, &|_| {}, &AtomicBool::new(false));
     if let Some(why) = source.failure() {
         eprintln!("error: the source certificate does not hold: {why}");
         return ExitCode::from(INVALID);
     }
-    let trainer = engine::learn::train::Trainer::new(&job, &consts, &source);
+    let trainer =
+        engine::learn::train::Trainer::with_target(&job, &consts, &source, target_of(&job, &sim));
     let fresh = trainer.certificate(&mlp, stored.training.clone(), &AtomicBool::new(false));
+    if let Some(e) = trainer.certifier().target.failure() {
+        eprintln!("error: {e}");
+        return ExitCode::from(INTERNAL);
+    }
     print_certificate(&fresh);
     if fresh.verdict != stored.verdict {
         mismatches.push(format!(

@@ -31,6 +31,9 @@ pub enum EngineError {
     SourceCheckFailed(String),
     #[error("internal error: {0}")]
     Internal(String),
+    /// The simulated target could not be asked: the job fails, no verdict.
+    #[error("{0}")]
+    Simulator(#[from] model::simulator::SimulatorError),
 }
 
 /// Run a whole transfer: constants, source check, training with periodic
@@ -52,7 +55,16 @@ pub fn transfer(job: &Job, run: &RunControl) -> Result<Outcome, EngineError> {
         })
     };
     report(Phase::SourceCheck, Some(0.0));
-    let consts = verify::constants::compute(job).map_err(EngineError::Invalid)?;
+    let target = match (&job.model.target, run.simulator) {
+        (Some(known), _) => verify::target::Target::Known(known),
+        (None, Some(sim)) => verify::target::Target::simulated(sim),
+        (None, None) => return Err(model::simulator::SimulatorError::NotConnected.into()),
+    };
+    // Declared constants of a simulated target are sampled through it
+    // before anything else: a refuted one ends the job before training.
+    let consts = verify::constants::compute_with(job, &target);
+    simulator_failure(&target)?;
+    let consts = consts.map_err(EngineError::Invalid)?;
     let source = verify::source_check::check(
         job,
         &consts,
@@ -65,5 +77,16 @@ pub fn transfer(job: &Job, run: &RunControl) -> Result<Outcome, EngineError> {
     if let Some(why) = source.failure() {
         return Err(EngineError::SourceCheckFailed(why));
     }
-    Ok(learn::train::Trainer::new(job, &consts, &source).run(run, started))
+    let trainer = learn::train::Trainer::with_target(job, &consts, &source, target);
+    let outcome = trainer.run(run, started);
+    simulator_failure(&trainer.certifier().target)?;
+    Ok(outcome)
+}
+
+/// The first failed simulator call, as the error that ends the job.
+fn simulator_failure(target: &verify::target::Target) -> Result<(), EngineError> {
+    match target.failure() {
+        Some(e) => Err(e.clone().into()),
+        None => Ok(()),
+    }
 }

@@ -15,10 +15,12 @@ use std::time::Duration;
 use tokio::sync::{Notify, mpsc, watch};
 use tracing::Instrument;
 
+use crate::engine::model::simulator::Simulator;
 use crate::engine::{self, Checkpoint, EngineError, Job, Limits, Outcome, Progress, RunControl};
 use crate::service::db::{ClaimedJob, Database, JobStatus, NewController};
 use crate::service::metrics::Metrics;
 use crate::service::snapshot::{ControlSnapshot, LoadedController};
+use crate::sim::HttpSimulator;
 
 /// The transfer pipeline as the workers see it. The real one is
 /// [`CbcEngine`]; tests substitute scripted engines to exercise the queue.
@@ -33,6 +35,16 @@ impl TransferEngine for CbcEngine {
     fn transfer(&self, job: &Job, run: &RunControl) -> Result<Outcome, EngineError> {
         engine::transfer(job, run)
     }
+}
+
+/// The HTTP client of a job whose target is a simulator.
+fn connect_simulator(job: &Job) -> Result<Option<HttpSimulator>, EngineError> {
+    let Some(spec) = &job.spec.target.dynamics.simulator else {
+        return Ok(None);
+    };
+    HttpSimulator::new(spec, job.n, job.m_target)
+        .map(Some)
+        .map_err(|e| EngineError::Internal(format!("cannot start the simulator client: {e}")))
 }
 
 /// Progress is written to the database at most this often between checkpoints.
@@ -181,11 +193,20 @@ async fn run_claimed(ctx: &WorkerContext, claim: ClaimedJob, mut shutdown: watch
         let on_checkpoint = move |c: &Checkpoint| {
             let _ = checkpoint_tx.send(EngineEvent::Checkpoint(Box::new(c.clone())));
         };
+        // A simulated target's client lives on this thread for the run.
+        let simulator = match connect_simulator(&engine_job) {
+            Ok(s) => s,
+            Err(e) => {
+                let _ = event_tx.send(EngineEvent::Done(Err(e)));
+                return;
+            }
+        };
         let run = RunControl {
             cancel: &engine_cancel,
             on_progress: &on_progress,
             on_checkpoint: &on_checkpoint,
             resume,
+            simulator: simulator.as_ref().map(|s| s as &dyn Simulator),
         };
         let result =
             std::panic::catch_unwind(AssertUnwindSafe(|| engine.transfer(&engine_job, &run)))

@@ -180,6 +180,7 @@ fn certificate(
         assumptions,
         warnings: vec![],
         tightening: None,
+        simulator: None,
         training: json!({ "resumed_from": resumed_from }),
         controller_sha256: controller.sha256(),
         job_sha256: job.sha256().to_string(),

@@ -1,6 +1,8 @@
 //! Training (the paper's Algorithm 1) with its certificate checks and
-//! checkpoints, and the run-control types a caller hands a transfer.
+//! checkpoints, the regression data of a simulated target (`inverse`), and
+//! the run-control types a caller hands a transfer.
 //! Imports every folder below it.
 
+pub mod inverse;
 pub mod run;
 pub mod train;

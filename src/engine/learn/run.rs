@@ -62,6 +62,8 @@ pub struct RunControl<'a> {
     /// Called at every certificate check with a state to resume from.
     pub on_checkpoint: &'a (dyn Fn(&Checkpoint) + Sync),
     pub resume: Option<Checkpoint>,
+    /// The simulator of a job whose target is known only through one.
+    pub simulator: Option<&'a dyn crate::engine::model::simulator::Simulator>,
 }
 
 /// How a transfer ended when it did not fail.

@@ -11,9 +11,11 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::engine::expr::Scratch as ExprScratch;
+use crate::engine::learn::inverse::{self, InverseData};
 use crate::engine::learn::run::{BestSoFar, Checkpoint, Outcome, Phase, Progress, RunControl};
 use crate::engine::model::job::Job;
 use crate::engine::model::spec::MethodSpec;
+use crate::engine::model::system::Dynamics;
 use crate::engine::nn::mlp::Mlp;
 use crate::engine::nn::network::{Adam, Network, Workspace};
 use crate::engine::verify::certificate::{
@@ -22,6 +24,7 @@ use crate::engine::verify::certificate::{
 use crate::engine::verify::certify::{CentrePass, Certifier, LocalResult};
 use crate::engine::verify::constants::Constants;
 use crate::engine::verify::source_check::SourceReport;
+use crate::engine::verify::target::Target;
 
 /// Cells in the sample a certificate check starts with.
 const SAMPLE_CELLS: usize = 1024;
@@ -92,15 +95,27 @@ pub struct Trainer<'a> {
     source: &'a SourceReport,
     /// The number of relevant ε cells, counted at the first check.
     relevant: std::sync::OnceLock<u64>,
+    /// For a simulated target: the regression data `k̂` is fitted to.
+    inverse: std::sync::OnceLock<InverseData>,
 }
 
 impl<'a> Trainer<'a> {
     pub fn new(job: &'a Job, consts: &'a Constants, source: &'a SourceReport) -> Trainer<'a> {
+        Self::with_target(job, consts, source, Target::of_job(&job.model))
+    }
+
+    pub fn with_target(
+        job: &'a Job,
+        consts: &'a Constants,
+        source: &'a SourceReport,
+        target: Target<'a>,
+    ) -> Trainer<'a> {
         Trainer {
             job,
-            cert: Certifier::new(job, consts),
+            cert: Certifier::with_target(job, consts, target),
             source,
             relevant: std::sync::OnceLock::new(),
+            inverse: std::sync::OnceLock::new(),
         }
     }
 
@@ -124,8 +139,13 @@ impl<'a> Trainer<'a> {
         let [h0, h1] = &mut bt.halves;
         let half = |k: usize, h: &mut Half| {
             let mut rng = ChaCha8Rng::seed_from_u64(seeds[k]);
-            let cells = self.cert.sample_cells(sizes[k], &mut rng);
-            self.half_loss(net, &cells, size, h)
+            match self.cert.target.known() {
+                Some(target) => {
+                    let cells = self.cert.sample_cells(sizes[k], &mut rng);
+                    self.half_loss(net, target, &cells, size, h)
+                }
+                None => regression_half_loss(net, self.inverse(), sizes[k], size, &mut rng, h),
+            }
         };
         let (la, lb) = rayon::join(|| half(0, h0), || half(1, h1));
         bt.grad.clear();
@@ -136,7 +156,14 @@ impl<'a> Trainer<'a> {
 
     /// The summed loss of `cells` and, in `bt.ws.grad`, its share of the
     /// gradient of the mean loss over `total` cells.
-    fn half_loss(&self, net: &Network, cells: &[u64], total: usize, bt: &mut Half) -> f64 {
+    fn half_loss(
+        &self,
+        net: &Network,
+        target: &Dynamics,
+        cells: &[u64],
+        total: usize,
+        bt: &mut Half,
+    ) -> f64 {
         let (n, m, mh) = (self.job.n, self.job.m_source, self.job.m_target);
         let model = &self.job.model;
         let size = cells.len();
@@ -164,9 +191,7 @@ impl<'a> Trainer<'a> {
             let cols: Vec<&[f32]> = bt.cols.iter().map(|c| &c[..size]).collect();
             let mut fh: Vec<&mut [f32]> = bt.fh.iter_mut().map(|c| &mut c[..size]).collect();
             let mut ju: Vec<&mut [f32]> = bt.ju.iter_mut().map(|c| &mut c[..size]).collect();
-            model
-                .target
-                .jacobian_u_batch(&cols, &mut fh, &mut ju, &mut bt.expr);
+            target.jacobian_u_batch(&cols, &mut fh, &mut ju, &mut bt.expr);
         }
         let scale = 1.0 / total as f32;
         let mut loss = 0.0f64;
@@ -182,6 +207,15 @@ impl<'a> Trainer<'a> {
         }
         net.backward(&bt.dv[..mh * size], size, &mut bt.ws);
         loss
+    }
+
+    /// For a simulated target, the regression data, computed at first use
+    /// (a simulator failure is left in the certifier's target).
+    fn inverse(&self) -> &InverseData {
+        self.inverse.get_or_init(|| {
+            let seed = self.job.spec.training.seed;
+            inverse::compute(self.job, &self.cert, &mut ChaCha8Rng::seed_from_u64(seed))
+        })
     }
 
     /// Sample first; the full passes only when the sample may pass (and,
@@ -390,6 +424,7 @@ impl<'a> Trainer<'a> {
             reason,
             assumptions: self.cert.consts.assumptions.clone(),
             tightening,
+            simulator: self.cert.target.stats(),
             warnings: self.cert.consts.warnings.clone(),
             training,
             controller_sha256: controller.sha256(),
@@ -457,6 +492,9 @@ impl<'a> Trainer<'a> {
             }
         }
         let elapsed = || elapsed0 + started.elapsed().as_secs_f64();
+        if self.cert.target.known().is_none() {
+            self.inverse();
+        }
         let mut bt = Batch::new(job.n, job.m_target, t.batch_size);
         let mut last_loss = None;
         let mut iteration = start_iter;
@@ -476,6 +514,9 @@ impl<'a> Trainer<'a> {
                 })
             };
         while iteration < t.max_iterations {
+            if self.cert.target.failed() {
+                return Outcome::Cancelled;
+            }
             if run.cancel.load(Ordering::Relaxed) {
                 // A cancel may be a shutdown that will resume: keep the work.
                 let mut seed = [0u8; 32];
@@ -542,7 +583,7 @@ impl<'a> Trainer<'a> {
                 }
             }
         }
-        if run.cancel.load(Ordering::Relaxed) {
+        if run.cancel.load(Ordering::Relaxed) || self.cert.target.failed() {
             return Outcome::Cancelled;
         }
         if certified_at.is_none()
@@ -579,7 +620,7 @@ impl<'a> Trainer<'a> {
             self.certificate_with(&mlp, training, run.cancel, certified_passes, &|fraction| {
                 certifying(Some(fraction))
             });
-        if run.cancel.load(Ordering::Relaxed) {
+        if run.cancel.load(Ordering::Relaxed) || self.cert.target.failed() {
             return Outcome::Cancelled;
         }
         Outcome::Finished {
@@ -587,4 +628,42 @@ impl<'a> Trainer<'a> {
             certificate: Box::new(certificate),
         }
     }
+}
+
+/// One half of a mini-batch for a simulated target: `size` random points of
+/// the regression data, the loss `½‖k̂(x) − u*‖²` and, in `h.ws.grad`, its
+/// share of the gradient of the mean over `total`.
+fn regression_half_loss(
+    net: &Network,
+    data: &InverseData,
+    size: usize,
+    total: usize,
+    rng: &mut ChaCha8Rng,
+    h: &mut Half,
+) -> f64 {
+    let n = data.xs.len() / data.len.max(1);
+    let mh = data.us.len() / data.len.max(1);
+    let mut targets = vec![0.0f32; mh * size];
+    for b in 0..size {
+        let p = rng.random_range(0..data.len.max(1));
+        for j in 0..n {
+            h.xs[j * size + b] = data.xs[j * data.len + p];
+        }
+        for k in 0..mh {
+            targets[k * size + b] = data.us[k * data.len + p];
+        }
+    }
+    net.forward(&h.xs[..n * size], size, &mut h.ws, &mut h.v[..mh * size]);
+    let scale = 1.0 / total as f32;
+    let mut loss = 0.0f64;
+    for (dv, (v, t)) in h.dv[..mh * size]
+        .iter_mut()
+        .zip(h.v[..mh * size].iter().zip(&targets))
+    {
+        let r = v - t;
+        loss += 0.5 * (r as f64) * (r as f64);
+        *dv = scale * r;
+    }
+    net.backward(&h.dv[..mh * size], size, &mut h.ws);
+    loss
 }

@@ -57,7 +57,9 @@ impl Condition {
 #[derive(Debug, Clone)]
 pub struct Model {
     pub source: Dynamics,
-    pub target: Dynamics,
+    /// `None` when the target is known only through a simulator
+    /// (`spec.target.dynamics.simulator`): it is then seen only at points.
+    pub target: Option<Dynamics>,
     pub controller: Controller,
     pub barrier: Barrier,
     pub condition: Condition,
@@ -133,7 +135,18 @@ pub fn build(
     let n = state.dim();
     let (m, mh) = (source_input.dim(), target_input.dim());
     let source = dynamics("/source/dynamics", &spec.source.dynamics, n, m, problems);
-    let target = dynamics("/target/dynamics", &spec.target.dynamics, n, mh, problems);
+    let simulated = spec.target.dynamics.simulator.is_some();
+    let target = if simulated {
+        None
+    } else {
+        Some(dynamics(
+            "/target/dynamics",
+            &spec.target.dynamics,
+            n,
+            mh,
+            problems,
+        ))
+    };
     let depth = if n + m.max(mh) <= 4 { 6 } else { 3 };
     if let Some(Dynamics::Expr(p)) = &source {
         let b = state.product(source_input);
@@ -144,7 +157,7 @@ pub fn build(
         });
         push_domain(problems, "/source/dynamics/expressions", "dynamics", found);
     }
-    if let Some(Dynamics::Expr(p)) = &target {
+    if let Some(Some(Dynamics::Expr(p))) = &target {
         let b = state.product(target_input);
         let found = domain_problem(&b, depth, &|xu| {
             let mut out = vec![Interval::ZERO; n];
@@ -283,7 +296,10 @@ pub fn build(
 
     Some(Model {
         source: source?,
-        target: target?,
+        target: match target {
+            Some(known) => Some(known?),
+            None => None,
+        },
         controller: controller?,
         barrier: barrier?,
         condition: Condition::from_spec(bar.condition),

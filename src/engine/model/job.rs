@@ -418,9 +418,22 @@ fn dynamics_input_dim(d: &DynamicsSpec) -> Option<usize> {
 }
 
 fn check_dynamics(c: &mut Collector, path: &str, d: &DynamicsSpec, n: usize, m: usize) {
+    if let Some(sim) = &d.simulator {
+        if d.expressions.is_some() || d.linear.is_some() || !d.params.is_empty() {
+            c.push(
+                path,
+                "give `simulator` alone: not with `expressions`, `linear` or `params`",
+            );
+        }
+        check_simulator(c, &format!("{path}/simulator"), sim);
+        return;
+    }
     match (&d.expressions, &d.linear) {
         (Some(_), Some(_)) => c.push(path, "give either `expressions` or `linear`, not both"),
-        (None, None) => c.push(path, "needs `expressions` or `linear`"),
+        (None, None) => c.push(
+            path,
+            "needs `expressions`, `linear` or (for the target) `simulator`",
+        ),
         (Some(exprs), None) => {
             if exprs.len() != n {
                 c.push(
@@ -453,6 +466,68 @@ fn check_dynamics(c: &mut Collector, path: &str, d: &DynamicsSpec, n: usize, m: 
             check_matrix(c, &format!("{path}/linear/A"), &lin.a, n, n);
             check_matrix(c, &format!("{path}/linear/B"), &lin.b, n, m);
         }
+    }
+}
+
+/// Largest `max_batch` and `concurrency` of a simulator, and its longest timeout.
+const MAX_SIMULATOR_BATCH: usize = 1 << 20;
+const MAX_SIMULATOR_CONCURRENCY: usize = 64;
+const MAX_SIMULATOR_TIMEOUT_S: f64 = 3600.0;
+
+fn check_simulator(c: &mut Collector, path: &str, sim: &SimulatorSpec) {
+    if sim.origin().is_none() {
+        c.push(
+            format!("{path}/url"),
+            "must be an absolute http:// or https:// url with a host (scheme://host[:port]/path)",
+        );
+    }
+    if !(1..=MAX_SIMULATOR_BATCH).contains(&sim.max_batch) {
+        c.push(
+            format!("{path}/max_batch"),
+            format!("must be between 1 and {MAX_SIMULATOR_BATCH}"),
+        );
+    }
+    if !(1..=MAX_SIMULATOR_CONCURRENCY).contains(&sim.concurrency) {
+        c.push(
+            format!("{path}/concurrency"),
+            format!("must be between 1 and {MAX_SIMULATOR_CONCURRENCY}"),
+        );
+    }
+    if !(sim.timeout_s > 0.0 && sim.timeout_s <= MAX_SIMULATOR_TIMEOUT_S) {
+        c.push(
+            format!("{path}/timeout_s"),
+            format!("must be a number of seconds in (0, {MAX_SIMULATOR_TIMEOUT_S}]"),
+        );
+    }
+}
+
+/// A simulated target has no expressions to derive `L_x̂`, `L_û` from: both
+/// must be declared (they become assumptions of the verdict), and only the
+/// target may be a simulator (the source must be known to be checked).
+fn check_black_box(c: &mut Collector, spec: &JobSpec) {
+    if spec.source.dynamics.simulator.is_some() {
+        c.push(
+            "/source/dynamics/simulator",
+            "only the target may be a simulator: the source certificate is checked on known dynamics",
+        );
+    }
+    if spec.target.dynamics.simulator.is_none() {
+        return;
+    }
+    let declared = spec.target.lipschitz.clone().unwrap_or_default();
+    for (name, v) in [("x", declared.x), ("u", declared.u)] {
+        if v.is_none() {
+            c.push(
+                format!("/target/lipschitz/{name}"),
+                "is required for a simulated target: nothing can be derived from a black box, so the declared constant is an assumption of the verdict",
+            );
+        }
+    }
+    if spec.certification.method != MethodSpec::Local {
+        c.push(
+            "/certification/method",
+            "a simulated target is certified by the local (per-cell) bound only",
+        );
     }
 }
 
@@ -611,6 +686,7 @@ fn check_spec(spec: JobSpec, limits: &Limits, c: &mut Collector) -> Option<Job> 
     check_dynamics(c, "/target/dynamics", &spec.target.dynamics, n, m_target);
     check_lipschitz(c, "/source/lipschitz", &spec.source.lipschitz);
     check_lipschitz(c, "/target/lipschitz", &spec.target.lipschitz);
+    check_black_box(c, &spec);
 
     let ctl = &spec.source.controller;
     let given = [

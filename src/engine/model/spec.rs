@@ -36,7 +36,8 @@ pub struct LinearDynamicsSpec {
     pub b: Vec<Vec<f64>>,
 }
 
-/// Exactly one of `expressions` (with `params`) or `linear`.
+/// Exactly one of `expressions` (with `params`), `linear`, or (for the
+/// target only) `simulator`.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct DynamicsSpec {
@@ -46,6 +47,77 @@ pub struct DynamicsSpec {
     pub params: BTreeMap<String, f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub linear: Option<LinearDynamicsSpec>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub simulator: Option<SimulatorSpec>,
+}
+
+/// A target known only through a simulator (docs/design.md §6): `POST url`
+/// with `{"x": [[…]], "u": [[…]]}`, at most `max_batch` rows a call, at most
+/// `concurrency` calls at a time, each given `timeout_s`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SimulatorSpec {
+    pub url: String,
+    #[serde(default = "SimulatorSpec::default_max_batch")]
+    pub max_batch: usize,
+    #[serde(default = "SimulatorSpec::default_timeout_s")]
+    pub timeout_s: f64,
+    #[serde(default = "SimulatorSpec::default_concurrency")]
+    pub concurrency: usize,
+}
+
+impl SimulatorSpec {
+    fn default_max_batch() -> usize {
+        4096
+    }
+    fn default_timeout_s() -> f64 {
+        30.0
+    }
+    fn default_concurrency() -> usize {
+        4
+    }
+
+    /// `scheme://host:port` of the url (the port explicit, 80 or 443 by
+    /// default), or `None` when the url is not an absolute http(s) url.
+    pub fn origin(&self) -> Option<String> {
+        origin_of(&self.url)
+    }
+}
+
+/// `scheme://host:port` of an absolute http or https url.
+pub fn origin_of(url: &str) -> Option<String> {
+    let (scheme, rest) = url.split_once("://")?;
+    let default_port = match scheme.to_ascii_lowercase().as_str() {
+        "http" => 80,
+        "https" => 443,
+        _ => return None,
+    };
+    let authority = rest.split(['/', '?', '#']).next()?;
+    if authority.is_empty() || authority.contains('@') {
+        return None;
+    }
+    let (host, port) = if let Some(v6) = authority.strip_prefix('[') {
+        let (h, after) = v6.split_once(']')?;
+        let port = match after.strip_prefix(':') {
+            Some(p) => p.parse::<u16>().ok()?,
+            None if after.is_empty() => default_port,
+            None => return None,
+        };
+        (format!("[{h}]"), port)
+    } else {
+        match authority.split_once(':') {
+            Some((h, p)) => (h.to_string(), p.parse::<u16>().ok()?),
+            None => (authority.to_string(), default_port),
+        }
+    };
+    if host.is_empty() {
+        return None;
+    }
+    Some(format!(
+        "{}://{}:{port}",
+        scheme.to_ascii_lowercase(),
+        host.to_ascii_lowercase()
+    ))
 }
 
 /// Declared Lipschitz constants of a system (inf-norm), checked by sampling.

@@ -151,6 +151,10 @@ pub struct Certificate {
     /// pass did not certify).
     #[serde(default)]
     pub tightening: Option<Tightening>,
+    /// For a simulated target: the calls, states and waiting the whole
+    /// transfer asked of the simulator.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub simulator: Option<crate::engine::model::simulator::SimulatorStats>,
     pub training: serde_json::Value,
     pub controller_sha256: String,
     pub job_sha256: String,

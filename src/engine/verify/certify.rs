@@ -31,9 +31,13 @@ use crate::engine::num::sets::BoxN;
 use crate::engine::verify::certificate::{Constant, Tightening, TighteningStop};
 use crate::engine::verify::constants::Constants;
 use crate::engine::verify::source_check::{PointErrors, barrier_lower_near, sublevel_inside};
+use crate::engine::verify::target::Target;
 
 /// Boxes evaluated together in one batched enclosure.
 const BATCH: usize = 64;
+/// The same for a simulated target, where each batch is one simulator
+/// round trip: larger, so that the calls are few.
+const SIMULATED_BATCH: usize = 1024;
 /// Blocks above cell level are accepted only with this fraction of η to
 /// spare, so that the reported bound is not pressed against η by coarse boxes.
 const BLOCK_ACCEPT: f64 = 0.5;
@@ -232,6 +236,10 @@ pub struct Certifier<'a> {
     directional: Option<(Vec<f64>, f64)>,
     /// Rounding bounds of the point values of `f`, `k`, `f̂` and `B`.
     point: PointErrors,
+    /// `f̂` as compiled dynamics or through a simulator.
+    pub target: Target<'a>,
+    /// Boxes per batched evaluation.
+    batch: usize,
 }
 
 struct Scratch {
@@ -316,6 +324,10 @@ fn bisect_at(b: &BoxN, j: usize) -> (BoxN, BoxN) {
 
 impl<'a> Certifier<'a> {
     pub fn new(job: &'a Job, consts: &'a Constants) -> Certifier<'a> {
+        Self::with_target(job, consts, Target::of_job(&job.model))
+    }
+
+    pub fn with_target(job: &'a Job, consts: &'a Constants, target: Target<'a>) -> Certifier<'a> {
         let model = &job.model;
         let invariance = model.condition.is_invariance();
         let quad_inside = match &model.barrier {
@@ -357,6 +369,12 @@ impl<'a> Certifier<'a> {
             l_b: consts.l_b(invariance),
             check_next: !(invariance && quad_inside),
             max_bisections: job.spec.certification.max_depth * job.n as u32,
+            batch: if target.known().is_some() {
+                BATCH
+            } else {
+                SIMULATED_BATCH
+            },
+            target,
         }
     }
 
@@ -498,11 +516,13 @@ impl<'a> Certifier<'a> {
         s.fh.resize(n * batch, 0.0);
         let x_rows = xs[..n * batch].chunks_exact(batch);
         let xu: Vec<&[f64]> = x_rows.clone().chain(s.u.chunks_exact(batch)).collect();
-        let xv: Vec<&[f64]> = x_rows.chain(s.khat.chunks_exact(batch)).collect();
+        let x_cols: Vec<&[f64]> = x_rows.collect();
+        let v_cols: Vec<&[f64]> = s.khat.chunks_exact(batch).collect();
         let mut f: Vec<&mut [f64]> = s.f.chunks_exact_mut(batch).collect();
         model.source.eval_batch(&xu, &mut f, &mut s.expr);
         let mut fh: Vec<&mut [f64]> = s.fh.chunks_exact_mut(batch).collect();
-        model.target.eval_batch(&xv, &mut fh, &mut s.expr);
+        self.target
+            .eval_columns(&x_cols, &v_cols, &mut fh, &mut s.expr);
         let khat_err = self
             .point
             .khat(khat, &self.job.state, self.consts.l_uh.value);
@@ -639,12 +659,10 @@ impl<'a> Certifier<'a> {
             for v in 0..mh {
                 xv[n + v] = Interval::new(s.enc.out_lo[v * batch + b], s.enc.out_hi[v * batch + b]);
             }
+            let known = self.target.known();
             let ok = ok
                 && model.source.enclose_jacobian(&xu, &mut fo, &mut jf).is_ok()
-                && model
-                    .target
-                    .enclose_jacobian(&xv, &mut fho, &mut jfh)
-                    .is_ok();
+                && known.is_none_or(|t| t.enclose_jacobian(&xv, &mut fho, &mut jfh).is_ok());
             if !ok {
                 out.push(BoxEval {
                     delta: f64::INFINITY,
@@ -659,13 +677,26 @@ impl<'a> Certifier<'a> {
             }
             let mut delta: f64 = 0.0;
             worst_row.fill(0.0);
+            // A simulated f̂ has no Jacobian: its change over the box is
+            // bounded by the declared constants instead (docs/design.md §6).
+            let simulated = match known {
+                Some(_) => None,
+                None => Some(self.simulated_spread(&s.enc, b, batch, &radii)),
+            };
             for r in 0..n {
                 let mut row = 0.0;
                 for j in 0..n {
-                    let mut t = jf[r * (n + m) + j] - jfh[r * (n + mh) + j];
+                    let mut t = jf[r * (n + m) + j];
                     for u in 0..m {
                         t = t + jf[r * (n + m) + n + u] * jk[u * n + j];
                     }
+                    if let Some((_, per_dim)) = &simulated {
+                        let term = t.mag() * radii[j * batch + b];
+                        row += term;
+                        contribution[j] = term + per_dim[j];
+                        continue;
+                    }
+                    t = t - jfh[r * (n + mh) + j];
                     for v in 0..mh {
                         let (mid, rad) = (
                             s.enc.jac_mid[(b * mh + v) * n + j],
@@ -678,11 +709,18 @@ impl<'a> Certifier<'a> {
                     row += term;
                     contribution[j] = term;
                 }
-                // |d_r(x)| ≤ |d_r(x_c)| + Σ_j |J_d|_rj r_j.
-                rows[r] = sum_up(&[d_centre[b * n + r], row * (1.0 + 1e-12)]);
+                // |d_r(x)| ≤ |d_r(x_c)| + Σ_j |J_d|_rj r_j (+ the simulated spread).
+                let spread = simulated.as_ref().map_or(0.0, |(s, _)| *s);
+                rows[r] = sum_up(&[d_centre[b * n + r], row * (1.0 + 1e-12), spread]);
                 if rows[r] > delta {
                     delta = rows[r];
                     worst_row.copy_from_slice(&contribution);
+                }
+            }
+            if let Some((spread, _)) = &simulated {
+                for (j, y) in fho.iter_mut().enumerate() {
+                    let c = s.fh[j * batch + b];
+                    *y = Interval::new((c - spread).next_down(), (c + spread).next_up());
                 }
             }
             let next_ok = !self.check_next
@@ -713,6 +751,36 @@ impl<'a> Certifier<'a> {
         s.radii = radii;
         s.signed = signed;
         out
+    }
+
+    /// For a simulated target, how far `f̂(x, k̂(x))` may be from its value at
+    /// the box's centre: `L_x̂·max_j r_j + L_û·max_v Σ_j |[J_k̂]_vj|·r_j`, with
+    /// `[J_k̂]` the network's Jacobian enclosure on the box (its own
+    /// `L_k̂,cell`, not the global one), rounded up. Also each dimension's
+    /// share (`L_x̂·r_j + L_û·max_v |[J_k̂]_vj|·r_j`), to choose a bisection.
+    fn simulated_spread(
+        &self,
+        enc: &EncloseWs,
+        b: usize,
+        batch: usize,
+        radii: &[f64],
+    ) -> (f64, Vec<f64>) {
+        let (n, mh) = (self.job.n, self.job.m_target);
+        let (l_x, l_u) = (self.consts.l_xh.value, self.consts.l_uh.value);
+        let r = |j: usize| radii[j * batch + b];
+        let jac_mag = |v: usize, j: usize| {
+            let k = (b * mh + v) * n + j;
+            (enc.jac_mid[k].abs() + enc.jac_rad[k]).next_up()
+        };
+        let k_spread = sup((0..mh).map(|v| {
+            let terms: Vec<f64> = (0..n).map(|j| mul_up(jac_mag(v, j), r(j))).collect();
+            sum_up(&terms)
+        }));
+        let spread = sum_up(&[mul_up(l_x, sup((0..n).map(r))), mul_up(l_u, k_spread)]);
+        let shares: Vec<f64> = (0..n)
+            .map(|j| l_x * r(j) + l_u * sup((0..mh).map(|v| jac_mag(v, j))) * r(j))
+            .collect();
+        (spread, shares)
     }
 
     /// The local bounds of one box: `δ` with `‖d(x)‖ ≤ δ` for every `x` in
@@ -770,13 +838,16 @@ impl<'a> Certifier<'a> {
         let eta = self.job.spec.barrier.eta;
         let mut grad = Vec::new();
         while !stack.is_empty() {
-            if cancel.load(Ordering::Relaxed) || stop.is_some_and(|s| s.load(Ordering::Relaxed)) {
+            if cancel.load(Ordering::Relaxed)
+                || stop.is_some_and(|s| s.load(Ordering::Relaxed))
+                || self.target.failed()
+            {
                 res.aborted = true;
                 break;
             }
             // A deeply refined cell must not pin one core: hand half of a
             // large stack to rayon, which runs it here unless a core is idle.
-            if stack.len() >= 4 * BATCH {
+            if stack.len() >= 4 * self.batch {
                 let half = stack.split_off(stack.len() / 2);
                 let rest = std::mem::take(&mut stack);
                 let (a, b) = rayon::join(
@@ -785,7 +856,7 @@ impl<'a> Certifier<'a> {
                 );
                 return res.merge(a).merge(b);
             }
-            let take = stack.len().min(BATCH);
+            let take = stack.len().min(self.batch);
             let batch: Vec<Task> = stack.split_off(stack.len() - take);
             let mut boxes = Vec::with_capacity(take);
             let mut kept = Vec::with_capacity(take);
@@ -1016,7 +1087,7 @@ impl<'a> Certifier<'a> {
         let total = blocks.len().max(1) as f64;
         let done = AtomicU64::new(0);
         blocks
-            .par_chunks(4 * BATCH)
+            .par_chunks(4 * self.batch)
             .map(|chunk| {
                 let res = self.run_tasks(khat, chunk.to_vec(), &pass);
                 let finished = done.fetch_add(chunk.len() as u64, Ordering::Relaxed);
@@ -1039,7 +1110,7 @@ impl<'a> Certifier<'a> {
             budget: Self::split_budget(khat),
         };
         cells
-            .par_chunks(BATCH)
+            .par_chunks(self.batch)
             .map(|chunk| {
                 let tasks = chunk
                     .iter()

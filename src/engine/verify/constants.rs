@@ -16,6 +16,11 @@ use crate::engine::nn::mlp::EncloseWs;
 use crate::engine::num::interval::Interval;
 use crate::engine::num::sets::BoxN;
 use crate::engine::verify::certificate::{Assumption, Constant, Evidence, Provenance};
+use crate::engine::verify::target::Target;
+
+/// A map evaluated at many points at once (one simulator round trip for a
+/// simulated target).
+type BatchMap<'a> = &'a dyn Fn(&[Vec<f64>]) -> Vec<Vec<f64>>;
 
 struct Node {
     upper: f64,
@@ -285,6 +290,47 @@ pub fn barrier_constant_on_box(b: &Barrier, over: &BoxN) -> Constant {
     }
 }
 
+/// `f̂` at points `[x; v]` through the target (NaN rows after a failed call).
+fn target_at(target: &Target, n: usize, points: &[Vec<f64>]) -> Vec<Vec<f64>> {
+    let Some(width) = points.first().map(Vec::len) else {
+        return Vec::new();
+    };
+    let cols: Vec<Vec<f64>> = (0..width)
+        .map(|j| points.iter().map(|p| p[j]).collect())
+        .collect();
+    let col_refs: Vec<&[f64]> = cols.iter().map(Vec::as_slice).collect();
+    let mut out = vec![vec![0.0; points.len()]; n];
+    let mut out_refs: Vec<&mut [f64]> = out.iter_mut().map(Vec::as_mut_slice).collect();
+    let (x, v) = col_refs.split_at(n);
+    target.eval_columns(x, v, &mut out_refs, &mut Default::default());
+    (0..points.len())
+        .map(|b| out.iter().map(|c| c[b]).collect())
+        .collect()
+}
+
+/// The image of a simulated `f̂` over `X × Û` under the declared constants:
+/// `f̂(c) ± (L_x̂·r_x + L_û·r_u)` around the centre `c` (rounded outward).
+fn simulated_image(target: &Target, xv: &BoxN, n: usize, l_x: f64, l_u: f64) -> Option<BoxN> {
+    let c = xv.center();
+    let half = |range: std::ops::Range<usize>| {
+        range
+            .map(|j| (0.5 * (xv.hi[j] - xv.lo[j])).next_up())
+            .fold(0.0, f64::max)
+    };
+    let spread = crate::engine::num::interval::sum_up(&[
+        crate::engine::num::interval::mul_up(l_x, half(0..n)),
+        crate::engine::num::interval::mul_up(l_u, half(n..xv.dim())),
+    ]);
+    let at = target_at(target, n, &[c]).pop()?;
+    if !spread.is_finite() || at.iter().any(|v| !v.is_finite()) {
+        return None;
+    }
+    Some(BoxN::new(
+        at.iter().map(|v| (v - spread).next_down()).collect(),
+        at.iter().map(|v| (v + spread).next_up()).collect(),
+    ))
+}
+
 /// All constants a transfer uses.
 #[derive(Debug, Clone)]
 pub struct Constants {
@@ -348,12 +394,7 @@ const SAMPLED_PAIRS: usize = 8000;
 /// them, never on a slice through the centre. Half the partners are drawn
 /// anywhere, half within 1e-4 of the box's width (where a local slope
 /// shows). An undefined quotient (NaN) counts as unbounded.
-fn sampled_quotient(
-    b: &BoxN,
-    vary: std::ops::Range<usize>,
-    seed: u64,
-    g: &dyn Fn(&[f64]) -> Vec<f64>,
-) -> Evidence {
+fn sampled_quotient(b: &BoxN, vary: std::ops::Range<usize>, seed: u64, g: BatchMap) -> Evidence {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let n = b.dim();
     let draw = |rng: &mut ChaCha8Rng, j: usize| {
@@ -363,11 +404,7 @@ fn sampled_quotient(
             b.lo[j]
         }
     };
-    let mut best = Evidence {
-        pairs: 0,
-        max_quotient: 0.0,
-        witness: [b.lo.clone(), b.hi.clone()],
-    };
+    let mut pairs = Vec::with_capacity(SAMPLED_PAIRS);
     for k in 0..SAMPLED_PAIRS {
         let p: Vec<f64> = (0..n).map(|j| draw(&mut rng, j)).collect();
         let mut q = p.clone();
@@ -383,13 +420,25 @@ fn sampled_quotient(
             .clone()
             .map(|j| (p[j] - q[j]).abs())
             .fold(0.0, f64::max);
-        if den == 0.0 {
-            continue;
+        if den > 0.0 {
+            pairs.push((p, q, den));
         }
+    }
+    let points: Vec<Vec<f64>> = pairs
+        .iter()
+        .flat_map(|(p, q, _)| [p.clone(), q.clone()])
+        .collect();
+    let values = g(&points);
+    let mut best = Evidence {
+        pairs: 0,
+        max_quotient: 0.0,
+        witness: [b.lo.clone(), b.hi.clone()],
+    };
+    for ((p, q, den), at) in pairs.into_iter().zip(values.chunks_exact(2)) {
         best.pairs += 1;
-        let num = g(&p)
+        let num = at[0]
             .iter()
-            .zip(&g(&q))
+            .zip(&at[1])
             .map(|(a, c)| (a - c).abs())
             .fold(
                 0.0,
@@ -411,7 +460,7 @@ struct Declaration<'a> {
     path: &'static str,
     domain: &'a BoxN,
     vary: std::ops::Range<usize>,
-    map: &'a dyn Fn(&[f64]) -> Vec<f64>,
+    map: BatchMap<'a>,
 }
 
 /// The constants policy (ARCHITECTURE.md, "Constants"): a derived or exact
@@ -476,19 +525,30 @@ struct Reconciled {
 /// Derive every constant of the job, reconcile declared ones, and report
 /// refuted declarations as problems (with their JSON path and witness).
 pub fn compute(job: &Job) -> Result<Constants, Vec<Problem>> {
+    compute_with(job, &Target::of_job(&job.model))
+}
+
+/// Nothing can be derived about a simulated target.
+const UNBOUNDED: Constant = Constant {
+    value: f64::INFINITY,
+    provenance: Provenance::Derived,
+};
+
+/// [`compute`] for a target seen through `target`: for a simulated one the
+/// declarations are sampled through the simulator (in one batch each).
+/// After a failed simulator call the result is meaningless; the caller
+/// checks [`Target::failure`] first.
+pub fn compute_with(job: &Job, target: &Target) -> Result<Constants, Vec<Problem>> {
     let model = &job.model;
     let x = &job.state;
     let xu = x.product(&job.source_input);
     let xv = x.product(&job.target_input);
     let (l_x, l_u) = dynamics_constants(&model.source, &xu);
-    let (l_xh, l_uh) = dynamics_constants(&model.target, &xv);
-    let l_dx = mismatch_constant(
-        &model.source,
-        &model.target,
-        x,
-        &job.source_input,
-        &job.target_input,
-    );
+    let known = target.known();
+    let (l_xh, l_uh) = known.map_or((UNBOUNDED, UNBOUNDED), |t| dynamics_constants(t, &xv));
+    let l_dx = known.map_or(UNBOUNDED, |t| {
+        mismatch_constant(&model.source, t, x, &job.source_input, &job.target_input)
+    });
     let l_k = controller_constant(&model.controller, x);
     let n = job.n;
     let (m, mh) = (job.m_source, job.m_target);
@@ -497,12 +557,16 @@ pub fn compute(job: &Job) -> Result<Constants, Vec<Problem>> {
         d.eval(p, &mut o);
         o
     };
-    let source_map = |p: &[f64]| eval(&model.source, p);
-    let target_map = |p: &[f64]| eval(&model.target, p);
-    let controller_map = |p: &[f64]| {
-        let mut o = vec![0.0; m];
-        model.controller.eval(p, &mut o);
-        o
+    let source_map = |ps: &[Vec<f64>]| ps.iter().map(|p| eval(&model.source, p)).collect();
+    let target_map = |ps: &[Vec<f64>]| target_at(target, n, ps);
+    let controller_map = |ps: &[Vec<f64>]| {
+        ps.iter()
+            .map(|p| {
+                let mut o = vec![0.0; m];
+                model.controller.eval(p, &mut o);
+                o
+            })
+            .collect()
     };
     let src_l = job.spec.source.lipschitz.clone().unwrap_or_default();
     let tgt_l = job.spec.target.lipschitz.clone().unwrap_or_default();
@@ -558,8 +622,15 @@ pub fn compute(job: &Job) -> Result<Constants, Vec<Problem>> {
     );
 
     let mut h = x.clone();
-    for (d, b) in [(&model.source, &xu), (&model.target, &xv)] {
-        match image_hull(d, b) {
+    let images = [
+        image_hull(&model.source, &xu),
+        match known {
+            Some(t) => image_hull(t, &xv),
+            None => simulated_image(target, &xv, n, l_xh.value, l_uh.value),
+        },
+    ];
+    for image in images {
+        match image {
             Some(img) => h = hull(&h, &img),
             None => found.problems.push(Problem {
                 path: "/".into(),
@@ -569,7 +640,7 @@ pub fn compute(job: &Job) -> Result<Constants, Vec<Problem>> {
             }),
         }
     }
-    let barrier_map = |p: &[f64]| vec![model.barrier.value(p)];
+    let barrier_map = |ps: &[Vec<f64>]| ps.iter().map(|p| vec![model.barrier.value(p)]).collect();
     let l_b_hull = reconcile(
         barrier_constant_on_box(&model.barrier, &h),
         job.spec.barrier.lipschitz,

@@ -8,3 +8,4 @@ pub mod certify;
 pub mod constants;
 pub mod precision;
 pub mod source_check;
+pub mod target;

@@ -49,7 +49,11 @@ impl PointErrors {
                 .into_iter()
                 .map(|e| sum_up(&[e, k_effect]))
                 .collect();
-        let target = or_unbounded(model.target.rounding_bound(&xv), vec![f64::INFINITY; n]);
+        // A simulator's answer is `f̂` by definition: it has no rounding to bound.
+        let target = match &model.target {
+            Some(known) => or_unbounded(known.rounding_bound(&xv), vec![f64::INFINITY; n]),
+            None => vec![0.0; n],
+        };
         let reach = source.iter().copied().fold(0.0, f64::max);
         let next = widen(&consts.hull, reach);
         PointErrors {
