@@ -114,6 +114,28 @@ impl JobView {
     }
 }
 
+/// The service calls only the simulator origins its operator listed.
+fn check_simulator_allowed(job: &Job, allowed: &[String]) -> Result<(), ServiceError> {
+    let Some(sim) = &job.spec.target.dynamics.simulator else {
+        return Ok(());
+    };
+    let origin = sim.origin().unwrap_or_default();
+    if allowed.contains(&origin) {
+        return Ok(());
+    }
+    let listed = if allowed.is_empty() {
+        "none are listed".to_string()
+    } else {
+        format!("it lists {}", allowed.join(", "))
+    };
+    Err(ServiceError::invalid(
+        "/target/dynamics/simulator/url",
+        format!(
+            "the simulator origin {origin} is not allowed: this service calls only the origins in the setting CBC_TRANSFER_SIMULATORS, and {listed}"
+        ),
+    ))
+}
+
 pub async fn submit_job(
     State(state): State<AppState>,
     ApiJson(document): ApiJson<Value>,
@@ -132,6 +154,7 @@ pub async fn submit_job(
             summary: crate::engine::model::problem::summarize(&problems),
             problems,
         })?;
+    check_simulator_allowed(&job, &state.simulators)?;
     let id = uuid::Uuid::new_v4().to_string();
     let spec =
         serde_json::to_value(&job.spec).map_err(|e| ServiceError::Internal(e.to_string()))?;

@@ -130,6 +130,7 @@ impl Application {
             auth: Auth::new(settings.api_token.as_ref(), settings.control_token.as_ref()),
             limits: settings.limits.clone(),
             max_queued_jobs: settings.max_queued_jobs,
+            simulators: settings.simulators.clone(),
             submissions: Semaphore::new(settings.max_concurrent_submissions.max(1)),
             deploy_lock: Mutex::new(()),
             workers_expected: settings.workers,

@@ -55,6 +55,10 @@ pub struct ServeArgs {
     /// Largest request body, in bytes.
     #[arg(long, env = "CBC_TRANSFER_MAX_BODY_BYTES", default_value_t = 4 * 1024 * 1024)]
     pub max_body_bytes: usize,
+    /// Simulator origins jobs may name, comma-separated `scheme://host:port`
+    /// (a job naming any other gets 422); none by default.
+    #[arg(long, env = "CBC_TRANSFER_SIMULATORS", value_delimiter = ',')]
+    pub simulators: Vec<String>,
     /// Jobs allowed to wait in the queue; further submissions get 503.
     #[arg(long, env = "CBC_TRANSFER_MAX_QUEUED_JOBS", default_value_t = 64)]
     pub max_queued_jobs: usize,
@@ -124,6 +128,16 @@ impl ServeArgs {
         };
         settings.max_body_bytes = self.max_body_bytes;
         settings.max_queued_jobs = self.max_queued_jobs;
+        settings.simulators = self
+            .simulators
+            .iter()
+            .filter(|s| !s.trim().is_empty())
+            .map(|s| {
+                crate::engine::model::spec::origin_of(s.trim()).with_context(|| {
+                    format!("CBC_TRANSFER_SIMULATORS: {s:?} is not scheme://host:port")
+                })
+            })
+            .collect::<anyhow::Result<_>>()?;
         settings.api_token = token(
             "CBC_TRANSFER_API_TOKEN",
             self.api_token.as_deref(),

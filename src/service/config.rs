@@ -56,6 +56,9 @@ pub struct Settings {
     /// Deaths of the server counted against one job before it is failed
     /// (which count: [`crate::service::db::Database::recover_orphans`]).
     pub max_attempts: u32,
+    /// Simulator origins (`scheme://host:port`) jobs may name
+    /// (`CBC_TRANSFER_SIMULATORS`); a job naming any other is refused.
+    pub simulators: Vec<String>,
     /// The pipeline the workers run; tests substitute a scripted one.
     pub engine: Arc<dyn TransferEngine>,
 }
@@ -100,6 +103,7 @@ impl Settings {
             lease: Duration::from_secs(30),
             request_timeout: Duration::from_secs(30),
             max_attempts: 3,
+            simulators: Vec::new(),
             engine: Arc::new(CbcEngine),
         }
     }

@@ -22,6 +22,8 @@ pub struct Shared {
     pub auth: Auth,
     pub limits: Limits,
     pub max_queued_jobs: usize,
+    /// Simulator origins jobs may name (`CBC_TRANSFER_SIMULATORS`).
+    pub simulators: Vec<String>,
     /// Submissions being validated; a full semaphore means 503.
     pub submissions: Semaphore,
     /// Serialises deployment swaps so the database and the snapshot agree

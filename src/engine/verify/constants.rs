@@ -621,6 +621,15 @@ pub fn compute_with(job: &Job, target: &Target) -> Result<Constants, Vec<Problem
         &mut found,
     );
 
+    // ‖∂f/∂x − ∂f̂/∂x‖ ≤ L_x + L_x̂: all that is known of a simulated target's
+    // mismatch, and as conditional as L_x̂ itself.
+    let l_dx = match known {
+        Some(_) => l_dx,
+        None => Constant {
+            value: crate::engine::num::interval::sum_up(&[l_x.value, l_xh.value]),
+            provenance: Provenance::Declared,
+        },
+    };
     let mut h = x.clone();
     let images = [
         image_hull(&model.source, &xu),
