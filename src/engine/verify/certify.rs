@@ -1007,7 +1007,7 @@ impl<'a> Certifier<'a> {
             }
             // One batch of children per core.
             let mut parents = Vec::with_capacity(BATCH);
-            while parents.len() < BATCH && heap.peek().is_some_and(|l| l.bound > floor) {
+            while parents.len() < self.batch && heap.peek().is_some_and(|l| l.bound > floor) {
                 parents.extend(heap.pop());
             }
             let children: Vec<BoxN> = parents
