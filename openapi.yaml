@@ -820,10 +820,32 @@ components:
         Exactly one of `expressions` (one per state, in `x1..xn`, `u1..um` and
         the named `params`; numbers, `pi`, `+ - * / ^`, unary minus,
         parentheses, `sin cos tan exp log sqrt abs tanh atan min max`) or
-        `linear` (`x+ = A x + B u`).
+        `linear` (`x+ = A x + B u`), or, for the target only, `simulator`: a
+        black box the service POSTs `{"x": [[...]], "u": [[...]]}` to and that
+        answers 200 `{"next": [[...]]}`, one row per state in order. Failed
+        calls (status, shape, non-finite number, timeout) are retried with
+        backoff a bounded number of times, then the job fails naming the call.
+        The service calls only origins listed in its setting
+        CBC_TRANSFER_SIMULATORS (any other is a 422). A simulated target needs
+        `target.lipschitz.x` and `.u` declared (they are assumptions: the
+        verdict is never plain certified) and the `local` method.
       type: object
       additionalProperties: false
       properties:
+        simulator:
+          type: object
+          additionalProperties: false
+          required: [url]
+          properties:
+            url: { type: string, description: "Absolute http:// or https:// url." }
+            max_batch: { type: integer, minimum: 1, maximum: 1048576, default: 4096 }
+            timeout_s: { type: number, exclusiveMinimum: 0, maximum: 3600, default: 30 }
+            concurrency:
+              type: integer
+              minimum: 1
+              maximum: 64
+              default: 4
+              description: Calls in flight at a time for this job.
         expressions: { type: array, items: { type: string } }
         params:
           type: object
@@ -1177,6 +1199,17 @@ components:
                 boxes: { type: integer, minimum: 0 }
                 seconds: { type: number, minimum: 0 }
                 stopped: { type: string, enum: [stopped_falling, unkept_leaves, budget, cancelled] }
+        simulator:
+          description: >-
+            For a simulated target: what the transfer asked of the simulator (answered
+            calls, retried attempts, states simulated, seconds spent waiting). Absent otherwise.
+          type: object
+          required: [calls, retries, states, wait_s]
+          properties:
+            calls: { type: integer, minimum: 0 }
+            retries: { type: integer, minimum: 0 }
+            states: { type: integer, minimum: 0 }
+            wait_s: { type: number, minimum: 0 }
         training: {}
         controller_sha256: { type: string }
         job_sha256: { type: string }
