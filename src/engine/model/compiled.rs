@@ -129,9 +129,9 @@ impl Model {
     /// bytes one thread's scratch for each takes (derivatives with respect to
     /// every state and input).
     pub fn expression_scratch(&self) -> Vec<(&'static str, f64)> {
-        let dynamics = |path, d: &Dynamics| match d {
-            Dynamics::Expr(p) => Some((path, p.scratch_bytes(p.n_vars()))),
-            Dynamics::Linear { .. } => None,
+        let dynamics = |path, d: Option<&Dynamics>| match d {
+            Some(Dynamics::Expr(p)) => Some((path, p.scratch_bytes(p.n_vars()))),
+            _ => None,
         };
         let controller = match &self.controller {
             Controller::Expr { program, .. } => Some((
@@ -145,8 +145,9 @@ impl Model {
             _ => None,
         };
         [
-            dynamics("/source/dynamics", &self.source),
-            dynamics("/target/dynamics", &self.target),
+            dynamics("/source/dynamics", Some(&self.source)),
+            // A simulated target has no program here.
+            dynamics("/target/dynamics", self.target.as_ref()),
             controller,
             barrier,
         ]
