@@ -11,3 +11,4 @@ pub mod engine;
 pub mod export;
 pub mod plot;
 pub mod service;
+pub mod sim;

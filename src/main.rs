@@ -1,5 +1,5 @@
 //! The `cbc-transfer` command line: `check`, `run`, `verify`, `plot` and `export`
-//! on job documents and controllers; `serve` (the default) runs the HTTP
+//! on job documents and controllers, `simulate` (a reference simulator); `serve` (the default) runs the HTTP
 //! service, `healthcheck` probes it and `backup` copies its database;
 //! `submit`, `status`, `deploy` and `control` are its client. Usage errors
 //! exit 64, every other code is `run`'s (see `cli`).
@@ -32,6 +32,8 @@ enum Command {
     Verify(cli::VerifyArgs),
     /// Write the SVG figures (state set and map, trajectories, training) of a controller.
     Plot(cli::PlotArgs),
+    /// Serve a job's source or target dynamics over the simulator protocol.
+    Simulate(cli::SimulateArgs),
     /// Write a certified controller as C99 source or an ONNX model.
     Export(cli::ExportArgs),
     /// Submit a job document to a running service (and with --wait, follow it to its end).
@@ -88,6 +90,7 @@ fn main() -> ExitCode {
         Some(Command::Run(a)) => cli::run(a),
         Some(Command::Verify(a)) => cli::verify(a),
         Some(Command::Plot(a)) => cli::plot(a),
+        Some(Command::Simulate(a)) => cli::simulate(a),
         Some(Command::Export(a)) => cli::export(a),
         Some(Command::Submit(a)) => cli::client::submit(a),
         Some(Command::Status(a)) => cli::client::status(a),

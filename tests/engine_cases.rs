@@ -29,6 +29,7 @@ fn transfer(job: &Job) -> (MlpWeights, Certificate) {
         on_progress: &|_| {},
         on_checkpoint: &|_| {},
         resume: None,
+        simulator: None,
     };
     match engine::transfer(job, &control).expect("transfer runs") {
         Outcome::Finished {
@@ -86,7 +87,8 @@ fn next_states(job: &Job, khat: &Mlp, x: &[f64]) -> (Vec<f64>, Vec<f64>) {
     let mut xv = x.to_vec();
     xv.extend(khat.eval(x));
     let mut fh = vec![0.0; n];
-    model.target.eval(&xv, &mut fh);
+    let target = model.target.as_ref().expect("the cases have known targets");
+    target.eval(&xv, &mut fh);
     (f, fh)
 }
 
@@ -183,7 +185,7 @@ fn assert_certified(job: &Job, weights: &MlpWeights, cert: &Certificate) {
     assert_eq!(cert.job_sha256, job.sha256());
     assert!(cert.cells.relevant > 0 && cert.cells.relevant < cert.cells.total);
     let history = cert.history.last().expect("training checked at least once");
-    assert!(history.bound < cert.eta && history.e > 0.0);
+    assert!(history.bound.is_some_and(|b| b < cert.eta) && history.e.is_some_and(|e| e > 0.0));
     assert_eq!(cert.map.as_ref().unwrap().failed_total, 0);
     assert_holds_on_samples(job, weights, cert, 100_000);
 }
@@ -250,7 +252,7 @@ fn assert_box_bounds_hold(case: &str, centre_half_width: f64, sizes: std::ops::R
     let source = source_check::check(&job, &consts, &|_| {}, &cancel);
     let trainer = engine::learn::train::Trainer::new(&job, &consts, &source);
     let cert = trainer.certifier();
-    let l_b = cert.l_b.value;
+    let l_b = cert.l_b.value.get();
     let n = job.n;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
     let mut checked = 0;
@@ -333,4 +335,53 @@ fn a_perturbed_network_loses_its_certificate() {
         }
     }
     panic!("no shift of the output made the network unsafe on the samples");
+}
+
+/// A resumed run reuses the source check's report kept in its checkpoint,
+/// but only one written by this engine version: the tampered report below
+/// decides the run when it is reused, and is ignored (the check runs again
+/// and passes) when it claims another version.
+#[test]
+fn a_resumed_run_reuses_its_source_report_only_from_the_same_engine() {
+    let job = job("examples/dc-motor.json", |_| {});
+    let kept = std::sync::Mutex::new(None);
+    let cancel = AtomicBool::new(false);
+    let control = RunControl {
+        cancel: &cancel,
+        on_progress: &|_| {},
+        on_checkpoint: &|c| *kept.lock().unwrap() = Some(c.clone()),
+        resume: None,
+        simulator: None,
+    };
+    engine::transfer(&job, &control).expect("transfer runs");
+    let mut checkpoint = kept
+        .into_inner()
+        .unwrap()
+        .expect("a checkpoint was written");
+    let source = checkpoint
+        .source
+        .as_mut()
+        .expect("the checkpoint keeps the source report");
+    assert!(source.report.passed);
+    source.report.passed = false;
+    source.report.condition.passed = false;
+
+    let resume_from = |checkpoint: engine::Checkpoint| {
+        let control = RunControl {
+            cancel: &cancel,
+            on_progress: &|_| {},
+            on_checkpoint: &|_| {},
+            resume: Some(checkpoint),
+            simulator: None,
+        };
+        engine::transfer(&job, &control)
+    };
+    let reused = resume_from(checkpoint.clone());
+    assert!(
+        matches!(reused, Err(engine::EngineError::SourceCheckFailed(_))),
+        "{reused:?}"
+    );
+    checkpoint.source.as_mut().unwrap().engine_version = "0.0.0-elsewhere".into();
+    let rechecked = resume_from(checkpoint).expect("the source check runs again and passes");
+    assert!(matches!(rechecked, Outcome::Finished { .. }));
 }

@@ -21,7 +21,13 @@ pub fn draw(certificate: &Certificate) -> Result<String, PlotError> {
     let positive = |v: f64| (v > 0.0 && v.is_finite()).then_some(v);
     let values = history
         .iter()
-        .flat_map(|p| [p.loss.and_then(positive), positive(p.e), positive(p.bound)])
+        .flat_map(|p| {
+            [
+                p.loss.and_then(positive),
+                p.e.and_then(positive),
+                p.bound.and_then(positive),
+            ]
+        })
         .flatten()
         .chain([eta]);
     let (lo, hi) = values.fold((f64::INFINITY, 0.0f64), |(lo, hi), v| {
@@ -53,10 +59,10 @@ pub fn draw(certificate: &Certificate) -> Result<String, PlotError> {
             .filter_map(|p| Some((p.iteration, p.loss.and_then(positive)?)));
         let e = history
             .iter()
-            .filter_map(|p| Some((p.iteration, positive(p.e)?)));
+            .filter_map(|p| Some((p.iteration, p.e.and_then(positive)?)));
         let bound = history
             .iter()
-            .filter_map(|p| Some((p.iteration, positive(p.bound)?)));
+            .filter_map(|p| Some((p.iteration, p.bound.and_then(positive)?)));
         let series: [(Vec<(u64, f64)>, RGBColor); 4] = [
             (loss.collect(), LOSS),
             (e.collect(), E),

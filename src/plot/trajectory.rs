@@ -74,14 +74,20 @@ pub fn starts(job: &Job) -> Vec<Vec<f64>> {
     out
 }
 
-/// One step of a closed loop.
+/// One step of a closed loop (the target's loops only where [`loops`] has them).
 fn step(job: &Job, khat: &Mlp, which: Loop, x: &[f64]) -> Vec<f64> {
     let model = &job.model;
+    let target = || {
+        model
+            .target
+            .as_ref()
+            .expect("target loops are drawn only for a target with known dynamics")
+    };
     let mut xu = x.to_vec();
     let dynamics = match which {
         Loop::TargetUnderKhat => {
             xu.extend(khat.eval(x));
-            &model.target
+            target()
         }
         Loop::SourceUnderK | Loop::TargetUnderK => {
             let mut u = vec![0.0; job.m_source];
@@ -96,7 +102,7 @@ fn step(job: &Job, khat: &Mlp, which: Loop, x: &[f64]) -> Vec<f64> {
             if which == Loop::SourceUnderK {
                 &model.source
             } else {
-                &model.target
+                target()
             }
         }
     };
@@ -124,10 +130,13 @@ pub fn simulate(job: &Job, khat: &Mlp, which: Loop, start: &[f64]) -> Vec<Vec<f6
 }
 
 /// The loops that can be run: `k` on the target only when it has as many
-/// inputs as the source.
+/// inputs as the source; none on a target known only through a simulator
+/// (its dynamics are not in the job).
 pub fn loops(job: &Job) -> Vec<Loop> {
+    let simulated = job.model.target.is_none();
     Loop::ALL
         .into_iter()
+        .filter(|l| *l == Loop::SourceUnderK || !simulated)
         .filter(|l| *l != Loop::TargetUnderK || job.m_source == job.m_target)
         .collect()
 }

@@ -100,9 +100,10 @@ fn checkpoint(iteration: u64) -> Checkpoint {
         history: vec![HistoryPoint {
             iteration,
             loss: Some(1.0 / (1.0 + iteration as f64)),
-            e: 0.01,
-            bound: 0.05,
+            e: Some(0.01),
+            bound: Some(0.05),
         }],
+        source: None,
     }
 }
 
@@ -187,6 +188,7 @@ fn certificate(
         assumptions,
         warnings: vec![],
         tightening: None,
+        simulator: None,
         training: json!({ "resumed_from": resumed_from }),
         history: checkpoint(job.spec.training.max_iterations).history,
         map: None,

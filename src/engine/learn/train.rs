@@ -4,25 +4,31 @@
 //! fully when the sample may pass. Stops at the first certified network, at
 //! the iteration or time budget, or on cancel; keeps the best network.
 
-use std::sync::atomic::Ordering;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::engine::expr::Scratch as ExprScratch;
-use crate::engine::learn::run::{BestSoFar, Checkpoint, Outcome, Phase, Progress, RunControl};
+use crate::engine::learn::inverse::{self, InverseData};
+use crate::engine::learn::run::{
+    BestSoFar, Checkpoint, KeptSourceReport, Outcome, Phase, Progress, RunControl,
+};
 use crate::engine::model::job::Job;
 use crate::engine::model::spec::MethodSpec;
+use crate::engine::model::system::Dynamics;
 use crate::engine::nn::mlp::Mlp;
 use crate::engine::nn::network::{Adam, Network, Workspace};
+use crate::engine::num::bound::Bound;
 use crate::engine::verify::certificate::{
     Bounds, Cells, Certificate, NextStates, Verdict, WorstCell,
 };
-use crate::engine::verify::certify::{CentrePass, Certifier, LocalResult};
+use crate::engine::verify::certify::{CentrePass, Certifier, GlobalBounds, LocalResult};
 use crate::engine::verify::constants::Constants;
 use crate::engine::verify::history::{self, HistoryPoint};
 use crate::engine::verify::source_check::SourceReport;
+use crate::engine::verify::target::Target;
 
 /// Cells in the sample a certificate check starts with.
 const SAMPLE_CELLS: usize = 1024;
@@ -81,7 +87,7 @@ impl Batch {
 /// The outcome of one certificate check; a certified check keeps its
 /// complete passes so that the certificate need not repeat them.
 struct Check {
-    bound: f64,
+    bound: Bound,
     e: f64,
     certified: bool,
     passes: Option<(CentrePass, LocalResult)>,
@@ -93,20 +99,40 @@ pub struct Trainer<'a> {
     source: &'a SourceReport,
     /// The number of relevant ε cells, counted at the first check.
     relevant: std::sync::OnceLock<u64>,
+    /// For a simulated target: the regression data `k̂` is fitted to.
+    inverse: std::sync::OnceLock<InverseData>,
 }
 
 impl<'a> Trainer<'a> {
     pub fn new(job: &'a Job, consts: &'a Constants, source: &'a SourceReport) -> Trainer<'a> {
+        Self::with_target(job, consts, source, Target::of_job(&job.model))
+    }
+
+    pub fn with_target(
+        job: &'a Job,
+        consts: &'a Constants,
+        source: &'a SourceReport,
+        target: Target<'a>,
+    ) -> Trainer<'a> {
         Trainer {
             job,
-            cert: Certifier::new(job, consts),
+            cert: Certifier::with_target(job, consts, target),
             source,
             relevant: std::sync::OnceLock::new(),
+            inverse: std::sync::OnceLock::new(),
         }
     }
 
-    fn relevant_cells(&self) -> u64 {
-        *self.relevant.get_or_init(|| self.cert.count_relevant())
+    /// The count is kept once complete; a cancelled count is not kept (the
+    /// run ends at its next poll of the flag) and reads as all cells.
+    fn relevant_cells(&self, cancel: &AtomicBool) -> u64 {
+        if let Some(&count) = self.relevant.get() {
+            return count;
+        }
+        match self.cert.count_relevant(cancel) {
+            Some(count) => *self.relevant.get_or_init(|| count),
+            None => self.cert.grid.total(),
+        }
     }
 
     /// One mini-batch: each half samples its relevant centres (from its own
@@ -125,8 +151,13 @@ impl<'a> Trainer<'a> {
         let [h0, h1] = &mut bt.halves;
         let half = |k: usize, h: &mut Half| {
             let mut rng = ChaCha8Rng::seed_from_u64(seeds[k]);
-            let cells = self.cert.sample_cells(sizes[k], &mut rng);
-            self.half_loss(net, &cells, size, h)
+            match self.cert.target.known() {
+                Some(target) => {
+                    let cells = self.cert.sample_cells(sizes[k], &mut rng);
+                    self.half_loss(net, target, &cells, size, h)
+                }
+                None => regression_half_loss(net, self.inverse(), sizes[k], size, &mut rng, h),
+            }
         };
         let (la, lb) = rayon::join(|| half(0, h0), || half(1, h1));
         bt.grad.clear();
@@ -137,7 +168,14 @@ impl<'a> Trainer<'a> {
 
     /// The summed loss of `cells` and, in `bt.ws.grad`, its share of the
     /// gradient of the mean loss over `total` cells.
-    fn half_loss(&self, net: &Network, cells: &[u64], total: usize, bt: &mut Half) -> f64 {
+    fn half_loss(
+        &self,
+        net: &Network,
+        target: &Dynamics,
+        cells: &[u64],
+        total: usize,
+        bt: &mut Half,
+    ) -> f64 {
         let (n, m, mh) = (self.job.n, self.job.m_source, self.job.m_target);
         let model = &self.job.model;
         let size = cells.len();
@@ -165,9 +203,7 @@ impl<'a> Trainer<'a> {
             let cols: Vec<&[f32]> = bt.cols.iter().map(|c| &c[..size]).collect();
             let mut fh: Vec<&mut [f32]> = bt.fh.iter_mut().map(|c| &mut c[..size]).collect();
             let mut ju: Vec<&mut [f32]> = bt.ju.iter_mut().map(|c| &mut c[..size]).collect();
-            model
-                .target
-                .jacobian_u_batch(&cols, &mut fh, &mut ju, &mut bt.expr);
+            target.jacobian_u_batch(&cols, &mut fh, &mut ju, &mut bt.expr);
         }
         let scale = 1.0 / total as f32;
         let mut loss = 0.0f64;
@@ -183,6 +219,15 @@ impl<'a> Trainer<'a> {
         }
         net.backward(&bt.dv[..mh * size], size, &mut bt.ws);
         loss
+    }
+
+    /// For a simulated target, the regression data, computed at first use
+    /// (a simulator failure is left in the certifier's target).
+    fn inverse(&self) -> &InverseData {
+        self.inverse.get_or_init(|| {
+            let seed = self.job.spec.training.seed;
+            inverse::compute(self.job, &self.cert, &mut ChaCha8Rng::seed_from_u64(seed))
+        })
     }
 
     /// Sample first; the full passes only when the sample may pass (and,
@@ -204,26 +249,21 @@ impl<'a> Trainer<'a> {
                 let bound = sample.max_bound;
                 // An aborted sample failed somewhere: it is at least η.
                 let bound = if sample.failed > 0 || sample.aborted {
-                    bound.max(eta)
+                    bound.max(Bound::new(eta))
                 } else {
                     bound
                 };
                 let predicted_splits = sample.refined as f64 / cells.len().max(1) as f64
-                    * self.relevant_cells() as f64;
+                    * self.relevant_cells(cancel) as f64;
                 let budget = Certifier::split_budget(mlp) as f64;
                 (bound, predicted_splits <= PREDICTED_BUDGET_SHARE * budget)
             }
             _ => {
-                let (paper, mismatch, _) = self.cert.global_bounds(mlp, e_sample);
-                let bound = if method == MethodSpec::Paper {
-                    paper
-                } else {
-                    mismatch
-                };
-                (bound, true)
+                let global = self.cert.global_bounds(mlp, e_sample);
+                (global.of(method), true)
             }
         };
-        if sample_bound >= eta || !(affordable || last_chance) {
+        if !sample_bound.is_below(eta) || !(affordable || last_chance) {
             return Check {
                 bound: sample_bound,
                 e: e_sample,
@@ -232,14 +272,9 @@ impl<'a> Trainer<'a> {
             };
         }
         let centre = self.cert.centre_pass(mlp, cancel);
-        let (paper, mismatch, _) = self.cert.global_bounds(mlp, centre.e);
+        let global = self.cert.global_bounds(mlp, centre.e).of(method);
         let needs_local = method == MethodSpec::Local || self.cert.checks_next_states();
-        let global = if method == MethodSpec::Paper {
-            paper
-        } else {
-            mismatch
-        };
-        if method != MethodSpec::Local && global >= eta {
+        if method != MethodSpec::Local && !global.is_below(eta) {
             return Check {
                 bound: global,
                 e: centre.e,
@@ -265,7 +300,7 @@ impl<'a> Trainer<'a> {
         Check {
             bound: bound.max(sample_bound),
             e: centre.e,
-            certified: complete && bound < eta,
+            certified: complete && bound.is_below(eta),
             passes: complete.then_some((centre, local)),
         }
     }
@@ -301,7 +336,11 @@ impl<'a> Trainer<'a> {
         };
         let tightening = (local.failed == 0 && !local.aborted)
             .then(|| self.cert.tighten(mlp, &mut local, cancel));
-        let (paper, mismatch, l_kh) = self.cert.global_bounds(mlp, centre.e);
+        let GlobalBounds {
+            paper,
+            mismatch,
+            l_khat: l_kh,
+        } = self.cert.global_bounds(mlp, centre.e);
         let local_bound = local.max_bound;
         let local_ok = local.failed == 0 && !local.aborted;
         let method = job.spec.certification.method;
@@ -309,10 +348,11 @@ impl<'a> Trainer<'a> {
         // with no failed leaf shows them inside X.
         let next_ok = !self.cert.checks_next_states() || local_ok;
         let (bound, ok, name) = match method {
-            MethodSpec::Paper => (paper, paper < eta && next_ok, "paper"),
-            MethodSpec::Mismatch => (mismatch, mismatch < eta && next_ok, "mismatch"),
-            MethodSpec::Local => (local_bound, local_ok && local_bound < eta, "local"),
+            MethodSpec::Paper => (paper, paper.is_below(eta) && next_ok, "paper"),
+            MethodSpec::Mismatch => (mismatch, mismatch.is_below(eta) && next_ok, "mismatch"),
+            MethodSpec::Local => (local_bound, local_ok && local_bound.is_below(eta), "local"),
         };
+        let bound = bound.get();
         let mut lipschitz = self.cert.consts.to_json(&job.model);
         lipschitz.insert(
             "L_k_hat".into(),
@@ -344,11 +384,11 @@ impl<'a> Trainer<'a> {
                 "the {name} bound {bound:.6e} is not below eta {eta:.6e}"
             ))
         };
-        let worst = local.worst.as_ref().map(|(b, d, bound)| WorstCell {
-            lower: b.lo.clone(),
-            upper: b.hi.clone(),
-            delta: *d,
-            bound: *bound,
+        let worst = local.worst.as_ref().map(|w| WorstCell {
+            lower: w.b.lo.clone(),
+            upper: w.b.hi.clone(),
+            delta: w.delta,
+            bound: w.bound.get(),
         });
         let controller = mlp.to_weights();
         Certificate {
@@ -364,9 +404,9 @@ impl<'a> Trainer<'a> {
             bound,
             margin: crate::engine::num::interval::sum_down(&[eta, -bound]),
             bounds: Bounds {
-                paper,
-                mismatch,
-                local: Some(local_bound),
+                paper: paper.get(),
+                mismatch: mismatch.get(),
+                local: Some(local_bound.get()),
             },
             e: centre.e,
             eps: job.spec.eps,
@@ -391,6 +431,7 @@ impl<'a> Trainer<'a> {
             reason,
             assumptions: self.cert.consts.assumptions.clone(),
             tightening,
+            simulator: self.cert.target.stats(),
             warnings: self.cert.consts.warnings.clone(),
             training,
             history: Vec::new(),
@@ -462,6 +503,9 @@ impl<'a> Trainer<'a> {
             }
         }
         let elapsed = || elapsed0 + started.elapsed().as_secs_f64();
+        if self.cert.target.known().is_none() {
+            self.inverse();
+        }
         let mut bt = Batch::new(job.n, job.m_target, t.batch_size);
         let mut last_loss = None;
         let mut iteration = start_iter;
@@ -482,10 +526,14 @@ impl<'a> Trainer<'a> {
                 rng_state: seed.to_vec(),
                 best: best.clone(),
                 elapsed_s: elapsed(),
+                source: Some(KeptSourceReport::new(self.source)),
                 history: history.clone(),
             })
         };
         while iteration < t.max_iterations {
+            if self.cert.target.failed() {
+                return Outcome::Cancelled;
+            }
             if run.cancel.load(Ordering::Relaxed) {
                 // A cancel may be a shutdown that will resume: keep the work.
                 let mut seed = [0u8; 32];
@@ -523,11 +571,11 @@ impl<'a> Trainer<'a> {
                             * t.check_every as f64
                         > t.time_limit_s;
                 let check = self.check(&mlp, &mut rng, run.cancel, last_chance);
-                if best.as_ref().is_none_or(|b| check.bound < b.bound) {
+                if best.as_ref().is_none_or(|b| check.bound.is_below(b.bound)) {
                     best = Some(BestSoFar {
                         iteration,
                         params: net.params.clone(),
-                        bound: check.bound,
+                        bound: check.bound.get(),
                     });
                 }
                 (run.on_progress)(&Progress {
@@ -536,7 +584,7 @@ impl<'a> Trainer<'a> {
                     max_iterations: t.max_iterations,
                     loss: last_loss,
                     e: Some(check.e),
-                    bound: Some(check.bound),
+                    bound: Some(check.bound.get()),
                     eta,
                     elapsed_s: elapsed(),
                     fraction: Some(iteration as f64 / t.max_iterations as f64),
@@ -546,8 +594,8 @@ impl<'a> Trainer<'a> {
                     HistoryPoint {
                         iteration,
                         loss: last_loss,
-                        e: check.e,
-                        bound: check.bound,
+                        e: history::finite(check.e),
+                        bound: history::finite(check.bound.get()),
                     },
                 );
                 let mut seed = [0u8; 32];
@@ -561,7 +609,7 @@ impl<'a> Trainer<'a> {
                 }
             }
         }
-        if run.cancel.load(Ordering::Relaxed) {
+        if run.cancel.load(Ordering::Relaxed) || self.cert.target.failed() {
             return Outcome::Cancelled;
         }
         if certified_at.is_none()
@@ -598,7 +646,7 @@ impl<'a> Trainer<'a> {
             self.certificate_with(&mlp, training, run.cancel, certified_passes, &|fraction| {
                 certifying(Some(fraction))
             });
-        if run.cancel.load(Ordering::Relaxed) {
+        if run.cancel.load(Ordering::Relaxed) || self.cert.target.failed() {
             return Outcome::Cancelled;
         }
         certificate.history = history;
@@ -607,4 +655,42 @@ impl<'a> Trainer<'a> {
             certificate: Box::new(certificate),
         }
     }
+}
+
+/// One half of a mini-batch for a simulated target: `size` random points of
+/// the regression data, the loss `½‖k̂(x) − u*‖²` and, in `h.ws.grad`, its
+/// share of the gradient of the mean over `total`.
+fn regression_half_loss(
+    net: &Network,
+    data: &InverseData,
+    size: usize,
+    total: usize,
+    rng: &mut ChaCha8Rng,
+    h: &mut Half,
+) -> f64 {
+    let n = data.xs.len() / data.len.max(1);
+    let mh = data.us.len() / data.len.max(1);
+    let mut targets = vec![0.0f32; mh * size];
+    for b in 0..size {
+        let p = rng.random_range(0..data.len.max(1));
+        for j in 0..n {
+            h.xs[j * size + b] = data.xs[j * data.len + p];
+        }
+        for k in 0..mh {
+            targets[k * size + b] = data.us[k * data.len + p];
+        }
+    }
+    net.forward(&h.xs[..n * size], size, &mut h.ws, &mut h.v[..mh * size]);
+    let scale = 1.0 / total as f32;
+    let mut loss = 0.0f64;
+    for (dv, (v, t)) in h.dv[..mh * size]
+        .iter_mut()
+        .zip(h.v[..mh * size].iter().zip(&targets))
+    {
+        let r = v - t;
+        loss += 0.5 * (r as f64) * (r as f64);
+        *dv = scale * r;
+    }
+    net.backward(&h.dv[..mh * size], size, &mut h.ws);
+    loss
 }

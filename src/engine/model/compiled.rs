@@ -57,7 +57,9 @@ impl Condition {
 #[derive(Debug, Clone)]
 pub struct Model {
     pub source: Dynamics,
-    pub target: Dynamics,
+    /// `None` when the target is known only through a simulator
+    /// (`spec.target.dynamics.simulator`): it is then seen only at points.
+    pub target: Option<Dynamics>,
     pub controller: Controller,
     pub barrier: Barrier,
     pub condition: Condition,
@@ -122,6 +124,39 @@ fn push_domain(
     }
 }
 
+impl Model {
+    /// The expression programs of the job with their document paths and the
+    /// bytes one thread's scratch for each takes (derivatives with respect to
+    /// every state and input).
+    pub fn expression_scratch(&self) -> Vec<(&'static str, f64)> {
+        let dynamics = |path, d: Option<&Dynamics>| match d {
+            Some(Dynamics::Expr(p)) => Some((path, p.scratch_bytes(p.n_vars()))),
+            _ => None,
+        };
+        let controller = match &self.controller {
+            Controller::Expr { program, .. } => Some((
+                "/source/controller",
+                program.scratch_bytes(program.n_vars()),
+            )),
+            _ => None,
+        };
+        let barrier = match &self.barrier {
+            Barrier::Expr(p) => Some(("/barrier", p.scratch_bytes(p.n_vars()))),
+            _ => None,
+        };
+        [
+            dynamics("/source/dynamics", Some(&self.source)),
+            // A simulated target has no program here.
+            dynamics("/target/dynamics", self.target.as_ref()),
+            controller,
+            barrier,
+        ]
+        .into_iter()
+        .flatten()
+        .collect()
+    }
+}
+
 /// Build the model; `problems` receives compile and domain errors.
 pub fn build(
     spec: &JobSpec,
@@ -133,7 +168,18 @@ pub fn build(
     let n = state.dim();
     let (m, mh) = (source_input.dim(), target_input.dim());
     let source = dynamics("/source/dynamics", &spec.source.dynamics, n, m, problems);
-    let target = dynamics("/target/dynamics", &spec.target.dynamics, n, mh, problems);
+    let simulated = spec.target.dynamics.simulator.is_some();
+    let target = if simulated {
+        None
+    } else {
+        Some(dynamics(
+            "/target/dynamics",
+            &spec.target.dynamics,
+            n,
+            mh,
+            problems,
+        ))
+    };
     let depth = if n + m.max(mh) <= 4 { 6 } else { 3 };
     if let Some(Dynamics::Expr(p)) = &source {
         let b = state.product(source_input);
@@ -144,7 +190,7 @@ pub fn build(
         });
         push_domain(problems, "/source/dynamics/expressions", "dynamics", found);
     }
-    if let Some(Dynamics::Expr(p)) = &target {
+    if let Some(Some(Dynamics::Expr(p))) = &target {
         let b = state.product(target_input);
         let found = domain_problem(&b, depth, &|xu| {
             let mut out = vec![Interval::ZERO; n];
@@ -283,7 +329,10 @@ pub fn build(
 
     Some(Model {
         source: source?,
-        target: target?,
+        target: match target {
+            Some(known) => Some(known?),
+            None => None,
+        },
         controller: controller?,
         barrier: barrier?,
         condition: Condition::from_spec(bar.condition),

@@ -4,6 +4,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::engine::num::bound::Bound;
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Verdict {
@@ -71,7 +73,8 @@ pub enum Provenance {
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Constant {
-    pub value: f64,
+    /// A sound upper bound (an undefined one is +∞).
+    pub value: Bound,
     pub provenance: Provenance,
 }
 
@@ -151,6 +154,10 @@ pub struct Certificate {
     /// pass did not certify).
     #[serde(default)]
     pub tightening: Option<Tightening>,
+    /// For a simulated target: the calls, states and waiting the whole
+    /// transfer asked of the simulator.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub simulator: Option<crate::engine::model::simulator::SimulatorStats>,
     pub training: serde_json::Value,
     /// Loss, `E` and the bound at each certificate check of training
     /// (empty in certificates of 0.3.0 and for `verify`'s recomputation).

@@ -13,9 +13,15 @@ use crate::engine::model::Model;
 use crate::engine::model::system::{Barrier, Controller, Dynamics, children};
 use crate::engine::model::{job::Job, problem::Problem};
 use crate::engine::nn::mlp::EncloseWs;
-use crate::engine::num::interval::Interval;
+use crate::engine::num::bound::Bound;
+use crate::engine::num::interval::{Interval, inf_norm_rows};
 use crate::engine::num::sets::BoxN;
 use crate::engine::verify::certificate::{Assumption, Constant, Evidence, Provenance};
+use crate::engine::verify::target::Target;
+
+/// A map evaluated at many points at once (one simulator round trip for a
+/// simulated target).
+type BatchMap<'a> = &'a dyn Fn(&[Vec<f64>]) -> Vec<Vec<f64>>;
 
 struct Node {
     upper: f64,
@@ -107,15 +113,11 @@ const TOL: f64 = 1e-3;
 
 /// Row-sum norm of columns `cols` of an interval Jacobian with `width` columns.
 fn row_norm(jac: &[Interval], rows: usize, width: usize, cols: std::ops::Range<usize>) -> f64 {
-    (0..rows)
-        .map(|i| cols.clone().map(|j| jac[i * width + j].mag()).sum::<f64>())
-        .fold(0.0, f64::max)
+    inf_norm_rows((0..rows).map(|i| cols.clone().map(move |j| jac[i * width + j].mag())))
 }
 
 fn point_row_norm(jac: &[f64], rows: usize, width: usize, cols: std::ops::Range<usize>) -> f64 {
-    (0..rows)
-        .map(|i| cols.clone().map(|j| jac[i * width + j].abs()).sum::<f64>())
-        .fold(0.0, f64::max)
+    inf_norm_rows((0..rows).map(|i| cols.clone().map(move |j| jac[i * width + j])))
 }
 
 /// `(L_x, L_u)` of dynamics over `X × U`.
@@ -141,7 +143,7 @@ fn dynamics_constants(d: &Dynamics, xu: &BoxN) -> (Constant, Constant) {
         };
         let (ub, _) = sup_bound(xu, &upper, &at, BUDGET, TOL);
         Constant {
-            value: ub,
+            value: Bound::new(ub),
             provenance: if exact {
                 Provenance::Exact
             } else {
@@ -172,13 +174,10 @@ fn mismatch_constant(f: &Dynamics, fh: &Dynamics, x: &BoxN, u: &BoxN, v: &BoxN) 
         {
             return f64::INFINITY;
         }
-        (0..n)
-            .map(|i| {
-                (0..n)
-                    .map(|j| (j1[i * (n + m) + j] - j2[i * (n + mh) + j]).mag())
-                    .sum::<f64>()
-            })
-            .fold(0.0, f64::max)
+        let (j1, j2) = (&j1, &j2);
+        inf_norm_rows(
+            (0..n).map(|i| (0..n).map(move |j| (j1[i * (n + m) + j] - j2[i * (n + mh) + j]).mag())),
+        )
     };
     let at = |p: &[f64]| {
         let mut xu = p[..n + m].to_vec();
@@ -190,18 +189,15 @@ fn mismatch_constant(f: &Dynamics, fh: &Dynamics, x: &BoxN, u: &BoxN, v: &BoxN) 
         f.jacobian(&xu, &mut o, &mut j1);
         fh.jacobian(&xv, &mut o, &mut j2);
         xu.clear();
-        (0..n)
-            .map(|i| {
-                (0..n)
-                    .map(|j| (j1[i * (n + m) + j] - j2[i * (n + mh) + j]).abs())
-                    .sum::<f64>()
-            })
-            .fold(0.0, f64::max)
+        let (j1, j2) = (&j1, &j2);
+        inf_norm_rows(
+            (0..n).map(|i| (0..n).map(move |j| j1[i * (n + m) + j] - j2[i * (n + mh) + j])),
+        )
     };
     let (ub, _) = sup_bound(&b, &upper, &at, BUDGET, TOL);
     let exact = matches!(f, Dynamics::Linear { .. }) && matches!(fh, Dynamics::Linear { .. });
     Constant {
-        value: ub,
+        value: Bound::new(ub),
         provenance: if exact {
             Provenance::Exact
         } else {
@@ -214,16 +210,17 @@ fn controller_constant(k: &Controller, x: &BoxN) -> Constant {
     match k {
         Controller::Linear { gain, .. } => {
             // Saturation is 1-Lipschitz per coordinate: ‖G‖_∞ bounds sat(Gx + o).
-            let v = (0..gain.nrows())
-                .map(|i| (0..gain.ncols()).map(|j| gain[(i, j)].abs()).sum::<f64>())
-                .fold(0.0, f64::max);
+            let v = inf_norm_rows(
+                gain.row_iter()
+                    .map(|row| row.iter().copied().collect::<Vec<_>>()),
+            );
             Constant {
-                value: v * (1.0 + 1e-12),
+                value: Bound::new(v),
                 provenance: Provenance::Exact,
             }
         }
         Controller::Mlp(net) => Constant {
-            value: net.lipschitz_inf(),
+            value: Bound::new(net.lipschitz_inf()),
             provenance: Provenance::Derived,
         },
         Controller::Expr { program, .. } => {
@@ -245,7 +242,7 @@ fn controller_constant(k: &Controller, x: &BoxN) -> Constant {
                 point_row_norm(&j, m, n, 0..n)
             };
             Constant {
-                value: sup_bound(x, &upper, &at, BUDGET, TOL).0,
+                value: Bound::new(sup_bound(x, &upper, &at, BUDGET, TOL).0),
                 provenance: Provenance::Derived,
             }
         }
@@ -256,11 +253,11 @@ fn controller_constant(k: &Controller, x: &BoxN) -> Constant {
 pub fn barrier_constant_on_box(b: &Barrier, over: &BoxN) -> Constant {
     match b {
         Barrier::Quadratic(q) => Constant {
-            value: q.grad_l1_on_box(over),
+            value: Bound::new(q.grad_l1_on_box(over)),
             provenance: Provenance::Exact,
         },
         Barrier::Mlp(net) => Constant {
-            value: net.lipschitz_inf(),
+            value: Bound::new(net.lipschitz_inf()),
             provenance: Provenance::Derived,
         },
         Barrier::Expr(_) => {
@@ -278,11 +275,52 @@ pub fn barrier_constant_on_box(b: &Barrier, over: &BoxN) -> Constant {
                 upper(&iv)
             };
             Constant {
-                value: sup_bound(over, &upper, &at, BUDGET, TOL).0,
+                value: Bound::new(sup_bound(over, &upper, &at, BUDGET, TOL).0),
                 provenance: Provenance::Derived,
             }
         }
     }
+}
+
+/// `f̂` at points `[x; v]` through the target (NaN rows after a failed call).
+fn target_at(target: &Target, n: usize, points: &[Vec<f64>]) -> Vec<Vec<f64>> {
+    let Some(width) = points.first().map(Vec::len) else {
+        return Vec::new();
+    };
+    let cols: Vec<Vec<f64>> = (0..width)
+        .map(|j| points.iter().map(|p| p[j]).collect())
+        .collect();
+    let col_refs: Vec<&[f64]> = cols.iter().map(Vec::as_slice).collect();
+    let mut out = vec![vec![0.0; points.len()]; n];
+    let mut out_refs: Vec<&mut [f64]> = out.iter_mut().map(Vec::as_mut_slice).collect();
+    let (x, v) = col_refs.split_at(n);
+    target.eval_columns(x, v, &mut out_refs, &mut Default::default());
+    (0..points.len())
+        .map(|b| out.iter().map(|c| c[b]).collect())
+        .collect()
+}
+
+/// The image of a simulated `f̂` over `X × Û` under the declared constants:
+/// `f̂(c) ± (L_x̂·r_x + L_û·r_u)` around the centre `c` (rounded outward).
+fn simulated_image(target: &Target, xv: &BoxN, n: usize, l_x: f64, l_u: f64) -> Option<BoxN> {
+    let c = xv.center();
+    let half = |range: std::ops::Range<usize>| {
+        range
+            .map(|j| (0.5 * (xv.hi[j] - xv.lo[j])).next_up())
+            .fold(0.0, f64::max)
+    };
+    let spread = crate::engine::num::interval::sum_up(&[
+        crate::engine::num::interval::mul_up(l_x, half(0..n)),
+        crate::engine::num::interval::mul_up(l_u, half(n..xv.dim())),
+    ]);
+    let at = target_at(target, n, &[c]).pop()?;
+    if !spread.is_finite() || at.iter().any(|v| !v.is_finite()) {
+        return None;
+    }
+    Some(BoxN::new(
+        at.iter().map(|v| (v - spread).next_down()).collect(),
+        at.iter().map(|v| (v + spread).next_up()).collect(),
+    ))
 }
 
 /// All constants a transfer uses.
@@ -348,12 +386,7 @@ const SAMPLED_PAIRS: usize = 8000;
 /// them, never on a slice through the centre. Half the partners are drawn
 /// anywhere, half within 1e-4 of the box's width (where a local slope
 /// shows). An undefined quotient (NaN) counts as unbounded.
-fn sampled_quotient(
-    b: &BoxN,
-    vary: std::ops::Range<usize>,
-    seed: u64,
-    g: &dyn Fn(&[f64]) -> Vec<f64>,
-) -> Evidence {
+fn sampled_quotient(b: &BoxN, vary: std::ops::Range<usize>, seed: u64, g: BatchMap) -> Evidence {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let n = b.dim();
     let draw = |rng: &mut ChaCha8Rng, j: usize| {
@@ -363,11 +396,7 @@ fn sampled_quotient(
             b.lo[j]
         }
     };
-    let mut best = Evidence {
-        pairs: 0,
-        max_quotient: 0.0,
-        witness: [b.lo.clone(), b.hi.clone()],
-    };
+    let mut pairs = Vec::with_capacity(SAMPLED_PAIRS);
     for k in 0..SAMPLED_PAIRS {
         let p: Vec<f64> = (0..n).map(|j| draw(&mut rng, j)).collect();
         let mut q = p.clone();
@@ -383,18 +412,28 @@ fn sampled_quotient(
             .clone()
             .map(|j| (p[j] - q[j]).abs())
             .fold(0.0, f64::max);
-        if den == 0.0 {
-            continue;
+        if den > 0.0 {
+            pairs.push((p, q, den));
         }
+    }
+    let points: Vec<Vec<f64>> = pairs
+        .iter()
+        .flat_map(|(p, q, _)| [p.clone(), q.clone()])
+        .collect();
+    let values = g(&points);
+    let mut best = Evidence {
+        pairs: 0,
+        max_quotient: 0.0,
+        witness: [b.lo.clone(), b.hi.clone()],
+    };
+    for ((p, q, den), at) in pairs.into_iter().zip(values.chunks_exact(2)) {
         best.pairs += 1;
-        let num = g(&p)
+        let num = at[0]
             .iter()
-            .zip(&g(&q))
+            .zip(&at[1])
             .map(|(a, c)| (a - c).abs())
-            .fold(
-                0.0,
-                |m: f64, v| if v.is_nan() { f64::INFINITY } else { m.max(v) },
-            );
+            .fold(Bound::ZERO, |acc, v| acc.max(Bound::new(v)))
+            .get();
         let quotient = num / den;
         if quotient > best.max_quotient {
             best.max_quotient = quotient;
@@ -411,7 +450,7 @@ struct Declaration<'a> {
     path: &'static str,
     domain: &'a BoxN,
     vary: std::ops::Range<usize>,
-    map: &'a dyn Fn(&[f64]) -> Vec<f64>,
+    map: BatchMap<'a>,
 }
 
 /// The constants policy (ARCHITECTURE.md, "Constants"): a derived or exact
@@ -444,11 +483,13 @@ fn reconcile(
         });
         return derived;
     }
-    if derived.value.is_finite() {
-        if value < derived.value {
+    if derived.value.get().is_finite() {
+        if value < derived.value.get() {
             out.warnings.push(format!(
                 "{} (at {}): declared {value} < derived {}; the derived one is used",
-                d.name, d.path, derived.value
+                d.name,
+                d.path,
+                derived.value.get()
             ));
         }
         return derived;
@@ -460,7 +501,7 @@ fn reconcile(
         evidence,
     });
     Constant {
-        value,
+        value: Bound::new(value),
         provenance: Provenance::Declared,
     }
 }
@@ -476,19 +517,30 @@ struct Reconciled {
 /// Derive every constant of the job, reconcile declared ones, and report
 /// refuted declarations as problems (with their JSON path and witness).
 pub fn compute(job: &Job) -> Result<Constants, Vec<Problem>> {
+    compute_with(job, &Target::of_job(&job.model))
+}
+
+/// Nothing can be derived about a simulated target.
+const UNBOUNDED: Constant = Constant {
+    value: crate::engine::num::bound::Bound::INFINITY,
+    provenance: Provenance::Derived,
+};
+
+/// [`compute`] for a target seen through `target`: for a simulated one the
+/// declarations are sampled through the simulator (in one batch each).
+/// After a failed simulator call the result is meaningless; the caller
+/// checks [`Target::failure`] first.
+pub fn compute_with(job: &Job, target: &Target) -> Result<Constants, Vec<Problem>> {
     let model = &job.model;
     let x = &job.state;
     let xu = x.product(&job.source_input);
     let xv = x.product(&job.target_input);
     let (l_x, l_u) = dynamics_constants(&model.source, &xu);
-    let (l_xh, l_uh) = dynamics_constants(&model.target, &xv);
-    let l_dx = mismatch_constant(
-        &model.source,
-        &model.target,
-        x,
-        &job.source_input,
-        &job.target_input,
-    );
+    let known = target.known();
+    let (l_xh, l_uh) = known.map_or((UNBOUNDED, UNBOUNDED), |t| dynamics_constants(t, &xv));
+    let l_dx = known.map_or(UNBOUNDED, |t| {
+        mismatch_constant(&model.source, t, x, &job.source_input, &job.target_input)
+    });
     let l_k = controller_constant(&model.controller, x);
     let n = job.n;
     let (m, mh) = (job.m_source, job.m_target);
@@ -497,12 +549,16 @@ pub fn compute(job: &Job) -> Result<Constants, Vec<Problem>> {
         d.eval(p, &mut o);
         o
     };
-    let source_map = |p: &[f64]| eval(&model.source, p);
-    let target_map = |p: &[f64]| eval(&model.target, p);
-    let controller_map = |p: &[f64]| {
-        let mut o = vec![0.0; m];
-        model.controller.eval(p, &mut o);
-        o
+    let source_map = |ps: &[Vec<f64>]| ps.iter().map(|p| eval(&model.source, p)).collect();
+    let target_map = |ps: &[Vec<f64>]| target_at(target, n, ps);
+    let controller_map = |ps: &[Vec<f64>]| {
+        ps.iter()
+            .map(|p| {
+                let mut o = vec![0.0; m];
+                model.controller.eval(p, &mut o);
+                o
+            })
+            .collect()
     };
     let src_l = job.spec.source.lipschitz.clone().unwrap_or_default();
     let tgt_l = job.spec.target.lipschitz.clone().unwrap_or_default();
@@ -557,9 +613,28 @@ pub fn compute(job: &Job) -> Result<Constants, Vec<Problem>> {
         &mut found,
     );
 
+    // ‖∂f/∂x − ∂f̂/∂x‖ ≤ L_x + L_x̂: all that is known of a simulated target's
+    // mismatch, and as conditional as L_x̂ itself.
+    let l_dx = match known {
+        Some(_) => l_dx,
+        None => Constant {
+            value: crate::engine::num::bound::Bound::new(crate::engine::num::interval::sum_up(&[
+                l_x.value.get(),
+                l_xh.value.get(),
+            ])),
+            provenance: Provenance::Declared,
+        },
+    };
     let mut h = x.clone();
-    for (d, b) in [(&model.source, &xu), (&model.target, &xv)] {
-        match image_hull(d, b) {
+    let images = [
+        image_hull(&model.source, &xu),
+        match known {
+            Some(t) => image_hull(t, &xv),
+            None => simulated_image(target, &xv, n, l_xh.value.get(), l_uh.value.get()),
+        },
+    ];
+    for image in images {
+        match image {
             Some(img) => h = hull(&h, &img),
             None => found.problems.push(Problem {
                 path: "/".into(),
@@ -569,7 +644,7 @@ pub fn compute(job: &Job) -> Result<Constants, Vec<Problem>> {
             }),
         }
     }
-    let barrier_map = |p: &[f64]| vec![model.barrier.value(p)];
+    let barrier_map = |ps: &[Vec<f64>]| ps.iter().map(|p| vec![model.barrier.value(p)]).collect();
     let l_b_hull = reconcile(
         barrier_constant_on_box(&model.barrier, &h),
         job.spec.barrier.lipschitz,
@@ -578,7 +653,7 @@ pub fn compute(job: &Job) -> Result<Constants, Vec<Problem>> {
     );
     let l_b_sublevel = match &model.barrier {
         Barrier::Quadratic(q) => Some(Constant {
-            value: q.grad_l1_on_sublevel(),
+            value: Bound::new(q.grad_l1_on_sublevel()),
             provenance: Provenance::Exact,
         }),
         _ => None,

@@ -16,10 +16,17 @@ pub struct HistoryPoint {
     pub loss: Option<f64>,
     /// `E` of the check (on the sample, or on all relevant cells when the
     /// check went on to the full passes).
+    /// `null` where it is not finite (JSON has no infinity).
     #[serde(rename = "E")]
-    pub e: f64,
-    /// The check's bound on `B(f̂) − B(f)` (at least η where the sample failed).
-    pub bound: f64,
+    pub e: Option<f64>,
+    /// The check's bound on `B(f̂) − B(f)` (at least η where the sample
+    /// failed); `null` where it is unbounded.
+    pub bound: Option<f64>,
+}
+
+/// A number as the history keeps it: `None` unless finite.
+pub fn finite(value: f64) -> Option<f64> {
+    value.is_finite().then_some(value)
 }
 
 /// Append a point, halving the history when it is full (the newest point is
@@ -48,8 +55,8 @@ mod tests {
                 HistoryPoint {
                     iteration,
                     loss: None,
-                    e: 0.0,
-                    bound: 0.0,
+                    e: finite(0.0),
+                    bound: finite(f64::INFINITY),
                 },
             );
             assert!(history.len() <= MAX_POINTS);

@@ -11,3 +11,4 @@ pub mod history;
 pub mod map;
 pub mod precision;
 pub mod source_check;
+pub mod target;

@@ -43,13 +43,17 @@ impl PointErrors {
         let xv = job.state.product(&job.target_input).intervals();
         let n = job.n;
         let k_err = or_unbounded(model.controller.rounding_bound(&x), f64::INFINITY);
-        let k_effect = times(consts.l_u.value, k_err);
+        let k_effect = times(consts.l_u.value.get(), k_err);
         let source: Vec<f64> =
             or_unbounded(model.source.rounding_bound(&xu), vec![f64::INFINITY; n])
                 .into_iter()
                 .map(|e| sum_up(&[e, k_effect]))
                 .collect();
-        let target = or_unbounded(model.target.rounding_bound(&xv), vec![f64::INFINITY; n]);
+        // A simulator's answer is `f̂` by definition: it has no rounding to bound.
+        let target = match &model.target {
+            Some(known) => or_unbounded(known.rounding_bound(&xv), vec![f64::INFINITY; n]),
+            None => vec![0.0; n],
+        };
         let reach = source.iter().copied().fold(0.0, f64::max);
         let next = widen(&consts.hull, reach);
         PointErrors {
