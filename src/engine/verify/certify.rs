@@ -40,6 +40,8 @@ const BATCH: usize = 64;
 /// The same for a simulated target, where each batch is one simulator
 /// round trip: larger, so that the calls are few.
 const SIMULATED_BATCH: usize = 1024;
+/// Boxes tightening may evaluate for a simulated target (64 simulator calls).
+const SIMULATED_TIGHTENING_BOXES: u64 = 64 * SIMULATED_BATCH as u64;
 /// Blocks above cell level are accepted only with this fraction of η to
 /// spare, so that the reported bound is not pressed against η by coarse boxes.
 const BLOCK_ACCEPT: f64 = 0.5;
@@ -1068,7 +1070,13 @@ impl<'a> Certifier<'a> {
         let started = std::time::Instant::now();
         let mut heap: std::collections::BinaryHeap<Leaf> = std::mem::take(&mut res.top).into();
         let floor = res.rest_worst.as_ref().map_or(Bound::ZERO, |l| l.bound);
-        let budget = Self::split_budget(khat) / 3;
+        // Through a simulator every box is a simulated state: tightening
+        // (which only sharpens the reported bound, never the verdict) gets a
+        // fixed share there instead of a third of the split budget.
+        let budget = match self.target.known() {
+            Some(_) => Self::split_budget(khat) / 3,
+            None => SIMULATED_TIGHTENING_BOXES,
+        };
         let mut t = Tightening {
             before: res.max_bound.get(),
             ..Tightening::default()
