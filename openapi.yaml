@@ -479,6 +479,11 @@ paths:
         content:
           application/json:
             schema: { $ref: "#/components/schemas/ControlRequest" }
+      description: |
+        With a shared (Postgres) database, a deployment changed through any
+        process is served here within 5 s (usually milliseconds, by
+        notification); a process that has not read the deployments for 5 s
+        answers 503 instead of a controller that may have been replaced.
       responses:
         "200": { $ref: "#/components/responses/Control" }
         "401": { $ref: "#/components/responses/Unauthorized" }
@@ -487,6 +492,7 @@ paths:
         "415": { $ref: "#/components/responses/UnsupportedMediaType" }
         "422": { $ref: "#/components/responses/Unprocessable" }
         "500": { $ref: "#/components/responses/Internal" }
+        "503": { $ref: "#/components/responses/Unavailable" }
   /healthz:
     get:
       tags: [operations]
@@ -666,7 +672,7 @@ components:
               - { path: /eps, message: must be a finite number > 0 }
               - { path: /barrier/eta, message: must be > 0 }
     Unavailable:
-      description: Overloaded (queue full, too many submissions) or not ready. Retry after `Retry-After` seconds.
+      description: Overloaded (queue full, too many submissions), not ready, or (deployment queries) out of touch with a shared database. Retry after `Retry-After` seconds.
       headers:
         Retry-After:
           schema: { type: integer }

@@ -13,7 +13,7 @@ const TOKEN: &str = "client-test-token";
 
 fn start_server(dir: &Path) -> Server {
     start_with(
-        &dir.join("db.sqlite"),
+        dir.join("db.sqlite"),
         free_port(),
         &[("CBC_TRANSFER_API_TOKEN", TOKEN)],
     )

@@ -27,7 +27,7 @@ use service_support::{example, is_terminal, wait_for_job};
 const PYTHON_PACKAGES: [&str; 3] = ["onnxruntime==1.32.0", "onnx==1.23.2", "numpy<3"];
 
 fn start_server(dir: &Path) -> Server {
-    start_with(&dir.join("db.sqlite"), free_port(), &[])
+    start_with(dir.join("db.sqlite"), free_port(), &[])
 }
 
 /// A certified DC-motor controller on a running server: (server, controller id).

@@ -157,7 +157,7 @@ async fn tokens_from_files() {
     let control = dir.path().join("control-token");
     std::fs::write(&control, "control-from-file\r\n").unwrap();
     let server = start_with(
-        &dir.path().join("db.sqlite"),
+        dir.path().join("db.sqlite"),
         free_port(),
         &[
             ("CBC_TRANSFER_API_TOKEN_FILE", api.to_str().unwrap()),

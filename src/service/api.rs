@@ -17,12 +17,13 @@ use serde_json::Value;
 use sha2::{Digest, Sha256};
 
 use crate::engine::certificate::{Assumption, Verdict};
-use crate::engine::sets::BoxN;
 use crate::engine::{Job, MlpWeights, Phase, Progress};
 use crate::export::{self, Format};
 use crate::service::db::{
-    ControllerDocument, ControllerRow, DeploymentRow, JobRow, JobStatus, NewJob, not_found,
+    ControllerDocument, ControllerRow, DeploymentName, DeploymentRow, JobRow, JobStatus, NewJob,
+    not_found,
 };
+use crate::service::deployments::load_controller;
 use crate::service::error::ServiceError;
 use crate::service::json::ApiJson;
 use crate::service::metrics::ControlOutcome;
@@ -34,7 +35,7 @@ use crate::service::state::AppState;
 #[derive(Debug, Serialize)]
 pub struct JobAccepted {
     pub id: String,
-    pub status: &'static str,
+    pub status: JobStatus,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -56,7 +57,7 @@ pub struct ProgressView {
 pub struct JobView {
     pub id: String,
     pub name: String,
-    pub status: &'static str,
+    pub status: JobStatus,
     pub progress: ProgressView,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub controller_id: Option<String>,
@@ -102,7 +103,7 @@ impl JobView {
         JobView {
             id: row.id,
             name: row.name,
-            status: row.status.as_str(),
+            status: row.status,
             progress,
             controller_id: row.controller_id,
             error: row.error,
@@ -164,7 +165,7 @@ pub async fn submit_job(
         [(header::LOCATION, location)],
         Json(JobAccepted {
             id,
-            status: JobStatus::Queued.as_str(),
+            status: JobStatus::Queued,
         }),
     )
         .into_response())
@@ -252,10 +253,7 @@ pub async fn list_jobs(
     let before = parse_cursor(params.cursor)?;
     let status = params
         .status
-        .map(|s| {
-            JobStatus::parse(&s)
-                .ok_or_else(|| ServiceError::BadRequest(format!("unknown status {s:?}")))
-        })
+        .map(|s| s.parse::<JobStatus>().map_err(ServiceError::BadRequest))
         .transpose()?;
     let mut rows = state.db.list_jobs(before, status, limit + 1).await?;
     let next_cursor = next_cursor(&mut rows, limit, |r| r.seq);
@@ -354,7 +352,7 @@ pub async fn job_events(
                         }
                     }
                 };
-                let terminal = JobStatus::parse(view.status).is_some_and(JobStatus::is_terminal);
+                let terminal = view.status.is_terminal();
                 if terminal || last.as_ref() != Some(&view) {
                     let name = if terminal { "end" } else { "progress" };
                     let event = Event::default()
@@ -463,9 +461,9 @@ pub async fn list_controllers(
         .db
         .list_controllers(before, params.job_id.as_deref(), verdict, limit + 1)
         .await?;
-    let next_cursor = next_cursor(&mut rows, limit, |(rowid, _)| *rowid);
+    let next_cursor = next_cursor(&mut rows, limit, |row| row.cursor);
     Ok(Json(ControllerList {
-        items: rows.into_iter().map(|(_, row)| row.into()).collect(),
+        items: rows.into_iter().map(ControllerView::from).collect(),
         next_cursor,
     }))
 }
@@ -599,35 +597,11 @@ pub async fn export_controller(
     ))
 }
 
-/// The controller, from the snapshot or (once) from the database.
 async fn loaded_controller(
     state: &AppState,
     id: &str,
 ) -> Result<Arc<LoadedController>, ServiceError> {
-    if let Some(controller) = state.snapshot.controller(id) {
-        return Ok(controller);
-    }
-    let row = state
-        .db
-        .controller(id)
-        .await?
-        .ok_or_else(|| not_found("controller", id))?;
-    let weights_text = state
-        .db
-        .controller_document(id, ControllerDocument::Weights)
-        .await?
-        .ok_or_else(|| not_found("controller", id))?;
-    let weights: MlpWeights = serde_json::from_str(&weights_text)
-        .map_err(|e| ServiceError::Internal(format!("stored weights of {id} do not parse: {e}")))?;
-    let controller = Arc::new(LoadedController::from_weights(
-        row.id,
-        row.verdict,
-        row.assumptions,
-        BoxN::new(row.state_lower, row.state_upper),
-        &weights,
-    )?);
-    state.snapshot.insert_controller(controller.clone());
-    Ok(controller)
+    load_controller(&state.db, &state.snapshot, id).await
 }
 
 /// Exactly one of `x` and `xs`; `null` is neither (the spec has no
@@ -766,7 +740,7 @@ pub struct DeploymentView {
 impl From<DeploymentRow> for DeploymentView {
     fn from(row: DeploymentRow) -> Self {
         DeploymentView {
-            name: row.name,
+            name: row.name.to_string(),
             controller_id: row.controller_id,
             revision: row.revision,
             created_at: row.created_at,
@@ -780,20 +754,9 @@ pub struct DeploymentList {
     pub items: Vec<DeploymentView>,
 }
 
-fn check_deployment_name(name: &str) -> Result<(), ServiceError> {
-    let ok = !name.is_empty()
-        && name.len() <= 64
-        && name
-            .chars()
-            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'));
-    if ok {
-        Ok(())
-    } else {
-        Err(ServiceError::invalid(
-            "",
-            format!("deployment name {name:?} must be 1–64 characters of A–Z a–z 0–9 - _ ."),
-        ))
-    }
+/// A name that cannot be valid names no deployment: 404, as for any other.
+fn existing_name(name: &str) -> Result<DeploymentName, ServiceError> {
+    DeploymentName::parse(name).map_err(|_| not_found("deployment", name))
 }
 
 pub async fn put_deployment(
@@ -801,7 +764,7 @@ pub async fn put_deployment(
     Path(name): Path<String>,
     ApiJson(request): ApiJson<DeploymentRequest>,
 ) -> Result<Response, ServiceError> {
-    check_deployment_name(&name)?;
+    let name = DeploymentName::parse(name).map_err(|e| ServiceError::invalid("", e.to_string()))?;
     let controller = loaded_controller(&state, &request.controller_id).await?;
     match controller.verdict {
         Verdict::Certified => {}
@@ -820,9 +783,8 @@ pub async fn put_deployment(
         }
     }
     let verdict = controller.verdict;
-    let _order = state.deploy_lock.lock().await;
     let row = state.db.upsert_deployment(&name, &controller.id).await?;
-    state.snapshot.deploy(&name, controller);
+    state.snapshot.deploy(&name, row.revision, controller);
     tracing::info!(deployment = %name, controller_id = %row.controller_id, revision = row.revision, verdict = verdict.as_str(), "deployed");
     let status = if row.revision == 1 {
         StatusCode::CREATED
@@ -851,7 +813,7 @@ pub async fn get_deployment(
 ) -> Result<Json<DeploymentView>, ServiceError> {
     let row = state
         .db
-        .deployment(&name)
+        .deployment(&existing_name(&name)?)
         .await?
         .ok_or_else(|| not_found("deployment", &name))?;
     Ok(Json(row.into()))
@@ -868,7 +830,7 @@ pub async fn control_deployment(
         // One Arc for the whole query: a concurrent swap cannot mix controllers.
         let controller = state
             .snapshot
-            .deployment(&name)
+            .deployment(&existing_name(&name)?)?
             .ok_or_else(|| not_found("deployment", &name))?;
         control(controller, request).await
     }

@@ -11,16 +11,16 @@ use std::time::Duration;
 
 use anyhow::Context;
 use tokio::net::TcpListener;
-use tokio::sync::{Mutex, Semaphore, watch};
+use tokio::sync::{Semaphore, watch};
 
-use crate::engine::MlpWeights;
 use crate::service::auth::Auth;
 use crate::service::config::Settings;
 use crate::service::db::Database;
+use crate::service::deployments;
 use crate::service::listener::ProblemListener;
 use crate::service::metrics::Metrics;
 use crate::service::routes;
-use crate::service::snapshot::{ControlSnapshot, LoadedController};
+use crate::service::snapshot::ControlSnapshot;
 use crate::service::state::{AppState, Shared};
 use crate::service::worker::{self, RunRegistry, WorkerContext};
 
@@ -31,14 +31,19 @@ pub struct Application {
     settings: Settings,
     worker_context: Arc<WorkerContext>,
     shutdown_tx: watch::Sender<bool>,
-    // Held for the application's lifetime: one server per database file.
-    _lock: File,
+    // Held for the application's lifetime: one server per SQLite file.
+    _lock: Option<File>,
 }
 
-/// An exclusive lock on `<db>.lock`. It makes "every job marked running
-/// belongs to a dead process" true at start-up, which is what lets a
-/// restart resume those jobs at once instead of waiting for their leases.
+/// An exclusive lock on `<db>.lock` (SQLite only; its directories are
+/// created first). It makes "every job marked running belongs to a dead
+/// process" true at start-up, which is what lets a restart resume those jobs
+/// at once instead of waiting for their leases.
 fn lock_database(database: &Path) -> anyhow::Result<File> {
+    if let Some(parent) = database.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent)
+            .with_context(|| format!("creating {}", parent.display()))?;
+    }
     let mut name = database.as_os_str().to_owned();
     name.push(".lock");
     let path = PathBuf::from(name);
@@ -62,18 +67,13 @@ impl Application {
     pub async fn build(settings: Settings) -> anyhow::Result<Application> {
         settings.check_tokens().map_err(anyhow::Error::msg)?;
         settings.check_exposure().map_err(anyhow::Error::msg)?;
-        if let Some(parent) = settings
-            .database
-            .parent()
-            .filter(|p| !p.as_os_str().is_empty())
-        {
-            std::fs::create_dir_all(parent)
-                .with_context(|| format!("creating {}", parent.display()))?;
-        }
-        let lock = lock_database(&settings.database)?;
+        let lock = match settings.database.sqlite_file() {
+            Some(file) => Some(lock_database(file)?),
+            None => None,
+        };
         let db = Database::open(&settings.database)
             .await
-            .with_context(|| format!("opening the database {}", settings.database.display()))?;
+            .with_context(|| format!("opening the database {}", settings.database))?;
         let recovered = db.recover_orphans(settings.max_attempts).await?;
         if recovered != Default::default() {
             tracing::warn!(
@@ -84,24 +84,14 @@ impl Application {
             );
         }
 
-        let snapshot = Arc::new(ControlSnapshot::default());
-        for (name, controller_id, weights_text) in db.deployed_weights().await? {
-            let weights: MlpWeights = serde_json::from_str(&weights_text)
-                .with_context(|| format!("weights of deployed controller {controller_id}"))?;
-            let row = db
-                .controller(&controller_id)
-                .await?
-                .with_context(|| format!("deployed controller {controller_id} is missing"))?;
-            let state = crate::engine::sets::BoxN::new(row.state_lower, row.state_upper);
-            let controller = LoadedController::from_weights(
-                controller_id,
-                row.verdict,
-                row.assumptions,
-                state,
-                &weights,
-            )?;
-            snapshot.deploy(&name, Arc::new(controller));
-        }
+        let snapshot = Arc::new(if db.is_shared() {
+            ControlSnapshot::shared(deployments::STALE_AFTER)
+        } else {
+            ControlSnapshot::default()
+        });
+        deployments::sync(&db, &snapshot)
+            .await
+            .context("loading the deployed controllers")?;
 
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(settings.threads.max(1))
@@ -131,7 +121,6 @@ impl Application {
             limits: settings.limits.clone(),
             max_queued_jobs: settings.max_queued_jobs,
             submissions: Semaphore::new(settings.max_concurrent_submissions.max(1)),
-            deploy_lock: Mutex::new(()),
             workers_expected: settings.workers,
             workers_alive: Arc::new(AtomicUsize::new(0)),
             shutdown: shutdown_rx,
@@ -194,6 +183,13 @@ impl Application {
             state.db.clone(),
             (settings.lease / 2).max(Duration::from_millis(100)),
             settings.max_attempts,
+            shutdown_tx.subscribe(),
+        ));
+
+        tasks.spawn(deployments::follow_changes(
+            state.db.clone(),
+            state.snapshot.clone(),
+            state.runs.clone(),
             shutdown_tx.subscribe(),
         ));
 

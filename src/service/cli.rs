@@ -11,6 +11,7 @@ use anyhow::{Context, bail};
 use crate::engine::Limits;
 use crate::service::app::Application;
 use crate::service::config::{Secret, Settings};
+use crate::service::db::DatabaseLocation;
 use crate::service::telemetry::{self, LogFormat};
 
 #[derive(Debug, Clone, clap::Args)]
@@ -18,16 +19,23 @@ pub struct ServeArgs {
     /// Address to listen on.
     #[arg(long, env = "CBC_TRANSFER_BIND", default_value = "127.0.0.1:8080")]
     pub bind: SocketAddr,
-    /// SQLite database file (created, with its directories, on first start).
+    /// A SQLite database file (created, with its directories, on first
+    /// start; one process per file), or a postgres:// URL (a database any
+    /// number of processes share).
     #[arg(
         long,
         env = "CBC_TRANSFER_DB",
         default_value = "./data/cbc-transfer.db"
     )]
-    pub db: PathBuf,
+    pub db: DatabaseLocation,
     /// Jobs trained at the same time.
     #[arg(long, env = "CBC_TRANSFER_WORKERS", default_value_t = 1)]
     pub workers: usize,
+    /// Train nothing (whatever --workers says): a replica that answers the
+    /// API and /control from its snapshot of a shared (Postgres) database,
+    /// which other processes train into.
+    #[arg(long, env = "CBC_TRANSFER_CONTROL_ONLY")]
+    pub control_only: bool,
     /// Threads of the training pool [default: the number of cores].
     #[arg(long, env = "CBC_TRANSFER_THREADS")]
     pub threads: Option<usize>,
@@ -104,7 +112,13 @@ impl ServeArgs {
             }
         };
         let mut settings = Settings::new(self.bind, self.db.clone());
-        settings.workers = self.workers;
+        settings.workers = if self.control_only { 0 } else { self.workers };
+        if self.control_only && !self.db.is_shared() {
+            bail!(
+                "--control-only needs a postgres:// database: a SQLite file has one process, \
+                 which must also train"
+            );
+        }
         if let Some(threads) = self.threads {
             settings.threads = threads.max(1);
         }
@@ -261,34 +275,34 @@ pub fn healthcheck(args: HealthcheckArgs) -> anyhow::Result<()> {
 pub struct BackupArgs {
     /// Where to write the copy (must not exist).
     pub path: PathBuf,
-    /// The live database to copy.
+    /// The live database to copy (a SQLite file).
     #[arg(
         long,
         env = "CBC_TRANSFER_DB",
         default_value = "./data/cbc-transfer.db"
     )]
-    pub db: PathBuf,
+    pub db: DatabaseLocation,
 }
 
-/// A consistent copy of the database, safe while the server runs.
+/// A consistent copy of the SQLite database, safe while the server runs.
 /// Restore by stopping the server and copying the file over the database.
 pub fn backup(args: BackupArgs) -> anyhow::Result<()> {
-    if !args.db.exists() {
-        bail!("no database at {}", args.db.display());
+    let Some(db) = args.db.sqlite_file() else {
+        bail!(
+            "backup copies a SQLite file; back up a Postgres database with pg_dump \
+             (or your provider's snapshots)"
+        );
+    };
+    if !db.exists() {
+        bail!("no database at {}", db.display());
     }
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
         .context("starting the async runtime")?;
     runtime
-        .block_on(crate::service::db::backup(&args.db, &args.path))
-        .with_context(|| {
-            format!(
-                "backing up {} to {}",
-                args.db.display(),
-                args.path.display()
-            )
-        })?;
-    println!("backed up {} to {}", args.db.display(), args.path.display());
+        .block_on(crate::service::db::backup(db, &args.path))
+        .with_context(|| format!("backing up {} to {}", db.display(), args.path.display()))?;
+    println!("backed up {} to {}", db.display(), args.path.display());
     Ok(())
 }

@@ -4,11 +4,11 @@
 
 use std::fmt;
 use std::net::SocketAddr;
-use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
 use crate::engine;
+use crate::service::db::DatabaseLocation;
 use crate::service::worker::{CbcEngine, TransferEngine};
 
 /// A token that never appears in logs or debug output.
@@ -34,8 +34,9 @@ impl fmt::Debug for Secret {
 #[derive(Clone)]
 pub struct Settings {
     pub bind: SocketAddr,
-    pub database: PathBuf,
-    /// Jobs trained at the same time.
+    pub database: DatabaseLocation,
+    /// Jobs trained at the same time (0: a `/control` replica that trains
+    /// nothing).
     pub workers: usize,
     /// Threads of the CPU pool shared by all running jobs.
     pub threads: usize,
@@ -64,7 +65,7 @@ impl fmt::Debug for Settings {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.debug_struct("Settings")
             .field("bind", &self.bind)
-            .field("database", &self.database)
+            .field("database", &self.database.to_string())
             .field("workers", &self.workers)
             .field("threads", &self.threads)
             .field("max_cells", &self.limits.max_cells)
@@ -81,10 +82,10 @@ impl fmt::Debug for Settings {
 
 impl Settings {
     /// Defaults for everything but where to listen and where the database is.
-    pub fn new(bind: SocketAddr, database: PathBuf) -> Settings {
+    pub fn new(bind: SocketAddr, database: impl Into<DatabaseLocation>) -> Settings {
         Settings {
             bind,
-            database,
+            database: database.into(),
             workers: 1,
             threads: std::thread::available_parallelism()
                 .map(|n| n.get())

@@ -65,7 +65,7 @@ pub enum ServiceError {
     #[error("{0}")]
     Unavailable(String),
     #[error("database error: {0}")]
-    Database(#[from] sqlx::Error),
+    Database(#[from] crate::service::db::DbError),
     #[error("internal error: {0}")]
     Internal(String),
 }

@@ -1,5 +1,5 @@
 //! The network service around the engine (docs/design.md §3): HTTP API (axum),
-//! SQLite storage and job queue (sqlx), workers that run the engine on a
+//! storage and job queue on SQLite or Postgres (sqlx), workers that run the engine on a
 //! dedicated CPU pool, and an in-memory snapshot that answers `/control`.
 //!
 //! Start with [`Application::build`] and [`Application::run_until_stopped`];
@@ -11,6 +11,7 @@ pub mod auth;
 pub mod cli;
 pub mod config;
 pub mod db;
+mod deployments;
 pub mod error;
 mod json;
 mod listener;

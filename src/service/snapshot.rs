@@ -7,12 +7,14 @@
 
 use std::collections::HashMap;
 use std::sync::{Arc, RwLock};
+use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
 use crate::engine::certificate::{Assumption, Verdict};
 use crate::engine::sets::BoxN;
 use crate::engine::{Mlp, MlpWeights};
+use crate::service::db::DeploymentName;
 use crate::service::error::ServiceError;
 
 pub struct LoadedController {
@@ -145,13 +147,55 @@ impl LoadedController {
     }
 }
 
+/// A deployment as this process holds it: the controller and the revision
+/// of the row it was read from, so that a late reader never replaces a newer
+/// swap with an older one.
+struct Deployed {
+    revision: i64,
+    controller: Arc<LoadedController>,
+}
+
 #[derive(Default)]
 pub struct ControlSnapshot {
     controllers: RwLock<HashMap<String, Arc<LoadedController>>>,
-    deployments: RwLock<HashMap<String, Arc<LoadedController>>>,
+    deployments: RwLock<HashMap<DeploymentName, Deployed>>,
+    /// Set when other processes change deployments too (a shared store):
+    /// deployment queries are answered only while the last complete read
+    /// of the deployments began less than this long ago.
+    stale_after: Option<Duration>,
+    synced_at: RwLock<Option<Instant>>,
+}
+
+/// The snapshot has not been brought up to date for too long.
+#[derive(Debug)]
+pub struct Stale {
+    pub age: Option<Duration>,
+    pub limit: Duration,
+}
+
+impl From<Stale> for ServiceError {
+    fn from(stale: Stale) -> ServiceError {
+        let age = stale.age.map_or("never".to_string(), |a| {
+            format!("{:.1} s ago", a.as_secs_f64())
+        });
+        ServiceError::Unavailable(format!(
+            "this process last read the deployments from the database {age}, and answers \
+             deployment queries only within {:.0} s of that, so that it never serves a \
+             controller a deployment no longer names",
+            stale.limit.as_secs_f64()
+        ))
+    }
 }
 
 impl ControlSnapshot {
+    /// A snapshot of a store other processes change as well.
+    pub fn shared(stale_after: Duration) -> ControlSnapshot {
+        ControlSnapshot {
+            stale_after: Some(stale_after),
+            ..ControlSnapshot::default()
+        }
+    }
+
     pub fn controller(&self, id: &str) -> Option<Arc<LoadedController>> {
         read(&self.controllers).get(id).cloned()
     }
@@ -160,13 +204,48 @@ impl ControlSnapshot {
         write(&self.controllers).insert(controller.id.clone(), controller);
     }
 
-    pub fn deployment(&self, name: &str) -> Option<Arc<LoadedController>> {
-        read(&self.deployments).get(name).cloned()
+    /// The controller behind `name`, if this snapshot is fresh enough to say.
+    pub fn deployment(
+        &self,
+        name: &DeploymentName,
+    ) -> Result<Option<Arc<LoadedController>>, Stale> {
+        if let Some(limit) = self.stale_after {
+            let age = read(&self.synced_at).map(|at| at.elapsed());
+            if age.is_none_or(|age| age > limit) {
+                return Err(Stale { age, limit });
+            }
+        }
+        Ok(read(&self.deployments)
+            .get(name)
+            .map(|d| d.controller.clone()))
     }
 
-    pub fn deploy(&self, name: &str, controller: Arc<LoadedController>) {
+    /// The revision held for `name` (0: none).
+    pub fn revision(&self, name: &DeploymentName) -> i64 {
+        read(&self.deployments).get(name).map_or(0, |d| d.revision)
+    }
+
+    /// Swap `name` to `controller`, unless a newer revision is held already.
+    pub fn deploy(&self, name: &DeploymentName, revision: i64, controller: Arc<LoadedController>) {
         self.insert_controller(controller.clone());
-        write(&self.deployments).insert(name.to_string(), controller);
+        let mut deployments = write(&self.deployments);
+        if deployments.get(name).is_none_or(|d| d.revision < revision) {
+            deployments.insert(
+                name.clone(),
+                Deployed {
+                    revision,
+                    controller,
+                },
+            );
+        }
+    }
+
+    /// A complete read of the deployments that began at `started` is applied.
+    pub fn mark_synced(&self, started: Instant) {
+        let mut synced_at = write(&self.synced_at);
+        if synced_at.is_none_or(|at| at < started) {
+            *synced_at = Some(started);
+        }
     }
 }
 

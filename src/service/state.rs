@@ -3,7 +3,7 @@
 use std::sync::Arc;
 use std::sync::atomic::AtomicUsize;
 
-use tokio::sync::{Mutex, Semaphore, watch};
+use tokio::sync::{Semaphore, watch};
 
 use crate::engine::Limits;
 use crate::service::auth::Auth;
@@ -24,9 +24,6 @@ pub struct Shared {
     pub max_queued_jobs: usize,
     /// Submissions being validated; a full semaphore means 503.
     pub submissions: Semaphore,
-    /// Serialises deployment swaps so the database and the snapshot agree
-    /// on the order of concurrent PUTs.
-    pub deploy_lock: Mutex<()>,
     pub workers_expected: usize,
     pub workers_alive: Arc<AtomicUsize>,
     /// Turns true at shutdown; event streams end on it.

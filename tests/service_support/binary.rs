@@ -2,8 +2,8 @@
 //! for the tests that need the binary itself (signals, the CLI client, the
 //! exports). Token variables of the test's own environment never leak in.
 
+use std::ffi::OsStr;
 use std::net::TcpListener;
-use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -22,17 +22,17 @@ pub struct Server {
     pub base: String,
 }
 
-/// Start the server on `db` and `port` with extra settings `envs`; returns
-/// once it listens. The bind, database and thread settings given here win
-/// over `envs`.
-pub fn start_with(db: &Path, port: u16, envs: &[(&str, &str)]) -> Server {
+/// Start the server on `db` (a SQLite path or a Postgres URL) and `port`
+/// with extra settings `envs`; returns once it listens. The bind, database
+/// and thread settings given here win over `envs`.
+pub fn start_with(db: impl AsRef<OsStr>, port: u16, envs: &[(&str, &str)]) -> Server {
     let child = Command::new(BIN)
         .arg("serve")
         .env_remove("CBC_TRANSFER_API_TOKEN")
         .env_remove("CBC_TRANSFER_CONTROL_TOKEN")
         .envs(envs.iter().copied())
         .env("CBC_TRANSFER_BIND", format!("127.0.0.1:{port}"))
-        .env("CBC_TRANSFER_DB", db)
+        .env("CBC_TRANSFER_DB", db.as_ref())
         .env("CBC_TRANSFER_THREADS", "2")
         .env("CBC_TRANSFER_SHUTDOWN_TIMEOUT_S", "10")
         .env("RUST_LOG", "warn")

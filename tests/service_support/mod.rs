@@ -4,6 +4,7 @@
 #![allow(dead_code)] // each test crate uses a different subset
 
 pub mod binary;
+pub mod postgres;
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -228,7 +229,11 @@ pub async fn spawn_app_in(dir: &Path, configure: impl FnOnce(&mut Settings)) -> 
 }
 
 pub async fn spawn_with(settings: Settings) -> TestApp {
-    let db_path = settings.database.clone();
+    let db_path = settings
+        .database
+        .sqlite_file()
+        .map(Path::to_path_buf)
+        .unwrap_or_default();
     let app = Application::build(settings)
         .await
         .expect("the application builds");
