@@ -16,7 +16,7 @@ use std::time::{Duration, Instant};
 use tokio::sync::watch;
 
 use crate::engine::MlpWeights;
-use crate::engine::sets::BoxN;
+use crate::engine::num::sets::BoxN;
 use crate::service::db::{Change, ChangeFeed, ControllerDocument, Database, not_found};
 use crate::service::error::ServiceError;
 use crate::service::snapshot::{ControlSnapshot, LoadedController};

@@ -30,7 +30,7 @@ pub use error::DbError;
 pub use location::DatabaseLocation;
 pub use types::{DeploymentName, InvalidDeploymentName, JobStatus};
 
-use crate::engine::certificate::{Assumption, Verdict};
+use crate::engine::verify::certificate::{Assumption, Verdict};
 use crate::service::error::ServiceError;
 
 /// The embedded SQLite migrations, applied at start.
