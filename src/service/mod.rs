@@ -1,6 +1,7 @@
-//! The network service around the engine (docs/design.md §3): HTTP API (axum),
-//! storage and job queue on SQLite or Postgres (sqlx), workers that run the engine on a
-//! dedicated CPU pool, and an in-memory snapshot that answers `/control`.
+//! The network service around the engine (docs/design.md §3): HTTP API
+//! (axum), storage and job queue on SQLite or Postgres (sqlx), workers that
+//! run the engine on a dedicated CPU pool, and an in-memory snapshot that
+//! answers `/control`.
 //!
 //! Start with [`Application::build`] and [`Application::run_until_stopped`];
 //! [`cli`] wraps them for the binary.
