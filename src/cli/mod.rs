@@ -144,7 +144,7 @@ fn target_of<'a>(job: &'a Job, sim: &'a Option<HttpSimulator>) -> Target<'a> {
 /// Constants through the job's target; a failed simulator call is an
 /// internal error (exit 1), a refuted declaration an invalid job (exit 2).
 fn constants_of(job: &Job, target: &Target) -> Result<constants::Constants, ExitCode> {
-    let consts = constants::compute_with(job, target);
+    let consts = constants::compute_with(job, target, &AtomicBool::new(false));
     if let Some(e) = target.failure() {
         eprintln!("error: {e}");
         return Err(ExitCode::from(INTERNAL));

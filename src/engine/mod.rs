@@ -64,7 +64,10 @@ pub fn transfer(job: &Job, run: &RunControl) -> Result<Outcome, EngineError> {
     };
     // Declared constants of a simulated target are sampled through it
     // before anything else: a refuted one ends the job before training.
-    let consts = verify::constants::compute_with(job, &target);
+    let consts = verify::constants::compute_with(job, &target, run.cancel);
+    if run.cancel.load(std::sync::atomic::Ordering::Relaxed) {
+        return Ok(Outcome::Cancelled);
+    }
     simulator_failure(&target)?;
     let consts = consts.map_err(EngineError::Invalid)?;
     let kept = run.resume.as_ref().and_then(|c| c.source.as_ref());

@@ -6,6 +6,8 @@
 use std::cmp::Ordering;
 use std::collections::BinaryHeap;
 
+use std::sync::atomic::{AtomicBool, Ordering as AtomicOrdering};
+
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -50,12 +52,15 @@ impl Ord for Node {
 /// until the bound is within `rel_tol` of the best value found or `budget`
 /// boxes were split. Returns `(sound upper bound, best value found)`: the
 /// maximum of the bounds over a partition of `b` is a bound over `b`.
+/// `cancel` is polled at every bisection; a cancelled search returns +∞,
+/// which is sound and which the caller discards.
 pub fn sup_bound(
     b: &BoxN,
     upper: &dyn Fn(&[Interval]) -> f64,
     at: &dyn Fn(&[f64]) -> f64,
     budget: usize,
     rel_tol: f64,
+    cancel: &AtomicBool,
 ) -> (f64, f64) {
     let mut best = at(&b.center());
     let mut heap = BinaryHeap::new();
@@ -64,6 +69,9 @@ pub fn sup_bound(
         b: b.clone(),
     });
     for _ in 0..budget {
+        if cancel.load(AtomicOrdering::Relaxed) {
+            return (f64::INFINITY, best);
+        }
         let Some(top) = heap.peek() else { break };
         if top.upper <= best + rel_tol * best.abs().max(1e-12) {
             break;
@@ -121,7 +129,7 @@ fn point_row_norm(jac: &[f64], rows: usize, width: usize, cols: std::ops::Range<
 }
 
 /// `(L_x, L_u)` of dynamics over `X × U`.
-fn dynamics_constants(d: &Dynamics, xu: &BoxN) -> (Constant, Constant) {
+fn dynamics_constants(d: &Dynamics, xu: &BoxN, cancel: &AtomicBool) -> (Constant, Constant) {
     let (n, m) = (d.n(), d.m());
     let w = n + m;
     let exact = matches!(d, Dynamics::Linear { .. });
@@ -141,7 +149,7 @@ fn dynamics_constants(d: &Dynamics, xu: &BoxN) -> (Constant, Constant) {
             d.jacobian(x, &mut out, &mut jac);
             point_row_norm(&jac, n, w, c2.clone())
         };
-        let (ub, _) = sup_bound(xu, &upper, &at, BUDGET, TOL);
+        let (ub, _) = sup_bound(xu, &upper, &at, BUDGET, TOL, cancel);
         Constant {
             value: Bound::new(ub),
             provenance: if exact {
@@ -155,7 +163,12 @@ fn dynamics_constants(d: &Dynamics, xu: &BoxN) -> (Constant, Constant) {
 }
 
 /// `L_Δx = sup ‖∂f/∂x(x,u) − ∂f̂/∂x(x,v)‖` over `X × U × Û`.
-fn mismatch_constant(f: &Dynamics, fh: &Dynamics, x: &BoxN, u: &BoxN, v: &BoxN) -> Constant {
+fn mismatch_constant(
+    f: &Dynamics,
+    fh: &Dynamics,
+    (x, u, v): (&BoxN, &BoxN, &BoxN),
+    cancel: &AtomicBool,
+) -> Constant {
     let (n, m, mh) = (f.n(), f.m(), fh.m());
     let b = x.product(u).product(v);
     let split = |p: &[Interval]| -> (Vec<Interval>, Vec<Interval>) {
@@ -194,7 +207,7 @@ fn mismatch_constant(f: &Dynamics, fh: &Dynamics, x: &BoxN, u: &BoxN, v: &BoxN) 
             (0..n).map(|i| (0..n).map(move |j| j1[i * (n + m) + j] - j2[i * (n + mh) + j])),
         )
     };
-    let (ub, _) = sup_bound(&b, &upper, &at, BUDGET, TOL);
+    let (ub, _) = sup_bound(&b, &upper, &at, BUDGET, TOL, cancel);
     let exact = matches!(f, Dynamics::Linear { .. }) && matches!(fh, Dynamics::Linear { .. });
     Constant {
         value: Bound::new(ub),
@@ -206,7 +219,7 @@ fn mismatch_constant(f: &Dynamics, fh: &Dynamics, x: &BoxN, u: &BoxN, v: &BoxN) 
     }
 }
 
-fn controller_constant(k: &Controller, x: &BoxN) -> Constant {
+fn controller_constant(k: &Controller, x: &BoxN, cancel: &AtomicBool) -> Constant {
     match k {
         Controller::Linear { gain, .. } => {
             // Saturation is 1-Lipschitz per coordinate: ‖G‖_∞ bounds sat(Gx + o).
@@ -242,7 +255,7 @@ fn controller_constant(k: &Controller, x: &BoxN) -> Constant {
                 point_row_norm(&j, m, n, 0..n)
             };
             Constant {
-                value: Bound::new(sup_bound(x, &upper, &at, BUDGET, TOL).0),
+                value: Bound::new(sup_bound(x, &upper, &at, BUDGET, TOL, cancel).0),
                 provenance: Provenance::Derived,
             }
         }
@@ -250,7 +263,7 @@ fn controller_constant(k: &Controller, x: &BoxN) -> Constant {
 }
 
 /// `sup ‖∇B‖₁` over a box.
-pub fn barrier_constant_on_box(b: &Barrier, over: &BoxN) -> Constant {
+pub fn barrier_constant_on_box(b: &Barrier, over: &BoxN, cancel: &AtomicBool) -> Constant {
     match b {
         Barrier::Quadratic(q) => Constant {
             value: Bound::new(q.grad_l1_on_box(over)),
@@ -275,7 +288,7 @@ pub fn barrier_constant_on_box(b: &Barrier, over: &BoxN) -> Constant {
                 upper(&iv)
             };
             Constant {
-                value: Bound::new(sup_bound(over, &upper, &at, BUDGET, TOL).0),
+                value: Bound::new(sup_bound(over, &upper, &at, BUDGET, TOL, cancel).0),
                 provenance: Provenance::Derived,
             }
         }
@@ -517,7 +530,7 @@ struct Reconciled {
 /// Derive every constant of the job, reconcile declared ones, and report
 /// refuted declarations as problems (with their JSON path and witness).
 pub fn compute(job: &Job) -> Result<Constants, Vec<Problem>> {
-    compute_with(job, &Target::of_job(&job.model))
+    compute_with(job, &Target::of_job(&job.model), &AtomicBool::new(false))
 }
 
 /// Nothing can be derived about a simulated target.
@@ -530,18 +543,29 @@ const UNBOUNDED: Constant = Constant {
 /// declarations are sampled through the simulator (in one batch each).
 /// After a failed simulator call the result is meaningless; the caller
 /// checks [`Target::failure`] first.
-pub fn compute_with(job: &Job, target: &Target) -> Result<Constants, Vec<Problem>> {
+pub fn compute_with(
+    job: &Job,
+    target: &Target,
+    cancel: &AtomicBool,
+) -> Result<Constants, Vec<Problem>> {
     let model = &job.model;
     let x = &job.state;
     let xu = x.product(&job.source_input);
     let xv = x.product(&job.target_input);
-    let (l_x, l_u) = dynamics_constants(&model.source, &xu);
+    let (l_x, l_u) = dynamics_constants(&model.source, &xu, cancel);
     let known = target.known();
-    let (l_xh, l_uh) = known.map_or((UNBOUNDED, UNBOUNDED), |t| dynamics_constants(t, &xv));
-    let l_dx = known.map_or(UNBOUNDED, |t| {
-        mismatch_constant(&model.source, t, x, &job.source_input, &job.target_input)
+    let (l_xh, l_uh) = known.map_or((UNBOUNDED, UNBOUNDED), |t| {
+        dynamics_constants(t, &xv, cancel)
     });
-    let l_k = controller_constant(&model.controller, x);
+    let l_dx = known.map_or(UNBOUNDED, |t| {
+        mismatch_constant(
+            &model.source,
+            t,
+            (x, &job.source_input, &job.target_input),
+            cancel,
+        )
+    });
+    let l_k = controller_constant(&model.controller, x, cancel);
     let n = job.n;
     let (m, mh) = (job.m_source, job.m_target);
     let eval = |d: &Dynamics, p: &[f64]| {
@@ -646,7 +670,7 @@ pub fn compute_with(job: &Job, target: &Target) -> Result<Constants, Vec<Problem
     }
     let barrier_map = |ps: &[Vec<f64>]| ps.iter().map(|p| vec![model.barrier.value(p)]).collect();
     let l_b_hull = reconcile(
-        barrier_constant_on_box(&model.barrier, &h),
+        barrier_constant_on_box(&model.barrier, &h, cancel),
         job.spec.barrier.lipschitz,
         declare("L_B_hull", "/barrier/lipschitz", &h, 0..n, &barrier_map),
         &mut found,

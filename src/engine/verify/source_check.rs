@@ -115,7 +115,12 @@ fn report(
 }
 
 /// Sound `max B` over a box (`min` with `sign = -1`), and where it is attained.
-fn barrier_extreme(b: &Barrier, over: &BoxN, sign: f64) -> (f64, Vec<f64>, &'static str) {
+fn barrier_extreme(
+    b: &Barrier,
+    over: &BoxN,
+    sign: f64,
+    cancel: &AtomicBool,
+) -> (f64, Vec<f64>, &'static str) {
     if let Barrier::Quadratic(q) = b {
         return if sign > 0.0 {
             let (v, x) = q.max_over_box(over);
@@ -139,7 +144,7 @@ fn barrier_extreme(b: &Barrier, over: &BoxN, sign: f64) -> (f64, Vec<f64>, &'sta
         Err(_) => f64::INFINITY,
     };
     let at = |x: &[f64]| sign * b.value(x);
-    let (ub, _) = sup_bound(over, &upper, &at, 50_000, 1e-6);
+    let (ub, _) = sup_bound(over, &upper, &at, 50_000, 1e-6, cancel);
     (sign * ub, over.center(), "sound: interval branch and bound")
 }
 
@@ -267,7 +272,7 @@ pub fn check(
     // (1) max B over X0 ≤ −η.
     let mut worst1: Option<(f64, &BoxN, &'static str)> = None;
     for b in &job.initial {
-        let (v, _, how) = barrier_extreme(&model.barrier, b, 1.0);
+        let (v, _, how) = barrier_extreme(&model.barrier, b, 1.0, cancel);
         if worst1.is_none_or(|w| v > w.0) {
             worst1 = Some((v, b, how));
         }
@@ -291,7 +296,7 @@ pub fn check(
     let pieces = job.unsafe_set.pieces(&job.state);
     let mut worst2: Option<(f64, BoxN, &'static str)> = None;
     for b in &pieces {
-        let (v, _, how) = barrier_extreme(&model.barrier, b, -1.0);
+        let (v, _, how) = barrier_extreme(&model.barrier, b, -1.0, cancel);
         if worst2.as_ref().is_none_or(|w| v < w.0) {
             worst2 = Some((v, b.clone(), how));
         }
