@@ -140,7 +140,7 @@ pub async fn index(State(state): State<AppState>) -> Result<Html<String>, Servic
             "<tr><td><a href=\"/jobs/{id}\">{name}</a></td><td class=\"{status}\">{status}</td><td>{progress}</td><td>{created}</td></tr>",
             id = escape(&job.id),
             name = escape(&job.name),
-            status = job.status,
+            status = job.status.as_str(),
             progress = progress_cell(&job),
             created = escape(&job.created_at),
         );
@@ -168,7 +168,7 @@ pub async fn job_page(
          <p><progress id=\"bar\" max=\"{max}\" value=\"{it}\"></progress> <span id=\"live\">iteration {it}/{max}</span></p>",
         name = escape(&job.name),
         id = escape(&job.id),
-        status = job.status,
+        status = job.status.as_str(),
         max = p.max_iterations.max(1),
         it = p.iteration,
     );
@@ -259,7 +259,13 @@ pub async fn controller_page(
         .await?
         .into_iter()
         .filter(|d| d.controller_id == row.id)
-        .map(|d| format!("<li>{} (revision {})</li>", escape(&d.name), d.revision))
+        .map(|d| {
+            format!(
+                "<li>{} (revision {})</li>",
+                escape(d.name.as_str()),
+                d.revision
+            )
+        })
         .collect();
     let deployed = if deployments.is_empty() {
         "<p>not deployed</p>".to_string()
