@@ -1035,6 +1035,18 @@ components:
         fraction:
           type: [number, "null"]
           description: Fraction of the current phase done, where it is known.
+        simulator:
+          description: >-
+            For a target known only through a simulator, what was asked of it so far
+            (answered calls, retried attempts, states simulated, seconds spent waiting).
+          type: object
+          additionalProperties: false
+          required: [calls, retries, states, wait_s]
+          properties:
+            calls: { type: integer, minimum: 0 }
+            retries: { type: integer, minimum: 0 }
+            states: { type: integer, minimum: 0 }
+            wait_s: { type: number, minimum: 0 }
     Job:
       type: object
       additionalProperties: false

@@ -143,6 +143,10 @@ fn the_black_box_pendulum_certifies_under_its_constants_and_verify_agrees_throug
         code, 5,
         "certified under assumptions exits 5\n{stdout}\n{stderr}"
     );
+    assert!(
+        stderr.contains(" simulator ") && stderr.contains(" calls "),
+        "progress reports the simulator's calls\n{stderr}"
+    );
     let certificate: Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("certificate.json")).unwrap())
             .unwrap();

@@ -334,7 +334,15 @@ pub fn run(args: RunArgs) -> ExitCode {
             p.e.map(|v| format!("{v:.3e}")).unwrap_or("-".into()),
             p.bound.map(|v| format!("{v:.3e}")).unwrap_or("-".into()),
             p.eta
-        );
+        ) + &p
+            .simulator
+            .map(|s| {
+                format!(
+                    " simulator {} calls {} states {:.1} s waited",
+                    s.calls, s.states, s.wait_s
+                )
+            })
+            .unwrap_or_default();
         match &bar {
             Some(b) => {
                 b.set_position(p.iteration);

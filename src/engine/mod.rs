@@ -54,6 +54,7 @@ pub fn transfer(job: &Job, run: &RunControl) -> Result<Outcome, EngineError> {
             eta,
             elapsed_s: started.elapsed().as_secs_f64(),
             fraction,
+            simulator: None,
         })
     };
     report(Phase::SourceCheck, Some(0.0));

@@ -16,6 +16,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 use sha2::{Digest, Sha256};
 
+use crate::engine::model::simulator::SimulatorStats;
 use crate::engine::verify::certificate::{Assumption, Verdict};
 use crate::engine::{Job, MlpWeights, Phase, Progress};
 use crate::export::{self, Format};
@@ -51,6 +52,9 @@ pub struct ProgressView {
     pub elapsed_s: f64,
     /// Fraction of the current phase done, where the engine knows it.
     pub fraction: Option<f64>,
+    /// A simulated target's calls, states and waiting so far.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub simulator: Option<SimulatorStats>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -87,6 +91,7 @@ impl JobView {
                 eta: p.eta,
                 elapsed_s: p.elapsed_s,
                 fraction: p.fraction,
+                simulator: p.simulator,
             },
             None => ProgressView {
                 phase: None,
@@ -98,6 +103,7 @@ impl JobView {
                 eta: row.eta,
                 elapsed_s: 0.0,
                 fraction: None,
+                simulator: None,
             },
         };
         JobView {

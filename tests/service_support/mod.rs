@@ -61,6 +61,7 @@ impl TransferEngine for ScriptedEngine {
             eta,
             elapsed_s: iteration as f64 * self.step.as_secs_f64(),
             fraction: Some(iteration as f64 / max as f64),
+            simulator: None,
         };
         for iteration in start + 1..=max {
             if run.cancel.load(Ordering::Relaxed) {

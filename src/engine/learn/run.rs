@@ -5,6 +5,7 @@ use std::sync::atomic::AtomicBool;
 
 use serde::{Deserialize, Serialize};
 
+use crate::engine::model::simulator::SimulatorStats;
 use crate::engine::nn::mlp::MlpWeights;
 use crate::engine::verify::certificate::Certificate;
 use crate::engine::verify::source_check::SourceReport;
@@ -32,6 +33,9 @@ pub struct Progress {
     pub elapsed_s: f64,
     /// Fraction of the current phase done, where it is known.
     pub fraction: Option<f64>,
+    /// For a simulated target: calls, states and waiting so far.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub simulator: Option<SimulatorStats>,
 }
 
 /// Everything needed to continue training where it stopped: the f32

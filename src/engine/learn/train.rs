@@ -550,6 +550,7 @@ impl<'a> Trainer<'a> {
                     eta,
                     elapsed_s: elapsed(),
                     fraction: Some(iteration as f64 / t.max_iterations as f64),
+                    simulator: self.cert.target.stats(),
                 });
             }
             if iteration % t.check_every == 0 || iteration == t.max_iterations {
@@ -578,6 +579,7 @@ impl<'a> Trainer<'a> {
                     eta,
                     elapsed_s: elapsed(),
                     fraction: Some(iteration as f64 / t.max_iterations as f64),
+                    simulator: self.cert.target.stats(),
                 });
                 let mut seed = [0u8; 32];
                 rng.fill(&mut seed);
@@ -609,6 +611,7 @@ impl<'a> Trainer<'a> {
                 eta,
                 elapsed_s: elapsed(),
                 fraction,
+                simulator: self.cert.target.stats(),
             })
         };
         certifying(None);
