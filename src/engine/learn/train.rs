@@ -560,6 +560,7 @@ impl<'a> Trainer<'a> {
                     eta,
                     elapsed_s: elapsed(),
                     fraction: Some(iteration as f64 / t.max_iterations as f64),
+                    simulator: self.cert.target.stats(),
                 });
             }
             if iteration % t.check_every == 0 || iteration == t.max_iterations {
@@ -588,6 +589,7 @@ impl<'a> Trainer<'a> {
                     eta,
                     elapsed_s: elapsed(),
                     fraction: Some(iteration as f64 / t.max_iterations as f64),
+                    simulator: self.cert.target.stats(),
                 });
                 history::record(
                     &mut history,
@@ -628,6 +630,7 @@ impl<'a> Trainer<'a> {
                 eta,
                 elapsed_s: elapsed(),
                 fraction,
+                simulator: self.cert.target.stats(),
             })
         };
         certifying(None);
