@@ -90,7 +90,7 @@ fn drawn_pixels(png: &[u8], x: std::ops::Range<u32>, y: std::ops::Range<u32>) ->
 #[tokio::test]
 async fn the_job_page_shows_the_verdict_and_the_figures_in_chromium() {
     let dir = tempfile::tempdir().unwrap();
-    let server = start_with(&dir.path().join("db.sqlite"), free_port(), &[]);
+    let server = start_with(dir.path().join("db.sqlite"), free_port(), &[]);
     let job = finished_job(&server.base).await;
     let page = format!("{}/jobs/{}", server.base, job["id"].as_str().unwrap());
 
