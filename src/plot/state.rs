@@ -27,31 +27,12 @@ pub(crate) type Chart<'a, 'b> =
 pub fn draw(job: &Job, slice: &Slice, certificate: &Certificate) -> Result<String, PlotError> {
     render("state set", |root| {
         let (main, bar) = root.split_horizontally(crate::plot::SIZE.0 - BAR_WIDTH);
-        let [i, j] = slice.axes;
         let map_note = match &certificate.map {
             Some(_) => "map: max over the other coordinates".to_string(),
             None => "no map in this certificate".to_string(),
         };
-        let mut chart = ChartBuilder::on(&main)
-            .caption(
-                format!("State set{}; {map_note}", slice.describe()),
-                (FONT, 16),
-            )
-            .margin(12)
-            .x_label_area_size(44)
-            .y_label_area_size(60)
-            .build_cartesian_2d(
-                job.state.lo[i]..job.state.hi[i],
-                job.state.lo[j]..job.state.hi[j],
-            )
-            .map_err(text)?;
-        chart
-            .configure_mesh()
-            .x_desc(slice.label(0))
-            .y_desc(slice.label(1))
-            .label_style((FONT, 15))
-            .draw()
-            .map_err(text)?;
+        let caption = format!("State set{}; {map_note}", slice.describe());
+        let mut chart = plane_chart(&main, job, slice, caption)?;
         if let Some(map) = &certificate.map {
             draw_map(&mut chart, map)?;
         }
@@ -148,6 +129,35 @@ fn draw_sets(chart: &mut Chart, job: &Job, slice: &Slice) -> Result<(), String> 
 }
 
 /// The zero level set of `B` on the plane.
+/// Axes over the slice's two coordinates of `X`, labelled, with a mesh:
+/// the frame the state-set and trajectory figures share.
+pub(crate) fn plane_chart<'a, 'b>(
+    area: &'a DrawingArea<SVGBackend<'b>, Shift>,
+    job: &Job,
+    slice: &Slice,
+    caption: String,
+) -> Result<Chart<'a, 'b>, String> {
+    let [i, j] = slice.axes;
+    let mut chart = ChartBuilder::on(area)
+        .caption(caption, (FONT, 16))
+        .margin(12)
+        .x_label_area_size(44)
+        .y_label_area_size(60)
+        .build_cartesian_2d(
+            job.state.lo[i]..job.state.hi[i],
+            job.state.lo[j]..job.state.hi[j],
+        )
+        .map_err(text)?;
+    chart
+        .configure_mesh()
+        .x_desc(slice.label(0))
+        .y_desc(slice.label(1))
+        .label_style((FONT, 15))
+        .draw()
+        .map_err(text)?;
+    Ok(chart)
+}
+
 pub fn draw_level_set(chart: &mut Chart, job: &Job, slice: &Slice) -> Result<(), String> {
     let [i, j] = slice.axes;
     let segments = contour::zero_level(

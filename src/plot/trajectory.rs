@@ -143,30 +143,12 @@ pub fn loops(job: &Job) -> Vec<Loop> {
 
 pub fn draw(job: &Job, slice: &Slice, khat: &Mlp) -> Result<String, PlotError> {
     render("trajectories", |root| {
+        let caption = format!(
+            "Closed-loop trajectories from X0 ({STEPS} steps); B = 0{}",
+            slice.describe()
+        );
+        let mut chart = state::plane_chart(root, job, slice, caption)?;
         let [i, j] = slice.axes;
-        let mut chart = ChartBuilder::on(root)
-            .caption(
-                format!(
-                    "Closed-loop trajectories from X0 ({STEPS} steps); B = 0{}",
-                    slice.describe()
-                ),
-                (FONT, 16),
-            )
-            .margin(12)
-            .x_label_area_size(44)
-            .y_label_area_size(60)
-            .build_cartesian_2d(
-                job.state.lo[i]..job.state.hi[i],
-                job.state.lo[j]..job.state.hi[j],
-            )
-            .map_err(text)?;
-        chart
-            .configure_mesh()
-            .x_desc(slice.label(0))
-            .y_desc(slice.label(1))
-            .label_style((FONT, 15))
-            .draw()
-            .map_err(text)?;
         state::draw_level_set(&mut chart, job, slice)?;
         let starts = starts(job);
         for which in loops(job) {
