@@ -4,6 +4,7 @@
 
 use std::path::Path;
 
+use cbc_transfer::engine::model::job::SECTIONS;
 use cbc_transfer::engine::{Job, Limits};
 use proptest::prelude::*;
 use serde_json::Value;
@@ -13,45 +14,37 @@ fn example(name: &str) -> Value {
     serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
 }
 
-/// Keys the validator knows, so that objects often look like job sections.
-const KEYS: &[&str] = &[
-    "name",
-    "state_set",
-    "initial_set",
-    "unsafe_set",
-    "source",
-    "target",
-    "barrier",
-    "eps",
-    "source_check",
-    "network",
-    "training",
-    "certification",
-    "lower",
-    "upper",
-    "boxes",
-    "outside",
-    "dynamics",
-    "expressions",
-    "params",
-    "linear",
-    "A",
-    "B",
-    "input_set",
-    "controller",
-    "gain",
-    "quadratic",
-    "P",
-    "r",
-    "eta",
-    "hidden",
-    "batch_size",
-    "max_iterations",
-    "time_limit_s",
-    "method",
-    "mlp",
-    "layers",
-];
+/// Keys the validator knows, so that objects often look like job sections:
+/// the document's sections (from the validator itself) and the fields within.
+fn keys() -> Vec<&'static str> {
+    const FIELDS: &[&str] = &[
+        "lower",
+        "upper",
+        "boxes",
+        "outside",
+        "dynamics",
+        "expressions",
+        "params",
+        "linear",
+        "A",
+        "B",
+        "input_set",
+        "controller",
+        "gain",
+        "quadratic",
+        "P",
+        "r",
+        "eta",
+        "hidden",
+        "batch_size",
+        "max_iterations",
+        "time_limit_s",
+        "method",
+        "mlp",
+        "layers",
+    ];
+    SECTIONS.iter().chain(FIELDS).copied().collect()
+}
 
 fn json_value() -> impl Strategy<Value = Value> {
     let leaf = prop_oneof![
@@ -74,7 +67,7 @@ fn json_value() -> impl Strategy<Value = Value> {
     ];
     leaf.prop_recursive(4, 48, 6, |inner| {
         let key = prop_oneof![
-            prop::sample::select(KEYS).prop_map(str::to_string),
+            prop::sample::select(keys()).prop_map(str::to_string),
             "[a-z_]{1,6}",
         ];
         prop_oneof![

@@ -263,7 +263,8 @@ impl Collector {
     }
 }
 
-const SECTIONS: &[&str] = &[
+/// The top-level sections of a job document; any other key is a problem.
+pub const SECTIONS: &[&str] = &[
     "name",
     "state_set",
     "initial_set",
