@@ -879,6 +879,28 @@ components:
                 bisected max_depth·n times (n the state dimension), always along the
                 dimension that contributes most to its bound — the resolution of
                 max_depth rounds of splitting every dimension.
+        figures:
+          type: object
+          additionalProperties: false
+          description: >-
+            How the pictures show the state. The certification map (in the
+            certificate) and the figures are drawn over `axes`; for more than two
+            states each map pixel is the maximum over the other coordinates, and the
+            level set and trajectories are a slice through the centre of the first
+            box of X0. Absent from the normalised document (and its hash) when empty.
+          properties:
+            axes:
+              type: array
+              items: { type: string, pattern: '^x[1-9][0-9]*$' }
+              minItems: 2
+              maxItems: 2
+              default: [x1, x2]
+              description: Two distinct state variables; needs at least two states.
+            labels:
+              type: array
+              items: { type: string, minLength: 1, maxLength: 24 }
+              description: One name per state coordinate for the axes (default x1 … xn).
+          example: { axes: [x1, x3], labels: [px, py, vx, vy] }
     Box:
       type: object
       additionalProperties: false

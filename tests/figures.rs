@@ -185,3 +185,44 @@ fn a_not_certified_map_shows_where_it_fails() {
     // Failed pixels are filled red (plotters writes the colour as rgb).
     assert!(state.contains("fill=\"#DC0000\""), "no red failed pixel");
 }
+
+#[test]
+fn a_four_state_job_is_drawn_over_the_plane_it_chooses() {
+    let dir = tempfile::tempdir().unwrap();
+    let job = dir.path().join("drone.json");
+    let mut doc: Value = serde_json::from_str(include_str!("../examples/drone.json")).unwrap();
+    // Few iterations: the verdict does not matter here, the plane does.
+    doc["training"] = json!({"max_iterations": 100, "check_every": 100});
+    doc["figures"] = json!({"axes": ["x3", "x1"], "labels": ["p1", "p2", "v1", "v2"]});
+    std::fs::write(&job, doc.to_string()).unwrap();
+    let out = dir.path().to_str().unwrap();
+    let run = cbc(&["run", job.to_str().unwrap(), "--out", out]);
+    assert!(
+        matches!(run.status.code(), Some(0 | 3)),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let certificate: Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("certificate.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(certificate["map"]["axes"], json!([2, 0]));
+    for figure in ["state-set.svg", "trajectories.svg"] {
+        let svg = read_svg(&dir.path().join(figure));
+        assert_has_texts(&svg, &["v1", "p1"]);
+        let texts = texts(&svg);
+        assert!(
+            texts
+                .iter()
+                .any(|t| t.contains("p2 = ") && t.contains("v2 = ")),
+            "{figure}: the caption names where the other coordinates are fixed: {texts:?}"
+        );
+    }
+
+    doc["figures"] = json!({"axes": ["x2", "x5"]});
+    std::fs::write(&job, doc.to_string()).unwrap();
+    let check = cbc(&["check", job.to_str().unwrap()]);
+    assert_eq!(check.status.code(), Some(2));
+    let stderr = String::from_utf8_lossy(&check.stderr);
+    assert!(stderr.contains("/figures/axes/1"), "{stderr}");
+}

@@ -58,13 +58,15 @@ pub fn figures(job: &Job, khat: &Mlp, certificate: &Certificate) -> Result<Vec<F
 pub struct Slice {
     pub axes: [usize; 2],
     pub base: Vec<f64>,
+    labels: Vec<String>,
 }
 
 impl Slice {
     pub fn new(job: &Job) -> Slice {
         Slice {
-            axes: [0, usize::from(job.n > 1)],
+            axes: job.plane.axes(),
             base: job.initial[0].center(),
+            labels: (0..job.n).map(|j| job.plane.label(j).to_string()).collect(),
         }
     }
 
@@ -83,15 +85,16 @@ impl Slice {
             .all(|j| lo[j] <= self.base[j] && self.base[j] <= hi[j])
     }
 
-    pub fn label(&self, k: usize) -> String {
-        format!("x{}", self.axes[k] + 1)
+    /// The name of the plane's `k`-th axis.
+    pub fn label(&self, k: usize) -> &str {
+        &self.labels[self.axes[k]]
     }
 
     /// Where the other coordinates are fixed, for captions.
     pub fn describe(&self) -> String {
         let fixed: Vec<String> = (0..self.base.len())
             .filter(|j| !self.axes.contains(j))
-            .map(|j| format!("x{} = {:.3}", j + 1, self.base[j]))
+            .map(|j| format!("{} = {:.3}", self.labels[j], self.base[j]))
             .collect();
         if fixed.is_empty() {
             String::new()

@@ -6,6 +6,7 @@ use serde_json::Value;
 use sha2::{Digest, Sha256};
 
 use crate::engine::model::compiled::{self, Model};
+use crate::engine::model::plane::Plane;
 use crate::engine::model::problem::Problem;
 use crate::engine::model::spec::*;
 use crate::engine::num::sets::{BoxN, UnsafeSet};
@@ -213,6 +214,7 @@ pub struct Job {
     pub source_input: BoxN,
     pub target_input: BoxN,
     pub model: Model,
+    pub plane: Plane,
     sha256: String,
 }
 
@@ -277,6 +279,7 @@ pub const SECTIONS: &[&str] = &[
     "network",
     "training",
     "certification",
+    "figures",
 ];
 
 impl Job {
@@ -309,6 +312,7 @@ impl Job {
         let network: Option<NetworkSpec> = c.section(doc, "network", false);
         let training: Option<TrainingSpec> = c.section(doc, "training", false);
         let certification: Option<CertificationSpec> = c.section(doc, "certification", false);
+        let figures: Option<FiguresSpec> = c.section(doc, "figures", false);
 
         let (
             Some(name),
@@ -345,6 +349,7 @@ impl Job {
             network: network.unwrap_or_default(),
             training: training.unwrap_or_default(),
             certification: certification.unwrap_or_default(),
+            figures: figures.unwrap_or_default(),
         };
         let job = check_spec(spec, limits, &mut c);
         match job {
@@ -928,11 +933,13 @@ fn check_spec(spec: JobSpec, limits: &Limits, c: &mut Collector) -> Option<Job> 
     if spec.certification.max_depth > 12 {
         c.push("/certification/max_depth", "must be at most 12");
     }
+    let plane = Plane::parse(&spec.figures, n).map_err(|p| c.problems.extend(p));
 
     let state = state_checked?;
     let unsafe_set = unsafe_set?;
     let source_input = source_input?;
     let target_input = target_input?;
+    let plane = plane.ok()?;
     if !c.problems.is_empty() {
         return None;
     }
@@ -962,6 +969,7 @@ fn check_spec(spec: JobSpec, limits: &Limits, c: &mut Collector) -> Option<Job> 
         source_input,
         target_input,
         model,
+        plane,
         sha256,
     })
 }

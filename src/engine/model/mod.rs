@@ -1,11 +1,12 @@
 //! The job document and what it compiles to: serde types (`spec`), validation
 //! into a typed [`job::Job`] with every [`problem::Problem`] located by its
 //! JSON pointer, and the compiled dynamics, controller, barrier and
-//! condition (`system`, `compiled`), and the interface of a target known
+//! condition (`system`, `compiled`), the plane the pictures show (`plane`), and the interface of a target known
 //! only through a simulator (`simulator`). Imports `num`, `expr` and `nn`.
 
 pub mod compiled;
 pub mod job;
+pub mod plane;
 pub mod problem;
 pub mod simulator;
 pub mod spec;

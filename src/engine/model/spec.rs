@@ -305,6 +305,27 @@ impl Default for CertificationSpec {
     }
 }
 
+/// How the pictures show the state: which two coordinates the certification
+/// map and the figures are drawn over, and what the coordinates are called.
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct FiguresSpec {
+    /// Two distinct state variables by name (`x1` … `xn`); `x1, x2` when absent.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub axes: Option<Vec<String>>,
+    /// One name per state coordinate for axis labels; `x1` … `xn` when absent.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub labels: Option<Vec<String>>,
+}
+
+impl FiguresSpec {
+    /// Absent from the normalised document when nothing is chosen, so the
+    /// jobs written before the section existed keep their hash.
+    pub fn is_default(&self) -> bool {
+        *self == FiguresSpec::default()
+    }
+}
+
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct JobSpec {
@@ -324,4 +345,6 @@ pub struct JobSpec {
     pub training: TrainingSpec,
     #[serde(default)]
     pub certification: CertificationSpec,
+    #[serde(default, skip_serializing_if = "FiguresSpec::is_default")]
+    pub figures: FiguresSpec,
 }

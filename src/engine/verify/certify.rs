@@ -455,7 +455,7 @@ impl<'a> Certifier<'a> {
         };
         Certifier {
             point: PointErrors::new(job, consts),
-            map_frame: MapFrame::new(&job.state),
+            map_frame: MapFrame::new(&job.state, job.plane.axes()),
             directional,
             sample_lo,
             sample_hi,

@@ -3,7 +3,8 @@
 //! set is close to η and where a network fails.
 //!
 //! Its size is fixed whatever the number of cells: a raster of
-//! [`MAP_PIXELS`]² pixels over two coordinates of the state set (for more
+//! [`MAP_PIXELS`]² pixels over two coordinates of the state set (the job's
+//! `figures.axes`, `x1, x2` by default) (for more
 //! than two dimensions the projection: each pixel holds the largest value
 //! over all leaves whose projection meets it, the maximum over the other
 //! coordinates) and at most [`MAP_FAILED_BOXES`] failed leaves.
@@ -60,14 +61,15 @@ pub struct MapFrame {
 }
 
 impl MapFrame {
-    /// Over `x1, x2` of the state set (over `x1` alone for a 1-D state).
-    pub fn new(state: &BoxN) -> MapFrame {
-        let second = usize::from(state.dim() > 1);
+    /// Over the two coordinates `axes` of the state set (`[0, 0]` for a 1-D
+    /// state: one row of pixels along `x1`).
+    pub fn new(state: &BoxN, axes: [usize; 2]) -> MapFrame {
+        let [first, second] = axes;
         MapFrame {
-            axes: [0, second],
-            lower: [state.lo[0], state.lo[second]],
-            upper: [state.hi[0], state.hi[second]],
-            pixels: [MAP_PIXELS, if second == 0 { 1 } else { MAP_PIXELS }],
+            axes,
+            lower: [state.lo[first], state.lo[second]],
+            upper: [state.hi[first], state.hi[second]],
+            pixels: [MAP_PIXELS, if first == second { 1 } else { MAP_PIXELS }],
         }
     }
 
@@ -207,7 +209,10 @@ mod tests {
     use super::*;
 
     fn unit_square() -> MapFrame {
-        MapFrame::new(&BoxN::new(vec![0.0, 0.0, -1.0], vec![1.0, 2.0, 1.0]))
+        MapFrame::new(
+            &BoxN::new(vec![0.0, 0.0, -1.0], vec![1.0, 2.0, 1.0]),
+            [0, 1],
+        )
     }
 
     #[test]
