@@ -141,51 +141,255 @@ pub async fn run_worker(
     tracing::debug!(worker = index, "worker stopped");
 }
 
-async fn run_claimed(ctx: &WorkerContext, claim: ClaimedJob, mut shutdown: watch::Receiver<bool>) {
-    let id = claim.id.clone();
-    let attempt = claim.attempt;
-    let job = match serde_json::from_str(&claim.spec)
-        .map_err(|e| e.to_string())
-        .and_then(|doc| {
-            Job::from_json(&doc, &ctx.limits).map_err(|p| engine::model::problem::summarize(&p))
-        }) {
+async fn run_claimed(ctx: &WorkerContext, claim: ClaimedJob, shutdown: watch::Receiver<bool>) {
+    let job = match parse_claimed(ctx, &claim) {
         Ok(job) => job,
         Err(message) => {
             // The document was valid at submission; limits may have changed since.
             let error = format!("the stored job document no longer validates: {message}");
-            finish(ctx, &id, attempt, JobStatus::Failed, Some(&error)).await;
+            finish(
+                ctx,
+                &claim.id,
+                claim.attempt,
+                JobStatus::Failed,
+                Some(&error),
+            )
+            .await;
             return;
         }
     };
-    let resume: Option<Checkpoint> = claim.checkpoint.as_deref().and_then(|text| {
-        serde_json::from_str(text)
-            .inspect_err(|e| tracing::warn!(error = %e, "unreadable checkpoint; starting over"))
-            .ok()
-    });
-    let mut last_iteration = resume.as_ref().map(|c| c.iteration).unwrap_or(0);
+    let resume = read_checkpoint(&claim);
     tracing::info!(
         resume_from = resume.as_ref().map(|c| c.iteration),
         "job started"
     );
+    let (mut run, events) = Run::start(ctx, &claim, job, resume);
+    let result = run.supervise(events, shutdown).await;
+    run.conclude(result).await;
+}
 
-    let cancel = Arc::new(AtomicBool::new(claim.cancel_requested));
-    let (progress_tx, progress_rx) = watch::channel::<Option<Progress>>(None);
-    let (event_tx, mut events) = mpsc::unbounded_channel::<EngineEvent>();
-    ctx.runs.lock().insert(
-        id.clone(),
-        RunHandle {
+fn parse_claimed(ctx: &WorkerContext, claim: &ClaimedJob) -> Result<Job, String> {
+    let doc = serde_json::from_str(&claim.spec).map_err(|e| e.to_string())?;
+    Job::from_json(&doc, &ctx.limits).map_err(|p| engine::model::problem::summarize(&p))
+}
+
+fn read_checkpoint(claim: &ClaimedJob) -> Option<Checkpoint> {
+    let text = claim.checkpoint.as_deref()?;
+    serde_json::from_str(text)
+        .inspect_err(|e| tracing::warn!(error = %e, "unreadable checkpoint; starting over"))
+        .ok()
+}
+
+/// One claimed job while the engine runs it on the pool: what the async side
+/// keeps to follow it, keep its lease and write its progress.
+struct Run<'c> {
+    ctx: &'c WorkerContext,
+    id: String,
+    attempt: i64,
+    job: Arc<Job>,
+    cancel: Arc<AtomicBool>,
+    progress: watch::Receiver<Option<Progress>>,
+    /// The progress last written, so an unchanged report is not written again.
+    flushed: Option<Progress>,
+    /// The iteration the metrics have counted up to.
+    counted_iteration: u64,
+    stop: Option<StopReason>,
+}
+
+impl<'c> Run<'c> {
+    /// Register the run and hand the job to the engine pool.
+    fn start(
+        ctx: &'c WorkerContext,
+        claim: &ClaimedJob,
+        job: Job,
+        resume: Option<Checkpoint>,
+    ) -> (Run<'c>, mpsc::UnboundedReceiver<EngineEvent>) {
+        let cancel = Arc::new(AtomicBool::new(claim.cancel_requested));
+        let (progress_tx, progress) = watch::channel::<Option<Progress>>(None);
+        let (event_tx, events) = mpsc::unbounded_channel::<EngineEvent>();
+        let handle = RunHandle {
             cancel: cancel.clone(),
-            progress: progress_rx.clone(),
-        },
-    );
+            progress: progress.clone(),
+        };
+        ctx.runs.lock().insert(claim.id.clone(), handle);
+        let counted_iteration = resume.as_ref().map(|c| c.iteration).unwrap_or(0);
+        let job = Arc::new(job);
+        let thread = EngineThread {
+            job: job.clone(),
+            engine: ctx.engine.clone(),
+            cancel: cancel.clone(),
+            resume,
+            span: tracing::Span::current(),
+        };
+        ctx.pool.spawn(move || thread.run(progress_tx, event_tx));
+        let run = Run {
+            ctx,
+            id: claim.id.clone(),
+            attempt: claim.attempt,
+            job,
+            cancel,
+            progress,
+            flushed: None,
+            counted_iteration,
+            stop: None,
+        };
+        (run, events)
+    }
 
-    let job = Arc::new(job);
-    let engine_job = job.clone();
-    let engine = ctx.engine.clone();
-    let engine_cancel = cancel.clone();
-    let engine_span = tracing::Span::current();
-    ctx.pool.spawn(move || {
-        let _entered = engine_span.enter();
+    /// Follow the engine until its result: save checkpoints and progress,
+    /// keep the lease, turn a cancel, a lost lease or a shutdown into a stop.
+    async fn supervise(
+        &mut self,
+        mut events: mpsc::UnboundedReceiver<EngineEvent>,
+        mut shutdown: watch::Receiver<bool>,
+    ) -> Result<Outcome, EngineError> {
+        let mut heartbeat = tokio::time::interval(self.ctx.lease / 4);
+        let mut flush = tokio::time::interval(PROGRESS_FLUSH);
+        let result = loop {
+            tokio::select! {
+                event = events.recv() => match event {
+                    Some(EngineEvent::Checkpoint(checkpoint)) => self.save(Some(&checkpoint)).await,
+                    Some(EngineEvent::Done(result)) => break result,
+                    None => break Err(EngineError::Internal("the engine thread ended without a result".into())),
+                },
+                _ = heartbeat.tick() => self.heartbeat().await,
+                _ = flush.tick() => {
+                    let progress = self.progress.borrow().clone();
+                    if progress.is_some() && progress != self.flushed {
+                        self.save(None).await;
+                    }
+                }
+                _ = shutdown.changed(), if self.stop.is_none() => {
+                    tracing::info!("shutting down: stopping the run at its next cancellation point");
+                    self.request_stop(StopReason::Shutdown);
+                }
+            }
+        };
+        // Checkpoints sent just before the result are still in the channel.
+        while let Ok(EngineEvent::Checkpoint(checkpoint)) = events.try_recv() {
+            self.save(Some(&checkpoint)).await;
+        }
+        result
+    }
+
+    fn request_stop(&mut self, reason: StopReason) {
+        self.cancel.store(true, Ordering::Relaxed);
+        if reason == StopReason::Cancel {
+            self.stop.get_or_insert(reason);
+        } else {
+            self.stop = Some(reason);
+        }
+    }
+
+    async fn heartbeat(&mut self) {
+        match self
+            .ctx
+            .db
+            .heartbeat(&self.id, self.attempt, self.ctx.lease)
+            .await
+        {
+            Ok(Some(true)) => self.request_stop(StopReason::Cancel),
+            Ok(Some(false)) => {}
+            Ok(None) => {
+                tracing::warn!("lost the lease on this job; stopping this run");
+                self.request_stop(StopReason::LostLease);
+            }
+            Err(error) => tracing::warn!(%error, "heartbeat failed"),
+        }
+    }
+
+    /// Whether a checkpoint may still be resumed from. The engine checkpoints
+    /// whenever it stops early, since it cannot tell a shutdown (which
+    /// resumes) from a cancel (which never does); writing a large network's
+    /// checkpoint as JSON took longer than the cancel itself.
+    fn resumable(&self) -> bool {
+        !self.cancel.load(Ordering::Relaxed) || self.stop == Some(StopReason::Shutdown)
+    }
+
+    fn count_iterations(&mut self, progress: &Progress) {
+        if progress.iteration > self.counted_iteration {
+            let new = progress.iteration - self.counted_iteration;
+            self.ctx.metrics.training_iterations(new);
+            self.counted_iteration = progress.iteration;
+        }
+    }
+
+    /// Write the latest progress, and the checkpoint when it may be resumed.
+    async fn save(&mut self, checkpoint: Option<&Checkpoint>) {
+        let Some(progress) = self.progress.borrow().clone() else {
+            return;
+        };
+        self.count_iterations(&progress);
+        let progress_text = serde_json::to_string(&progress).expect("progress serialises");
+        let checkpoint_text = checkpoint
+            .filter(|_| self.resumable())
+            .map(|c| serde_json::to_string(c).expect("checkpoints serialise"));
+        let saved = self.ctx.db.save_progress(
+            &self.id,
+            self.attempt,
+            &progress_text,
+            checkpoint_text.as_deref(),
+        );
+        match saved.await {
+            Ok(()) => self.flushed = Some(progress),
+            Err(error) => tracing::warn!(%error, "saving progress failed"),
+        }
+    }
+
+    /// Record how the run ended: its controller, a cancel, a hand-back to
+    /// the queue at shutdown, or a failure.
+    async fn conclude(mut self, result: Result<Outcome, EngineError>) {
+        let (ctx, id, attempt) = (self.ctx, self.id.clone(), self.attempt);
+        ctx.runs.lock().remove(&id);
+        let final_progress = self.progress.borrow().clone();
+        if let Some(p) = &final_progress {
+            self.count_iterations(p);
+        }
+        match result {
+            Ok(Outcome::Finished {
+                controller,
+                certificate,
+            }) => {
+                let finished = FinishedRun {
+                    weights: controller,
+                    certificate: *certificate,
+                    final_progress,
+                };
+                store_controller(ctx, &id, attempt, &self.job, finished).await;
+            }
+            Ok(Outcome::Cancelled) => match self.stop {
+                Some(StopReason::Shutdown) => hand_back(ctx, &id, attempt).await,
+                Some(StopReason::LostLease) => {}
+                _ => finish(ctx, &id, attempt, JobStatus::Cancelled, None).await,
+            },
+            Err(error) => {
+                tracing::warn!(%error, "job failed");
+                let message = error.to_string();
+                finish(ctx, &id, attempt, JobStatus::Failed, Some(&message)).await;
+            }
+        }
+    }
+}
+
+/// What the engine's pool thread owns for one run.
+struct EngineThread {
+    job: Arc<Job>,
+    engine: Arc<dyn TransferEngine>,
+    cancel: Arc<AtomicBool>,
+    resume: Option<Checkpoint>,
+    /// The job's span, so the engine's log lines carry the job id.
+    span: tracing::Span,
+}
+
+impl EngineThread {
+    /// Run the transfer, reporting progress, checkpoints and the result; a
+    /// panic becomes an internal error of this job instead of a lost thread.
+    fn run(
+        self,
+        progress_tx: watch::Sender<Option<Progress>>,
+        event_tx: mpsc::UnboundedSender<EngineEvent>,
+    ) {
+        let _entered = self.span.enter();
         let checkpoint_tx = event_tx.clone();
         let on_progress = move |p: &Progress| {
             progress_tx.send_replace(Some(p.clone()));
@@ -194,7 +398,7 @@ async fn run_claimed(ctx: &WorkerContext, claim: ClaimedJob, mut shutdown: watch
             let _ = checkpoint_tx.send(EngineEvent::Checkpoint(Box::new(c.clone())));
         };
         // A simulated target's client lives on this thread for the run.
-        let simulator = match connect_simulator(&engine_job) {
+        let simulator = match connect_simulator(&self.job) {
             Ok(s) => s,
             Err(e) => {
                 let _ = event_tx.send(EngineEvent::Done(Err(e)));
@@ -202,170 +406,35 @@ async fn run_claimed(ctx: &WorkerContext, claim: ClaimedJob, mut shutdown: watch
             }
         };
         let run = RunControl {
-            cancel: &engine_cancel,
+            cancel: &self.cancel,
             on_progress: &on_progress,
             on_checkpoint: &on_checkpoint,
-            resume,
+            resume: self.resume,
             simulator: simulator.as_ref().map(|s| s as &dyn Simulator),
         };
-        let result =
-            std::panic::catch_unwind(AssertUnwindSafe(|| engine.transfer(&engine_job, &run)))
-                .unwrap_or_else(|panic| {
-                    let message = panic
-                        .downcast_ref::<&str>()
-                        .map(|s| s.to_string())
-                        .or_else(|| panic.downcast_ref::<String>().cloned())
-                        .unwrap_or_else(|| "unknown panic".into());
-                    Err(EngineError::Internal(format!(
-                        "the engine panicked: {message}"
-                    )))
-                });
+        let transfer = AssertUnwindSafe(|| self.engine.transfer(&self.job, &run));
+        let result = std::panic::catch_unwind(transfer).unwrap_or_else(|panic| {
+            let message = panic
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| panic.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "unknown panic".into());
+            Err(EngineError::Internal(format!(
+                "the engine panicked: {message}"
+            )))
+        });
         let _ = event_tx.send(EngineEvent::Done(result));
-    });
-
-    let mut heartbeat = tokio::time::interval(ctx.lease / 4);
-    let mut flush = tokio::time::interval(PROGRESS_FLUSH);
-    let mut flushed: Option<Progress> = None;
-    let mut stop: Option<StopReason> = None;
-    let result = loop {
-        tokio::select! {
-            event = events.recv() => match event {
-                Some(EngineEvent::Checkpoint(checkpoint)) => {
-                    let progress = progress_rx.borrow().clone();
-                    let checkpoint = resumable(&cancel, stop).then_some(&*checkpoint);
-                    save(ctx, &id, attempt, progress.as_ref(), checkpoint, &mut flushed, &mut last_iteration).await;
-                }
-                Some(EngineEvent::Done(result)) => break result,
-                None => break Err(EngineError::Internal("the engine thread ended without a result".into())),
-            },
-            _ = heartbeat.tick() => match ctx.db.heartbeat(&id, attempt, ctx.lease).await {
-                Ok(Some(true)) => {
-                    cancel.store(true, Ordering::Relaxed);
-                    stop.get_or_insert(StopReason::Cancel);
-                }
-                Ok(Some(false)) => {}
-                Ok(None) => {
-                    tracing::warn!("lost the lease on this job; stopping this run");
-                    cancel.store(true, Ordering::Relaxed);
-                    stop = Some(StopReason::LostLease);
-                }
-                Err(error) => tracing::warn!(%error, "heartbeat failed"),
-            },
-            _ = flush.tick() => {
-                let progress = progress_rx.borrow().clone();
-                if progress.is_some() && progress != flushed {
-                    save(ctx, &id, attempt, progress.as_ref(), None, &mut flushed, &mut last_iteration).await;
-                }
-            }
-            _ = shutdown.changed(), if stop.is_none() => {
-                tracing::info!("shutting down: stopping the run at its next cancellation point");
-                cancel.store(true, Ordering::Relaxed);
-                stop = Some(StopReason::Shutdown);
-            }
-        }
-    };
-    // Checkpoints sent just before the result are still in the channel.
-    while let Ok(EngineEvent::Checkpoint(checkpoint)) = events.try_recv() {
-        let progress = progress_rx.borrow().clone();
-        save(
-            ctx,
-            &id,
-            attempt,
-            progress.as_ref(),
-            resumable(&cancel, stop).then_some(&*checkpoint),
-            &mut flushed,
-            &mut last_iteration,
-        )
-        .await;
     }
-    ctx.runs.lock().remove(&id);
-    let final_progress = progress_rx.borrow().clone();
-    if let Some(p) = &final_progress {
-        count_iterations(ctx, p, &mut last_iteration);
-    }
+}
 
-    match result {
-        Ok(Outcome::Finished {
-            controller,
-            certificate,
-        }) => {
-            store_controller(
-                ctx,
-                &id,
-                attempt,
-                &job,
-                controller,
-                *certificate,
-                final_progress,
-            )
-            .await;
-        }
-        Ok(Outcome::Cancelled) => match stop {
-            Some(StopReason::Shutdown) => {
-                if let Err(error) = ctx.db.hand_back(&id, attempt).await {
-                    tracing::error!(%error, "could not hand the job back; it will be recovered at start");
-                } else {
-                    tracing::info!(
-                        "job handed back to the queue; it resumes from its last checkpoint"
-                    );
-                }
-            }
-            Some(StopReason::LostLease) => {}
-            _ => finish(ctx, &id, attempt, JobStatus::Cancelled, None).await,
-        },
+async fn hand_back(ctx: &WorkerContext, id: &str, attempt: i64) {
+    match ctx.db.hand_back(id, attempt).await {
         Err(error) => {
-            tracing::warn!(%error, "job failed");
-            finish(
-                ctx,
-                &id,
-                attempt,
-                JobStatus::Failed,
-                Some(&error.to_string()),
-            )
-            .await;
+            tracing::error!(%error, "could not hand the job back; it will be recovered at start")
         }
-    }
-}
-
-/// Whether a checkpoint may still be resumed from. The engine checkpoints
-/// whenever it stops early, since it cannot tell a shutdown (which resumes)
-/// from a cancel (which never does); writing a large network's checkpoint
-/// as JSON took longer than the cancel itself.
-fn resumable(cancel: &AtomicBool, stop: Option<StopReason>) -> bool {
-    !cancel.load(Ordering::Relaxed) || stop == Some(StopReason::Shutdown)
-}
-
-fn count_iterations(ctx: &WorkerContext, progress: &Progress, last_iteration: &mut u64) {
-    if progress.iteration > *last_iteration {
-        ctx.metrics
-            .training_iterations(progress.iteration - *last_iteration);
-        *last_iteration = progress.iteration;
-    }
-}
-
-async fn save(
-    ctx: &WorkerContext,
-    id: &str,
-    attempt: i64,
-    progress: Option<&Progress>,
-    checkpoint: Option<&Checkpoint>,
-    flushed: &mut Option<Progress>,
-    last_iteration: &mut u64,
-) {
-    let Some(progress) = progress else {
-        return;
-    };
-    count_iterations(ctx, progress, last_iteration);
-    let progress_text = serde_json::to_string(progress).expect("progress serialises");
-    let checkpoint_text =
-        checkpoint.map(|c| serde_json::to_string(c).expect("checkpoints serialise"));
-    match ctx
-        .db
-        .save_progress(id, attempt, &progress_text, checkpoint_text.as_deref())
-        .await
-    {
-        Ok(()) => *flushed = Some(progress.clone()),
-        Err(error) => tracing::warn!(%error, "saving progress failed"),
+        Ok(_) => {
+            tracing::info!("job handed back to the queue; it resumes from its last checkpoint")
+        }
     }
 }
 
@@ -385,15 +454,25 @@ async fn finish(
     }
 }
 
+/// What a run that reached a verdict hands to the store.
+struct FinishedRun {
+    weights: engine::MlpWeights,
+    certificate: engine::Certificate,
+    final_progress: Option<Progress>,
+}
+
 async fn store_controller(
     ctx: &WorkerContext,
     id: &str,
     attempt: i64,
     job: &Job,
-    weights: engine::MlpWeights,
-    certificate: engine::Certificate,
-    final_progress: Option<Progress>,
+    finished: FinishedRun,
 ) {
+    let FinishedRun {
+        weights,
+        certificate,
+        final_progress,
+    } = finished;
     let verdict = certificate.verdict;
     let controller_id = uuid::Uuid::new_v4().to_string();
     let loaded = match LoadedController::from_weights(
