@@ -150,6 +150,16 @@ impl Application {
         self.local_addr
     }
 
+    /// The routes with their layers, as `run_until_stopped` serves them (no
+    /// workers run): for driving requests through `oneshot` in tests.
+    pub fn router(&self) -> axum::Router {
+        routes::router(
+            self.state.clone(),
+            self.settings.max_body_bytes,
+            self.settings.request_timeout,
+        )
+    }
+
     /// Serve until `shutdown` completes; then stop accepting, hand running
     /// jobs back to the queue (they checkpoint and resume at next start) and
     /// return, within the configured shutdown timeout.
@@ -157,6 +167,7 @@ impl Application {
         self,
         shutdown: impl Future<Output = ()> + Send + 'static,
     ) -> anyhow::Result<()> {
+        let app = self.router();
         let Application {
             listener,
             local_addr,
@@ -194,11 +205,6 @@ impl Application {
             shutdown_tx.subscribe(),
         ));
 
-        let app = routes::router(
-            state.clone(),
-            settings.max_body_bytes,
-            settings.request_timeout,
-        );
         let mut stop_serving = shutdown_tx.subscribe();
         let server =
             axum::serve(ProblemListener(listener), app).with_graceful_shutdown(async move {

@@ -1,16 +1,14 @@
 //! The HTTP API against a real listener and a real SQLite file, with the
 //! scripted engine (these tests do not depend on the real pipeline).
 
-mod service_support;
-
 use std::collections::BTreeSet;
 use std::time::Duration;
 
+use crate::support::*;
 use cbc_transfer::service::routes::ROUTES;
 use cbc_transfer::service::{Secret, Settings};
 use futures::StreamExt;
 use serde_json::{Value, json};
-use service_support::*;
 
 async fn certified_controller(app: &TestApp, name: &str) -> (String, String) {
     let id = app.submit(&job_document(name, 20, 10)).await;

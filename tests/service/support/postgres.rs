@@ -51,7 +51,7 @@ impl Cluster {
                  found (install the postgresql package or set CBC_TRANSFER_PG_BIN)"
             );
             eprintln!(
-                "SKIPPED: no PostgreSQL server binaries (see tests/service_support/postgres.rs)"
+                "SKIPPED: no PostgreSQL server binaries (see tests/service/support/postgres.rs)"
             );
             return None;
         };

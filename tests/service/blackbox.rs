@@ -8,16 +8,14 @@
 //! Cost: one transfer (~30 s on two shared cores) and one verify (~20 s);
 //! the rest is seconds.
 
-mod service_support;
-
 use std::io::{BufRead, BufReader};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
 
+use crate::support::{assert_problem, example, is_terminal, spawn_app_in};
 use cbc_transfer::engine::nn::mlp::{Mlp, MlpWeights};
 use rand::{Rng, SeedableRng};
 use serde_json::{Value, json};
-use service_support::{assert_problem, example, is_terminal, spawn_app_in};
 
 const BIN: &str = env!("CARGO_BIN_EXE_cbc-transfer");
 

@@ -1,13 +1,11 @@
 //! The whole flow with the real engine: the DC motor case study is
 //! submitted, trained, certified, queried and deployed.
 
-mod service_support;
-
 use std::sync::Arc;
 
+use crate::support::*;
 use cbc_transfer::service::CbcEngine;
 use serde_json::{Value, json};
-use service_support::*;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn dc_motor_is_certified_queried_and_deployed() {

@@ -5,15 +5,13 @@
 //! installs Debian's). Costs about 40 s: the dc-motor job and three
 //! Chromium starts.
 
-mod service_support;
-
 use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
+use crate::support::binary::{free_port, start_with};
+use crate::support::example;
 use serde_json::{Value, json};
-use service_support::binary::{free_port, start_with};
-use service_support::example;
 
 /// The window: two figures side by side, the third below.
 const WINDOW: (u32, u32) = (1700, 1600);

@@ -4,14 +4,14 @@
 //! is loaded by ONNX Runtime (in a venv this test creates) and compared
 //! within a stated tolerance.
 
-mod service_support;
-
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::sync::OnceLock;
 use std::time::Duration;
 
+use crate::support::binary::{BIN, Server, free_port, start_with};
+use crate::support::{example, is_terminal, wait_for_job};
 use cbc_transfer::engine::model::spec::BoxSpec;
 use cbc_transfer::engine::nn::mlp::LayerWeights;
 use cbc_transfer::engine::{Mlp, MlpWeights};
@@ -19,8 +19,6 @@ use cbc_transfer::export::{self, Format};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde_json::{Value, json};
-use service_support::binary::{BIN, Server, free_port, start_with};
-use service_support::{example, is_terminal, wait_for_job};
 
 /// The packages the ONNX comparison installs, pinned so that CI runs the
 /// runtime it ran before.

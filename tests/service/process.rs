@@ -1,15 +1,13 @@
 //! The real binary: bind refusal, health check, SIGTERM, backup while
 //! running, and recovery after SIGKILL.
 
-mod service_support;
-
 use std::path::Path;
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
+use crate::support::binary::{BIN, Server, free_port, start_with};
+use crate::support::{example, is_terminal, wait_for_job};
 use serde_json::{Value, json};
-use service_support::binary::{BIN, Server, free_port, start_with};
-use service_support::{example, is_terminal, wait_for_job};
 
 fn start(db: &Path, port: u16) -> Server {
     start_with(db, port, &[])

@@ -1,19 +1,17 @@
 //! Many processes on one Postgres database: the real binary, a real
 //! PostgreSQL cluster started by the test itself (see
-//! `service_support::postgres`). Costs about a minute on two cores: each
+//! `crate::support::postgres`). Costs about a minute on two cores: each
 //! test starts its own cluster (about 2 s) and the queue test trains six
 //! small jobs with the real engine.
-
-mod service_support;
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::time::{Duration, Instant};
 
+use crate::support::binary::{Server, free_port, start_with};
+use crate::support::postgres::Cluster;
+use crate::support::{example, is_terminal, wait_for_job};
 use cbc_transfer::service::db::{Database, DatabaseLocation};
 use serde_json::{Value, json};
-use service_support::binary::{Server, free_port, start_with};
-use service_support::postgres::Cluster;
-use service_support::{example, is_terminal, wait_for_job};
 use sqlx::Row;
 
 /// Every table and its columns, as `(table, column)` pairs.

@@ -1,7 +1,6 @@
 //! Shared helpers of the service integration tests: an application on a real
 //! TCP port with a real SQLite file, a scripted engine, and validation of
 //! responses against `openapi.yaml`.
-#![allow(dead_code)] // each test crate uses a different subset
 
 pub mod binary;
 pub mod postgres;

@@ -4,10 +4,8 @@
 use std::path::Path;
 use std::process::{Command, Output};
 
+use crate::support::binary::{BIN, Server, free_port, start_with};
 use serde_json::{Value, json};
-use service_support::binary::{BIN, Server, free_port, start_with};
-
-mod service_support;
 
 const TOKEN: &str = "client-test-token";
 
