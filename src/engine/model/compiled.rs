@@ -1,15 +1,13 @@
 //! From a checked job document to the objects the engine evaluates:
 //! compiled dynamics, controller, barrier and the condition form.
 
-use nalgebra::{DMatrix, DVector};
+use nalgebra::DMatrix;
 
-use crate::engine::expr::{DomainError, Program};
+use crate::engine::expr::DomainError;
 use crate::engine::model::problem::Problem;
 use crate::engine::model::spec::{ConditionSpec, DynamicsSpec, JobSpec, RegionSpec};
-use crate::engine::model::system::{Barrier, Controller, Dynamics, children, state_vars};
-use crate::engine::nn::mlp::Mlp;
+use crate::engine::model::system::{Barrier, Controller, Dynamics, children};
 use crate::engine::num::interval::Interval;
-use crate::engine::num::quadratic::Quadratic;
 use crate::engine::num::sets::BoxN;
 
 /// Where the condition must hold.
@@ -157,12 +155,19 @@ impl Model {
     }
 }
 
-/// Build the model; `problems` receives compile and domain errors.
+/// The source controller and the barrier as `parts` parsed them.
+pub struct Parts {
+    pub controller: Controller,
+    pub barrier: Barrier,
+}
+
+/// Build the model; `problems` receives the dynamics' compile errors and
+/// every domain error over the state set.
 pub fn build(
     spec: &JobSpec,
     state: &BoxN,
-    source_input: &BoxN,
-    target_input: &BoxN,
+    (source_input, target_input): (&BoxN, &BoxN),
+    parts: Parts,
     problems: &mut Vec<Problem>,
 ) -> Option<Model> {
     let n = state.dim();
@@ -200,141 +205,74 @@ pub fn build(
         push_domain(problems, "/target/dynamics/expressions", "dynamics", found);
     }
 
-    let ctl = &spec.source.controller;
-    let controller = if let Some(lin) = &ctl.linear {
-        Some(Controller::Linear {
-            gain: DMatrix::from_fn(m, n, |i, j| lin.gain[i][j]),
-            offset: lin
-                .offset
-                .as_ref()
-                .map(|o| DVector::from_column_slice(o))
-                .unwrap_or_else(|| DVector::zeros(m)),
-            lo: source_input.lo.clone(),
-            hi: source_input.hi.clone(),
-        })
-    } else if let Some(exprs) = &ctl.expression {
-        match Program::compile(exprs, &state_vars(n), &ctl.params) {
-            Ok(program) => {
-                let found = domain_problem(state, depth, &|x| {
-                    let mut out = vec![Interval::ZERO; m];
-                    let mut jac = vec![Interval::ZERO; m * n];
-                    program.jacobian_interval(x, &(0..n).collect::<Vec<_>>(), &mut out, &mut jac)
-                });
-                push_domain(
-                    problems,
-                    "/source/controller/expression",
-                    "controller",
-                    found,
-                );
-                Some(Controller::Expr {
-                    program,
-                    lo: source_input.lo.clone(),
-                    hi: source_input.hi.clone(),
-                })
-            }
-            Err(e) => {
-                problems.push(Problem {
-                    path: format!("/source/controller/expression/{}", e.expression),
-                    message: e.to_string(),
-                });
-                None
-            }
-        }
-    } else if let Some(w) = &ctl.mlp {
-        let bounds = crate::engine::model::spec::BoxSpec {
-            lower: source_input.lo.clone(),
-            upper: source_input.hi.clone(),
-        };
-        // The source controller is saturated to U whatever its own bounds say.
-        let mut w = w.clone();
-        w.output_bounds = Some(match &w.output_bounds {
-            Some(b) => crate::engine::model::spec::BoxSpec {
-                lower: b
-                    .lower
-                    .iter()
-                    .zip(&bounds.lower)
-                    .map(|(a, c)| a.max(*c))
-                    .collect(),
-                upper: b
-                    .upper
-                    .iter()
-                    .zip(&bounds.upper)
-                    .map(|(a, c)| a.min(*c))
-                    .collect(),
-            },
-            None => bounds,
-        });
-        Mlp::from_weights(&w, None).ok().map(Controller::Mlp)
-    } else {
-        None
-    };
-
-    let bar = &spec.barrier;
-    let barrier = if let Some(q) = &bar.quadratic {
-        Quadratic::new(
-            DMatrix::from_fn(n, n, |i, j| q.p[i][j]),
-            q.r,
-            q.center
-                .as_ref()
-                .map(|c| DVector::from_column_slice(c))
-                .unwrap_or_else(|| DVector::zeros(n)),
-        )
-        .map(Barrier::Quadratic)
-    } else if let Some(e) = &bar.expression {
-        match Program::compile(std::slice::from_ref(e), &state_vars(n), &bar.params) {
-            Ok(p) => {
-                // Without a declared constant, L_B must be derived from an
-                // enclosure of the gradient; with one, the value is enough
-                // (the declaration is then an assumption of the verdict).
-                let needs_gradient = bar.lipschitz.is_none();
-                let found = domain_problem(state, depth, &|x| {
-                    let mut out = [Interval::ZERO];
-                    if needs_gradient {
-                        let mut jac = vec![Interval::ZERO; n];
-                        p.jacobian_interval(x, &(0..n).collect::<Vec<_>>(), &mut out, &mut jac)
-                    } else {
-                        p.eval_interval(x, &mut out)
-                    }
-                });
-                if let Some((e, b)) = found {
-                    let hint = if needs_gradient {
-                        " (where only the gradient has no enclosure, a declared barrier.lipschitz is used instead, as an assumption)"
-                    } else {
-                        ""
-                    };
-                    problems.push(Problem {
-                        path: "/barrier/expression".into(),
-                        message: format!(
-                            "{e}: the barrier is not defined everywhere on the box lower {:?}, upper {:?}{hint}",
-                            b.lo, b.hi
-                        ),
-                    });
-                }
-                Some(Barrier::Expr(p))
-            }
-            Err(e) => {
-                problems.push(Problem {
-                    path: "/barrier/expression".into(),
-                    message: e.to_string(),
-                });
-                None
-            }
-        }
-    } else {
-        bar.mlp
-            .as_ref()
-            .and_then(|w| Mlp::from_weights(w, None).ok())
-            .map(Barrier::Mlp)
-    };
-
+    domain_checks(
+        state,
+        depth,
+        &parts,
+        spec.barrier.lipschitz.is_none(),
+        problems,
+    );
     Some(Model {
         source: source?,
         target: match target {
             Some(known) => Some(known?),
             None => None,
         },
-        controller: controller?,
-        barrier: barrier?,
-        condition: Condition::from_spec(bar.condition),
+        controller: parts.controller,
+        barrier: parts.barrier,
+        condition: Condition::from_spec(spec.barrier.condition),
     })
+}
+
+/// Expressions of the controller and the barrier must be defined on the
+/// whole state set. Without a declared constant, `L_B` must be derived from
+/// an enclosure of the barrier's gradient; with one, the value is enough
+/// (the declaration is then an assumption of the verdict).
+fn domain_checks(
+    state: &BoxN,
+    depth: u32,
+    parts: &Parts,
+    barrier_needs_gradient: bool,
+    problems: &mut Vec<Problem>,
+) {
+    let n = state.dim();
+    if let Controller::Expr { program, .. } = &parts.controller {
+        let m = program.n_outputs();
+        let found = domain_problem(state, depth, &|x| {
+            let mut out = vec![Interval::ZERO; m];
+            let mut jac = vec![Interval::ZERO; m * n];
+            program.jacobian_interval(x, &(0..n).collect::<Vec<_>>(), &mut out, &mut jac)
+        });
+        push_domain(
+            problems,
+            "/source/controller/expression",
+            "controller",
+            found,
+        );
+    }
+    if let Barrier::Expr(p) = &parts.barrier {
+        let found = domain_problem(state, depth, &|x| {
+            let mut out = [Interval::ZERO];
+            if barrier_needs_gradient {
+                let mut jac = vec![Interval::ZERO; n];
+                p.jacobian_interval(x, &(0..n).collect::<Vec<_>>(), &mut out, &mut jac)
+            } else {
+                p.eval_interval(x, &mut out)
+            }
+        });
+        if let Some((e, b)) = found {
+            let hint = if barrier_needs_gradient {
+                " (where only the gradient has no enclosure, a declared barrier.lipschitz is used instead, as an assumption)"
+            } else {
+                ""
+            };
+            problems.push(Problem {
+                path: "/barrier/expression".into(),
+                message: format!(
+                    "{e}: the barrier is not defined everywhere on the box lower {:?}, upper {:?}{hint}",
+                    b.lo, b.hi
+                ),
+            });
+        }
+    }
 }

@@ -6,6 +6,7 @@ use serde_json::Value;
 use sha2::{Digest, Sha256};
 
 use crate::engine::model::compiled::{self, Model};
+use crate::engine::model::parts;
 use crate::engine::model::plane::Plane;
 use crate::engine::model::problem::Problem;
 use crate::engine::model::spec::*;
@@ -427,28 +428,6 @@ fn check_box(c: &mut Collector, path: &str, b: &BoxSpec, n: Option<usize>) -> Op
     ok.then(|| BoxN::new(b.lower.clone(), b.upper.clone()))
 }
 
-fn check_matrix(c: &mut Collector, path: &str, m: &[Vec<f64>], rows: usize, cols: usize) -> bool {
-    let mut ok = true;
-    if m.len() != rows {
-        c.push(path, format!("has {} rows, expected {rows}", m.len()));
-        ok = false;
-    }
-    for (i, row) in m.iter().enumerate() {
-        if row.len() != cols {
-            c.push(
-                format!("{path}/{i}"),
-                format!("has {} entries, expected {cols}", row.len()),
-            );
-            ok = false;
-        }
-        if row.iter().any(|v| !v.is_finite()) {
-            c.push(format!("{path}/{i}"), "entries must be finite");
-            ok = false;
-        }
-    }
-    ok
-}
-
 /// Input dimension a dynamics section implies, or `None` when it cannot be told.
 fn dynamics_input_dim(d: &DynamicsSpec) -> Option<usize> {
     if let Some(lin) = &d.linear {
@@ -503,8 +482,8 @@ fn check_dynamics(c: &mut Collector, path: &str, d: &DynamicsSpec, n: usize, m: 
                     "params apply to `expressions` only",
                 );
             }
-            check_matrix(c, &format!("{path}/linear/A"), &lin.a, n, n);
-            check_matrix(c, &format!("{path}/linear/B"), &lin.b, n, m);
+            parts::check_matrix(&mut c.problems, &format!("{path}/linear/A"), &lin.a, n, n);
+            parts::check_matrix(&mut c.problems, &format!("{path}/linear/B"), &lin.b, n, m);
         }
     }
 }
@@ -596,35 +575,6 @@ fn check_lipschitz(c: &mut Collector, path: &str, l: &Option<SystemLipschitzSpec
                 c.push(format!("{path}/{name}"), "must be a finite number >= 0");
             }
         }
-    }
-}
-
-fn check_positive_definite(c: &mut Collector, path: &str, p: &[Vec<f64>], n: usize) {
-    let mut asym = None;
-    for i in 0..n {
-        for j in 0..i {
-            let (a, b) = (p[i][j], p[j][i]);
-            if (a - b).abs() > 1e-12 * (1.0 + a.abs().max(b.abs())) {
-                asym = Some((i, j));
-            }
-        }
-    }
-    if let Some((i, j)) = asym {
-        c.push(
-            format!("{path}/{i}/{j}"),
-            format!(
-                "P must be symmetric: P[{i}][{j}] = {} but P[{j}][{i}] = {}",
-                p[i][j], p[j][i]
-            ),
-        );
-        return;
-    }
-    let m = nalgebra::DMatrix::from_fn(n, n, |i, j| p[i][j]);
-    if m.cholesky().is_none() {
-        c.push(
-            path,
-            "P must be positive definite (its Cholesky factorisation fails)",
-        );
     }
 }
 
@@ -728,127 +678,14 @@ fn check_spec(spec: JobSpec, limits: &Limits, c: &mut Collector) -> Option<Job> 
     check_lipschitz(c, "/target/lipschitz", &spec.target.lipschitz);
     check_black_box(c, &spec);
 
-    let ctl = &spec.source.controller;
-    let given = [
-        ctl.linear.is_some(),
-        ctl.expression.is_some(),
-        ctl.mlp.is_some(),
-    ]
-    .iter()
-    .filter(|b| **b)
-    .count();
-    if given != 1 {
-        c.push(
-            "/source/controller",
-            "give exactly one of `linear`, `expression` or `mlp`",
-        );
-    }
-    if let Some(lin) = &ctl.linear {
-        check_matrix(c, "/source/controller/linear/gain", &lin.gain, m_source, n);
-        if let Some(o) = &lin.offset
-            && o.len() != m_source
-        {
-            c.push(
-                "/source/controller/linear/offset",
-                format!(
-                    "has {} entries, the input has dimension {m_source}",
-                    o.len()
-                ),
-            );
-        }
-    }
-    if let Some(e) = &ctl.expression
-        && e.len() != m_source
-    {
-        c.push(
-            "/source/controller/expression",
-            format!(
-                "has {} expressions, the input has dimension {m_source}",
-                e.len()
-            ),
-        );
-    }
-    if let Some(w) = &ctl.mlp {
-        for p in w.problems() {
-            c.push(format!("/source/controller/mlp{}", p.path), p.message);
-        }
-        if w.input_dim != n || w.output_dim != m_source {
-            c.push(
-                "/source/controller/mlp",
-                format!(
-                    "maps R^{} to R^{}, expected R^{n} to R^{m_source}",
-                    w.input_dim, w.output_dim
-                ),
-            );
-        }
-    }
-    if let Some(l) = ctl.lipschitz
-        && !(l.is_finite() && l >= 0.0)
-    {
-        c.push(
-            "/source/controller/lipschitz",
-            "must be a finite number >= 0",
-        );
-    }
-
-    let bar = &spec.barrier;
-    let given = [
-        bar.quadratic.is_some(),
-        bar.expression.is_some(),
-        bar.mlp.is_some(),
-    ]
-    .iter()
-    .filter(|b| **b)
-    .count();
-    if given != 1 {
-        c.push(
-            "/barrier",
-            "give exactly one of `quadratic`, `expression` or `mlp`",
-        );
-    }
-    if let Some(q) = &bar.quadratic {
-        if check_matrix(c, "/barrier/quadratic/P", &q.p, n, n) {
-            check_positive_definite(c, "/barrier/quadratic/P", &q.p, n);
-        }
-        if !(q.r.is_finite() && q.r > 0.0) {
-            c.push("/barrier/quadratic/r", "must be a finite number > 0");
-        }
-        if let Some(center) = &q.center
-            && (center.len() != n || center.iter().any(|v| !v.is_finite()))
-        {
-            c.push(
-                "/barrier/quadratic/center",
-                format!("must be {n} finite numbers"),
-            );
-        }
-    }
-    if let Some(w) = &bar.mlp {
-        for p in w.problems() {
-            c.push(format!("/barrier/mlp{}", p.path), p.message);
-        }
-        if w.input_dim != n || w.output_dim != 1 {
-            c.push(
-                "/barrier/mlp",
-                format!(
-                    "maps R^{} to R^{}, expected R^{n} to R",
-                    w.input_dim, w.output_dim
-                ),
-            );
-        }
-    }
-    if !(bar.eta.is_finite() && bar.eta > 0.0) {
-        c.push("/barrier/eta", "must be a finite number > 0");
-    }
-    if let ConditionSpec::Contraction(k) = bar.condition
-        && !(0.0..=1.0).contains(&k.gamma)
-    {
-        c.push("/barrier/condition/contraction/gamma", "must lie in [0, 1]");
-    }
-    if let Some(l) = bar.lipschitz
-        && !(l.is_finite() && l > 0.0)
-    {
-        c.push("/barrier/lipschitz", "must be a finite number > 0");
-    }
+    let controller = parts::source_controller(
+        &mut c.problems,
+        &spec.source.controller,
+        n,
+        m_source,
+        source_input.as_ref(),
+    );
+    let barrier = parts::barrier(&mut c.problems, &spec.barrier, n);
 
     if !(spec.eps.is_finite() && spec.eps > 0.0) {
         c.push("/eps", "must be a finite number > 0");
@@ -940,10 +777,21 @@ fn check_spec(spec: JobSpec, limits: &Limits, c: &mut Collector) -> Option<Job> 
     let source_input = source_input?;
     let target_input = target_input?;
     let plane = plane.ok()?;
+    let (controller, barrier) = (controller?, barrier?);
     if !c.problems.is_empty() {
         return None;
     }
-    let model = compiled::build(&spec, &state, &source_input, &target_input, &mut c.problems)?;
+    let parts = compiled::Parts {
+        controller,
+        barrier,
+    };
+    let model = compiled::build(
+        &spec,
+        &state,
+        (&source_input, &target_input),
+        parts,
+        &mut c.problems,
+    )?;
     let cells = grid_cells(&state, spec.eps);
     let network_memory = Cost::of(
         n,

@@ -6,6 +6,7 @@
 
 pub mod compiled;
 pub mod job;
+mod parts;
 pub mod plane;
 pub mod problem;
 pub mod simulator;

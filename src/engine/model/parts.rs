@@ -1,0 +1,391 @@
+//! The source controller and the barrier, each checked and built in one
+//! pass: a parsing function returns the typed value or records every problem
+//! with its JSON pointer, and nothing it finds is dropped. (Domain checks
+//! over the state set follow in `compiled::build`, once the sets are valid.)
+
+use nalgebra::{DMatrix, DVector};
+
+use crate::engine::expr::Program;
+use crate::engine::model::problem::Problem;
+use crate::engine::model::spec::{
+    BarrierSpec, ConditionSpec, ControllerSpec, LinearControllerSpec, QuadraticSpec,
+};
+use crate::engine::model::system::{Barrier, Controller, state_vars};
+use crate::engine::nn::mlp::{Mlp, MlpWeights};
+use crate::engine::num::quadratic::Quadratic;
+use crate::engine::num::sets::{BoxN, BoxSpec};
+
+pub(super) fn push(
+    problems: &mut Vec<Problem>,
+    path: impl Into<String>,
+    message: impl Into<String>,
+) {
+    problems.push(Problem {
+        path: path.into(),
+        message: message.into(),
+    });
+}
+
+/// A `rows × cols` matrix of finite numbers; `false` (with the problems
+/// recorded) otherwise.
+pub(super) fn check_matrix(
+    problems: &mut Vec<Problem>,
+    path: &str,
+    m: &[Vec<f64>],
+    rows: usize,
+    cols: usize,
+) -> bool {
+    let before = problems.len();
+    if m.len() != rows {
+        push(
+            problems,
+            path,
+            format!("has {} rows, expected {rows}", m.len()),
+        );
+    }
+    for (i, row) in m.iter().enumerate() {
+        if row.len() != cols {
+            let message = format!("has {} entries, expected {cols}", row.len());
+            push(problems, format!("{path}/{i}"), message);
+        }
+        if row.iter().any(|v| !v.is_finite()) {
+            push(problems, format!("{path}/{i}"), "entries must be finite");
+        }
+    }
+    problems.len() == before
+}
+
+/// Exactly one of the forms a section offers.
+fn exactly_one(problems: &mut Vec<Problem>, path: &str, given: [bool; 3], names: &str) -> bool {
+    let ok = given.iter().filter(|g| **g).count() == 1;
+    if !ok {
+        push(problems, path, format!("give exactly one of {names}"));
+    }
+    ok
+}
+
+/// A network of the given shape, its weight problems under `path`; built
+/// from `built` (the same weights, possibly with other output bounds).
+fn network(
+    problems: &mut Vec<Problem>,
+    path: &str,
+    w: &MlpWeights,
+    shape: (usize, usize),
+    built: &MlpWeights,
+) -> Option<Mlp> {
+    let before = problems.len();
+    let (inputs, outputs) = shape;
+    if w.input_dim != inputs || w.output_dim != outputs {
+        let message = format!(
+            "maps R^{} to R^{}, expected R^{inputs} to R^{outputs}",
+            w.input_dim, w.output_dim
+        );
+        push(problems, path, message);
+    }
+    for p in w.problems() {
+        push(problems, format!("{path}{}", p.path), p.message);
+    }
+    if problems.len() != before {
+        return None;
+    }
+    match Mlp::from_weights(built, None) {
+        Ok(net) => Some(net),
+        Err(found) => {
+            for p in found {
+                let message = format!("{} (after saturation to the input set)", p.message);
+                push(problems, format!("{path}{}", p.path), message);
+            }
+            None
+        }
+    }
+}
+
+/// The source controller, saturated to `U` (`input`; `None` when the input
+/// set itself is invalid, which is reported where it is checked).
+pub(super) fn source_controller(
+    problems: &mut Vec<Problem>,
+    ctl: &ControllerSpec,
+    n: usize,
+    m: usize,
+    input: Option<&BoxN>,
+) -> Option<Controller> {
+    let forms = [
+        ctl.linear.is_some(),
+        ctl.expression.is_some(),
+        ctl.mlp.is_some(),
+    ];
+    let one = exactly_one(
+        problems,
+        "/source/controller",
+        forms,
+        "`linear`, `expression` or `mlp`",
+    );
+    if let Some(l) = ctl.lipschitz
+        && !(l.is_finite() && l >= 0.0)
+    {
+        push(
+            problems,
+            "/source/controller/lipschitz",
+            "must be a finite number >= 0",
+        );
+    }
+    let controller = if let Some(lin) = &ctl.linear {
+        linear_controller(problems, lin, n, m, input?)
+    } else if let Some(exprs) = &ctl.expression {
+        expression_controller(problems, exprs, &ctl.params, n, m, input?)
+    } else {
+        let w = ctl.mlp.as_ref()?;
+        let saturated = MlpWeights {
+            output_bounds: Some(saturated_bounds(w, input?)),
+            ..w.clone()
+        };
+        let path = "/source/controller/mlp";
+        network(problems, path, w, (n, m), &saturated).map(Controller::Mlp)
+    };
+    controller.filter(|_| one)
+}
+
+fn linear_controller(
+    problems: &mut Vec<Problem>,
+    lin: &LinearControllerSpec,
+    n: usize,
+    m: usize,
+    input: &BoxN,
+) -> Option<Controller> {
+    let gain_ok = check_matrix(problems, "/source/controller/linear/gain", &lin.gain, m, n);
+    let offset = match &lin.offset {
+        Some(o) if o.len() != m => {
+            let message = format!("has {} entries, the input has dimension {m}", o.len());
+            push(problems, "/source/controller/linear/offset", message);
+            None
+        }
+        Some(o) => Some(DVector::from_column_slice(o)),
+        None => Some(DVector::zeros(m)),
+    };
+    Some(Controller::Linear {
+        gain: gain_ok.then(|| DMatrix::from_fn(m, n, |i, j| lin.gain[i][j]))?,
+        offset: offset?,
+        lo: input.lo.clone(),
+        hi: input.hi.clone(),
+    })
+}
+
+fn expression_controller(
+    problems: &mut Vec<Problem>,
+    exprs: &[String],
+    params: &std::collections::BTreeMap<String, f64>,
+    n: usize,
+    m: usize,
+    input: &BoxN,
+) -> Option<Controller> {
+    if exprs.len() != m {
+        let message = format!(
+            "has {} expressions, the input has dimension {m}",
+            exprs.len()
+        );
+        push(problems, "/source/controller/expression", message);
+        return None;
+    }
+    match Program::compile(exprs, &state_vars(n), params) {
+        Ok(program) => Some(Controller::Expr {
+            program,
+            lo: input.lo.clone(),
+            hi: input.hi.clone(),
+        }),
+        Err(e) => {
+            let path = format!("/source/controller/expression/{}", e.expression);
+            push(problems, path, e.to_string());
+            None
+        }
+    }
+}
+
+/// The source controller is saturated to U whatever its own bounds say.
+fn saturated_bounds(w: &MlpWeights, input: &BoxN) -> BoxSpec {
+    match &w.output_bounds {
+        Some(b) => BoxSpec {
+            lower: b
+                .lower
+                .iter()
+                .zip(&input.lo)
+                .map(|(a, c)| a.max(*c))
+                .collect(),
+            upper: b
+                .upper
+                .iter()
+                .zip(&input.hi)
+                .map(|(a, c)| a.min(*c))
+                .collect(),
+        },
+        None => BoxSpec {
+            lower: input.lo.clone(),
+            upper: input.hi.clone(),
+        },
+    }
+}
+
+/// The barrier with its η, condition and declared constant checked.
+pub(super) fn barrier(problems: &mut Vec<Problem>, bar: &BarrierSpec, n: usize) -> Option<Barrier> {
+    let forms = [
+        bar.quadratic.is_some(),
+        bar.expression.is_some(),
+        bar.mlp.is_some(),
+    ];
+    let one = exactly_one(
+        problems,
+        "/barrier",
+        forms,
+        "`quadratic`, `expression` or `mlp`",
+    );
+    if !(bar.eta.is_finite() && bar.eta > 0.0) {
+        push(problems, "/barrier/eta", "must be a finite number > 0");
+    }
+    if let ConditionSpec::Contraction(k) = bar.condition
+        && !(0.0..=1.0).contains(&k.gamma)
+    {
+        push(
+            problems,
+            "/barrier/condition/contraction/gamma",
+            "must lie in [0, 1]",
+        );
+    }
+    if let Some(l) = bar.lipschitz
+        && !(l.is_finite() && l > 0.0)
+    {
+        push(
+            problems,
+            "/barrier/lipschitz",
+            "must be a finite number > 0",
+        );
+    }
+    let barrier = if let Some(q) = &bar.quadratic {
+        quadratic(problems, q, n).map(Barrier::Quadratic)
+    } else if let Some(e) = &bar.expression {
+        match Program::compile(std::slice::from_ref(e), &state_vars(n), &bar.params) {
+            Ok(p) => Some(Barrier::Expr(p)),
+            Err(e) => {
+                push(problems, "/barrier/expression", e.to_string());
+                None
+            }
+        }
+    } else {
+        let w = bar.mlp.as_ref()?;
+        network(problems, "/barrier/mlp", w, (n, 1), w).map(Barrier::Mlp)
+    };
+    barrier.filter(|_| one)
+}
+
+fn quadratic(problems: &mut Vec<Problem>, q: &QuadraticSpec, n: usize) -> Option<Quadratic> {
+    let path = "/barrier/quadratic/P";
+    let matrix_ok =
+        check_matrix(problems, path, &q.p, n, n) && check_symmetric(problems, path, &q.p, n);
+    let r_ok = q.r.is_finite() && q.r > 0.0;
+    if !r_ok {
+        push(
+            problems,
+            "/barrier/quadratic/r",
+            "must be a finite number > 0",
+        );
+    }
+    let center = match &q.center {
+        Some(c) if c.len() != n || c.iter().any(|v| !v.is_finite()) => {
+            push(
+                problems,
+                "/barrier/quadratic/center",
+                format!("must be {n} finite numbers"),
+            );
+            None
+        }
+        Some(c) => Some(DVector::from_column_slice(c)),
+        None => Some(DVector::zeros(n)),
+    };
+    if !matrix_ok {
+        return None;
+    }
+    let p = DMatrix::from_fn(n, n, |i, j| q.p[i][j]);
+    let centre_or_origin = center.clone().unwrap_or_else(|| DVector::zeros(n));
+    let built = Quadratic::new(p, q.r, centre_or_origin);
+    if built.is_none() {
+        push(
+            problems,
+            path,
+            "P must be positive definite (its Cholesky factorisation fails)",
+        );
+    }
+    built.filter(|_| r_ok && center.is_some())
+}
+
+fn check_symmetric(problems: &mut Vec<Problem>, path: &str, p: &[Vec<f64>], n: usize) -> bool {
+    let asymmetric = (0..n)
+        .flat_map(|i| (0..i).map(move |j| (i, j)))
+        .rfind(|&(i, j)| {
+            let (a, b) = (p[i][j], p[j][i]);
+            (a - b).abs() > 1e-12 * (1.0 + a.abs().max(b.abs()))
+        });
+    if let Some((i, j)) = asymmetric {
+        let message = format!(
+            "P must be symmetric: P[{i}][{j}] = {} but P[{j}][{i}] = {}",
+            p[i][j], p[j][i]
+        );
+        push(problems, format!("{path}/{i}/{j}"), message);
+    }
+    asymmetric.is_none()
+}
+
+#[cfg(test)]
+mod tests {
+    use serde_json::json;
+
+    use super::*;
+
+    fn controller(doc: serde_json::Value, input: &BoxN) -> (Option<Controller>, Vec<String>) {
+        let spec: ControllerSpec = serde_json::from_value(doc).unwrap();
+        let mut problems = Vec::new();
+        let built = source_controller(&mut problems, &spec, 1, 1, Some(input));
+        (built, problems.into_iter().map(|p| p.path).collect())
+    }
+
+    fn one_neuron(bounds: Option<serde_json::Value>) -> serde_json::Value {
+        let mut w = json!({"input_dim": 1, "output_dim": 1, "activation": "relu",
+            "layers": [{"weights": [[1.0]], "biases": [0.0]}]});
+        if let Some(b) = bounds {
+            w["output_bounds"] = b;
+        }
+        json!({ "mlp": w })
+    }
+
+    #[test]
+    fn a_network_whose_bounds_miss_the_input_set_is_a_located_problem() {
+        // Before one pass did both, this network passed validation and was
+        // then dropped while building, leaving an invalid job with no problem.
+        let input = BoxN::new(vec![-1.0], vec![1.0]);
+        let far = one_neuron(Some(json!({"lower": [5.0], "upper": [6.0]})));
+        let (built, paths) = controller(far, &input);
+        assert!(built.is_none());
+        assert_eq!(paths, ["/source/controller/mlp/output_bounds"]);
+
+        let (built, paths) = controller(one_neuron(None), &input);
+        assert!(built.is_some() && paths.is_empty(), "{paths:?}");
+    }
+
+    #[test]
+    fn every_problem_of_a_quadratic_barrier_at_once() {
+        let spec: BarrierSpec = serde_json::from_value(json!({
+            "quadratic": {"P": [[1.0, 0.0], [0.0, -1.0]], "r": -1.0, "center": [0.0]},
+            "eta": 0.0
+        }))
+        .unwrap();
+        let mut problems = Vec::new();
+        assert!(barrier(&mut problems, &spec, 2).is_none());
+        let paths: Vec<&str> = problems.iter().map(|p| p.path.as_str()).collect();
+        assert_eq!(
+            paths,
+            [
+                "/barrier/eta",
+                "/barrier/quadratic/r",
+                "/barrier/quadratic/center",
+                "/barrier/quadratic/P"
+            ]
+        );
+    }
+}
