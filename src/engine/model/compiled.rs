@@ -1,11 +1,10 @@
-//! From a checked job document to the objects the engine evaluates:
-//! compiled dynamics, controller, barrier and the condition form.
-
-use nalgebra::DMatrix;
+//! The objects the engine evaluates — dynamics, controller, barrier and the
+//! condition form — assembled from what `parts` parsed, once every
+//! expression is known to be defined on the whole state set.
 
 use crate::engine::expr::DomainError;
 use crate::engine::model::problem::Problem;
-use crate::engine::model::spec::{ConditionSpec, DynamicsSpec, JobSpec, RegionSpec};
+use crate::engine::model::spec::{ConditionSpec, JobSpec, RegionSpec};
 use crate::engine::model::system::{Barrier, Controller, Dynamics, children};
 use crate::engine::num::interval::Interval;
 use crate::engine::num::sets::BoxN;
@@ -61,32 +60,6 @@ pub struct Model {
     pub controller: Controller,
     pub barrier: Barrier,
     pub condition: Condition,
-}
-
-fn dynamics(
-    path: &str,
-    d: &DynamicsSpec,
-    n: usize,
-    m: usize,
-    problems: &mut Vec<Problem>,
-) -> Option<Dynamics> {
-    if let Some(lin) = &d.linear {
-        return Some(Dynamics::Linear {
-            a: DMatrix::from_fn(n, n, |i, j| lin.a[i][j]),
-            b: DMatrix::from_fn(n, m, |i, j| lin.b[i][j]),
-        });
-    }
-    let exprs = d.expressions.as_ref()?;
-    match Dynamics::from_expressions(exprs, &d.params, n, m) {
-        Ok(dy) => Some(dy),
-        Err(e) => {
-            problems.push(Problem {
-                path: format!("{path}/expressions/{}", e.expression),
-                message: e.to_string(),
-            });
-            None
-        }
-    }
 }
 
 /// Search a box for a domain error that survives subdivision: interval
@@ -155,14 +128,17 @@ impl Model {
     }
 }
 
-/// The source controller and the barrier as `parts` parsed them.
+/// What `parts` parsed: the dynamics (no target for a simulated one), the
+/// source controller and the barrier.
 pub struct Parts {
+    pub source: Dynamics,
+    pub target: Option<Dynamics>,
     pub controller: Controller,
     pub barrier: Barrier,
 }
 
-/// Build the model; `problems` receives the dynamics' compile errors and
-/// every domain error over the state set.
+/// Build the model from its parsed parts; `problems` receives every domain
+/// error over the state set.
 pub fn build(
     spec: &JobSpec,
     state: &BoxN,
@@ -172,21 +148,8 @@ pub fn build(
 ) -> Option<Model> {
     let n = state.dim();
     let (m, mh) = (source_input.dim(), target_input.dim());
-    let source = dynamics("/source/dynamics", &spec.source.dynamics, n, m, problems);
-    let simulated = spec.target.dynamics.simulator.is_some();
-    let target = if simulated {
-        None
-    } else {
-        Some(dynamics(
-            "/target/dynamics",
-            &spec.target.dynamics,
-            n,
-            mh,
-            problems,
-        ))
-    };
     let depth = if n + m.max(mh) <= 4 { 6 } else { 3 };
-    if let Some(Dynamics::Expr(p)) = &source {
+    if let Dynamics::Expr(p) = &parts.source {
         let b = state.product(source_input);
         let found = domain_problem(&b, depth, &|xu| {
             let mut out = vec![Interval::ZERO; n];
@@ -195,7 +158,7 @@ pub fn build(
         });
         push_domain(problems, "/source/dynamics/expressions", "dynamics", found);
     }
-    if let Some(Some(Dynamics::Expr(p))) = &target {
+    if let Some(Dynamics::Expr(p)) = &parts.target {
         let b = state.product(target_input);
         let found = domain_problem(&b, depth, &|xu| {
             let mut out = vec![Interval::ZERO; n];
@@ -213,11 +176,8 @@ pub fn build(
         problems,
     );
     Some(Model {
-        source: source?,
-        target: match target {
-            Some(known) => Some(known?),
-            None => None,
-        },
+        source: parts.source,
+        target: parts.target,
         controller: parts.controller,
         barrier: parts.barrier,
         condition: Condition::from_spec(spec.barrier.condition),

@@ -6,7 +6,7 @@ use serde_json::Value;
 use sha2::{Digest, Sha256};
 
 use crate::engine::model::compiled::{self, Model};
-use crate::engine::model::parts;
+use crate::engine::model::parts::{self, ParsedDynamics};
 use crate::engine::model::plane::Plane;
 use crate::engine::model::problem::Problem;
 use crate::engine::model::spec::*;
@@ -436,90 +436,6 @@ fn dynamics_input_dim(d: &DynamicsSpec) -> Option<usize> {
     None
 }
 
-fn check_dynamics(c: &mut Collector, path: &str, d: &DynamicsSpec, n: usize, m: usize) {
-    if let Some(sim) = &d.simulator {
-        if d.expressions.is_some() || d.linear.is_some() || !d.params.is_empty() {
-            c.push(
-                path,
-                "give `simulator` alone: not with `expressions`, `linear` or `params`",
-            );
-        }
-        check_simulator(c, &format!("{path}/simulator"), sim);
-        return;
-    }
-    match (&d.expressions, &d.linear) {
-        (Some(_), Some(_)) => c.push(path, "give either `expressions` or `linear`, not both"),
-        (None, None) => c.push(
-            path,
-            "needs `expressions`, `linear` or (for the target) `simulator`",
-        ),
-        (Some(exprs), None) => {
-            if exprs.len() != n {
-                c.push(
-                    format!("{path}/expressions"),
-                    format!(
-                        "has {} expressions, the state has dimension {n}",
-                        exprs.len()
-                    ),
-                );
-            }
-            for (k, v) in &d.params {
-                if !v.is_finite() {
-                    c.push(format!("{path}/params/{k}"), "must be finite");
-                }
-                if is_reserved_name(k, n, m) {
-                    c.push(
-                        format!("{path}/params/{k}"),
-                        "a parameter may not be named like a variable, a function or `pi`",
-                    );
-                }
-            }
-        }
-        (None, Some(lin)) => {
-            if !d.params.is_empty() {
-                c.push(
-                    format!("{path}/params"),
-                    "params apply to `expressions` only",
-                );
-            }
-            parts::check_matrix(&mut c.problems, &format!("{path}/linear/A"), &lin.a, n, n);
-            parts::check_matrix(&mut c.problems, &format!("{path}/linear/B"), &lin.b, n, m);
-        }
-    }
-}
-
-/// Largest `max_batch` and `concurrency` of a simulator, and its longest timeout.
-const MAX_SIMULATOR_BATCH: usize = 1 << 20;
-const MAX_SIMULATOR_CONCURRENCY: usize = 64;
-const MAX_SIMULATOR_TIMEOUT_S: f64 = 3600.0;
-
-fn check_simulator(c: &mut Collector, path: &str, sim: &SimulatorSpec) {
-    if sim.origin().is_none() {
-        c.push(
-            format!("{path}/url"),
-            "must be an absolute http:// or https:// url with a host (scheme://host[:port]/path)",
-        );
-    }
-    if !(1..=MAX_SIMULATOR_BATCH).contains(&sim.max_batch) {
-        c.push(
-            format!("{path}/max_batch"),
-            format!("must be between 1 and {MAX_SIMULATOR_BATCH}"),
-        );
-    }
-    if !(1..=MAX_SIMULATOR_CONCURRENCY).contains(&sim.concurrency) {
-        c.push(
-            format!("{path}/concurrency"),
-            format!("must be between 1 and {MAX_SIMULATOR_CONCURRENCY}"),
-        );
-    }
-    if !(sim.timeout_s > 0.0 && sim.timeout_s <= MAX_SIMULATOR_TIMEOUT_S) {
-        c.push(
-            format!("{path}/timeout_s"),
-            format!("must be a number of seconds in (0, {MAX_SIMULATOR_TIMEOUT_S}]"),
-        );
-    }
-}
-
 /// A simulated target has no expressions to derive `L_x̂`, `L_û` from: both
 /// must be declared (they become assumptions of the verdict), and only the
 /// target may be a simulator (the source must be known to be checked).
@@ -548,22 +464,6 @@ fn check_black_box(c: &mut Collector, spec: &JobSpec) {
             "a simulated target is certified by the local (per-cell) bound only",
         );
     }
-}
-
-/// Names that variables and functions own in expressions.
-pub fn is_reserved_name(name: &str, n: usize, m: usize) -> bool {
-    const FUNCTIONS: &[&str] = &[
-        "sin", "cos", "tan", "exp", "log", "sqrt", "abs", "tanh", "atan", "min", "max", "pi",
-    ];
-    if FUNCTIONS.contains(&name) {
-        return true;
-    }
-    let var = |prefix: &str, count: usize| {
-        name.strip_prefix(prefix)
-            .and_then(|d| d.parse::<usize>().ok())
-            .is_some_and(|i| (1..=count).contains(&i))
-    };
-    var("x", n) || var("u", m)
 }
 
 fn check_lipschitz(c: &mut Collector, path: &str, l: &Option<SystemLipschitzSpec>) {
@@ -672,8 +572,20 @@ fn check_spec(spec: JobSpec, limits: &Limits, c: &mut Collector) -> Option<Job> 
         .map(|b| b.dim())
         .or_else(|| dynamics_input_dim(&spec.target.dynamics))
         .unwrap_or(0);
-    check_dynamics(c, "/source/dynamics", &spec.source.dynamics, n, m_source);
-    check_dynamics(c, "/target/dynamics", &spec.target.dynamics, n, m_target);
+    let source_dynamics = parts::dynamics(
+        &mut c.problems,
+        "/source/dynamics",
+        &spec.source.dynamics,
+        n,
+        m_source,
+    );
+    let target_dynamics = parts::dynamics(
+        &mut c.problems,
+        "/target/dynamics",
+        &spec.target.dynamics,
+        n,
+        m_target,
+    );
     check_lipschitz(c, "/source/lipschitz", &spec.source.lipschitz);
     check_lipschitz(c, "/target/lipschitz", &spec.target.lipschitz);
     check_black_box(c, &spec);
@@ -778,10 +690,20 @@ fn check_spec(spec: JobSpec, limits: &Limits, c: &mut Collector) -> Option<Job> 
     let target_input = target_input?;
     let plane = plane.ok()?;
     let (controller, barrier) = (controller?, barrier?);
+    // A simulated source is refused by `check_black_box`.
+    let ParsedDynamics::Known(source) = source_dynamics? else {
+        return None;
+    };
+    let target = match target_dynamics? {
+        ParsedDynamics::Known(target) => Some(target),
+        ParsedDynamics::Simulated => None,
+    };
     if !c.problems.is_empty() {
         return None;
     }
     let parts = compiled::Parts {
+        source,
+        target,
         controller,
         barrier,
     };

@@ -1,16 +1,18 @@
-//! The source controller and the barrier, each checked and built in one
-//! pass: a parsing function returns the typed value or records every problem
-//! with its JSON pointer, and nothing it finds is dropped. (Domain checks
-//! over the state set follow in `compiled::build`, once the sets are valid.)
+//! The dynamics, the source controller and the barrier, each checked and
+//! built in one pass: a parsing function returns the typed value or records
+//! every problem with its JSON pointer, and nothing it finds is dropped.
+//! (Domain checks over the state set follow in `compiled::build`, once the
+//! sets are valid.)
 
 use nalgebra::{DMatrix, DVector};
 
 use crate::engine::expr::Program;
 use crate::engine::model::problem::Problem;
 use crate::engine::model::spec::{
-    BarrierSpec, ConditionSpec, ControllerSpec, LinearControllerSpec, QuadraticSpec,
+    BarrierSpec, ConditionSpec, ControllerSpec, DynamicsSpec, LinearControllerSpec,
+    LinearDynamicsSpec, QuadraticSpec, SimulatorSpec,
 };
-use crate::engine::model::system::{Barrier, Controller, state_vars};
+use crate::engine::model::system::{Barrier, Controller, Dynamics, state_vars};
 use crate::engine::nn::mlp::{Mlp, MlpWeights};
 use crate::engine::num::quadratic::Quadratic;
 use crate::engine::num::sets::{BoxN, BoxSpec};
@@ -53,6 +55,154 @@ pub(super) fn check_matrix(
         }
     }
     problems.len() == before
+}
+
+/// Dynamics as a job gives them: known (expressions or linear), or only
+/// through a simulator.
+pub(super) enum ParsedDynamics {
+    Known(Dynamics),
+    Simulated,
+}
+
+/// `x' = f(x, u)` with `n` states and `m` inputs, under `path`.
+pub(super) fn dynamics(
+    problems: &mut Vec<Problem>,
+    path: &str,
+    d: &DynamicsSpec,
+    n: usize,
+    m: usize,
+) -> Option<ParsedDynamics> {
+    if let Some(sim) = &d.simulator {
+        if d.expressions.is_some() || d.linear.is_some() || !d.params.is_empty() {
+            let message = "give `simulator` alone: not with `expressions`, `linear` or `params`";
+            push(problems, path, message);
+        }
+        return check_simulator(problems, &format!("{path}/simulator"), sim)
+            .then_some(ParsedDynamics::Simulated);
+    }
+    let known = match (&d.expressions, &d.linear) {
+        (Some(_), Some(_)) => {
+            push(
+                problems,
+                path,
+                "give either `expressions` or `linear`, not both",
+            );
+            None
+        }
+        (None, None) => {
+            let message = "needs `expressions`, `linear` or (for the target) `simulator`";
+            push(problems, path, message);
+            None
+        }
+        (Some(exprs), None) => expression_dynamics(problems, path, d, exprs, (n, m)),
+        (None, Some(lin)) => linear_dynamics(problems, path, d, lin, (n, m)),
+    };
+    known.map(ParsedDynamics::Known)
+}
+
+fn expression_dynamics(
+    problems: &mut Vec<Problem>,
+    path: &str,
+    d: &DynamicsSpec,
+    exprs: &[String],
+    (n, m): (usize, usize),
+) -> Option<Dynamics> {
+    let before = problems.len();
+    if exprs.len() != n {
+        let message = format!(
+            "has {} expressions, the state has dimension {n}",
+            exprs.len()
+        );
+        push(problems, format!("{path}/expressions"), message);
+    }
+    for (k, v) in &d.params {
+        if !v.is_finite() {
+            push(problems, format!("{path}/params/{k}"), "must be finite");
+        }
+        if is_reserved_name(k, n, m) {
+            let message = "a parameter may not be named like a variable, a function or `pi`";
+            push(problems, format!("{path}/params/{k}"), message);
+        }
+    }
+    if problems.len() != before {
+        return None;
+    }
+    match Dynamics::from_expressions(exprs, &d.params, n, m) {
+        Ok(dynamics) => Some(dynamics),
+        Err(e) => {
+            push(
+                problems,
+                format!("{path}/expressions/{}", e.expression),
+                e.to_string(),
+            );
+            None
+        }
+    }
+}
+
+fn linear_dynamics(
+    problems: &mut Vec<Problem>,
+    path: &str,
+    d: &DynamicsSpec,
+    lin: &LinearDynamicsSpec,
+    (n, m): (usize, usize),
+) -> Option<Dynamics> {
+    if !d.params.is_empty() {
+        push(
+            problems,
+            format!("{path}/params"),
+            "params apply to `expressions` only",
+        );
+    }
+    let a_ok = check_matrix(problems, &format!("{path}/linear/A"), &lin.a, n, n);
+    let b_ok = check_matrix(problems, &format!("{path}/linear/B"), &lin.b, n, m);
+    (a_ok && b_ok).then(|| Dynamics::Linear {
+        a: DMatrix::from_fn(n, n, |i, j| lin.a[i][j]),
+        b: DMatrix::from_fn(n, m, |i, j| lin.b[i][j]),
+    })
+}
+
+/// Largest `max_batch` and `concurrency` of a simulator, and its longest timeout.
+const MAX_SIMULATOR_BATCH: usize = 1 << 20;
+const MAX_SIMULATOR_CONCURRENCY: usize = 64;
+const MAX_SIMULATOR_TIMEOUT_S: f64 = 3600.0;
+
+fn check_simulator(problems: &mut Vec<Problem>, path: &str, sim: &SimulatorSpec) -> bool {
+    let before = problems.len();
+    if sim.origin().is_none() {
+        let message =
+            "must be an absolute http:// or https:// url with a host (scheme://host[:port]/path)";
+        push(problems, format!("{path}/url"), message);
+    }
+    if !(1..=MAX_SIMULATOR_BATCH).contains(&sim.max_batch) {
+        let message = format!("must be between 1 and {MAX_SIMULATOR_BATCH}");
+        push(problems, format!("{path}/max_batch"), message);
+    }
+    if !(1..=MAX_SIMULATOR_CONCURRENCY).contains(&sim.concurrency) {
+        let message = format!("must be between 1 and {MAX_SIMULATOR_CONCURRENCY}");
+        push(problems, format!("{path}/concurrency"), message);
+    }
+    if !(sim.timeout_s > 0.0 && sim.timeout_s <= MAX_SIMULATOR_TIMEOUT_S) {
+        let message = format!("must be a number of seconds in (0, {MAX_SIMULATOR_TIMEOUT_S}]");
+        push(problems, format!("{path}/timeout_s"), message);
+    }
+    problems.len() == before
+}
+
+/// Names that variables and functions own in expressions.
+fn is_reserved_name(name: &str, n: usize, m: usize) -> bool {
+    const FUNCTIONS: &[&str] = &[
+        "sin", "cos", "tan", "exp", "log", "sqrt", "abs", "tanh", "atan", "min", "max", "pi",
+    ];
+    if FUNCTIONS.contains(&name) {
+        return true;
+    }
+    let var = |prefix: &str, count: usize| {
+        name.strip_prefix(prefix)
+            .and_then(|d| d.parse::<usize>().ok())
+            .is_some_and(|i| (1..=count).contains(&i))
+    };
+    var("x", n) || var("u", m)
 }
 
 /// Exactly one of the forms a section offers.
