@@ -9,6 +9,8 @@ use crate::engine::num::gemm::dgemm;
 use crate::engine::num::interval::{Interval, inf_norm_rows, mul_up};
 use crate::engine::num::sets::BoxSpec;
 
+use super::relax::clamp_relaxation;
+
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct LayerWeights {
@@ -359,6 +361,13 @@ pub struct EncloseWs {
     /// Jacobian enclosure, `(batch·m) × n` row-major: midpoints and radii.
     pub jac_mid: Vec<f64>,
     pub jac_rad: Vec<f64>,
+    /// The outputs (after the clamp) as affine forms of the input: for every
+    /// `x` of box `b`, exact output `i` lies in
+    /// `Σ_k out_coef[(b·m + i)·n + k]·(x_k − c_k) + out_cst[b·m + i] ± out_err[b·m + i]`
+    /// (docs/design.md §1.4, "affine form"). An infinite `out_err` means none.
+    pub out_coef: Vec<f64>,
+    pub out_cst: Vec<f64>,
+    pub out_err: Vec<f64>,
 }
 
 impl Mlp {
@@ -532,6 +541,9 @@ impl Mlp {
         if is_last {
             ws.out_lo.resize(rows * batch, 0.0);
             ws.out_hi.resize(rows * batch, 0.0);
+            ws.out_coef.resize(batch * rows * n, 0.0);
+            ws.out_cst.resize(batch * rows, 0.0);
+            ws.out_err.resize(batch * rows, 0.0);
         } else {
             ws.sym.resize(rows * bn, 0.0);
             ws.cst.resize(rows * batch, 0.0);
@@ -561,11 +573,6 @@ impl Mlp {
                 let hi = (zc + rad).next_up();
                 let slope = Slope::over(lo, hi, floor, ceil);
                 slopes.push(slope);
-                if is_last {
-                    ws.out_lo[i] = lo.clamp(floor, ceil);
-                    ws.out_hi[i] = hi.clamp(floor, ceil);
-                    continue;
-                }
                 let unit = Unit {
                     zc,
                     lo,
@@ -574,6 +581,14 @@ impl Mlp {
                     reach,
                     g_n,
                 };
+                if is_last {
+                    ws.out_lo[i] = lo.clamp(floor, ceil);
+                    ws.out_hi[i] = hi.clamp(floor, ceil);
+                    let k = b * rows + r;
+                    let out = &mut ws.out_coef[k * n..(k + 1) * n];
+                    (ws.out_cst[k], ws.out_err[k]) = unit.clamped(slope, floor, ceil, zs, out);
+                    continue;
+                }
                 let out = &mut ws.sym[r * bn + b * n..r * bn + (b + 1) * n];
                 (ws.cst[i], ws.err[i]) = unit.relu(slope, zs, out);
             }
@@ -748,6 +763,62 @@ impl Unit {
     }
 }
 
+impl Unit {
+    /// The output unit through `clamp(·, floor, ceil)` as an affine form,
+    /// like [`Unit::relu`] but with [`clamp_relaxation`] where the clamp may
+    /// be active: `clamp(z) = λz + g`, `g ∈ [gap_lo, gap_hi]`, so the form is
+    /// `λ·A·(x − c) + λ·z_c + mid(g) ± (λe + half(g) + slack)`. The slack
+    /// covers the rounding of the stored `λ·A_k` (within `u·λ·reach` in
+    /// total), of `λ·z_c + mid(g)` and of the half-width, each a few `u` of
+    /// the magnitudes it names.
+    fn clamped(
+        &self,
+        slope: Slope,
+        floor: f64,
+        ceil: f64,
+        zs: &[f64],
+        out: &mut [f64],
+    ) -> (f64, f64) {
+        let Unit {
+            zc,
+            lo,
+            hi,
+            e,
+            reach,
+            g_n,
+        } = *self;
+        match (slope, clamp_relaxation(lo, hi, floor, ceil)) {
+            (Slope::One, _) => {
+                out.copy_from_slice(zs);
+                (zc, e)
+            }
+            (Slope::Zero, _) => {
+                out.fill(0.0);
+                (zc.clamp(floor, ceil), 0.0)
+            }
+            (Slope::Unknown, None) => {
+                out.fill(0.0);
+                (0.0, f64::INFINITY)
+            }
+            (Slope::Unknown, Some(g)) => {
+                let lambda = g.lambda;
+                for (o, v) in out.iter_mut().zip(zs) {
+                    *o = lambda * v;
+                }
+                let mid = 0.5 * g.gap_lo + 0.5 * g.gap_hi;
+                let half = (0.5 * g.gap_hi - 0.5 * g.gap_lo).next_up();
+                let slack = 4.0
+                    * f64::EPSILON
+                    * (lambda * (reach + zc.abs() + e) + g.gap_lo.abs() + g.gap_hi.abs());
+                (
+                    lambda * zc + mid,
+                    rad_up((lambda * e + half + slack) * (1.0 + g_n)),
+                )
+            }
+        }
+    }
+}
+
 impl Slope {
     /// The slope of `clamp(·, floor, ceil)` over `[lo, hi]`.
     fn over(lo: f64, hi: f64, floor: f64, ceil: f64) -> Slope {
@@ -858,6 +929,94 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// The affine form of output `i` of box `b` at `x`, evaluated in
+    /// interval arithmetic (so that its own rounding cannot hide a violation).
+    fn affine_output(
+        ws: &EncloseWs,
+        m: usize,
+        b: usize,
+        i: usize,
+        c: &[f64],
+        x: &[f64],
+    ) -> Interval {
+        let n = c.len();
+        let k = b * m + i;
+        let linear = (0..n).fold(Interval::point(ws.out_cst[k]), |s, j| {
+            s + (Interval::point(x[j]) - Interval::point(c[j])) * ws.out_coef[k * n + j]
+        });
+        linear + Interval::new(-ws.out_err[k], ws.out_err[k])
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(48))]
+        /// The outputs' affine forms (with the ReLU and clamp relaxations)
+        /// hold at random points of each box, boxes from tiny (every unit
+        /// decided) to wide (most undecided, the clamp active). The computed
+        /// `eval` differs from the exact network by its rounding bound.
+        #[test]
+        fn output_affine_forms_hold_at_points(
+            seed in 0u64..1000,
+            log_r in -6.0f64..0.5,
+        ) {
+            let mlp = random_mlp(seed, &[3, 12, 12, 2]);
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 7);
+            let batch = 4;
+            let r = 10f64.powf(log_r);
+            let centres: Vec<f64> = (0..3 * batch).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let radii = vec![r; 3 * batch];
+            let mut ws = EncloseWs::default();
+            mlp.enclose_batch(&centres, &radii, batch, &mut ws);
+            for b in 0..batch {
+                let c: Vec<f64> = (0..3).map(|k| centres[k * batch + b]).collect();
+                let cell: Vec<Interval> = c.iter().map(|v| Interval::new(v - r, v + r)).collect();
+                let rounding = mlp.rounding_bound(&cell);
+                for _ in 0..200 {
+                    let x: Vec<f64> = c.iter().map(|v| v + r * rng.random_range(-1.0..=1.0)).collect();
+                    let y = mlp.eval(&x);
+                    for (i, y) in y.iter().enumerate() {
+                        let form = affine_output(&ws, 2, b, i, &c, &x);
+                        prop_assert!(form.lo - rounding <= *y && *y <= form.hi + rounding,
+                            "output {i} {y} not in {form:?} ± {rounding}");
+                    }
+                }
+            }
+        }
+    }
+
+    /// Built to be tight: `relu(x)` on `[−1, 1]` relaxes to `x/2 + 1/4 ± 1/4`,
+    /// which `x = −1` and `x = 1` reach; and `clamp(2x, −1, 1)` on `[−1, 1]`
+    /// to `x ± 1/2` (the chord of the clamped ends has slope ½ in `z = 2x`),
+    /// reached at `x = ±1/2`.
+    #[test]
+    fn output_affine_forms_are_tight_where_they_can_be() {
+        let relu = Mlp {
+            layers: vec![
+                Layer::new(1, 1, vec![1.0], vec![0.0]),
+                Layer::new(1, 1, vec![1.0], vec![0.0]),
+            ],
+            lower: vec![f64::NEG_INFINITY],
+            upper: vec![f64::INFINITY],
+        };
+        let mut ws = EncloseWs::default();
+        relu.enclose_batch(&[0.0], &[1.0], 1, &mut ws);
+        let close = |a: f64, b: f64| (a - b).abs() < 1e-12;
+        assert!(close(ws.out_coef[0], 0.5), "{}", ws.out_coef[0]);
+        assert!(close(ws.out_cst[0], 0.25) && close(ws.out_err[0], 0.25));
+        assert!(ws.out_err[0] >= 0.25);
+        let clamp = Mlp {
+            layers: vec![Layer::new(1, 1, vec![2.0], vec![0.0])],
+            lower: vec![-1.0],
+            upper: vec![1.0],
+        };
+        clamp.enclose_batch(&[0.0], &[1.0], 1, &mut ws);
+        assert!(close(ws.out_coef[0], 1.0) && close(ws.out_cst[0], 0.0));
+        assert!(close(ws.out_err[0], 0.5) && ws.out_err[0] >= 0.5);
+        // On a box where every unit is decided the form is exact up to rounding.
+        relu.enclose_batch(&[2.0], &[0.5], 1, &mut ws);
+        assert_eq!(ws.out_coef[0], 1.0);
+        assert!(ws.out_err[0] < 1e-14);
     }
 
     #[test]

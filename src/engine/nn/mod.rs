@@ -4,3 +4,4 @@
 
 pub mod mlp;
 pub mod network;
+pub mod relax;
