@@ -34,6 +34,7 @@ use crate::engine::verify::certificate::{Constant, Tightening, TighteningStop};
 use crate::engine::verify::constants::Constants;
 use crate::engine::verify::map::{MapFrame, MapRaster};
 use crate::engine::verify::source_check::{PointErrors, barrier_lower_near, sublevel_inside};
+use crate::engine::verify::spread::BoxJacobians;
 use crate::engine::verify::target::Target;
 
 /// Boxes evaluated together in one batched enclosure.
@@ -728,6 +729,9 @@ impl<'a> Certifier<'a> {
         let signed = std::mem::take(&mut s.signed);
         let radii = std::mem::take(&mut s.radii);
         khat.enclose_batch(&centres, &radii, batch, &mut s.enc);
+        // k̂ at the centres as computed (by mismatch_at) and its rounding bound.
+        let khat_centres = std::mem::take(&mut s.khat);
+        let khat_rounding = khat.rounding_bound(&self.job.state.intervals());
 
         let mut out = Vec::with_capacity(batch);
         let mut k_iv = vec![Interval::ZERO; m];
@@ -773,41 +777,44 @@ impl<'a> Certifier<'a> {
             }
             let mut delta: f64 = 0.0;
             worst_row.fill(0.0);
+            let radius: Vec<f64> = (0..n).map(|j| radii[j * batch + b]).collect();
             // A simulated f̂ has no Jacobian: its change over the box is
             // bounded by the declared constants instead (docs/design.md §6).
             let simulated = match known {
                 Some(_) => None,
                 None => Some(self.simulated_spread(&s.enc, b, batch, &radii)),
             };
+            let km = b * mh * n..(b + 1) * mh * n;
+            let rho: Vec<f64> = (0..mh)
+                .map(|v| {
+                    let form = b * mh + v;
+                    let off = s.enc.out_cst[form] - khat_centres[v * batch + b];
+                    sum_up(&[off.abs(), khat_rounding, s.enc.out_err[form]])
+                })
+                .collect();
+            let jac = BoxJacobians {
+                jf: &jf,
+                jk: &jk,
+                jfh: &jfh,
+                khat_mid: &s.enc.jac_mid[km.clone()],
+                khat_rad: &s.enc.jac_rad[km.clone()],
+                khat_coef: &s.enc.out_coef[km],
+                khat_rho: &rho,
+                radius: &radius,
+            };
             for r in 0..n {
-                let mut row = 0.0;
-                for j in 0..n {
-                    let mut t = jf[r * (n + m) + j];
-                    for u in 0..m {
-                        t = t + jf[r * (n + m) + n + u] * jk[u * n + j];
+                // |d_r(x)| ≤ |d_r(x_c)| + (a bound of |d_r(x) − d_r(x_c)|).
+                let spread = match &simulated {
+                    Some((spread, per_dim)) => {
+                        let row = jac.source_row(r, &mut contribution);
+                        for (c, p) in contribution.iter_mut().zip(per_dim) {
+                            *c += p;
+                        }
+                        sum_up(&[row, *spread])
                     }
-                    if let Some((_, per_dim)) = &simulated {
-                        let term = t.mag() * radii[j * batch + b];
-                        row += term;
-                        contribution[j] = term + per_dim[j];
-                        continue;
-                    }
-                    t = t - jfh[r * (n + mh) + j];
-                    for v in 0..mh {
-                        let (mid, rad) = (
-                            s.enc.jac_mid[(b * mh + v) * n + j],
-                            s.enc.jac_rad[(b * mh + v) * n + j],
-                        );
-                        let jkh = Interval::new((mid - rad).next_down(), (mid + rad).next_up());
-                        t = t - jfh[r * (n + mh) + n + v] * jkh;
-                    }
-                    let term = t.mag() * radii[j * batch + b];
-                    row += term;
-                    contribution[j] = term;
-                }
-                // |d_r(x)| ≤ |d_r(x_c)| + Σ_j |J_d|_rj r_j (+ the simulated spread).
-                let spread = simulated.as_ref().map_or(0.0, |(s, _)| *s);
-                rows[r] = sum_up(&[d_centre[b * n + r], row * (1.0 + 1e-12), spread]);
+                    None => jac.row_spread(r, &mut contribution),
+                };
+                rows[r] = sum_up(&[d_centre[b * n + r], spread]);
                 if rows[r] > delta {
                     delta = rows[r];
                     worst_row.copy_from_slice(&contribution);
@@ -846,6 +853,7 @@ impl<'a> Certifier<'a> {
         s.centres = centres;
         s.radii = radii;
         s.signed = signed;
+        s.khat = khat_centres;
         out
     }
 

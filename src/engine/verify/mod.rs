@@ -11,4 +11,5 @@ pub mod history;
 pub mod map;
 pub mod precision;
 pub mod source_check;
+mod spread;
 pub mod target;

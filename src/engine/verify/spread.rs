@@ -1,0 +1,183 @@
+//! How far `d_r(x) = f_r(x, k(x)) − f̂_r(x, k̂(x))` may move from its value at
+//! a box's centre `c`, per row (docs/design.md §1.4, "local"): the smaller
+//! of two sound forms decides.
+//!
+//! - Mean value: `Σ_j |[J_d]_rj|·r_j` with `[J_d] = [∂f/∂x] + [∂f/∂u]·[J_k]
+//!   − [∂f̂/∂x] − [∂f̂/∂v]·[J_k̂]`, where `[J_k̂]` has slope `[0, 1]` at every
+//!   ReLU the box leaves undecided.
+//! - Affine: the network's output affine form `k̂(x) ∈ A·(x − c) + a₀ ± e`
+//!   gives `k̂(x) − k̂(c) = A·(x − c) + ρ` with
+//!   `|ρ| ≤ |a₀ − k̂_computed(c)| + ε_k̂ + e`, `ε_k̂` the rounding bound of the
+//!   computed `k̂(c)` (at most `2e`, since `k̂(c)` lies in the form too). By the mean-value theorem for `f̂` along the segment from
+//!   `(c, k̂(c))` to `(x, k̂(x))`, which lies in `box × [k̂](box)` where
+//!   `[∂f̂]` is enclosed, `f̂_r(x, k̂(x)) − f̂_r(c, k̂(c)) ∈ ([∂f̂/∂x] +
+//!   [∂f̂/∂v]·A)_r·(x − c) + [∂f̂/∂v]_r·ρ`, so the spread is
+//!   `Σ_j |[∂f/∂x + ∂f/∂u·J_k − ∂f̂/∂x − ∂f̂/∂v·A]_rj|·r_j + Σ_v |[∂f̂/∂v]_rv|·2e_v`.
+//!   `A` is a point matrix, so for linear `f`, `f̂` and `k` the first sum is
+//!   that of the exact affine mismatch and the undecided ReLUs cost only
+//!   their relaxation error `e`, not a `[0, 1]` slope over the whole box.
+//!
+//! Rounding: the matrix entries are interval sums and products, rounded
+//! outward; each `|t|·r_j` and their sum of at most `n` terms is rounded to
+//! nearest, within a relative `(n + 1)·u` of the exact value, which the
+//! factor `1 + 1e-12` covers for `n` below `10⁴`; the `e` terms are rounded
+//! up (`mul_up`, `sum_up`).
+
+use crate::engine::num::interval::{Interval, mul_up, sum_up};
+
+/// The relative widening of a rounded-to-nearest sum of `|t|·r` terms.
+const SUM_WIDEN: f64 = 1.0 + 1e-12;
+
+/// The enclosures over one box that the spread of `d` is built from.
+pub(super) struct BoxJacobians<'j> {
+    /// `n × (n + m)`: `[∂f/∂(x, u)]` over the box and `[k](box)`.
+    pub jf: &'j [Interval],
+    /// `m × n`: the source controller's Jacobian over the box.
+    pub jk: &'j [Interval],
+    /// `n × (n + m̂)`: `[∂f̂/∂(x, v)]` over the box and `[k̂](box)`.
+    pub jfh: &'j [Interval],
+    /// `m̂ × n`: the network's interval Jacobian, midpoints and radii.
+    pub khat_mid: &'j [f64],
+    pub khat_rad: &'j [f64],
+    /// `m̂ × n`: the coefficients `A` of the network's output affine form.
+    pub khat_coef: &'j [f64],
+    /// `m̂`: bounds of `|ρ_v|`, what the form leaves of `k̂(x) − k̂(c) − A·(x − c)`.
+    pub khat_rho: &'j [f64],
+    /// `n`: the box's half-widths.
+    pub radius: &'j [f64],
+}
+
+impl BoxJacobians<'_> {
+    fn dims(&self) -> (usize, usize, usize) {
+        let n = self.radius.len();
+        (n, self.jk.len() / n.max(1), self.khat_rho.len())
+    }
+
+    /// `[∂f/∂x + ∂f/∂u·J_k]_rj`: the source closed loop's Jacobian entry.
+    fn source_entry(&self, r: usize, j: usize) -> Interval {
+        let (n, m, _) = self.dims();
+        let row = &self.jf[r * (n + m)..(r + 1) * (n + m)];
+        (0..m).fold(row[j], |t, u| t + row[n + u] * self.jk[u * n + j])
+    }
+
+    /// `Σ_j |[∂f/∂x + ∂f/∂u·J_k]_rj|·r_j`, the source's part alone (for a
+    /// simulated target), with each dimension's term in `contribution`.
+    pub fn source_row(&self, r: usize, contribution: &mut [f64]) -> f64 {
+        let terms = (0..self.radius.len()).map(|j| self.source_entry(r, j));
+        weighted_sum(terms, self.radius, contribution)
+    }
+
+    /// The smaller of the mean-value and the affine bound of
+    /// `|d_r(x) − d_r(c)|` on the box, with each dimension's term of the form
+    /// that decides in `contribution` (where a bisection helps most).
+    pub fn row_spread(&self, r: usize, contribution: &mut [f64]) -> f64 {
+        let (n, _, mh) = self.dims();
+        let row = &self.jfh[r * (n + mh)..(r + 1) * (n + mh)];
+        let closed_loop = |j: usize| self.source_entry(r, j) - row[j];
+        let mean_value = (0..n).map(|j| {
+            (0..mh).fold(closed_loop(j), |t, v| {
+                let (mid, rad) = (self.khat_mid[v * n + j], self.khat_rad[v * n + j]);
+                t - row[n + v] * Interval::new((mid - rad).next_down(), (mid + rad).next_up())
+            })
+        });
+        let spread_mv = weighted_sum(mean_value, self.radius, contribution);
+        let mut affine_terms = vec![0.0; n];
+        let affine = (0..n).map(|j| {
+            (0..mh).fold(closed_loop(j), |t, v| {
+                t - row[n + v] * Interval::point(self.khat_coef[v * n + j])
+            })
+        });
+        let linear = weighted_sum(affine, self.radius, &mut affine_terms);
+        let relaxation: Vec<f64> = (0..mh)
+            .map(|v| mul_up(row[n + v].mag(), self.khat_rho[v]))
+            .collect();
+        let spread_affine = sum_up(&[linear, sum_up(&relaxation)]);
+        // A NaN affine bound (an unbounded form) never wins the comparison.
+        if spread_affine < spread_mv {
+            contribution.copy_from_slice(&affine_terms);
+            spread_affine
+        } else {
+            spread_mv
+        }
+    }
+}
+
+/// `Σ_j |t_j|·r_j` rounded up (see the module's rounding note), each term in `terms_out`.
+fn weighted_sum(
+    entries: impl Iterator<Item = Interval>,
+    radius: &[f64],
+    terms_out: &mut [f64],
+) -> f64 {
+    let mut sum = 0.0;
+    for ((t, r), out) in entries.zip(radius).zip(terms_out.iter_mut()) {
+        *out = t.mag() * r;
+        sum += *out;
+    }
+    sum * SUM_WIDEN
+}
+
+#[cfg(test)]
+mod tests {
+    use super::BoxJacobians;
+    use crate::engine::nn::mlp::{EncloseWs, Layer, Mlp};
+    use crate::engine::num::interval::{Interval, sum_up};
+
+    /// `f(x, u) = x + u`, `k(x) = x`, `f̂(x, v) = x + v`, `k̂(x) = relu(x)` on
+    /// `x ∈ [−0.1, 2]`: `d(x) = min(x, 0)`, so `|d(x) − d(c)| ≤ 0.1`, reached
+    /// at `x = −0.1`. The ReLU is undecided, so the mean-value form pays its
+    /// `[0, 1]` slope over the whole box (about 1.05); the affine form is tight.
+    /// Returns (spread, spread with the affine form disabled).
+    fn relu_case(rho_scale: f64) -> (f64, f64) {
+        let relu = Mlp {
+            layers: vec![
+                Layer::new(1, 1, vec![1.0], vec![0.0]),
+                Layer::new(1, 1, vec![1.0], vec![0.0]),
+            ],
+            lower: vec![f64::NEG_INFINITY],
+            upper: vec![f64::INFINITY],
+        };
+        let (c, r) = (0.95, 1.05);
+        let mut ws = EncloseWs::default();
+        relu.enclose_batch(&[c], &[r], 1, &mut ws);
+        let rounding = relu.rounding_bound(&[Interval::new(c - r, c + r)]);
+        let off = (ws.out_cst[0] - relu.eval(&[c])[0]).abs();
+        let rho = [rho_scale * sum_up(&[off, rounding, ws.out_err[0]])];
+        let one = [Interval::point(1.0); 2];
+        let jac = |khat_rho: &[f64]| {
+            let mut contribution = [0.0];
+            let jac = BoxJacobians {
+                jf: &one,
+                jk: &one[..1],
+                jfh: &one,
+                khat_mid: &ws.jac_mid,
+                khat_rad: &ws.jac_rad,
+                khat_coef: &ws.out_coef,
+                khat_rho,
+                radius: &[r],
+            };
+            jac.row_spread(0, &mut contribution)
+        };
+        (jac(&rho), jac(&[f64::INFINITY]))
+    }
+
+    #[test]
+    fn the_affine_form_is_tight_where_the_mean_value_form_is_not() {
+        let (spread, mean_value) = relu_case(1.0);
+        assert!((0.1..0.1 * (1.0 + 1e-9)).contains(&spread), "{spread}");
+        assert!(mean_value >= 1.05, "{mean_value}");
+        // Sampled: never above the bound, and the bound is reached.
+        let d = |x: f64| x - x.max(0.0);
+        let worst = (0..=1000)
+            .map(|i| -0.1 + 2.1 * f64::from(i) / 1000.0)
+            .map(|x| (d(x) - d(0.95)).abs())
+            .fold(0.0, f64::max);
+        assert!(worst <= spread && worst >= 0.1 - 1e-12, "{worst}");
+    }
+
+    #[test]
+    fn a_smaller_relaxation_error_would_be_caught() {
+        // The same case with ρ halved claims less than d does at x = −0.1.
+        let (spread, _) = relu_case(0.5);
+        assert!(spread < 0.1 - 1e-3, "{spread}");
+    }
+}
