@@ -4,7 +4,8 @@
 //! pass in cells (boxes) per second, and peak RSS. The pendulum is also run
 //! with the paper's 4×200 network. Figures, not assertions: this machine is
 //! shared and noisy. `-- rates` prints the kernels' rates alone, `-- relevance`
-//! the relevant-cell counts of the first-order and the box bound.
+//! the relevant-cell counts of the first-order and the box bound, `-- bound`
+//! the local pass with and without the affine form (see `bound_forms`).
 
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
@@ -13,7 +14,7 @@ use cbc_transfer::engine::model::system::Barrier;
 use cbc_transfer::engine::{
     self, Job, Limits, Mlp, Outcome, RunControl,
     learn::train::Trainer,
-    verify::{constants, source_check},
+    verify::{certify::Certifier, constants, source_check},
 };
 use rand::{Rng, SeedableRng};
 
@@ -224,6 +225,83 @@ fn relevance() {
     }
 }
 
+/// The affine form's gain (`cargo bench --bench engine -- bound [job.json …]`):
+/// per case, the transfer as it runs (verdict and tightening time, bound ÷
+/// sampled supremum), then on the network it certified the final local
+/// pass and tightening twice in the same run: with the mean-value form
+/// alone (the bound before the affine form) and with both.
+fn bound_forms() {
+    println!(
+        "| case | verdict | wall s | tightening s | bound ÷ sampled | form | local pass s | boxes | failed leaves | local bound | tightening s (boxes) | tightened ÷ sampled |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
+    let extra = std::env::args().skip(1).filter(|a| a.ends_with(".json"));
+    let cases: Vec<(String, Job)> = ["dc-motor", "pendulum", "drone"]
+        .into_iter()
+        .map(|c| (c.to_string(), job(c, |_| {})))
+        .chain(extra.map(|path| {
+            let doc = serde_json::from_str(&std::fs::read_to_string(&path).expect("job file"))
+                .expect("json");
+            (
+                path,
+                Job::from_json(&doc, &Limits::default()).expect("valid job"),
+            )
+        }))
+        .collect();
+    for (label, job) in &cases {
+        bound_forms_of(label, job);
+    }
+}
+
+fn bound_forms_of(label: &str, job: &Job) {
+    let cancel = AtomicBool::new(false);
+    let control = RunControl {
+        cancel: &cancel,
+        on_progress: &|_| {},
+        on_checkpoint: &|_| {},
+        resume: None,
+        simulator: None,
+    };
+    let started = Instant::now();
+    let outcome = engine::transfer(job, &control).expect("transfer");
+    let wall = started.elapsed().as_secs_f64();
+    let Outcome::Finished {
+        controller,
+        certificate,
+    } = outcome
+    else {
+        panic!("not cancelled")
+    };
+    let mlp = Mlp::from_weights(&controller, None).expect("weights");
+    let rise = sampled_rise(job, &mlp, 1_000_000);
+    let tightening = certificate.tightening.unwrap_or_default();
+    let consts = constants::compute(job).expect("constants");
+    for form in ["mean value", "mean value + affine"] {
+        let certifier = Certifier::new(job, &consts);
+        let certifier = if form == "mean value" {
+            certifier.mean_value_only()
+        } else {
+            certifier
+        };
+        let t0 = Instant::now();
+        let mut local = certifier.local_pass(&mlp, false, &cancel, &|_| {});
+        let local_s = t0.elapsed().as_secs_f64();
+        let before = local.max_bound.get();
+        let t = certifier.tighten(&mlp, &mut local, &cancel);
+        println!(
+            "| {label} | {:?} | {wall:.1} | {:.2} | {:.2} | {form} | {local_s:.2} | {} | {} | {before:.3e} | {:.2} ({}) | {:.2} |",
+            certificate.verdict,
+            tightening.seconds,
+            certificate.bound / rise,
+            local.boxes,
+            local.failed,
+            t.seconds,
+            t.boxes,
+            local.max_bound.get() / rise,
+        );
+    }
+}
+
 fn main() {
     if std::env::args().any(|a| a == "rates") {
         rates();
@@ -231,6 +309,10 @@ fn main() {
     }
     if std::env::args().any(|a| a == "relevance") {
         relevance();
+        return;
+    }
+    if std::env::args().any(|a| a == "bound") {
+        bound_forms();
         return;
     }
     println!(

@@ -4,8 +4,10 @@
 //! when `B(f̂) − B(f) < η` there, which `L_B·‖d(x)‖ < η` implies. Three
 //! sound bounds are computed: `paper` and `mismatch` from `E` (the largest
 //! `‖d‖` at relevant ε-cell centres) and global constants, and `local`, a
-//! mean-value bound of each `|d_i|` per box with an interval Jacobian of the
-//! whole map `d`, turned into a bound on `B(f̂) − B(f)` by
+//! bound of each `|d_i|` per box — the smaller of the mean-value form (an
+//! interval Jacobian of the whole map `d`) and the affine form (the
+//! network's output affine form composed with the dynamics, see
+//! `verify::spread`) — turned into a bound on `B(f̂) − B(f)` by
 //! [`Certifier::barrier_bound`].
 //!
 //! The local pass runs top-down: it starts from aligned blocks of ε cells,
@@ -347,6 +349,9 @@ pub struct Certifier<'a> {
     pub target: Target<'a>,
     /// Boxes per batched evaluation.
     batch: usize,
+    /// Bound rows of `d` by the affine form as well as by the mean-value
+    /// form (the default); off only to measure what it gains.
+    affine: bool,
 }
 
 struct Scratch {
@@ -467,12 +472,22 @@ impl<'a> Certifier<'a> {
             l_b: consts.l_b(invariance),
             check_next: !(invariance && quad_inside),
             max_bisections: job.spec.certification.max_depth * job.n as u32,
+            affine: true,
             batch: if target.known().is_some() {
                 BATCH
             } else {
                 SIMULATED_BATCH
             },
             target,
+        }
+    }
+
+    /// The same certifier with the affine form of [`crate::engine::verify::spread`]
+    /// switched off, so that the benchmark can show what it gains.
+    pub fn mean_value_only(self) -> Certifier<'a> {
+        Certifier {
+            affine: false,
+            ..self
         }
     }
 
@@ -789,7 +804,11 @@ impl<'a> Certifier<'a> {
                 .map(|v| {
                     let form = b * mh + v;
                     let off = s.enc.out_cst[form] - khat_centres[v * batch + b];
-                    sum_up(&[off.abs(), khat_rounding, s.enc.out_err[form]])
+                    if self.affine {
+                        sum_up(&[off.abs(), khat_rounding, s.enc.out_err[form]])
+                    } else {
+                        f64::INFINITY
+                    }
                 })
                 .collect();
             let jac = BoxJacobians {

@@ -68,8 +68,8 @@ impl BoxJacobians<'_> {
     }
 
     /// The smaller of the mean-value and the affine bound of
-    /// `|d_r(x) − d_r(c)|` on the box, with each dimension's term of the form
-    /// that decides in `contribution` (where a bisection helps most).
+    /// `|d_r(x) − d_r(c)|` on the box, with each dimension's mean-value term
+    /// in `contribution` (where a bisection helps most).
     pub fn row_spread(&self, r: usize, contribution: &mut [f64]) -> f64 {
         let (n, _, mh) = self.dims();
         let row = &self.jfh[r * (n + mh)..(r + 1) * (n + mh)];
@@ -81,6 +81,8 @@ impl BoxJacobians<'_> {
             })
         });
         let spread_mv = weighted_sum(mean_value, self.radius, contribution);
+        // The split follows the mean-value terms whichever form decides:
+        // they show which widths drive the undecided units (docs/design.md §1.4).
         let mut affine_terms = vec![0.0; n];
         let affine = (0..n).map(|j| {
             (0..mh).fold(closed_loop(j), |t, v| {
@@ -91,10 +93,10 @@ impl BoxJacobians<'_> {
         let relaxation: Vec<f64> = (0..mh)
             .map(|v| mul_up(row[n + v].mag(), self.khat_rho[v]))
             .collect();
-        let spread_affine = sum_up(&[linear, sum_up(&relaxation)]);
+        let relaxation = sum_up(&relaxation);
+        let spread_affine = sum_up(&[linear, relaxation]);
         // A NaN affine bound (an unbounded form) never wins the comparison.
         if spread_affine < spread_mv {
-            contribution.copy_from_slice(&affine_terms);
             spread_affine
         } else {
             spread_mv
