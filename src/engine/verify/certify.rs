@@ -4,8 +4,10 @@
 //! when `B(f̂) − B(f) < η` there, which `L_B·‖d(x)‖ < η` implies. Three
 //! sound bounds are computed: `paper` and `mismatch` from `E` (the largest
 //! `‖d‖` at relevant ε-cell centres) and global constants, and `local`, a
-//! mean-value bound of each `|d_i|` per box with an interval Jacobian of the
-//! whole map `d`, turned into a bound on `B(f̂) − B(f)` by
+//! bound of each `|d_i|` per box — the smaller of the mean-value form (an
+//! interval Jacobian of the whole map `d`) and the affine form (the
+//! network's output affine form composed with the dynamics, see
+//! `verify::spread`) — turned into a bound on `B(f̂) − B(f)` by
 //! [`Certifier::barrier_bound`].
 //!
 //! The local pass runs top-down: it starts from aligned blocks of ε cells,
@@ -34,6 +36,7 @@ use crate::engine::verify::certificate::{Constant, Tightening, TighteningStop};
 use crate::engine::verify::constants::Constants;
 use crate::engine::verify::map::{MapFrame, MapRaster};
 use crate::engine::verify::source_check::{PointErrors, barrier_lower_near, sublevel_inside};
+use crate::engine::verify::spread::BoxJacobians;
 use crate::engine::verify::target::Target;
 
 /// Boxes evaluated together in one batched enclosure.
@@ -346,6 +349,9 @@ pub struct Certifier<'a> {
     pub target: Target<'a>,
     /// Boxes per batched evaluation.
     batch: usize,
+    /// Bound rows of `d` by the affine form as well as by the mean-value
+    /// form (the default); off only to measure what it gains.
+    affine: bool,
 }
 
 struct Scratch {
@@ -466,12 +472,22 @@ impl<'a> Certifier<'a> {
             l_b: consts.l_b(invariance),
             check_next: !(invariance && quad_inside),
             max_bisections: job.spec.certification.max_depth * job.n as u32,
+            affine: true,
             batch: if target.known().is_some() {
                 BATCH
             } else {
                 SIMULATED_BATCH
             },
             target,
+        }
+    }
+
+    /// The same certifier with the affine form of [`crate::engine::verify::spread`]
+    /// switched off, so that the benchmark can show what it gains.
+    pub fn mean_value_only(self) -> Certifier<'a> {
+        Certifier {
+            affine: false,
+            ..self
         }
     }
 
@@ -728,6 +744,9 @@ impl<'a> Certifier<'a> {
         let signed = std::mem::take(&mut s.signed);
         let radii = std::mem::take(&mut s.radii);
         khat.enclose_batch(&centres, &radii, batch, &mut s.enc);
+        // k̂ at the centres as computed (by mismatch_at) and its rounding bound.
+        let khat_centres = std::mem::take(&mut s.khat);
+        let khat_rounding = khat.rounding_bound(&self.job.state.intervals());
 
         let mut out = Vec::with_capacity(batch);
         let mut k_iv = vec![Interval::ZERO; m];
@@ -773,41 +792,48 @@ impl<'a> Certifier<'a> {
             }
             let mut delta: f64 = 0.0;
             worst_row.fill(0.0);
+            let radius: Vec<f64> = (0..n).map(|j| radii[j * batch + b]).collect();
             // A simulated f̂ has no Jacobian: its change over the box is
             // bounded by the declared constants instead (docs/design.md §6).
             let simulated = match known {
                 Some(_) => None,
                 None => Some(self.simulated_spread(&s.enc, b, batch, &radii)),
             };
+            let km = b * mh * n..(b + 1) * mh * n;
+            let rho: Vec<f64> = (0..mh)
+                .map(|v| {
+                    let form = b * mh + v;
+                    let off = s.enc.out_cst[form] - khat_centres[v * batch + b];
+                    if self.affine {
+                        sum_up(&[off.abs(), khat_rounding, s.enc.out_err[form]])
+                    } else {
+                        f64::INFINITY
+                    }
+                })
+                .collect();
+            let jac = BoxJacobians {
+                jf: &jf,
+                jk: &jk,
+                jfh: &jfh,
+                khat_mid: &s.enc.jac_mid[km.clone()],
+                khat_rad: &s.enc.jac_rad[km.clone()],
+                khat_coef: &s.enc.out_coef[km],
+                khat_rho: &rho,
+                radius: &radius,
+            };
             for r in 0..n {
-                let mut row = 0.0;
-                for j in 0..n {
-                    let mut t = jf[r * (n + m) + j];
-                    for u in 0..m {
-                        t = t + jf[r * (n + m) + n + u] * jk[u * n + j];
+                // |d_r(x)| ≤ |d_r(x_c)| + (a bound of |d_r(x) − d_r(x_c)|).
+                let spread = match &simulated {
+                    Some((spread, per_dim)) => {
+                        let row = jac.source_row(r, &mut contribution);
+                        for (c, p) in contribution.iter_mut().zip(per_dim) {
+                            *c += p;
+                        }
+                        sum_up(&[row, *spread])
                     }
-                    if let Some((_, per_dim)) = &simulated {
-                        let term = t.mag() * radii[j * batch + b];
-                        row += term;
-                        contribution[j] = term + per_dim[j];
-                        continue;
-                    }
-                    t = t - jfh[r * (n + mh) + j];
-                    for v in 0..mh {
-                        let (mid, rad) = (
-                            s.enc.jac_mid[(b * mh + v) * n + j],
-                            s.enc.jac_rad[(b * mh + v) * n + j],
-                        );
-                        let jkh = Interval::new((mid - rad).next_down(), (mid + rad).next_up());
-                        t = t - jfh[r * (n + mh) + n + v] * jkh;
-                    }
-                    let term = t.mag() * radii[j * batch + b];
-                    row += term;
-                    contribution[j] = term;
-                }
-                // |d_r(x)| ≤ |d_r(x_c)| + Σ_j |J_d|_rj r_j (+ the simulated spread).
-                let spread = simulated.as_ref().map_or(0.0, |(s, _)| *s);
-                rows[r] = sum_up(&[d_centre[b * n + r], row * (1.0 + 1e-12), spread]);
+                    None => jac.row_spread(r, &mut contribution),
+                };
+                rows[r] = sum_up(&[d_centre[b * n + r], spread]);
                 if rows[r] > delta {
                     delta = rows[r];
                     worst_row.copy_from_slice(&contribution);
@@ -846,6 +872,7 @@ impl<'a> Certifier<'a> {
         s.centres = centres;
         s.radii = radii;
         s.signed = signed;
+        s.khat = khat_centres;
         out
     }
 
