@@ -1,0 +1,156 @@
+//! The generated examples (`examples/gen_lqr_cases.rs`): their source
+//! certificates pass, and on the six-state chain the local bound is checked
+//! against dense sampling for a controller known in closed form — the exact
+//! inverse `v = G·x` written as a ReLU network (`G·relu(x) − G·relu(−x)`),
+//! so no training is needed. Cost: one local pass each, a few seconds in
+//! release mode.
+
+use std::sync::atomic::AtomicBool;
+
+use cbc_transfer::engine::learn::train::Trainer;
+use cbc_transfer::engine::model::system::Barrier;
+use cbc_transfer::engine::verify::certificate::Verdict;
+use cbc_transfer::engine::{
+    Job, Limits, Mlp, MlpWeights,
+    verify::{constants, source_check},
+};
+use nalgebra::DMatrix;
+use rand::{Rng, SeedableRng};
+
+fn doc(case: &str) -> serde_json::Value {
+    let path = format!("{}/examples/{case}.json", env!("CARGO_MANIFEST_DIR"));
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+fn job(case: &str) -> Job {
+    Job::from_json(&doc(case), &Limits::default()).unwrap_or_else(|p| panic!("{case}: {p:?}"))
+}
+
+fn matrix(v: &serde_json::Value) -> DMatrix<f64> {
+    let rows: Vec<Vec<f64>> = serde_json::from_value(v.clone()).unwrap();
+    DMatrix::from_fn(rows.len(), rows[0].len(), |i, j| rows[i][j])
+}
+
+#[test]
+fn chain6_passes_its_source_check_exactly() {
+    let job = job("chain6");
+    let consts = constants::compute(&job).unwrap();
+    let report = source_check::check(&job, &consts, &|_| {}, &AtomicBool::new(false));
+    assert!(report.passed, "{report:#?}");
+    assert!(report.condition.method.starts_with("exact"), "{report:#?}");
+}
+
+/// `G` with `B̂·G = A − Â + B·gain`: the target input that reproduces the
+/// source's next state (the chain changes only actuated rows, so it is exact).
+fn chain6_inverse(scale: f64) -> MlpWeights {
+    let d = doc("chain6");
+    let (s, t) = (&d["source"], &d["target"]);
+    let a = matrix(&s["dynamics"]["linear"]["A"]);
+    let b = matrix(&s["dynamics"]["linear"]["B"]);
+    let gain = matrix(&s["controller"]["linear"]["gain"]);
+    let ah = matrix(&t["dynamics"]["linear"]["A"]);
+    let bh = matrix(&t["dynamics"]["linear"]["B"]);
+    let gap = &a - &ah + &b * &gain;
+    let g = bh.clone().pseudo_inverse(1e-14).unwrap() * &gap * scale;
+    assert!((&bh * &g - &gap * scale).amax() < 1e-12);
+    let (n, m) = (g.ncols(), g.nrows());
+    let first: Vec<Vec<f64>> = (0..2 * n)
+        .map(|i| {
+            (0..n)
+                .map(|j| match (i < n, i % n == j) {
+                    (_, false) => 0.0,
+                    (true, true) => 1.0,
+                    (false, true) => -1.0,
+                })
+                .collect()
+        })
+        .collect();
+    let second: Vec<Vec<f64>> = (0..m)
+        .map(|k| {
+            (0..2 * n)
+                .map(|i| if i < n { g[(k, i)] } else { -g[(k, i - n)] })
+                .collect()
+        })
+        .collect();
+    serde_json::from_value(serde_json::json!({
+        "input_dim": n,
+        "output_dim": m,
+        "activation": "relu",
+        "layers": [
+            {"weights": first, "biases": vec![0.0; 2 * n]},
+            {"weights": second, "biases": vec![0.0; m]},
+        ],
+        "output_bounds": t["input_set"],
+    }))
+    .unwrap()
+}
+
+/// The largest `B(f̂(x, k̂(x))) − B(f(x, k(x)))` over `count` random states
+/// of `S` (half of them within the outer 3 % of the ellipsoid).
+fn sampled_rise(job: &Job, khat: &Mlp, count: usize) -> f64 {
+    let Barrier::Quadratic(q) = &job.model.barrier else {
+        panic!("quadratic barrier");
+    };
+    let (n, m) = (job.n, job.m_source);
+    let hull = q.sublevel_hull();
+    let target = job.model.target.as_ref().unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let mut worst = f64::NEG_INFINITY;
+    let (mut f, mut fh) = (vec![0.0; n], vec![0.0; n]);
+    let mut sampled = 0;
+    while sampled < count {
+        let mut x: Vec<f64> = (0..n)
+            .map(|j| rng.random_range(hull.lo[j]..hull.hi[j]))
+            .collect();
+        if sampled % 2 == 1 {
+            let scale = (q.r / (q.value(&x) + q.r)).sqrt() * rng.random_range(0.97..1.0);
+            x.iter_mut().for_each(|v| *v *= scale);
+        }
+        if q.value(&x) > 0.0 || !job.state.contains(&x) {
+            continue;
+        }
+        sampled += 1;
+        let mut xu = x.clone();
+        xu.resize(n + m, 0.0);
+        job.model.controller.eval(&x, &mut xu[n..]);
+        job.model.source.eval(&xu, &mut f);
+        let mut xv = x.clone();
+        xv.extend(khat.eval(&x));
+        target.eval(&xv, &mut fh);
+        worst = worst.max(q.value(&fh) - q.value(&f));
+    }
+    worst
+}
+
+fn certify(job: &Job, weights: &MlpWeights) -> (f64, Verdict, f64) {
+    let consts = constants::compute(job).unwrap();
+    let cancel = AtomicBool::new(false);
+    let source = source_check::check(job, &consts, &|_| {}, &cancel);
+    let trainer = Trainer::new(job, &consts, &source);
+    let khat = Mlp::from_weights(weights, None).unwrap();
+    let cert = trainer.certificate(&khat, serde_json::json!({}), &cancel);
+    (cert.bound, cert.verdict, sampled_rise(job, &khat, 100_000))
+}
+
+#[test]
+fn chain6_exact_inverse_certifies_and_dense_sampling_stays_below_the_bound() {
+    let job = job("chain6");
+    let (bound, verdict, rise) = certify(&job, &chain6_inverse(1.0));
+    assert_eq!(verdict, Verdict::Certified, "bound {bound}");
+    assert!(rise <= bound, "sampled rise {rise} above the bound {bound}");
+}
+
+/// An inverse three times too strong over-drives the end masses: its sampled rise
+/// reaches η, so it must not be certified, and the bound must still cover
+/// what sampling sees.
+#[test]
+fn chain6_a_wrong_inverse_is_not_certified() {
+    let job = job("chain6");
+    let (bound, verdict, rise) = certify(&job, &chain6_inverse(3.0));
+    assert!(
+        rise >= job.spec.barrier.eta,
+        "the perturbation is too small: {rise}"
+    );
+    assert_eq!(verdict, Verdict::NotCertified);
+    assert!(rise <= bound, "sampled rise {rise} above the bound {bound}");
+}
