@@ -50,6 +50,13 @@ const BLOCK_ACCEPT: f64 = 0.5;
 /// fraction of η; only at the refinement limit does anything below η pass.
 const CELL_ACCEPT: f64 = 0.97;
 
+/// How the grid is cut into top-level blocks of `side` cells per dimension.
+struct TopBlocks {
+    per_dim: Vec<u64>,
+    side: u64,
+    total: u64,
+}
+
 /// One box to evaluate: a block of cells (`depth = 0`) or a sub-cell.
 #[derive(Debug, Clone)]
 struct Task {
@@ -78,6 +85,22 @@ struct Pass<'p> {
     budget: u64,
     /// Record the leaves in a [`MapRaster`] (full passes only).
     map: bool,
+    /// What the finished parts of the pass found. Each part merges its
+    /// result here when it is done; parts never nest (see
+    /// [`Certifier::run_tasks`]), so the pass holds one result per core
+    /// plus this one, whatever the number of cells or boxes.
+    results: std::sync::Mutex<LocalResult>,
+}
+
+impl Pass<'_> {
+    fn absorb(&self, part: LocalResult) {
+        let mut all = self.results.lock().unwrap_or_else(|e| e.into_inner());
+        *all = std::mem::take(&mut *all).merge(part);
+    }
+
+    fn result(self) -> LocalResult {
+        self.results.into_inner().unwrap_or_else(|e| e.into_inner())
+    }
 }
 
 /// The local bound of one box, and the dimension whose half-width
@@ -299,7 +322,11 @@ impl LocalResult {
         self.budget_exhausted |= o.budget_exhausted;
         self.top.extend(o.top);
         self.top.extend(o.rest_worst);
-        self.prune_leaves();
+        // As in `keep_leaf`: prune at twice the kept count, so that merging
+        // many small parts costs amortised O(1) per leaf.
+        if self.top.len() >= 2 * TOP_LEAVES {
+            self.prune_leaves();
+        }
         self.map = match (self.map, o.map) {
             (Some(mut a), Some(b)) => {
                 a.merge(b);
@@ -927,9 +954,19 @@ impl<'a> Certifier<'a> {
         out
     }
 
-    /// Run the local bound depth-first from the given tasks. With `stop`,
-    /// any failure aborts the whole pass early (used during training).
-    fn run_tasks(&self, khat: &Mlp, tasks: Vec<Task>, pass: &Pass) -> LocalResult {
+    /// Run the local bound depth-first from the given tasks and merge what
+    /// it finds into `pass.results`. With `stop`, any failure aborts the
+    /// whole pass early (used during training). Work handed to other cores
+    /// is spawned into `scope`, not joined: a joined half would wait in this
+    /// frame, and in a deeply refined region the frames (each with its
+    /// result and scratch) nested until the stack overflowed.
+    fn run_tasks<'s>(
+        &'s self,
+        khat: &'s Mlp,
+        tasks: Vec<Task>,
+        pass: &'s Pass,
+        scope: &rayon::Scope<'s>,
+    ) {
         let (stop, cancel) = (pass.stop, pass.cancel);
         let mut res = LocalResult::default();
         let mut s = Scratch::new();
@@ -945,15 +982,11 @@ impl<'a> Certifier<'a> {
                 break;
             }
             // A deeply refined cell must not pin one core: hand half of a
-            // large stack to rayon, which runs it here unless a core is idle.
+            // large stack to rayon, which runs it on this core after this part
+            // unless an idle core takes it first.
             if stack.len() >= 4 * self.batch {
                 let half = stack.split_off(stack.len() / 2);
-                let rest = std::mem::take(&mut stack);
-                let (a, b) = rayon::join(
-                    || self.run_tasks(khat, half, pass),
-                    || self.run_tasks(khat, rest, pass),
-                );
-                return res.merge(a).merge(b);
+                scope.spawn(move |scope| self.run_tasks(khat, half, pass, scope));
             }
             let take = stack.len().min(self.batch);
             let batch: Vec<Task> = stack.split_off(stack.len() - take);
@@ -1045,7 +1078,7 @@ impl<'a> Certifier<'a> {
                 }
             }
         }
-        res
+        pass.absorb(res);
     }
 
     fn map_of<'r>(&self, res: &'r mut LocalResult) -> &'r mut MapRaster {
@@ -1053,36 +1086,39 @@ impl<'a> Certifier<'a> {
             .get_or_insert_with(|| MapRaster::new(&self.map_frame))
     }
 
-    /// Top-level blocks: aligned blocks of up to `2^k` cells per dimension,
-    /// with `k` chosen so that there are enough blocks to keep the cores busy.
-    fn top_blocks(&self) -> Vec<Task> {
-        let n = self.job.n;
+    /// The top-level blocks: aligned blocks of up to `2^k` cells per
+    /// dimension, with `k` chosen so that there are enough blocks to keep the
+    /// cores busy. They are numbered, never listed: [`Self::top_block`]
+    /// builds one from its number.
+    fn top_block_layout(&self) -> TopBlocks {
         let min_count = *self.grid.counts.iter().min().unwrap_or(&1);
         let mut k = 0u32;
         while k < 5 && (min_count >> (k + 1)) >= 8 {
             k += 1;
         }
         let side = 1u64 << k;
-        let blocks: Vec<u64> = self.grid.counts.iter().map(|c| c.div_ceil(side)).collect();
-        let total: u64 = blocks.iter().product();
-        let mut out = Vec::with_capacity(total as usize);
-        let mut idx = vec![0u64; n];
-        for mut t in 0..total {
-            for j in 0..n {
-                idx[j] = t % blocks[j];
-                t /= blocks[j];
-            }
-            let lo: Vec<u64> = idx.iter().map(|i| i * side).collect();
-            let hi: Vec<u64> = (0..n)
-                .map(|j| ((idx[j] + 1) * side).min(self.grid.counts[j]) - 1)
-                .collect();
-            out.push(Task {
-                lo_idx: lo,
-                hi_idx: hi,
-                sub: None,
-            });
+        let per_dim: Vec<u64> = self.grid.counts.iter().map(|c| c.div_ceil(side)).collect();
+        TopBlocks {
+            total: per_dim.iter().product(),
+            side,
+            per_dim,
         }
-        out
+    }
+
+    fn top_block(&self, layout: &TopBlocks, mut number: u64) -> Task {
+        let n = self.job.n;
+        let (mut lo, mut hi) = (vec![0u64; n], vec![0u64; n]);
+        for j in 0..n {
+            let i = number % layout.per_dim[j];
+            number /= layout.per_dim[j];
+            lo[j] = i * layout.side;
+            hi[j] = ((i + 1) * layout.side).min(self.grid.counts[j]) - 1;
+        }
+        Task {
+            lo_idx: lo,
+            hi_idx: hi,
+            sub: None,
+        }
     }
 
     /// After the verdict, bisect the worst accepted leaves to bring the
@@ -1097,7 +1133,7 @@ impl<'a> Certifier<'a> {
     pub fn tighten(&self, khat: &Mlp, res: &mut LocalResult, cancel: &AtomicBool) -> Tightening {
         let started = std::time::Instant::now();
         let mut heap: std::collections::BinaryHeap<Leaf> = std::mem::take(&mut res.top).into();
-        let floor = res.rest_worst.as_ref().map_or(Bound::ZERO, |l| l.bound);
+        let mut floor = res.rest_worst.as_ref().map_or(Bound::ZERO, |l| l.bound);
         // Through a simulator every box is a simulated state: tightening
         // (which only sharpens the reported bound, never the verdict) gets a
         // fixed share there instead of a third of the split budget.
@@ -1154,6 +1190,21 @@ impl<'a> Certifier<'a> {
                     b: child,
                 });
             }
+            // Each round adds a batch of leaves: keep the largest, so that the
+            // heap stays within twice [`TOP_LEAVES`] whatever the budget;
+            // the largest dropped one raises the floor and, at the end,
+            // `rest_worst`, so the reported maximum still covers it.
+            if heap.len() >= 2 * TOP_LEAVES {
+                let mut kept = LocalResult {
+                    top: std::mem::take(&mut heap).into_vec(),
+                    rest_worst: res.rest_worst.take(),
+                    ..LocalResult::default()
+                };
+                kept.prune_leaves();
+                res.rest_worst = kept.rest_worst;
+                floor = res.rest_worst.as_ref().map_or(floor, |l| l.bound);
+                heap = kept.top.into();
+            }
             recent.push_back(ratio);
             if recent.len() > 16 {
                 recent.pop_front();
@@ -1203,20 +1254,25 @@ impl<'a> Certifier<'a> {
             splits: &splits,
             budget: Self::split_budget(khat),
             map: true,
+            results: Default::default(),
         };
-        // Tasks start with many blocks so that batches of boxes stay full.
-        let blocks = self.top_blocks();
-        let total = blocks.len().max(1) as f64;
+        // Tasks start with many blocks so that batches of boxes stay full;
+        // a chunk's blocks are built when it starts, so the blocks of the
+        // whole grid never exist at once.
+        let layout = self.top_block_layout();
+        let chunk = 4 * self.batch as u64;
         let done = AtomicU64::new(0);
-        blocks
-            .par_chunks(4 * self.batch)
-            .map(|chunk| {
-                let res = self.run_tasks(khat, chunk.to_vec(), &pass);
-                let finished = done.fetch_add(chunk.len() as u64, Ordering::Relaxed);
-                progress((finished + chunk.len() as u64) as f64 / total);
-                res
-            })
-            .reduce(LocalResult::default, LocalResult::merge)
+        (0..layout.total.div_ceil(chunk))
+            .into_par_iter()
+            .for_each(|c| {
+                let numbers = c * chunk..((c + 1) * chunk).min(layout.total);
+                let count = numbers.end - numbers.start;
+                let tasks = numbers.map(|k| self.top_block(&layout, k)).collect();
+                rayon::scope(|scope| self.run_tasks(khat, tasks, &pass, scope));
+                let finished = done.fetch_add(count, Ordering::Relaxed) + count;
+                progress(finished as f64 / layout.total.max(1) as f64);
+            });
+        pass.result()
     }
 
     /// The local bound on a sample of cells (indices of the ε grid).
@@ -1231,25 +1287,24 @@ impl<'a> Certifier<'a> {
             splits: &splits,
             budget: Self::split_budget(khat),
             map: false,
+            results: Default::default(),
         };
-        cells
-            .par_chunks(self.batch)
-            .map(|chunk| {
-                let tasks = chunk
-                    .iter()
-                    .map(|c| {
-                        let mut idx = vec![0; n];
-                        self.grid.index(*c, &mut idx);
-                        Task {
-                            lo_idx: idx.clone(),
-                            hi_idx: idx,
-                            sub: None,
-                        }
-                    })
-                    .collect();
-                self.run_tasks(khat, tasks, &pass)
-            })
-            .reduce(LocalResult::default, LocalResult::merge)
+        cells.par_chunks(self.batch).for_each(|chunk| {
+            let tasks = chunk
+                .iter()
+                .map(|c| {
+                    let mut idx = vec![0; n];
+                    self.grid.index(*c, &mut idx);
+                    Task {
+                        lo_idx: idx.clone(),
+                        hi_idx: idx,
+                        sub: None,
+                    }
+                })
+                .collect();
+            rayon::scope(|scope| self.run_tasks(khat, tasks, &pass, scope));
+        });
+        pass.result()
     }
 
     /// `E` over a list of cells.
