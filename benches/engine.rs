@@ -10,6 +10,7 @@ use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
 use cbc_transfer::engine::model::system::Barrier;
+use cbc_transfer::engine::verify::certificate::Certificate;
 use cbc_transfer::engine::{
     self, Job, Limits, Mlp, Outcome, RunControl,
     learn::train::Trainer,
@@ -96,6 +97,25 @@ fn sampled_rise(job: &Job, khat: &Mlp, count: usize) -> f64 {
     worst
 }
 
+/// A transfer to its end (panics when cancelled: nothing cancels here).
+fn transfer(job: &Job) -> (cbc_transfer::engine::MlpWeights, Box<Certificate>) {
+    let cancel = AtomicBool::new(false);
+    let control = RunControl {
+        cancel: &cancel,
+        on_progress: &|_| {},
+        on_checkpoint: &|_| {},
+        resume: None,
+        simulator: None,
+    };
+    match engine::transfer(job, &control).expect("transfer") {
+        Outcome::Finished {
+            controller,
+            certificate,
+        } => (controller, certificate),
+        Outcome::Cancelled => panic!("not cancelled"),
+    }
+}
+
 fn bench(label: &str, job: &Job) {
     // `cargo bench --bench engine -- drone` runs only the cases whose label
     // contains "drone".
@@ -108,24 +128,10 @@ fn bench(label: &str, job: &Job) {
     }
     reset_peak_rss();
     let cancel = AtomicBool::new(false);
-    let control = RunControl {
-        cancel: &cancel,
-        on_progress: &|_| {},
-        on_checkpoint: &|_| {},
-        resume: None,
-        simulator: None,
-    };
     let started = Instant::now();
-    let outcome = engine::transfer(job, &control).expect("transfer");
+    let (controller, certificate) = transfer(job);
     let wall = started.elapsed().as_secs_f64();
     let peak = peak_rss_mib();
-    let Outcome::Finished {
-        controller,
-        certificate,
-    } = outcome
-    else {
-        panic!("not cancelled")
-    };
     let consts = constants::compute(job).expect("constants");
     let source = source_check::check(job, &consts, &|_| {}, &cancel);
     let trainer = Trainer::new(job, &consts, &source);
@@ -163,6 +169,100 @@ fn bench(label: &str, job: &Job) {
         tightening.seconds,
         tightening.stopped,
     );
+}
+
+/// The six-state chain's exact inverse `v = G·x` as a ReLU network
+/// (`G·relu(x) − G·relu(−x)`, with `B̂·G = A − Â + B·gain`): a controller
+/// known in closed form, so that its passes can be measured without training.
+fn chain6_inverse(job: &Job) -> Mlp {
+    let doc = &job.spec;
+    let matrix = |v: &serde_json::Value| {
+        let rows: Vec<Vec<f64>> = serde_json::from_value(v.clone()).expect("matrix");
+        nalgebra::DMatrix::from_fn(rows.len(), rows[0].len(), |i, j| rows[i][j])
+    };
+    let doc = serde_json::to_value(doc).expect("spec");
+    let (s, t) = (&doc["source"], &doc["target"]);
+    let gap = matrix(&s["dynamics"]["linear"]["A"]) - matrix(&t["dynamics"]["linear"]["A"])
+        + matrix(&s["dynamics"]["linear"]["B"]) * matrix(&s["controller"]["linear"]["gain"]);
+    let bh = matrix(&t["dynamics"]["linear"]["B"]);
+    let g = bh.pseudo_inverse(1e-14).expect("pseudo-inverse") * gap;
+    let n = g.ncols();
+    let first: Vec<Vec<f64>> = (0..2 * n)
+        .map(|i| {
+            (0..n)
+                .map(|j| {
+                    if i % n != j {
+                        0.0
+                    } else if i < n {
+                        1.0
+                    } else {
+                        -1.0
+                    }
+                })
+                .collect()
+        })
+        .collect();
+    let second: Vec<Vec<f64>> = (0..g.nrows())
+        .map(|k| {
+            (0..2 * n)
+                .map(|i| if i < n { g[(k, i)] } else { -g[(k, i - n)] })
+                .collect()
+        })
+        .collect();
+    let weights = serde_json::from_value(serde_json::json!({
+        "input_dim": n, "output_dim": g.nrows(), "activation": "relu",
+        "layers": [
+            {"weights": first, "biases": vec![0.0; 2 * n]},
+            {"weights": second, "biases": vec![0.0; g.nrows()]},
+        ],
+        "output_bounds": t["input_set"],
+    }))
+    .expect("weights");
+    Mlp::from_weights(&weights, None).expect("network")
+}
+
+/// Peak RSS of a job's passes at two grid sizes per dimension (`cargo bench
+/// --bench engine -- memory`): the 2-D pendulum and the 4-D drone trained
+/// and certified, the 6-D chain's exact inverse certified (no training).
+/// What the passes hold must not grow with the cells.
+fn memory() {
+    println!("| case | n | eps | cells | relevant | boxes | verdict | wall s | peak RSS MiB |");
+    println!("|---|---|---|---|---|---|---|---|---|");
+    let cases = [
+        ("pendulum", 0.0009),
+        ("pendulum", 0.00045),
+        ("drone", 0.2),
+        ("drone", 0.1),
+        ("chain6", 0.25),
+        ("chain6", 0.2),
+    ];
+    for (case, eps) in cases {
+        let job = job(case, |d| d["eps"] = serde_json::json!(eps));
+        reset_peak_rss();
+        let started = Instant::now();
+        let certificate = if case == "chain6" {
+            let cancel = AtomicBool::new(false);
+            let consts = constants::compute(&job).expect("constants");
+            let source = source_check::check(&job, &consts, &|_| {}, &cancel);
+            Trainer::new(&job, &consts, &source).certificate(
+                &chain6_inverse(&job),
+                serde_json::json!({}),
+                &cancel,
+            )
+        } else {
+            *transfer(&job).1
+        };
+        println!(
+            "| {case} | {} | {eps} | {} | {} | {} | {:?} | {:.1} | {:.0} |",
+            job.n,
+            certificate.cells.total,
+            certificate.cells.relevant,
+            certificate.cells.boxes_evaluated,
+            certificate.verdict,
+            started.elapsed().as_secs_f64(),
+            peak_rss_mib()
+        );
+    }
 }
 
 /// Training iterations per second alone, per case (`cargo bench --bench
@@ -233,6 +333,10 @@ fn main() {
         relevance();
         return;
     }
+    if std::env::args().any(|a| a == "memory") {
+        memory();
+        return;
+    }
     println!(
         "machine: {} cores; {}",
         std::thread::available_parallelism()
@@ -251,6 +355,14 @@ fn main() {
     bench("dc-motor", &job("dc-motor", |_| {}));
     bench("pendulum", &job("pendulum", |_| {}));
     bench("drone", &job("drone", |_| {}));
+    // The six-state chain (examples/gen_chain6.rs) on a bounded budget: where
+    // the bound stops it, the row says so (verdict, bound against eta).
+    bench(
+        "chain6 (budget 300 s)",
+        &job("chain6", |d| {
+            d["training"] = serde_json::json!({"time_limit_s": 300.0});
+        }),
+    );
     // The paper's network on a bounded budget: a figure, not a promise.
     bench(
         "pendulum 4×200 (budget 120 s)",

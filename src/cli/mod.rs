@@ -263,11 +263,22 @@ pub fn check(args: CheckArgs) -> ExitCode {
         job.source_eps(),
         source_cells
     );
+    // The cost model the limits apply (model::job::Cost): training's
+    // buffers, the passes' kept leaves and the expressions' scratch.
+    let memory = engine::model::job::Cost::of(
+        job.n,
+        job.m_target,
+        &job.spec.network.hidden,
+        job.spec.training.batch_size,
+        cells,
+    )
+    .memory_bytes
+        + engine::model::job::expression_scratch_bytes(&job.model);
     println!(
-        "estimate     source grid ~{:.1} s, one full certificate pass ~{:.1} s on 2 cores; memory ~{} MiB independent of cells",
+        "estimate     source grid ~{:.1} s, one full certificate pass ~{:.1} s on 2 cores; memory ~{:.0} MiB at most, independent of cells",
         source_cells / 2.0e7,
         cells / 2.0e6,
-        16 + job.spec.training.batch_size * 64 * 4 * 8 / (1 << 20)
+        memory / f64::from(1 << 20)
     );
     let sim = match connect(&job) {
         Ok(s) => s,

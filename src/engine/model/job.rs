@@ -66,13 +66,38 @@ const SAMPLE_WORK: f64 = 20_000.0;
 /// network.
 const BASE_BYTES: f64 = 64.0 * 1024.0 * 1024.0;
 
+/// Accepted leaves a local pass keeps for tightening (twice as many between
+/// prunings): what a pass holds, whatever the number of cells.
+pub const KEPT_LEAVES: usize = 1 << 16;
+/// Accepted leaves a running part of a pass holds before it hands them to
+/// the pass's merged result.
+pub const PART_LEAVES: usize = KEPT_LEAVES / 8;
+
+/// Bytes of one kept leaf of an `n`-dimensional box: its bound, `δ`,
+/// split dimension and the box's two vectors (72), and the vectors' two
+/// allocations with the allocator's header.
+fn leaf_bytes(n: f64) -> f64 {
+    72.0 + 2.0 * (8.0 * n + 16.0)
+}
+
+/// What the passes of a job hold at most: the merged result's kept leaves
+/// (then tightening's heap, which takes them over), up to twice
+/// [`KEPT_LEAVES`], and [`PART_LEAVES`] per running part (one per core).
+/// The rest of a pass — task stacks, batch scratch, the map — is a few MiB
+/// (measured: `cargo bench --bench engine -- memory`).
+pub fn pass_bytes(n: usize) -> f64 {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get()) as f64;
+    (2.0 * KEPT_LEAVES as f64 + cores * PART_LEAVES as f64) * leaf_bytes(n as f64)
+}
+
 /// What a job costs by the model [`Limits`] bounds. Floating point, so that
 /// absurd documents cannot overflow the arithmetic.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Cost {
     /// Weights and biases of the trained network.
     pub weights: f64,
-    /// Bytes for the weights' copies and one mini-batch's activations.
+    /// Bytes for the weights' copies, one mini-batch's activations and
+    /// the passes' kept leaves ([`pass_bytes`]).
     pub memory_bytes: f64,
     /// Multiply-adds of one training step: the network forward and backward,
     /// and the loss of each batch element.
@@ -99,7 +124,8 @@ impl Cost {
         let activations = 4.0
             * batch
             * (2.0 * dims.iter().sum::<f64>() + 2.0 * widest + 4.0 * n + 3.0 * m + n * m);
-        let memory_bytes = BASE_BYTES + BYTES_PER_WEIGHT * weights + activations;
+        let memory_bytes =
+            BASE_BYTES + BYTES_PER_WEIGHT * weights + activations + pass_bytes(n as usize);
         Cost {
             weights,
             memory_bytes,
@@ -172,13 +198,19 @@ fn scratch_threads() -> f64 {
     (std::thread::available_parallelism().map_or(1, |n| n.get()) + 2) as f64
 }
 
+/// The expressions' evaluation scratch of all threads together.
+pub fn expression_scratch_bytes(model: &Model) -> f64 {
+    let per_thread: f64 = model.expression_scratch().iter().map(|(_, b)| b).sum();
+    per_thread * scratch_threads()
+}
+
 /// The expressions' scratch comes on top of the network's memory: a
 /// program of 10⁵ nodes differentiated in 20 directions holds about 2 GiB
 /// per thread, whatever the batch size.
 fn check_scratch(c: &mut Collector, model: &Model, network_bytes: f64, limits: &Limits) {
     let scratch = model.expression_scratch();
     let per_thread: f64 = scratch.iter().map(|(_, bytes)| bytes).sum();
-    let total = network_bytes + per_thread * scratch_threads();
+    let total = network_bytes + expression_scratch_bytes(model);
     if total <= limits.max_job_memory_bytes as f64 {
         return;
     }

@@ -272,9 +272,10 @@ impl Ord for Leaf {
 }
 
 /// Accepted leaves kept per pass for tightening: the largest bounds, up to
-/// this many (a few MiB whatever the number of cells); every other leaf's
-/// bound is at most that of [`LocalResult::rest_worst`].
-const TOP_LEAVES: usize = 1 << 16;
+/// this many (twice as many between prunings); every other leaf's bound is
+/// at most that of [`LocalResult::rest_worst`]. The cost model counts them
+/// (`Cost::pass_bytes`).
+use crate::engine::model::job::{KEPT_LEAVES as TOP_LEAVES, PART_LEAVES};
 
 impl LocalResult {
     fn keep_leaf(&mut self, leaf: Leaf) {
@@ -1046,6 +1047,9 @@ impl<'a> Certifier<'a> {
                             split: ev.split,
                             b,
                         });
+                        if res.top.len() >= PART_LEAVES {
+                            pass.absorb(std::mem::take(&mut res));
+                        }
                         continue;
                     }
                     Decision::SplitBlock => {
