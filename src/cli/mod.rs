@@ -263,8 +263,8 @@ pub fn check(args: CheckArgs) -> ExitCode {
         job.source_eps(),
         source_cells
     );
-    // The cost model the limits apply (model::job::Cost): training's
-    // buffers, the passes' kept leaves and the expressions' scratch.
+    // The cost model the limits apply (model::job::Cost: training's buffers
+    // and the expressions' scratch) and the passes' kept leaves.
     let memory = engine::model::job::Cost::of(
         job.n,
         job.m_target,
@@ -273,7 +273,8 @@ pub fn check(args: CheckArgs) -> ExitCode {
         cells,
     )
     .memory_bytes
-        + engine::model::job::expression_scratch_bytes(&job.model);
+        + engine::model::job::expression_scratch_bytes(&job.model)
+        + engine::model::job::pass_bytes(job.n);
     println!(
         "estimate     source grid ~{:.1} s, one full certificate pass ~{:.1} s on 2 cores; memory ~{:.0} MiB at most, independent of cells",
         source_cells / 2.0e7,

@@ -67,6 +67,15 @@ const SAMPLE_WORK: f64 = 20_000.0;
 /// network.
 const BASE_BYTES: f64 = 64.0 * 1024.0 * 1024.0;
 
+/// Bisections below cell size one local pass may make, for a network whose
+/// layers hold 4 480 weights (2×64 on a 4-D state with 2 inputs); a wider
+/// network gets proportionally fewer, so that the budget bounds the work
+/// (each box costs about its weight count), not the box count. A network
+/// that cannot be certified would otherwise be refined to the depth limit
+/// everywhere; past the budget, failing boxes are reported as they are.
+/// Tightening bisects up to a third of it, and its heap keeps every child.
+pub const SPLIT_BUDGET: u64 = 4_000_000;
+
 /// Accepted leaves a local pass keeps for tightening (twice as many between
 /// prunings): what a pass holds, whatever the number of cells.
 pub const KEPT_LEAVES: usize = 1 << 16;
@@ -81,14 +90,16 @@ fn leaf_bytes(n: f64) -> f64 {
     72.0 + 2.0 * (8.0 * n + 16.0)
 }
 
-/// What the passes of a job hold at most: the merged result's kept leaves
-/// (then tightening's heap, which takes them over), up to twice
-/// [`KEPT_LEAVES`], and [`PART_LEAVES`] per running part (one per core).
+/// What the passes of a job hold at most: the merged result's kept leaves,
+/// up to twice [`KEPT_LEAVES`], then tightening's heap, which takes them
+/// over and adds one leaf per bisection (at most a third of
+/// [`SPLIT_BUDGET`]), and [`PART_LEAVES`] per running part (one per core).
 /// The rest of a pass — task stacks, batch scratch, the map — is a few MiB
 /// (measured: `cargo bench --bench engine -- memory`).
 pub fn pass_bytes(n: usize) -> f64 {
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get()) as f64;
-    (2.0 * KEPT_LEAVES as f64 + cores * PART_LEAVES as f64) * leaf_bytes(n as f64)
+    let leaves = 2.0 * KEPT_LEAVES as f64 + (SPLIT_BUDGET / 3) as f64 + cores * PART_LEAVES as f64;
+    leaves * leaf_bytes(n as f64)
 }
 
 /// What a job costs by the model [`Limits`] bounds. Floating point, so that
@@ -97,8 +108,7 @@ pub fn pass_bytes(n: usize) -> f64 {
 pub struct Cost {
     /// Weights and biases of the trained network.
     pub weights: f64,
-    /// Bytes for the weights' copies, one mini-batch's activations and
-    /// the passes' kept leaves ([`pass_bytes`]).
+    /// Bytes for the weights' copies and one mini-batch's activations.
     pub memory_bytes: f64,
     /// Multiply-adds of one training step: the network forward and backward,
     /// and the loss of each batch element.
@@ -125,8 +135,7 @@ impl Cost {
         let activations = 4.0
             * batch
             * (2.0 * dims.iter().sum::<f64>() + 2.0 * widest + 4.0 * n + 3.0 * m + n * m);
-        let memory_bytes =
-            BASE_BYTES + BYTES_PER_WEIGHT * weights + activations + pass_bytes(n as usize);
+        let memory_bytes = BASE_BYTES + BYTES_PER_WEIGHT * weights + activations;
         Cost {
             weights,
             memory_bytes,

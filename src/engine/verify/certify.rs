@@ -66,13 +66,9 @@ struct Task {
     sub: Option<(BoxN, u32)>,
 }
 
-/// Bisections below cell size one local pass may make, for a network whose layers hold
-/// [`REFERENCE_WEIGHTS`] weights; a wider network gets proportionally fewer,
-/// so that the budget bounds the work (each box costs about its weight
-/// count), not the box count. A network that cannot be certified would
-/// otherwise be refined to the depth limit everywhere; past the budget,
-/// failing boxes are reported as they are.
-const SPLIT_BUDGET: u64 = 4_000_000;
+// Bisections below cell size one local pass may make (the cost model counts
+// the leaves tightening keeps from a third of it).
+use crate::engine::model::job::SPLIT_BUDGET;
 /// The weight count of a 2×64 network on a 4-D state with 2 inputs.
 const REFERENCE_WEIGHTS: u64 = 4 * 64 + 64 * 64 + 64 * 2;
 
@@ -271,10 +267,10 @@ impl Ord for Leaf {
     }
 }
 
-/// Accepted leaves kept per pass for tightening: the largest bounds, up to
-/// this many (twice as many between prunings); every other leaf's bound is
-/// at most that of [`LocalResult::rest_worst`]. The cost model counts them
-/// (`Cost::pass_bytes`).
+// Accepted leaves kept per pass for tightening: the largest bounds, up to
+// this many (twice as many between prunings); every other leaf's bound is
+// at most that of `LocalResult::rest_worst`. The cost model counts them
+// (`model::job::pass_bytes`).
 use crate::engine::model::job::{KEPT_LEAVES as TOP_LEAVES, PART_LEAVES};
 
 impl LocalResult {
@@ -1137,7 +1133,7 @@ impl<'a> Certifier<'a> {
     pub fn tighten(&self, khat: &Mlp, res: &mut LocalResult, cancel: &AtomicBool) -> Tightening {
         let started = std::time::Instant::now();
         let mut heap: std::collections::BinaryHeap<Leaf> = std::mem::take(&mut res.top).into();
-        let mut floor = res.rest_worst.as_ref().map_or(Bound::ZERO, |l| l.bound);
+        let floor = res.rest_worst.as_ref().map_or(Bound::ZERO, |l| l.bound);
         // Through a simulator every box is a simulated state: tightening
         // (which only sharpens the reported bound, never the verdict) gets a
         // fixed share there instead of a third of the split budget.
@@ -1193,21 +1189,6 @@ impl<'a> Certifier<'a> {
                     split: ev.split,
                     b: child,
                 });
-            }
-            // Each round adds a batch of leaves: keep the largest, so that the
-            // heap stays within twice [`TOP_LEAVES`] whatever the budget;
-            // the largest dropped one raises the floor and, at the end,
-            // `rest_worst`, so the reported maximum still covers it.
-            if heap.len() >= 2 * TOP_LEAVES {
-                let mut kept = LocalResult {
-                    top: std::mem::take(&mut heap).into_vec(),
-                    rest_worst: res.rest_worst.take(),
-                    ..LocalResult::default()
-                };
-                kept.prune_leaves();
-                res.rest_worst = kept.rest_worst;
-                floor = res.rest_worst.as_ref().map_or(floor, |l| l.bound);
-                heap = kept.top.into();
             }
             recent.push_back(ratio);
             if recent.len() > 16 {
