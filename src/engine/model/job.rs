@@ -68,6 +68,41 @@ const SAMPLE_WORK: f64 = 20_000.0;
 /// network.
 const BASE_BYTES: f64 = 64.0 * 1024.0 * 1024.0;
 
+/// Bisections below cell size one local pass may make, for a network whose
+/// layers hold 4 480 weights (2×64 on a 4-D state with 2 inputs); a wider
+/// network gets proportionally fewer, so that the budget bounds the work
+/// (each box costs about its weight count), not the box count. A network
+/// that cannot be certified would otherwise be refined to the depth limit
+/// everywhere; past the budget, failing boxes are reported as they are.
+/// Tightening bisects up to a third of it, and its heap keeps every child.
+pub const SPLIT_BUDGET: u64 = 4_000_000;
+
+/// Accepted leaves a local pass keeps for tightening (twice as many between
+/// prunings): what a pass holds, whatever the number of cells.
+pub const KEPT_LEAVES: usize = 1 << 16;
+/// Accepted leaves a running part of a pass holds before it hands them to
+/// the pass's merged result.
+pub const PART_LEAVES: usize = KEPT_LEAVES / 8;
+
+/// Bytes of one kept leaf of an `n`-dimensional box: its bound, `δ`,
+/// split dimension and the box's two vectors (72), and the vectors' two
+/// allocations with the allocator's header.
+fn leaf_bytes(n: f64) -> f64 {
+    72.0 + 2.0 * (8.0 * n + 16.0)
+}
+
+/// What the passes of a job hold at most: the merged result's kept leaves,
+/// up to twice [`KEPT_LEAVES`], then tightening's heap, which takes them
+/// over and adds one leaf per bisection (at most a third of
+/// [`SPLIT_BUDGET`]), and [`PART_LEAVES`] per running part (one per core).
+/// The rest of a pass — task stacks, batch scratch, the map — is a few MiB
+/// (measured: `cargo bench --bench engine -- memory`).
+pub fn pass_bytes(n: usize) -> f64 {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get()) as f64;
+    let leaves = 2.0 * KEPT_LEAVES as f64 + (SPLIT_BUDGET / 3) as f64 + cores * PART_LEAVES as f64;
+    leaves * leaf_bytes(n as f64)
+}
+
 /// What a job costs by the model [`Limits`] bounds. Floating point, so that
 /// absurd documents cannot overflow the arithmetic.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -174,13 +209,19 @@ fn scratch_threads() -> f64 {
     (std::thread::available_parallelism().map_or(1, |n| n.get()) + 2) as f64
 }
 
+/// The expressions' evaluation scratch of all threads together.
+pub fn expression_scratch_bytes(model: &Model) -> f64 {
+    let per_thread: f64 = model.expression_scratch().iter().map(|(_, b)| b).sum();
+    per_thread * scratch_threads()
+}
+
 /// The expressions' scratch comes on top of the network's memory: a
 /// program of 10⁵ nodes differentiated in 20 directions holds about 2 GiB
 /// per thread, whatever the batch size.
 fn check_scratch(c: &mut Collector, model: &Model, network_bytes: f64, limits: &Limits) {
     let scratch = model.expression_scratch();
     let per_thread: f64 = scratch.iter().map(|(_, bytes)| bytes).sum();
-    let total = network_bytes + per_thread * scratch_threads();
+    let total = network_bytes + expression_scratch_bytes(model);
     if total <= limits.max_job_memory_bytes as f64 {
         return;
     }
