@@ -44,6 +44,11 @@ info:
     Requests other than event streams time out with 408 after
     `CBC_TRANSFER_REQUEST_TIMEOUT_S`. Every response carries `x-request-id`
     (the client's, if it sent one).
+
+    **Transport**: answers of 1 KiB or more are gzip-compressed for clients
+    that send `Accept-Encoding: gzip` (never event streams; single `/control`
+    answers are far smaller). CORS is off unless `CBC_TRANSFER_CORS_ORIGINS`
+    lists browser origins (`https://ops.example.com,http://localhost:5173`).
 servers:
   - url: http://127.0.0.1:8080
 security:
@@ -496,10 +501,15 @@ paths:
       tags: [deployments]
       operationId: getDeployment
       summary: Which controller a name serves.
+      description: |
+        The `ETag` is the deployment's revision, quoted: send it back as
+        `If-Match` to change the deployment only if nobody else has.
       parameters: [{ $ref: "#/components/parameters/DeploymentName" }]
       responses:
         "200":
           description: The deployment.
+          headers:
+            ETag: { $ref: "#/components/headers/DeploymentETag" }
           content:
             application/json:
               schema: { $ref: "#/components/schemas/Deployment" }
@@ -517,8 +527,12 @@ paths:
         the body: without it the answer is a 409 whose `assumptions` lists what
         the verdict rests on. Control queries through the name see either the
         old or the new controller, never a mix. `revision` counts the swaps.
-        Needs the API token.
-      parameters: [{ $ref: "#/components/parameters/DeploymentName" }]
+        Every change is kept in the name's history. With `If-Match` the
+        change is made only if it names the current revision (412
+        otherwise; `*` only needs the deployment to exist). Needs the API token.
+      parameters:
+        - { $ref: "#/components/parameters/DeploymentName" }
+        - { $ref: "#/components/parameters/IfMatch" }
       requestBody:
         required: true
         content:
@@ -531,20 +545,102 @@ paths:
       responses:
         "200":
           description: Swapped.
+          headers:
+            ETag: { $ref: "#/components/headers/DeploymentETag" }
           content:
             application/json:
               schema: { $ref: "#/components/schemas/Deployment" }
         "201":
           description: Created.
+          headers:
+            ETag: { $ref: "#/components/headers/DeploymentETag" }
           content:
             application/json:
               schema: { $ref: "#/components/schemas/Deployment" }
         "401": { $ref: "#/components/responses/Unauthorized" }
         "404": { $ref: "#/components/responses/NotFound" }
         "409": { $ref: "#/components/responses/DeployConflict" }
+        "412": { $ref: "#/components/responses/PreconditionFailed" }
         "413": { $ref: "#/components/responses/PayloadTooLarge" }
         "415": { $ref: "#/components/responses/UnsupportedMediaType" }
         "422": { $ref: "#/components/responses/Unprocessable" }
+        "500": { $ref: "#/components/responses/Internal" }
+  /v1/deployments/{name}/history:
+    get:
+      tags: [deployments]
+      operationId: getDeploymentHistory
+      summary: Every change of a name, newest first, a page at a time.
+      description: |
+        One entry per revision: what it deployed (`to_controller_id`), what
+        it replaced (`from_controller_id`, null when it created the name),
+        `deploy` or `rollback`, who (`api` for the API token, `anonymous`
+        on a server without tokens), when, and the request's `x-request-id`.
+        Revisions made before the history was kept appear once, as
+        `recorded`. Cursor paging as for jobs: the `next_cursor` of a page,
+        passed as `cursor`, gives the next (older) page.
+      parameters:
+        - { $ref: "#/components/parameters/DeploymentName" }
+        - name: limit
+          in: query
+          schema: { type: integer, minimum: 1, maximum: 100, default: 20 }
+        - name: cursor
+          in: query
+          description: The `next_cursor` of the previous page; empty or absent for the first.
+          schema: { type: string, pattern: "^[0-9]{0,18}$" }
+      responses:
+        "200":
+          description: A page of the name's changes.
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/DeploymentHistory" }
+              example:
+                items:
+                  - revision: 3
+                    action: rollback
+                    from_controller_id: 7c1d2e3f-4a5b-4c6d-8e7f-9a0b1c2d3e4f
+                    to_controller_id: 0b7e8a5c-7d0e-4a3b-8e7a-51a1f1f0c0aa
+                    changed_by: api
+                    request_id: 1b4cf1c2-8a0e-4d7b-9a55-0d1c8e3f2a10
+                    changed_at: "2026-01-02T09:30:00.000Z"
+                  - revision: 2
+                    action: deploy
+                    from_controller_id: 0b7e8a5c-7d0e-4a3b-8e7a-51a1f1f0c0aa
+                    to_controller_id: 7c1d2e3f-4a5b-4c6d-8e7f-9a0b1c2d3e4f
+                    changed_by: api
+                    changed_at: "2026-01-02T09:00:00.000Z"
+                next_cursor: "2"
+        "400": { $ref: "#/components/responses/BadRequest" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "404": { $ref: "#/components/responses/NotFound" }
+        "500": { $ref: "#/components/responses/Internal" }
+  /v1/deployments/{name}/rollback:
+    post:
+      tags: [deployments]
+      operationId: rollbackDeployment
+      summary: Point a name back at the controller its current revision replaced.
+      description: |
+        One call: the name serves again what it served before its latest
+        change, as a new revision (recorded in the history as `rollback`).
+        A second rollback undoes the first. No consent is asked again: the
+        controller was deployable when it was first deployed, and a
+        controller never changes. 409 when the current revision replaced
+        nothing (it created the name, or predates the history) or the earlier
+        controller has been deleted; `If-Match` as for `PUT`. Needs the API token.
+      parameters:
+        - { $ref: "#/components/parameters/DeploymentName" }
+        - { $ref: "#/components/parameters/IfMatch" }
+      responses:
+        "200":
+          description: Rolled back.
+          headers:
+            ETag: { $ref: "#/components/headers/DeploymentETag" }
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/Deployment" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "404": { $ref: "#/components/responses/NotFound" }
+        "409": { $ref: "#/components/responses/Conflict" }
+        "412": { $ref: "#/components/responses/PreconditionFailed" }
         "500": { $ref: "#/components/responses/Internal" }
   /v1/deployments/{name}/control:
     post:
@@ -606,7 +702,17 @@ paths:
         `cbc_jobs_finished_total{status}`, `cbc_training_iterations_total`,
         `cbc_certification_cells_total{kind}`, `cbc_control_requests_total{status}`,
         `cbc_control_request_duration_seconds` (histogram), `cbc_workers_alive`,
-        `cbc_build_info{version}`. A read: needs a token when tokens are set.
+        `cbc_build_info{version}`. Every request: `cbc_http_requests_total` and
+        `cbc_http_request_duration_seconds` (histogram), labelled `route` (the
+        route template such as `/v1/jobs/{id}`, never the raw path; `unmatched`
+        when no route matched), `method` and `status`. Workers:
+        `cbc_job_queue_wait_seconds` (submission to first claim) and
+        `cbc_job_run_duration_seconds{outcome}` (claim to the end of the run;
+        the outcome is the job's status, or `handed_back` / `lost_lease`),
+        histograms both; simulated targets: `cbc_simulator_calls_total`,
+        `cbc_simulator_retries_total`, `cbc_simulator_states_total`,
+        `cbc_simulator_wait_milliseconds_total`, added as each run ends.
+        A read: needs a token when tokens are set.
       responses:
         "200":
           description: Metrics.
@@ -639,6 +745,14 @@ components:
       required: false
       description: An `ETag` from an earlier response; a match answers 304.
       schema: { type: string }
+    IfMatch:
+      name: If-Match
+      in: header
+      required: false
+      description: >-
+        The deployment's `ETag` (its revision, quoted) as last seen, or `*`;
+        the change is made only if it still matches (412 otherwise).
+      schema: { type: string, example: '"3"' }
     DeploymentName:
       name: name
       in: path
@@ -646,6 +760,9 @@ components:
       schema: { type: string, pattern: "^[A-Za-z0-9._-]{1,64}$" }
 
   headers:
+    DeploymentETag:
+      description: The deployment's revision, quoted; send it as `If-Match` to change it safely.
+      schema: { type: string, example: '"3"' }
     ETag:
       description: The sha256 of the body, quoted. Send it back in `If-None-Match` to get 304.
       schema: { type: string, example: '"9c1f…"' }
@@ -726,6 +843,14 @@ components:
                     path: /barrier/lipschitz
                     value: 1.0
                     evidence: { pairs: 20000, max_quotient: 0.99998, witness: [[0.51], [-0.49]] }
+    PreconditionFailed:
+      description: "`If-Match` does not name the deployment's current revision (or it does not exist)."
+      content:
+        application/problem+json:
+          schema: { $ref: "#/components/schemas/Problem" }
+          example:
+            { type: "urn:cbc-transfer:problem:precondition-failed", title: Precondition Failed,
+              status: 412, detail: 'If-Match does not name the current revision of deployment motor-1, which is "4"' }
     PayloadTooLarge:
       description: The body exceeds `CBC_TRANSFER_MAX_BODY_BYTES`.
       content:
@@ -1436,6 +1561,32 @@ components:
       required: [items]
       properties:
         items: { type: array, items: { $ref: "#/components/schemas/Deployment" } }
+    DeploymentChange:
+      type: object
+      additionalProperties: false
+      required: [revision, action, from_controller_id, to_controller_id, changed_by, changed_at]
+      properties:
+        revision: { type: integer, minimum: 1 }
+        action:
+          type: string
+          enum: [deploy, rollback, recorded]
+          description: "`recorded`: a revision made before the history was kept (what it replaced is unknown)."
+        from_controller_id:
+          type: [string, "null"]
+          description: What the change replaced; null when it created the name (or is `recorded`).
+        to_controller_id: { type: string }
+        changed_by:
+          type: string
+          description: "`api` (the API token), `anonymous` (a server without tokens) or `migration`."
+        request_id: { type: string, description: The request's `x-request-id`, as in the access log. }
+        changed_at: { $ref: "#/components/schemas/Timestamp" }
+    DeploymentHistory:
+      type: object
+      additionalProperties: false
+      required: [items]
+      properties:
+        items: { type: array, items: { $ref: "#/components/schemas/DeploymentChange" } }
+        next_cursor: { type: string }
 
     # ----- operations -----------------------------------------------------
     Health:

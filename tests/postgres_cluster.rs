@@ -255,8 +255,8 @@ async fn deploy(client: &reqwest::Client, base: &str, name: &str, controller_id:
 }
 
 /// A process with no workers follows deployments made through another, the
-/// other follows those made through it, neither goes back to an older
-/// controller, and once the database is gone the replica refuses deployment
+/// other follows those made through it (a rollback too), neither goes back
+/// to an older controller, an `If-Match` made stale by the other is refused, and once the database is gone the replica refuses deployment
 /// queries instead of serving what may have been replaced.
 #[tokio::test]
 async fn a_deployment_change_reaches_a_control_replica() {
@@ -297,6 +297,48 @@ async fn a_deployment_change_reaches_a_control_replica() {
             (200, Some(&*controllers[1]))
         );
     }
+    // A rollback through one process reaches the other, and a change
+    // against a revision another process has replaced is refused there.
+    let response = client
+        .post(format!("{}/v1/deployments/arm/rollback", trainer.base))
+        .header("if-match", "\"2\"")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), 200, "{}", response.text().await.unwrap());
+    wait_for_controller(&client, &replica.base, "arm", &controllers[0]).await;
+    let stale = client
+        .put(format!("{}/v1/deployments/arm", replica.base))
+        .header("if-match", "\"2\"")
+        .json(&json!({ "controller_id": controllers[1] }))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(stale.status(), 412);
+    let (_, history) = get_json(
+        &client,
+        &format!("{}/v1/deployments/arm/history", replica.base),
+    )
+    .await;
+    let actions: Vec<(&str, &str)> = history["items"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| {
+            (
+                e["action"].as_str().unwrap(),
+                e["to_controller_id"].as_str().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(
+        actions,
+        [
+            ("rollback", &*controllers[0]),
+            ("deploy", &*controllers[1]),
+            ("deploy", &*controllers[0])
+        ]
+    );
 
     cluster.stop();
     let started = Instant::now();

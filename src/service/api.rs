@@ -20,10 +20,7 @@ use crate::engine::model::simulator::SimulatorStats;
 use crate::engine::verify::certificate::{Assumption, Verdict};
 use crate::engine::{Job, MlpWeights, Phase, Progress};
 use crate::export::{self, Format};
-use crate::service::db::{
-    ControllerDocument, ControllerRow, DeploymentName, DeploymentRow, JobRow, JobStatus, NewJob,
-    not_found,
-};
+use crate::service::db::{ControllerDocument, ControllerRow, JobRow, JobStatus, NewJob, not_found};
 use crate::service::deployments::load_controller;
 use crate::service::error::ServiceError;
 use crate::service::json::ApiJson;
@@ -240,7 +237,7 @@ pub struct JobList {
 const MAX_PAGE: u32 = 100;
 const DEFAULT_PAGE: u32 = 20;
 
-fn page_limit(limit: Option<u32>) -> Result<u32, ServiceError> {
+pub(crate) fn page_limit(limit: Option<u32>) -> Result<u32, ServiceError> {
     let limit = limit.unwrap_or(DEFAULT_PAGE);
     if (1..=MAX_PAGE).contains(&limit) {
         Ok(limit)
@@ -251,7 +248,7 @@ fn page_limit(limit: Option<u32>) -> Result<u32, ServiceError> {
     }
 }
 
-fn parse_cursor(cursor: Option<String>) -> Result<Option<i64>, ServiceError> {
+pub(crate) fn parse_cursor(cursor: Option<String>) -> Result<Option<i64>, ServiceError> {
     // An empty `cursor=` is what a client sends for "from the start".
     cursor
         .filter(|c| !c.is_empty())
@@ -264,7 +261,11 @@ fn parse_cursor(cursor: Option<String>) -> Result<Option<i64>, ServiceError> {
 
 /// Rows are fetched one more than the page holds: the extra one tells that
 /// another page exists, and the page's last row is its cursor.
-fn next_cursor<T>(rows: &mut Vec<T>, limit: u32, key: impl Fn(&T) -> i64) -> Option<String> {
+pub(crate) fn next_cursor<T>(
+    rows: &mut Vec<T>,
+    limit: u32,
+    key: impl Fn(&T) -> i64,
+) -> Option<String> {
     if rows.len() > limit as usize {
         rows.truncate(limit as usize);
         rows.last().map(|r| key(r).to_string())
@@ -626,7 +627,7 @@ pub async fn export_controller(
     ))
 }
 
-async fn loaded_controller(
+pub(crate) async fn loaded_controller(
     state: &AppState,
     id: &str,
 ) -> Result<Arc<LoadedController>, ServiceError> {
@@ -667,7 +668,7 @@ pub const MAX_BATCH: usize = 10_000;
 /// Batches above this are evaluated on the blocking pool, not the runtime.
 const INLINE_BATCH: usize = 64;
 
-async fn control(
+pub(crate) async fn control(
     controller: Arc<LoadedController>,
     request: ControlRequest,
 ) -> Result<ControlAnswer, ServiceError> {
@@ -713,7 +714,7 @@ async fn control(
     }
 }
 
-fn record_control(
+pub(crate) fn record_control(
     state: &AppState,
     started: Instant,
     result: &Result<ControlAnswer, ServiceError>,
@@ -738,129 +739,6 @@ pub async fn control_controller(
     let result = async {
         let ApiJson(request) = body?;
         let controller = loaded_controller(&state, &id).await?;
-        control(controller, request).await
-    }
-    .await;
-    record_control(&state, started, &result);
-    result
-}
-
-// ----- deployments --------------------------------------------------------
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct DeploymentRequest {
-    controller_id: String,
-    /// The caller's consent to deploy a controller whose verdict rests on
-    /// declared constants.
-    #[serde(default)]
-    accept_assumptions: bool,
-}
-
-#[derive(Debug, Serialize)]
-pub struct DeploymentView {
-    pub name: String,
-    pub controller_id: String,
-    pub revision: i64,
-    pub created_at: String,
-    pub updated_at: String,
-}
-
-impl From<DeploymentRow> for DeploymentView {
-    fn from(row: DeploymentRow) -> Self {
-        DeploymentView {
-            name: row.name.to_string(),
-            controller_id: row.controller_id,
-            revision: row.revision,
-            created_at: row.created_at,
-            updated_at: row.updated_at,
-        }
-    }
-}
-
-#[derive(Debug, Serialize)]
-pub struct DeploymentList {
-    pub items: Vec<DeploymentView>,
-}
-
-/// A name that cannot be valid names no deployment: 404, as for any other.
-fn existing_name(name: &str) -> Result<DeploymentName, ServiceError> {
-    DeploymentName::parse(name).map_err(|_| not_found("deployment", name))
-}
-
-pub async fn put_deployment(
-    State(state): State<AppState>,
-    Path(name): Path<String>,
-    ApiJson(request): ApiJson<DeploymentRequest>,
-) -> Result<Response, ServiceError> {
-    let name = DeploymentName::parse(name).map_err(|e| ServiceError::invalid("", e.to_string()))?;
-    let controller = loaded_controller(&state, &request.controller_id).await?;
-    match controller.verdict {
-        Verdict::Certified => {}
-        Verdict::CertifiedUnderAssumptions if request.accept_assumptions => {}
-        Verdict::CertifiedUnderAssumptions => {
-            return Err(ServiceError::AssumptionsNotAccepted {
-                controller_id: controller.id.clone(),
-                assumptions: controller.assumptions.clone(),
-            });
-        }
-        Verdict::NotCertified => {
-            return Err(ServiceError::Conflict(format!(
-                "controller {} is not certified; only certified controllers can be deployed",
-                controller.id
-            )));
-        }
-    }
-    let verdict = controller.verdict;
-    let row = state.db.upsert_deployment(&name, &controller.id).await?;
-    state.snapshot.deploy(&name, row.revision, controller);
-    tracing::info!(deployment = %name, controller_id = %row.controller_id, revision = row.revision, verdict = verdict.as_str(), "deployed");
-    let status = if row.revision == 1 {
-        StatusCode::CREATED
-    } else {
-        StatusCode::OK
-    };
-    Ok((status, Json(DeploymentView::from(row))).into_response())
-}
-
-pub async fn list_deployments(
-    State(state): State<AppState>,
-) -> Result<Json<DeploymentList>, ServiceError> {
-    let items = state
-        .db
-        .deployments()
-        .await?
-        .into_iter()
-        .map(DeploymentView::from)
-        .collect();
-    Ok(Json(DeploymentList { items }))
-}
-
-pub async fn get_deployment(
-    State(state): State<AppState>,
-    Path(name): Path<String>,
-) -> Result<Json<DeploymentView>, ServiceError> {
-    let row = state
-        .db
-        .deployment(&existing_name(&name)?)
-        .await?
-        .ok_or_else(|| not_found("deployment", &name))?;
-    Ok(Json(row.into()))
-}
-
-pub async fn control_deployment(
-    State(state): State<AppState>,
-    Path(name): Path<String>,
-    body: Result<ApiJson<ControlRequest>, ServiceError>,
-) -> Result<ControlAnswer, ServiceError> {
-    let started = Instant::now();
-    let result = async {
-        let ApiJson(request) = body?;
-        // One Arc for the whole query: a concurrent swap cannot mix controllers.
-        let controller = state
-            .snapshot
-            .deployment(&existing_name(&name)?)?
-            .ok_or_else(|| not_found("deployment", &name))?;
         control(controller, request).await
     }
     .await;

@@ -10,6 +10,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Duration;
 
 use anyhow::Context;
+use axum::http::HeaderValue;
 use tokio::net::TcpListener;
 use tokio::sync::{Semaphore, watch};
 
@@ -19,6 +20,7 @@ use crate::service::db::Database;
 use crate::service::deployments;
 use crate::service::listener::ProblemListener;
 use crate::service::metrics::Metrics;
+use crate::service::observe;
 use crate::service::routes;
 use crate::service::snapshot::ControlSnapshot;
 use crate::service::state::{AppState, Shared};
@@ -31,6 +33,7 @@ pub struct Application {
     settings: Settings,
     worker_context: Arc<WorkerContext>,
     shutdown_tx: watch::Sender<bool>,
+    cors_origins: Vec<HeaderValue>,
     // Held for the application's lifetime: one server per SQLite file.
     _lock: Option<File>,
 }
@@ -67,6 +70,8 @@ impl Application {
     pub async fn build(settings: Settings) -> anyhow::Result<Application> {
         settings.check_tokens().map_err(anyhow::Error::msg)?;
         settings.check_exposure().map_err(anyhow::Error::msg)?;
+        let cors_origins = observe::cors_origins(&settings.cors_origins)
+            .map_err(|e| anyhow::anyhow!("CBC_TRANSFER_CORS_ORIGINS: {e}"))?;
         let lock = match settings.database.sqlite_file() {
             Some(file) => Some(lock_database(file)?),
             None => None,
@@ -138,6 +143,7 @@ impl Application {
             settings,
             worker_context,
             shutdown_tx,
+            cors_origins,
             _lock: lock,
         })
     }
@@ -164,6 +170,7 @@ impl Application {
             settings,
             worker_context,
             shutdown_tx,
+            cors_origins,
             _lock,
         } = self;
         tracing::info!(addr = %local_addr, workers = settings.workers, threads = settings.threads, "listening");
@@ -194,11 +201,16 @@ impl Application {
             shutdown_tx.subscribe(),
         ));
 
-        let app = routes::router(
+        let mut app = routes::router(
             state.clone(),
             settings.max_body_bytes,
             settings.request_timeout,
         );
+        // Outside every route's own layers: a preflight is answered before
+        // authorisation (browsers send it without credentials).
+        if let Some(cors) = observe::cors(&cors_origins) {
+            app = app.layer(cors);
+        }
         let mut stop_serving = shutdown_tx.subscribe();
         let server =
             axum::serve(ProblemListener(listener), app).with_graceful_shutdown(async move {

@@ -49,6 +49,11 @@ impl Auth {
         }
     }
 
+    /// Whether any token is set (then only the API token grants writes).
+    pub fn is_secured(&self) -> bool {
+        self.api.is_some() || self.control.is_some()
+    }
+
     pub fn allows(&self, access: Access, token: Option<&str>) -> bool {
         let presented: Option<[u8; 32]> = token.map(|t| Sha256::digest(t.as_bytes()).into());
         let api_ok = presented.as_ref().is_some_and(|p| matches(&self.api, p));
@@ -57,7 +62,7 @@ impl Auth {
             .is_some_and(|p| matches(&self.control, p));
         // A control token alone must not leave writes open: that would give
         // strangers more than the holders of the token.
-        let secured = self.api.is_some() || self.control.is_some();
+        let secured = self.is_secured();
         match access {
             Access::Public => true,
             _ if !secured => true,

@@ -67,6 +67,10 @@ pub struct ServeArgs {
     /// (a job naming any other gets 422); none by default.
     #[arg(long, env = "CBC_TRANSFER_SIMULATORS", value_delimiter = ',')]
     pub simulators: Vec<String>,
+    /// Browser origins allowed cross-origin requests, comma-separated
+    /// `scheme://host[:port]` as browsers send them; none by default (CORS off).
+    #[arg(long, env = "CBC_TRANSFER_CORS_ORIGINS", value_delimiter = ',')]
+    pub cors_origins: Vec<String>,
     /// Jobs allowed to wait in the queue; further submissions get 503.
     #[arg(long, env = "CBC_TRANSFER_MAX_QUEUED_JOBS", default_value_t = 64)]
     pub max_queued_jobs: usize,
@@ -152,6 +156,7 @@ impl ServeArgs {
                 })
             })
             .collect::<anyhow::Result<_>>()?;
+        settings.cors_origins = self.cors_origins.clone();
         settings.api_token = token(
             "CBC_TRANSFER_API_TOKEN",
             self.api_token.as_deref(),

@@ -60,6 +60,9 @@ pub struct Settings {
     /// Simulator origins (`scheme://host:port`) jobs may name
     /// (`CBC_TRANSFER_SIMULATORS`); a job naming any other is refused.
     pub simulators: Vec<String>,
+    /// Browser origins (`scheme://host[:port]`) allowed cross-origin
+    /// requests (`CBC_TRANSFER_CORS_ORIGINS`); none by default: CORS off.
+    pub cors_origins: Vec<String>,
     /// The pipeline the workers run; tests substitute a scripted one.
     pub engine: Arc<dyn TransferEngine>,
 }
@@ -105,6 +108,7 @@ impl Settings {
             request_timeout: Duration::from_secs(30),
             max_attempts: 3,
             simulators: Vec::new(),
+            cors_origins: Vec::new(),
             engine: Arc::new(CbcEngine),
         }
     }

@@ -25,6 +25,9 @@ pub enum ServiceError {
     MethodNotAllowed(String),
     #[error("{0}")]
     Conflict(String),
+    /// An `If-Match` that does not name the resource's current revision.
+    #[error("{0}")]
+    PreconditionFailed(String),
     #[error(
         "controller {controller_id} is certified only under assumptions ({}); deploy it with \"accept_assumptions\": true to accept them",
         listed(.assumptions)
@@ -90,6 +93,7 @@ impl ServiceError {
             ServiceError::Conflict(_) | ServiceError::AssumptionsNotAccepted { .. } => {
                 StatusCode::CONFLICT
             }
+            ServiceError::PreconditionFailed(_) => StatusCode::PRECONDITION_FAILED,
             ServiceError::PayloadTooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
             ServiceError::UnsupportedMediaType => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             ServiceError::Unprocessable { .. } => StatusCode::UNPROCESSABLE_ENTITY,
@@ -112,6 +116,7 @@ impl ServiceError {
             ServiceError::MethodNotAllowed(_) => "method-not-allowed",
             ServiceError::Conflict(_) => "conflict",
             ServiceError::AssumptionsNotAccepted { .. } => "assumptions-not-accepted",
+            ServiceError::PreconditionFailed(_) => "precondition-failed",
             ServiceError::PayloadTooLarge(_) => "payload-too-large",
             ServiceError::UnsupportedMediaType => "unsupported-media-type",
             ServiceError::Unprocessable { .. } => "invalid-request",

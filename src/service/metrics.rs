@@ -2,14 +2,53 @@
 //! so several applications in one test process do not share counters.
 //! Hot-path handles are registered once and kept.
 
+use std::collections::HashMap;
+use std::sync::{PoisonError, RwLock};
+use std::time::Duration;
+
+use axum::http::{Method, StatusCode};
 use metrics::{Counter, Gauge, Histogram};
 use metrics_exporter_prometheus::{
     Matcher, PrometheusBuilder, PrometheusHandle, PrometheusRecorder,
 };
 
+use crate::engine::model::simulator::SimulatorStats;
 use crate::service::db::JobStatus;
 
 pub const CONTROL_LATENCY: &str = "cbc_control_request_duration_seconds";
+const HTTP_REQUESTS: &str = "cbc_http_requests_total";
+const HTTP_LATENCY: &str = "cbc_http_request_duration_seconds";
+const JOB_RUN: &str = "cbc_job_run_duration_seconds";
+const QUEUE_WAIT: &str = "cbc_job_queue_wait_seconds";
+
+/// Sub-millisecond to the request timeout.
+const HTTP_BUCKETS: &[f64] = &[
+    0.000_1, 0.000_25, 0.000_5, 0.001, 0.002_5, 0.005, 0.01, 0.025, 0.1, 0.5, 2.5, 10.0,
+];
+/// Jobs run and wait from seconds to hours.
+const JOB_BUCKETS: &[f64] = &[
+    0.1,
+    1.0,
+    5.0,
+    15.0,
+    60.0,
+    300.0,
+    900.0,
+    3600.0,
+    4.0 * 3600.0,
+    24.0 * 3600.0,
+];
+
+/// The labels of one HTTP series: the route template (never the raw path,
+/// so ids do not make new series), the method and the status.
+type RouteKey = (&'static str, &'static str, u16);
+
+/// A request's counter and latency histogram, registered on first use.
+#[derive(Clone)]
+struct RouteHandles {
+    requests: Counter,
+    latency: Histogram,
+}
 
 /// Outcome classes of a control query, each with its own counter.
 #[derive(Debug, Clone, Copy)]
@@ -24,6 +63,8 @@ pub struct Metrics {
     recorder: PrometheusRecorder,
     handle: PrometheusHandle,
     handles: Handles,
+    /// Looked up on every request, so a read lock, not a registration.
+    routes: RwLock<HashMap<RouteKey, RouteHandles>>,
 }
 
 /// Metric handles registered once against the application's recorder.
@@ -38,6 +79,11 @@ struct Handles {
     cells_evaluated: Counter,
     jobs_submitted: Counter,
     workers_alive: Gauge,
+    queue_wait: Histogram,
+    simulator_calls: Counter,
+    simulator_retries: Counter,
+    simulator_states: Counter,
+    simulator_wait: Counter,
 }
 
 impl Metrics {
@@ -49,6 +95,12 @@ impl Metrics {
                     0.000_05, 0.000_1, 0.000_25, 0.000_5, 0.001, 0.002, 0.005, 0.01, 0.05, 0.25,
                 ],
             )
+            .expect("the bucket list is not empty")
+            .set_buckets_for_metric(Matcher::Full(HTTP_LATENCY.to_string()), HTTP_BUCKETS)
+            .expect("the bucket list is not empty")
+            .set_buckets_for_metric(Matcher::Full(JOB_RUN.to_string()), JOB_BUCKETS)
+            .expect("the bucket list is not empty")
+            .set_buckets_for_metric(Matcher::Full(QUEUE_WAIT.to_string()), JOB_BUCKETS)
             .expect("the bucket list is not empty")
             .build_recorder();
         let handle = recorder.handle();
@@ -75,6 +127,7 @@ impl Metrics {
             metrics::describe_gauge!("cbc_jobs", "Jobs by status");
             metrics::describe_gauge!("cbc_queue_depth", "Jobs waiting for a worker");
             metrics::describe_gauge!("cbc_workers_alive", "Worker tasks running");
+            describe_operator_signals();
             metrics::gauge!("cbc_build_info", "version" => env!("CARGO_PKG_VERSION")).set(1.0);
             Handles {
                 control_ok: metrics::counter!("cbc_control_requests_total", "status" => "ok"),
@@ -87,12 +140,18 @@ impl Metrics {
                 cells_evaluated: metrics::counter!("cbc_certification_cells_total", "kind" => "evaluated"),
                 jobs_submitted: metrics::counter!("cbc_jobs_submitted_total"),
                 workers_alive: metrics::gauge!("cbc_workers_alive"),
+                queue_wait: metrics::histogram!(QUEUE_WAIT),
+                simulator_calls: metrics::counter!("cbc_simulator_calls_total"),
+                simulator_retries: metrics::counter!("cbc_simulator_retries_total"),
+                simulator_states: metrics::counter!("cbc_simulator_states_total"),
+                simulator_wait: metrics::counter!("cbc_simulator_wait_milliseconds_total"),
             }
         });
         Metrics {
             recorder,
             handle,
             handles,
+            routes: RwLock::default(),
         }
     }
 
@@ -104,6 +163,72 @@ impl Metrics {
             ControlOutcome::Error => self.handles.control_error.increment(1),
         }
         self.handles.control_latency.record(seconds);
+    }
+
+    /// One answered request under its route template (`route`), e.g.
+    /// `/v1/jobs/{id}`.
+    pub fn http_request(
+        &self,
+        method: &Method,
+        route: &'static str,
+        status: StatusCode,
+        latency: Duration,
+    ) {
+        let key = (route, method_label(method), status.as_u16());
+        let known = self
+            .routes
+            .read()
+            .unwrap_or_else(PoisonError::into_inner)
+            .get(&key)
+            .cloned();
+        let handles = known.unwrap_or_else(|| self.register_route(key));
+        handles.requests.increment(1);
+        handles.latency.record(latency.as_secs_f64());
+    }
+
+    fn register_route(&self, key: RouteKey) -> RouteHandles {
+        let (route, method, status) = key;
+        let handles = metrics::with_local_recorder(&self.recorder, || {
+            let labels = [
+                ("route", route.to_string()),
+                ("method", method.to_string()),
+                ("status", status.to_string()),
+            ];
+            RouteHandles {
+                requests: metrics::counter!(HTTP_REQUESTS, &labels),
+                latency: metrics::histogram!(HTTP_LATENCY, &labels),
+            }
+        });
+        self.routes
+            .write()
+            .unwrap_or_else(PoisonError::into_inner)
+            .entry(key)
+            .or_insert(handles)
+            .clone()
+    }
+
+    /// A worker claimed a job `wait` after it was submitted.
+    pub fn queue_wait(&self, wait: Duration) {
+        self.handles.queue_wait.record(wait.as_secs_f64());
+    }
+
+    /// A run of a job ended (`outcome`: its status, or `handed_back` /
+    /// `lost_lease` when another run continues it).
+    pub fn job_run(&self, outcome: &'static str, duration: Duration) {
+        metrics::with_local_recorder(&self.recorder, || {
+            metrics::histogram!(JOB_RUN, "outcome" => outcome).record(duration.as_secs_f64())
+        });
+    }
+
+    /// What a run's simulator client did, added when the run ends.
+    pub fn simulator(&self, stats: &SimulatorStats) {
+        self.handles.simulator_calls.increment(stats.calls);
+        self.handles.simulator_retries.increment(stats.retries);
+        self.handles.simulator_states.increment(stats.states);
+        // Counters count integers: the wait is kept in milliseconds.
+        self.handles
+            .simulator_wait
+            .increment((stats.wait_s * 1000.0).round() as u64);
     }
 
     pub fn training_iterations(&self, n: u64) {
@@ -147,5 +272,57 @@ impl Metrics {
 impl Default for Metrics {
     fn default() -> Self {
         Metrics::new()
+    }
+}
+
+fn describe_operator_signals() {
+    metrics::describe_counter!(
+        HTTP_REQUESTS,
+        "HTTP requests by route template, method and status (route \"unmatched\" for no route)"
+    );
+    metrics::describe_histogram!(
+        HTTP_LATENCY,
+        metrics::Unit::Seconds,
+        "Time to answer an HTTP request, by route template, method and status"
+    );
+    metrics::describe_histogram!(
+        JOB_RUN,
+        metrics::Unit::Seconds,
+        "Time from a worker's claim of a job to the end of that run, by outcome"
+    );
+    metrics::describe_histogram!(
+        QUEUE_WAIT,
+        metrics::Unit::Seconds,
+        "Time from a job's submission to its first claim by a worker"
+    );
+    metrics::describe_counter!(
+        "cbc_simulator_calls_total",
+        "Simulator calls answered, over ended runs"
+    );
+    metrics::describe_counter!(
+        "cbc_simulator_retries_total",
+        "Failed simulator calls that were retried, over ended runs"
+    );
+    metrics::describe_counter!(
+        "cbc_simulator_states_total",
+        "States simulated, over ended runs"
+    );
+    metrics::describe_counter!(
+        "cbc_simulator_wait_milliseconds_total",
+        "Milliseconds spent waiting for simulator answers, over ended runs"
+    );
+}
+
+/// Methods as labels: the ones the API uses, everything else as one.
+fn method_label(method: &Method) -> &'static str {
+    match *method {
+        Method::GET => "GET",
+        Method::POST => "POST",
+        Method::PUT => "PUT",
+        Method::DELETE => "DELETE",
+        Method::HEAD => "HEAD",
+        Method::OPTIONS => "OPTIONS",
+        Method::PATCH => "PATCH",
+        _ => "other",
     }
 }

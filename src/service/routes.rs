@@ -18,9 +18,11 @@ use tower_http::trace::TraceLayer;
 
 use crate::service::api;
 use crate::service::auth::{self, Access};
+use crate::service::deployment_api;
 use crate::service::error::{PROBLEM_JSON, ServiceError, problem_for_status};
 use crate::service::inspect;
 use crate::service::json::BodyLimit;
+use crate::service::observe;
 use crate::service::pages;
 use crate::service::state::AppState;
 
@@ -84,9 +86,12 @@ pub const ROUTES: &[RouteSpec] = &[
     ),
     route(Verb::Get, "/v1/controllers/{id}/export", Access::Read),
     route(Verb::Post, "/v1/controllers/{id}/control", Access::Read),
+    // Deployments: names, their history and rollback.
     route(Verb::Get, "/v1/deployments", Access::Read),
     route(Verb::Get, "/v1/deployments/{name}", Access::Read),
     route(Verb::Put, "/v1/deployments/{name}", Access::Write),
+    route(Verb::Get, "/v1/deployments/{name}/history", Access::Read),
+    route(Verb::Post, "/v1/deployments/{name}/rollback", Access::Write),
     route(Verb::Post, "/v1/deployments/{name}/control", Access::Read),
     route(Verb::Get, "/healthz", Access::Public),
     route(Verb::Get, "/readyz", Access::Public),
@@ -112,10 +117,14 @@ fn handler(spec: &RouteSpec) -> MethodRouter<AppState> {
         (Verb::Get, "/v1/controllers/{id}/figures/{name}") => get(inspect::get_figure),
         (Verb::Get, "/v1/controllers/{id}/export") => get(api::export_controller),
         (Verb::Post, "/v1/controllers/{id}/control") => post(api::control_controller),
-        (Verb::Get, "/v1/deployments") => get(api::list_deployments),
-        (Verb::Get, "/v1/deployments/{name}") => get(api::get_deployment),
-        (Verb::Put, "/v1/deployments/{name}") => put(api::put_deployment),
-        (Verb::Post, "/v1/deployments/{name}/control") => post(api::control_deployment),
+        (Verb::Get, "/v1/deployments") => get(deployment_api::list_deployments),
+        (Verb::Get, "/v1/deployments/{name}") => get(deployment_api::get_deployment),
+        (Verb::Put, "/v1/deployments/{name}") => put(deployment_api::put_deployment),
+        (Verb::Get, "/v1/deployments/{name}/history") => get(deployment_api::deployment_history),
+        (Verb::Post, "/v1/deployments/{name}/rollback") => {
+            post(deployment_api::rollback_deployment)
+        }
+        (Verb::Post, "/v1/deployments/{name}/control") => post(deployment_api::control_deployment),
         (Verb::Get, "/healthz") => get(api::healthz),
         (Verb::Get, "/readyz") => get(api::readyz),
         (Verb::Get, "/metrics") => get(api::metrics),
@@ -151,6 +160,10 @@ pub fn router(state: AppState, max_body_bytes: usize, request_timeout: Duration)
         .layer(
             ServiceBuilder::new()
                 .layer(SetRequestIdLayer::new(request_id.clone(), MakeRequestUuid))
+                .layer(middleware::from_fn_with_state(
+                    state.clone(),
+                    observe::observe,
+                ))
                 .layer(
                     TraceLayer::new_for_http()
                         .make_span_with(|request: &Request| {
@@ -170,6 +183,8 @@ pub fn router(state: AppState, max_body_bytes: usize, request_timeout: Duration)
                         .on_failure(log_failure),
                 )
                 .layer(PropagateRequestIdLayer::new(request_id))
+                // Inside: the problem rewriting below reads bodies uncompressed.
+                .layer(observe::compression())
                 .layer(CatchPanicLayer::custom(|_panic| {
                     tracing::error!("a handler panicked");
                     problem_for_status(
@@ -184,6 +199,9 @@ pub fn router(state: AppState, max_body_bytes: usize, request_timeout: Duration)
         .with_state(state)
 }
 
+/// The browser pages' routes, as metrics label them.
+pub const PAGE_PATHS: [&str; 5] = ["/", "/jobs/{id}", "/controllers/{id}", "/login", "/logout"];
+
 /// The browser pages (not part of the JSON API, so not in [`ROUTES`]): the
 /// login form is open, the rest needs read access (see `pages::require_read`).
 fn pages(
@@ -191,17 +209,18 @@ fn pages(
     state: &AppState,
     request_timeout: Duration,
 ) -> Router<AppState> {
+    let [index, job, controller, login, logout] = PAGE_PATHS;
     let read = Router::new()
-        .route("/", get(pages::index))
-        .route("/jobs/{id}", get(pages::job_page))
-        .route("/controllers/{id}", get(pages::controller_page))
+        .route(index, get(pages::index))
+        .route(job, get(pages::job_page))
+        .route(controller, get(pages::controller_page))
         .layer(middleware::from_fn_with_state(
             state.clone(),
             pages::require_read,
         ));
     let open = Router::new()
-        .route("/login", get(pages::get_login).post(pages::post_login))
-        .route("/logout", post(pages::post_logout));
+        .route(login, get(pages::get_login).post(pages::post_login))
+        .route(logout, post(pages::post_logout));
     router.merge(read.merge(open).layer(TimeoutLayer::with_status_code(
         StatusCode::REQUEST_TIMEOUT,
         request_timeout,

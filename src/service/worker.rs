@@ -10,7 +10,7 @@ use std::collections::HashMap;
 use std::panic::AssertUnwindSafe;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use tokio::sync::{Notify, mpsc, watch};
 use tracing::Instrument;
@@ -120,6 +120,10 @@ pub async fn run_worker(
     while !*shutdown.borrow() {
         match ctx.db.claim_next(ctx.lease).await {
             Ok(Some(claim)) => {
+                if let Some(wait_ms) = claim.queue_wait_ms {
+                    ctx.metrics
+                        .queue_wait(Duration::from_millis(wait_ms.max(0) as u64));
+                }
                 let span = tracing::info_span!("job", job_id = %claim.id, attempt = claim.attempt);
                 run_claimed(&ctx, claim, shutdown.clone())
                     .instrument(span)
@@ -142,6 +146,7 @@ pub async fn run_worker(
 }
 
 async fn run_claimed(ctx: &WorkerContext, claim: ClaimedJob, mut shutdown: watch::Receiver<bool>) {
+    let started = Instant::now();
     let id = claim.id.clone();
     let attempt = claim.attempt;
     let job = match serde_json::from_str(&claim.spec)
@@ -282,7 +287,12 @@ async fn run_claimed(ctx: &WorkerContext, claim: ClaimedJob, mut shutdown: watch
     let final_progress = progress_rx.borrow().clone();
     if let Some(p) = &final_progress {
         count_iterations(ctx, p, &mut last_iteration);
+        if let Some(stats) = &p.simulator {
+            ctx.metrics.simulator(stats);
+        }
     }
+    ctx.metrics
+        .job_run(run_outcome(&result, stop), started.elapsed());
 
     match result {
         Ok(Outcome::Finished {
@@ -324,6 +334,19 @@ async fn run_claimed(ctx: &WorkerContext, claim: ClaimedJob, mut shutdown: watch
             )
             .await;
         }
+    }
+}
+
+/// How a run ended, as the run-duration histogram labels it.
+fn run_outcome(result: &Result<Outcome, EngineError>, stop: Option<StopReason>) -> &'static str {
+    match (result, stop) {
+        (Ok(Outcome::Finished { certificate, .. }), _) => {
+            JobStatus::from(certificate.verdict).as_str()
+        }
+        (Ok(Outcome::Cancelled), Some(StopReason::Shutdown)) => "handed_back",
+        (Ok(Outcome::Cancelled), Some(StopReason::LostLease)) => "lost_lease",
+        (Ok(Outcome::Cancelled), _) => JobStatus::Cancelled.as_str(),
+        (Err(_), _) => JobStatus::Failed.as_str(),
     }
 }
 

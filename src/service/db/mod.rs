@@ -55,6 +55,8 @@ struct Dialect {
     /// Serialises submissions, so the queue limit holds across processes
     /// (SQLite has one writer, which serialises them already).
     queue_lock: Option<&'static str>,
+    /// Milliseconds since a row's `created_at`, as a whole number.
+    age_ms: &'static str,
 }
 
 const SQLITE: Dialect = Dialect {
@@ -62,6 +64,7 @@ const SQLITE: Dialect = Dialect {
     skip_locked: "",
     assumptions: "json_extract(certificate, '$.assumptions')",
     queue_lock: None,
+    age_ms: "CAST((julianday('now') - julianday(created_at)) * 86400000 AS INTEGER)",
 };
 
 const POSTGRES: Dialect = Dialect {
@@ -70,6 +73,8 @@ const POSTGRES: Dialect = Dialect {
     assumptions: "certificate::json ->> 'assumptions'",
     // Any constant key; held until the submitting transaction ends.
     queue_lock: Some("SELECT pg_advisory_xact_lock(7240321)"),
+    age_ms: "CAST(EXTRACT(EPOCH FROM (statement_timestamp() - CAST(created_at AS timestamptz))) \
+             * 1000 AS BIGINT)",
 };
 
 #[derive(Clone)]
@@ -115,6 +120,12 @@ macro_rules! take_back {
             .await?
     };
 }
+
+mod deployments;
+
+pub use deployments::{
+    ChangeKind, ChangeRefused, DeploymentChange, DeploymentChangeRow, DeploymentRow, IfMatch,
+};
 
 #[derive(Clone)]
 pub struct Database {
@@ -162,6 +173,9 @@ pub struct ClaimedJob {
     #[sqlx(rename = "attempts")]
     pub attempt: i64,
     pub cancel_requested: bool,
+    /// Milliseconds from submission to this claim, on a job's first claim
+    /// only (later claims resume a job that already ran).
+    pub queue_wait_ms: Option<i64>,
 }
 
 pub struct NewController<'a> {
@@ -242,17 +256,6 @@ impl TryFrom<StoredController> for ControllerRow {
         })
     }
 }
-
-#[derive(Debug, Clone, sqlx::FromRow)]
-pub struct DeploymentRow {
-    pub name: DeploymentName,
-    pub controller_id: String,
-    pub revision: i64,
-    pub created_at: String,
-    pub updated_at: String,
-}
-
-const DEPLOYMENT_COLUMNS: &str = "name, controller_id, revision, created_at, updated_at";
 
 /// What happened to the jobs a restart or the lease reaper took back.
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
@@ -511,9 +514,11 @@ impl Database {
                  lease_until_ms = $1, updated_at = {now}
              WHERE status = $3 AND seq = (SELECT seq FROM jobs WHERE status = $3
                                           ORDER BY seq LIMIT 1{skip_locked})
-             RETURNING id, spec, checkpoint, attempts, (cancel_requested <> 0) AS cancel_requested",
+             RETURNING id, spec, checkpoint, attempts, (cancel_requested <> 0) AS cancel_requested,
+                 CASE WHEN attempts = 1 THEN {age_ms} END AS queue_wait_ms",
             now = dialect.now,
-            skip_locked = dialect.skip_locked
+            skip_locked = dialect.skip_locked,
+            age_ms = dialect.age_ms
         );
         Ok(on_writer!(self, |pool| {
             sqlx::query_as(sqlx::AssertSqlSafe(sql))
@@ -819,53 +824,6 @@ impl Database {
             sqlx::query_scalar(sql)
                 .bind(id)
                 .fetch_optional(pool)
-                .await?
-        }))
-    }
-
-    // ----- deployments ----------------------------------------------------
-
-    /// Point `name` at a controller; on Postgres a trigger tells every other
-    /// process (`cbc_deployments`).
-    pub async fn upsert_deployment(
-        &self,
-        name: &DeploymentName,
-        controller_id: &str,
-    ) -> Result<DeploymentRow, DbError> {
-        let sql = format!(
-            "INSERT INTO deployments (name, controller_id) VALUES ($1, $2)
-             ON CONFLICT (name) DO UPDATE SET controller_id = excluded.controller_id,
-                 revision = deployments.revision + 1, updated_at = {now}
-             RETURNING {DEPLOYMENT_COLUMNS}",
-            now = self.dialect().now
-        );
-        Ok(on_writer!(self, |pool| {
-            sqlx::query_as(sqlx::AssertSqlSafe(sql))
-                .bind(name)
-                .bind(controller_id)
-                .fetch_one(pool)
-                .await?
-        }))
-    }
-
-    pub async fn deployment(
-        &self,
-        name: &DeploymentName,
-    ) -> Result<Option<DeploymentRow>, DbError> {
-        let sql = format!("SELECT {DEPLOYMENT_COLUMNS} FROM deployments WHERE name = $1");
-        Ok(on_reader!(self, |pool| {
-            sqlx::query_as(sqlx::AssertSqlSafe(sql))
-                .bind(name)
-                .fetch_optional(pool)
-                .await?
-        }))
-    }
-
-    pub async fn deployments(&self) -> Result<Vec<DeploymentRow>, DbError> {
-        let sql = format!("SELECT {DEPLOYMENT_COLUMNS} FROM deployments ORDER BY name");
-        Ok(on_reader!(self, |pool| {
-            sqlx::query_as(sqlx::AssertSqlSafe(sql))
-                .fetch_all(pool)
                 .await?
         }))
     }
