@@ -1539,7 +1539,9 @@ async fn database_contents(pool: &sqlx::SqlitePool) -> Vec<Vec<String>> {
     contents.push(
         sqlx::query_scalar(
             "SELECT name || ' on ' || tbl_name || ': ' || ifnull(sql, 'automatic')
-             FROM sqlite_master WHERE type = 'index' ORDER BY name",
+             FROM sqlite_master WHERE type = 'index'
+                  AND tbl_name IN ('jobs', 'controllers', 'deployments', '_sqlx_migrations')
+             ORDER BY name",
         )
         .fetch_all(pool)
         .await
@@ -1641,6 +1643,26 @@ async fn a_database_of_the_first_schema_keeps_its_data_when_migrated() {
     assert_schema(&body, "ControlResponse");
     assert_eq!(body["u"], json!([0.3]));
     assert_eq!(body["verdict"], "certified");
+    // A deployment older than the history is in it once, as it stands.
+    let history: Value = app
+        .get("/v1/deployments/prod/history")
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_schema(&history, "DeploymentHistory");
+    assert_eq!(
+        history["items"],
+        json!([{"revision": 3, "action": "recorded", "from_controller_id": null,
+                "to_controller_id": "c1", "changed_by": "migration",
+                "changed_at": history["items"][0]["changed_at"]}])
+    );
+    assert_problem(
+        app.post_json("/v1/deployments/prod/rollback", &json!({}))
+            .await,
+        409,
+    )
+    .await;
 
     // The widened CHECKs: the new verdict goes in, a made-up one does not.
     sqlx::query(
