@@ -156,6 +156,22 @@ impl Application {
         self.local_addr
     }
 
+    /// The routes with their layers, as `run_until_stopped` serves them (no
+    /// workers run): for driving requests through `oneshot` in tests.
+    pub fn router(&self) -> axum::Router {
+        let router = routes::router(
+            self.state.clone(),
+            self.settings.max_body_bytes,
+            self.settings.request_timeout,
+        );
+        // Outside every route's own layers: a preflight is answered before
+        // authorisation (browsers send it without credentials).
+        match observe::cors(&self.cors_origins) {
+            Some(cors) => router.layer(cors),
+            None => router,
+        }
+    }
+
     /// Serve until `shutdown` completes; then stop accepting, hand running
     /// jobs back to the queue (they checkpoint and resume at next start) and
     /// return, within the configured shutdown timeout.
@@ -163,6 +179,7 @@ impl Application {
         self,
         shutdown: impl Future<Output = ()> + Send + 'static,
     ) -> anyhow::Result<()> {
+        let app = self.router();
         let Application {
             listener,
             local_addr,
@@ -201,16 +218,6 @@ impl Application {
             shutdown_tx.subscribe(),
         ));
 
-        let mut app = routes::router(
-            state.clone(),
-            settings.max_body_bytes,
-            settings.request_timeout,
-        );
-        // Outside every route's own layers: a preflight is answered before
-        // authorisation (browsers send it without credentials).
-        if let Some(cors) = observe::cors(&cors_origins) {
-            app = app.layer(cors);
-        }
         let mut stop_serving = shutdown_tx.subscribe();
         let server =
             axum::serve(ProblemListener(listener), app).with_graceful_shutdown(async move {

@@ -2,8 +2,6 @@
 //! metrics, the access log, gzip, CORS), against a real listener on a real
 //! SQLite file with the scripted engine. About 5 s: four short scripted jobs.
 
-mod service_support;
-
 use std::io::Read;
 
 use cbc_transfer::service::{Application, Secret};
