@@ -187,7 +187,7 @@ impl Application {
             settings,
             worker_context,
             shutdown_tx,
-            cors_origins,
+            cors_origins: _,
             _lock,
         } = self;
         tracing::info!(addr = %local_addr, workers = settings.workers, threads = settings.threads, "listening");

@@ -4,10 +4,10 @@
 
 use std::io::Read;
 
+use crate::support::binary;
+use crate::support::*;
 use cbc_transfer::service::{Application, Secret};
 use serde_json::{Value, json};
-use service_support::binary;
-use service_support::*;
 
 async fn certified_controller(app: &TestApp, name: &str) -> (String, String) {
     let id = app.submit(&job_document(name, 20, 10)).await;
