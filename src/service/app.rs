@@ -10,6 +10,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Duration;
 
 use anyhow::Context;
+use axum::http::HeaderValue;
 use tokio::net::TcpListener;
 use tokio::sync::{Semaphore, watch};
 
@@ -19,6 +20,7 @@ use crate::service::db::Database;
 use crate::service::deployments;
 use crate::service::listener::ProblemListener;
 use crate::service::metrics::Metrics;
+use crate::service::observe;
 use crate::service::routes;
 use crate::service::snapshot::ControlSnapshot;
 use crate::service::state::{AppState, Shared};
@@ -31,6 +33,7 @@ pub struct Application {
     settings: Settings,
     worker_context: Arc<WorkerContext>,
     shutdown_tx: watch::Sender<bool>,
+    cors_origins: Vec<HeaderValue>,
     // Held for the application's lifetime: one server per SQLite file.
     _lock: Option<File>,
 }
@@ -67,6 +70,8 @@ impl Application {
     pub async fn build(settings: Settings) -> anyhow::Result<Application> {
         settings.check_tokens().map_err(anyhow::Error::msg)?;
         settings.check_exposure().map_err(anyhow::Error::msg)?;
+        let cors_origins = observe::cors_origins(&settings.cors_origins)
+            .map_err(|e| anyhow::anyhow!("CBC_TRANSFER_CORS_ORIGINS: {e}"))?;
         let lock = match settings.database.sqlite_file() {
             Some(file) => Some(lock_database(file)?),
             None => None,
@@ -138,6 +143,7 @@ impl Application {
             settings,
             worker_context,
             shutdown_tx,
+            cors_origins,
             _lock: lock,
         })
     }
@@ -153,11 +159,17 @@ impl Application {
     /// The routes with their layers, as `run_until_stopped` serves them (no
     /// workers run): for driving requests through `oneshot` in tests.
     pub fn router(&self) -> axum::Router {
-        routes::router(
+        let router = routes::router(
             self.state.clone(),
             self.settings.max_body_bytes,
             self.settings.request_timeout,
-        )
+        );
+        // Outside every route's own layers: a preflight is answered before
+        // authorisation (browsers send it without credentials).
+        match observe::cors(&self.cors_origins) {
+            Some(cors) => router.layer(cors),
+            None => router,
+        }
     }
 
     /// Serve until `shutdown` completes; then stop accepting, hand running
@@ -175,6 +187,7 @@ impl Application {
             settings,
             worker_context,
             shutdown_tx,
+            cors_origins: _,
             _lock,
         } = self;
         tracing::info!(addr = %local_addr, workers = settings.workers, threads = settings.threads, "listening");

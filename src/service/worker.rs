@@ -10,7 +10,7 @@ use std::collections::HashMap;
 use std::panic::AssertUnwindSafe;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use tokio::sync::{Notify, mpsc, watch};
 use tracing::Instrument;
@@ -120,6 +120,10 @@ pub async fn run_worker(
     while !*shutdown.borrow() {
         match ctx.db.claim_next(ctx.lease).await {
             Ok(Some(claim)) => {
+                if let Some(wait_ms) = claim.queue_wait_ms {
+                    ctx.metrics
+                        .queue_wait(Duration::from_millis(wait_ms.max(0) as u64));
+                }
                 let span = tracing::info_span!("job", job_id = %claim.id, attempt = claim.attempt);
                 run_claimed(&ctx, claim, shutdown.clone())
                     .instrument(span)
@@ -194,6 +198,8 @@ struct Run<'c> {
     /// The iteration the metrics have counted up to.
     counted_iteration: u64,
     stop: Option<StopReason>,
+    /// When the worker claimed the job, for the run-duration histogram.
+    started: Instant,
 }
 
 impl<'c> Run<'c> {
@@ -232,6 +238,7 @@ impl<'c> Run<'c> {
             flushed: None,
             counted_iteration,
             stop: None,
+            started: Instant::now(),
         };
         (run, events)
     }
@@ -344,7 +351,12 @@ impl<'c> Run<'c> {
         let final_progress = self.progress.borrow().clone();
         if let Some(p) = &final_progress {
             self.count_iterations(p);
+            if let Some(stats) = &p.simulator {
+                ctx.metrics.simulator(stats);
+            }
         }
+        ctx.metrics
+            .job_run(run_outcome(&result, self.stop), self.started.elapsed());
         match result {
             Ok(Outcome::Finished {
                 controller,
@@ -424,6 +436,19 @@ impl EngineThread {
             )))
         });
         let _ = event_tx.send(EngineEvent::Done(result));
+    }
+}
+
+/// How a run ended, as the run-duration histogram labels it.
+fn run_outcome(result: &Result<Outcome, EngineError>, stop: Option<StopReason>) -> &'static str {
+    match (result, stop) {
+        (Ok(Outcome::Finished { certificate, .. }), _) => {
+            JobStatus::from(certificate.verdict).as_str()
+        }
+        (Ok(Outcome::Cancelled), Some(StopReason::Shutdown)) => "handed_back",
+        (Ok(Outcome::Cancelled), Some(StopReason::LostLease)) => "lost_lease",
+        (Ok(Outcome::Cancelled), _) => JobStatus::Cancelled.as_str(),
+        (Err(_), _) => JobStatus::Failed.as_str(),
     }
 }
 
