@@ -204,9 +204,7 @@ fn chain6() -> Value {
 }
 
 fn main() {
-    let dir = format!("{}/examples", env!("CARGO_MANIFEST_DIR"));
-    for (name, doc) in [("chain6", chain6())] {
-        let text = serde_json::to_string_pretty(&doc).expect("json") + "\n";
-        std::fs::write(format!("{dir}/{name}.json"), text).expect("write example");
-    }
+    let path = format!("{}/examples/chain6.json", env!("CARGO_MANIFEST_DIR"));
+    let text = serde_json::to_string_pretty(&chain6()).expect("json") + "\n";
+    std::fs::write(path, text).expect("write example");
 }
