@@ -119,7 +119,10 @@ fn cancellation_in_point_values_cannot_pass_the_source_check() {
     );
     let job = parse(&doc);
     match transfer(&job) {
-        Err(EngineError::SourceCheckFailed(why)) => assert!(why.contains("(3)"), "{why}"),
+        Err(EngineError::SourceCheckFailed(problems)) => {
+            assert_eq!(problems[0].path, "/barrier/condition", "{problems:?}");
+            assert!(problems[0].message.contains("(3)"), "{problems:?}");
+        }
         other => panic!("expected a failed source check, got {other:?}"),
     }
 }

@@ -29,8 +29,9 @@ pub use verify::certificate::Certificate;
 pub enum EngineError {
     #[error("invalid job: {}", model::problem::summarize(.0))]
     Invalid(Vec<Problem>),
-    #[error("source certificate does not hold: {0}")]
-    SourceCheckFailed(String),
+    /// Each failed condition, located in the job document.
+    #[error("source certificate does not hold: {}", model::problem::summarize(.0))]
+    SourceCheckFailed(Vec<Problem>),
     #[error("internal error: {0}")]
     Internal(String),
     /// The simulated target could not be asked: the job fails, no verdict.
@@ -84,8 +85,9 @@ pub fn transfer(job: &Job, run: &RunControl) -> Result<Outcome, EngineError> {
     if run.cancel.load(std::sync::atomic::Ordering::Relaxed) {
         return Ok(Outcome::Cancelled);
     }
-    if let Some(why) = source.failure() {
-        return Err(EngineError::SourceCheckFailed(why));
+    let problems = source.problems();
+    if !problems.is_empty() {
+        return Err(EngineError::SourceCheckFailed(problems));
     }
     let trainer = learn::train::Trainer::with_target(job, &consts, &source, target);
     let outcome = trainer.run(run, started);

@@ -19,7 +19,7 @@ use cbc_transfer::engine::verify::certificate::{
 };
 use cbc_transfer::engine::verify::history::HistoryPoint;
 use cbc_transfer::engine::{
-    Checkpoint, EngineError, Job, MlpWeights, Outcome, Phase, Progress, RunControl,
+    Checkpoint, EngineError, Job, MlpWeights, Outcome, Phase, Problem, Progress, RunControl,
 };
 use cbc_transfer::service::{Application, Settings, TransferEngine};
 use serde_json::{Value, json};
@@ -43,9 +43,10 @@ impl TransferEngine for ScriptedEngine {
     fn transfer(&self, job: &Job, run: &RunControl) -> Result<Outcome, EngineError> {
         let name = &job.spec.name;
         if name.starts_with("fail") {
-            return Err(EngineError::SourceCheckFailed(
-                "condition (1) fails on 3 cells; worst B = 0.2 at [0, 0]".into(),
-            ));
+            return Err(EngineError::SourceCheckFailed(vec![Problem {
+                path: "/initial_set".into(),
+                message: "condition (1) fails on 3 cells; worst B = 0.2 at [0, 0]".into(),
+            }]));
         }
         let max = job.spec.training.max_iterations;
         let every = job.spec.training.check_every.max(1);

@@ -9,6 +9,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::engine::expr::Scratch as ExprScratch;
 use crate::engine::model::job::Job;
+use crate::engine::model::problem::Problem;
 use crate::engine::model::system::{Barrier, Controller};
 use crate::engine::model::{Model, Region};
 use crate::engine::num::grid::Grid;
@@ -54,39 +55,67 @@ pub struct SourceReport {
 impl SourceReport {
     /// The first failed condition in words: which, how many cells, where, what value.
     pub fn failure(&self) -> Option<String> {
-        let describe = |what: &str, r: &ConditionReport| {
-            let worst = r
-                .worst
-                .as_ref()
-                .map(|w| {
-                    format!(
-                        "; worst cell lower {:?}, upper {:?} with value {:.6e}",
-                        w.lower, w.upper, w.value
-                    )
-                })
-                .unwrap_or_default();
-            format!(
-                "{what} fails ({}): verified eta {:.6e} < eta (margin {:.3e}); {} of {} cells fail{worst}",
-                r.method, r.verified_eta, r.margin, r.cells_failed, r.cells_checked
-            )
-        };
-        if !self.initial.passed {
-            return Some(describe("(1) B <= -eta on the initial set", &self.initial));
-        }
-        if !self.unsafe_.passed {
-            return Some(describe("(2) B > eta on the unsafe set", &self.unsafe_));
-        }
-        if !self.condition.passed {
-            return Some(describe("(3) the source condition", &self.condition));
+        self.problems().into_iter().next().map(|p| p.message)
+    }
+
+    /// Every failed condition as a problem located in the job document: the
+    /// part of it the condition is about (what the service answers with).
+    pub fn problems(&self) -> Vec<Problem> {
+        let mut problems = Vec::new();
+        let conditions = [
+            (
+                "/initial_set",
+                "(1) B <= -eta on the initial set",
+                &self.initial,
+            ),
+            (
+                "/unsafe_set",
+                "(2) B > eta on the unsafe set",
+                &self.unsafe_,
+            ),
+            (
+                "/barrier/condition",
+                "(3) the source condition",
+                &self.condition,
+            ),
+        ];
+        for (path, what, report) in conditions {
+            if !report.passed {
+                problems.push(Problem {
+                    path: path.into(),
+                    message: describe(what, report),
+                });
+            }
         }
         if !self.next_states_in_state_set {
-            return Some(format!(
-                "next states of the region may leave the state set ({})",
-                self.next_states_method
-            ));
+            problems.push(Problem {
+                path: "/state_set".into(),
+                message: format!(
+                    "next states of the region may leave the state set ({})",
+                    self.next_states_method
+                ),
+            });
         }
-        None
+        problems
     }
+}
+
+/// A failed condition in words: which, how many cells, where, what value.
+fn describe(what: &str, r: &ConditionReport) -> String {
+    let worst = r
+        .worst
+        .as_ref()
+        .map(|w| {
+            format!(
+                "; worst cell lower {:?}, upper {:?} with value {:.6e}",
+                w.lower, w.upper, w.value
+            )
+        })
+        .unwrap_or_default();
+    format!(
+        "{what} fails ({}): verified eta {:.6e} < eta (margin {:.3e}); {} of {} cells fail{worst}",
+        r.method, r.verified_eta, r.margin, r.cells_failed, r.cells_checked
+    )
 }
 
 fn report(
