@@ -49,12 +49,64 @@ servers:
 security:
   - bearer: []
 tags:
+  - name: checks
   - name: jobs
   - name: controllers
   - name: deployments
   - name: operations
 
 paths:
+  /v1/checks:
+    post:
+      tags: [checks]
+      operationId: checkJob
+      summary: Check a job document without queueing it.
+      description: |
+        Runs what `cbc-transfer check` runs: validation, the Lipschitz
+        constants with their provenance (declared ones are sampled and may be
+        refuted), the relevant cells, and the source certificate ((1) on the
+        initial set, (2) on the unsafe set, (3) the source condition, next
+        states inside the state set). A document that fails any of them gets
+        a 422 listing every problem with its JSON pointer: a failed condition
+        points at the part of the document it is about (`/initial_set`,
+        `/unsafe_set`, `/barrier/condition`, `/state_set`). Bounded by the
+        same limits as a job; takes seconds of CPU for a fine source grid
+        (the pendulum: ~5 s on 2 cores). At most
+        `CBC_TRANSFER_MAX_CONCURRENT_CHECKS` run at once (beyond: 503); a
+        check whose client goes away, or that reaches the request timeout, is
+        cancelled. Needs the API token.
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema: { $ref: "#/components/schemas/JobDocument" }
+            examples:
+              dc-motor: { $ref: "#/components/examples/DcMotorJob" }
+      responses:
+        "200":
+          description: The source certificate holds; the report.
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/CheckReport" }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "408": { $ref: "#/components/responses/Timeout" }
+        "413": { $ref: "#/components/responses/PayloadTooLarge" }
+        "415": { $ref: "#/components/responses/UnsupportedMediaType" }
+        "422":
+          description: The document is invalid, a declared constant is refuted, or the source certificate does not hold; `problems` lists every one.
+          content:
+            application/problem+json:
+              schema: { $ref: "#/components/schemas/Problem" }
+              example:
+                type: "urn:cbc-transfer:problem:invalid-request"
+                title: Unprocessable Entity
+                status: 422
+                detail: "1 problem: /unsafe_set: (2) B > eta on the unsafe set fails (exact: box QP): verified eta 1.331809e-2 < eta (margin -8.668e-2); 1 of 8 cells fail; worst cell lower [-3.0, -3.0, -3.0, -3.0], upper [3.0, -2.0, 3.0, 3.0] with value 1.331809e-2"
+                problems:
+                  - path: /unsafe_set
+                    message: "(2) B > eta on the unsafe set fails (exact: box QP): verified eta 1.331809e-2 < eta (margin -8.668e-2); 1 of 8 cells fail; worst cell lower [-3.0, -3.0, -3.0, -3.0], upper [3.0, -2.0, 3.0, 3.0] with value 1.331809e-2"
+        "503": { $ref: "#/components/responses/Unavailable" }
+        "500": { $ref: "#/components/responses/Internal" }
   /v1/jobs:
     post:
       tags: [jobs]
@@ -62,7 +114,23 @@ paths:
       summary: Submit a transfer job.
       description: |
         The document is validated completely before it is queued: a 422 lists
-        every problem with its JSON path. Needs the API token.
+        every problem with its JSON path. The source certificate is checked
+        by the worker, not here (so this answers fast): a job whose source
+        certificate does not hold ends `failed` with its `problems`; use
+        `POST /v1/checks` to know before queueing.
+
+        With an `Idempotency-Key`, a retry is safe: the same key with the
+        same body (the same JSON value) answers the first job's 202 and
+        `Location` (with its status now) and queues nothing; the same key
+        with another body is a 422. Keys are kept for
+        `CBC_TRANSFER_IDEMPOTENCY_TTL` (default 24 h), and go with their job
+        when it is deleted. Needs the API token.
+      parameters:
+        - name: Idempotency-Key
+          in: header
+          required: false
+          description: A client-chosen key (1–255 visible ASCII characters), e.g. a UUID.
+          schema: { type: string, minLength: 1, maxLength: 255, pattern: "^[!-~]+$" }
       requestBody:
         required: true
         content:
@@ -81,10 +149,35 @@ paths:
             application/json:
               schema: { $ref: "#/components/schemas/JobAccepted" }
               example: { id: 5f0c6a4e-2a43-4a4f-9f8e-2f8a4d2c1b10, status: queued }
+        "400": { $ref: "#/components/responses/BadRequest" }
         "401": { $ref: "#/components/responses/Unauthorized" }
         "413": { $ref: "#/components/responses/PayloadTooLarge" }
         "415": { $ref: "#/components/responses/UnsupportedMediaType" }
-        "422": { $ref: "#/components/responses/Unprocessable" }
+        "422":
+          description: |
+            The document is invalid (`problems` lists every problem), or the
+            `Idempotency-Key` came before with another body
+            (`urn:cbc-transfer:problem:idempotency-key-reused`).
+          content:
+            application/problem+json:
+              schema: { $ref: "#/components/schemas/Problem" }
+              examples:
+                invalid:
+                  value:
+                    type: "urn:cbc-transfer:problem:invalid-request"
+                    title: Unprocessable Entity
+                    status: 422
+                    detail: "1 problem: /eps: must be a finite number > 0"
+                    problems:
+                      - { path: /eps, message: must be a finite number > 0 }
+                key_reused:
+                  value:
+                    type: "urn:cbc-transfer:problem:idempotency-key-reused"
+                    title: Unprocessable Entity
+                    status: 422
+                    detail: >-
+                      the Idempotency-Key header was sent before with another request body (it
+                      created job 5f0c…); send a new key for a new job
         "503": { $ref: "#/components/responses/Unavailable" }
         "500": { $ref: "#/components/responses/Internal" }
     get:
@@ -139,6 +232,23 @@ paths:
                 updated_at: "2026-01-01T12:00:03.200Z"
         "401": { $ref: "#/components/responses/Unauthorized" }
         "404": { $ref: "#/components/responses/NotFound" }
+        "500": { $ref: "#/components/responses/Internal" }
+    delete:
+      tags: [jobs]
+      operationId: deleteJob
+      summary: Delete a job and its controllers.
+      description: |
+        A queued job is cancelled and deleted; a running one is cancelled
+        first (its run stops within about a second and stores nothing). The
+        job's controllers and idempotency keys go with it, unless a
+        deployment names one of its controllers: then 409, and nothing is
+        deleted. Needs the API token.
+      parameters: [{ $ref: "#/components/parameters/JobId" }]
+      responses:
+        "204": { description: Deleted. }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "404": { $ref: "#/components/responses/NotFound" }
+        "409": { $ref: "#/components/responses/DeletedDeployed" }
         "500": { $ref: "#/components/responses/Internal" }
   /v1/jobs/{id}/document:
     get:
@@ -250,7 +360,9 @@ paths:
       summary: List controllers, newest first, a page at a time.
       description: |
         Cursor paging as for jobs: pass the `next_cursor` of a page as
-        `cursor` to get the next (older) page. `job_id` and `verdict` filter.
+        `cursor` to get the next (older) page. `job_id`, `verdict` and the
+        creation time (`created_after` ≤ `created_at` < `created_before`, to
+        the millisecond) filter.
       parameters:
         - name: limit
           in: query
@@ -265,6 +377,16 @@ paths:
         - name: verdict
           in: query
           schema: { $ref: "#/components/schemas/Verdict" }
+        - name: created_after
+          in: query
+          description: Controllers created at or after this RFC 3339 time (`Z` or an offset).
+          schema: { type: string, format: date-time }
+          example: "2026-12-16T00:00:00Z"
+        - name: created_before
+          in: query
+          description: Controllers created strictly before this RFC 3339 time.
+          schema: { type: string, format: date-time }
+          example: "2026-12-17T00:00:00+01:00"
       responses:
         "200":
           description: A page of controllers.
@@ -300,6 +422,20 @@ paths:
               schema: { $ref: "#/components/schemas/Controller" }
         "401": { $ref: "#/components/responses/Unauthorized" }
         "404": { $ref: "#/components/responses/NotFound" }
+        "500": { $ref: "#/components/responses/Internal" }
+    delete:
+      tags: [controllers]
+      operationId: deleteController
+      summary: Delete a controller no deployment names.
+      description: |
+        Its job stays (without `controller_id`). While a deployment names
+        the controller: 409. Needs the API token.
+      parameters: [{ $ref: "#/components/parameters/ControllerId" }]
+      responses:
+        "204": { description: Deleted. }
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "404": { $ref: "#/components/responses/NotFound" }
+        "409": { $ref: "#/components/responses/DeletedDeployed" }
         "500": { $ref: "#/components/responses/Internal" }
   /v1/controllers/{id}/certificate:
     get:
@@ -726,6 +862,19 @@ components:
                     path: /barrier/lipschitz
                     value: 1.0
                     evidence: { pairs: 20000, max_quotient: 0.99998, witness: [[0.51], [-0.49]] }
+    DeletedDeployed:
+      description: A deployment names the controller (or one of the job's controllers); nothing was deleted.
+      content:
+        application/problem+json:
+          schema: { $ref: "#/components/schemas/Problem" }
+          example:
+            { type: "urn:cbc-transfer:problem:conflict", title: Conflict, status: 409,
+              detail: "controller 0b7e… is not deleted: its controller is deployed (prod); deploy another controller under that name first" }
+    Timeout:
+      description: The request took longer than `CBC_TRANSFER_REQUEST_TIMEOUT_S` (a check is cancelled then).
+      content:
+        application/problem+json:
+          schema: { $ref: "#/components/schemas/Problem" }
     PayloadTooLarge:
       description: The body exceeds `CBC_TRANSFER_MAX_BODY_BYTES`.
       content:
@@ -1140,6 +1289,13 @@ components:
         error:
           type: string
           description: Why the job failed (e.g. the source certificate does not hold).
+        problems:
+          type: array
+          description: >-
+            For a job that failed because of its document (the source certificate does not
+            hold, a declared constant is refuted): every problem with its JSON pointer, as a
+            422 of `POST /v1/checks` lists them.
+          items: { $ref: "#/components/schemas/LocatedProblem" }
         cancel_requested: { type: boolean }
         attempts:
           type: integer
@@ -1437,6 +1593,77 @@ components:
       properties:
         items: { type: array, items: { $ref: "#/components/schemas/Deployment" } }
 
+    # ----- checks ---------------------------------------------------------
+    CheckReport:
+      description: What `cbc-transfer check` prints, for a document whose source certificate holds.
+      type: object
+      additionalProperties: false
+      required: [name, job_sha256, dimensions, cells, constants, assumptions, warnings, source, elapsed_s]
+      properties:
+        name: { type: string }
+        job_sha256: { type: string }
+        dimensions:
+          type: object
+          additionalProperties: false
+          required: [state, source_input, target_input]
+          properties:
+            state: { type: integer, minimum: 1 }
+            source_input: { type: integer, minimum: 1 }
+            target_input: { type: integer, minimum: 1 }
+        cells:
+          type: object
+          additionalProperties: false
+          required: [eps, total, relevant, source_check_eps, source_check_cells]
+          properties:
+            eps: { type: number }
+            total: { type: number, description: Cells of the certification grid (never materialised). }
+            relevant: { type: integer, minimum: 0, description: Of those, the cells that may meet the region R. }
+            source_check_eps: { type: number }
+            source_check_cells: { type: number }
+        constants:
+          type: object
+          description: Each Lipschitz constant (∞-norm) with its value and provenance.
+          additionalProperties: { $ref: "#/components/schemas/Constant" }
+        assumptions:
+          type: array
+          description: Declared constants a job's verdict would rest on.
+          items: { $ref: "#/components/schemas/Assumption" }
+        warnings: { type: array, items: { type: string } }
+        source: { $ref: "#/components/schemas/SourceReport" }
+        elapsed_s: { type: number, minimum: 0 }
+    SourceReport:
+      type: object
+      additionalProperties: false
+      required: [passed, initial, unsafe, condition, next_states_in_state_set, next_states_method]
+      properties:
+        passed: { type: boolean }
+        initial: { $ref: "#/components/schemas/ConditionReport" }
+        unsafe: { $ref: "#/components/schemas/ConditionReport" }
+        condition: { $ref: "#/components/schemas/ConditionReport" }
+        next_states_in_state_set: { type: boolean }
+        next_states_method: { type: string }
+    ConditionReport:
+      type: object
+      additionalProperties: false
+      required: [passed, verified_eta, margin, method, cells_checked, cells_failed, worst]
+      properties:
+        passed: { type: boolean }
+        verified_eta: { type: number, description: "The largest eta this condition verifies." }
+        margin: { type: number, description: "verified_eta − eta." }
+        method: { type: string }
+        cells_checked: { type: integer, minimum: 0 }
+        cells_failed: { type: integer, minimum: 0 }
+        worst:
+          oneOf:
+            - type: object
+              additionalProperties: false
+              required: [lower, upper, value]
+              properties:
+                lower: { type: array, items: { type: number } }
+                upper: { type: array, items: { type: number } }
+                value: { type: number }
+            - { type: "null" }
+
     # ----- operations -----------------------------------------------------
     Health:
       type: object
@@ -1466,10 +1693,11 @@ components:
           description: The assumptions a refused deployment would have accepted (409 only).
         problems:
           type: array
-          items:
-            type: object
-            additionalProperties: false
-            required: [path, message]
-            properties:
-              path: { type: string, description: "A JSON pointer into the request body ('' = the whole body)." }
-              message: { type: string }
+          items: { $ref: "#/components/schemas/LocatedProblem" }
+    LocatedProblem:
+      type: object
+      additionalProperties: false
+      required: [path, message]
+      properties:
+        path: { type: string, description: "A JSON pointer into the request body ('' = the whole body)." }
+        message: { type: string }

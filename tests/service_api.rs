@@ -1518,7 +1518,7 @@ async fn dump(pool: &sqlx::SqlitePool, table: &str) -> Vec<String> {
 /// the AUTOINCREMENT counter: everything a rebuild of the tables could lose.
 /// Columns that migrations after the verdict rebuild add (with defaults):
 /// left out of the comparison, checked on their own.
-const ADDED_LATER: &str = "'crashes', 'run_checkpoints'";
+const ADDED_LATER: &str = "'crashes', 'run_checkpoints', 'problems'";
 
 async fn database_contents(pool: &sqlx::SqlitePool) -> Vec<Vec<String>> {
     let mut contents = Vec::new();

@@ -16,17 +16,19 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 use sha2::{Digest, Sha256};
 
+use crate::engine::Problem;
 use crate::engine::model::simulator::SimulatorStats;
 use crate::engine::verify::certificate::{Assumption, Verdict};
 use crate::engine::{Job, MlpWeights, Phase, Progress};
 use crate::export::{self, Format};
 use crate::service::db::{
-    ControllerDocument, ControllerRow, DeploymentName, DeploymentRow, JobRow, JobStatus, NewJob,
-    not_found,
+    ControllerDocument, ControllerFilter, ControllerRow, DeploymentName, DeploymentRow,
+    IdempotencyKey, Inserted, JobRow, JobStatus, NewJob, ms_ago, not_found,
 };
 use crate::service::deployments::load_controller;
 use crate::service::error::ServiceError;
 use crate::service::json::ApiJson;
+use crate::service::lifecycle;
 use crate::service::metrics::ControlOutcome;
 use crate::service::snapshot::LoadedController;
 use crate::service::state::AppState;
@@ -67,6 +69,10 @@ pub struct JobView {
     pub controller_id: Option<String>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
+    /// Where in the job document a failure lies (a failed source check, a
+    /// refuted declared constant), each with its JSON pointer.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub problems: Vec<Problem>,
     pub cancel_requested: bool,
     pub attempts: i64,
     pub created_at: String,
@@ -106,6 +112,12 @@ impl JobView {
                 simulator: None,
             },
         };
+        // Written by this service from a `Vec<Problem>`: unreadable means none.
+        let problems = row
+            .problems
+            .as_deref()
+            .and_then(|text| serde_json::from_str(text).ok())
+            .unwrap_or_default();
         JobView {
             id: row.id,
             name: row.name,
@@ -113,6 +125,7 @@ impl JobView {
             progress,
             controller_id: row.controller_id,
             error: row.error,
+            problems,
             cancel_requested: row.cancel_requested,
             attempts: row.attempts,
             created_at: row.created_at,
@@ -122,7 +135,7 @@ impl JobView {
 }
 
 /// The service calls only the simulator origins its operator listed.
-fn check_simulator_allowed(job: &Job, allowed: &[String]) -> Result<(), ServiceError> {
+pub(crate) fn check_simulator_allowed(job: &Job, allowed: &[String]) -> Result<(), ServiceError> {
     let Some(sim) = &job.spec.target.dynamics.simulator else {
         return Ok(());
     };
@@ -143,10 +156,25 @@ fn check_simulator_allowed(job: &Job, allowed: &[String]) -> Result<(), ServiceE
     ))
 }
 
+/// A submission's `Idempotency-Key` with the hash of its body.
+struct Idempotency {
+    key: String,
+    request_sha256: String,
+}
+
 pub async fn submit_job(
     State(state): State<AppState>,
+    headers: HeaderMap,
     ApiJson(document): ApiJson<Value>,
 ) -> Result<Response, ServiceError> {
+    let idempotency = lifecycle::idempotency_key(&headers)?.map(|key| Idempotency {
+        key,
+        request_sha256: lifecycle::request_sha256(&document),
+    });
+    // A retry is answered before the (costly) validation.
+    if let Some(job_id) = earlier_job(&state, idempotency.as_ref()).await? {
+        return accepted(&state, job_id).await;
+    }
     let _permit = state.submissions.try_acquire().map_err(|_| {
         ServiceError::Overloaded(
             "too many job submissions are being validated; retry shortly".into(),
@@ -165,6 +193,11 @@ pub async fn submit_job(
     let id = uuid::Uuid::new_v4().to_string();
     let spec =
         serde_json::to_value(&job.spec).map_err(|e| ServiceError::Internal(e.to_string()))?;
+    let key = idempotency.as_ref().map(|i| IdempotencyKey {
+        key: &i.key,
+        request_sha256: &i.request_sha256,
+        live_since_ms: ms_ago(state.idempotency_ttl),
+    });
     let inserted = state
         .db
         .insert_job(
@@ -177,27 +210,67 @@ pub async fn submit_job(
                 eta: job.spec.barrier.eta,
             },
             state.max_queued_jobs,
+            key.as_ref(),
         )
         .await?;
-    if !inserted {
-        return Err(ServiceError::Overloaded(format!(
-            "the queue holds {} jobs, its limit; retry when some have started",
-            state.max_queued_jobs
-        )));
+    match inserted {
+        Inserted::Queued => {}
+        Inserted::QueueFull => {
+            return Err(ServiceError::Overloaded(format!(
+                "the queue holds {} jobs, its limit; retry when some have started",
+                state.max_queued_jobs
+            )));
+        }
+        // A submission with the same key got in first.
+        Inserted::KeyTaken => {
+            let job_id = earlier_job(&state, idempotency.as_ref()).await?;
+            let job_id = job_id.ok_or_else(|| {
+                ServiceError::Internal("an idempotency key was taken and is gone".into())
+            })?;
+            return accepted(&state, job_id).await;
+        }
     }
     state.metrics.job_submitted();
     state.runs.wake.notify_one();
     tracing::info!(job_id = %id, name = %job.spec.name, "job queued");
+    Ok(accepted_response(id, JobStatus::Queued))
+}
+
+/// The job an earlier submission with this key created (422 if that came
+/// with another body).
+async fn earlier_job(
+    state: &AppState,
+    idempotency: Option<&Idempotency>,
+) -> Result<Option<String>, ServiceError> {
+    let Some(idempotency) = idempotency else {
+        return Ok(None);
+    };
+    let live_since = ms_ago(state.idempotency_ttl);
+    match state
+        .db
+        .idempotency_key(&idempotency.key, live_since)
+        .await?
+    {
+        Some(record) => lifecycle::replayed_job(record, &idempotency.request_sha256).map(Some),
+        None => Ok(None),
+    }
+}
+
+/// The answer to a retried submission: the first one's, with the job's
+/// status now.
+async fn accepted(state: &AppState, job_id: String) -> Result<Response, ServiceError> {
+    let view = job_view(state, &job_id).await?;
+    Ok(accepted_response(job_id, view.status))
+}
+
+fn accepted_response(id: String, status: JobStatus) -> Response {
     let location = format!("/v1/jobs/{id}");
-    Ok((
+    (
         StatusCode::ACCEPTED,
         [(header::LOCATION, location)],
-        Json(JobAccepted {
-            id,
-            status: JobStatus::Queued,
-        }),
+        Json(JobAccepted { id, status }),
     )
-        .into_response())
+        .into_response()
 }
 
 pub(crate) async fn job_view(state: &AppState, id: &str) -> Result<JobView, ServiceError> {
@@ -461,6 +534,8 @@ pub struct ControllerListParams {
     cursor: Option<String>,
     job_id: Option<String>,
     verdict: Option<String>,
+    created_after: Option<String>,
+    created_before: Option<String>,
 }
 
 #[derive(Debug, Serialize)]
@@ -486,9 +561,18 @@ pub async fn list_controllers(
             ))
         })?),
     };
+    let time = |what: &str, text: Option<String>| {
+        text.map(|t| lifecycle::parse_time(what, &t)).transpose()
+    };
+    let filter = ControllerFilter {
+        job_id: params.job_id.as_deref(),
+        verdict,
+        created_after: time("created_after", params.created_after)?,
+        created_before: time("created_before", params.created_before)?,
+    };
     let mut rows = state
         .db
-        .list_controllers(before, params.job_id.as_deref(), verdict, limit + 1)
+        .list_controllers(before, &filter, limit + 1)
         .await?;
     let next_cursor = next_cursor(&mut rows, limit, |row| row.cursor);
     Ok(Json(ControllerList {

@@ -17,6 +17,7 @@ use crate::service::auth::Auth;
 use crate::service::config::Settings;
 use crate::service::db::Database;
 use crate::service::deployments;
+use crate::service::lifecycle;
 use crate::service::listener::ProblemListener;
 use crate::service::metrics::Metrics;
 use crate::service::routes;
@@ -84,11 +85,14 @@ impl Application {
             );
         }
 
-        let snapshot = Arc::new(if db.is_shared() {
-            ControlSnapshot::shared(deployments::STALE_AFTER)
-        } else {
-            ControlSnapshot::default()
-        });
+        let snapshot = Arc::new(
+            if db.is_shared() {
+                ControlSnapshot::shared(deployments::STALE_AFTER)
+            } else {
+                ControlSnapshot::default()
+            }
+            .with_cache_capacity(settings.controller_cache),
+        );
         deployments::sync(&db, &snapshot)
             .await
             .context("loading the deployed controllers")?;
@@ -99,6 +103,7 @@ impl Application {
             .start_handler(|_| lower_thread_priority())
             .build()
             .context("starting the training thread pool")?;
+        let pool = Arc::new(pool);
         let runs = Arc::new(RunRegistry::default());
         let metrics = Arc::new(Metrics::new());
         let (shutdown_tx, shutdown_rx) = watch::channel(false);
@@ -107,7 +112,7 @@ impl Application {
             runs: runs.clone(),
             snapshot: snapshot.clone(),
             metrics: metrics.clone(),
-            pool: Arc::new(pool),
+            pool: pool.clone(),
             engine: settings.engine.clone(),
             limits: settings.limits.clone(),
             lease: settings.lease,
@@ -122,6 +127,9 @@ impl Application {
             max_queued_jobs: settings.max_queued_jobs,
             simulators: settings.simulators.clone(),
             submissions: Semaphore::new(settings.max_concurrent_submissions.max(1)),
+            checks: Semaphore::new(settings.max_concurrent_checks.max(1)),
+            pool,
+            idempotency_ttl: settings.idempotency_ttl,
             workers_expected: settings.workers,
             workers_alive: Arc::new(AtomicUsize::new(0)),
             shutdown: shutdown_rx,
@@ -184,6 +192,12 @@ impl Application {
             state.db.clone(),
             (settings.lease / 2).max(Duration::from_millis(100)),
             settings.max_attempts,
+            shutdown_tx.subscribe(),
+        ));
+
+        tasks.spawn(lifecycle::run_sweeper(
+            state.clone(),
+            settings.retention,
             shutdown_tx.subscribe(),
         ));
 

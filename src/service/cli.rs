@@ -100,6 +100,22 @@ pub struct ServeArgs {
     /// Bound on every request except event streams, in seconds.
     #[arg(long, env = "CBC_TRANSFER_REQUEST_TIMEOUT_S", default_value_t = 30.0)]
     pub request_timeout_s: f64,
+    /// `POST /v1/checks` run at the same time (each may use every training
+    /// thread for seconds); further checks get 503.
+    #[arg(long, env = "CBC_TRANSFER_MAX_CONCURRENT_CHECKS", default_value_t = 2)]
+    pub max_concurrent_checks: usize,
+    /// Delete ended jobs (with their controllers) this long after they
+    /// ended, unless one of their controllers is deployed, e.g. `30d` or
+    /// `12h`; unset keeps every job.
+    #[arg(long, env = "CBC_TRANSFER_RETENTION", value_parser = humantime::parse_duration)]
+    pub retention: Option<Duration>,
+    /// How long an `Idempotency-Key` of `POST /v1/jobs` is remembered.
+    #[arg(long, env = "CBC_TRANSFER_IDEMPOTENCY_TTL", value_parser = humantime::parse_duration, default_value = "24h")]
+    pub idempotency_ttl: Duration,
+    /// Controllers kept loaded for `/v1/controllers/{id}/control`, least
+    /// recently used evicted first (deployed ones stay loaded regardless).
+    #[arg(long, env = "CBC_TRANSFER_CONTROLLER_CACHE", default_value_t = crate::service::snapshot::DEFAULT_CONTROLLER_CACHE)]
+    pub controller_cache: std::num::NonZeroUsize,
     /// Lease of a running job, renewed by heartbeats; an expired lease
     /// means its worker is gone and the job is taken back.
     #[arg(long, env = "CBC_TRANSFER_LEASE_S", default_value_t = 30.0)]
@@ -142,6 +158,13 @@ impl ServeArgs {
         };
         settings.max_body_bytes = self.max_body_bytes;
         settings.max_queued_jobs = self.max_queued_jobs;
+        settings.max_concurrent_checks = self.max_concurrent_checks;
+        if self.retention.is_some_and(|r| r.is_zero()) || self.idempotency_ttl.is_zero() {
+            bail!("the retention and the idempotency key time must be positive durations");
+        }
+        settings.retention = self.retention;
+        settings.idempotency_ttl = self.idempotency_ttl;
+        settings.controller_cache = self.controller_cache;
         settings.simulators = self
             .simulators
             .iter()

@@ -4,11 +4,13 @@
 
 use std::fmt;
 use std::net::SocketAddr;
+use std::num::NonZeroUsize;
 use std::sync::Arc;
 use std::time::Duration;
 
 use crate::engine;
 use crate::service::db::DatabaseLocation;
+use crate::service::snapshot::DEFAULT_CONTROLLER_CACHE;
 use crate::service::worker::{CbcEngine, TransferEngine};
 
 /// A token that never appears in logs or debug output.
@@ -30,6 +32,9 @@ impl fmt::Debug for Secret {
         f.write_str("Secret(…)")
     }
 }
+
+/// How long idempotency keys are kept unless configured otherwise.
+pub const DEFAULT_IDEMPOTENCY_TTL: Duration = Duration::from_secs(24 * 3600);
 
 #[derive(Clone)]
 pub struct Settings {
@@ -60,6 +65,16 @@ pub struct Settings {
     /// Simulator origins (`scheme://host:port`) jobs may name
     /// (`CBC_TRANSFER_SIMULATORS`); a job naming any other is refused.
     pub simulators: Vec<String>,
+    /// `POST /v1/checks` run at the same time; beyond that 503.
+    pub max_concurrent_checks: usize,
+    /// Ended jobs none of whose controllers is deployed are deleted, with
+    /// their controllers, this long after they ended (`None`: kept for good).
+    pub retention: Option<Duration>,
+    /// How long an `Idempotency-Key` of `POST /v1/jobs` is remembered.
+    pub idempotency_ttl: Duration,
+    /// Controllers kept loaded for `/v1/controllers/{id}/control` (deployed
+    /// ones are held besides).
+    pub controller_cache: NonZeroUsize,
     /// The pipeline the workers run; tests substitute a scripted one.
     pub engine: Arc<dyn TransferEngine>,
 }
@@ -105,6 +120,10 @@ impl Settings {
             request_timeout: Duration::from_secs(30),
             max_attempts: 3,
             simulators: Vec::new(),
+            max_concurrent_checks: 2,
+            retention: None,
+            idempotency_ttl: DEFAULT_IDEMPOTENCY_TTL,
+            controller_cache: DEFAULT_CONTROLLER_CACHE,
             engine: Arc::new(CbcEngine),
         }
     }

@@ -42,6 +42,11 @@ pub enum ServiceError {
         summary: String,
         problems: Vec<Problem>,
     },
+    #[error(
+        "the Idempotency-Key header was sent before with another request body (it created \
+         job {job_id}); send a new key for a new job"
+    )]
+    IdempotencyKeyReused { job_id: String },
     #[error("{0}")]
     BadRequest(String),
     #[error(
@@ -92,7 +97,9 @@ impl ServiceError {
             }
             ServiceError::PayloadTooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
             ServiceError::UnsupportedMediaType => StatusCode::UNSUPPORTED_MEDIA_TYPE,
-            ServiceError::Unprocessable { .. } => StatusCode::UNPROCESSABLE_ENTITY,
+            ServiceError::Unprocessable { .. } | ServiceError::IdempotencyKeyReused { .. } => {
+                StatusCode::UNPROCESSABLE_ENTITY
+            }
             ServiceError::BadRequest(_) | ServiceError::MalformedHttp => StatusCode::BAD_REQUEST,
             ServiceError::HeadTooLarge => StatusCode::REQUEST_HEADER_FIELDS_TOO_LARGE,
             ServiceError::UriTooLong => StatusCode::URI_TOO_LONG,
@@ -115,6 +122,7 @@ impl ServiceError {
             ServiceError::PayloadTooLarge(_) => "payload-too-large",
             ServiceError::UnsupportedMediaType => "unsupported-media-type",
             ServiceError::Unprocessable { .. } => "invalid-request",
+            ServiceError::IdempotencyKeyReused { .. } => "idempotency-key-reused",
             ServiceError::BadRequest(_) => "bad-request",
             ServiceError::MalformedHttp => "malformed-http",
             ServiceError::HeadTooLarge => "head-too-large",

@@ -9,6 +9,7 @@
 mod api;
 pub mod app;
 pub mod auth;
+mod checks;
 pub mod cli;
 pub mod config;
 pub mod db;
@@ -16,6 +17,7 @@ mod deployments;
 pub mod error;
 mod inspect;
 mod json;
+mod lifecycle;
 mod listener;
 mod metrics;
 mod pages;

@@ -8,7 +8,7 @@ use axum::extract::{DefaultBodyLimit, Request};
 use axum::http::{HeaderName, StatusCode, header};
 use axum::middleware::{self, Next};
 use axum::response::Response;
-use axum::routing::{MethodRouter, get, post, put};
+use axum::routing::{MethodRouter, delete, get, post, put};
 use tower::ServiceBuilder;
 use tower_http::catch_panic::CatchPanicLayer;
 use tower_http::classify::ServerErrorsFailureClass;
@@ -18,9 +18,11 @@ use tower_http::trace::TraceLayer;
 
 use crate::service::api;
 use crate::service::auth::{self, Access};
+use crate::service::checks;
 use crate::service::error::{PROBLEM_JSON, ServiceError, problem_for_status};
 use crate::service::inspect;
 use crate::service::json::BodyLimit;
+use crate::service::lifecycle;
 use crate::service::pages;
 use crate::service::state::AppState;
 
@@ -29,6 +31,7 @@ pub enum Verb {
     Get,
     Post,
     Put,
+    Delete,
 }
 
 impl Verb {
@@ -37,6 +40,7 @@ impl Verb {
             Verb::Get => "GET",
             Verb::Post => "POST",
             Verb::Put => "PUT",
+            Verb::Delete => "DELETE",
         }
     }
 }
@@ -62,9 +66,11 @@ const fn route(verb: Verb, path: &'static str, access: Access) -> RouteSpec {
 }
 
 pub const ROUTES: &[RouteSpec] = &[
+    route(Verb::Post, "/v1/checks", Access::Write),
     route(Verb::Post, "/v1/jobs", Access::Write),
     route(Verb::Get, "/v1/jobs", Access::Read),
     route(Verb::Get, "/v1/jobs/{id}", Access::Read),
+    route(Verb::Delete, "/v1/jobs/{id}", Access::Write),
     route(Verb::Get, "/v1/jobs/{id}/document", Access::Read),
     route(Verb::Get, "/v1/jobs/{id}/history", Access::Read),
     route(Verb::Post, "/v1/jobs/{id}/cancel", Access::Write),
@@ -74,6 +80,7 @@ pub const ROUTES: &[RouteSpec] = &[
     },
     route(Verb::Get, "/v1/controllers", Access::Read),
     route(Verb::Get, "/v1/controllers/{id}", Access::Read),
+    route(Verb::Delete, "/v1/controllers/{id}", Access::Write),
     route(Verb::Get, "/v1/controllers/{id}/certificate", Access::Read),
     route(Verb::Get, "/v1/controllers/{id}/weights", Access::Read),
     route(Verb::Get, "/v1/controllers/{id}/map", Access::Read),
@@ -97,7 +104,9 @@ pub const ROUTES: &[RouteSpec] = &[
 /// router build (and so every test) instead of silently answering 404.
 fn handler(spec: &RouteSpec) -> MethodRouter<AppState> {
     match (spec.verb, spec.path) {
+        (Verb::Post, "/v1/checks") => post(checks::post_check),
         (Verb::Post, "/v1/jobs") => post(api::submit_job),
+        (Verb::Delete, "/v1/jobs/{id}") => delete(lifecycle::delete_job),
         (Verb::Get, "/v1/jobs") => get(api::list_jobs),
         (Verb::Get, "/v1/jobs/{id}") => get(api::get_job),
         (Verb::Get, "/v1/jobs/{id}/document") => get(api::get_job_document),
@@ -106,6 +115,7 @@ fn handler(spec: &RouteSpec) -> MethodRouter<AppState> {
         (Verb::Get, "/v1/jobs/{id}/events") => get(api::job_events),
         (Verb::Get, "/v1/controllers") => get(api::list_controllers),
         (Verb::Get, "/v1/controllers/{id}") => get(api::get_controller),
+        (Verb::Delete, "/v1/controllers/{id}") => delete(lifecycle::delete_controller),
         (Verb::Get, "/v1/controllers/{id}/certificate") => get(api::get_certificate),
         (Verb::Get, "/v1/controllers/{id}/weights") => get(api::get_weights),
         (Verb::Get, "/v1/controllers/{id}/map") => get(inspect::get_map),

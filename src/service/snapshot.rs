@@ -3,10 +3,13 @@
 //! under a read lock held for nanoseconds and evaluates outside it, so it is
 //! never blocked by training or by the database; swapping a deployment
 //! replaces one `Arc`, so every query sees either the old or the new
-//! controller, whole.
+//! controller, whole. Controllers that no deployment names are kept in a
+//! bounded LRU cache (loaded again from the database when evicted), so the
+//! memory does not grow with the number of controllers ever queried.
 
 use std::collections::HashMap;
-use std::sync::{Arc, RwLock};
+use std::num::NonZeroUsize;
+use std::sync::{Arc, Mutex, RwLock};
 use std::time::{Duration, Instant};
 
 use serde::Serialize;
@@ -155,9 +158,13 @@ struct Deployed {
     controller: Arc<LoadedController>,
 }
 
-#[derive(Default)]
+/// Controllers the cache keeps by default (`CBC_TRANSFER_CONTROLLER_CACHE`).
+pub const DEFAULT_CONTROLLER_CACHE: NonZeroUsize = NonZeroUsize::new(64).unwrap();
+
 pub struct ControlSnapshot {
-    controllers: RwLock<HashMap<String, Arc<LoadedController>>>,
+    /// Recently used controllers by id; deployed ones are held by
+    /// `deployments` as well, so an eviction never affects them.
+    controllers: Mutex<lru::LruCache<String, Arc<LoadedController>>>,
     deployments: RwLock<HashMap<DeploymentName, Deployed>>,
     /// Set when other processes change deployments too (a shared store):
     /// deployment queries are answered only while the last complete read
@@ -187,6 +194,17 @@ impl From<Stale> for ServiceError {
     }
 }
 
+impl Default for ControlSnapshot {
+    fn default() -> ControlSnapshot {
+        ControlSnapshot {
+            controllers: Mutex::new(lru::LruCache::new(DEFAULT_CONTROLLER_CACHE)),
+            deployments: RwLock::default(),
+            stale_after: None,
+            synced_at: RwLock::default(),
+        }
+    }
+}
+
 impl ControlSnapshot {
     /// A snapshot of a store other processes change as well.
     pub fn shared(stale_after: Duration) -> ControlSnapshot {
@@ -196,12 +214,34 @@ impl ControlSnapshot {
         }
     }
 
-    pub fn controller(&self, id: &str) -> Option<Arc<LoadedController>> {
-        read(&self.controllers).get(id).cloned()
+    /// The same snapshot with a cache of `capacity` controllers.
+    pub fn with_cache_capacity(self, capacity: NonZeroUsize) -> ControlSnapshot {
+        ControlSnapshot {
+            controllers: Mutex::new(lru::LruCache::new(capacity)),
+            ..self
+        }
     }
 
+    pub fn controller(&self, id: &str) -> Option<Arc<LoadedController>> {
+        lock(&self.controllers).get(id).cloned()
+    }
+
+    /// Cache `controller`, evicting the least recently used one when full.
     pub fn insert_controller(&self, controller: Arc<LoadedController>) {
-        write(&self.controllers).insert(controller.id.clone(), controller);
+        lock(&self.controllers).put(controller.id.clone(), controller);
+    }
+
+    /// Forget deleted controllers.
+    pub fn remove_controllers(&self, ids: &[String]) {
+        let mut cache = lock(&self.controllers);
+        for id in ids {
+            cache.pop(id);
+        }
+    }
+
+    /// Controllers in the cache now.
+    pub fn cached_controllers(&self) -> usize {
+        lock(&self.controllers).len()
     }
 
     /// The controller behind `name`, if this snapshot is fresh enough to say.
@@ -257,4 +297,53 @@ fn read<T>(lock: &RwLock<T>) -> std::sync::RwLockReadGuard<'_, T> {
 
 fn write<T>(lock: &RwLock<T>) -> std::sync::RwLockWriteGuard<'_, T> {
     lock.write().unwrap_or_else(|e| e.into_inner())
+}
+
+fn lock<T>(mutex: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    mutex.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::engine::nn::mlp::LayerWeights;
+
+    fn controller(id: &str) -> Arc<LoadedController> {
+        let weights = MlpWeights {
+            input_dim: 1,
+            output_dim: 1,
+            activation: "relu".into(),
+            layers: vec![LayerWeights {
+                weights: vec![vec![1.0]],
+                biases: vec![0.0],
+            }],
+            output_bounds: None,
+        };
+        let state = BoxN::new(vec![-1.0], vec![1.0]);
+        let loaded =
+            LoadedController::from_weights(id.into(), Verdict::Certified, vec![], state, &weights);
+        Arc::new(loaded.expect("valid weights"))
+    }
+
+    #[test]
+    fn the_cache_keeps_the_most_recently_used_and_deployments_outlive_it() {
+        let snapshot =
+            ControlSnapshot::default().with_cache_capacity(NonZeroUsize::new(2).unwrap());
+        let name = DeploymentName::parse("prod").unwrap();
+        snapshot.deploy(&name, 1, controller("a"));
+        snapshot.insert_controller(controller("b"));
+        assert!(
+            snapshot.controller("a").is_some(),
+            "a is now the most recent"
+        );
+        snapshot.insert_controller(controller("c"));
+        assert_eq!(snapshot.cached_controllers(), 2);
+        assert!(snapshot.controller("b").is_none(), "b was the least recent");
+        snapshot.insert_controller(controller("d"));
+        assert!(snapshot.controller("a").is_none());
+        let deployed = snapshot.deployment(&name).unwrap().expect("still deployed");
+        assert_eq!(deployed.id, "a");
+        snapshot.remove_controllers(&["c".into(), "d".into()]);
+        assert_eq!(snapshot.cached_controllers(), 0);
+    }
 }

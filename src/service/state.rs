@@ -2,6 +2,7 @@
 
 use std::sync::Arc;
 use std::sync::atomic::AtomicUsize;
+use std::time::Duration;
 
 use tokio::sync::{Semaphore, watch};
 
@@ -26,6 +27,11 @@ pub struct Shared {
     pub simulators: Vec<String>,
     /// Submissions being validated; a full semaphore means 503.
     pub submissions: Semaphore,
+    /// `POST /v1/checks` running; a full semaphore means 503.
+    pub checks: Semaphore,
+    /// The training pool (nice 10), which checks run on too.
+    pub pool: Arc<rayon::ThreadPool>,
+    pub idempotency_ttl: Duration,
     pub workers_expected: usize,
     pub workers_alive: Arc<AtomicUsize>,
     /// Turns true at shutdown; event streams end on it.

@@ -38,7 +38,7 @@ impl TransferEngine for CbcEngine {
 }
 
 /// The HTTP client of a job whose target is a simulator.
-fn connect_simulator(job: &Job) -> Result<Option<HttpSimulator>, EngineError> {
+pub(crate) fn connect_simulator(job: &Job) -> Result<Option<HttpSimulator>, EngineError> {
     let Some(spec) = &job.spec.target.dynamics.simulator else {
         return Ok(None);
     };
@@ -145,15 +145,24 @@ async fn run_claimed(ctx: &WorkerContext, claim: ClaimedJob, mut shutdown: watch
     let id = claim.id.clone();
     let attempt = claim.attempt;
     let job = match serde_json::from_str(&claim.spec)
-        .map_err(|e| e.to_string())
+        .map_err(|e| (e.to_string(), Vec::new()))
         .and_then(|doc| {
-            Job::from_json(&doc, &ctx.limits).map_err(|p| engine::model::problem::summarize(&p))
+            Job::from_json(&doc, &ctx.limits)
+                .map_err(|p| (engine::model::problem::summarize(&p), p))
         }) {
         Ok(job) => job,
-        Err(message) => {
+        Err((message, problems)) => {
             // The document was valid at submission; limits may have changed since.
             let error = format!("the stored job document no longer validates: {message}");
-            finish(ctx, &id, attempt, JobStatus::Failed, Some(&error)).await;
+            finish(
+                ctx,
+                &id,
+                attempt,
+                JobStatus::Failed,
+                Some(&error),
+                &problems,
+            )
+            .await;
             return;
         }
     };
@@ -311,16 +320,24 @@ async fn run_claimed(ctx: &WorkerContext, claim: ClaimedJob, mut shutdown: watch
                 }
             }
             Some(StopReason::LostLease) => {}
-            _ => finish(ctx, &id, attempt, JobStatus::Cancelled, None).await,
+            _ => finish(ctx, &id, attempt, JobStatus::Cancelled, None, &[]).await,
         },
         Err(error) => {
             tracing::warn!(%error, "job failed");
+            let problems = match &error {
+                EngineError::Invalid(problems) | EngineError::SourceCheckFailed(problems) => {
+                    problems.as_slice()
+                }
+                _ => &[],
+            };
+            let message = error.to_string();
             finish(
                 ctx,
                 &id,
                 attempt,
                 JobStatus::Failed,
-                Some(&error.to_string()),
+                Some(&message),
+                problems,
             )
             .await;
         }
@@ -375,8 +392,15 @@ async fn finish(
     attempt: i64,
     status: JobStatus,
     error: Option<&str>,
+    problems: &[engine::Problem],
 ) {
-    match ctx.db.finish_job(id, attempt, status, error).await {
+    let problems = (!problems.is_empty())
+        .then(|| serde_json::to_string(problems).expect("problems serialise"));
+    match ctx
+        .db
+        .finish_job(id, attempt, status, error, problems.as_deref())
+        .await
+    {
         Ok(()) => {
             ctx.metrics.job_finished(status);
             tracing::info!(status = status.as_str(), "job ended");
@@ -406,7 +430,7 @@ async fn store_controller(
         Ok(loaded) => loaded,
         Err(error) => {
             let message = format!("the engine returned unusable weights: {error}");
-            finish(ctx, id, attempt, JobStatus::Failed, Some(&message)).await;
+            finish(ctx, id, attempt, JobStatus::Failed, Some(&message), &[]).await;
             return;
         }
     };

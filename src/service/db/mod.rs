@@ -116,6 +116,11 @@ macro_rules! take_back {
     };
 }
 
+// After the macros above, which it uses.
+mod lifecycle;
+
+pub use lifecycle::{Deletion, IdempotencyKey, KeyRecord, Swept, ms_ago};
+
 #[derive(Clone)]
 pub struct Database {
     pools: Pools,
@@ -135,12 +140,14 @@ pub struct JobRow {
     pub progress: Option<String>,
     pub controller_id: Option<String>,
     pub error: Option<String>,
+    /// JSON array of located problems, when the job failed because of its document.
+    pub problems: Option<String>,
     pub created_at: String,
     pub updated_at: String,
 }
 
 const JOB_COLUMNS: &str = "seq, id, name, status, max_iterations, eta, attempts, \
-     (cancel_requested <> 0) AS cancel_requested, progress, controller_id, error, \
+     (cancel_requested <> 0) AS cancel_requested, progress, controller_id, error, problems, \
      created_at, updated_at";
 
 pub struct NewJob<'a> {
@@ -405,10 +412,16 @@ impl Database {
 
     // ----- jobs ---------------------------------------------------------
 
-    /// Insert a queued job unless the queue already holds `max_queued`;
-    /// `false` means the queue is full. Atomic: SQLite has one writer, and
-    /// on Postgres submissions take the queue lock.
-    pub async fn insert_job(&self, job: &NewJob<'_>, max_queued: usize) -> Result<bool, DbError> {
+    /// Insert a queued job unless the queue already holds `max_queued`, and
+    /// with it its idempotency key unless a live one is taken. Atomic: SQLite
+    /// has one writer, and on Postgres submissions take the queue lock (and
+    /// a second insert of a key waits for the first to commit).
+    pub async fn insert_job(
+        &self,
+        job: &NewJob<'_>,
+        max_queued: usize,
+        key: Option<&IdempotencyKey<'_>>,
+    ) -> Result<Inserted, DbError> {
         let sql = "INSERT INTO jobs (id, name, status, spec, job_sha256, max_iterations, eta)
              SELECT $1, $2, $3, $4, $5, $6, $7
              WHERE (SELECT COUNT(*) FROM jobs WHERE status = $3) < $8";
@@ -429,10 +442,28 @@ impl Database {
                 .bind(max_queued as i64)
                 .execute(&mut *tx)
                 .await?;
-            tx.commit().await?;
-            result.rows_affected()
+            if result.rows_affected() == 0 {
+                Inserted::QueueFull
+            } else if let Some(key) = key
+                && sqlx::query(lifecycle::CLAIM_KEY)
+                    .bind(key.key)
+                    .bind(key.request_sha256)
+                    .bind(job.id)
+                    .bind(now_ms())
+                    .bind(key.live_since_ms)
+                    .execute(&mut *tx)
+                    .await?
+                    .rows_affected()
+                    == 0
+            {
+                // Dropping the transaction rolls the job back.
+                Inserted::KeyTaken
+            } else {
+                tx.commit().await?;
+                Inserted::Queued
+            }
         });
-        Ok(inserted == 1)
+        Ok(inserted)
     }
 
     pub async fn job(&self, id: &str) -> Result<Option<JobRow>, DbError> {
@@ -585,10 +616,11 @@ impl Database {
         attempt: i64,
         status: JobStatus,
         error: Option<&str>,
+        problems: Option<&str>,
     ) -> Result<(), DbError> {
         let sql = format!(
-            "UPDATE jobs SET status = $1, error = $2, lease_until_ms = NULL, checkpoint = NULL,
-                 updated_at = {now}
+            "UPDATE jobs SET status = $1, error = $2, problems = $6, lease_until_ms = NULL,
+                 checkpoint = NULL, updated_at = {now}
              WHERE id = $3 AND attempts = $4 AND status = $5",
             now = self.dialect().now
         );
@@ -599,6 +631,7 @@ impl Database {
                 .bind(id)
                 .bind(attempt)
                 .bind(JobStatus::Running)
+                .bind(problems)
                 .execute(pool)
                 .await?
                 .rows_affected()
@@ -755,28 +788,32 @@ impl Database {
         row.map(ControllerRow::try_from).transpose()
     }
 
-    /// Newest first (`before` is the previous page's last cursor),
-    /// optionally of one job or one verdict.
+    /// Newest first (`before` is the previous page's last cursor), of
+    /// those that pass `filter`.
     pub async fn list_controllers(
         &self,
         before: Option<i64>,
-        job_id: Option<&str>,
-        verdict: Option<Verdict>,
+        filter: &ControllerFilter<'_>,
         limit: u32,
     ) -> Result<Vec<ControllerRow>, DbError> {
+        // Timestamps are stored as fixed-width RFC 3339 UTC text, which
+        // orders as the times do.
         let sql = format!(
             "SELECT {} FROM controllers
              WHERE ($1 IS NULL OR rowid < $1) AND ($2 IS NULL OR job_id = $2)
                    AND ($3 IS NULL OR verdict = $3)
+                   AND ($5 IS NULL OR created_at >= $5) AND ($6 IS NULL OR created_at < $6)
              ORDER BY rowid DESC LIMIT $4",
             self.controller_columns()
         );
         let rows: Vec<StoredController> = on_reader!(self, |pool| {
             sqlx::query_as(sqlx::AssertSqlSafe(sql))
                 .bind(before)
-                .bind(job_id)
-                .bind(verdict.map(Verdict::as_str))
+                .bind(filter.job_id)
+                .bind(filter.verdict.map(Verdict::as_str))
                 .bind(limit as i64)
+                .bind(filter.created_after.as_deref())
+                .bind(filter.created_before.as_deref())
                 .fetch_all(pool)
                 .await?
         });
@@ -905,6 +942,27 @@ impl Recovered {
         }
         recovered
     }
+}
+
+/// What [`Database::insert_job`] did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Inserted {
+    Queued,
+    /// The queue holds its limit; nothing was stored.
+    QueueFull,
+    /// A live row holds the idempotency key; nothing was stored.
+    KeyTaken,
+}
+
+/// Which controllers a listing keeps; `None` keeps all.
+#[derive(Debug, Default)]
+pub struct ControllerFilter<'a> {
+    pub job_id: Option<&'a str>,
+    pub verdict: Option<Verdict>,
+    /// Created at or after, as stored: RFC 3339 UTC with milliseconds.
+    pub created_after: Option<String>,
+    /// Created strictly before, in the same form.
+    pub created_before: Option<String>,
 }
 
 #[derive(Debug, Clone, Copy)]
