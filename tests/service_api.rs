@@ -1539,7 +1539,9 @@ async fn database_contents(pool: &sqlx::SqlitePool) -> Vec<Vec<String>> {
     contents.push(
         sqlx::query_scalar(
             "SELECT name || ' on ' || tbl_name || ': ' || ifnull(sql, 'automatic')
-             FROM sqlite_master WHERE type = 'index' ORDER BY name",
+             FROM sqlite_master WHERE type = 'index'
+                  AND tbl_name IN ('jobs', 'controllers', 'deployments', '_sqlx_migrations')
+             ORDER BY name",
         )
         .fetch_all(pool)
         .await
