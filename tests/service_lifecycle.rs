@@ -457,3 +457,73 @@ async fn idempotency_keys_expire() {
     assert_ne!(second, first);
     app.stop().await;
 }
+
+/// Every new statement once on Postgres (the same SQL text as on SQLite):
+/// the time filter, both deletes and their 409s, idempotency keys, the
+/// retention sweep. Skipped where PostgreSQL is not installed.
+#[tokio::test]
+async fn the_lifecycle_runs_on_postgres_too() {
+    let Some(cluster) = service_support::postgres::Cluster::start() else {
+        return;
+    };
+    let url = cluster.create_database("lifecycle").await;
+    let dir = tempfile::tempdir().unwrap();
+    let on_postgres = |s: &mut cbc_transfer::service::Settings| s.database = url.parse().unwrap();
+    let app = spawn_app_in(dir.path(), on_postgres).await;
+    let (kept_job, kept) = certified_controller(&app, "deployed motor").await;
+    let (gone_job, gone) = certified_controller(&app, "other motor").await;
+    deploy(&app, "prod", &kept).await;
+    assert_problem(delete(&app, &format!("/v1/controllers/{kept}")).await, 409).await;
+    assert_problem(delete(&app, &format!("/v1/jobs/{kept_job}")).await, 409).await;
+    let created: Value = app
+        .get(&format!("/v1/controllers/{gone}"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    let after: Value = app
+        .get(&format!(
+            "/v1/controllers?created_after={}",
+            created["created_at"].as_str().unwrap()
+        ))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(after["items"][0]["id"], json!(gone));
+    assert_eq!(after["items"].as_array().unwrap().len(), 1);
+    assert_eq!(
+        delete(&app, &format!("/v1/controllers/{gone}"))
+            .await
+            .status(),
+        204
+    );
+    assert_eq!(
+        delete(&app, &format!("/v1/jobs/{gone_job}")).await.status(),
+        204
+    );
+
+    let doc = job_document("keyed motor", 5, 5);
+    let first = accepted(submit_with_key(&app, "pg-key", &doc).await).await;
+    assert_eq!(
+        accepted(submit_with_key(&app, "pg-key", &doc).await).await,
+        first
+    );
+    let other = job_document("failing motor", 5, 5);
+    assert_problem(submit_with_key(&app, "pg-key", &other).await, 422).await;
+    let failed = app.submit(&other).await;
+    app.wait_for(&failed, is_terminal).await;
+    app.wait_for(&first.0, is_terminal).await;
+    app.stop().await;
+
+    let app = spawn_app_in(dir.path(), |s| {
+        on_postgres(s);
+        s.retention = Some(Duration::from_secs(1));
+    })
+    .await;
+    for id in [&failed, &first.0] {
+        wait_until_gone(&app, &format!("/v1/jobs/{id}")).await;
+    }
+    assert_eq!(app.job(&kept_job).await["controller_id"], json!(kept));
+    app.stop().await;
+}
