@@ -527,3 +527,51 @@ async fn the_lifecycle_runs_on_postgres_too() {
     assert_eq!(app.job(&kept_job).await["controller_id"], json!(kept));
     app.stop().await;
 }
+
+/// The race of two first submissions with one key, made deterministic at
+/// the store: a live key is never taken over (the second insert stores
+/// nothing, not even its job); an expired one is.
+#[tokio::test]
+async fn a_live_key_is_never_taken_over_by_a_second_insert() {
+    use cbc_transfer::service::db::{Database, IdempotencyKey, Inserted, NewJob, ms_ago};
+    let dir = tempfile::tempdir().unwrap();
+    let db = Database::open(&dir.path().join("cbc.db").into())
+        .await
+        .unwrap();
+    let spec = json!({});
+    let job = |id: &'static str| NewJob {
+        id,
+        name: id,
+        spec: &spec,
+        job_sha256: "aa",
+        max_iterations: 5,
+        eta: 0.1,
+    };
+    let live = |since: i64| IdempotencyKey {
+        key: "key",
+        request_sha256: "bb",
+        live_since_ms: since,
+    };
+    let hour_ago = ms_ago(Duration::from_secs(3600));
+    let first = db
+        .insert_job(&job("first"), 10, Some(&live(hour_ago)))
+        .await;
+    assert_eq!(first.unwrap(), Inserted::Queued);
+    let second = db
+        .insert_job(&job("second"), 10, Some(&live(hour_ago)))
+        .await;
+    assert_eq!(second.unwrap(), Inserted::KeyTaken);
+    assert!(
+        db.job("second").await.unwrap().is_none(),
+        "the refused job was stored"
+    );
+    let record = db.idempotency_key("key", hour_ago).await.unwrap().unwrap();
+    assert_eq!(record.job_id, "first");
+    // Live only since a moment from now: the first row has expired.
+    let future = ms_ago(Duration::ZERO) + 60_000;
+    let third = db.insert_job(&job("third"), 10, Some(&live(future))).await;
+    assert_eq!(third.unwrap(), Inserted::Queued);
+    let record = db.idempotency_key("key", hour_ago).await.unwrap().unwrap();
+    assert_eq!(record.job_id, "third");
+    db.close().await;
+}

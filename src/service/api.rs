@@ -175,45 +175,14 @@ pub async fn submit_job(
     if let Some(job_id) = earlier_job(&state, idempotency.as_ref()).await? {
         return accepted(&state, job_id).await;
     }
-    let _permit = state.submissions.try_acquire().map_err(|_| {
-        ServiceError::Overloaded(
-            "too many job submissions are being validated; retry shortly".into(),
-        )
-    })?;
-    let limits = state.limits.clone();
-    // Validation parses expressions and counts cells: CPU work, off the runtime.
-    let job = tokio::task::spawn_blocking(move || Job::from_json(&document, &limits))
-        .await
-        .map_err(|e| ServiceError::Internal(format!("validation task failed: {e}")))?
-        .map_err(|problems| ServiceError::Unprocessable {
-            summary: crate::engine::model::problem::summarize(&problems),
-            problems,
-        })?;
-    check_simulator_allowed(&job, &state.simulators)?;
+    let job = validate_submission(&state, document).await?;
     let id = uuid::Uuid::new_v4().to_string();
-    let spec =
-        serde_json::to_value(&job.spec).map_err(|e| ServiceError::Internal(e.to_string()))?;
     let key = idempotency.as_ref().map(|i| IdempotencyKey {
         key: &i.key,
         request_sha256: &i.request_sha256,
         live_since_ms: ms_ago(state.idempotency_ttl),
     });
-    let inserted = state
-        .db
-        .insert_job(
-            &NewJob {
-                id: &id,
-                name: &job.spec.name,
-                spec: &spec,
-                job_sha256: job.sha256(),
-                max_iterations: job.spec.training.max_iterations,
-                eta: job.spec.barrier.eta,
-            },
-            state.max_queued_jobs,
-            key.as_ref(),
-        )
-        .await?;
-    match inserted {
+    match insert_job(&state, &id, &job, key.as_ref()).await? {
         Inserted::Queued => {}
         Inserted::QueueFull => {
             return Err(ServiceError::Overloaded(format!(
@@ -234,6 +203,48 @@ pub async fn submit_job(
     state.runs.wake.notify_one();
     tracing::info!(job_id = %id, name = %job.spec.name, "job queued");
     Ok(accepted_response(id, JobStatus::Queued))
+}
+
+/// The document as a job, if it is one this service may run.
+async fn validate_submission(state: &AppState, document: Value) -> Result<Job, ServiceError> {
+    let _permit = state.submissions.try_acquire().map_err(|_| {
+        ServiceError::Overloaded(
+            "too many job submissions are being validated; retry shortly".into(),
+        )
+    })?;
+    let limits = state.limits.clone();
+    // Validation parses expressions and counts cells: CPU work, off the runtime.
+    let job = tokio::task::spawn_blocking(move || Job::from_json(&document, &limits))
+        .await
+        .map_err(|e| ServiceError::Internal(format!("validation task failed: {e}")))?
+        .map_err(|problems| ServiceError::Unprocessable {
+            summary: crate::engine::model::problem::summarize(&problems),
+            problems,
+        })?;
+    check_simulator_allowed(&job, &state.simulators)?;
+    Ok(job)
+}
+
+async fn insert_job(
+    state: &AppState,
+    id: &str,
+    job: &Job,
+    key: Option<&IdempotencyKey<'_>>,
+) -> Result<Inserted, ServiceError> {
+    let spec =
+        serde_json::to_value(&job.spec).map_err(|e| ServiceError::Internal(e.to_string()))?;
+    let new_job = NewJob {
+        id,
+        name: &job.spec.name,
+        spec: &spec,
+        job_sha256: job.sha256(),
+        max_iterations: job.spec.training.max_iterations,
+        eta: job.spec.barrier.eta,
+    };
+    Ok(state
+        .db
+        .insert_job(&new_job, state.max_queued_jobs, key)
+        .await?)
 }
 
 /// The job an earlier submission with this key created (422 if that came
