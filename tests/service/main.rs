@@ -2,7 +2,7 @@
 //! once for all of them (each binary used to link it again) and they share
 //! `support`. Modules by what they run against:
 //! - `router`: the router through `oneshot`, no socket (auth, 404/405, problems);
-//! - `api`, `flow`: an application in this process on a real port and SQLite;
+//! - `api`, `flow`, `lifecycle`: an application in this process on a real port and SQLite;
 //! - `process`, `cli_client`, `export`, `browser`, `blackbox`: the real binary
 //!   (and a C compiler, ONNX Runtime, Chromium, simulator processes);
 //! - `postgres_cluster`: several processes on a throw-away PostgreSQL.
@@ -15,6 +15,7 @@ mod browser;
 mod cli_client;
 mod export;
 mod flow;
+mod lifecycle;
 mod postgres_cluster;
 mod process;
 mod router;

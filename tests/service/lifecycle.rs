@@ -4,14 +4,12 @@
 //! grid); the jobs run the scripted engine, except one that must fail its
 //! real source check (a few milliseconds).
 
-mod service_support;
-
 use std::sync::Arc;
 use std::time::Duration;
 
+use crate::support::*;
 use cbc_transfer::service::CbcEngine;
 use serde_json::{Value, json};
-use service_support::*;
 
 async fn certified_controller(app: &TestApp, name: &str) -> (String, String) {
     let id = app.submit(&job_document(name, 20, 10)).await;
@@ -463,7 +461,7 @@ async fn idempotency_keys_expire() {
 /// retention sweep. Skipped where PostgreSQL is not installed.
 #[tokio::test]
 async fn the_lifecycle_runs_on_postgres_too() {
-    let Some(cluster) = service_support::postgres::Cluster::start() else {
+    let Some(cluster) = crate::support::postgres::Cluster::start() else {
         return;
     };
     let url = cluster.create_database("lifecycle").await;
