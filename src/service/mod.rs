@@ -9,6 +9,7 @@
 mod api;
 pub mod app;
 pub mod auth;
+mod checks;
 pub mod cli;
 pub mod config;
 pub mod db;
@@ -17,6 +18,7 @@ mod deployments;
 pub mod error;
 mod inspect;
 mod json;
+mod lifecycle;
 mod listener;
 mod metrics;
 mod observe;

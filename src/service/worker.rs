@@ -38,7 +38,7 @@ impl TransferEngine for CbcEngine {
 }
 
 /// The HTTP client of a job whose target is a simulator.
-fn connect_simulator(job: &Job) -> Result<Option<HttpSimulator>, EngineError> {
+pub(crate) fn connect_simulator(job: &Job) -> Result<Option<HttpSimulator>, EngineError> {
     let Some(spec) = &job.spec.target.dynamics.simulator else {
         return Ok(None);
     };
@@ -148,17 +148,11 @@ pub async fn run_worker(
 async fn run_claimed(ctx: &WorkerContext, claim: ClaimedJob, shutdown: watch::Receiver<bool>) {
     let job = match parse_claimed(ctx, &claim) {
         Ok(job) => job,
-        Err(message) => {
+        Err((message, problems)) => {
             // The document was valid at submission; limits may have changed since.
             let error = format!("the stored job document no longer validates: {message}");
-            finish(
-                ctx,
-                &claim.id,
-                claim.attempt,
-                JobStatus::Failed,
-                Some(&error),
-            )
-            .await;
+            let (id, attempt) = (&claim.id, claim.attempt);
+            finish(ctx, id, attempt, JobStatus::Failed, Some(&error), &problems).await;
             return;
         }
     };
@@ -172,9 +166,14 @@ async fn run_claimed(ctx: &WorkerContext, claim: ClaimedJob, shutdown: watch::Re
     run.conclude(result).await;
 }
 
-fn parse_claimed(ctx: &WorkerContext, claim: &ClaimedJob) -> Result<Job, String> {
-    let doc = serde_json::from_str(&claim.spec).map_err(|e| e.to_string())?;
-    Job::from_json(&doc, &ctx.limits).map_err(|p| engine::model::problem::summarize(&p))
+/// The claimed job, or why its stored document no longer validates (in
+/// words, and located where validation locates it).
+fn parse_claimed(
+    ctx: &WorkerContext,
+    claim: &ClaimedJob,
+) -> Result<Job, (String, Vec<engine::Problem>)> {
+    let doc = serde_json::from_str(&claim.spec).map_err(|e| (e.to_string(), Vec::new()))?;
+    Job::from_json(&doc, &ctx.limits).map_err(|p| (engine::model::problem::summarize(&p), p))
 }
 
 fn read_checkpoint(claim: &ClaimedJob) -> Option<Checkpoint> {
@@ -372,12 +371,26 @@ impl<'c> Run<'c> {
             Ok(Outcome::Cancelled) => match self.stop {
                 Some(StopReason::Shutdown) => hand_back(ctx, &id, attempt).await,
                 Some(StopReason::LostLease) => {}
-                _ => finish(ctx, &id, attempt, JobStatus::Cancelled, None).await,
+                _ => finish(ctx, &id, attempt, JobStatus::Cancelled, None, &[]).await,
             },
             Err(error) => {
                 tracing::warn!(%error, "job failed");
                 let message = error.to_string();
-                finish(ctx, &id, attempt, JobStatus::Failed, Some(&message)).await;
+                let problems = match &error {
+                    EngineError::Invalid(problems) | EngineError::SourceCheckFailed(problems) => {
+                        problems.as_slice()
+                    }
+                    _ => &[],
+                };
+                finish(
+                    ctx,
+                    &id,
+                    attempt,
+                    JobStatus::Failed,
+                    Some(&message),
+                    problems,
+                )
+                .await;
             }
         }
     }
@@ -469,8 +482,16 @@ async fn finish(
     attempt: i64,
     status: JobStatus,
     error: Option<&str>,
+    problems: &[engine::Problem],
 ) {
-    match ctx.db.finish_job(id, attempt, status, error).await {
+    // Located problems of a job that failed because of its document.
+    let problems = (!problems.is_empty())
+        .then(|| serde_json::to_string(problems).expect("problems serialise"));
+    match ctx
+        .db
+        .finish_job(id, attempt, status, error, problems.as_deref())
+        .await
+    {
         Ok(()) => {
             ctx.metrics.job_finished(status);
             tracing::info!(status = status.as_str(), "job ended");
@@ -510,7 +531,7 @@ async fn store_controller(
         Ok(loaded) => loaded,
         Err(error) => {
             let message = format!("the engine returned unusable weights: {error}");
-            finish(ctx, id, attempt, JobStatus::Failed, Some(&message)).await;
+            finish(ctx, id, attempt, JobStatus::Failed, Some(&message), &[]).await;
             return;
         }
     };
