@@ -124,13 +124,30 @@ pub fn parse_time(what: &str, text: &str) -> Result<String, ServiceError> {
         ))
     };
     let (local, offset_s) = split_offset(text).ok_or_else(bad)?;
-    let local = humantime::parse_rfc3339_weak(&local).map_err(|_| bad())?;
+    let local = parse_local(&local).ok_or_else(bad)?;
     let utc = if offset_s >= 0 {
         local.checked_sub(Duration::from_secs(offset_s as u64))
     } else {
         local.checked_add(Duration::from_secs(offset_s.unsigned_abs()))
     };
-    utc.map(stored_time).ok_or_else(bad)
+    // Every stored time is after 1970: an earlier bound compares with them
+    // exactly as the epoch does (and the epoch can be written).
+    utc.map(|t| stored_time(t.max(SystemTime::UNIX_EPOCH)))
+        .ok_or_else(bad)
+}
+
+/// Seconds in 400 Gregorian years, which repeat the calendar exactly.
+const GREGORIAN_CYCLE_S: u64 = 146_097 * 86_400;
+
+/// A zone-less RFC 3339 time; years before 1970 (which `humantime` does not
+/// read) are read 400·k years later, where the calendar is the same, and
+/// moved back.
+fn parse_local(text: &str) -> Option<SystemTime> {
+    let year: u64 = text.get(..4)?.parse().ok()?;
+    let cycles = 1970u64.saturating_sub(year).div_ceil(400);
+    let shifted = format!("{:04}{}", year + 400 * cycles, text.get(4..)?);
+    let at = humantime::parse_rfc3339_weak(&shifted).ok()?;
+    at.checked_sub(Duration::from_secs(cycles * GREGORIAN_CYCLE_S))
 }
 
 /// `text` without its zone, and the zone's offset east of UTC in seconds.
@@ -194,6 +211,10 @@ mod tests {
             ("2026-12-16T09:30:00.1234z", "2026-12-16T09:30:00.123Z"),
             ("2026-12-16T10:30:00+01:00", "2026-12-16T09:30:00.000Z"),
             ("2026-12-16T00:15:00-02:30", "2026-12-16T02:45:00.000Z"),
+            // Before 1970: as early as any stored time can be, or after it.
+            ("0089-09-11T12:19:15.0Z", "1970-01-01T00:00:00.000Z"),
+            ("1969-12-31T23:00:00-05:00", "1970-01-01T04:00:00.000Z"),
+            ("1600-02-29T00:00:00Z", "1970-01-01T00:00:00.000Z"),
         ] {
             assert_eq!(parse_time("t", text).unwrap(), stored, "{text}");
         }
@@ -203,6 +224,7 @@ mod tests {
             "2026-12-16",
             "2026-12-16T09:30:00",
             "2026-12-16T09:30:00+25:00",
+            "1700-02-29T00:00:00Z",
         ] {
             let error = parse_time("created_after", bad).unwrap_err().to_string();
             assert!(
