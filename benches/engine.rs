@@ -48,11 +48,11 @@ fn reset_peak_rss() {
 /// (half uniform, half within the outer 3 % of the ellipsoid): what the
 /// certified bound bounds, seen from below.
 fn sampled_rise(job: &Job, khat: &Mlp, count: usize) -> f64 {
-    let Barrier::Quadratic(q) = &job.model.barrier else {
+    let Barrier::Quadratic(q) = &job.model().barrier else {
         return f64::NAN;
     };
-    let n = job.n;
-    let (m, mh) = (job.m_source, job.m_target);
+    let n = job.n();
+    let (m, mh) = (job.m_source(), job.m_target());
     let hull = q.sublevel_hull();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
     let mut worst = f64::NEG_INFINITY;
@@ -62,7 +62,7 @@ fn sampled_rise(job: &Job, khat: &Mlp, count: usize) -> f64 {
             let x: Vec<f64> = (0..n)
                 .map(|j| {
                     rng.random_range(
-                        hull.lo[j].max(job.state.lo[j])..hull.hi[j].min(job.state.hi[j]),
+                        hull.lo[j].max(job.state().lo[j])..hull.hi[j].min(job.state().hi[j]),
                     )
                 })
                 .collect();
@@ -75,20 +75,20 @@ fn sampled_rise(job: &Job, khat: &Mlp, count: usize) -> f64 {
             let yc: Vec<f64> = (0..n).map(|j| y[j] + q.c[j]).collect();
             let scale = (q.r / (q.value(&yc) + q.r)).sqrt() * rng.random_range(0.97..1.0);
             let x: Vec<f64> = (0..n).map(|j| q.c[j] + scale * y[j]).collect();
-            if !job.state.contains(&x) {
+            if !job.state().contains(&x) {
                 continue;
             }
             x
         };
-        job.model.controller.eval(&x, &mut u);
+        job.model().controller.eval(&x, &mut u);
         let mut xu = x.clone();
         xu.extend_from_slice(&u);
-        job.model.source.eval(&xu, &mut f);
+        job.model().source.eval(&xu, &mut f);
         let mut xv = x.clone();
         xv.extend(khat.eval(&x));
         debug_assert_eq!(xv.len(), n + mh);
         let target = job
-            .model
+            .model()
             .target
             .as_ref()
             .expect("the benchmarked cases have known targets");
@@ -176,7 +176,7 @@ fn bench(label: &str, job: &Job) {
 /// (`G·relu(x) − G·relu(−x)`, with `B̂·G = A − Â + B·gain`): a controller
 /// known in closed form, so that its passes can be measured without training.
 fn chain6_inverse(job: &Job) -> Mlp {
-    let doc = &job.spec;
+    let doc = job.spec();
     let matrix = |v: &serde_json::Value| {
         let rows: Vec<Vec<f64>> = serde_json::from_value(v.clone()).expect("matrix");
         nalgebra::DMatrix::from_fn(rows.len(), rows[0].len(), |i, j| rows[i][j])
@@ -255,7 +255,7 @@ fn memory() {
         };
         println!(
             "| {case} | {} | {eps} | {} | {} | {} | {:?} | {:.1} | {:.0} |",
-            job.n,
+            job.n(),
             certificate.cells.total,
             certificate.cells.relevant,
             certificate.cells.boxes_evaluated,
@@ -290,15 +290,15 @@ fn relevance() {
     println!("|---|---|---|---|---|---|");
     for case in ["dc-motor", "pendulum", "drone"] {
         let job = job(case, |_| {});
-        let Barrier::Quadratic(q) = &job.model.barrier else {
+        let Barrier::Quadratic(q) = &job.model().barrier else {
             continue;
         };
-        let grid = cbc_transfer::engine::num::grid::Grid::new(&job.state, job.spec.eps);
+        let grid = cbc_transfer::engine::num::grid::Grid::new(job.state(), job.spec().eps);
         let radius = grid.radius();
         let count = |box_bound: bool| {
             let started = Instant::now();
             let counts = grid.par_chunks(|range| {
-                let mut g = vec![0.0; job.n];
+                let mut g = vec![0.0; job.n()];
                 let mut count = 0u64;
                 grid.for_each_center(range, |_, c| {
                     let lower = if box_bound {

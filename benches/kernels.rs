@@ -120,11 +120,7 @@ fn enclosure(c: &mut Criterion) {
             )
         })
         .collect();
-    let mlp = Mlp {
-        layers,
-        lower: vec![-10.0],
-        upper: vec![10.0],
-    };
+    let mlp = Mlp::new(layers, vec![-10.0], vec![10.0]).expect("a consistent network");
     let batch = 64;
     let centres: Vec<f64> = (0..2 * batch)
         .map(|_| rng.random_range(-0.7..0.7))

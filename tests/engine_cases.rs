@@ -43,13 +43,13 @@ fn transfer(job: &Job) -> (MlpWeights, Certificate) {
 /// Sample `count` states of `S = {x ∈ X : B(x) ≤ 0}`: half uniformly, half
 /// within the outer 3 % of the ellipsoid (where `S` meets its boundary).
 fn sample_region(job: &Job, count: usize, seed: u64) -> Vec<Vec<f64>> {
-    let Barrier::Quadratic(q) = &job.model.barrier else {
+    let Barrier::Quadratic(q) = &job.model().barrier else {
         panic!("the case studies have quadratic barriers");
     };
-    let n = job.n;
+    let n = job.n();
     let hull = q.sublevel_hull();
-    let lo: Vec<f64> = (0..n).map(|j| hull.lo[j].max(job.state.lo[j])).collect();
-    let hi: Vec<f64> = (0..n).map(|j| hull.hi[j].min(job.state.hi[j])).collect();
+    let lo: Vec<f64> = (0..n).map(|j| hull.lo[j].max(job.state().lo[j])).collect();
+    let hi: Vec<f64> = (0..n).map(|j| hull.hi[j].min(job.state().hi[j])).collect();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let mut out = Vec::with_capacity(count);
     while out.len() < count / 2 {
@@ -68,7 +68,7 @@ fn sample_region(job: &Job, count: usize, seed: u64) -> Vec<Vec<f64>> {
         }
         let t = rng.random_range(0.97..1.0) * (q.r / py).sqrt();
         let x: Vec<f64> = (0..n).map(|j| q.c[j] + t * y[j]).collect();
-        if job.state.contains(&x) && q.value(&x) <= 0.0 {
+        if job.state().contains(&x) && q.value(&x) <= 0.0 {
             out.push(x);
         }
     }
@@ -77,8 +77,8 @@ fn sample_region(job: &Job, count: usize, seed: u64) -> Vec<Vec<f64>> {
 
 /// `f(x, k(x))` and `f̂(x, k̂(x))`.
 fn next_states(job: &Job, khat: &Mlp, x: &[f64]) -> (Vec<f64>, Vec<f64>) {
-    let model = &job.model;
-    let (n, m) = (job.n, job.m_source);
+    let model = job.model();
+    let (n, m) = (job.n(), job.m_source());
     let mut xu = x.to_vec();
     xu.resize(n + m, 0.0);
     model.controller.eval(x, &mut xu[n..]);
@@ -98,7 +98,7 @@ fn next_states(job: &Job, khat: &Mlp, x: &[f64]) -> (Vec<f64>, Vec<f64>) {
 /// the box's next states only the rise, which is what the target condition
 /// needs); see `Certifier::barrier_bound`.
 fn covered_quantity(job: &Job, f: &[f64], fh: &[f64]) -> f64 {
-    job.model.barrier.value(fh) - job.model.barrier.value(f)
+    job.model().barrier.value(fh) - job.model().barrier.value(f)
 }
 
 /// What the global form of a box bound covers at a point with mismatch `d`:
@@ -106,8 +106,8 @@ fn covered_quantity(job: &Job, f: &[f64], fh: &[f64]) -> f64 {
 /// barrier); on `R` it bounds `|B(f̂) − B(f)|` by the first-crossing argument.
 fn global_quantity(job: &Job, l_b: f64, d: &[f64]) -> f64 {
     let inf = l_b * d.iter().map(|v| v.abs()).fold(0.0, f64::max);
-    match &job.model.barrier {
-        Barrier::Quadratic(q) if job.model.condition.is_invariance() => {
+    match &job.model().barrier {
+        Barrier::Quadratic(q) if job.model().condition.is_invariance() => {
             let n = d.len();
             let mut dpd = 0.0;
             for i in 0..n {
@@ -127,7 +127,7 @@ fn global_quantity(job: &Job, l_b: f64, d: &[f64]) -> f64 {
 /// the next state in `X`.
 fn assert_holds_on_samples(job: &Job, weights: &MlpWeights, cert: &Certificate, count: usize) {
     let khat = Mlp::from_weights(weights, None).unwrap();
-    let model = &job.model;
+    let model = job.model();
     let gamma = model.condition.gamma;
     let mut worst: f64 = 0.0;
     let map = cert.map.as_ref().expect("a certificate keeps its map");
@@ -151,7 +151,7 @@ fn assert_holds_on_samples(job: &Job, weights: &MlpWeights, cert: &Certificate, 
             "target condition fails at {x:?}: {condition}"
         );
         assert!(
-            job.state.contains(&fh),
+            job.state().contains(&fh),
             "next state {fh:?} of {x:?} leaves X"
         );
     }
@@ -253,7 +253,7 @@ fn assert_box_bounds_hold(case: &str, centre_half_width: f64, sizes: std::ops::R
     let trainer = engine::learn::train::Trainer::new(&job, &consts, &source);
     let cert = trainer.certifier();
     let l_b = cert.l_b.value.get();
-    let n = job.n;
+    let n = job.n();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
     let mut checked = 0;
     for _ in 0..400 {
@@ -316,7 +316,7 @@ fn a_perturbed_network_loses_its_certificate() {
     let cancel = AtomicBool::new(false);
     let source = source_check::check(&job, &consts, &|_| {}, &cancel);
     let trainer = engine::learn::train::Trainer::new(&job, &consts, &source);
-    let gamma = job.model.condition.gamma;
+    let gamma = job.model().condition.gamma;
     let samples = sample_region(&job, 20_000, 3);
     for shift in [0.1, 0.2, 0.5, 1.0, 2.0, 5.0] {
         let mut bad = w.clone();
@@ -324,7 +324,7 @@ fn a_perturbed_network_loses_its_certificate() {
         let mlp = Mlp::from_weights(&bad, None).unwrap();
         let violated = samples.iter().any(|x| {
             let (_, fh) = next_states(&job, &mlp, x);
-            job.model.barrier.value(&fh) - (1.0 - gamma) * job.model.barrier.value(x) > 0.0
+            job.model().barrier.value(&fh) - (1.0 - gamma) * job.model().barrier.value(x) > 0.0
         });
         if violated {
             let again = trainer.certificate(&mlp, serde_json::Value::Null, &cancel);

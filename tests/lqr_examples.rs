@@ -88,12 +88,12 @@ fn chain6_inverse(scale: f64) -> MlpWeights {
 /// The largest `B(f̂(x, k̂(x))) − B(f(x, k(x)))` over `count` random states
 /// of `S` (half of them within the outer 3 % of the ellipsoid).
 fn sampled_rise(job: &Job, khat: &Mlp, count: usize) -> f64 {
-    let Barrier::Quadratic(q) = &job.model.barrier else {
+    let Barrier::Quadratic(q) = &job.model().barrier else {
         panic!("quadratic barrier");
     };
-    let (n, m) = (job.n, job.m_source);
+    let (n, m) = (job.n(), job.m_source());
     let hull = q.sublevel_hull();
-    let target = job.model.target.as_ref().unwrap();
+    let target = job.model().target.as_ref().unwrap();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
     let mut worst = f64::NEG_INFINITY;
     let (mut f, mut fh) = (vec![0.0; n], vec![0.0; n]);
@@ -106,14 +106,14 @@ fn sampled_rise(job: &Job, khat: &Mlp, count: usize) -> f64 {
             let scale = (q.r / (q.value(&x) + q.r)).sqrt() * rng.random_range(0.97..1.0);
             x.iter_mut().for_each(|v| *v *= scale);
         }
-        if q.value(&x) > 0.0 || !job.state.contains(&x) {
+        if q.value(&x) > 0.0 || !job.state().contains(&x) {
             continue;
         }
         sampled += 1;
         let mut xu = x.clone();
         xu.resize(n + m, 0.0);
-        job.model.controller.eval(&x, &mut xu[n..]);
-        job.model.source.eval(&xu, &mut f);
+        job.model().controller.eval(&x, &mut xu[n..]);
+        job.model().source.eval(&xu, &mut f);
         let mut xv = x.clone();
         xv.extend(khat.eval(&x));
         target.eval(&xv, &mut fh);
@@ -148,7 +148,7 @@ fn chain6_a_wrong_inverse_is_not_certified() {
     let job = job("chain6");
     let (bound, verdict, rise) = certify(&job, &chain6_inverse(3.0));
     assert!(
-        rise >= job.spec.barrier.eta,
+        rise >= job.spec().barrier.eta,
         "the perturbation is too small: {rise}"
     );
     assert_eq!(verdict, Verdict::NotCertified);

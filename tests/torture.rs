@@ -266,7 +266,7 @@ fn violation(case: &Case, job: &Job, seed: u64) -> Option<String> {
     let n = case.n;
     let mlp = Mlp::from_weights(&case.khat, None).expect("valid network");
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
-    let lo = job.state.lo.clone();
+    let lo = job.state().lo.clone();
     let mut checked = 0;
     while checked < 10_000 {
         let x: Vec<f64> = (0..n)

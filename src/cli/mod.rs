@@ -143,10 +143,10 @@ fn load_job(path: &Path) -> Result<Job, ExitCode> {
 /// The job's simulator over HTTP when its target is one (the CLI calls
 /// whatever the job names), or the error printed and exit code 1.
 fn connect(job: &Job) -> Result<Option<HttpSimulator>, ExitCode> {
-    let Some(spec) = &job.spec.target.dynamics.simulator else {
+    let Some(spec) = &job.spec().target.dynamics.simulator else {
         return Ok(None);
     };
-    HttpSimulator::new(spec, job.n, job.m_target)
+    HttpSimulator::new(spec, job.n(), job.m_target())
         .map(Some)
         .map_err(|e| {
             eprintln!("error: cannot start the simulator client: {e}");
@@ -157,7 +157,7 @@ fn connect(job: &Job) -> Result<Option<HttpSimulator>, ExitCode> {
 fn target_of<'a>(job: &'a Job, sim: &'a Option<HttpSimulator>) -> Target<'a> {
     match sim {
         Some(sim) => Target::simulated(sim),
-        None => Target::of_job(&job.model),
+        None => Target::of_job(job.model()),
     }
 }
 
@@ -185,9 +185,9 @@ pub fn simulate(args: SimulateArgs) -> ExitCode {
         Err(code) => return code,
     };
     let dynamics = if args.system == "source" {
-        Some(job.model.source.clone())
+        Some(job.model().source.clone())
     } else {
-        job.model.target.clone()
+        job.model().target.clone()
     };
     let Some(dynamics) = dynamics else {
         eprintln!("error: the job's {} is itself a simulator", args.system);
@@ -207,7 +207,8 @@ pub fn simulate(args: SimulateArgs) -> ExitCode {
     let served = runtime.block_on(sim::serve::run(dynamics, behaviour, args.bind, |addr| {
         println!(
             "simulating the {} of {:?} at http://{addr}/step",
-            args.system, job.spec.name
+            args.system,
+            job.spec().name
         );
         use std::io::Write;
         let _ = std::io::stdout().flush();
@@ -246,17 +247,20 @@ pub fn check(args: CheckArgs) -> ExitCode {
         Err(code) => return code,
     };
     let started = Instant::now();
-    println!("job          {}", job.spec.name);
+    println!("job          {}", job.spec().name);
     println!("sha256       {}", job.sha256());
     println!(
         "dimensions   state {}, source input {}, target input {}",
-        job.n, job.m_source, job.m_target
+        job.n(),
+        job.m_source(),
+        job.m_target()
     );
-    let cells = job.cells_for(job.spec.eps);
+    let cells = job.cells_for(job.spec().eps);
     let source_cells = job.cells_for(job.source_eps());
     println!(
         "eps          {} -> {:.0} cells (never materialised)",
-        job.spec.eps, cells
+        job.spec().eps,
+        cells
     );
     println!(
         "source check eps {} -> {:.0} cells",
@@ -266,15 +270,15 @@ pub fn check(args: CheckArgs) -> ExitCode {
     // The cost model the limits apply (model::job::Cost: training's buffers
     // and the expressions' scratch) and the passes' kept leaves.
     let memory = engine::model::job::Cost::of(
-        job.n,
-        job.m_target,
-        &job.spec.network.hidden,
-        job.spec.training.batch_size,
+        job.n(),
+        job.m_target(),
+        &job.spec().network.hidden,
+        job.spec().training.batch_size,
         cells,
     )
     .memory_bytes
-        + engine::model::job::expression_scratch_bytes(&job.model)
-        + engine::model::job::pass_bytes(job.n);
+        + engine::model::job::expression_scratch_bytes(job.model())
+        + engine::model::job::pass_bytes(job.n());
     println!(
         "estimate     source grid ~{:.1} s, one full certificate pass ~{:.1} s on 2 cores; memory ~{:.0} MiB at most, independent of cells",
         source_cells / 2.0e7,
@@ -290,7 +294,7 @@ pub fn check(args: CheckArgs) -> ExitCode {
         Err(code) => return code,
     };
     println!("constants (inf-norm):");
-    for (k, v) in consts.to_json(&job.model) {
+    for (k, v) in consts.to_json(job.model()) {
         println!(
             "  {k:<14} {:.6}  ({})",
             v["value"].as_f64().unwrap_or(f64::NAN),
@@ -306,7 +310,7 @@ pub fn check(args: CheckArgs) -> ExitCode {
         100.0 * relevant as f64 / cells
     );
     let report = source_check::check(&job, &consts, &|_| {}, &AtomicBool::new(false));
-    println!("source certificate (eta = {}):", job.spec.barrier.eta);
+    println!("source certificate (eta = {}):", job.spec().barrier.eta);
     print_condition("(1) B <= -eta on X0", &report.initial);
     print_condition("(2) B > eta on Xu", &report.unsafe_);
     print_condition("(3) source condition on R", &report.condition);
@@ -345,7 +349,7 @@ pub fn run(args: RunArgs) -> ExitCode {
         return ExitCode::from(INTERNAL);
     }
     let bar = std::io::stderr().is_terminal().then(|| {
-        let b = indicatif::ProgressBar::new(job.spec.training.max_iterations);
+        let b = indicatif::ProgressBar::new(job.spec().training.max_iterations);
         b.set_style(
             indicatif::ProgressStyle::with_template(
                 "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} {msg}",
@@ -432,7 +436,7 @@ pub fn run(args: RunArgs) -> ExitCode {
                 started.elapsed().as_secs_f64()
             );
             if !args.no_figures {
-                let khat = Mlp::from_weights(&controller, Some(&job.spec.target.input_set))
+                let khat = Mlp::from_weights(&controller, Some(&job.spec().target.input_set))
                     .expect("the engine's own controller is valid");
                 if let Err(e) = write_figures(&job, &khat, &certificate, &args.out) {
                     eprintln!("error: {e}");
@@ -546,8 +550,8 @@ pub fn verify(args: VerifyArgs) -> ExitCode {
             stored.controller_sha256
         ));
     }
-    let mlp = match Mlp::from_weights(&weights, Some(&job.spec.target.input_set)) {
-        Ok(m) if m.input_dim() == job.n && m.output_dim() == job.m_target => m,
+    let mlp = match Mlp::from_weights(&weights, Some(&job.spec().target.input_set)) {
+        Ok(m) if m.input_dim() == job.n() && m.output_dim() == job.m_target() => m,
         Ok(_) => {
             eprintln!("error: the controller's dimensions do not match the job");
             return ExitCode::from(INVALID);
@@ -675,8 +679,8 @@ pub fn plot(args: PlotArgs) -> ExitCode {
         );
         return ExitCode::from(MISMATCH);
     }
-    let khat = match Mlp::from_weights(&weights, Some(&job.spec.target.input_set)) {
-        Ok(m) if m.input_dim() == job.n && m.output_dim() == job.m_target => m,
+    let khat = match Mlp::from_weights(&weights, Some(&job.spec().target.input_set)) {
+        Ok(m) if m.input_dim() == job.n() && m.output_dim() == job.m_target() => m,
         _ => {
             eprintln!("error: the controller does not fit the job");
             return ExitCode::from(INVALID);

@@ -43,12 +43,12 @@ pub enum EngineError {
 /// certificate checks, final certificate.
 pub fn transfer(job: &Job, run: &RunControl) -> Result<Outcome, EngineError> {
     let started = std::time::Instant::now();
-    let eta = job.spec.barrier.eta;
+    let eta = job.spec().barrier.eta;
     let report = |phase, fraction: Option<f64>| {
         (run.on_progress)(&Progress {
             phase,
             iteration: 0,
-            max_iterations: job.spec.training.max_iterations,
+            max_iterations: job.spec().training.max_iterations,
             loss: None,
             e: None,
             bound: None,
@@ -59,7 +59,7 @@ pub fn transfer(job: &Job, run: &RunControl) -> Result<Outcome, EngineError> {
         })
     };
     report(Phase::SourceCheck, Some(0.0));
-    let target = match (&job.model.target, run.simulator) {
+    let target = match (&job.model().target, run.simulator) {
         (Some(known), _) => verify::target::Target::Known(known),
         (None, Some(sim)) => verify::target::Target::simulated(sim),
         (None, None) => return Err(model::simulator::SimulatorError::NotConnected.into()),

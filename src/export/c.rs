@@ -53,8 +53,8 @@ pub fn source(mlp: &Mlp, origin: &Origin) -> String {
     let name = origin.symbol();
     let upper = name.to_uppercase();
     let (n, m) = (mlp.input_dim(), mlp.output_dim());
-    let layers = mlp.layers.len();
-    let width = mlp.layers.iter().map(|l| l.rows).max().unwrap_or(m);
+    let layers = mlp.layers().len();
+    let width = mlp.layers().iter().map(|l| l.rows).max().unwrap_or(m);
     let mut formula = "x".to_string();
     for l in 1..=layers {
         formula = if l < layers {
@@ -64,7 +64,7 @@ pub fn source(mlp: &Mlp, origin: &Origin) -> String {
         };
     }
     let shape: Vec<String> = std::iter::once(n.to_string())
-        .chain(mlp.layers.iter().map(|l| l.rows.to_string()))
+        .chain(mlp.layers().iter().map(|l| l.rows.to_string()))
         .collect();
 
     let mut out = String::new();
@@ -137,7 +137,7 @@ void {name}(const double x[{n}], double u[{m}]);
         shape = shape.join(" -> "),
     );
 
-    for (l, layer) in mlp.layers.iter().enumerate() {
+    for (l, layer) in mlp.layers().iter().enumerate() {
         let _ = writeln!(
             w,
             "\n/* layer {}: {} x {}, row-major */\nstatic const double {name}_w{}[{}] = {{",
@@ -187,7 +187,7 @@ void {name}(const double x[{n}], double u[{m}])
     );
     // Layer l writes a or z in turn and reads what layer l - 1 wrote.
     let buffer = |l: usize| ["a", "z"][l % 2];
-    for (l, layer) in mlp.layers.iter().enumerate() {
+    for (l, layer) in mlp.layers().iter().enumerate() {
         let input = if l == 0 { "x" } else { buffer(l - 1) };
         let output = buffer(l);
         let _ = writeln!(
@@ -203,12 +203,12 @@ void {name}(const double x[{n}], double u[{m}])
     for j in 0..m {
         let _ = writeln!(w, "    u[{j}] = {last}[{j}];");
         // An infinite bound never takes effect, and has no C99 literal.
-        if mlp.lower[j].is_finite() {
-            let lower = hex_literal(mlp.lower[j]);
+        if mlp.lower()[j].is_finite() {
+            let lower = hex_literal(mlp.lower()[j]);
             let _ = writeln!(w, "    if (u[{j}] < {lower}) u[{j}] = {lower};");
         }
-        if mlp.upper[j].is_finite() {
-            let upper = hex_literal(mlp.upper[j]);
+        if mlp.upper()[j].is_finite() {
+            let upper = hex_literal(mlp.upper()[j]);
             let _ = writeln!(w, "    if (u[{j}] > {upper}) u[{j}] = {upper};");
         }
     }

@@ -192,11 +192,11 @@ fn batch_of(name: &str, width: usize) -> ValueInfoProto {
 /// The serialised model: input `x` (`batch × n`), output `u` (`batch × m`).
 pub fn model(mlp: &Mlp, origin: &Origin) -> Vec<u8> {
     let (n, m) = (mlp.input_dim(), mlp.output_dim());
-    let layers = mlp.layers.len();
+    let layers = mlp.layers().len();
     let mut nodes = Vec::new();
     let mut initializers = Vec::new();
     let mut current = "x".to_string();
-    for (l, layer) in mlp.layers.iter().enumerate() {
+    for (l, layer) in mlp.layers().iter().enumerate() {
         let k = l + 1;
         let (w, b) = (format!("W{k}"), format!("b{k}"));
         initializers.push(tensor(&w, vec![layer.rows, layer.cols], layer.w.clone()));
@@ -218,10 +218,10 @@ pub fn model(mlp: &Mlp, origin: &Origin) -> Vec<u8> {
         };
     }
     let uniform = |v: &[f64]| v.iter().all(|&b| b == v[0]);
-    if uniform(&mlp.lower) && uniform(&mlp.upper) {
+    if uniform(mlp.lower()) && uniform(mlp.upper()) {
         // Scalar bounds; an absent bound is an empty input name.
         let mut inputs = vec![current.clone()];
-        for (name, value) in [("lower", mlp.lower[0]), ("upper", mlp.upper[0])] {
+        for (name, value) in [("lower", mlp.lower()[0]), ("upper", mlp.upper()[0])] {
             if value.is_finite() {
                 initializers.push(tensor(name, vec![], vec![value]));
                 inputs.push(name.into());
@@ -233,8 +233,8 @@ pub fn model(mlp: &Mlp, origin: &Origin) -> Vec<u8> {
         nodes.push(node("Clip", &inputs, "u"));
     } else {
         // The served clamp raises to the lower bound first, then cuts at the upper.
-        initializers.push(tensor("lower", vec![m], mlp.lower.clone()));
-        initializers.push(tensor("upper", vec![m], mlp.upper.clone()));
+        initializers.push(tensor("lower", vec![m], mlp.lower().to_vec()));
+        initializers.push(tensor("upper", vec![m], mlp.upper().to_vec()));
         nodes.push(node("Max", &[&current, "lower"], "raised"));
         nodes.push(node("Min", &["raised", "upper"], "u"));
     }

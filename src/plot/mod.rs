@@ -64,9 +64,11 @@ pub struct Slice {
 impl Slice {
     pub fn new(job: &Job) -> Slice {
         Slice {
-            axes: job.plane.axes(),
-            base: job.initial[0].center(),
-            labels: (0..job.n).map(|j| job.plane.label(j).to_string()).collect(),
+            axes: job.plane().axes(),
+            base: job.initial()[0].center(),
+            labels: (0..job.n())
+                .map(|j| job.plane().label(j).to_string())
+                .collect(),
         }
     }
 

@@ -95,7 +95,7 @@ fn draw_map(chart: &mut Chart, map: &CertificationMap) -> Result<(), String> {
 
 fn draw_sets(chart: &mut Chart, job: &Job, slice: &Slice) -> Result<(), String> {
     let [i, j] = slice.axes;
-    let unsafe_pieces = job.unsafe_set.pieces(&job.state);
+    let unsafe_pieces = job.unsafe_set().pieces(job.state());
     let unsafe_boxes = unsafe_pieces
         .iter()
         .filter(|b| slice.meets(&b.lo, &b.hi))
@@ -111,7 +111,7 @@ fn draw_sets(chart: &mut Chart, job: &Job, slice: &Slice) -> Result<(), String> 
         .label("Xu (unsafe)")
         .legend(|(x, y)| Rectangle::new([(x, y - 6), (x + 14, y + 6)], UNSAFE.mix(0.45).filled()));
     let initial = job
-        .initial
+        .initial()
         .iter()
         .filter(|b| slice.meets(&b.lo, &b.hi))
         .map(|b| {
@@ -144,8 +144,8 @@ pub(crate) fn plane_chart<'a, 'b>(
         .x_label_area_size(44)
         .y_label_area_size(60)
         .build_cartesian_2d(
-            job.state.lo[i]..job.state.hi[i],
-            job.state.lo[j]..job.state.hi[j],
+            job.state().lo[i]..job.state().hi[i],
+            job.state().lo[j]..job.state().hi[j],
         )
         .map_err(text)?;
     chart
@@ -161,10 +161,10 @@ pub(crate) fn plane_chart<'a, 'b>(
 pub fn draw_level_set(chart: &mut Chart, job: &Job, slice: &Slice) -> Result<(), String> {
     let [i, j] = slice.axes;
     let segments = contour::zero_level(
-        [job.state.lo[i], job.state.lo[j]],
-        [job.state.hi[i], job.state.hi[j]],
+        [job.state().lo[i], job.state().lo[j]],
+        [job.state().hi[i], job.state().hi[j]],
         LEVEL_STEPS,
-        |a, b| job.model.barrier.value(&slice.point(a, b)),
+        |a, b| job.model().barrier.value(&slice.point(a, b)),
     );
     chart
         .draw_series(

@@ -57,14 +57,14 @@ impl Loop {
 /// Corners of the boxes of `X0`, then random points of them (seeded).
 pub fn starts(job: &Job) -> Vec<Vec<f64>> {
     let mut out: Vec<Vec<f64>> = job
-        .initial
+        .initial()
         .iter()
         .flat_map(|b| (0..1usize << b.dim().min(8)).map(move |k| b.vertex(k)))
         .take(MAX_CORNERS)
         .collect();
     let mut rng = ChaCha8Rng::seed_from_u64(7);
     for k in 0..RANDOM_STARTS {
-        let b = &job.initial[k % job.initial.len()];
+        let b = &job.initial()[k % job.initial().len()];
         out.push(
             (0..b.dim())
                 .map(|j| rng.random_range(b.lo[j]..=b.hi[j]))
@@ -76,7 +76,7 @@ pub fn starts(job: &Job) -> Vec<Vec<f64>> {
 
 /// One step of a closed loop (the target's loops only where [`loops`] has them).
 fn step(job: &Job, khat: &Mlp, which: Loop, x: &[f64]) -> Vec<f64> {
-    let model = &job.model;
+    let model = job.model();
     let target = || {
         model
             .target
@@ -90,10 +90,10 @@ fn step(job: &Job, khat: &Mlp, which: Loop, x: &[f64]) -> Vec<f64> {
             target()
         }
         Loop::SourceUnderK | Loop::TargetUnderK => {
-            let mut u = vec![0.0; job.m_source];
+            let mut u = vec![0.0; job.m_source()];
             model.controller.eval(x, &mut u);
             if which == Loop::TargetUnderK {
-                let input = &job.target_input;
+                let input = job.target_input();
                 u = (0..input.dim())
                     .map(|j| u[j].clamp(input.lo[j], input.hi[j]))
                     .collect();
@@ -106,7 +106,7 @@ fn step(job: &Job, khat: &Mlp, which: Loop, x: &[f64]) -> Vec<f64> {
             }
         }
     };
-    let mut next = vec![0.0; job.n];
+    let mut next = vec![0.0; job.n()];
     dynamics.eval(&xu, &mut next);
     next
 }
@@ -118,7 +118,7 @@ pub fn simulate(job: &Job, khat: &Mlp, which: Loop, start: &[f64]) -> Vec<Vec<f6
     for _ in 0..STEPS {
         let x = path.last().expect("a path starts with its start");
         let next = step(job, khat, which, x);
-        let inside = next.iter().all(|v| v.is_finite()) && job.state.contains(&next);
+        let inside = next.iter().all(|v| v.is_finite()) && job.state().contains(&next);
         if next.iter().all(|v| v.is_finite()) {
             path.push(next);
         }
@@ -133,11 +133,11 @@ pub fn simulate(job: &Job, khat: &Mlp, which: Loop, start: &[f64]) -> Vec<Vec<f6
 /// inputs as the source; none on a target known only through a simulator
 /// (its dynamics are not in the job).
 pub fn loops(job: &Job) -> Vec<Loop> {
-    let simulated = job.model.target.is_none();
+    let simulated = job.model().target.is_none();
     Loop::ALL
         .into_iter()
         .filter(|l| *l == Loop::SourceUnderK || !simulated)
-        .filter(|l| *l != Loop::TargetUnderK || job.m_source == job.m_target)
+        .filter(|l| *l != Loop::TargetUnderK || job.m_source() == job.m_target())
         .collect()
 }
 

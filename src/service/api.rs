@@ -136,7 +136,7 @@ impl JobView {
 
 /// The service calls only the simulator origins its operator listed.
 pub(crate) fn check_simulator_allowed(job: &Job, allowed: &[String]) -> Result<(), ServiceError> {
-    let Some(sim) = &job.spec.target.dynamics.simulator else {
+    let Some(sim) = &job.spec().target.dynamics.simulator else {
         return Ok(());
     };
     let origin = sim.origin().unwrap_or_default();
@@ -201,7 +201,7 @@ pub async fn submit_job(
     }
     state.metrics.job_submitted();
     state.runs.wake.notify_one();
-    tracing::info!(job_id = %id, name = %job.spec.name, "job queued");
+    tracing::info!(job_id = %id, name = %job.spec().name, "job queued");
     Ok(accepted_response(id, JobStatus::Queued))
 }
 
@@ -232,14 +232,14 @@ async fn insert_job(
     key: Option<&IdempotencyKey<'_>>,
 ) -> Result<Inserted, ServiceError> {
     let spec =
-        serde_json::to_value(&job.spec).map_err(|e| ServiceError::Internal(e.to_string()))?;
+        serde_json::to_value(job.spec()).map_err(|e| ServiceError::Internal(e.to_string()))?;
     let new_job = NewJob {
         id,
-        name: &job.spec.name,
+        name: &job.spec().name,
         spec: &spec,
         job_sha256: job.sha256(),
-        max_iterations: job.spec.training.max_iterations,
-        eta: job.spec.barrier.eta,
+        max_iterations: job.spec().training.max_iterations,
+        eta: job.spec().barrier.eta,
     };
     Ok(state
         .db

@@ -121,7 +121,7 @@ fn check(
     let simulator = connect_simulator(&job).map_err(|e| ServiceError::Internal(e.to_string()))?;
     let target = match &simulator {
         Some(sim) => Target::simulated(sim as &dyn Simulator),
-        None => Target::of_job(&job.model),
+        None => Target::of_job(job.model()),
     };
     let consts = constants::compute_with(&job, &target, cancel);
     if let Some(failure) = target.failure() {
@@ -142,21 +142,21 @@ fn check(
         return Err(unprocessable(problems));
     }
     Ok(CheckReport {
-        name: job.spec.name.clone(),
+        name: job.spec().name.clone(),
         job_sha256: job.sha256().to_string(),
         dimensions: Dimensions {
-            state: job.n,
-            source_input: job.m_source,
-            target_input: job.m_target,
+            state: job.n(),
+            source_input: job.m_source(),
+            target_input: job.m_target(),
         },
         cells: Cells {
-            eps: job.spec.eps,
-            total: job.cells_for(job.spec.eps),
+            eps: job.spec().eps,
+            total: job.cells_for(job.spec().eps),
             relevant,
             source_check_eps: job.source_eps(),
             source_check_cells: job.cells_for(job.source_eps()),
         },
-        constants: consts.to_json(&job.model),
+        constants: consts.to_json(job.model()),
         assumptions: consts.assumptions.clone(),
         warnings: consts.warnings.clone(),
         source,

@@ -157,7 +157,7 @@ fn draw_figure(
         .map_err(|p| internal("job", crate::engine::model::problem::summarize(&p)))?;
     let weights: MlpWeights =
         serde_json::from_str(weights).map_err(|e| internal("weights", e.to_string()))?;
-    let khat = Mlp::from_weights(&weights, Some(&job.spec.target.input_set))
+    let khat = Mlp::from_weights(&weights, Some(&job.spec().target.input_set))
         .map_err(|_| internal("weights", "not a valid network".into()))?;
     let certificate: Certificate =
         serde_json::from_str(certificate).map_err(|e| internal("certificate", e.to_string()))?;

@@ -39,10 +39,10 @@ impl TransferEngine for CbcEngine {
 
 /// The HTTP client of a job whose target is a simulator.
 pub(crate) fn connect_simulator(job: &Job) -> Result<Option<HttpSimulator>, EngineError> {
-    let Some(spec) = &job.spec.target.dynamics.simulator else {
+    let Some(spec) = &job.spec().target.dynamics.simulator else {
         return Ok(None);
     };
-    HttpSimulator::new(spec, job.n, job.m_target)
+    HttpSimulator::new(spec, job.n(), job.m_target())
         .map(Some)
         .map_err(|e| EngineError::Internal(format!("cannot start the simulator client: {e}")))
 }
@@ -525,7 +525,7 @@ async fn store_controller(
         controller_id.clone(),
         verdict,
         certificate.assumptions.clone(),
-        job.state.clone(),
+        job.state().clone(),
         &weights,
     ) {
         Ok(loaded) => loaded,
@@ -545,8 +545,8 @@ async fn store_controller(
         verdict,
         input_dim: weights.input_dim,
         output_dim: weights.output_dim,
-        state_lower: &job.state.lo,
-        state_upper: &job.state.hi,
+        state_lower: &job.state().lo,
+        state_upper: &job.state().hi,
         controller_sha256: &certificate.controller_sha256,
         weights: &weights_text,
         certificate: &certificate_text,

@@ -459,7 +459,7 @@ fn assert_close(mlp: &Mlp, states: &[Vec<f64>], got: &[Vec<f64>]) -> f64 {
         let expected = mlp.eval(x);
         // The magnitude of each output's terms.
         let mut scale: Vec<f64> = x.iter().map(|v| v.abs()).collect();
-        for layer in &mlp.layers {
+        for layer in mlp.layers() {
             scale = (0..layer.rows)
                 .map(|r| {
                     layer

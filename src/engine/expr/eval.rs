@@ -168,10 +168,10 @@ fn mul(p: Interval, q: Interval) -> Interval {
         p
     } else if p == ONE {
         q
-    } else if q.lo == q.hi {
-        p * q.lo // two products instead of four
-    } else if p.lo == p.hi {
-        q * p.lo
+    } else if q.lo() == q.hi() {
+        p * q.lo() // two products instead of four
+    } else if p.lo() == p.hi() {
+        q * p.lo()
     } else {
         p * q
     }
@@ -614,7 +614,7 @@ impl Program {
             match inst.op {
                 Op::Var(v) => {
                     let xi = x[v as usize];
-                    d[0] = Interval::new(xi.lo, xi.hi);
+                    d[0] = Interval::new(xi.lo(), xi.hi());
                     for (j, &w) in wrt.iter().enumerate() {
                         d[1 + j] = if w == v as usize { ONE } else { zero };
                     }
@@ -659,10 +659,10 @@ impl Program {
                     // strictly better; undecided over the box -> both.
                     let (only_a, only_b) = if inst.op == Op::Min {
                         d[0] = p.min(q);
-                        (p.hi <= q.lo, q.hi < p.lo)
+                        (p.hi() <= q.lo(), q.hi() < p.lo())
                     } else {
                         d[0] = p.max(q);
-                        (p.lo >= q.hi, q.lo > p.hi)
+                        (p.lo() >= q.hi(), q.lo() > p.hi())
                     };
                     for j in 1..block {
                         d[j] = if only_a {

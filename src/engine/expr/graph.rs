@@ -48,14 +48,14 @@ impl Constant {
     }
 
     pub fn is_exact(&self) -> bool {
-        self.enclosure.lo == self.enclosure.hi && self.enclosure.lo.is_finite()
+        self.enclosure.lo() == self.enclosure.hi() && self.enclosure.lo().is_finite()
     }
 
     fn key(&self) -> [u64; 3] {
         [
             self.value.to_bits(),
-            self.enclosure.lo.to_bits(),
-            self.enclosure.hi.to_bits(),
+            self.enclosure.lo().to_bits(),
+            self.enclosure.hi().to_bits(),
         ]
     }
 }

@@ -97,7 +97,7 @@ pub struct DomainError {
 
 impl fmt::Display for DomainError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        let x = format!("[{}, {}]", Num(self.operand.lo), Num(self.operand.hi));
+        let x = format!("[{}, {}]", Num(self.operand.lo()), Num(self.operand.hi()));
         write!(f, "expression {}: ", self.expression)?;
         match self.operation.as_str() {
             "sqrt" => write!(f, "sqrt of {x} may be negative"),

@@ -260,9 +260,9 @@ pub(super) fn iv_unary(f: Func, a: Interval) -> Result<Interval, Fault> {
             r
         }
         Func::Exp => a.exp(),
-        Func::Log if a.lo > 0.0 => a.ln(),
+        Func::Log if a.lo() > 0.0 => a.ln(),
         Func::Log => return Err(Fault::Log),
-        Func::Sqrt if a.lo >= 0.0 => a.sqrt(),
+        Func::Sqrt if a.lo() >= 0.0 => a.sqrt(),
         Func::Sqrt => return Err(Fault::Sqrt),
         Func::Abs => a.abs(),
         Func::Tanh => a.tanh(),
@@ -279,19 +279,19 @@ pub(super) fn iv_slope(f: Func, a: Interval, v: Interval) -> Result<Interval, Fa
         Func::Exp => v,
         Func::Log => ONE / a,
         Func::Sqrt => {
-            if a.lo <= 0.0 || v.contains_zero() {
+            if a.lo() <= 0.0 || v.contains_zero() {
                 return Err(Fault::SqrtSlope);
             }
             Interval::point(0.5) / v
         }
-        Func::Abs if a.lo > 0.0 => ONE,
-        Func::Abs if a.hi < 0.0 => -ONE,
+        Func::Abs if a.lo() > 0.0 => ONE,
+        Func::Abs if a.hi() < 0.0 => -ONE,
         Func::Abs => Interval::new(-1.0, 1.0),
         Func::Tanh => {
             // tanh' = 1 - tanh^2 lies in (0, 1]; intersecting is sound and
             // removes the rounding overshoot.
             let s = ONE - v.sqr();
-            Interval::new(s.lo.max(0.0), s.hi.min(1.0))
+            Interval::new(s.lo().max(0.0), s.hi().min(1.0))
         }
         Func::Atan => ONE / (ONE + a.sqr()),
     })
@@ -323,7 +323,7 @@ pub(super) fn iv_powi_slope(a: Interval, n: i32) -> Interval {
 }
 
 pub(super) fn iv_pow(a: Interval, b: Interval) -> Result<Interval, Fault> {
-    if a.lo <= 0.0 {
+    if a.lo() <= 0.0 {
         Err(Fault::Power)
     } else {
         Ok((b * a.ln()).exp())

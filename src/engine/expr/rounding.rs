@@ -50,8 +50,8 @@ impl Tracked {
     /// The interval that holds the computed value.
     fn computed(self) -> Interval {
         let w = widen(self.exact, self.error);
-        if self.non_negative && w.lo < 0.0 {
-            Interval::new(0.0, w.hi.max(0.0))
+        if self.non_negative && w.lo() < 0.0 {
+            Interval::new(0.0, w.hi().max(0.0))
         } else {
             w
         }
@@ -62,7 +62,7 @@ fn widen(a: Interval, e: f64) -> Interval {
     if e == 0.0 {
         a
     } else {
-        Interval::new((a.lo - e).next_down(), (a.hi + e).next_up())
+        Interval::new((a.lo() - e).next_down(), (a.hi() + e).next_up())
     }
 }
 
@@ -89,7 +89,7 @@ fn quotient_error(a: Tracked, b: Tracked, result: Interval) -> f64 {
         if i.contains_zero() {
             0.0
         } else {
-            i.lo.abs().min(i.hi.abs())
+            i.lo().abs().min(i.hi().abs())
         }
     };
     let (mw, ma) = (mig(wb), mig(ab));
@@ -146,9 +146,9 @@ impl Program {
             };
             let constant = |i: u32| {
                 let c = self.consts[i as usize];
-                let error = (c.enclosure.lo - c.value)
+                let error = (c.enclosure.lo() - c.value)
                     .abs()
-                    .max((c.enclosure.hi - c.value).abs());
+                    .max((c.enclosure.hi() - c.value).abs());
                 Tracked::new(c.enclosure, error)
             };
             let a = regs[inst.a as usize];

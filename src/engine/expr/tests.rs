@@ -389,7 +389,7 @@ fn folded_constants_keep_sound_enclosures() {
 
     let wide = |src: &str, v: f64| {
         let e = enclose(src, b).unwrap();
-        assert!(e.contains(v) && e.lo < e.hi, "{src}: {e:?}");
+        assert!(e.contains(v) && e.lo() < e.hi(), "{src}: {e:?}");
     };
     wide("0.1", 0.1);
     wide("1/3", 1.0 / 3.0);
@@ -401,7 +401,7 @@ fn folded_constants_keep_sound_enclosures() {
         iv(0.1f64.next_down(), 0.1f64.next_up())
     );
     let pi = enclose("pi", b).unwrap();
-    assert!(pi.lo <= PI && pi.hi > PI, "real pi is above the f64 PI");
+    assert!(pi.lo() <= PI && pi.hi() > PI, "real pi is above the f64 PI");
 }
 
 #[test]
@@ -566,10 +566,7 @@ fn unbounded_or_invalid_input_boxes_stay_sound() {
         .unwrap();
     assert!(out[0].contains(1.0) && out[0].contains(-1.0));
     // NaN ends are read as the whole line, never as a point.
-    let nan = Interval {
-        lo: f64::NAN,
-        hi: f64::NAN,
-    };
+    let nan = Interval::NAN_ENDS;
     p.eval_interval(&[nan, iv(1.0, 2.0), Interval::ZERO], &mut out)
         .unwrap();
     assert!(out[0].contains(1.0) && out[0].contains(-1.0));
@@ -1022,7 +1019,9 @@ fn samples() -> impl Strategy<Value = Vec<[f64; 3]>> {
 }
 
 fn sample_in(b: &[Interval; 3], t: &[f64; 3]) -> [f64; 3] {
-    std::array::from_fn(|i| (b[i].lo + (b[i].hi - b[i].lo) * t[i]).clamp(b[i].lo, b[i].hi))
+    std::array::from_fn(|i| {
+        (b[i].lo() + (b[i].hi() - b[i].lo()) * t[i]).clamp(b[i].lo(), b[i].hi())
+    })
 }
 
 fn config() -> ProptestConfig {

@@ -52,7 +52,7 @@ fn candidate(index: usize, g: usize, lo: &[f64], hi: &[f64], out: &mut [f64]) {
 /// `u*` at `len` random relevant cell centres. After a failed simulator call
 /// the data is meaningless: the caller checks `cert.target.failure()`.
 pub fn compute(job: &Job, cert: &Certifier, rng: &mut ChaCha8Rng) -> InverseData {
-    let (n, m, mh) = (job.n, job.m_source, job.m_target);
+    let (n, m, mh) = (job.n(), job.m_source(), job.m_target());
     let cells = cert.sample_cells(POINTS, rng);
     let len = cells.len();
     let mut points = vec![vec![0.0; n]; len];
@@ -61,13 +61,13 @@ pub fn compute(job: &Job, cert: &Certifier, rng: &mut ChaCha8Rng) -> InverseData
     for (cell, (p, goal)) in cells.iter().zip(points.iter_mut().zip(&mut goals)) {
         cert.grid.center(*cell, p);
         xu[..n].copy_from_slice(p);
-        job.model.controller.eval(p, &mut xu[n..]);
-        job.model.source.eval(&xu, goal);
+        job.model().controller.eval(p, &mut xu[n..]);
+        job.model().source.eval(&xu, goal);
     }
     let g = per_dimension(mh);
     let count = g.pow(mh as u32);
-    let mut lo = vec![job.target_input.lo.clone(); len];
-    let mut hi = vec![job.target_input.hi.clone(); len];
+    let mut lo = vec![job.target_input().lo.clone(); len];
+    let mut hi = vec![job.target_input().hi.clone(); len];
     let mut best = vec![vec![0.0; mh]; len];
     let mut u = vec![0.0; mh];
     // Where several inputs reach the goal (a pendulum's sin, say), the first
@@ -77,11 +77,13 @@ pub fn compute(job: &Job, cert: &Certifier, rng: &mut ChaCha8Rng) -> InverseData
         .iter()
         .map(|p| {
             let mut k = vec![0.0; m];
-            job.model.controller.eval(p, &mut k);
+            job.model().controller.eval(p, &mut k);
             (0..mh)
                 .map(|i| match k.get(i) {
-                    Some(v) if m == mh => v.clamp(job.target_input.lo[i], job.target_input.hi[i]),
-                    _ => 0.5 * (job.target_input.lo[i] + job.target_input.hi[i]),
+                    Some(v) if m == mh => {
+                        v.clamp(job.target_input().lo[i], job.target_input().hi[i])
+                    }
+                    _ => 0.5 * (job.target_input().lo[i] + job.target_input().hi[i]),
                 })
                 .collect()
         })
@@ -132,7 +134,7 @@ pub fn compute(job: &Job, cert: &Certifier, rng: &mut ChaCha8Rng) -> InverseData
                 candidate(c, g, &lo[p], &hi[p], &mut u);
                 let distance: f64 = (0..mh)
                     .map(|k| {
-                        let width = job.target_input.hi[k] - job.target_input.lo[k];
+                        let width = job.target_input().hi[k] - job.target_input().lo[k];
                         ((u[k] - reference[p][k]) / width).powi(2)
                     })
                     .sum();
@@ -144,7 +146,7 @@ pub fn compute(job: &Job, cert: &Certifier, rng: &mut ChaCha8Rng) -> InverseData
             candidate(winner, g, &lo[p], &hi[p], &mut best[p]);
             for k in 0..mh {
                 let spacing = (hi[p][k] - lo[p][k]) / (g - 1) as f64;
-                let (full_lo, full_hi) = (job.target_input.lo[k], job.target_input.hi[k]);
+                let (full_lo, full_hi) = (job.target_input().lo[k], job.target_input().hi[k]);
                 lo[p][k] = (best[p][k] - spacing).max(full_lo);
                 hi[p][k] = (best[p][k] + spacing).min(full_hi);
             }

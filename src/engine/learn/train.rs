@@ -105,7 +105,7 @@ pub struct Trainer<'a> {
 
 impl<'a> Trainer<'a> {
     pub fn new(job: &'a Job, consts: &'a Constants, source: &'a SourceReport) -> Trainer<'a> {
-        Self::with_target(job, consts, source, Target::of_job(&job.model))
+        Self::with_target(job, consts, source, Target::of_job(job.model()))
     }
 
     pub fn with_target(
@@ -176,8 +176,8 @@ impl<'a> Trainer<'a> {
         total: usize,
         bt: &mut Half,
     ) -> f64 {
-        let (n, m, mh) = (self.job.n, self.job.m_source, self.job.m_target);
-        let model = &self.job.model;
+        let (n, m, mh) = (self.job.n(), self.job.m_source(), self.job.m_target());
+        let model = self.job.model();
         let size = cells.len();
         let mut c = vec![0.0; n];
         let mut xu = vec![0.0; n + m];
@@ -225,7 +225,7 @@ impl<'a> Trainer<'a> {
     /// (a simulator failure is left in the certifier's target).
     fn inverse(&self) -> &InverseData {
         self.inverse.get_or_init(|| {
-            let seed = self.job.spec.training.seed;
+            let seed = self.job.spec().training.seed;
             inverse::compute(self.job, &self.cert, &mut ChaCha8Rng::seed_from_u64(seed))
         })
     }
@@ -239,10 +239,10 @@ impl<'a> Trainer<'a> {
         cancel: &std::sync::atomic::AtomicBool,
         last_chance: bool,
     ) -> Check {
-        let eta = self.job.spec.barrier.eta;
+        let eta = self.job.spec().barrier.eta;
         let cells = self.cert.sample_cells(SAMPLE_CELLS, rng);
         let e_sample = self.cert.e_on_cells(mlp, &cells);
-        let method = self.job.spec.certification.method;
+        let method = self.job.spec().certification.method;
         let (sample_bound, affordable) = match method {
             MethodSpec::Local => {
                 let sample = self.cert.local_on_cells(mlp, &cells, cancel);
@@ -326,7 +326,7 @@ impl<'a> Trainer<'a> {
         progress: &(dyn Fn(f64) + Sync),
     ) -> Certificate {
         let job = self.job;
-        let eta = job.spec.barrier.eta;
+        let eta = job.spec().barrier.eta;
         let (centre, mut local) = match passes {
             Some(p) => p,
             None => (
@@ -343,7 +343,7 @@ impl<'a> Trainer<'a> {
         } = self.cert.global_bounds(mlp, centre.e);
         let local_bound = local.max_bound;
         let local_ok = local.failed == 0 && !local.aborted;
-        let method = job.spec.certification.method;
+        let method = job.spec().certification.method;
         // Where next states need their own check, only a complete local pass
         // with no failed leaf shows them inside X.
         let next_ok = !self.cert.checks_next_states() || local_ok;
@@ -353,7 +353,7 @@ impl<'a> Trainer<'a> {
             MethodSpec::Local => (local_bound, local_ok && local_bound.is_below(eta), "local"),
         };
         let bound = bound.get();
-        let mut lipschitz = self.cert.consts.to_json(&job.model);
+        let mut lipschitz = self.cert.consts.to_json(job.model());
         lipschitz.insert(
             "L_k_hat".into(),
             serde_json::json!({"value": l_kh, "provenance": "derived"}),
@@ -370,7 +370,7 @@ impl<'a> Trainer<'a> {
                 "{} box(es) have a bound >= eta: {} of them where the bound at the box's centre point alone reaches eta (no refinement can bring it below), the rest at the refinement limit (max_depth {}){}",
                 local.failed,
                 local.failed_at_centre,
-                job.spec.certification.max_depth,
+                job.spec().certification.max_depth,
                 if local.budget_exhausted {
                     " or after the bisection budget ran out"
                 } else {
@@ -398,7 +398,7 @@ impl<'a> Trainer<'a> {
                 (true, true) => Verdict::CertifiedUnderAssumptions,
             },
             method: name.into(),
-            condition: serde_json::to_value(job.spec.barrier.condition)
+            condition: serde_json::to_value(job.spec().barrier.condition)
                 .expect("condition serialises"),
             eta,
             bound,
@@ -409,7 +409,7 @@ impl<'a> Trainer<'a> {
                 local: Some(local_bound.get()),
             },
             e: centre.e,
-            eps: job.spec.eps,
+            eps: job.spec().eps,
             cells: Cells {
                 total: self.cert.grid.total(),
                 relevant: centre.relevant,
@@ -445,16 +445,16 @@ impl<'a> Trainer<'a> {
     /// Training throughput: run `iterations` plain steps (no certificate
     /// checks) from a fresh network and return the iterations per second.
     pub fn training_rate(&self, iterations: u64) -> f64 {
-        let t = &self.job.spec.training;
+        let t = &self.job.spec().training;
         let mut net = Network::new(
-            &self.job.state,
-            &self.job.target_input,
-            &self.job.spec.network.hidden,
+            self.job.state(),
+            self.job.target_input(),
+            &self.job.spec().network.hidden,
             t.seed,
         );
         let mut adam = Adam::new(net.params.len(), t.learning_rate);
         let mut rng = ChaCha8Rng::seed_from_u64(t.seed);
-        let mut bt = Batch::new(self.job.n, self.job.m_target, t.batch_size);
+        let mut bt = Batch::new(self.job.n(), self.job.m_target(), t.batch_size);
         let started = Instant::now();
         for _ in 0..iterations {
             self.loss_and_grad(&net, &mut rng, &mut bt, t.batch_size);
@@ -472,12 +472,12 @@ impl<'a> Trainer<'a> {
     /// source check (and, after a resume, the time of earlier attempts).
     pub fn run(&self, run: &RunControl, started: Instant) -> Outcome {
         let job = self.job;
-        let t = &job.spec.training;
-        let eta = job.spec.barrier.eta;
+        let t = &job.spec().training;
+        let eta = job.spec().barrier.eta;
         let mut net = Network::new(
-            &job.state,
-            &job.target_input,
-            &job.spec.network.hidden,
+            job.state(),
+            job.target_input(),
+            &job.spec().network.hidden,
             t.seed,
         );
         let mut adam = Adam::new(net.params.len(), t.learning_rate);
@@ -506,7 +506,7 @@ impl<'a> Trainer<'a> {
         if self.cert.target.known().is_none() {
             self.inverse();
         }
-        let mut bt = Batch::new(job.n, job.m_target, t.batch_size);
+        let mut bt = Batch::new(job.n(), job.m_target(), t.batch_size);
         let mut last_loss = None;
         let mut iteration = start_iter;
         let mut certified_at = None;
@@ -643,7 +643,7 @@ impl<'a> Trainer<'a> {
             "elapsed_s": elapsed(),
             "final_loss": last_loss,
             "seed": t.seed,
-            "network": job.spec.network.hidden,
+            "network": job.spec().network.hidden,
         });
         let mut certificate =
             self.certificate_with(&mlp, training, run.cancel, certified_passes, &|fraction| {

@@ -246,17 +246,17 @@ fn check_scratch(c: &mut Collector, model: &Model, network_bytes: f64, limits: &
 /// A validated job: the document with defaults filled in, and its sets.
 #[derive(Debug, Clone)]
 pub struct Job {
-    pub spec: JobSpec,
-    pub n: usize,
-    pub m_source: usize,
-    pub m_target: usize,
-    pub state: BoxN,
-    pub initial: Vec<BoxN>,
-    pub unsafe_set: UnsafeSet,
-    pub source_input: BoxN,
-    pub target_input: BoxN,
-    pub model: Model,
-    pub plane: Plane,
+    spec: JobSpec,
+    n: usize,
+    m_source: usize,
+    m_target: usize,
+    state: BoxN,
+    initial: Vec<BoxN>,
+    unsafe_set: UnsafeSet,
+    source_input: BoxN,
+    target_input: BoxN,
+    model: Model,
+    plane: Plane,
     sha256: String,
 }
 
@@ -398,6 +398,56 @@ impl Job {
             Some(job) if c.problems.is_empty() => Ok(job),
             _ => Err(c.problems),
         }
+    }
+
+    /// The document with defaults filled in.
+    pub fn spec(&self) -> &JobSpec {
+        &self.spec
+    }
+
+    /// The state dimension.
+    pub fn n(&self) -> usize {
+        self.n
+    }
+
+    /// The source's and the target's input dimensions.
+    pub fn m_source(&self) -> usize {
+        self.m_source
+    }
+
+    pub fn m_target(&self) -> usize {
+        self.m_target
+    }
+
+    /// `X`, `X0` (a union of boxes), `Xu`, `U` and `Û`.
+    pub fn state(&self) -> &BoxN {
+        &self.state
+    }
+
+    pub fn initial(&self) -> &[BoxN] {
+        &self.initial
+    }
+
+    pub fn unsafe_set(&self) -> &UnsafeSet {
+        &self.unsafe_set
+    }
+
+    pub fn source_input(&self) -> &BoxN {
+        &self.source_input
+    }
+
+    pub fn target_input(&self) -> &BoxN {
+        &self.target_input
+    }
+
+    /// The compiled dynamics, controller, barrier and condition.
+    pub fn model(&self) -> &Model {
+        &self.model
+    }
+
+    /// The plane the pictures show.
+    pub fn plane(&self) -> &Plane {
+        &self.plane
     }
 
     /// SHA-256 of the canonical JSON of the normalised document (defaults filled in).

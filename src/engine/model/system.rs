@@ -281,10 +281,10 @@ pub enum Controller {
 /// Enclosure of a saturated value and its slope: `clamp` has slope 1 inside,
 /// 0 beyond a bound, and `[0, 1]` when the interval straddles one.
 fn saturate(z: Interval, lo: f64, hi: f64) -> (Interval, Interval) {
-    let value = Interval::new(z.lo.clamp(lo, hi), z.hi.clamp(lo, hi));
-    let slope = if z.lo >= lo && z.hi <= hi {
+    let value = Interval::new(z.lo().clamp(lo, hi), z.hi().clamp(lo, hi));
+    let slope = if z.lo() >= lo && z.hi() <= hi {
         Interval::point(1.0)
-    } else if z.hi <= lo || z.lo >= hi {
+    } else if z.hi() <= lo || z.lo() >= hi {
         Interval::ZERO
     } else {
         Interval::UNIT
@@ -428,7 +428,7 @@ fn enclose_mlp(
     let r: Vec<f64> = x
         .iter()
         .zip(&c)
-        .map(|(i, m)| (i.hi - m).max(m - i.lo).next_up())
+        .map(|(i, m)| (i.hi() - m).max(m - i.lo()).next_up())
         .collect();
     net.enclose_batch(&c, &r, 1, ws);
     for i in 0..net.output_dim() {

@@ -42,9 +42,9 @@ pub struct WeightsProblem {
 #[derive(Debug, Clone)]
 pub struct Mlp {
     /// Per layer: (`out`, `in`, weights `out*in` row-major, biases `out`).
-    pub layers: Vec<Layer>,
-    pub lower: Vec<f64>,
-    pub upper: Vec<f64>,
+    layers: Vec<Layer>,
+    lower: Vec<f64>,
+    upper: Vec<f64>,
 }
 
 #[derive(Debug, Clone)]
@@ -173,6 +173,45 @@ impl MlpWeights {
 }
 
 impl Mlp {
+    /// A network from its layers and output clamp, checked: each layer takes
+    /// what the one before gives, and the clamp has one `lower ≤ upper` pair
+    /// per output (an end may be infinite: no clamp on that side).
+    pub fn new(layers: Vec<Layer>, lower: Vec<f64>, upper: Vec<f64>) -> Result<Mlp, String> {
+        let chained = layers.windows(2).all(|w| w[1].cols == w[0].rows);
+        let outputs = layers.last().map_or(0, |l| l.rows);
+        if layers.is_empty() || !chained {
+            return Err("each layer must take the outputs of the one before".into());
+        }
+        if lower.len() != outputs || upper.len() != outputs {
+            return Err(format!("the clamp needs {outputs} lower and upper ends"));
+        }
+        if lower
+            .iter()
+            .zip(&upper)
+            .any(|(l, u)| l.is_nan() || u.is_nan() || l > u)
+        {
+            return Err("every lower end of the clamp must be <= its upper end".into());
+        }
+        Ok(Mlp {
+            layers,
+            lower,
+            upper,
+        })
+    }
+
+    pub fn layers(&self) -> &[Layer] {
+        &self.layers
+    }
+
+    /// The output clamp's ends.
+    pub fn lower(&self) -> &[f64] {
+        &self.lower
+    }
+
+    pub fn upper(&self) -> &[f64] {
+        &self.upper
+    }
+
     /// Build from checked weights; `clamp` is the box the output is clamped to
     /// when the weights carry no `output_bounds` (a controller is always saturated).
     pub fn from_weights(
@@ -977,7 +1016,7 @@ mod tests {
                     let y = mlp.eval(&x);
                     for (i, y) in y.iter().enumerate() {
                         let form = affine_output(&ws, 2, b, i, &c, &x);
-                        prop_assert!(form.lo - rounding <= *y && *y <= form.hi + rounding,
+                        prop_assert!(form.lo() - rounding <= *y && *y <= form.hi() + rounding,
                             "output {i} {y} not in {form:?} ± {rounding}");
                     }
                 }

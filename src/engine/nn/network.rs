@@ -266,11 +266,8 @@ impl Network {
             }
             out.push(Layer::new(rows, cols, w, b));
         }
-        Mlp {
-            layers: out,
-            lower: self.output_box.lo.clone(),
-            upper: self.output_box.hi.clone(),
-        }
+        let (lower, upper) = (self.output_box.lo.clone(), self.output_box.hi.clone());
+        Mlp::new(out, lower, upper).expect("the trained layers chain and the clamp is a box")
     }
 }
 
@@ -330,10 +327,10 @@ mod tests {
         let input = BoxN::new(vec![-0.3], vec![0.3]);
         let mlp = Network::new(&BoxN::new(vec![-1.0], vec![1.0]), &input, &[4], 1).to_mlp();
         assert!(
-            mlp.lower[0] >= -0.3 && mlp.upper[0] <= 0.3,
+            mlp.lower()[0] >= -0.3 && mlp.upper()[0] <= 0.3,
             "{:?} {:?}",
-            mlp.lower,
-            mlp.upper
+            mlp.lower(),
+            mlp.upper()
         );
     }
 

@@ -21,8 +21,8 @@ pub const LIBM_ULPS: u32 = 4;
 
 #[derive(Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Interval {
-    pub lo: f64,
-    pub hi: f64,
+    lo: f64,
+    hi: f64,
 }
 
 impl fmt::Debug for Interval {
@@ -109,6 +109,13 @@ impl Interval {
     };
     pub const ZERO: Interval = Interval { lo: 0.0, hi: 0.0 };
     pub const UNIT: Interval = Interval { lo: 0.0, hi: 1.0 };
+    /// What arithmetic on infinities may leave behind; only tests build it
+    /// directly, to see that every consumer reads it as the whole line.
+    #[cfg(test)]
+    pub(crate) const NAN_ENDS: Interval = Interval {
+        lo: f64::NAN,
+        hi: f64::NAN,
+    };
 
     /// An interval from its ends; `lo > hi` or a NaN end gives [`Interval::ENTIRE`]
     /// so that a degenerate computation can never shrink an enclosure.
@@ -118,6 +125,16 @@ impl Interval {
         } else {
             Interval::ENTIRE
         }
+    }
+
+    /// The lower end.
+    pub const fn lo(self) -> f64 {
+        self.lo
+    }
+
+    /// The upper end.
+    pub const fn hi(self) -> f64 {
+        self.hi
     }
 
     pub const fn point(x: f64) -> Self {

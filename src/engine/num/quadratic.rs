@@ -77,7 +77,7 @@ impl Quadratic {
         } else {
             mul_up(mul_up(g1, self.inverse_norm), residual)
         };
-        sum_up(&[gz.hi, correction])
+        sum_up(&[gz.hi(), correction])
     }
 
     /// `B` at a point, enclosed.
@@ -200,9 +200,9 @@ impl Quadratic {
     /// `min_{x ∈ b} B(x̃) + ∇B(x̃)ᵀ(x − x̃)`, rounded down.
     fn lower_bound_from(&self, b: &BoxN, x: &[f64]) -> f64 {
         let g = self.gradient_enclosed(x);
-        let mut terms = vec![self.value_enclosed(x).lo];
+        let mut terms = vec![self.value_enclosed(x).lo()];
         for j in 0..self.dim() {
-            let to = |end: f64| (g[j] * (Interval::point(end) - Interval::point(x[j]))).lo;
+            let to = |end: f64| (g[j] * (Interval::point(end) - Interval::point(x[j]))).lo();
             terms.push(to(b.lo[j]).min(to(b.hi[j])));
         }
         sum_down(&terms)
@@ -387,7 +387,7 @@ impl Quadratic {
             s + Interval::point(g[i]) * self.c[i]
         });
         let rad = sqrt_up(mul_up(self.r, self.inverse_form_upper(g)));
-        (sum_down(&[mid.lo, -rad]), sum_up(&[mid.hi, rad]))
+        (sum_down(&[mid.lo(), -rad]), sum_up(&[mid.hi(), rad]))
     }
 
     /// `max { B(A(x−c) + c) − (1−γ)·B(x) : B(x) ≤ 0 }` for a linear closed

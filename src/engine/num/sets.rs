@@ -53,8 +53,8 @@ impl BoxN {
 
     pub fn from_intervals(iv: &[Interval]) -> BoxN {
         BoxN::new(
-            iv.iter().map(|i| i.lo).collect(),
-            iv.iter().map(|i| i.hi).collect(),
+            iv.iter().map(|i| i.lo()).collect(),
+            iv.iter().map(|i| i.hi()).collect(),
         )
     }
 

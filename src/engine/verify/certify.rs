@@ -450,17 +450,17 @@ fn bisect_at(b: &BoxN, j: usize) -> (BoxN, BoxN) {
 
 impl<'a> Certifier<'a> {
     pub fn new(job: &'a Job, consts: &'a Constants) -> Certifier<'a> {
-        Self::with_target(job, consts, Target::of_job(&job.model))
+        Self::with_target(job, consts, Target::of_job(job.model()))
     }
 
     pub fn with_target(job: &'a Job, consts: &'a Constants, target: Target<'a>) -> Certifier<'a> {
-        let model = &job.model;
+        let model = job.model();
         let invariance = model.condition.is_invariance();
         let quad_inside = match &model.barrier {
-            Barrier::Quadratic(q) => sublevel_inside(q, &job.state),
+            Barrier::Quadratic(q) => sublevel_inside(q, job.state()),
             _ => false,
         };
-        let grid = Grid::new(&job.state, job.spec.eps);
+        let grid = Grid::new(job.state(), job.spec().eps);
         let (mut sample_lo, mut sample_hi): (Vec<u64>, Vec<u64>) =
             grid.counts.iter().map(|c| (0, c - 1)).unzip();
         if let (Barrier::Quadratic(q), Region::Sublevel) = (&model.barrier, model.condition.region)
@@ -485,7 +485,7 @@ impl<'a> Certifier<'a> {
         };
         Certifier {
             point: PointErrors::new(job, consts),
-            map_frame: MapFrame::new(&job.state, job.plane.axes()),
+            map_frame: MapFrame::new(job.state(), job.plane().axes()),
             directional,
             sample_lo,
             sample_hi,
@@ -495,7 +495,7 @@ impl<'a> Certifier<'a> {
             grid,
             l_b: consts.l_b(invariance),
             check_next: !(invariance && quad_inside),
-            max_bisections: job.spec.certification.max_depth * job.n as u32,
+            max_bisections: job.spec().certification.max_depth * job.n() as u32,
             affine: true,
             batch: if target.known().is_some() {
                 BATCH
@@ -540,14 +540,14 @@ impl<'a> Certifier<'a> {
         let widened: Vec<Interval> = next
             .iter()
             .zip(delta)
-            .map(|(y, d)| Interval::new((y.lo - d).next_down(), (y.hi + d).next_up()))
+            .map(|(y, d)| Interval::new((y.lo() - d).next_down(), (y.hi() + d).next_up()))
             .collect();
         let mut grad = vec![Interval::ZERO; delta.len()];
-        let ok =
-            self.job
-                .model
-                .barrier
-                .enclose_gradient(&widened, &mut grad, &mut EncloseWs::default());
+        let ok = self.job.model().barrier.enclose_gradient(
+            &widened,
+            &mut grad,
+            &mut EncloseWs::default(),
+        );
         if ok.is_err() {
             return Bound::INFINITY;
         }
@@ -555,7 +555,7 @@ impl<'a> Certifier<'a> {
             .iter()
             .zip(d)
             .fold(Interval::ZERO, |s, (g, d)| s - *g * *d);
-        Bound::new(rise.hi).max(Bound::ZERO)
+        Bound::new(rise.hi()).max(Bound::ZERO)
     }
 
     /// `L_B·max δ_i`, or the directional form; see [`Certifier::barrier_bound`].
@@ -607,12 +607,12 @@ impl<'a> Certifier<'a> {
 
     /// Whether a box `c ± r` may meet the region `R`.
     fn relevant(&self, c: &[f64], r: &[f64], grad: &mut Vec<f64>) -> bool {
-        if self.job.model.condition.region == Region::StateSet {
+        if self.job.model().condition.region == Region::StateSet {
             return true;
         }
         grad.resize(c.len(), 0.0);
         may_meet_sublevel(barrier_lower_near(
-            &self.job.model.barrier,
+            &self.job.model().barrier,
             grad,
             c,
             r,
@@ -631,8 +631,8 @@ impl<'a> Certifier<'a> {
         if batch == 0 {
             return;
         }
-        let (n, m, mh) = (self.job.n, self.job.m_source, self.job.m_target);
-        let model = &self.job.model;
+        let (n, m, mh) = (self.job.n(), self.job.m_source(), self.job.m_target());
+        let model = self.job.model();
         s.khat.resize(mh * batch, 0.0);
         khat.eval_batch(xs, batch, &mut s.a, &mut s.z, &mut s.khat);
         // k(x), then f and f̂ evaluated column-wise over the whole batch.
@@ -661,7 +661,7 @@ impl<'a> Certifier<'a> {
             .eval_columns(&x_cols, &v_cols, &mut fh, &mut s.expr);
         let khat_err = self
             .point
-            .khat(khat, &self.job.state, self.consts.l_uh.value.get());
+            .khat(khat, self.job.state(), self.consts.l_uh.value.get());
         let row_err: Vec<f64> = (0..n)
             .map(|i| sum_up(&[self.point.source[i], self.point.target[i], khat_err]))
             .collect();
@@ -688,7 +688,7 @@ impl<'a> Certifier<'a> {
         s: &mut Scratch,
         out: &mut [f64],
     ) {
-        let n = self.job.n;
+        let n = self.job.n();
         let mut rows = vec![0.0; n * batch];
         self.mismatch_at(khat, xs, batch, s, &mut rows);
         for (o, r) in out.iter_mut().zip(rows.chunks_exact(n)) {
@@ -698,7 +698,7 @@ impl<'a> Certifier<'a> {
 
     /// `E`: the largest `‖d‖` over relevant ε-cell centres, and their count.
     pub fn centre_pass(&self, khat: &Mlp, cancel: &AtomicBool) -> CentrePass {
-        let n = self.job.n;
+        let n = self.job.n();
         let parts = self.grid.par_chunks(|range| {
             let mut s = Scratch::new();
             let mut cells = Vec::new();
@@ -750,8 +750,8 @@ impl<'a> Certifier<'a> {
     /// The mean-value bound `δ` of a batch of boxes (and whether their next
     /// states are enclosed in `X`, when that must be checked).
     fn evaluate(&self, khat: &Mlp, boxes: &[BoxN], s: &mut Scratch) -> Vec<BoxEval> {
-        let (n, m, mh) = (self.job.n, self.job.m_source, self.job.m_target);
-        let model = &self.job.model;
+        let (n, m, mh) = (self.job.n(), self.job.m_source(), self.job.m_target());
+        let model = self.job.model();
         let batch = boxes.len();
         s.centres.resize(n * batch, 0.0);
         s.radii.resize(n * batch, 0.0);
@@ -770,7 +770,7 @@ impl<'a> Certifier<'a> {
         khat.enclose_batch(&centres, &radii, batch, &mut s.enc);
         // k̂ at the centres as computed (by mismatch_at) and its rounding bound.
         let khat_centres = std::mem::take(&mut s.khat);
-        let khat_rounding = khat.rounding_bound(&self.job.state.intervals());
+        let khat_rounding = khat.rounding_bound(&self.job.state().intervals());
 
         let mut out = Vec::with_capacity(batch);
         let mut k_iv = vec![Interval::ZERO; m];
@@ -871,7 +871,7 @@ impl<'a> Certifier<'a> {
             }
             let next_ok = !self.check_next
                 || (0..n).all(|j| {
-                    fho[j].lo >= self.job.state.lo[j] && fho[j].hi <= self.job.state.hi[j]
+                    fho[j].lo() >= self.job.state().lo[j] && fho[j].hi() <= self.job.state().hi[j]
                 });
             let split = (0..n)
                 .max_by(|a, b| worst_row[*a].total_cmp(&worst_row[*b]))
@@ -912,7 +912,7 @@ impl<'a> Certifier<'a> {
         batch: usize,
         radii: &[f64],
     ) -> (f64, Vec<f64>) {
-        let (n, mh) = (self.job.n, self.job.m_target);
+        let (n, mh) = (self.job.n(), self.job.m_target());
         let (l_x, l_u) = (self.consts.l_xh.value.get(), self.consts.l_uh.value.get());
         let r = |j: usize| radii[j * batch + b];
         let jac_mag = |v: usize, j: usize| {
@@ -953,7 +953,7 @@ impl<'a> Certifier<'a> {
 
     /// Split a block of cells in two along every dimension with more than one cell.
     fn split_block(&self, t: &Task) -> Vec<Task> {
-        let n = self.job.n;
+        let n = self.job.n();
         let mut out = vec![Task {
             lo_idx: t.lo_idx.clone(),
             hi_idx: t.hi_idx.clone(),
@@ -995,7 +995,7 @@ impl<'a> Certifier<'a> {
         let mut res = LocalResult::default();
         let mut s = Scratch::new();
         let mut stack = tasks;
-        let eta = self.job.spec.barrier.eta;
+        let eta = self.job.spec().barrier.eta;
         let mut grad = Vec::new();
         while !stack.is_empty() {
             if cancel.load(Ordering::Relaxed)
@@ -1133,7 +1133,7 @@ impl<'a> Certifier<'a> {
     }
 
     fn top_block(&self, layout: &TopBlocks, mut number: u64) -> Task {
-        let n = self.job.n;
+        let n = self.job.n();
         let (mut lo, mut hi) = (vec![0u64; n], vec![0u64; n]);
         for j in 0..n {
             let i = number % layout.per_dim[j];
@@ -1245,7 +1245,7 @@ impl<'a> Certifier<'a> {
 
     /// The splits a local pass of `khat` may make (see [`SPLIT_BUDGET`]).
     pub fn split_budget(khat: &Mlp) -> u64 {
-        let weights: u64 = khat.layers.iter().map(|l| (l.rows * l.cols) as u64).sum();
+        let weights: u64 = khat.layers().iter().map(|l| (l.rows * l.cols) as u64).sum();
         (SPLIT_BUDGET * REFERENCE_WEIGHTS / weights.max(1)).clamp(1000, SPLIT_BUDGET)
     }
 
@@ -1290,7 +1290,7 @@ impl<'a> Certifier<'a> {
     /// The local bound on a sample of cells (indices of the ε grid).
     /// Stops at the first failed leaf (the answer is then "does not pass").
     pub fn local_on_cells(&self, khat: &Mlp, cells: &[u64], cancel: &AtomicBool) -> LocalResult {
-        let n = self.job.n;
+        let n = self.job.n();
         let stop = AtomicBool::new(false);
         let splits = AtomicU64::new(0);
         let pass = Pass {
@@ -1321,7 +1321,7 @@ impl<'a> Certifier<'a> {
 
     /// `E` over a list of cells.
     pub fn e_on_cells(&self, khat: &Mlp, cells: &[u64]) -> f64 {
-        let n = self.job.n;
+        let n = self.job.n();
         let mut s = Scratch::new();
         let batch = cells.len();
         let mut xs = vec![0.0; n * batch];
@@ -1357,7 +1357,7 @@ impl<'a> Certifier<'a> {
 
     /// Random relevant cells, drawn by rejection from the whole grid.
     pub fn sample_cells(&self, count: usize, rng: &mut impl rand::Rng) -> Vec<u64> {
-        let n = self.job.n;
+        let n = self.job.n();
         let mut out = Vec::with_capacity(count);
         let mut c = vec![0.0; n];
         let mut grad = Vec::new();

@@ -530,7 +530,7 @@ struct Reconciled {
 /// Derive every constant of the job, reconcile declared ones, and report
 /// refuted declarations as problems (with their JSON path and witness).
 pub fn compute(job: &Job) -> Result<Constants, Vec<Problem>> {
-    compute_with(job, &Target::of_job(&job.model), &AtomicBool::new(false))
+    compute_with(job, &Target::of_job(job.model()), &AtomicBool::new(false))
 }
 
 /// Nothing can be derived about a simulated target.
@@ -548,10 +548,10 @@ pub fn compute_with(
     target: &Target,
     cancel: &AtomicBool,
 ) -> Result<Constants, Vec<Problem>> {
-    let model = &job.model;
-    let x = &job.state;
-    let xu = x.product(&job.source_input);
-    let xv = x.product(&job.target_input);
+    let model = job.model();
+    let x = job.state();
+    let xu = x.product(job.source_input());
+    let xv = x.product(job.target_input());
     let (l_x, l_u) = dynamics_constants(&model.source, &xu, cancel);
     let known = target.known();
     let (l_xh, l_uh) = known.map_or((UNBOUNDED, UNBOUNDED), |t| {
@@ -561,13 +561,13 @@ pub fn compute_with(
         mismatch_constant(
             &model.source,
             t,
-            (x, &job.source_input, &job.target_input),
+            (x, job.source_input(), job.target_input()),
             cancel,
         )
     });
     let l_k = controller_constant(&model.controller, x, cancel);
-    let n = job.n;
-    let (m, mh) = (job.m_source, job.m_target);
+    let n = job.n();
+    let (m, mh) = (job.m_source(), job.m_target());
     let eval = |d: &Dynamics, p: &[f64]| {
         let mut o = vec![0.0; n];
         d.eval(p, &mut o);
@@ -584,8 +584,8 @@ pub fn compute_with(
             })
             .collect()
     };
-    let src_l = job.spec.source.lipschitz.clone().unwrap_or_default();
-    let tgt_l = job.spec.target.lipschitz.clone().unwrap_or_default();
+    let src_l = job.spec().source.lipschitz.clone().unwrap_or_default();
+    let tgt_l = job.spec().target.lipschitz.clone().unwrap_or_default();
     let mut found = Reconciled::default();
     let declare = |name, path, domain, vary, map| Declaration {
         name,
@@ -626,7 +626,7 @@ pub fn compute_with(
     );
     let l_k = reconcile(
         l_k,
-        job.spec.source.controller.lipschitz,
+        job.spec().source.controller.lipschitz,
         declare(
             "L_k",
             "/source/controller/lipschitz",
@@ -671,7 +671,7 @@ pub fn compute_with(
     let barrier_map = |ps: &[Vec<f64>]| ps.iter().map(|p| vec![model.barrier.value(p)]).collect();
     let l_b_hull = reconcile(
         barrier_constant_on_box(&model.barrier, &h, cancel),
-        job.spec.barrier.lipschitz,
+        job.spec().barrier.lipschitz,
         declare("L_B_hull", "/barrier/lipschitz", &h, 0..n, &barrier_map),
         &mut found,
     );

@@ -37,11 +37,11 @@ fn or_unbounded<T>(r: Result<T, crate::engine::expr::DomainError>, unbounded: T)
 
 impl PointErrors {
     pub fn new(job: &Job, consts: &Constants) -> PointErrors {
-        let model = &job.model;
-        let x = job.state.intervals();
-        let xu = job.state.product(&job.source_input).intervals();
-        let xv = job.state.product(&job.target_input).intervals();
-        let n = job.n;
+        let model = job.model();
+        let x = job.state().intervals();
+        let xu = job.state().product(job.source_input()).intervals();
+        let xv = job.state().product(job.target_input()).intervals();
+        let n = job.n();
         let k_err = or_unbounded(model.controller.rounding_bound(&x), f64::INFINITY);
         let k_effect = times(consts.l_u.value.get(), k_err);
         let source: Vec<f64> =
@@ -76,7 +76,7 @@ fn widen(b: &BoxN, e: f64) -> Vec<Interval> {
         .into_iter()
         .map(|i| {
             if e.is_finite() {
-                Interval::new((i.lo - e).next_down(), (i.hi + e).next_up())
+                Interval::new((i.lo() - e).next_down(), (i.hi() + e).next_up())
             } else {
                 Interval::ENTIRE
             }

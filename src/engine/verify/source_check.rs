@@ -168,8 +168,8 @@ fn barrier_extreme(
         };
     }
     let upper = |x: &[Interval]| match b.enclose_value(x) {
-        Ok(v) if sign > 0.0 => v.hi,
-        Ok(v) => -v.lo,
+        Ok(v) if sign > 0.0 => v.hi(),
+        Ok(v) => -v.lo(),
         Err(_) => f64::INFINITY,
     };
     let at = |x: &[f64]| sign * b.value(x);
@@ -198,7 +198,7 @@ fn exact_condition(model: &Model, job: &Job) -> Option<(f64, String)> {
     }
     let aff = model.source.affine()?;
     for i in 0..gain.nrows() {
-        let g: Vec<f64> = (0..job.n).map(|j| gain[(i, j)]).collect();
+        let g: Vec<f64> = (0..job.n()).map(|j| gain[(i, j)]).collect();
         let (a, b) = q.linear_range_on_sublevel(&g, offset[i]);
         if a < lo[i] || b > hi[i] {
             return None;
@@ -295,12 +295,12 @@ pub fn check(
     progress: &(dyn Fn(f64) + Sync),
     cancel: &AtomicBool,
 ) -> SourceReport {
-    let model = &job.model;
-    let eta = job.spec.barrier.eta;
+    let model = job.model();
+    let eta = job.spec().barrier.eta;
 
     // (1) max B over X0 ≤ −η.
     let mut worst1: Option<(f64, &BoxN, &'static str)> = None;
-    for b in &job.initial {
+    for b in job.initial() {
         let (v, _, how) = barrier_extreme(&model.barrier, b, 1.0, cancel);
         if worst1.is_none_or(|w| v > w.0) {
             worst1 = Some((v, b, how));
@@ -312,7 +312,7 @@ pub fn check(
         eta,
         false,
         how1,
-        job.initial.len() as u64,
+        job.initial().len() as u64,
         u64::from(-max_b0 < eta),
         Some(Worst {
             lower: b0.lo.clone(),
@@ -322,7 +322,7 @@ pub fn check(
     );
 
     // (2) min B over Xu > η.
-    let pieces = job.unsafe_set.pieces(&job.state);
+    let pieces = job.unsafe_set().pieces(job.state());
     let mut worst2: Option<(f64, BoxN, &'static str)> = None;
     for b in &pieces {
         let (v, _, how) = barrier_extreme(&model.barrier, b, -1.0, cancel);
@@ -349,7 +349,7 @@ pub fn check(
 
     let invariance = model.condition.is_invariance();
     let quad_inside = match &model.barrier {
-        Barrier::Quadratic(q) => sublevel_inside(q, &job.state),
+        Barrier::Quadratic(q) => sublevel_inside(q, job.state()),
         _ => false,
     };
 
@@ -409,10 +409,10 @@ fn grid_condition(
     progress: &(dyn Fn(f64) + Sync),
     cancel: &AtomicBool,
 ) -> (ConditionReport, bool) {
-    let model = &job.model;
-    let eta = job.spec.barrier.eta;
+    let model = job.model();
+    let eta = job.spec().barrier.eta;
     let gamma = model.condition.gamma;
-    let grid = Grid::new(&job.state, job.source_eps());
+    let grid = Grid::new(job.state(), job.source_eps());
     let r = grid.radius();
     let rmax = r.iter().copied().fold(0.0, f64::max);
     let l_b = k.l_b(model.condition.is_invariance()).value.get();
@@ -434,8 +434,8 @@ fn grid_condition(
         mul_up(1.0 - gamma, points.barrier),
     ]);
     let cell_term = sum_up(&[value_err, mul_up(lipschitz, rmax)]);
-    let n = job.n;
-    let m = job.m_source;
+    let n = job.n();
+    let m = job.m_source();
     let sublevel = model.condition.region == Region::Sublevel;
     let total = grid.total();
     let done = std::sync::atomic::AtomicU64::new(0);
@@ -508,7 +508,7 @@ fn grid_condition(
                     acc.worst = Some(WorstCell { value: bound, cell });
                 }
                 if (0..n).any(|j| {
-                    fx[j] - next_rad < job.state.lo[j] || fx[j] + next_rad > job.state.hi[j]
+                    fx[j] - next_rad < job.state().lo[j] || fx[j] + next_rad > job.state().hi[j]
                 }) {
                     acc.next_bad += 1;
                 }

@@ -130,14 +130,11 @@ mod tests {
     /// `[0, 1]` slope over the whole box (about 1.05); the affine form is tight.
     /// Returns (spread, spread with the affine form disabled).
     fn relu_case(rho_scale: f64) -> (f64, f64) {
-        let relu = Mlp {
-            layers: vec![
-                Layer::new(1, 1, vec![1.0], vec![0.0]),
-                Layer::new(1, 1, vec![1.0], vec![0.0]),
-            ],
-            lower: vec![f64::NEG_INFINITY],
-            upper: vec![f64::INFINITY],
-        };
+        let layers = vec![
+            Layer::new(1, 1, vec![1.0], vec![0.0]),
+            Layer::new(1, 1, vec![1.0], vec![0.0]),
+        ];
+        let relu = Mlp::new(layers, vec![f64::NEG_INFINITY], vec![f64::INFINITY]).unwrap();
         let (c, r) = (0.95, 1.05);
         let mut ws = EncloseWs::default();
         relu.enclose_batch(&[c], &[r], 1, &mut ws);

@@ -40,18 +40,18 @@ pub struct ScriptedEngine {
 
 impl TransferEngine for ScriptedEngine {
     fn transfer(&self, job: &Job, run: &RunControl) -> Result<Outcome, EngineError> {
-        let name = &job.spec.name;
+        let name = &job.spec().name;
         if name.starts_with("fail") {
             return Err(EngineError::SourceCheckFailed(vec![Problem {
                 path: "/initial_set".into(),
                 message: "condition (1) fails on 3 cells; worst B = 0.2 at [0, 0]".into(),
             }]));
         }
-        let max = job.spec.training.max_iterations;
-        let every = job.spec.training.check_every.max(1);
+        let max = job.spec().training.max_iterations;
+        let every = job.spec().training.check_every.max(1);
         let resumed_from = run.resume.as_ref().map(|c| c.iteration);
         let start = resumed_from.unwrap_or(0);
-        let eta = job.spec.barrier.eta;
+        let eta = job.spec().barrier.eta;
         let progress = |iteration: u64| Progress {
             phase: Phase::Training,
             iteration,
@@ -110,18 +110,18 @@ fn checkpoint(iteration: u64) -> Checkpoint {
 }
 
 fn sum_controller(job: &Job) -> MlpWeights {
-    let m = job.m_target;
+    let m = job.m_target();
     MlpWeights {
-        input_dim: job.n,
+        input_dim: job.n(),
         output_dim: m,
         activation: "relu".into(),
         layers: vec![LayerWeights {
-            weights: vec![vec![1.0; job.n]; m],
+            weights: vec![vec![1.0; job.n()]; m],
             biases: vec![0.0; m],
         }],
         output_bounds: Some(BoxSpec {
-            lower: job.target_input.lo.clone(),
-            upper: job.target_input.hi.clone(),
+            lower: job.target_input().lo.clone(),
+            upper: job.target_input().hi.clone(),
         }),
     }
 }
@@ -146,7 +146,7 @@ fn certificate(
     verdict: Verdict,
     resumed_from: Option<u64>,
 ) -> Certificate {
-    let eta = job.spec.barrier.eta;
+    let eta = job.spec().barrier.eta;
     let bound = if verdict == Verdict::NotCertified {
         eta * 2.0
     } else {
@@ -170,7 +170,7 @@ fn certificate(
             local: Some(bound),
         },
         e: 0.01,
-        eps: job.spec.eps,
+        eps: job.spec().eps,
         cells: Cells {
             total: 100,
             relevant: 40,
@@ -192,7 +192,7 @@ fn certificate(
         tightening: None,
         simulator: None,
         training: json!({ "resumed_from": resumed_from }),
-        history: checkpoint(job.spec.training.max_iterations).history,
+        history: checkpoint(job.spec().training.max_iterations).history,
         map: None,
         controller_sha256: controller.sha256(),
         job_sha256: job.sha256().to_string(),
