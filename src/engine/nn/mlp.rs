@@ -284,7 +284,7 @@ impl Mlp {
     /// for `max(-0.0, 0.0)`): per unit `s = −0.0`, `s += w_j·a_j` in order of
     /// `j`, `s += b`, ReLU as `if s > 0 { s } else { 0 }`, then the clamp.
     /// Rust never fuses `w·a + s` into an FMA. Change it only together with
-    /// the C export; `tests/export.rs` compares the two.
+    /// the C export; `tests/service/export.rs` compares the two.
     pub fn eval(&self, x: &[f64]) -> Vec<f64> {
         let mut a = x.to_vec();
         let last = self.layers.len() - 1;
