@@ -11,5 +11,6 @@ pub mod history;
 pub mod map;
 pub mod precision;
 pub mod source_check;
+mod source_refine;
 mod spread;
 pub mod target;

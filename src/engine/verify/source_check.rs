@@ -19,6 +19,7 @@ use crate::engine::num::quadratic::Quadratic;
 use crate::engine::num::sets::BoxN;
 use crate::engine::verify::constants::{Constants, sup_bound};
 pub use crate::engine::verify::precision::PointErrors;
+use crate::engine::verify::source_refine::{RefineScratch, Refiner, SOURCE_SPLIT_BUDGET};
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct Worst {
@@ -347,11 +348,13 @@ pub fn check(
         None => report(f64::INFINITY, eta, true, "empty unsafe set", 0, 0, None),
     };
 
-    let invariance = model.condition.is_invariance();
+    // On R = S every form keeps next states in S: B(f) ≤ (1−γ)·B(x) − η < 0.
+    let sublevel = model.condition.region == Region::Sublevel;
     let quad_inside = match &model.barrier {
         Barrier::Quadratic(q) => sublevel_inside(q, job.state()),
         _ => false,
     };
+    let next_by_sublevel = sublevel && quad_inside;
 
     // (3) exact, or the sound grid (which also encloses next states per cell).
     let (condition, grid_next_ok) = match exact_condition(model, job) {
@@ -368,11 +371,11 @@ pub fn check(
             None,
         ),
         None => {
-            let (r, ok) = grid_condition(job, k, progress, cancel);
+            let (r, ok) = grid_condition(job, k, !next_by_sublevel, progress, cancel);
             (r, Some(ok))
         }
     };
-    let (next_ok, next_how) = if invariance && quad_inside {
+    let (next_ok, next_how) = if next_by_sublevel {
         (
             true,
             "next states satisfy B <= -eta, and the ellipsoid {B <= 0} lies inside X".to_string(),
@@ -380,7 +383,9 @@ pub fn check(
     } else if let Some(ok) = grid_next_ok {
         (
             ok,
-            "per cell: f(x_c, k(x_c)) ± (L_x + L_u L_k)·h/2 inside X".to_string(),
+            "per cell: f(x_c, k(x_c)) ± (L_x + L_u L_k)·h/2 inside X, or per refined box \
+             its mean-value enclosure of f(x, k(x))"
+                .to_string(),
         )
     } else {
         (
@@ -402,10 +407,13 @@ pub fn check(
 /// The grid pass for (3): at each relevant cell centre, the condition's value
 /// plus `L·h/2` with `L = L_B (L_x + L_u L_k) + (1−γ) L_B`; for invariance the
 /// first-crossing argument lets `L_B` be taken over `{B ≤ 0}`. Also checks
-/// that the next-state enclosure of each relevant cell lies in `X`.
+/// that the next-state enclosure of each relevant cell lies in `X`. A cell
+/// that fails either is refined (`source_refine`): the global `L` is far
+/// from the local slope when `L_B` is large (a thin ellipsoid).
 fn grid_condition(
     job: &Job,
     k: &Constants,
+    check_next: bool,
     progress: &(dyn Fn(f64) + Sync),
     cancel: &AtomicBool,
 ) -> (ConditionReport, bool) {
@@ -439,22 +447,35 @@ fn grid_condition(
     let sublevel = model.condition.region == Region::Sublevel;
     let total = grid.total();
     let done = std::sync::atomic::AtomicU64::new(0);
+    let budget = std::sync::atomic::AtomicU64::new(SOURCE_SPLIT_BUDGET);
+    let refiner = Refiner {
+        model,
+        state: job.state(),
+        eta,
+        base: 1.0 - gamma,
+        sublevel,
+        check_next,
+        budget: &budget,
+    };
 
     #[derive(Default)]
     struct Acc {
         relevant: u64,
         failed: u64,
         next_bad: u64,
+        refined: u64,
+        boxes: u64,
+        bisections: u64,
         worst: Option<WorstCell>,
     }
-    /// The cell with the largest value of the condition's left side.
-    #[derive(Clone, Copy)]
+    /// The cell (or refined box) with the largest value of the condition's left side.
     struct WorstCell {
         value: f64,
-        cell: u64,
+        region: BoxN,
     }
     let accs = grid.par_chunks(|range| {
         let mut acc = Acc::default();
+        let mut scratch = RefineScratch::default();
         let mut c = vec![0.0; n];
         let mut u = vec![0.0; m];
         let mut g = vec![0.0; n];
@@ -501,16 +522,26 @@ fn grid_condition(
                     -((1.0 - gamma) * b_here),
                     cell_term,
                 ]);
-                if bound > -eta {
-                    acc.failed += 1;
-                }
-                if acc.worst.is_none_or(|w| bound > w.value) {
-                    acc.worst = Some(WorstCell { value: bound, cell });
-                }
-                if (0..n).any(|j| {
+                let next_bad = (0..n).any(|j| {
                     fx[j] - next_rad < job.state().lo[j] || fx[j] + next_rad > job.state().hi[j]
-                }) {
-                    acc.next_bad += 1;
+                });
+                let (bound, region, proven, next_inside) =
+                    if bound > -eta || (check_next && next_bad) {
+                        let r = refiner.refine(grid.cell(cell), &mut scratch);
+                        acc.refined += 1;
+                        acc.boxes += r.boxes;
+                        acc.bisections += r.bisections;
+                        (r.bound, r.worst, r.proven, r.next_inside)
+                    } else {
+                        (bound, None, true, !next_bad)
+                    };
+                acc.failed += u64::from(!proven);
+                acc.next_bad += u64::from(!next_inside);
+                if acc.worst.as_ref().is_none_or(|w| !(bound <= w.value)) {
+                    acc.worst = Some(WorstCell {
+                        value: bound,
+                        region: region.unwrap_or_else(|| grid.cell(cell)),
+                    });
                 }
             }
             acc.relevant = batch as u64;
@@ -526,30 +557,36 @@ fn grid_condition(
         all.relevant += a.relevant;
         all.failed += a.failed;
         all.next_bad += a.next_bad;
+        all.refined += a.refined;
+        all.boxes += a.boxes;
+        all.bisections += a.bisections;
         if let Some(w) = a.worst
-            && all.worst.is_none_or(|x| w.value > x.value)
+            && all.worst.as_ref().is_none_or(|x| !(w.value <= x.value))
         {
             all.worst = Some(w);
         }
     }
     let (verified, worst) = match all.worst {
-        Some(WorstCell { value: v, cell }) => {
-            let b = grid.cell(cell);
-            (
-                -v,
-                Some(Worst {
-                    lower: b.lo,
-                    upper: b.hi,
-                    value: v,
-                }),
-            )
-        }
+        Some(WorstCell { value: v, region }) => (
+            -v,
+            Some(Worst {
+                lower: region.lo,
+                upper: region.hi,
+                value: v,
+            }),
+        ),
         None => (f64::INFINITY, None),
     };
-    let how = format!(
+    let mut how = format!(
         "sound grid: h = {:.3e}, value at the centre + L·h/2 with L = {lipschitz:.6}",
         rmax * 2.0
     );
+    if all.refined > 0 {
+        how += &format!(
+            "; {} cells refined by the mean-value bound over the box ({} boxes, {} bisections)",
+            all.refined, all.boxes, all.bisections
+        );
+    }
     (
         report(verified, eta, false, &how, all.relevant, all.failed, worst),
         all.next_bad == 0,

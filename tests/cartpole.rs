@@ -1,0 +1,229 @@
+//! The four-state nonlinear example (`examples/gen_cartpole.rs`): its
+//! source certificate passes only through the adaptive source check, a
+//! source controller that breaks condition (3) near one point is refused
+//! with a failing box at that point, and the exact inverse of the weaker
+//! actuator (`v = k(x)/0.8`, written as a ReLU network, so no training is
+//! needed) certifies with dense sampling below the bound, while an inverse
+//! a quarter as strong does not. Cost: two source checks (~3 s each) and
+//! two local passes, a few seconds each in release mode.
+
+use std::sync::atomic::AtomicBool;
+
+use cbc_transfer::engine::learn::train::Trainer;
+use cbc_transfer::engine::model::system::Barrier;
+use cbc_transfer::engine::verify::certificate::Verdict;
+use cbc_transfer::engine::{
+    Job, Limits, Mlp, MlpWeights,
+    verify::{constants, source_check},
+};
+use rand::{Rng, SeedableRng};
+use serde_json::{Value, json};
+
+/// The actuator gain of the example's target.
+const WEAK: f64 = 0.8;
+
+fn doc() -> Value {
+    let path = format!("{}/examples/cartpole.json", env!("CARGO_MANIFEST_DIR"));
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+fn job(doc: &Value) -> Job {
+    Job::from_json(doc, &Limits::default()).unwrap_or_else(|p| panic!("{p:?}"))
+}
+
+fn gain(doc: &Value) -> Vec<f64> {
+    serde_json::from_value(doc["source"]["controller"]["linear"]["gain"][0].clone()).unwrap()
+}
+
+fn source_report(job: &Job) -> source_check::SourceReport {
+    let consts = constants::compute(job).unwrap();
+    source_check::check(job, &consts, &|_| {}, &AtomicBool::new(false))
+}
+
+#[test]
+fn cartpole_passes_its_source_check_adaptively() {
+    let report = source_report(&job(&doc()));
+    assert!(report.passed, "{report:#?}");
+    assert!(
+        report.condition.method.contains("refined"),
+        "the global grid bound alone cannot decide it: {}",
+        report.condition.method
+    );
+}
+
+/// A point of `S` near its boundary along the cart position, where `k` is
+/// far from saturation: `0.9` of the way out.
+fn near_boundary(job: &Job) -> Vec<f64> {
+    let Barrier::Quadratic(q) = &job.model().barrier else {
+        panic!("quadratic barrier")
+    };
+    vec![0.9 * (q.r / q.p[(0, 0)]).sqrt(), 0.0, 0.0, 0.0]
+}
+
+/// How much an input change of `du` at `p` changes `B(f(p, ·))`.
+fn rise_of(job: &Job, p: &[f64], du: f64) -> f64 {
+    let model = job.model();
+    let mut xu = p.to_vec();
+    xu.push(0.0);
+    model.controller.eval(p, &mut xu[4..]);
+    let mut next = vec![0.0; 4];
+    model.source.eval(&xu, &mut next);
+    let before = model.barrier.value(&next);
+    xu[4] += du;
+    model.source.eval(&xu, &mut next);
+    model.barrier.value(&next) - before
+}
+
+/// The LQR controller plus a bump of height 1 on the ℓ1 ball of radius
+/// `rho` around `p`, in the direction that raises `B`: condition (3) fails
+/// there and nowhere else.
+fn bumped(doc: &Value, p: &[f64], rho: f64, sign: f64) -> Value {
+    let mut d = doc.clone();
+    let k = gain(doc);
+    d["source"]["controller"] = json!({
+        "expression": ["ka*x1 + kb*x2 + kc*x3 + kd*x4 + s*max(0, 1 - (abs(x1 - pa) + abs(x2 - pb) + abs(x3 - pc) + abs(x4 - pd))/rho)"],
+        "params": {
+            "ka": k[0], "kb": k[1], "kc": k[2], "kd": k[3],
+            "pa": p[0], "pb": p[1], "pc": p[2], "pd": p[3], "rho": rho, "s": sign,
+        },
+    });
+    d
+}
+
+#[test]
+fn a_source_controller_wrong_near_one_point_is_refused_there() {
+    let plain = job(&doc());
+    let p = near_boundary(&plain);
+    let rho = 0.2 * p[0];
+    let sign = rise_of(&plain, &p, 1.0).signum();
+    let eta = plain.spec().barrier.eta;
+    assert!(
+        rise_of(&plain, &p, sign) > 10.0 * eta,
+        "the bump must break (3) at its centre"
+    );
+    let doc = bumped(&doc(), &p, rho, sign);
+    let report = source_report(&job(&doc));
+    assert!(!report.passed);
+    let condition = &report.condition;
+    assert!(!condition.passed, "{report:#?}");
+    let worst = condition.worst.as_ref().expect("a failing box");
+    let distance: f64 = (0..4)
+        .map(|j| (worst.lower[j] - p[j]).max(p[j] - worst.upper[j]).max(0.0))
+        .sum();
+    assert!(
+        distance < rho,
+        "the failing box {worst:?} is not at the bump around {p:?}"
+    );
+    let message = report.failure().unwrap();
+    assert!(
+        message.contains("(3) the source condition fails") && message.contains("worst cell lower"),
+        "{message}"
+    );
+    assert!(
+        condition.cells_failed * 20 < condition.cells_checked,
+        "only the bump's cells fail: {} of {}",
+        condition.cells_failed,
+        condition.cells_checked
+    );
+}
+
+/// `scale · k(x)/0.8` as a ReLU network (`G·relu(x) − G·relu(−x)`), clamped to `Û`.
+fn inverse(doc: &Value, scale: f64) -> MlpWeights {
+    let g: Vec<f64> = gain(doc).iter().map(|k| scale * k / WEAK).collect();
+    let n = g.len();
+    let first: Vec<Vec<f64>> = (0..2 * n)
+        .map(|i| {
+            (0..n)
+                .map(|j| match (i % n == j, i < n) {
+                    (false, _) => 0.0,
+                    (true, true) => 1.0,
+                    (true, false) => -1.0,
+                })
+                .collect()
+        })
+        .collect();
+    let second: Vec<f64> = (0..2 * n)
+        .map(|i| if i < n { g[i] } else { -g[i - n] })
+        .collect();
+    serde_json::from_value(json!({
+        "input_dim": n,
+        "output_dim": 1,
+        "activation": "relu",
+        "layers": [
+            {"weights": first, "biases": vec![0.0; 2 * n]},
+            {"weights": [second], "biases": [0.0]},
+        ],
+        "output_bounds": doc["target"]["input_set"],
+    }))
+    .unwrap()
+}
+
+/// The largest `B(f̂(x, k̂(x))) − B(f(x, k(x)))` over `count` random states
+/// of `S` (half of them within its outer 3 %).
+fn sampled_rise(job: &Job, khat: &Mlp, count: usize) -> f64 {
+    let Barrier::Quadratic(q) = &job.model().barrier else {
+        panic!("quadratic barrier");
+    };
+    let hull = q.sublevel_hull();
+    let model = job.model();
+    let target = model.target.as_ref().unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+    let (mut f, mut fh) = (vec![0.0; 4], vec![0.0; 4]);
+    let (mut worst, mut sampled) = (f64::NEG_INFINITY, 0);
+    while sampled < count {
+        let mut x: Vec<f64> = (0..4)
+            .map(|j| rng.random_range(hull.lo[j]..hull.hi[j]))
+            .collect();
+        if sampled % 2 == 1 {
+            let scale = (q.r / (q.value(&x) + q.r)).sqrt() * rng.random_range(0.97..1.0);
+            x.iter_mut().for_each(|v| *v *= scale);
+        }
+        if q.value(&x) > 0.0 || !job.state().contains(&x) {
+            continue;
+        }
+        sampled += 1;
+        let mut xu = x.clone();
+        xu.push(0.0);
+        model.controller.eval(&x, &mut xu[4..]);
+        model.source.eval(&xu, &mut f);
+        let mut xv = x.clone();
+        xv.extend(khat.eval(&x));
+        target.eval(&xv, &mut fh);
+        worst = worst.max(q.value(&fh) - q.value(&f));
+    }
+    worst
+}
+
+fn certify(job: &Job, weights: &MlpWeights) -> (f64, Verdict, f64) {
+    let consts = constants::compute(job).unwrap();
+    let cancel = AtomicBool::new(false);
+    let source = source_check::check(job, &consts, &|_| {}, &cancel);
+    let trainer = Trainer::new(job, &consts, &source);
+    let khat = Mlp::from_weights(weights, None).unwrap();
+    let cert = trainer.certificate(&khat, json!({}), &cancel);
+    (cert.bound, cert.verdict, sampled_rise(job, &khat, 20_000))
+}
+
+#[test]
+fn cartpole_exact_inverse_certifies_and_dense_sampling_stays_below_the_bound() {
+    let doc = doc();
+    let (bound, verdict, rise) = certify(&job(&doc), &inverse(&doc, 1.0));
+    assert_eq!(verdict, Verdict::Certified, "bound {bound}");
+    assert!(rise <= bound, "sampled rise {rise} above the bound {bound}");
+}
+
+/// An inverse a quarter as strong as the exact one under-drives the weaker
+/// actuator: its sampled rise reaches η, so it must not be certified, and
+/// the bound must still cover what sampling sees.
+#[test]
+fn cartpole_an_inverse_a_quarter_as_strong_is_not_certified() {
+    let doc = doc();
+    let job = job(&doc);
+    let (bound, verdict, rise) = certify(&job, &inverse(&doc, 0.25));
+    assert!(
+        rise >= job.spec().barrier.eta,
+        "the perturbation is too small: {rise}"
+    );
+    assert_eq!(verdict, Verdict::NotCertified);
+    assert!(rise <= bound, "sampled rise {rise} above the bound {bound}");
+}
