@@ -168,3 +168,29 @@ fn expressions_that_keep_many_values_live_count_against_the_memory_limit() {
     );
     assert!(Job::from_json(&large, &Limits::default()).is_ok());
 }
+
+/// The passes' kept leaves (`model::job::pass_bytes`, ~250 MiB for four
+/// states) have a limit of their own: a job over it is refused up front at
+/// `/state_set`, saying how much and which limit, while the same job fits
+/// the default (1 GiB), and the 100 MiB job-memory limit above is untouched.
+#[test]
+fn a_job_whose_passes_would_not_fit_is_refused_up_front() {
+    let limits = Limits {
+        max_pass_memory_bytes: 100 << 20,
+        ..Limits::default()
+    };
+    let cartpole = example("cartpole");
+    let problems = Job::from_json(&cartpole, &limits).expect_err("the passes do not fit");
+    assert_eq!(problems.len(), 1, "{problems:?}");
+    assert_eq!(problems[0].path, "/state_set", "{problems:?}");
+    let message = &problems[0].message;
+    assert!(
+        message.contains("4-state") && message.contains("MiB of leaves"),
+        "{message}"
+    );
+    assert!(
+        message.contains("the limit max_pass_memory of 100 MiB"),
+        "{message}"
+    );
+    assert!(Job::from_json(&cartpole, &Limits::default()).is_ok());
+}

@@ -47,6 +47,11 @@ pub struct ServeArgs {
     /// the server may need this much per worker.
     #[arg(long, env = "CBC_TRANSFER_MAX_JOB_MEMORY_MIB", default_value_t = Limits::default().max_job_memory_bytes >> 20)]
     pub max_job_memory_mib: u64,
+    /// Memory the certificate passes of one job may keep (the worst leaves
+    /// kept for tightening; grows with the state's dimension, not the cells),
+    /// in MiB.
+    #[arg(long, env = "CBC_TRANSFER_MAX_PASS_MEMORY_MIB", default_value_t = Limits::default().max_pass_memory_bytes >> 20)]
+    pub max_pass_memory_mib: u64,
     /// Multiply-adds of one training step ((3 × weights + 20 000) × batch_size); a
     /// cancel waits for at most one step.
     #[arg(long, env = "CBC_TRANSFER_MAX_STEP_WORK", default_value_t = Limits::default().max_step_work)]
@@ -155,6 +160,7 @@ impl ServeArgs {
         settings.limits = Limits {
             max_cells: self.max_cells.unwrap_or(settings.limits.max_cells),
             max_job_memory_bytes: self.max_job_memory_mib.saturating_mul(1 << 20),
+            max_pass_memory_bytes: self.max_pass_memory_mib.saturating_mul(1 << 20),
             max_step_work: self.max_step_work,
             max_pass_work: self.max_pass_work,
             max_iterations: self.max_iterations,

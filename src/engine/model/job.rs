@@ -20,6 +20,10 @@ pub struct Limits {
     pub max_cells: u64,
     /// Memory one job may need, by [`Cost::memory_bytes`].
     pub max_job_memory_bytes: u64,
+    /// Memory the certificate passes of one job may keep, by [`pass_bytes`]:
+    /// a limit of its own, because it depends on the state's dimension, not
+    /// on the network, and is there only while a pass runs.
+    pub max_pass_memory_bytes: u64,
     /// Multiply-adds of one training step ([`Cost::step_work`]). Cancel and
     /// shutdown are polled between steps, so this bounds how long they wait.
     pub max_step_work: u64,
@@ -34,6 +38,8 @@ impl Default for Limits {
         Limits {
             max_cells: 2_000_000_000,
             max_job_memory_bytes: 2 << 30,
+            // The peak RSS target (docs/design.md §4); 4-D passes keep ~250 MiB.
+            max_pass_memory_bytes: 1 << 30,
             // ~0.2 s on the two shared cores this was measured on (2.2e10
             // multiply-adds per second while other builds ran).
             max_step_work: 5_000_000_000,
@@ -187,6 +193,18 @@ fn check_cost(c: &mut Collector, spec: &JobSpec, n: usize, m: usize, cells: f64,
                 "{network} takes {:.3e} multiply-adds per training step, more than the limit \
                  max_step_work of {:.3e}",
                 cost.step_work, limits.max_step_work as f64
+            ),
+        );
+    }
+    let passes = pass_bytes(n);
+    if passes > limits.max_pass_memory_bytes as f64 {
+        c.push(
+            "/state_set",
+            format!(
+                "the certificate passes of a {n}-state job keep up to {} of leaves (boxes kept \
+                 for tightening), more than the limit max_pass_memory of {}",
+                mib(passes),
+                mib(limits.max_pass_memory_bytes as f64)
             ),
         );
     }
