@@ -222,10 +222,50 @@ fn chain6_inverse(job: &Job) -> Mlp {
     Mlp::from_weights(&weights, None).expect("network")
 }
 
+/// The cart-pole's exact inverse `v = clamp(k(x)/0.8, Û)` (examples/gen_cartpole.rs)
+/// as a ReLU network (`g·relu(x) − g·relu(−x)`): measured without training.
+fn cartpole_inverse(job: &Job) -> Mlp {
+    let doc = serde_json::to_value(job.spec()).expect("spec");
+    let gain: Vec<f64> =
+        serde_json::from_value(doc["source"]["controller"]["linear"]["gain"][0].clone())
+            .expect("gain");
+    let g: Vec<f64> = gain.iter().map(|k| k / 0.8).collect();
+    let n = g.len();
+    let first: Vec<Vec<f64>> = (0..2 * n)
+        .map(|i| {
+            (0..n)
+                .map(|j| {
+                    if i % n != j {
+                        0.0
+                    } else if i < n {
+                        1.0
+                    } else {
+                        -1.0
+                    }
+                })
+                .collect()
+        })
+        .collect();
+    let second: Vec<f64> = (0..2 * n)
+        .map(|i| if i < n { g[i] } else { -g[i - n] })
+        .collect();
+    let weights = serde_json::from_value(serde_json::json!({
+        "input_dim": n, "output_dim": 1, "activation": "relu",
+        "layers": [
+            {"weights": first, "biases": vec![0.0; 2 * n]},
+            {"weights": [second], "biases": [0.0]},
+        ],
+        "output_bounds": doc["target"]["input_set"],
+    }))
+    .expect("weights");
+    Mlp::from_weights(&weights, None).expect("network")
+}
+
 /// Peak RSS of a job's passes at two grid sizes per dimension (`cargo bench
 /// --bench engine -- memory`): the 2-D pendulum and the 4-D drone trained
-/// and certified, the 6-D chain's exact inverse certified (no training).
-/// What the passes hold must not grow with the cells.
+/// and certified, the 4-D cart-pole's and the 6-D chain's exact inverses
+/// certified (no training; the source check runs, adaptive for the
+/// cart-pole). What the passes hold must not grow with the cells.
 fn memory() {
     println!("| case | n | eps | cells | relevant | boxes | verdict | wall s | peak RSS MiB |");
     println!("|---|---|---|---|---|---|---|---|---|");
@@ -236,17 +276,24 @@ fn memory() {
         ("drone", 0.1),
         ("chain6", 0.25),
         ("chain6", 0.2),
+        ("cartpole", 0.05),
+        ("cartpole", 0.025),
     ];
     for (case, eps) in cases {
         let job = job(case, |d| d["eps"] = serde_json::json!(eps));
         reset_peak_rss();
         let started = Instant::now();
-        let certificate = if case == "chain6" {
+        let inverse = match case {
+            "chain6" => Some(chain6_inverse(&job)),
+            "cartpole" => Some(cartpole_inverse(&job)),
+            _ => None,
+        };
+        let certificate = if let Some(inverse) = inverse {
             let cancel = AtomicBool::new(false);
             let consts = constants::compute(&job).expect("constants");
             let source = source_check::check(&job, &consts, &|_| {}, &cancel);
             Trainer::new(&job, &consts, &source).certificate(
-                &chain6_inverse(&job),
+                &inverse,
                 serde_json::json!({}),
                 &cancel,
             )
@@ -442,6 +489,14 @@ fn main() {
     bench(
         "chain6 (budget 300 s)",
         &job("chain6", |d| {
+            d["training"] = serde_json::json!({"time_limit_s": 300.0});
+        }),
+    );
+    // The four-state nonlinear cart-pole (examples/gen_cartpole.rs) on a
+    // bounded budget, like the chain.
+    bench(
+        "cartpole (budget 300 s)",
+        &job("cartpole", |d| {
             d["training"] = serde_json::json!({"time_limit_s": 300.0});
         }),
     );
