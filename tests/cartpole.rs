@@ -4,7 +4,8 @@
 //! with a failing box at that point, and the exact inverse of the weaker
 //! actuator (`v = k(x)/0.8`, written as a ReLU network, so no training is
 //! needed) certifies with dense sampling below the bound, while an inverse
-//! a quarter as strong does not. Cost: two source checks (~3 s each) and
+//! a quarter as strong does not; what the check verifies is never more than
+//! sampling allows. Cost: four source checks (~3 s each) and
 //! two local passes, a few seconds each in release mode.
 
 use std::sync::atomic::AtomicBool;
@@ -226,4 +227,55 @@ fn cartpole_an_inverse_a_quarter_as_strong_is_not_certified() {
     );
     assert_eq!(verdict, Verdict::NotCertified);
     assert!(rise <= bound, "sampled rise {rise} above the bound {bound}");
+}
+
+/// The largest `B(f(x, k(x)))` over `count` random states of `S` (half of
+/// them within its outer 3 %), where the invariance condition is tightest.
+fn sampled_condition_max(job: &Job, count: usize) -> f64 {
+    let Barrier::Quadratic(q) = &job.model().barrier else {
+        panic!("quadratic barrier");
+    };
+    let hull = q.sublevel_hull();
+    let model = job.model();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(13);
+    let mut next = vec![0.0; 4];
+    let (mut worst, mut sampled) = (f64::NEG_INFINITY, 0);
+    while sampled < count {
+        let mut x: Vec<f64> = (0..4)
+            .map(|j| rng.random_range(hull.lo[j]..hull.hi[j]))
+            .collect();
+        if sampled % 2 == 1 {
+            let scale = (q.r / (q.value(&x) + q.r)).sqrt() * rng.random_range(0.97..1.0);
+            x.iter_mut().for_each(|v| *v *= scale);
+        }
+        if q.value(&x) > 0.0 {
+            continue;
+        }
+        sampled += 1;
+        let mut xu = x.clone();
+        xu.push(0.0);
+        model.controller.eval(&x, &mut xu[4..]);
+        model.source.eval(&xu, &mut next);
+        worst = worst.max(model.barrier.value(&next));
+    }
+    worst
+}
+
+/// The adaptive check against sampling: what it verifies is never more than
+/// sampling allows, and with `η` a thousandth above the margin at the worst
+/// sampled state — so that (3) is false there — it refuses.
+#[test]
+fn the_adaptive_check_never_verifies_more_than_sampling_allows() {
+    let doc = doc();
+    let worst = sampled_condition_max(&job(&doc), 100_000);
+    let report = source_report(&job(&doc));
+    assert!(
+        report.condition.verified_eta <= -worst,
+        "verified eta {} but B(f) reaches {worst}",
+        report.condition.verified_eta
+    );
+    let mut violated = doc.clone();
+    violated["barrier"]["eta"] = json!(-worst * 1.001);
+    let report = source_report(&job(&violated));
+    assert!(!report.condition.passed, "{:#?}", report.condition);
 }
