@@ -38,8 +38,8 @@ info:
     A job is costed when it is submitted (memory, work per training step and
     per certificate pass, iterations, time limit) and refused with a 422
     naming the limit when it exceeds one of the server's settings
-    (`CBC_TRANSFER_MAX_JOB_MEMORY_MIB`, `CBC_TRANSFER_MAX_STEP_WORK`,
-    `CBC_TRANSFER_MAX_PASS_WORK`, `CBC_TRANSFER_MAX_ITERATIONS`,
+    (`CBC_TRANSFER_MAX_JOB_MEMORY_MIB`, `CBC_TRANSFER_MAX_PASS_MEMORY_MIB`,
+    `CBC_TRANSFER_MAX_STEP_WORK`, `CBC_TRANSFER_MAX_PASS_WORK`, `CBC_TRANSFER_MAX_ITERATIONS`,
     `CBC_TRANSFER_MAX_TIME_LIMIT_S`, `CBC_TRANSFER_MAX_CELLS`).
     Requests other than event streams time out with 408 after
     `CBC_TRANSFER_REQUEST_TIMEOUT_S`. Every response carries `x-request-id`

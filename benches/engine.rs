@@ -267,8 +267,10 @@ fn cartpole_inverse(job: &Job) -> Mlp {
 /// certified (no training; the source check runs, adaptive for the
 /// cart-pole). What the passes hold must not grow with the cells.
 fn memory() {
-    println!("| case | n | eps | cells | relevant | boxes | verdict | wall s | peak RSS MiB |");
-    println!("|---|---|---|---|---|---|---|---|---|");
+    println!(
+        "| case | n | eps | cells | relevant | iterations | boxes | bisections | verdict | wall s | peak RSS MiB |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|---|---|");
     let cases = [
         ("pendulum", 0.0009),
         ("pendulum", 0.00045),
@@ -301,11 +303,13 @@ fn memory() {
             *transfer(&job).1
         };
         println!(
-            "| {case} | {} | {eps} | {} | {} | {} | {:?} | {:.1} | {:.0} |",
+            "| {case} | {} | {eps} | {} | {} | {} | {} | {} | {:?} | {:.1} | {:.0} |",
             job.n(),
             certificate.cells.total,
             certificate.cells.relevant,
+            certificate.training["iterations"].as_u64().unwrap_or(0),
             certificate.cells.boxes_evaluated,
+            certificate.cells.refined,
             certificate.verdict,
             started.elapsed().as_secs_f64(),
             peak_rss_mib()
