@@ -19,7 +19,7 @@ use crate::engine::num::quadratic::Quadratic;
 use crate::engine::num::sets::BoxN;
 use crate::engine::verify::constants::{Constants, sup_bound};
 pub use crate::engine::verify::precision::PointErrors;
-use crate::engine::verify::source_refine::{RefineScratch, Refiner, SOURCE_SPLIT_BUDGET};
+use crate::engine::verify::source_refine::{RefineScratch, Refiner, SOURCE_SPLIT_BUDGET, exceeds};
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct Worst {
@@ -537,7 +537,7 @@ fn grid_condition(
                     };
                 acc.failed += u64::from(!proven);
                 acc.next_bad += u64::from(!next_inside);
-                if acc.worst.as_ref().is_none_or(|w| !(bound <= w.value)) {
+                if acc.worst.as_ref().is_none_or(|w| exceeds(bound, w.value)) {
                     acc.worst = Some(WorstCell {
                         value: bound,
                         region: region.unwrap_or_else(|| grid.cell(cell)),
@@ -561,7 +561,7 @@ fn grid_condition(
         all.boxes += a.boxes;
         all.bisections += a.bisections;
         if let Some(w) = a.worst
-            && all.worst.as_ref().is_none_or(|x| !(w.value <= x.value))
+            && all.worst.as_ref().is_none_or(|x| exceeds(w.value, x.value))
         {
             all.worst = Some(w);
         }

@@ -154,7 +154,7 @@ impl Refiner<'_> {
             }
             out.proven &= holds;
             out.next_inside &= next_ok;
-            if !(e.bound <= out.bound) {
+            if exceeds(e.bound, out.bound) {
                 out.bound = e.bound;
                 out.worst = Some(b);
             }
@@ -353,6 +353,15 @@ struct Parts {
     b_c: Interval,
     next: Vec<Interval>,
     r: Vec<f64>,
+}
+
+/// `a > b`, with an undefined `a` (NaN) counted as exceeding: a worst box
+/// is never lost to a false comparison.
+pub fn exceeds(a: f64, b: f64) -> bool {
+    !matches!(
+        a.partial_cmp(&b),
+        Some(std::cmp::Ordering::Less | std::cmp::Ordering::Equal)
+    )
 }
 
 fn resize(v: &mut Vec<Interval>, len: usize) {
