@@ -107,6 +107,7 @@ fn transfer(job: &Job) -> (cbc_transfer::engine::MlpWeights, Box<Certificate>) {
         on_checkpoint: &|_| {},
         resume: None,
         simulator: None,
+        shards: None,
     };
     match engine::transfer(job, &control).expect("transfer") {
         Outcome::Finished {
@@ -361,6 +362,7 @@ fn bound_forms_of(label: &str, job: &Job) {
         on_checkpoint: &|_| {},
         resume: None,
         simulator: None,
+        shards: None,
     };
     let started = Instant::now();
     let outcome = engine::transfer(job, &control).expect("transfer");

@@ -30,6 +30,7 @@ fn transfer(job: &Job) -> (MlpWeights, Certificate) {
         on_checkpoint: &|_| {},
         resume: None,
         simulator: None,
+        shards: None,
     };
     match engine::transfer(job, &control).expect("transfer runs") {
         Outcome::Finished {
@@ -352,6 +353,7 @@ fn a_resumed_run_reuses_its_source_report_only_from_the_same_engine() {
         on_checkpoint: &|c| *kept.lock().unwrap() = Some(c.clone()),
         resume: None,
         simulator: None,
+        shards: None,
     };
     engine::transfer(&job, &control).expect("transfer runs");
     let mut checkpoint = kept
@@ -373,6 +375,7 @@ fn a_resumed_run_reuses_its_source_report_only_from_the_same_engine() {
             on_checkpoint: &|_| {},
             resume: Some(checkpoint),
             simulator: None,
+            shards: None,
         };
         engine::transfer(&job, &control)
     };

@@ -45,6 +45,7 @@ fn transfer(job: &Job) -> Result<Certificate, EngineError> {
         on_checkpoint: &|_| {},
         resume: None,
         simulator: None,
+        shards: None,
     };
     match engine::transfer(job, &control)? {
         Outcome::Finished { certificate, .. } => Ok(*certificate),

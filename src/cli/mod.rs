@@ -409,6 +409,7 @@ pub fn run(args: RunArgs) -> ExitCode {
         simulator: sim
             .as_ref()
             .map(|s| s as &dyn engine::model::simulator::Simulator),
+        shards: None,
     };
     let started = Instant::now();
     let outcome = engine::transfer(&job, &control);

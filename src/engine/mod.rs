@@ -89,7 +89,8 @@ pub fn transfer(job: &Job, run: &RunControl) -> Result<Outcome, EngineError> {
     if !problems.is_empty() {
         return Err(EngineError::SourceCheckFailed(problems));
     }
-    let trainer = learn::train::Trainer::with_target(job, &consts, &source, target);
+    let trainer =
+        learn::train::Trainer::with_target(job, &consts, &source, target).with_shards(run.shards);
     let outcome = trainer.run(run, started);
     simulator_failure(&trainer.certifier().target)?;
     Ok(outcome)

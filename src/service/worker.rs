@@ -436,6 +436,7 @@ impl EngineThread {
             on_checkpoint: &on_checkpoint,
             resume: self.resume,
             simulator: simulator.as_ref().map(|s| s as &dyn Simulator),
+            shards: None,
         };
         let transfer = AssertUnwindSafe(|| self.engine.transfer(&self.job, &run));
         let result = std::panic::catch_unwind(transfer).unwrap_or_else(|panic| {

@@ -102,6 +102,9 @@ pub struct RunControl<'a> {
     pub resume: Option<Checkpoint>,
     /// The simulator of a job whose target is known only through one.
     pub simulator: Option<&'a dyn crate::engine::model::simulator::Simulator>,
+    /// Runs the shards of full local passes elsewhere too (the service on
+    /// Postgres); `None` runs them all here.
+    pub shards: Option<&'a dyn crate::engine::verify::shard::ShardRunner>,
 }
 
 /// How a transfer ended when it did not fail.

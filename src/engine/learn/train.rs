@@ -27,6 +27,7 @@ use crate::engine::verify::certificate::{
 use crate::engine::verify::certify::{CentrePass, Certifier, GlobalBounds, LocalResult};
 use crate::engine::verify::constants::Constants;
 use crate::engine::verify::history::{self, HistoryPoint};
+use crate::engine::verify::shard::ShardRunner;
 use crate::engine::verify::source_check::SourceReport;
 use crate::engine::verify::target::Target;
 
@@ -121,6 +122,12 @@ impl<'a> Trainer<'a> {
             relevant: std::sync::OnceLock::new(),
             inverse: std::sync::OnceLock::new(),
         }
+    }
+
+    /// Run the full local passes through `runner` (see `verify::shard`).
+    pub fn with_shards(mut self, runner: Option<&'a dyn ShardRunner>) -> Trainer<'a> {
+        self.cert = self.cert.with_shards(runner);
+        self
     }
 
     /// The count is kept once complete; a cancelled count is not kept (the

@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 use crate::engine::num::interval::Interval;
 
 /// An axis-aligned box `[lo, hi]` in `R^n`.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct BoxN {
     pub lo: Vec<f64>,
     pub hi: Vec<f64>,

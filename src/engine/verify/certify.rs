@@ -35,6 +35,7 @@ use crate::engine::num::sets::BoxN;
 use crate::engine::verify::certificate::{Constant, Tightening, TighteningStop};
 use crate::engine::verify::constants::Constants;
 use crate::engine::verify::map::{MapFrame, MapRaster};
+use crate::engine::verify::shard::{Shard, ShardRunner, ShardedPass, merge_shards};
 use crate::engine::verify::source_check::{PointErrors, barrier_lower_near, sublevel_inside};
 use crate::engine::verify::spread::BoxJacobians;
 use crate::engine::verify::target::Target;
@@ -54,10 +55,10 @@ const BLOCK_ACCEPT: f64 = 0.5;
 const CELL_ACCEPT: f64 = 0.97;
 
 /// How the grid is cut into top-level blocks of `side` cells per dimension.
-struct TopBlocks {
+pub(crate) struct TopBlocks {
     per_dim: Vec<u64>,
     side: u64,
-    total: u64,
+    pub(crate) total: u64,
 }
 
 /// One box to evaluate: a block of cells (`depth = 0`) or a sub-cell.
@@ -155,8 +156,9 @@ pub struct BoxBounds {
     pub gradient: f64,
 }
 
-/// What the local pass found.
-#[derive(Debug, Clone, Default)]
+/// What the local pass found. It serialises (see [`super::shard::encode`])
+/// so that a shard certified elsewhere merges here exactly.
+#[derive(Debug, Clone, Default, serde::Serialize, serde::Deserialize)]
 pub struct LocalResult {
     /// The largest barrier-side bound over the leaves: the `local` bound.
     pub max_bound: Bound,
@@ -181,7 +183,7 @@ pub struct LocalResult {
 }
 
 /// The leaf with the largest bound a pass met, accepted or failed.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct WorstBox {
     pub b: BoxN,
     /// `‖d‖ ≤ delta` on the box.
@@ -244,7 +246,7 @@ fn decide(f: BoxFacts) -> Decision {
 }
 
 /// An accepted leaf of the local pass, kept for tightening.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct Leaf {
     pub bound: Bound,
     pub delta: f64,
@@ -285,7 +287,9 @@ impl LocalResult {
     }
 
     /// Keep the [`TOP_LEAVES`] largest, remembering the largest dropped.
-    fn prune_leaves(&mut self) {
+    /// A finished pass prunes once more, so that which leaves it keeps does
+    /// not depend on the order its parts merged in.
+    pub(crate) fn prune_leaves(&mut self) {
         if self.top.len() <= TOP_LEAVES {
             return;
         }
@@ -308,7 +312,7 @@ impl LocalResult {
         }
     }
 
-    fn merge(mut self, o: LocalResult) -> LocalResult {
+    pub(crate) fn merge(mut self, o: LocalResult) -> LocalResult {
         self.max_bound = self.max_bound.max(o.max_bound);
         if let Some(w) = o.worst {
             self.note_worst(w);
@@ -376,6 +380,8 @@ pub struct Certifier<'a> {
     /// Bound rows of `d` by the affine form as well as by the mean-value
     /// form (the default); off only to measure what it gains.
     affine: bool,
+    /// Runs the shards of a full local pass, possibly on other processes.
+    pub(crate) shards: Option<&'a dyn ShardRunner>,
 }
 
 struct Scratch {
@@ -497,6 +503,7 @@ impl<'a> Certifier<'a> {
             check_next: !(invariance && quad_inside),
             max_bisections: job.spec().certification.max_depth * job.n() as u32,
             affine: true,
+            shards: None,
             batch: if target.known().is_some() {
                 BATCH
             } else {
@@ -1117,7 +1124,7 @@ impl<'a> Certifier<'a> {
     /// dimension, with `k` chosen so that there are enough blocks to keep the
     /// cores busy. They are numbered, never listed: [`Self::top_block`]
     /// builds one from its number.
-    fn top_block_layout(&self) -> TopBlocks {
+    pub(crate) fn top_block_layout(&self) -> TopBlocks {
         let min_count = *self.grid.counts.iter().min().unwrap_or(&1);
         let mut k = 0u32;
         while k < 5 && (min_count >> (k + 1)) >= 8 {
@@ -1250,7 +1257,10 @@ impl<'a> Certifier<'a> {
     }
 
     /// The full local pass over `R`; `progress` receives the fraction of
-    /// top-level blocks done.
+    /// top-level blocks done. It runs as the shards of [`Self::shard_plan`],
+    /// each with its own share of the split budget, here or (through
+    /// [`Self::shards`]) wherever a runner sends them: the merged result is
+    /// the same either way.
     pub fn local_pass(
         &self,
         khat: &Mlp,
@@ -1258,13 +1268,55 @@ impl<'a> Certifier<'a> {
         cancel: &AtomicBool,
         progress: &(dyn Fn(f64) + Sync),
     ) -> LocalResult {
+        let plan = self.shard_plan(khat);
         let stop = AtomicBool::new(false);
+        let done = AtomicU64::new(0);
+        let total = plan.last().map_or(0, |s| s.blocks.end);
+        let local = |shard: &Shard| {
+            let stop = stop_at_failure.then_some(&stop);
+            self.local_blocks(khat, shard, stop, cancel, &|count| {
+                let finished = done.fetch_add(count, Ordering::Relaxed) + count;
+                progress(finished as f64 / total.max(1) as f64);
+            })
+        };
+        let sharded = self
+            .shards
+            .filter(|_| self.target.known().is_some())
+            .and_then(|runner| {
+                runner.run(
+                    &ShardedPass {
+                        khat,
+                        plan: &plan,
+                        stop_at_failure,
+                    },
+                    &local,
+                )
+            });
+        match sharded {
+            Some(results) => merge_shards(&plan, results),
+            None => merge_shards(
+                &plan,
+                plan.par_iter().map(|s| (s.clone(), local(s))).collect(),
+            ),
+        }
+    }
+
+    /// The local pass over the top-level blocks of one shard, with the
+    /// shard's split budget; `done` receives each chunk's block count.
+    pub(crate) fn local_blocks(
+        &self,
+        khat: &Mlp,
+        shard: &Shard,
+        stop: Option<&AtomicBool>,
+        cancel: &AtomicBool,
+        done: &(dyn Fn(u64) + Sync),
+    ) -> LocalResult {
         let splits = AtomicU64::new(0);
         let pass = Pass {
-            stop: stop_at_failure.then_some(&stop),
+            stop,
             cancel,
             splits: &splits,
-            budget: Self::split_budget(khat),
+            budget: shard.budget,
             map: true,
             results: Default::default(),
         };
@@ -1273,18 +1325,20 @@ impl<'a> Certifier<'a> {
         // whole grid never exist at once.
         let layout = self.top_block_layout();
         let chunk = 4 * self.batch as u64;
-        let done = AtomicU64::new(0);
-        (0..layout.total.div_ceil(chunk))
+        let blocks = shard.blocks.clone();
+        (0..(blocks.end - blocks.start).div_ceil(chunk))
             .into_par_iter()
             .for_each(|c| {
-                let numbers = c * chunk..((c + 1) * chunk).min(layout.total);
+                let first = blocks.start + c * chunk;
+                let numbers = first..(first + chunk).min(blocks.end);
                 let count = numbers.end - numbers.start;
                 let tasks = numbers.map(|k| self.top_block(&layout, k)).collect();
                 rayon::scope(|scope| self.run_tasks(khat, tasks, &pass, scope));
-                let finished = done.fetch_add(count, Ordering::Relaxed) + count;
-                progress(finished as f64 / layout.total.max(1) as f64);
+                done(count);
             });
-        pass.result()
+        let mut result = pass.result();
+        result.prune_leaves();
+        result
     }
 
     /// The local bound on a sample of cells (indices of the ε grid).

@@ -92,7 +92,7 @@ impl MapFrame {
 }
 
 /// The map as one part of the pass builds it; parts merge.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct MapRaster {
     /// `−∞` where no accepted leaf met the pixel.
     accepted: Vec<f64>,

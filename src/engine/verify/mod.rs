@@ -10,6 +10,7 @@ pub mod constants;
 pub mod history;
 pub mod map;
 pub mod precision;
+pub mod shard;
 pub mod source_check;
 mod spread;
 pub mod target;

@@ -1,0 +1,113 @@
+//! A local pass certified in shards equals the one-node pass: the three case
+//! studies, each transferred once as usual and once with every shard run
+//! separately, its result encoded and decoded as it would cross processes,
+//! and merged in reverse order. And a runner whose results do not match its
+//! plan (a shard twice, one missing) can never certify.
+//!
+//! Cost: six transfers of the case studies (about 15 s of CPU in release).
+
+use std::sync::Mutex;
+use std::sync::atomic::AtomicBool;
+
+use cbc_transfer::engine::verify::certificate::{Certificate, Verdict};
+use cbc_transfer::engine::verify::certify::LocalResult;
+use cbc_transfer::engine::verify::shard::{self, Shard, ShardRunner, ShardedPass};
+use cbc_transfer::engine::{self, Job, Limits, Outcome, RunControl};
+
+fn job(path: &str) -> Job {
+    let text = std::fs::read_to_string(format!("{}/{path}", env!("CARGO_MANIFEST_DIR"))).unwrap();
+    let doc: serde_json::Value = serde_json::from_str(&text).unwrap();
+    Job::from_json(&doc, &Limits::default()).unwrap_or_else(|p| panic!("{path}: {p:?}"))
+}
+
+fn certificate(job: &Job, shards: Option<&dyn ShardRunner>) -> Certificate {
+    let cancel = AtomicBool::new(false);
+    let control = RunControl {
+        cancel: &cancel,
+        on_progress: &|_| {},
+        on_checkpoint: &|_| {},
+        resume: None,
+        simulator: None,
+        shards,
+    };
+    match engine::transfer(job, &control).expect("transfer runs") {
+        Outcome::Finished { certificate, .. } => *certificate,
+        Outcome::Cancelled => panic!("not cancelled"),
+    }
+}
+
+/// Runs every shard on its own, as separate processes would, and counts the
+/// passes it was given.
+#[derive(Default)]
+struct OneByOne {
+    passes: Mutex<u64>,
+}
+
+impl ShardRunner for OneByOne {
+    fn run(
+        &self,
+        pass: &ShardedPass,
+        local: &(dyn Fn(&Shard) -> LocalResult + Sync),
+    ) -> Option<Vec<(Shard, LocalResult)>> {
+        *self.passes.lock().unwrap() += 1;
+        let results = pass.plan.iter().rev().map(|s| {
+            let bytes = shard::encode(&local(s));
+            (
+                s.clone(),
+                shard::decode(&bytes).expect("a shard result decodes"),
+            )
+        });
+        Some(results.collect())
+    }
+}
+
+/// Certifies the first shard twice and leaves out the last.
+struct Doubling;
+
+impl ShardRunner for Doubling {
+    fn run(
+        &self,
+        pass: &ShardedPass,
+        local: &(dyn Fn(&Shard) -> LocalResult + Sync),
+    ) -> Option<Vec<(Shard, LocalResult)>> {
+        let mut shards: Vec<Shard> = pass.plan.to_vec();
+        shards.pop();
+        shards.push(pass.plan[0].clone());
+        Some(shards.iter().map(|s| (s.clone(), local(s))).collect())
+    }
+}
+
+fn assert_same(one: &Certificate, sharded: &Certificate, case: &str) {
+    assert_eq!(one.verdict, sharded.verdict, "{case}: verdict");
+    assert_eq!(
+        one.bound.to_bits(),
+        sharded.bound.to_bits(),
+        "{case}: bound"
+    );
+    assert_eq!(one.bounds, sharded.bounds, "{case}: bounds");
+    assert_eq!(one.cells, sharded.cells, "{case}: cell counts");
+    assert_eq!(one.map, sharded.map, "{case}: certification map");
+}
+
+#[test]
+fn a_sharded_certificate_equals_the_one_node_certificate_on_the_case_studies() {
+    for case in ["dc-motor", "pendulum", "drone"] {
+        let job = job(&format!("examples/{case}.json"));
+        let one = certificate(&job, None);
+        let runner = OneByOne::default();
+        let sharded = certificate(&job, Some(&runner));
+        assert!(
+            *runner.passes.lock().unwrap() > 0,
+            "{case}: no pass was sharded"
+        );
+        assert_eq!(one.verdict, Verdict::Certified, "{case}");
+        assert_same(&one, &sharded, case);
+    }
+}
+
+#[test]
+fn a_pass_with_a_shard_twice_and_one_missing_is_never_certified() {
+    let job = job("examples/dc-motor.json");
+    let certificate = certificate(&job, Some(&Doubling));
+    assert_eq!(certificate.verdict, Verdict::NotCertified);
+}
