@@ -121,6 +121,7 @@ impl Application {
             engine: settings.engine.clone(),
             limits: settings.limits.clone(),
             lease: settings.lease,
+            shard_min_blocks: settings.shard_min_blocks,
         });
         let state = Arc::new(Shared {
             db,

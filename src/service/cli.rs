@@ -124,6 +124,10 @@ pub struct ServeArgs {
     /// means its worker is gone and the job is taken back.
     #[arg(long, env = "CBC_TRANSFER_LEASE_S", default_value_t = 30.0)]
     pub lease_s: f64,
+    /// On Postgres, certify local passes of at least this many top-level
+    /// blocks in shards that every process's idle workers take; 0: never.
+    #[arg(long, env = "CBC_TRANSFER_SHARD_MIN_BLOCKS", default_value_t = crate::service::config::DEFAULT_SHARD_MIN_BLOCKS)]
+    pub shard_min_blocks: u64,
 }
 
 impl ServeArgs {
@@ -194,6 +198,7 @@ impl ServeArgs {
         settings.shutdown_timeout = positive("the shutdown timeout", self.shutdown_timeout_s)?;
         settings.request_timeout = positive("the request timeout", self.request_timeout_s)?;
         settings.lease = positive("the lease", self.lease_s)?;
+        settings.shard_min_blocks = (self.shard_min_blocks > 0).then_some(self.shard_min_blocks);
         Ok(settings)
     }
 }

@@ -36,6 +36,10 @@ impl fmt::Debug for Secret {
 /// How long idempotency keys are kept unless configured otherwise.
 pub const DEFAULT_IDEMPOTENCY_TTL: Duration = Duration::from_secs(24 * 3600);
 
+/// Top-level blocks from which a local pass is sharded: small enough that
+/// the case studies (1 764 to 50 625 blocks) are.
+pub const DEFAULT_SHARD_MIN_BLOCKS: u64 = 1000;
+
 #[derive(Clone)]
 pub struct Settings {
     pub bind: SocketAddr,
@@ -80,6 +84,9 @@ pub struct Settings {
     pub controller_cache: NonZeroUsize,
     /// The pipeline the workers run; tests substitute a scripted one.
     pub engine: Arc<dyn TransferEngine>,
+    /// On Postgres, local passes of at least this many top-level blocks
+    /// are certified in shards by every process (`None`: never sharded).
+    pub shard_min_blocks: Option<u64>,
 }
 
 impl fmt::Debug for Settings {
@@ -129,6 +136,7 @@ impl Settings {
             idempotency_ttl: DEFAULT_IDEMPOTENCY_TTL,
             controller_cache: DEFAULT_CONTROLLER_CACHE,
             engine: Arc::new(CbcEngine),
+            shard_min_blocks: Some(DEFAULT_SHARD_MIN_BLOCKS),
         }
     }
 

@@ -24,6 +24,7 @@ mod metrics;
 mod observe;
 mod pages;
 pub mod routes;
+mod shards;
 mod snapshot;
 mod state;
 pub mod telemetry;

@@ -16,9 +16,11 @@ use tokio::sync::{Notify, mpsc, watch};
 use tracing::Instrument;
 
 use crate::engine::model::simulator::Simulator;
+use crate::engine::verify::shard::ShardRunner;
 use crate::engine::{self, Checkpoint, EngineError, Job, Limits, Outcome, Progress, RunControl};
 use crate::service::db::{ClaimedJob, Database, JobStatus, NewController};
 use crate::service::metrics::Metrics;
+use crate::service::shards::{OwnerShards, certify_a_shard};
 use crate::service::snapshot::{ControlSnapshot, LoadedController};
 use crate::sim::HttpSimulator;
 
@@ -95,6 +97,9 @@ pub struct WorkerContext {
     pub engine: Arc<dyn TransferEngine>,
     pub limits: Limits,
     pub lease: Duration,
+    /// On a shared store, local passes of at least this many top-level
+    /// blocks are certified in shards by every process (`None`: never).
+    pub shard_min_blocks: Option<u64>,
 }
 
 enum EngineEvent {
@@ -117,6 +122,7 @@ pub async fn run_worker(
     mut shutdown: watch::Receiver<bool>,
 ) {
     tracing::debug!(worker = index, "worker started");
+    let mut prepared = None;
     while !*shutdown.borrow() {
         match ctx.db.claim_next(ctx.lease).await {
             Ok(Some(claim)) => {
@@ -130,6 +136,13 @@ pub async fn run_worker(
                     .await;
             }
             Ok(None) => {
+                // Idle: help with other jobs' shards before waiting.
+                if ctx.shard_min_blocks.is_some()
+                    && ctx.db.is_shared()
+                    && certify_a_shard(&ctx, &mut prepared, shutdown.clone()).await
+                {
+                    continue;
+                }
                 tokio::select! {
                     _ = ctx.runs.wake.notified() => {}
                     _ = tokio::time::sleep(IDLE_POLL) => {}
@@ -219,7 +232,19 @@ impl<'c> Run<'c> {
         ctx.runs.lock().insert(claim.id.clone(), handle);
         let counted_iteration = resume.as_ref().map(|c| c.iteration).unwrap_or(0);
         let job = Arc::new(job);
+        let shards = ctx
+            .shard_min_blocks
+            .filter(|_| ctx.db.is_shared())
+            .map(|min_blocks| OwnerShards {
+                db: ctx.db.clone(),
+                runtime: tokio::runtime::Handle::current(),
+                job_id: claim.id.clone(),
+                lease: ctx.lease,
+                min_blocks,
+                cancel: cancel.clone(),
+            });
         let thread = EngineThread {
+            shards,
             job: job.clone(),
             engine: ctx.engine.clone(),
             cancel: cancel.clone(),
@@ -399,6 +424,8 @@ impl<'c> Run<'c> {
 /// What the engine's pool thread owns for one run.
 struct EngineThread {
     job: Arc<Job>,
+    /// Shares the run's large local passes with other processes.
+    shards: Option<OwnerShards>,
     engine: Arc<dyn TransferEngine>,
     cancel: Arc<AtomicBool>,
     resume: Option<Checkpoint>,
@@ -436,7 +463,7 @@ impl EngineThread {
             on_checkpoint: &on_checkpoint,
             resume: self.resume,
             simulator: simulator.as_ref().map(|s| s as &dyn Simulator),
-            shards: None,
+            shards: self.shards.as_ref().map(|s| s as &dyn ShardRunner),
         };
         let transfer = AssertUnwindSafe(|| self.engine.transfer(&self.job, &run));
         let result = std::panic::catch_unwind(transfer).unwrap_or_else(|panic| {

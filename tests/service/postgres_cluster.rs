@@ -366,3 +366,124 @@ async fn a_deployment_change_reaches_a_control_replica() {
         .unwrap();
     assert_eq!(response.status(), 200);
 }
+
+/// The drone's certificate computed in this process, as one node does.
+fn one_node_certificate(doc: &Value) -> Value {
+    use cbc_transfer::engine::{self, Job, Limits, Outcome, RunControl};
+    let job = Job::from_json(doc, &Limits::default()).unwrap();
+    let cancel = std::sync::atomic::AtomicBool::new(false);
+    let control = RunControl {
+        cancel: &cancel,
+        on_progress: &|_| {},
+        on_checkpoint: &|_| {},
+        resume: None,
+        simulator: None,
+        shards: None,
+    };
+    match engine::transfer(&job, &control).unwrap() {
+        Outcome::Finished { certificate, .. } => serde_json::to_value(*certificate).unwrap(),
+        Outcome::Cancelled => panic!("not cancelled"),
+    }
+}
+
+/// A running shard's row: which pass and shard, who holds it, which claim.
+type RunningShard = (String, i64, String, i64);
+
+/// Wait until some process holds a shard of a pass, and return it.
+async fn first_running_shard(pool: &sqlx::PgPool) -> RunningShard {
+    let started = Instant::now();
+    loop {
+        let running: Option<RunningShard> = sqlx::query_as(
+            "SELECT pass, number, claimed_by, attempts FROM certify_shards
+             WHERE status = 'running' LIMIT 1",
+        )
+        .fetch_optional(pool)
+        .await
+        .unwrap();
+        if let Some(shard) = running {
+            return shard;
+        }
+        assert!(
+            started.elapsed() < Duration::from_secs(300),
+            "no shard was ever certified"
+        );
+        tokio::time::sleep(Duration::from_millis(2)).await;
+    }
+}
+
+/// One large job on three processes: its local pass is cut into shards that
+/// all three certify; the process holding a shard is killed with SIGKILL;
+/// the shard is claimed again after its lease (and, if the killed process
+/// owned the job, the job too, reusing the shards already done), and the
+/// certificate equals the one computed on one node: same verdict, bounds
+/// and cell counts (a shard counted twice would show in the box count).
+/// Costs about 30 s: the drone trained twice, once here and once sharded.
+#[tokio::test]
+async fn a_sharded_certificate_survives_a_kill_mid_shard_and_equals_one_node() {
+    let Some(cluster) = Cluster::start() else {
+        return;
+    };
+    let url = cluster.create_database("shards").await;
+    let envs = [("CBC_TRANSFER_LEASE_S", "3")];
+    let mut servers: Vec<Server> = (0..3)
+        .map(|_| start_with(&url, free_port(), &envs))
+        .collect();
+    let client = reqwest::Client::new();
+    let doc = example("drone");
+    let id = submit(&client, &servers[0].base, &doc).await;
+
+    let pool = sqlx::PgPool::connect(&url).await.unwrap();
+    let (pass, number, holder, attempt) = first_running_shard(&pool).await;
+    let victim = servers
+        .iter()
+        .position(|s| holder.ends_with(&format!(":{}", s.child.id())))
+        .unwrap_or_else(|| panic!("{holder} is none of the three processes"));
+    let mut killed = servers.remove(victim);
+    killed.child.kill().unwrap(); // SIGKILL, while it certifies the shard
+    killed.child.wait().unwrap();
+
+    // The killed claim never writes; a later claim of the shard does.
+    let mut claimed_again = false;
+    let base = servers[0].base.clone();
+    let job = loop {
+        let row: Option<(i64, String)> = sqlx::query_as(
+            "SELECT attempts, status FROM certify_shards WHERE pass = $1 AND number = $2",
+        )
+        .bind(&pass)
+        .bind(number)
+        .fetch_optional(&pool)
+        .await
+        .unwrap();
+        if let Some((attempts, status)) = &row {
+            assert!(
+                *attempts > attempt || status != "done",
+                "the killed claim wrote"
+            );
+            claimed_again |= *attempts > attempt;
+        }
+        let (_, job) = get_json(&client, &format!("{base}/v1/jobs/{id}")).await;
+        if is_terminal(job["status"].as_str().unwrap()) {
+            break job;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    };
+    assert_eq!(job["status"], "certified", "{job}");
+    let leftover: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM certify_shards")
+        .fetch_one(&pool)
+        .await
+        .unwrap();
+    pool.close().await;
+    assert!(
+        claimed_again || leftover == 0,
+        "the shard was never claimed again"
+    );
+
+    let controller_id = job["controller_id"].as_str().unwrap();
+    let certificate = format!("{base}/v1/controllers/{controller_id}/certificate");
+    let (status, sharded) = get_json(&client, &certificate).await;
+    assert_eq!(status, 200);
+    let one = one_node_certificate(&doc);
+    for field in ["verdict", "bound", "bounds", "cells", "e"] {
+        assert_eq!(sharded[field], one[field], "{field}");
+    }
+}

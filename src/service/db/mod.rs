@@ -127,6 +127,9 @@ mod lifecycle;
 pub use lifecycle::{Deletion, IdempotencyKey, KeyRecord, Swept, ms_ago};
 
 mod deployments;
+mod shards;
+
+pub use shards::{ClaimedShard, NewShard, PassProgress, ShardKey, ShardResult};
 
 pub use deployments::{
     ChangeKind, ChangeRefused, DeploymentChange, DeploymentChangeRow, DeploymentRow, IfMatch,
