@@ -1408,7 +1408,10 @@ components:
         elapsed_s: { type: number, minimum: 0 }
         fraction:
           type: [number, "null"]
-          description: Fraction of the current phase done, where it is known.
+          description: >-
+            Fraction of the current phase done, where it is known. While a local pass
+            is certified in shards by several processes (Postgres), the certifying
+            fraction counts the blocks of the shards this job's own process certified.
         simulator:
           description: >-
             For a target known only through a simulator, what was asked of it so far

@@ -187,8 +187,14 @@ struct Renewal {
 impl Renewal {
     /// Stop renewing; whether the lease was lost meanwhile.
     fn stop(self) -> bool {
-        self.task.abort();
         self.lost.load(Ordering::Relaxed)
+    }
+}
+
+/// Dropped, even with the future that held it: renew no longer.
+impl Drop for Renewal {
+    fn drop(&mut self) {
+        self.task.abort();
     }
 }
 
@@ -257,21 +263,30 @@ async fn certify_claimed(
         }
     };
     let cancel = Arc::new(AtomicBool::new(false));
-    let (done_tx, mut done) = tokio::sync::oneshot::channel();
+    let (started_tx, started) = tokio::sync::oneshot::channel();
+    let (done_tx, done) = tokio::sync::oneshot::channel();
     let (flag, shard, stop) = (cancel.clone(), shard_of(&claim), claim.stop_at_failure);
     ctx.pool.spawn(move || {
+        let _ = started_tx.send(());
         let certifier = Certifier::new(&job.job, &job.consts);
         let _ = done_tx.send(certifier.certify_shard(&khat, &shard, stop, &flag));
     });
-    let renewal = keep_lease(&ctx.db, &claim.key, ctx.lease);
-    let result = tokio::select! {
-        result = &mut done => result.ok(),
+    // The lease is renewed only once the pool runs the shard: while every
+    // pool thread waits (an owner waiting for its shards holds one), the
+    // lease runs out and another process, or the owner itself, takes it.
+    let certified = async {
+        started.await.ok()?;
+        let renewal = keep_lease(&ctx.db, &claim.key, ctx.lease);
+        let result = done.await.ok();
+        Some((result, renewal.stop()))
+    };
+    let (result, lost) = tokio::select! {
+        outcome = certified => outcome.unwrap_or((None, false)),
         _ = shutdown.changed() => {
             cancel.store(true, Ordering::Relaxed);
-            None
+            (None, false)
         }
     };
-    let lost = renewal.stop();
     match result {
         Some(result) if !lost && !cancel.load(Ordering::Relaxed) => {
             store(&ctx.db, &claim.key, &result).await

@@ -3,7 +3,7 @@
 //! as it claims a job (`FOR UPDATE SKIP LOCKED`, a lease, an attempt that
 //! fences the result), and the owner reads the results back once all are in.
 
-use super::{Database, DbError, Pools, now_ms};
+use super::{Database, DbError, JobStatus, Pools, now_ms};
 
 /// A pass's shard as written by its owner.
 pub struct NewShard<'a> {
@@ -55,11 +55,12 @@ pub struct PassProgress {
     pub total: i64,
 }
 
-/// A shard that is queued or whose lease ran out, oldest pass first;
+/// A shard of a running job that is queued or whose lease ran out;
 /// `$2`/`$3` limit the claim to one pass when not NULL.
 const CLAIMABLE: &str = "SELECT job_id, pass, number FROM certify_shards
      WHERE (status = 'queued' OR (status = 'running' AND lease_until_ms < $4))
        AND ($2 IS NULL OR (job_id = $2 AND pass = $3))
+       AND EXISTS (SELECT 1 FROM jobs WHERE jobs.id = certify_shards.job_id AND jobs.status = $6)
      ORDER BY job_id, pass, number LIMIT 1";
 
 /// This process, as `claimed_by` names it.
@@ -117,6 +118,7 @@ impl Database {
                 .bind(only.map(|o| o.1))
                 .bind(now)
                 .bind(claimer())
+                .bind(JobStatus::Running)
                 .fetch_optional(pool)
                 .await?
         }))
