@@ -468,6 +468,11 @@ async fn a_sharded_certificate_survives_a_kill_mid_shard_and_equals_one_node() {
         tokio::time::sleep(Duration::from_millis(20)).await;
     };
     assert_eq!(job["status"], "certified", "{job}");
+    // Two attempts when the killed process owned the job, one otherwise.
+    eprintln!(
+        "killed {holder} in shard {number}; the job took {} attempt(s)",
+        job["attempts"]
+    );
     let leftover: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM certify_shards")
         .fetch_one(&pool)
         .await

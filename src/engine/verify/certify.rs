@@ -35,7 +35,6 @@ use crate::engine::num::sets::BoxN;
 use crate::engine::verify::certificate::{Constant, Tightening, TighteningStop};
 use crate::engine::verify::constants::Constants;
 use crate::engine::verify::map::{MapFrame, MapRaster};
-use crate::engine::verify::shard::{Shard, ShardRunner, ShardedPass, merge_shards};
 use crate::engine::verify::source_check::{PointErrors, barrier_lower_near, sublevel_inside};
 use crate::engine::verify::spread::BoxJacobians;
 use crate::engine::verify::target::Target;
@@ -75,6 +74,37 @@ struct Task {
 use crate::engine::model::job::SPLIT_BUDGET;
 /// The weight count of a 2×64 network on a 4-D state with 2 inputs.
 const REFERENCE_WEIGHTS: u64 = 4 * 64 + 64 * 64 + 64 * 2;
+
+/// One shard of a local pass: a range of top-level block numbers and the
+/// bisections below cell size it may make.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct Shard {
+    pub number: u64,
+    pub blocks: std::ops::Range<u64>,
+    pub budget: u64,
+}
+
+/// A full local pass to be certified in shards.
+pub struct ShardedPass<'p> {
+    pub khat: &'p Mlp,
+    pub plan: &'p [Shard],
+    /// Whether a shard stops at its first failed leaf (a training check).
+    pub stop_at_failure: bool,
+}
+
+/// Certifies the shards of a pass, possibly handing some to other
+/// processes. Called from the engine's threads.
+pub trait ShardRunner: Sync {
+    /// Every shard of `pass` with its result, running `local` for the shards
+    /// this process takes; `None` leaves the whole pass to the caller. A
+    /// result missing, doubled or not of the plan makes the pass incomplete
+    /// (`verify::shard::merge_shards`), never certified.
+    fn run(
+        &self,
+        pass: &ShardedPass,
+        local: &(dyn Fn(&Shard) -> LocalResult + Sync),
+    ) -> Option<Vec<(Shard, LocalResult)>>;
+}
 
 /// The shared state of one local pass.
 struct Pass<'p> {
@@ -156,7 +186,7 @@ pub struct BoxBounds {
     pub gradient: f64,
 }
 
-/// What the local pass found. It serialises (see [`super::shard::encode`])
+/// What the local pass found. It serialises (see `verify::shard::encode`)
 /// so that a shard certified elsewhere merges here exactly.
 #[derive(Debug, Clone, Default, serde::Serialize, serde::Deserialize)]
 pub struct LocalResult {
@@ -1257,10 +1287,10 @@ impl<'a> Certifier<'a> {
     }
 
     /// The full local pass over `R`; `progress` receives the fraction of
-    /// top-level blocks done. It runs as the shards of [`Self::shard_plan`],
-    /// each with its own share of the split budget, here or (through
+    /// top-level blocks done. It runs as the shards of `shard_plan`, each
+    /// with its own share of the split budget, here or (through
     /// [`Self::shards`]) wherever a runner sends them: the merged result is
-    /// the same either way.
+    /// the same either way (see `verify::shard`).
     pub fn local_pass(
         &self,
         khat: &Mlp,
@@ -1268,37 +1298,7 @@ impl<'a> Certifier<'a> {
         cancel: &AtomicBool,
         progress: &(dyn Fn(f64) + Sync),
     ) -> LocalResult {
-        let plan = self.shard_plan(khat);
-        let stop = AtomicBool::new(false);
-        let done = AtomicU64::new(0);
-        let total = plan.last().map_or(0, |s| s.blocks.end);
-        let local = |shard: &Shard| {
-            let stop = stop_at_failure.then_some(&stop);
-            self.local_blocks(khat, shard, stop, cancel, &|count| {
-                let finished = done.fetch_add(count, Ordering::Relaxed) + count;
-                progress(finished as f64 / total.max(1) as f64);
-            })
-        };
-        let sharded = self
-            .shards
-            .filter(|_| self.target.known().is_some())
-            .and_then(|runner| {
-                runner.run(
-                    &ShardedPass {
-                        khat,
-                        plan: &plan,
-                        stop_at_failure,
-                    },
-                    &local,
-                )
-            });
-        match sharded {
-            Some(results) => merge_shards(&plan, results),
-            None => merge_shards(
-                &plan,
-                plan.par_iter().map(|s| (s.clone(), local(s))).collect(),
-            ),
-        }
+        self.run_plan(khat, stop_at_failure, cancel, progress)
     }
 
     /// The local pass over the top-level blocks of one shard, with the
