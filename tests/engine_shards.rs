@@ -4,7 +4,7 @@
 //! and merged in reverse order. And a runner whose results do not match its
 //! plan (a shard twice, one missing) can never certify.
 //!
-//! Cost: six transfers of the case studies (about 15 s of CPU in release).
+//! Cost: seven transfers of the case studies (about 20 s of CPU in release).
 
 use std::sync::Mutex;
 use std::sync::atomic::AtomicBool;
@@ -15,8 +15,13 @@ use cbc_transfer::engine::verify::shard::{self, Shard, ShardRunner, ShardedPass}
 use cbc_transfer::engine::{self, Job, Limits, Outcome, RunControl};
 
 fn job(path: &str) -> Job {
+    job_with(path, |_| {})
+}
+
+fn job_with(path: &str, edit: impl FnOnce(&mut serde_json::Value)) -> Job {
     let text = std::fs::read_to_string(format!("{}/{path}", env!("CARGO_MANIFEST_DIR"))).unwrap();
-    let doc: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let mut doc: serde_json::Value = serde_json::from_str(&text).unwrap();
+    edit(&mut doc);
     Job::from_json(&doc, &Limits::default()).unwrap_or_else(|p| panic!("{path}: {p:?}"))
 }
 
@@ -107,7 +112,10 @@ fn a_sharded_certificate_equals_the_one_node_certificate_on_the_case_studies() {
 
 #[test]
 fn a_pass_with_a_shard_twice_and_one_missing_is_never_certified() {
-    let job = job("examples/dc-motor.json");
+    // No check can certify, so training runs to its end: keep it short.
+    let job = job_with("examples/dc-motor.json", |doc| {
+        doc["training"] = serde_json::json!({ "check_every": 500, "max_iterations": 1000 });
+    });
     let certificate = certificate(&job, Some(&Doubling));
     assert_eq!(certificate.verdict, Verdict::NotCertified);
 }
