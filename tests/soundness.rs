@@ -166,3 +166,128 @@ fn a_false_declared_constant_where_nothing_is_derived_is_refuted_with_its_witnes
     let problems = constants::compute(&job).expect_err("|x| has slope 1, not 0.5");
     assert!(problems[0].path == "/barrier/lipschitz" && problems[0].message.contains("between"));
 }
+
+/// The exact path for (3) on a linear closed loop `next = g·x + o` that
+/// almost fixes the barrier's centre `c = 1`: the residual
+/// `res = g·c + o − c ≈ 1.9e-12` is inside the path's tolerance, and
+/// `g = 1 − 5e-13` makes the eigenvalue part `r·(g² − 1) ≈ −1e-12`. In the
+/// reals the boundary point `x = 2` maps to `2 + 1.4e-12`, outside `S`, so (3)
+/// is false for every η > 0; `B(next) = (g·y + res)² − r` exceeds the
+/// eigenvalue part by the cross term `2·res·g·y ≈ 3.8e-12`, while `res²` alone
+/// adds ~4e-24 and would pass η = 1e-13.
+#[test]
+fn the_exact_invariance_check_counts_the_residual_cross_term() {
+    let (g, o) = (1.0 - 5e-13, 2.4e-12);
+    assert!(((g + o) - 1.0 - 1.9e-12f64).abs() < 1e-15);
+    let linear = json!({"A": [[0.0]], "B": [[1.0]]});
+    let doc = json!({
+        "name": "near-fixed centre",
+        "state_set": {"lower": [-1.0], "upper": [3.0]},
+        "initial_set": {"boxes": [{"lower": [0.9], "upper": [1.1]}]},
+        "unsafe_set": {"outside": {"lower": [-0.5], "upper": [2.5]}},
+        "source": {
+            "dynamics": {"linear": linear},
+            "input_set": {"lower": [-10.0], "upper": [10.0]},
+            "controller": {"linear": {"gain": [[g]], "offset": [o]}}
+        },
+        "target": {"dynamics": {"linear": linear}, "input_set": {"lower": [-10.0], "upper": [10.0]}},
+        "barrier": {"quadratic": {"P": [[1.0]], "r": 1.0, "center": [1.0]}, "eta": 1e-13},
+        "eps": 0.01,
+        "network": {"hidden": [8]},
+        "training": {"max_iterations": 100, "check_every": 100, "batch_size": 256}
+    });
+    let job = parse(&doc);
+    let consts = constants::compute(&job).expect("constants");
+    let report = cbc_transfer::engine::verify::source_check::check(
+        &job,
+        &consts,
+        &|_| {},
+        &AtomicBool::new(false),
+    );
+    let condition = &report.condition;
+    assert!(condition.method.starts_with("exact"), "{condition:?}");
+    assert!(!condition.passed, "{condition:?}");
+    assert!(condition.margin < -2e-12, "{condition:?}");
+}
+
+/// A contracting 1-D job whose target equals the source under `k̂ = 0`, so
+/// `d = 0` and a certificate's bound is rounding alone.
+fn contracting_job(barrier: Value) -> Job {
+    parse(&one_dimensional(
+        "0.5*x1 + 0.1*u1",
+        "0.5*x1 + 0.12*u1",
+        json!({"expression": ["0*x1"]}),
+        barrier,
+    ))
+}
+
+/// `L_B·max δ` is a bound, so it must be rounded up: for a `δ` where the
+/// product rounds down to nearest, the nearest product lies below the exact
+/// one. An expression barrier has no directional form, and the gradient form
+/// on `next = [−2, 2]` is twice as large, so the global product decides.
+#[test]
+fn the_lipschitz_bound_of_a_box_is_rounded_up() {
+    use cbc_transfer::engine::num::interval::Interval;
+    use cbc_transfer::engine::verify::certify::Certifier;
+    let job = contracting_job(json!({"expression": "x1^2 - 1", "eta": 0.5}));
+    let consts = constants::compute(&job).expect("constants");
+    let certifier = Certifier::new(&job, &consts);
+    let l_b = certifier.l_b.value.get();
+    let delta = (1..1000)
+        .map(|k| 0.1 + k as f64 * 1e-3)
+        .find(|d: &f64| l_b.mul_add(*d, -(l_b * d)) > 0.0)
+        .expect("some δ whose product with L_B rounds down");
+    let next = [Interval::new(-2.0, 2.0)];
+    let d = [Interval::new(-delta, delta)];
+    let bound = certifier.barrier_bound(&[delta], &next, &d).get();
+    assert!(
+        (bound / (l_b * delta) - 1.0).abs() < 1e-15,
+        "the global form decides: {bound} vs L_B = {l_b}"
+    );
+    assert!(
+        l_b.mul_add(delta, -bound) <= 0.0,
+        "{bound:e} is below L_B·δ = {l_b:e}·{delta:e}"
+    );
+}
+
+/// The margin `η − bound` is what a client reads as room to spare, so it is
+/// rounded down. Across these η at least one `η − bound` rounds up to nearest
+/// (checked, so the test can fail), and the certificate's margin must stay
+/// at or below the exact difference `s + e` (`s`, `e` by the error-free sum).
+#[test]
+fn the_margin_of_a_certificate_is_rounded_down() {
+    use cbc_transfer::engine::learn::train::Trainer;
+    use cbc_transfer::engine::verify::source_check;
+    let zero = serde_json::from_value(json!({
+        "input_dim": 1, "output_dim": 1, "activation": "relu",
+        "layers": [{"weights": [[0.0]], "biases": [0.0]}, {"weights": [[0.0]], "biases": [0.0]}],
+        "output_bounds": {"lower": [-1.0], "upper": [1.0]},
+    }))
+    .expect("weights");
+    let khat = cbc_transfer::engine::Mlp::from_weights(&zero, None).expect("network");
+    let cancel = AtomicBool::new(false);
+    let mut rounded_up = 0;
+    for k in 0..8 {
+        let eta = 0.3 + 0.05 * k as f64 + 1e-9;
+        let job = contracting_job(json!({"quadratic": {"P": [[1.0]], "r": 1.0}, "eta": eta}));
+        let consts = constants::compute(&job).expect("constants");
+        let source = source_check::check(&job, &consts, &|_| {}, &cancel);
+        assert!(source.passed, "η = {eta}: {source:?}");
+        let cert = Trainer::new(&job, &consts, &source).certificate(&khat, json!({}), &cancel);
+        // Knuth's two-sum: s + e = η − bound exactly.
+        let s = eta - cert.bound;
+        let bb = s - eta;
+        let e = (eta - (s - bb)) + (-cert.bound - bb);
+        rounded_up += u32::from(e < 0.0);
+        assert!(
+            cert.margin < s || (cert.margin == s && e >= 0.0),
+            "η = {eta}, bound {:e}: margin {:e} above η − bound (error {e:e})",
+            cert.bound,
+            cert.margin
+        );
+    }
+    assert!(
+        rounded_up > 0,
+        "no η − bound rounded up: the test cannot fail"
+    );
+}

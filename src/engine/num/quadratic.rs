@@ -514,6 +514,58 @@ mod tests {
         assert!(lb <= min);
     }
 
+    /// The box minimum must be a lower bound even where the computed value
+    /// cancels to exactly 0: with `r = fl(a²)` rounded *up*, `B(a) = a² − r`
+    /// is negative but computes as 0, so a slack relative to the result
+    /// (what `min_over_box` once returned: `0 − 1e-10·|0| − 1e-300`) stays
+    /// above the true minimum. The convexity bound in intervals does not.
+    #[test]
+    fn the_box_minimum_is_below_the_truth_where_the_value_cancels() {
+        let a = (1..1000)
+            .map(|k| 1.0 + k as f64 * 2f64.powi(-28))
+            .find(|a: &f64| a.mul_add(*a, -(a * a)) < 0.0)
+            .expect("some a whose square rounds up");
+        let q = Quadratic::new(DMatrix::from_element(1, 1, 1.0), a * a, DVector::zeros(1)).unwrap();
+        assert_eq!(q.value(&[a]), 0.0, "the computed value cancels");
+        // a² − fl(a²) is exact in f64 (an error-free product).
+        let truth = a.mul_add(a, -(a * a));
+        let (min, at) = q.min_over_box(&BoxN::new(vec![a], vec![a + 1.0]));
+        assert_eq!(at, vec![a]);
+        assert!(min <= truth, "{min:e} above the true minimum {truth:e}");
+        assert!(min > -1e-12, "{min:e}: sound but needlessly loose");
+    }
+
+    /// `P = [[1, b], [b, 1]]` with `b = 1 − k·2⁻²⁶` has condition ~2²⁶, so the
+    /// Cholesky inverse is off by ~1e-8 relative on its diagonal and by
+    /// O(1) on `gᵀP⁻¹g` for `g = (1, 1)`, where `P⁻¹`'s entries of ~2²⁵
+    /// cancel to `2/(1 + b)`. A relative slack of 1e-10 on the computed
+    /// inverse (the old `up`) misses both on some of these `P`; the
+    /// verified inverse's residual term covers them. The exact values are
+    /// closed forms correctly rounded in f64, so they are compared within 4 ulps.
+    #[test]
+    fn extents_of_an_ill_conditioned_ellipsoid_contain_the_exact_ones() {
+        for k in 1..=16 {
+            let b = 1.0 - k as f64 * 2f64.powi(-26);
+            let p = DMatrix::from_row_slice(2, 2, &[1.0, b, b, 1.0]);
+            let q = Quadratic::new(p, 1.0, DVector::zeros(2)).unwrap();
+            // 1 − b² is exact: b has 27 significant bits.
+            let half = (1.0 / (1.0 - b * b)).sqrt();
+            let hull = q.sublevel_hull();
+            let below = 1.0 - 4.0 * f64::EPSILON;
+            assert!(
+                hull.hi[0] >= half * below && hull.lo[1] <= -half * below,
+                "k = {k}: {hull:?} vs ±{half}"
+            );
+            let along = (2.0 / (1.0 + b)).sqrt();
+            let (lo, hi) = q.linear_range_on_sublevel(&[1.0, 1.0], 0.0);
+            assert!(
+                hi >= along * below && lo <= -along * below,
+                "k = {k}: [{lo}, {hi}] vs ±{along}"
+            );
+            assert!(hi.is_finite(), "k = {k}: the inverse was not verified");
+        }
+    }
+
     /// Boxes of a grid around the ellipsoid's boundary: the box bound never
     /// exceeds the exact box minimum (3^n active sets), and it decides like
     /// it — a box is counted as meeting `{B ≤ 0}` exactly when the exact
