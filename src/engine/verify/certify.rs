@@ -38,6 +38,7 @@ use crate::engine::verify::map::{MapFrame, MapRaster};
 use crate::engine::verify::source_check::{PointErrors, barrier_lower_near, sublevel_inside};
 use crate::engine::verify::spread::BoxJacobians;
 use crate::engine::verify::target::Target;
+use crate::engine::verify::tightening::StallRule;
 
 /// Boxes evaluated together in one batched enclosure.
 const BATCH: usize = 64;
@@ -1155,8 +1156,9 @@ impl<'a> Certifier<'a> {
     /// at those thresholds, not at the truth. A child's bound is the smaller
     /// of its own and its parent's (both hold on it), so the maximum never
     /// rises; the leaves still partition the region, so the result is as
-    /// sound as the pass. Stops when bisection no longer lowers the worst
-    /// leaves' bounds, at the budget, or when the unkept leaves decide.
+    /// sound as the pass. Stops when the reported maximum stopped falling
+    /// ([`StallRule`]: by less than 1 % over the second half of the effort,
+    /// after a fixed minimum), at the budget, or when the unkept leaves decide.
     pub fn tighten(&self, khat: &Mlp, res: &mut LocalResult, cancel: &AtomicBool) -> Tightening {
         let started = std::time::Instant::now();
         let mut heap: std::collections::BinaryHeap<Leaf> = std::mem::take(&mut res.top).into();
@@ -1173,8 +1175,7 @@ impl<'a> Certifier<'a> {
             ..Tightening::default()
         };
         let (mut s1, mut s2) = (Scratch::new(), Scratch::new());
-        // Progress of recent rounds: the worst child's bound over its parent's.
-        let mut recent: std::collections::VecDeque<f64> = std::collections::VecDeque::new();
+        let mut stall = StallRule::new(t.before);
         t.stopped = loop {
             if cancel.load(Ordering::Relaxed) {
                 break TighteningStop::Cancelled;
@@ -1205,11 +1206,9 @@ impl<'a> Certifier<'a> {
             evals.extend(rest);
             t.boxes += children.len() as u64;
             t.bisections += parents.len() as u64;
-            let mut ratio: f64 = 0.0;
             for (i, (child, ev)) in children.into_iter().zip(evals).enumerate() {
                 let parent = &parents[i / 2];
                 let bound = ev.bound.min(parent.bound);
-                ratio = ratio.max(bound.get() / parent.bound.get());
                 heap.push(Leaf {
                     bound,
                     delta: ev.delta.min(parent.delta),
@@ -1217,11 +1216,8 @@ impl<'a> Certifier<'a> {
                     b: child,
                 });
             }
-            recent.push_back(ratio);
-            if recent.len() > 16 {
-                recent.pop_front();
-            }
-            if recent.len() == 16 && recent.iter().sum::<f64>() / 16.0 > 0.995 {
+            let top = heap.peek().map_or(floor, |l| l.bound.max(floor));
+            if stall.stalled(t.boxes, top.get()) {
                 break TighteningStop::StoppedFalling;
             }
         };

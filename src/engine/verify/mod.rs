@@ -13,3 +13,4 @@ pub mod precision;
 pub mod source_check;
 mod spread;
 pub mod target;
+pub mod tightening;
