@@ -38,7 +38,7 @@ use crate::engine::verify::map::{MapFrame, MapRaster};
 use crate::engine::verify::source_check::{PointErrors, barrier_lower_near, sublevel_inside};
 use crate::engine::verify::spread::BoxJacobians;
 use crate::engine::verify::target::Target;
-use crate::engine::verify::tightening::StallRule;
+use crate::engine::verify::tightening::{StallRule, tightening_effort};
 
 /// Boxes evaluated together in one batched enclosure.
 const BATCH: usize = 64;
@@ -1158,7 +1158,8 @@ impl<'a> Certifier<'a> {
     /// rises; the leaves still partition the region, so the result is as
     /// sound as the pass. Stops when the reported maximum stopped falling
     /// ([`StallRule`]: by less than 1 % over the second half of the effort,
-    /// after a fixed minimum), at the budget, or when the unkept leaves decide.
+    /// after a fixed minimum), at the budget (a few times the pass's own
+    /// boxes, [`tightening_effort`]), or when the unkept leaves decide.
     pub fn tighten(&self, khat: &Mlp, res: &mut LocalResult, cancel: &AtomicBool) -> Tightening {
         let started = std::time::Instant::now();
         let mut heap: std::collections::BinaryHeap<Leaf> = std::mem::take(&mut res.top).into();
@@ -1169,13 +1170,15 @@ impl<'a> Certifier<'a> {
         let budget = match self.target.known() {
             Some(_) => Self::split_budget(khat) / 3,
             None => SIMULATED_TIGHTENING_BOXES,
-        };
+        }
+        .min(tightening_effort(res.boxes));
         let mut t = Tightening {
             before: res.max_bound.get(),
             ..Tightening::default()
         };
         let (mut s1, mut s2) = (Scratch::new(), Scratch::new());
         let mut stall = StallRule::new(t.before);
+        let mut grad = Vec::new();
         t.stopped = loop {
             if cancel.load(Ordering::Relaxed) {
                 break TighteningStop::Cancelled;
@@ -1191,13 +1194,17 @@ impl<'a> Certifier<'a> {
             while parents.len() < self.batch && heap.peek().is_some_and(|l| l.bound > floor) {
                 parents.extend(heap.pop());
             }
-            let children: Vec<BoxN> = parents
+            // A child that cannot meet R needs no bound, as in the pass;
+            // keeping it would pin the maximum to states outside R.
+            let (owners, children): (Vec<usize>, Vec<BoxN>) = parents
                 .iter()
-                .flat_map(|p| {
+                .enumerate()
+                .flat_map(|(i, p)| {
                     let (lo, hi) = bisect_at(&p.b, p.split);
-                    [lo, hi]
+                    [(i, lo), (i, hi)]
                 })
-                .collect();
+                .filter(|(_, b)| self.box_relevant(b, &mut grad))
+                .unzip();
             let (first, second) = children.split_at(children.len().div_ceil(2));
             let (mut evals, rest) = rayon::join(
                 || self.evaluate(khat, first, &mut s1),
@@ -1206,8 +1213,8 @@ impl<'a> Certifier<'a> {
             evals.extend(rest);
             t.boxes += children.len() as u64;
             t.bisections += parents.len() as u64;
-            for (i, (child, ev)) in children.into_iter().zip(evals).enumerate() {
-                let parent = &parents[i / 2];
+            for ((owner, child), ev) in owners.into_iter().zip(children).zip(evals) {
+                let parent = &parents[owner];
                 let bound = ev.bound.min(parent.bound);
                 heap.push(Leaf {
                     bound,
@@ -1237,6 +1244,12 @@ impl<'a> Certifier<'a> {
         t.after = res.max_bound.get();
         t.seconds = started.elapsed().as_secs_f64();
         t
+    }
+
+    /// Whether the box `b` may meet `R` (the pass's test on sub-boxes).
+    fn box_relevant(&self, b: &BoxN, grad: &mut Vec<f64>) -> bool {
+        let r: Vec<f64> = b.widths().iter().map(|w| 0.5 * w * (1.0 + 1e-12)).collect();
+        self.relevant(&b.center(), &r, grad)
     }
 
     /// The splits a local pass of `khat` may make (see [`SPLIT_BUDGET`]).

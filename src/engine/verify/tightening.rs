@@ -17,6 +17,20 @@ pub const MIN_TIGHTENING_BOXES: u64 = 16_384;
 /// maximum fell by less than this fraction.
 pub const STALL_FRACTION: f64 = 0.01;
 
+/// Tightening evaluates at most this many times the boxes of the pass it
+/// tightens: it sharpens the reported bound, never the verdict, so it costs
+/// a few passes at most (on the drone the bound still falls ~7 % per
+/// doubling of the effort after eight passes' worth, but slowly: 1.4× the
+/// sampled supremum at four passes, 1.11× at eight, 1.03× at fifteen).
+pub const PASSES_OF_EFFORT: u64 = 4;
+
+/// The boxes tightening may evaluate after a pass that evaluated `pass_boxes`.
+pub fn tightening_effort(pass_boxes: u64) -> u64 {
+    pass_boxes
+        .saturating_mul(PASSES_OF_EFFORT)
+        .max(MIN_TIGHTENING_BOXES)
+}
+
 /// The reported maximum at past box counts, from half the current count on.
 #[derive(Debug)]
 pub struct StallRule {
@@ -48,6 +62,13 @@ impl StallRule {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_effort_is_a_few_passes_but_never_below_the_minimum() {
+        assert_eq!(tightening_effort(0), MIN_TIGHTENING_BOXES);
+        assert_eq!(tightening_effort(35_000), 140_000);
+        assert_eq!(tightening_effort(u64::MAX), u64::MAX);
+    }
 
     #[test]
     fn a_maximum_that_keeps_falling_is_never_stalled() {
