@@ -38,6 +38,7 @@ use crate::engine::verify::map::{MapFrame, MapRaster};
 use crate::engine::verify::source_check::{PointErrors, barrier_lower_near, sublevel_inside};
 use crate::engine::verify::spread::BoxJacobians;
 use crate::engine::verify::target::Target;
+use crate::engine::verify::tightening::{StallRule, tightening_effort};
 
 /// Boxes evaluated together in one batched enclosure.
 const BATCH: usize = 64;
@@ -1192,8 +1193,10 @@ impl<'a> Certifier<'a> {
     /// at those thresholds, not at the truth. A child's bound is the smaller
     /// of its own and its parent's (both hold on it), so the maximum never
     /// rises; the leaves still partition the region, so the result is as
-    /// sound as the pass. Stops when bisection no longer lowers the worst
-    /// leaves' bounds, at the budget, or when the unkept leaves decide.
+    /// sound as the pass. Stops when the reported maximum stopped falling
+    /// ([`StallRule`]: by less than 1 % over the second half of the effort,
+    /// after a fixed minimum), at the budget (a few times the pass's own
+    /// boxes, [`tightening_effort`]), or when the unkept leaves decide.
     pub fn tighten(&self, khat: &Mlp, res: &mut LocalResult, cancel: &AtomicBool) -> Tightening {
         let started = std::time::Instant::now();
         let mut heap: std::collections::BinaryHeap<Leaf> = std::mem::take(&mut res.top).into();
@@ -1204,14 +1207,15 @@ impl<'a> Certifier<'a> {
         let budget = match self.target.known() {
             Some(_) => Self::split_budget(khat) / 3,
             None => SIMULATED_TIGHTENING_BOXES,
-        };
+        }
+        .min(tightening_effort(res.boxes));
         let mut t = Tightening {
             before: res.max_bound.get(),
             ..Tightening::default()
         };
         let (mut s1, mut s2) = (Scratch::new(), Scratch::new());
-        // Progress of recent rounds: the worst child's bound over its parent's.
-        let mut recent: std::collections::VecDeque<f64> = std::collections::VecDeque::new();
+        let mut stall = StallRule::new(t.before);
+        let mut grad = Vec::new();
         t.stopped = loop {
             if cancel.load(Ordering::Relaxed) {
                 break TighteningStop::Cancelled;
@@ -1227,13 +1231,17 @@ impl<'a> Certifier<'a> {
             while parents.len() < self.batch && heap.peek().is_some_and(|l| l.bound > floor) {
                 parents.extend(heap.pop());
             }
-            let children: Vec<BoxN> = parents
+            // A child that cannot meet R needs no bound, as in the pass;
+            // keeping it would pin the maximum to states outside R.
+            let (owners, children): (Vec<usize>, Vec<BoxN>) = parents
                 .iter()
-                .flat_map(|p| {
+                .enumerate()
+                .flat_map(|(i, p)| {
                     let (lo, hi) = bisect_at(&p.b, p.split);
-                    [lo, hi]
+                    [(i, lo), (i, hi)]
                 })
-                .collect();
+                .filter(|(_, b)| self.box_relevant(b, &mut grad))
+                .unzip();
             let (first, second) = children.split_at(children.len().div_ceil(2));
             let (mut evals, rest) = rayon::join(
                 || self.evaluate(khat, first, &mut s1),
@@ -1242,11 +1250,9 @@ impl<'a> Certifier<'a> {
             evals.extend(rest);
             t.boxes += children.len() as u64;
             t.bisections += parents.len() as u64;
-            let mut ratio: f64 = 0.0;
-            for (i, (child, ev)) in children.into_iter().zip(evals).enumerate() {
-                let parent = &parents[i / 2];
+            for ((owner, child), ev) in owners.into_iter().zip(children).zip(evals) {
+                let parent = &parents[owner];
                 let bound = ev.bound.min(parent.bound);
-                ratio = ratio.max(bound.get() / parent.bound.get());
                 heap.push(Leaf {
                     bound,
                     delta: ev.delta.min(parent.delta),
@@ -1254,11 +1260,8 @@ impl<'a> Certifier<'a> {
                     b: child,
                 });
             }
-            recent.push_back(ratio);
-            if recent.len() > 16 {
-                recent.pop_front();
-            }
-            if recent.len() == 16 && recent.iter().sum::<f64>() / 16.0 > 0.995 {
+            let top = heap.peek().map_or(floor, |l| l.bound.max(floor));
+            if stall.stalled(t.boxes, top.get()) {
                 break TighteningStop::StoppedFalling;
             }
         };
@@ -1278,6 +1281,12 @@ impl<'a> Certifier<'a> {
         t.after = res.max_bound.get();
         t.seconds = started.elapsed().as_secs_f64();
         t
+    }
+
+    /// Whether the box `b` may meet `R` (the pass's test on sub-boxes).
+    fn box_relevant(&self, b: &BoxN, grad: &mut Vec<f64>) -> bool {
+        let r: Vec<f64> = b.widths().iter().map(|w| 0.5 * w * (1.0 + 1e-12)).collect();
+        self.relevant(&b.center(), &r, grad)
     }
 
     /// The splits a local pass of `khat` may make (see [`SPLIT_BUDGET`]).

@@ -15,3 +15,4 @@ pub mod source_check;
 mod source_refine;
 mod spread;
 pub mod target;
+pub mod tightening;
