@@ -407,6 +407,12 @@ pub struct EncloseWs {
     pub out_coef: Vec<f64>,
     pub out_cst: Vec<f64>,
     pub out_err: Vec<f64>,
+    /// `batch × n`: how much of the hidden units' relaxation error each
+    /// input's half-width drives — every undecided unit's `−λ·l` split over
+    /// the inputs in proportion to its reach `|A_k|·r_k` along each. Where a
+    /// bisection would shrink the affine form's error most; a heuristic for
+    /// where to split, never part of a bound.
+    pub relax_share: Vec<f64>,
 }
 
 impl Mlp {
@@ -495,6 +501,8 @@ impl Mlp {
         ws.err.clear();
         ws.err.resize(n * batch, 0.0);
         ws.slopes.resize_with(self.layers.len(), Vec::new);
+        ws.relax_share.clear();
+        ws.relax_share.resize(bn, 0.0);
         for l in 0..self.layers.len() {
             self.layer_products(l, radii, batch, ws);
             self.activate_layer(l, radii, batch, ws);
@@ -627,6 +635,13 @@ impl Mlp {
                     let out = &mut ws.out_coef[k * n..(k + 1) * n];
                     (ws.out_cst[k], ws.out_err[k]) = unit.clamped(slope, floor, ceil, zs, out);
                     continue;
+                }
+                if slope == Slope::Unknown && reach > 0.0 {
+                    let error = -hi * lo / (hi - lo);
+                    let share = &mut ws.relax_share[b * n..(b + 1) * n];
+                    for (k, (s, v)) in share.iter_mut().zip(zs).enumerate() {
+                        *s += error * v.abs() * radii[k * batch + b] / reach;
+                    }
                 }
                 let out = &mut ws.sym[r * bn + b * n..r * bn + (b + 1) * n];
                 (ws.cst[i], ws.err[i]) = unit.relu(slope, zs, out);

@@ -36,7 +36,7 @@ use crate::engine::verify::certificate::{Constant, Tightening, TighteningStop};
 use crate::engine::verify::constants::Constants;
 use crate::engine::verify::map::{MapFrame, MapRaster};
 use crate::engine::verify::source_check::{PointErrors, barrier_lower_near, sublevel_inside};
-use crate::engine::verify::spread::BoxJacobians;
+use crate::engine::verify::spread::{BoxJacobians, RowSpread};
 use crate::engine::verify::target::Target;
 
 /// Boxes evaluated together in one batched enclosure.
@@ -121,6 +121,8 @@ struct BoxEval {
     centre_bound: Bound,
     next_ok: bool,
     split: usize,
+    /// The affine form bounded the worst row (for the pass's counts).
+    affine: bool,
 }
 
 /// The two bounds from `E` and the global constants (docs/design.md §1.4).
@@ -172,6 +174,11 @@ pub struct LocalResult {
     pub aborted: bool,
     /// The split budget ran out, so some failures were not refined further.
     pub budget_exhausted: bool,
+    /// Boxes evaluated per bisection depth below cell size (0: blocks and
+    /// cells), and boxes whose worst row the affine form bounded: what the
+    /// benchmark reports of where a pass spends its work.
+    pub by_depth: Vec<u64>,
+    pub affine_decided: u64,
     /// The accepted leaves with the largest bounds (see [`TOP_LEAVES`]).
     top: Vec<Leaf>,
     /// The accepted leaf with the largest bound not in `top`.
@@ -320,6 +327,13 @@ impl LocalResult {
         self.boxes += o.boxes;
         self.aborted |= o.aborted;
         self.budget_exhausted |= o.budget_exhausted;
+        if self.by_depth.len() < o.by_depth.len() {
+            self.by_depth.resize(o.by_depth.len(), 0);
+        }
+        for (a, b) in self.by_depth.iter_mut().zip(&o.by_depth) {
+            *a += b;
+        }
+        self.affine_decided += o.affine_decided;
         self.top.extend(o.top);
         self.top.extend(o.rest_worst);
         // As in `keep_leaf`: prune at twice the kept count, so that merging
@@ -811,6 +825,7 @@ impl<'a> Certifier<'a> {
                     centre_bound: Bound::ZERO,
                     next_ok: false,
                     split: 0,
+                    affine: false,
                 });
                 continue;
             }
@@ -844,7 +859,9 @@ impl<'a> Certifier<'a> {
                 khat_coef: &s.enc.out_coef[km],
                 khat_rho: &rho,
                 radius: &radius,
+                relax_share: &s.enc.relax_share[b * n..(b + 1) * n],
             };
+            let mut affine = false;
             for r in 0..n {
                 // |d_r(x)| ≤ |d_r(x_c)| + (a bound of |d_r(x) − d_r(x_c)|).
                 let spread = match &simulated {
@@ -853,13 +870,17 @@ impl<'a> Certifier<'a> {
                         for (c, p) in contribution.iter_mut().zip(per_dim) {
                             *c += p;
                         }
-                        sum_up(&[row, *spread])
+                        RowSpread {
+                            spread: sum_up(&[row, *spread]),
+                            affine: false,
+                        }
                     }
                     None => jac.row_spread(r, &mut contribution),
                 };
-                rows[r] = sum_up(&[d_centre[b * n + r], spread]);
+                rows[r] = sum_up(&[d_centre[b * n + r], spread.spread]);
                 if rows[r] > delta {
                     delta = rows[r];
+                    affine = spread.affine;
                     worst_row.copy_from_slice(&contribution);
                 }
             }
@@ -891,6 +912,7 @@ impl<'a> Certifier<'a> {
                 centre_bound: self.barrier_bound(centre, &fo, &signed_enclosure(signed, centre)),
                 next_ok,
                 split,
+                affine,
             });
         }
         s.centres = centres;
@@ -1032,6 +1054,11 @@ impl<'a> Certifier<'a> {
             let evals = self.evaluate(khat, &boxes, &mut s);
             for ((t, b), ev) in kept.into_iter().zip(boxes).zip(evals) {
                 let depth = t.sub.as_ref().map(|(_, d)| *d).unwrap_or(0);
+                if res.by_depth.len() <= depth as usize {
+                    res.by_depth.resize(depth as usize + 1, 0);
+                }
+                res.by_depth[depth as usize] += 1;
+                res.affine_decided += u64::from(ev.affine);
                 let facts = BoxFacts {
                     is_block: t.sub.is_none() && t.lo_idx != t.hi_idx,
                     depth,

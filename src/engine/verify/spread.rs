@@ -45,6 +45,16 @@ pub(super) struct BoxJacobians<'j> {
     pub khat_rho: &'j [f64],
     /// `n`: the box's half-widths.
     pub radius: &'j [f64],
+    /// `n`: each half-width's share of the network's relaxation error
+    /// ([`crate::engine::nn::mlp::EncloseWs::relax_share`]), to choose a split.
+    pub relax_share: &'j [f64],
+}
+
+/// A row's bound of `|d_r(x) − d_r(c)|`, and which form gave it.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct RowSpread {
+    pub spread: f64,
+    pub affine: bool,
 }
 
 impl BoxJacobians<'_> {
@@ -60,6 +70,15 @@ impl BoxJacobians<'_> {
         (0..m).fold(row[j], |t, u| t + row[n + u] * self.jk[u * n + j])
     }
 
+    /// `[∂f/∂x + ∂f/∂u·J_k − ∂f̂/∂x − ∂f̂/∂v·A]_rj`: the affine form's matrix.
+    fn affine_entry(&self, r: usize, j: usize) -> Interval {
+        let (n, _, mh) = self.dims();
+        let row = &self.jfh[r * (n + mh)..(r + 1) * (n + mh)];
+        (0..mh).fold(self.source_entry(r, j) - row[j], |t, v| {
+            t - row[n + v] * Interval::point(self.khat_coef[v * n + j])
+        })
+    }
+
     /// `Σ_j |[∂f/∂x + ∂f/∂u·J_k]_rj|·r_j`, the source's part alone (for a
     /// simulated target), with each dimension's term in `contribution`.
     pub fn source_row(&self, r: usize, contribution: &mut [f64]) -> f64 {
@@ -68,9 +87,11 @@ impl BoxJacobians<'_> {
     }
 
     /// The smaller of the mean-value and the affine bound of
-    /// `|d_r(x) − d_r(c)|` on the box, with each dimension's mean-value term
-    /// in `contribution` (where a bisection helps most).
-    pub fn row_spread(&self, r: usize, contribution: &mut [f64]) -> f64 {
+    /// `|d_r(x) − d_r(c)|` on the box, with in `contribution` each
+    /// dimension's part of the form that decides (where a bisection helps
+    /// most): the mean-value terms, or the affine form's linear terms plus
+    /// its relaxation error split by [`BoxJacobians::relax_share`].
+    pub fn row_spread(&self, r: usize, contribution: &mut [f64]) -> RowSpread {
         let (n, _, mh) = self.dims();
         let row = &self.jfh[r * (n + mh)..(r + 1) * (n + mh)];
         let closed_loop = |j: usize| self.source_entry(r, j) - row[j];
@@ -81,14 +102,8 @@ impl BoxJacobians<'_> {
             })
         });
         let spread_mv = weighted_sum(mean_value, self.radius, contribution);
-        // The split follows the mean-value terms whichever form decides:
-        // they show which widths drive the undecided units (docs/design.md §1.4).
         let mut affine_terms = vec![0.0; n];
-        let affine = (0..n).map(|j| {
-            (0..mh).fold(closed_loop(j), |t, v| {
-                t - row[n + v] * Interval::point(self.khat_coef[v * n + j])
-            })
-        });
+        let affine = (0..n).map(|j| self.affine_entry(r, j));
         let linear = weighted_sum(affine, self.radius, &mut affine_terms);
         let relaxation: Vec<f64> = (0..mh)
             .map(|v| mul_up(row[n + v].mag(), self.khat_rho[v]))
@@ -96,10 +111,30 @@ impl BoxJacobians<'_> {
         let relaxation = sum_up(&relaxation);
         let spread_affine = sum_up(&[linear, relaxation]);
         // A NaN affine bound (an unbounded form) never wins the comparison.
-        if spread_affine < spread_mv {
-            spread_affine
-        } else {
-            spread_mv
+        if spread_affine >= spread_mv || spread_affine.is_nan() {
+            return RowSpread {
+                spread: spread_mv,
+                affine: false,
+            };
+        }
+        // The linear terms alone point nowhere when k̂ is near the exact
+        // inverse (they nearly cancel); the relaxation error is what a split
+        // shrinks, so each width gets its share of it (docs/design.md §1.4).
+        let shares: f64 = self.relax_share.iter().sum();
+        for ((c, t), share) in contribution
+            .iter_mut()
+            .zip(&affine_terms)
+            .zip(self.relax_share)
+        {
+            *c = if shares > 0.0 {
+                t + relaxation * share / shares
+            } else {
+                *t
+            };
+        }
+        RowSpread {
+            spread: spread_affine,
+            affine: true,
         }
     }
 }
@@ -153,8 +188,9 @@ mod tests {
                 khat_coef: &ws.out_coef,
                 khat_rho,
                 radius: &[r],
+                relax_share: &ws.relax_share,
             };
-            jac.row_spread(0, &mut contribution)
+            jac.row_spread(0, &mut contribution).spread
         };
         (jac(&rho), jac(&[f64::INFINITY]))
     }
