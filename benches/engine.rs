@@ -5,7 +5,8 @@
 //! with the paper's 4×200 network. Figures, not assertions: this machine is
 //! shared and noisy. `-- rates` prints the kernels' rates alone, `-- relevance`
 //! the relevant-cell counts of the first-order and the box bound, `-- bound`
-//! the local pass with and without the affine form (see `bound_forms`).
+//! the local pass with and without the affine form (see `bound_forms`),
+//! `-- chain-pass` the six-state chain's cell bounds and final pass alone.
 
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
@@ -402,7 +403,126 @@ fn bound_forms_of(label: &str, job: &Job) {
     }
 }
 
+/// The six-state chain's final local pass alone, on a network of plain
+/// training steps (`cargo bench --bench engine -- chain-pass [iterations]
+/// [weights.json]`, 2 500 iterations by default; a weights file is read when
+/// it exists, else written): the pass's time, boxes per bisection depth,
+/// how many the affine form decided, its bound against η, and tightening.
+fn chain_pass() {
+    let args: Vec<String> = std::env::args().collect();
+    let iterations = args
+        .iter()
+        .find_map(|a| a.parse::<u64>().ok())
+        .unwrap_or(2500);
+    let cache = args.iter().find(|a| a.ends_with(".json"));
+    let job = job("chain6", |_| {});
+    let cancel = AtomicBool::new(false);
+    let consts = constants::compute(&job).expect("constants");
+    let source = source_check::check(&job, &consts, &|_| {}, &cancel);
+    let trainer = Trainer::new(&job, &consts, &source);
+    let started = Instant::now();
+    let mlp = match cache.and_then(|p| std::fs::read_to_string(p).ok()) {
+        Some(text) => {
+            Mlp::from_weights(&serde_json::from_str(&text).expect("weights"), None).expect("mlp")
+        }
+        None => {
+            let mlp = trainer.train_plain(iterations);
+            if let Some(path) = cache {
+                let text = serde_json::to_string(&mlp.to_weights()).expect("json");
+                std::fs::write(path, text).expect("write weights");
+            }
+            mlp
+        }
+    };
+    let train_s = started.elapsed().as_secs_f64();
+    cell_bounds(&job, trainer.certifier(), &mlp);
+    reset_peak_rss();
+    let t0 = Instant::now();
+    let cert = trainer.certifier();
+    let mut local = cert.local_pass(&mlp, false, &cancel, &|_| {});
+    let pass_s = t0.elapsed().as_secs_f64();
+    println!(
+        "chain6: training {train_s:.1} s ({iterations} it), local pass {pass_s:.1} s: {} boxes, {} bisections, {} failed ({} at the centre, budget spent: {}), affine decided {}, bound {:.4e} vs eta {:.4e}",
+        local.boxes,
+        local.refined,
+        local.failed,
+        local.failed_at_centre,
+        local.budget_exhausted,
+        local.affine_decided,
+        local.max_bound.get(),
+        job.spec().barrier.eta,
+    );
+    println!("boxes by depth: {:?}", local.by_depth);
+    if local.failed == 0 {
+        let t = cert.tighten(&mlp, &mut local, &cancel);
+        println!(
+            "tightening {:.4e} -> {:.4e}, {} boxes, {:.1} s, {:?}",
+            t.before, t.after, t.boxes, t.seconds, t.stopped
+        );
+    }
+    println!(
+        "sampled rise {:.4e}, peak RSS {:.0} MiB",
+        sampled_rise(&job, &mlp, 1_000_000),
+        peak_rss_mib()
+    );
+}
+
+/// Bounds ÷ η of 2 000 sampled cells, as they are and halved along every
+/// coordinate at once: how much of the grid passes before bisection.
+fn cell_bounds(job: &Job, cert: &Certifier, mlp: &Mlp) {
+    let eta = job.spec().barrier.eta;
+    let n = job.n();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let cells = cert.sample_cells(2000, &mut rng);
+    let mut c = vec![0.0; n];
+    let (mut whole, mut halves) = (Vec::new(), Vec::new());
+    for cell in cells {
+        cert.grid.center(cell, &mut c);
+        let b = cbc_transfer::engine::num::sets::BoxN {
+            lo: (0..n).map(|j| c[j] - 0.5 * cert.grid.h[j]).collect(),
+            hi: (0..n).map(|j| c[j] + 0.5 * cert.grid.h[j]).collect(),
+        };
+        let of = |b: &cbc_transfer::engine::num::sets::BoxN| {
+            let bb = cert.box_bound(mlp, b);
+            bb.global.min(bb.gradient) / eta
+        };
+        whole.push(of(&b));
+        let worst = (0..1u32 << n)
+            .map(|mask| {
+                let sub = cbc_transfer::engine::num::sets::BoxN {
+                    lo: (0..n)
+                        .map(|j| if mask >> j & 1 == 0 { b.lo[j] } else { c[j] })
+                        .collect(),
+                    hi: (0..n)
+                        .map(|j| if mask >> j & 1 == 0 { c[j] } else { b.hi[j] })
+                        .collect(),
+                };
+                of(&sub)
+            })
+            .fold(0.0, f64::max);
+        halves.push(worst);
+    }
+    for (label, v) in [
+        ("cells", &mut whole),
+        ("halved cells (worst of 64)", &mut halves),
+    ] {
+        v.sort_by(f64::total_cmp);
+        let pass = v.iter().filter(|x| **x < 0.97).count();
+        println!(
+            "{label}: bound/eta median {:.2}, 90 % {:.2}, max {:.2}; {pass} of {} below 0.97",
+            v[v.len() / 2],
+            v[v.len() * 9 / 10],
+            v[v.len() - 1],
+            v.len()
+        );
+    }
+}
+
 fn main() {
+    if std::env::args().any(|a| a == "chain-pass") {
+        chain_pass();
+        return;
+    }
     if std::env::args().any(|a| a == "rates") {
         rates();
         return;

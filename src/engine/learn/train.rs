@@ -445,6 +445,14 @@ impl<'a> Trainer<'a> {
     /// Training throughput: run `iterations` plain steps (no certificate
     /// checks) from a fresh network and return the iterations per second.
     pub fn training_rate(&self, iterations: u64) -> f64 {
+        let started = Instant::now();
+        self.train_plain(iterations);
+        iterations as f64 / started.elapsed().as_secs_f64()
+    }
+
+    /// `iterations` plain training steps (no certificate checks) from a
+    /// fresh network: the network the benchmark measures passes on.
+    pub fn train_plain(&self, iterations: u64) -> Mlp {
         let t = &self.job.spec().training;
         let mut net = Network::new(
             self.job.state(),
@@ -455,12 +463,11 @@ impl<'a> Trainer<'a> {
         let mut adam = Adam::new(net.params.len(), t.learning_rate);
         let mut rng = ChaCha8Rng::seed_from_u64(t.seed);
         let mut bt = Batch::new(self.job.n(), self.job.m_target(), t.batch_size);
-        let started = Instant::now();
         for _ in 0..iterations {
             self.loss_and_grad(&net, &mut rng, &mut bt, t.batch_size);
             adam.step(&mut net.params, &bt.grad);
         }
-        iterations as f64 / started.elapsed().as_secs_f64()
+        net.to_mlp()
     }
 
     pub fn certifier(&self) -> &Certifier<'a> {
