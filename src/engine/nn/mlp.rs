@@ -407,8 +407,9 @@ pub struct EncloseWs {
     pub out_coef: Vec<f64>,
     pub out_cst: Vec<f64>,
     pub out_err: Vec<f64>,
-    /// `batch × n`: how much of the hidden units' relaxation error each
-    /// input's half-width drives — every undecided unit's `−λ·l` split over
+    /// `batch × n`: how much of the units' relaxation error each input's
+    /// half-width drives — every undecided unit's error (`−λ·l` for a ReLU,
+    /// half the gap for the output clamp) split over
     /// the inputs in proportion to its reach `|A_k|·r_k` along each. Where a
     /// bisection would shrink the affine form's error most; a heuristic for
     /// where to split, never part of a bound.
@@ -620,6 +621,18 @@ impl Mlp {
                 let hi = (zc + rad).next_up();
                 let slope = Slope::over(lo, hi, floor, ceil);
                 slopes.push(slope);
+                let error = match slope {
+                    Slope::Unknown if is_last => clamp_relaxation(lo, hi, floor, ceil)
+                        .map_or(0.0, |g| 0.5 * g.gap_hi - 0.5 * g.gap_lo),
+                    Slope::Unknown => -hi * lo / (hi - lo),
+                    _ => 0.0,
+                };
+                if error > 0.0 && reach > 0.0 {
+                    let share = &mut ws.relax_share[b * n..(b + 1) * n];
+                    for (k, (s, v)) in share.iter_mut().zip(zs).enumerate() {
+                        *s += error * v.abs() * radii[k * batch + b] / reach;
+                    }
+                }
                 let unit = Unit {
                     zc,
                     lo,
@@ -635,13 +648,6 @@ impl Mlp {
                     let out = &mut ws.out_coef[k * n..(k + 1) * n];
                     (ws.out_cst[k], ws.out_err[k]) = unit.clamped(slope, floor, ceil, zs, out);
                     continue;
-                }
-                if slope == Slope::Unknown && reach > 0.0 {
-                    let error = -hi * lo / (hi - lo);
-                    let share = &mut ws.relax_share[b * n..(b + 1) * n];
-                    for (k, (s, v)) in share.iter_mut().zip(zs).enumerate() {
-                        *s += error * v.abs() * radii[k * batch + b] / reach;
-                    }
                 }
                 let out = &mut ws.sym[r * bn + b * n..r * bn + (b + 1) * n];
                 (ws.cst[i], ws.err[i]) = unit.relu(slope, zs, out);
