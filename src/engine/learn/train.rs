@@ -38,6 +38,29 @@ const SAMPLE_CELLS: usize = 1024;
 /// full pass into its budget, and training on is cheaper.
 const PREDICTED_BUDGET_SHARE: f64 = 0.75;
 
+/// Checks in a row that must bring no progress before training stops early
+/// (see [`stalled`]), and what counts as progress: the training loss or the
+/// sample's bound below this fraction of its best value before them.
+const STALL_CHECKS: usize = 4;
+const PROGRESS: f64 = 0.95;
+
+/// Whether the last [`STALL_CHECKS`] certificate checks (loss, bound)
+/// lowered neither the loss nor the bound by 5 % below the best of the
+/// checks before them: more training then only burns the budget, and the run
+/// ends with the best network's honest verdict. Needs twice as many checks,
+/// so a run is never stopped before it has had a chance to learn.
+fn stalled(checks: &[(f64, f64)]) -> bool {
+    if checks.len() < 2 * STALL_CHECKS {
+        return false;
+    }
+    let (before, recent) = checks.split_at(checks.len() - STALL_CHECKS);
+    let best = |part: &[(f64, f64)], pick: fn(&(f64, f64)) -> f64| {
+        part.iter().map(pick).fold(f64::INFINITY, f64::min)
+    };
+    let fell = |pick: fn(&(f64, f64)) -> f64| best(recent, pick) < PROGRESS * best(before, pick);
+    !(fell(|c| c.0) || fell(|c| c.1))
+}
+
 /// Buffers of one half of a mini-batch (each half runs on its own core).
 struct Half {
     xs: Vec<f32>,
@@ -519,6 +542,7 @@ impl<'a> Trainer<'a> {
         let mut certified_at = None;
         let mut certified_passes = None;
         let mut stop_reason = "iteration budget spent";
+        let mut checks: Vec<(f64, f64)> = Vec::new();
         let checkpoint = |net: &Network,
                           adam: &Adam,
                           iteration,
@@ -616,6 +640,11 @@ impl<'a> Trainer<'a> {
                     certified_passes = check.passes;
                     break;
                 }
+                checks.push((loss, check.bound.get()));
+                if stalled(&checks) {
+                    stop_reason = "training stalled: neither the loss nor the sampled bound fell by 5 % in 4 checks";
+                    break;
+                }
             }
         }
         if run.cancel.load(Ordering::Relaxed) || self.cert.target.failed() {
@@ -703,4 +732,27 @@ fn regression_half_loss(
     }
     net.backward(&h.dv[..mh * size], size, &mut h.ws);
     loss
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{STALL_CHECKS, stalled};
+
+    #[test]
+    fn training_stops_only_after_checks_without_progress() {
+        let flat = vec![(1.0, 2.0); 2 * STALL_CHECKS];
+        assert!(stalled(&flat));
+        assert!(!stalled(&flat[1..]), "too few checks to judge");
+        // A loss still falling, or a bound still falling, is progress.
+        let mut falling_loss = flat.clone();
+        falling_loss[2 * STALL_CHECKS - 1].0 = 0.9;
+        assert!(!stalled(&falling_loss));
+        let mut falling_bound = flat.clone();
+        falling_bound[STALL_CHECKS].1 = 1.8;
+        assert!(!stalled(&falling_bound));
+        // Less than 5 % is not.
+        let mut slight = flat;
+        slight[2 * STALL_CHECKS - 1] = (0.97, 1.95);
+        assert!(stalled(&slight));
+    }
 }
