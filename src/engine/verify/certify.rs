@@ -54,10 +54,10 @@ const BLOCK_ACCEPT: f64 = 0.5;
 const CELL_ACCEPT: f64 = 0.97;
 
 /// How the grid is cut into top-level blocks of `side` cells per dimension.
-struct TopBlocks {
+pub(crate) struct TopBlocks {
     per_dim: Vec<u64>,
     side: u64,
-    total: u64,
+    pub(crate) total: u64,
 }
 
 /// One box to evaluate: a block of cells (`depth = 0`) or a sub-cell.
@@ -74,6 +74,37 @@ struct Task {
 use crate::engine::model::job::SPLIT_BUDGET;
 /// The weight count of a 2×64 network on a 4-D state with 2 inputs.
 const REFERENCE_WEIGHTS: u64 = 4 * 64 + 64 * 64 + 64 * 2;
+
+/// One shard of a local pass: a range of top-level block numbers and the
+/// bisections below cell size it may make.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct Shard {
+    pub number: u64,
+    pub blocks: std::ops::Range<u64>,
+    pub budget: u64,
+}
+
+/// A full local pass to be certified in shards.
+pub struct ShardedPass<'p> {
+    pub khat: &'p Mlp,
+    pub plan: &'p [Shard],
+    /// Whether a shard stops at its first failed leaf (a training check).
+    pub stop_at_failure: bool,
+}
+
+/// Certifies the shards of a pass, possibly handing some to other
+/// processes. Called from the engine's threads.
+pub trait ShardRunner: Sync {
+    /// Every shard of `pass` with its result, running `local` for the shards
+    /// this process takes; `None` leaves the whole pass to the caller. A
+    /// result missing, doubled or not of the plan makes the pass incomplete
+    /// (`verify::shard::merge_shards`), never certified.
+    fn run(
+        &self,
+        pass: &ShardedPass,
+        local: &(dyn Fn(&Shard) -> LocalResult + Sync),
+    ) -> Option<Vec<(Shard, LocalResult)>>;
+}
 
 /// The shared state of one local pass.
 struct Pass<'p> {
@@ -157,8 +188,9 @@ pub struct BoxBounds {
     pub gradient: f64,
 }
 
-/// What the local pass found.
-#[derive(Debug, Clone, Default)]
+/// What the local pass found. It serialises (see `verify::shard::encode`)
+/// so that a shard certified elsewhere merges here exactly.
+#[derive(Debug, Clone, Default, serde::Serialize, serde::Deserialize)]
 pub struct LocalResult {
     /// The largest barrier-side bound over the leaves: the `local` bound.
     pub max_bound: Bound,
@@ -188,7 +220,7 @@ pub struct LocalResult {
 }
 
 /// The leaf with the largest bound a pass met, accepted or failed.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct WorstBox {
     pub b: BoxN,
     /// `‖d‖ ≤ delta` on the box.
@@ -251,7 +283,7 @@ fn decide(f: BoxFacts) -> Decision {
 }
 
 /// An accepted leaf of the local pass, kept for tightening.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct Leaf {
     pub bound: Bound,
     pub delta: f64,
@@ -292,7 +324,9 @@ impl LocalResult {
     }
 
     /// Keep the [`TOP_LEAVES`] largest, remembering the largest dropped.
-    fn prune_leaves(&mut self) {
+    /// A finished pass prunes once more, so that which leaves it keeps does
+    /// not depend on the order its parts merged in.
+    pub(crate) fn prune_leaves(&mut self) {
         if self.top.len() <= TOP_LEAVES {
             return;
         }
@@ -315,7 +349,7 @@ impl LocalResult {
         }
     }
 
-    fn merge(mut self, o: LocalResult) -> LocalResult {
+    pub(crate) fn merge(mut self, o: LocalResult) -> LocalResult {
         self.max_bound = self.max_bound.max(o.max_bound);
         if let Some(w) = o.worst {
             self.note_worst(w);
@@ -390,6 +424,8 @@ pub struct Certifier<'a> {
     /// Bound rows of `d` by the affine form as well as by the mean-value
     /// form (the default); off only to measure what it gains.
     affine: bool,
+    /// Runs the shards of a full local pass, possibly on other processes.
+    pub(crate) shards: Option<&'a dyn ShardRunner>,
 }
 
 struct Scratch {
@@ -511,6 +547,7 @@ impl<'a> Certifier<'a> {
             check_next: !(invariance && quad_inside),
             max_bisections: job.spec().certification.max_depth * job.n() as u32,
             affine: true,
+            shards: None,
             batch: if target.known().is_some() {
                 BATCH
             } else {
@@ -1144,7 +1181,7 @@ impl<'a> Certifier<'a> {
     /// dimension, with `k` chosen so that there are enough blocks to keep the
     /// cores busy. They are numbered, never listed: [`Self::top_block`]
     /// builds one from its number.
-    fn top_block_layout(&self) -> TopBlocks {
+    pub(crate) fn top_block_layout(&self) -> TopBlocks {
         let min_count = *self.grid.counts.iter().min().unwrap_or(&1);
         let mut k = 0u32;
         while k < 5 && (min_count >> (k + 1)) >= 8 {
@@ -1277,7 +1314,10 @@ impl<'a> Certifier<'a> {
     }
 
     /// The full local pass over `R`; `progress` receives the fraction of
-    /// top-level blocks done.
+    /// top-level blocks done. It runs as the shards of `shard_plan`, each
+    /// with its own share of the split budget, here or (through
+    /// [`Self::shards`]) wherever a runner sends them: the merged result is
+    /// the same either way (see `verify::shard`).
     pub fn local_pass(
         &self,
         khat: &Mlp,
@@ -1285,13 +1325,25 @@ impl<'a> Certifier<'a> {
         cancel: &AtomicBool,
         progress: &(dyn Fn(f64) + Sync),
     ) -> LocalResult {
-        let stop = AtomicBool::new(false);
+        self.run_plan(khat, stop_at_failure, cancel, progress)
+    }
+
+    /// The local pass over the top-level blocks of one shard, with the
+    /// shard's split budget; `done` receives each chunk's block count.
+    pub(crate) fn local_blocks(
+        &self,
+        khat: &Mlp,
+        shard: &Shard,
+        stop: Option<&AtomicBool>,
+        cancel: &AtomicBool,
+        done: &(dyn Fn(u64) + Sync),
+    ) -> LocalResult {
         let splits = AtomicU64::new(0);
         let pass = Pass {
-            stop: stop_at_failure.then_some(&stop),
+            stop,
             cancel,
             splits: &splits,
-            budget: Self::split_budget(khat),
+            budget: shard.budget,
             map: true,
             results: Default::default(),
         };
@@ -1300,18 +1352,20 @@ impl<'a> Certifier<'a> {
         // whole grid never exist at once.
         let layout = self.top_block_layout();
         let chunk = 4 * self.batch as u64;
-        let done = AtomicU64::new(0);
-        (0..layout.total.div_ceil(chunk))
+        let blocks = shard.blocks.clone();
+        (0..(blocks.end - blocks.start).div_ceil(chunk))
             .into_par_iter()
             .for_each(|c| {
-                let numbers = c * chunk..((c + 1) * chunk).min(layout.total);
+                let first = blocks.start + c * chunk;
+                let numbers = first..(first + chunk).min(blocks.end);
                 let count = numbers.end - numbers.start;
                 let tasks = numbers.map(|k| self.top_block(&layout, k)).collect();
                 rayon::scope(|scope| self.run_tasks(khat, tasks, &pass, scope));
-                let finished = done.fetch_add(count, Ordering::Relaxed) + count;
-                progress(finished as f64 / layout.total.max(1) as f64);
+                done(count);
             });
-        pass.result()
+        let mut result = pass.result();
+        result.prune_leaves();
+        result
     }
 
     /// The local bound on a sample of cells (indices of the ε grid).
