@@ -208,8 +208,11 @@ pub struct LocalResult {
     pub budget_exhausted: bool,
     /// Boxes evaluated per bisection depth below cell size (0: blocks and
     /// cells), and boxes whose worst row the affine form bounded: what the
-    /// benchmark reports of where a pass spends its work.
+    /// benchmark reports of where a pass spends its work (absent in shard
+    /// results written before they were counted).
+    #[serde(default)]
     pub by_depth: Vec<u64>,
+    #[serde(default)]
     pub affine_decided: u64,
     /// The accepted leaves with the largest bounds (see [`TOP_LEAVES`]).
     top: Vec<Leaf>,
