@@ -407,6 +407,13 @@ pub struct EncloseWs {
     pub out_coef: Vec<f64>,
     pub out_cst: Vec<f64>,
     pub out_err: Vec<f64>,
+    /// `batch × n`: how much of the units' relaxation error each input's
+    /// half-width drives — every undecided unit's error (`−λ·l` for a ReLU,
+    /// half the gap for the output clamp) split over
+    /// the inputs in proportion to its reach `|A_k|·r_k` along each. Where a
+    /// bisection would shrink the affine form's error most; a heuristic for
+    /// where to split, never part of a bound.
+    pub relax_share: Vec<f64>,
 }
 
 impl Mlp {
@@ -495,6 +502,8 @@ impl Mlp {
         ws.err.clear();
         ws.err.resize(n * batch, 0.0);
         ws.slopes.resize_with(self.layers.len(), Vec::new);
+        ws.relax_share.clear();
+        ws.relax_share.resize(bn, 0.0);
         for l in 0..self.layers.len() {
             self.layer_products(l, radii, batch, ws);
             self.activate_layer(l, radii, batch, ws);
@@ -612,6 +621,18 @@ impl Mlp {
                 let hi = (zc + rad).next_up();
                 let slope = Slope::over(lo, hi, floor, ceil);
                 slopes.push(slope);
+                let error = match slope {
+                    Slope::Unknown if is_last => clamp_relaxation(lo, hi, floor, ceil)
+                        .map_or(0.0, |g| 0.5 * g.gap_hi - 0.5 * g.gap_lo),
+                    Slope::Unknown => -hi * lo / (hi - lo),
+                    _ => 0.0,
+                };
+                if error > 0.0 && reach > 0.0 {
+                    let share = &mut ws.relax_share[b * n..(b + 1) * n];
+                    for (k, (s, v)) in share.iter_mut().zip(zs).enumerate() {
+                        *s += error * v.abs() * radii[k * batch + b] / reach;
+                    }
+                }
                 let unit = Unit {
                     zc,
                     lo,
