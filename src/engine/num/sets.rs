@@ -29,6 +29,16 @@ impl BoxN {
             .collect()
     }
 
+    /// Half-widths about `c` (the box's rounded [`Self::center`]) that cover
+    /// the box: `max(hi − c, c − lo)` rounded up. A slack relative to the
+    /// width does not do: the centre of a box a few ulps wide is off by an
+    /// ulp of its coordinates, more than the width's own share.
+    pub fn radius_about(&self, c: &[f64]) -> Vec<f64> {
+        (0..self.dim())
+            .map(|j| (self.hi[j] - c[j]).max(c[j] - self.lo[j]).next_up())
+            .collect()
+    }
+
     pub fn widths(&self) -> Vec<f64> {
         self.lo.iter().zip(&self.hi).map(|(a, b)| b - a).collect()
     }
@@ -149,6 +159,25 @@ pub struct BoxSpec {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_radius_about_the_rounded_centre_covers_a_box_a_few_ulps_wide() {
+        let lo = 1.0f64;
+        let hi = lo + 3.0 * f64::EPSILON;
+        let b = BoxN::new(vec![lo, -1e6], vec![hi, 1e6]);
+        let c = b.center();
+        let r = b.radius_about(&c);
+        for j in 0..2 {
+            // Differences of nearby floats are exact (Sterbenz).
+            assert!(
+                c[j] - b.lo[j] <= r[j] && b.hi[j] - c[j] <= r[j],
+                "coordinate {j}"
+            );
+        }
+        // What a slack relative to the width gives misses the box here.
+        let relative = 0.5 * (hi - lo) * (1.0 + 1e-12);
+        assert!(c[0] - lo > relative || hi - c[0] > relative);
+    }
 
     #[test]
     fn outside_pieces_cover_the_complement_of_the_interior() {

@@ -1082,7 +1082,7 @@ impl<'a> Certifier<'a> {
             for t in batch {
                 let b = self.task_box(&t);
                 let c = b.center();
-                let r: Vec<f64> = b.widths().iter().map(|w| 0.5 * w * (1.0 + 1e-12)).collect();
+                let r = b.radius_about(&c);
                 if self.relevant(&c, &r, &mut grad) {
                     boxes.push(b);
                     kept.push(t);
@@ -1315,8 +1315,8 @@ impl<'a> Certifier<'a> {
 
     /// Whether the box `b` may meet `R` (the pass's test on sub-boxes).
     fn box_relevant(&self, b: &BoxN, grad: &mut Vec<f64>) -> bool {
-        let r: Vec<f64> = b.widths().iter().map(|w| 0.5 * w * (1.0 + 1e-12)).collect();
-        self.relevant(&b.center(), &r, grad)
+        let c = b.center();
+        self.relevant(&c, &b.radius_about(&c), grad)
     }
 
     /// The splits a local pass of `khat` may make (see [`SPLIT_BUDGET`]).

@@ -160,10 +160,11 @@ fn barrier_extreme(
             (v, x, "exact: box QP")
         } else {
             let mut g = vec![0.0; over.dim()];
-            let r: Vec<f64> = over.widths().iter().map(|w| 0.5 * w).collect();
+            let c = over.center();
+            let r = over.radius_about(&c);
             (
-                q.lower_bound_near(&over.center(), &r, &mut g),
-                over.center(),
+                q.lower_bound_near(&c, &r, &mut g),
+                c,
                 "sound: gradient lower bound",
             )
         };
