@@ -213,6 +213,19 @@ fn cartpole_exact_inverse_certifies_and_dense_sampling_stays_below_the_bound() {
     assert!(rise <= bound, "sampled rise {rise} above the bound {bound}");
 }
 
+/// With a wider `Û` the inverse no longer saturates where `k` does, so it
+/// differs from the source there — but only outside `S`, where nothing needs
+/// to hold. Boxes whose centre lies outside `S` must then be refined until
+/// they drop out of `R`, not failed for their centre's bound.
+#[test]
+fn cartpole_an_inverse_that_differs_only_outside_s_certifies() {
+    let mut doc = doc();
+    doc["target"]["input_set"] = json!({"lower": [-5.0], "upper": [5.0]});
+    let (bound, verdict, rise) = certify(&job(&doc), &inverse(&doc, 1.0));
+    assert_eq!(verdict, Verdict::Certified, "bound {bound}");
+    assert!(rise <= bound, "sampled rise {rise} above the bound {bound}");
+}
+
 /// An inverse a quarter as strong as the exact one under-drives the weaker
 /// actuator: its sampled rise reaches η, so it must not be certified, and
 /// the bound must still cover what sampling sees.

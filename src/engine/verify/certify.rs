@@ -200,7 +200,8 @@ pub struct LocalResult {
     pub failed: u64,
     /// Failed leaves whose next-state enclosure left `X`.
     pub next_failed: u64,
-    /// Failed leaves whose centre alone reaches η (no refinement can help).
+    /// Failed leaves whose centre, in `R`, alone reaches η (no refinement
+    /// can help).
     pub failed_at_centre: u64,
     pub refined: u64,
     pub boxes: u64,
@@ -258,6 +259,9 @@ struct BoxFacts {
     /// The bound of the box's centre point alone: a lower bound of the bound
     /// of every box that contains it.
     centre_bound: Bound,
+    /// The centre may lie in `R`. When it provably does not, a centre at η
+    /// says nothing: the sub-box around it may drop out of `R`.
+    centre_in_region: bool,
     next_ok: bool,
     eta: f64,
 }
@@ -265,7 +269,7 @@ struct BoxFacts {
 /// Accept a box only with headroom left where it can still be refined, so
 /// that coarse boxes do not press the reported bound against η; split a
 /// failing block always (that work is bounded by the cell count); bisect a
-/// failing smaller box while its centre alone stays below η.
+/// failing smaller box while its centre alone stays below η or lies outside `R`.
 fn decide(f: BoxFacts) -> Decision {
     let can_bisect = f.depth < f.max_depth;
     let headroom = if f.is_block {
@@ -279,7 +283,7 @@ fn decide(f: BoxFacts) -> Decision {
         Decision::Accept
     } else if f.is_block {
         Decision::SplitBlock
-    } else if can_bisect && f.centre_bound.is_below(f.eta) {
+    } else if can_bisect && (f.centre_bound.is_below(f.eta) || !f.centre_in_region) {
         Decision::Bisect
     } else {
         Decision::Fail
@@ -1106,6 +1110,8 @@ impl<'a> Certifier<'a> {
                     max_depth: self.max_bisections,
                     bound: ev.bound,
                     centre_bound: ev.centre_bound,
+                    centre_in_region: ev.centre_bound.is_below(eta)
+                        || self.relevant(&b.center(), &vec![0.0; b.dim()], &mut grad),
                     next_ok: ev.next_ok,
                     eta,
                 };
@@ -1165,7 +1171,8 @@ impl<'a> Certifier<'a> {
                 }
                 res.failed += 1;
                 res.next_failed += u64::from(!ev.next_ok);
-                res.failed_at_centre += u64::from(!ev.centre_bound.is_below(eta));
+                res.failed_at_centre +=
+                    u64::from(!ev.centre_bound.is_below(eta) && facts.centre_in_region);
                 res.max_bound = res.max_bound.max(bound);
                 res.note_worst(WorstBox { b, delta, bound });
                 if let Some(stop) = stop {
@@ -1510,6 +1517,7 @@ mod tests {
             max_depth: 8,
             bound: Bound::new(bound),
             centre_bound: Bound::new(0.1),
+            centre_in_region: true,
             next_ok: true,
             eta: 1.0,
         }
@@ -1591,6 +1599,21 @@ mod tests {
             ..cell(1.5)
         };
         assert_eq!(decide(undefined_centre), Decision::Fail);
+    }
+
+    #[test]
+    fn a_box_whose_centre_reaches_eta_outside_the_region_is_refined() {
+        let outside = BoxFacts {
+            centre_bound: Bound::new(1.0),
+            centre_in_region: false,
+            ..cell(1.5)
+        };
+        assert_eq!(decide(outside), Decision::Bisect);
+        let at_the_limit = BoxFacts {
+            depth: 8,
+            ..outside
+        };
+        assert_eq!(decide(at_the_limit), Decision::Fail);
     }
 
     #[test]
