@@ -386,16 +386,13 @@ fn one_node_certificate(doc: &Value) -> Value {
     }
 }
 
-/// A running shard's row: which pass and shard, who holds it, which claim.
-type RunningShard = (String, i64, String, i64);
-
-/// Wait until some process holds a shard of a pass, and return it.
-async fn first_running_shard(pool: &sqlx::PgPool) -> RunningShard {
+/// Wait until some process holds a shard of a pass, and return who.
+async fn first_shard_holder(pool: &sqlx::PgPool) -> String {
     let started = Instant::now();
     loop {
-        let running: Option<RunningShard> = sqlx::query_as(
-            "SELECT pass, number, claimed_by, attempts FROM certify_shards
-             WHERE status = 'running' LIMIT 1",
+        let running: Option<String> = sqlx::query_scalar(
+            "SELECT claimed_by FROM certify_shards
+             WHERE status = 'running' AND claimed_by IS NOT NULL LIMIT 1",
         )
         .fetch_optional(pool)
         .await
@@ -409,6 +406,42 @@ async fn first_running_shard(pool: &sqlx::PgPool) -> RunningShard {
         );
         tokio::time::sleep(Duration::from_millis(2)).await;
     }
+}
+
+/// A shard a process is about to finish when the test reads its row may be
+/// done before the SIGKILL lands, so only the claims still `running` once
+/// the process is dead count as killed mid-shard.
+type KilledClaim = (String, i64, i64);
+
+/// SIGKILLs a process that holds a shard and returns it with its claims
+/// that were still running when it died; when none were, tries the holder
+/// of another shard, keeping one process alive to finish the job.
+async fn kill_a_holder_mid_shard(
+    pool: &sqlx::PgPool,
+    servers: &mut Vec<Server>,
+) -> (String, Vec<KilledClaim>) {
+    while servers.len() > 1 {
+        let holder = first_shard_holder(pool).await;
+        let victim = servers
+            .iter()
+            .position(|s| holder.ends_with(&format!(":{}", s.child.id())))
+            .unwrap_or_else(|| panic!("{holder} is none of the processes"));
+        let mut killed = servers.remove(victim);
+        killed.child.kill().unwrap(); // SIGKILL, while it certifies the shard
+        killed.child.wait().unwrap();
+        let in_flight: Vec<KilledClaim> = sqlx::query_as(
+            "SELECT pass, number, attempts FROM certify_shards
+             WHERE status = 'running' AND claimed_by = $1",
+        )
+        .bind(&holder)
+        .fetch_all(pool)
+        .await
+        .unwrap();
+        if !in_flight.is_empty() {
+            return (holder, in_flight);
+        }
+    }
+    panic!("every kill came just after its shards finished");
 }
 
 /// One large job on three processes: its local pass is cut into shards that
@@ -433,33 +466,28 @@ async fn a_sharded_certificate_survives_a_kill_mid_shard_and_equals_one_node() {
     let id = submit(&client, &servers[0].base, &doc).await;
 
     let pool = sqlx::PgPool::connect(&url).await.unwrap();
-    let (pass, number, holder, attempt) = first_running_shard(&pool).await;
-    let victim = servers
-        .iter()
-        .position(|s| holder.ends_with(&format!(":{}", s.child.id())))
-        .unwrap_or_else(|| panic!("{holder} is none of the three processes"));
-    let mut killed = servers.remove(victim);
-    killed.child.kill().unwrap(); // SIGKILL, while it certifies the shard
-    killed.child.wait().unwrap();
+    let (holder, in_flight) = kill_a_holder_mid_shard(&pool, &mut servers).await;
 
-    // The killed claim never writes; a later claim of the shard does.
+    // The killed claims never write; later claims of their shards do.
     let mut claimed_again = false;
     let base = servers[0].base.clone();
     let job = loop {
-        let row: Option<(i64, String)> = sqlx::query_as(
-            "SELECT attempts, status FROM certify_shards WHERE pass = $1 AND number = $2",
-        )
-        .bind(&pass)
-        .bind(number)
-        .fetch_optional(&pool)
-        .await
-        .unwrap();
-        if let Some((attempts, status)) = &row {
-            assert!(
-                *attempts > attempt || status != "done",
-                "the killed claim wrote"
-            );
-            claimed_again |= *attempts > attempt;
+        for (pass, number, attempt) in &in_flight {
+            let row: Option<(i64, String)> = sqlx::query_as(
+                "SELECT attempts, status FROM certify_shards WHERE pass = $1 AND number = $2",
+            )
+            .bind(pass)
+            .bind(number)
+            .fetch_optional(&pool)
+            .await
+            .unwrap();
+            if let Some((attempts, status)) = &row {
+                assert!(
+                    *attempts > *attempt || status != "done",
+                    "the killed claim of shard {number} wrote"
+                );
+                claimed_again |= *attempts > *attempt;
+            }
         }
         let (_, job) = get_json(&client, &format!("{base}/v1/jobs/{id}")).await;
         if is_terminal(job["status"].as_str().unwrap()) {
@@ -470,7 +498,7 @@ async fn a_sharded_certificate_survives_a_kill_mid_shard_and_equals_one_node() {
     assert_eq!(job["status"], "certified", "{job}");
     // Two attempts when the killed process owned the job, one otherwise.
     eprintln!(
-        "killed {holder} in shard {number}; the job took {} attempt(s)",
+        "killed {holder} in shards {in_flight:?}; the job took {} attempt(s)",
         job["attempts"]
     );
     let leftover: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM certify_shards")
