@@ -8,13 +8,14 @@
 //! sampling allows. Cost: four source checks (~3 s each) and
 //! two local passes, a few seconds each in release mode.
 
+mod common;
+
 use std::sync::atomic::AtomicBool;
 
-use cbc_transfer::engine::learn::train::Trainer;
 use cbc_transfer::engine::model::system::Barrier;
 use cbc_transfer::engine::verify::certificate::Verdict;
 use cbc_transfer::engine::{
-    Job, Limits, Mlp, MlpWeights,
+    Job, Limits, MlpWeights,
     verify::{constants, source_check},
 };
 use rand::{Rng, SeedableRng};
@@ -159,56 +160,10 @@ fn inverse(doc: &Value, scale: f64) -> MlpWeights {
     .unwrap()
 }
 
-/// The largest `B(f̂(x, k̂(x))) − B(f(x, k(x)))` over `count` random states
-/// of `S` (half of them within its outer 3 %).
-fn sampled_rise(job: &Job, khat: &Mlp, count: usize) -> f64 {
-    let Barrier::Quadratic(q) = &job.model().barrier else {
-        panic!("quadratic barrier");
-    };
-    let hull = q.sublevel_hull();
-    let model = job.model();
-    let target = model.target.as_ref().unwrap();
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
-    let (mut f, mut fh) = (vec![0.0; 4], vec![0.0; 4]);
-    let (mut worst, mut sampled) = (f64::NEG_INFINITY, 0);
-    while sampled < count {
-        let mut x: Vec<f64> = (0..4)
-            .map(|j| rng.random_range(hull.lo[j]..hull.hi[j]))
-            .collect();
-        if sampled % 2 == 1 {
-            let scale = (q.r / (q.value(&x) + q.r)).sqrt() * rng.random_range(0.97..1.0);
-            x.iter_mut().for_each(|v| *v *= scale);
-        }
-        if q.value(&x) > 0.0 || !job.state().contains(&x) {
-            continue;
-        }
-        sampled += 1;
-        let mut xu = x.clone();
-        xu.push(0.0);
-        model.controller.eval(&x, &mut xu[4..]);
-        model.source.eval(&xu, &mut f);
-        let mut xv = x.clone();
-        xv.extend(khat.eval(&x));
-        target.eval(&xv, &mut fh);
-        worst = worst.max(q.value(&fh) - q.value(&f));
-    }
-    worst
-}
-
-fn certify(job: &Job, weights: &MlpWeights) -> (f64, Verdict, f64) {
-    let consts = constants::compute(job).unwrap();
-    let cancel = AtomicBool::new(false);
-    let source = source_check::check(job, &consts, &|_| {}, &cancel);
-    let trainer = Trainer::new(job, &consts, &source);
-    let khat = Mlp::from_weights(weights, None).unwrap();
-    let cert = trainer.certificate(&khat, json!({}), &cancel);
-    (cert.bound, cert.verdict, sampled_rise(job, &khat, 20_000))
-}
-
 #[test]
 fn cartpole_exact_inverse_certifies_and_dense_sampling_stays_below_the_bound() {
     let doc = doc();
-    let (bound, verdict, rise) = certify(&job(&doc), &inverse(&doc, 1.0));
+    let (bound, verdict, rise) = common::certify(&job(&doc), &inverse(&doc, 1.0), 20_000, 11);
     assert_eq!(verdict, Verdict::Certified, "bound {bound}");
     assert!(rise <= bound, "sampled rise {rise} above the bound {bound}");
 }
@@ -221,7 +176,7 @@ fn cartpole_exact_inverse_certifies_and_dense_sampling_stays_below_the_bound() {
 fn cartpole_an_inverse_that_differs_only_outside_s_certifies() {
     let mut doc = doc();
     doc["target"]["input_set"] = json!({"lower": [-5.0], "upper": [5.0]});
-    let (bound, verdict, rise) = certify(&job(&doc), &inverse(&doc, 1.0));
+    let (bound, verdict, rise) = common::certify(&job(&doc), &inverse(&doc, 1.0), 20_000, 11);
     assert_eq!(verdict, Verdict::Certified, "bound {bound}");
     assert!(rise <= bound, "sampled rise {rise} above the bound {bound}");
 }
@@ -233,7 +188,7 @@ fn cartpole_an_inverse_that_differs_only_outside_s_certifies() {
 fn cartpole_an_inverse_a_quarter_as_strong_is_not_certified() {
     let doc = doc();
     let job = job(&doc);
-    let (bound, verdict, rise) = certify(&job, &inverse(&doc, 0.25));
+    let (bound, verdict, rise) = common::certify(&job, &inverse(&doc, 0.25), 20_000, 11);
     assert!(
         rise >= job.spec().barrier.eta,
         "the perturbation is too small: {rise}"

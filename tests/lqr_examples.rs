@@ -1,21 +1,20 @@
-//! The generated examples (`examples/gen_lqr_cases.rs`): their source
+//! The generated examples (`examples/gen_chain6.rs`): their source
 //! certificates pass, and on the six-state chain the local bound is checked
 //! against dense sampling for a controller known in closed form — the exact
 //! inverse `v = G·x` written as a ReLU network (`G·relu(x) − G·relu(−x)`),
 //! so no training is needed. Cost: one local pass each, a few seconds in
 //! release mode.
 
+mod common;
+
 use std::sync::atomic::AtomicBool;
 
-use cbc_transfer::engine::learn::train::Trainer;
-use cbc_transfer::engine::model::system::Barrier;
 use cbc_transfer::engine::verify::certificate::Verdict;
 use cbc_transfer::engine::{
-    Job, Limits, Mlp, MlpWeights,
+    Job, Limits, MlpWeights,
     verify::{constants, source_check},
 };
 use nalgebra::DMatrix;
-use rand::{Rng, SeedableRng};
 
 fn doc(case: &str) -> serde_json::Value {
     let path = format!("{}/examples/{case}.json", env!("CARGO_MANIFEST_DIR"));
@@ -85,57 +84,10 @@ fn chain6_inverse(scale: f64) -> MlpWeights {
     .unwrap()
 }
 
-/// The largest `B(f̂(x, k̂(x))) − B(f(x, k(x)))` over `count` random states
-/// of `S` (half of them within the outer 3 % of the ellipsoid).
-fn sampled_rise(job: &Job, khat: &Mlp, count: usize) -> f64 {
-    let Barrier::Quadratic(q) = &job.model().barrier else {
-        panic!("quadratic barrier");
-    };
-    let (n, m) = (job.n(), job.m_source());
-    let hull = q.sublevel_hull();
-    let target = job.model().target.as_ref().unwrap();
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
-    let mut worst = f64::NEG_INFINITY;
-    let (mut f, mut fh) = (vec![0.0; n], vec![0.0; n]);
-    let mut sampled = 0;
-    while sampled < count {
-        let mut x: Vec<f64> = (0..n)
-            .map(|j| rng.random_range(hull.lo[j]..hull.hi[j]))
-            .collect();
-        if sampled % 2 == 1 {
-            let scale = (q.r / (q.value(&x) + q.r)).sqrt() * rng.random_range(0.97..1.0);
-            x.iter_mut().for_each(|v| *v *= scale);
-        }
-        if q.value(&x) > 0.0 || !job.state().contains(&x) {
-            continue;
-        }
-        sampled += 1;
-        let mut xu = x.clone();
-        xu.resize(n + m, 0.0);
-        job.model().controller.eval(&x, &mut xu[n..]);
-        job.model().source.eval(&xu, &mut f);
-        let mut xv = x.clone();
-        xv.extend(khat.eval(&x));
-        target.eval(&xv, &mut fh);
-        worst = worst.max(q.value(&fh) - q.value(&f));
-    }
-    worst
-}
-
-fn certify(job: &Job, weights: &MlpWeights) -> (f64, Verdict, f64) {
-    let consts = constants::compute(job).unwrap();
-    let cancel = AtomicBool::new(false);
-    let source = source_check::check(job, &consts, &|_| {}, &cancel);
-    let trainer = Trainer::new(job, &consts, &source);
-    let khat = Mlp::from_weights(weights, None).unwrap();
-    let cert = trainer.certificate(&khat, serde_json::json!({}), &cancel);
-    (cert.bound, cert.verdict, sampled_rise(job, &khat, 100_000))
-}
-
 #[test]
 fn chain6_exact_inverse_certifies_and_dense_sampling_stays_below_the_bound() {
     let job = job("chain6");
-    let (bound, verdict, rise) = certify(&job, &chain6_inverse(1.0));
+    let (bound, verdict, rise) = common::certify(&job, &chain6_inverse(1.0), 100_000, 5);
     assert_eq!(verdict, Verdict::Certified, "bound {bound}");
     assert!(rise <= bound, "sampled rise {rise} above the bound {bound}");
 }
@@ -146,7 +98,7 @@ fn chain6_exact_inverse_certifies_and_dense_sampling_stays_below_the_bound() {
 #[test]
 fn chain6_a_wrong_inverse_is_not_certified() {
     let job = job("chain6");
-    let (bound, verdict, rise) = certify(&job, &chain6_inverse(3.0));
+    let (bound, verdict, rise) = common::certify(&job, &chain6_inverse(3.0), 100_000, 5);
     assert!(
         rise >= job.spec().barrier.eta,
         "the perturbation is too small: {rise}"

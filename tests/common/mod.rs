@@ -1,0 +1,69 @@
+//! What the tests of the generated LQR examples (`lqr_examples`, `cartpole`)
+//! share: a closed-form controller certified without training, and the
+//! sampled rise its bound must cover.
+
+use std::sync::atomic::AtomicBool;
+
+use cbc_transfer::engine::learn::train::Trainer;
+use cbc_transfer::engine::model::system::Barrier;
+use cbc_transfer::engine::verify::certificate::Verdict;
+use cbc_transfer::engine::{
+    Job, Mlp, MlpWeights,
+    verify::{constants, source_check},
+};
+use rand::{Rng, SeedableRng};
+
+/// The largest `B(f̂(x, k̂(x))) − B(f(x, k(x)))` over `count` random states
+/// of `S` drawn with `seed` (half of them within the outer 3 % of the
+/// ellipsoid, where the condition is tightest).
+pub fn sampled_rise(job: &Job, khat: &Mlp, count: usize, seed: u64) -> f64 {
+    let Barrier::Quadratic(q) = &job.model().barrier else {
+        panic!("quadratic barrier");
+    };
+    let (n, m) = (job.n(), job.m_source());
+    let hull = q.sublevel_hull();
+    let target = job.model().target.as_ref().unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut worst = f64::NEG_INFINITY;
+    let (mut f, mut fh) = (vec![0.0; n], vec![0.0; n]);
+    let mut sampled = 0;
+    while sampled < count {
+        let mut x: Vec<f64> = (0..n)
+            .map(|j| rng.random_range(hull.lo[j]..hull.hi[j]))
+            .collect();
+        if sampled % 2 == 1 {
+            let scale = (q.r / (q.value(&x) + q.r)).sqrt() * rng.random_range(0.97..1.0);
+            x.iter_mut().for_each(|v| *v *= scale);
+        }
+        if q.value(&x) > 0.0 || !job.state().contains(&x) {
+            continue;
+        }
+        sampled += 1;
+        let mut xu = x.clone();
+        xu.resize(n + m, 0.0);
+        job.model().controller.eval(&x, &mut xu[n..]);
+        job.model().source.eval(&xu, &mut f);
+        let mut xv = x.clone();
+        xv.extend(khat.eval(&x));
+        target.eval(&xv, &mut fh);
+        worst = worst.max(q.value(&fh) - q.value(&f));
+    }
+    worst
+}
+
+/// The certificate of `weights` on `job` (source check, then the final
+/// pass; no training): its bound and verdict, and the rise sampled at
+/// `samples` states with `seed`.
+pub fn certify(job: &Job, weights: &MlpWeights, samples: usize, seed: u64) -> (f64, Verdict, f64) {
+    let consts = constants::compute(job).unwrap();
+    let cancel = AtomicBool::new(false);
+    let source = source_check::check(job, &consts, &|_| {}, &cancel);
+    let trainer = Trainer::new(job, &consts, &source);
+    let khat = Mlp::from_weights(weights, None).unwrap();
+    let cert = trainer.certificate(&khat, serde_json::json!({}), &cancel);
+    (
+        cert.bound,
+        cert.verdict,
+        sampled_rise(job, &khat, samples, seed),
+    )
+}
