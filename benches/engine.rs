@@ -189,36 +189,42 @@ fn chain6_inverse(job: &Job) -> Mlp {
         + matrix(&s["dynamics"]["linear"]["B"]) * matrix(&s["controller"]["linear"]["gain"]);
     let bh = matrix(&t["dynamics"]["linear"]["B"]);
     let g = bh.pseudo_inverse(1e-14).expect("pseudo-inverse") * gap;
-    let n = g.ncols();
+    let rows: Vec<Vec<f64>> = (0..g.nrows())
+        .map(|k| (0..g.ncols()).map(|j| g[(k, j)]).collect())
+        .collect();
+    linear_relu_network(&rows, &t["input_set"])
+}
+
+/// `v = G·x` as a ReLU network `G·relu(x) − G·relu(−x)` clamped to
+/// `output_bounds`: the closed-form controllers the benchmark measures.
+fn linear_relu_network(g: &[Vec<f64>], output_bounds: &serde_json::Value) -> Mlp {
+    let n = g[0].len();
     let first: Vec<Vec<f64>> = (0..2 * n)
         .map(|i| {
             (0..n)
-                .map(|j| {
-                    if i % n != j {
-                        0.0
-                    } else if i < n {
-                        1.0
-                    } else {
-                        -1.0
-                    }
+                .map(|j| match (i % n == j, i < n) {
+                    (false, _) => 0.0,
+                    (true, true) => 1.0,
+                    (true, false) => -1.0,
                 })
                 .collect()
         })
         .collect();
-    let second: Vec<Vec<f64>> = (0..g.nrows())
-        .map(|k| {
+    let second: Vec<Vec<f64>> = g
+        .iter()
+        .map(|row| {
             (0..2 * n)
-                .map(|i| if i < n { g[(k, i)] } else { -g[(k, i - n)] })
+                .map(|i| if i < n { row[i] } else { -row[i - n] })
                 .collect()
         })
         .collect();
     let weights = serde_json::from_value(serde_json::json!({
-        "input_dim": n, "output_dim": g.nrows(), "activation": "relu",
+        "input_dim": n, "output_dim": g.len(), "activation": "relu",
         "layers": [
             {"weights": first, "biases": vec![0.0; 2 * n]},
-            {"weights": second, "biases": vec![0.0; g.nrows()]},
+            {"weights": second, "biases": vec![0.0; g.len()]},
         ],
-        "output_bounds": t["input_set"],
+        "output_bounds": output_bounds,
     }))
     .expect("weights");
     Mlp::from_weights(&weights, None).expect("network")
@@ -232,35 +238,7 @@ fn cartpole_inverse(job: &Job) -> Mlp {
         serde_json::from_value(doc["source"]["controller"]["linear"]["gain"][0].clone())
             .expect("gain");
     let g: Vec<f64> = gain.iter().map(|k| k / 0.8).collect();
-    let n = g.len();
-    let first: Vec<Vec<f64>> = (0..2 * n)
-        .map(|i| {
-            (0..n)
-                .map(|j| {
-                    if i % n != j {
-                        0.0
-                    } else if i < n {
-                        1.0
-                    } else {
-                        -1.0
-                    }
-                })
-                .collect()
-        })
-        .collect();
-    let second: Vec<f64> = (0..2 * n)
-        .map(|i| if i < n { g[i] } else { -g[i - n] })
-        .collect();
-    let weights = serde_json::from_value(serde_json::json!({
-        "input_dim": n, "output_dim": 1, "activation": "relu",
-        "layers": [
-            {"weights": first, "biases": vec![0.0; 2 * n]},
-            {"weights": [second], "biases": [0.0]},
-        ],
-        "output_bounds": doc["target"]["input_set"],
-    }))
-    .expect("weights");
-    Mlp::from_weights(&weights, None).expect("network")
+    linear_relu_network(&[g], &doc["target"]["input_set"])
 }
 
 /// Peak RSS of a job's passes at two grid sizes per dimension (`cargo bench
