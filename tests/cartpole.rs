@@ -132,32 +132,7 @@ fn a_source_controller_wrong_near_one_point_is_refused_there() {
 /// `scale · k(x)/0.8` as a ReLU network (`G·relu(x) − G·relu(−x)`), clamped to `Û`.
 fn inverse(doc: &Value, scale: f64) -> MlpWeights {
     let g: Vec<f64> = gain(doc).iter().map(|k| scale * k / WEAK).collect();
-    let n = g.len();
-    let first: Vec<Vec<f64>> = (0..2 * n)
-        .map(|i| {
-            (0..n)
-                .map(|j| match (i % n == j, i < n) {
-                    (false, _) => 0.0,
-                    (true, true) => 1.0,
-                    (true, false) => -1.0,
-                })
-                .collect()
-        })
-        .collect();
-    let second: Vec<f64> = (0..2 * n)
-        .map(|i| if i < n { g[i] } else { -g[i - n] })
-        .collect();
-    serde_json::from_value(json!({
-        "input_dim": n,
-        "output_dim": 1,
-        "activation": "relu",
-        "layers": [
-            {"weights": first, "biases": vec![0.0; 2 * n]},
-            {"weights": [second], "biases": [0.0]},
-        ],
-        "output_bounds": doc["target"]["input_set"],
-    }))
-    .unwrap()
+    common::linear_relu_weights(&[g], &doc["target"]["input_set"])
 }
 
 #[test]

@@ -52,36 +52,10 @@ fn chain6_inverse(scale: f64) -> MlpWeights {
     let gap = &a - &ah + &b * &gain;
     let g = bh.clone().pseudo_inverse(1e-14).unwrap() * &gap * scale;
     assert!((&bh * &g - &gap * scale).amax() < 1e-12);
-    let (n, m) = (g.ncols(), g.nrows());
-    let first: Vec<Vec<f64>> = (0..2 * n)
-        .map(|i| {
-            (0..n)
-                .map(|j| match (i < n, i % n == j) {
-                    (_, false) => 0.0,
-                    (true, true) => 1.0,
-                    (false, true) => -1.0,
-                })
-                .collect()
-        })
+    let rows: Vec<Vec<f64>> = (0..g.nrows())
+        .map(|k| (0..g.ncols()).map(|j| g[(k, j)]).collect())
         .collect();
-    let second: Vec<Vec<f64>> = (0..m)
-        .map(|k| {
-            (0..2 * n)
-                .map(|i| if i < n { g[(k, i)] } else { -g[(k, i - n)] })
-                .collect()
-        })
-        .collect();
-    serde_json::from_value(serde_json::json!({
-        "input_dim": n,
-        "output_dim": m,
-        "activation": "relu",
-        "layers": [
-            {"weights": first, "biases": vec![0.0; 2 * n]},
-            {"weights": second, "biases": vec![0.0; m]},
-        ],
-        "output_bounds": t["input_set"],
-    }))
-    .unwrap()
+    common::linear_relu_weights(&rows, &t["input_set"])
 }
 
 #[test]

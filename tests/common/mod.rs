@@ -1,6 +1,6 @@
 //! What the tests of the generated LQR examples (`lqr_examples`, `cartpole`)
-//! share: a closed-form controller certified without training, and the
-//! sampled rise its bound must cover.
+//! share: a closed-form controller as a ReLU network, certified without
+//! training, and the sampled rise its bound must cover.
 
 use std::sync::atomic::AtomicBool;
 
@@ -66,4 +66,40 @@ pub fn certify(job: &Job, weights: &MlpWeights, samples: usize, seed: u64) -> (f
         cert.verdict,
         sampled_rise(job, &khat, samples, seed),
     )
+}
+
+/// `v = G·x` (rows of `G`) as the ReLU network `G·relu(x) − G·relu(−x)`,
+/// clamped to `output_bounds`.
+pub fn linear_relu_weights(g: &[Vec<f64>], output_bounds: &serde_json::Value) -> MlpWeights {
+    let n = g[0].len();
+    let first: Vec<Vec<f64>> = (0..2 * n)
+        .map(|i| {
+            (0..n)
+                .map(|j| match (i % n == j, i < n) {
+                    (false, _) => 0.0,
+                    (true, true) => 1.0,
+                    (true, false) => -1.0,
+                })
+                .collect()
+        })
+        .collect();
+    let second: Vec<Vec<f64>> = g
+        .iter()
+        .map(|row| {
+            (0..2 * n)
+                .map(|i| if i < n { row[i] } else { -row[i - n] })
+                .collect()
+        })
+        .collect();
+    serde_json::from_value(serde_json::json!({
+        "input_dim": n,
+        "output_dim": g.len(),
+        "activation": "relu",
+        "layers": [
+            {"weights": first, "biases": vec![0.0; 2 * n]},
+            {"weights": second, "biases": vec![0.0; g.len()]},
+        ],
+        "output_bounds": output_bounds,
+    }))
+    .unwrap()
 }
