@@ -1134,6 +1134,15 @@ components:
               maximum: 86400
               default: 600
               description: At most `CBC_TRANSFER_MAX_TIME_LIMIT_S` (default 86 400).
+            warm_start:
+              type: string
+              enum: [affine, none]
+              default: affine
+              description: |
+                `affine`: the network starts as the least-squares affine
+                controller (carried by units that stay active on the whole
+                state box) and is checked before the first step; `none`: the
+                seeded random start alone.
         certification:
           type: object
           additionalProperties: false

@@ -15,8 +15,9 @@ use crate::engine::learn::inverse::{self, InverseData};
 use crate::engine::learn::run::{
     BestSoFar, Checkpoint, KeptSourceReport, Outcome, Phase, Progress, RunControl,
 };
+use crate::engine::learn::warm_start;
 use crate::engine::model::job::Job;
-use crate::engine::model::spec::MethodSpec;
+use crate::engine::model::spec::{MethodSpec, WarmStart};
 use crate::engine::model::system::Dynamics;
 use crate::engine::nn::mlp::Mlp;
 use crate::engine::nn::network::{Adam, Network, Workspace};
@@ -249,6 +250,26 @@ impl<'a> Trainer<'a> {
         }
         net.backward(&bt.dv[..mh * size], size, &mut bt.ws);
         loss
+    }
+
+    /// A fresh network: seeded, and started at the affine fit unless the job
+    /// asks for the random start alone (`training.warm_start`). `true` when it
+    /// starts at the fit.
+    fn initial_network(&self) -> (Network, bool) {
+        let job = self.job;
+        let t = &job.spec().training;
+        let mut net = Network::new(
+            job.state(),
+            job.target_input(),
+            &job.spec().network.hidden,
+            t.seed,
+        );
+        let regression = self.cert.target.known().is_none().then(|| self.inverse());
+        let warm = t.warm_start == WarmStart::Affine
+            && !self.cert.target.failed()
+            && warm_start::fit(job, &self.cert, regression)
+                .is_some_and(|map| net.start_affine(&map.gain, &map.offset));
+        (net, warm)
     }
 
     /// For a simulated target, the regression data, computed at first use
@@ -484,12 +505,7 @@ impl<'a> Trainer<'a> {
     /// fresh network: the network the benchmark measures passes on.
     pub fn train_plain(&self, iterations: u64) -> Mlp {
         let t = &self.job.spec().training;
-        let mut net = Network::new(
-            self.job.state(),
-            self.job.target_input(),
-            &self.job.spec().network.hidden,
-            t.seed,
-        );
+        let (mut net, _) = self.initial_network();
         let mut adam = Adam::new(net.params.len(), t.learning_rate);
         let mut rng = ChaCha8Rng::seed_from_u64(t.seed);
         let mut bt = Batch::new(self.job.n(), self.job.m_target(), t.batch_size);
@@ -511,12 +527,7 @@ impl<'a> Trainer<'a> {
         let job = self.job;
         let t = &job.spec().training;
         let eta = job.spec().barrier.eta;
-        let mut net = Network::new(
-            job.state(),
-            job.target_input(),
-            &job.spec().network.hidden,
-            t.seed,
-        );
+        let (mut net, warm) = self.initial_network();
         let mut adam = Adam::new(net.params.len(), t.learning_rate);
         let mut rng = ChaCha8Rng::seed_from_u64(t.seed ^ 0x9e37_79b9_7f4a_7c15);
         let mut start_iter = 0;
@@ -540,9 +551,6 @@ impl<'a> Trainer<'a> {
             }
         }
         let elapsed = || elapsed0 + started.elapsed().as_secs_f64();
-        if self.cert.target.known().is_none() {
-            self.inverse();
-        }
         let mut bt = Batch::new(job.n(), job.m_target(), t.batch_size);
         let mut last_loss = None;
         let mut iteration = start_iter;
@@ -568,47 +576,18 @@ impl<'a> Trainer<'a> {
                 history: history.clone(),
             })
         };
-        while iteration < t.max_iterations {
-            if self.cert.target.failed() {
-                return Outcome::Cancelled;
-            }
-            if run.cancel.load(Ordering::Relaxed) {
-                // A cancel may be a shutdown that will resume: keep the work.
-                let mut seed = [0u8; 32];
-                rng.fill(&mut seed);
-                checkpoint(&net, &adam, iteration, &best, &history, seed);
-                return Outcome::Cancelled;
-            }
-            if elapsed() > t.time_limit_s {
-                stop_reason = "time limit reached";
-                break;
-            }
-            let loss = self.loss_and_grad(&net, &mut rng, &mut bt, t.batch_size);
-            adam.step(&mut net.params, &bt.grad);
-            iteration += 1;
-            last_loss = Some(loss);
-            if iteration % 50 == 0 {
-                (run.on_progress)(&Progress {
-                    phase: Phase::Training,
-                    iteration,
-                    max_iterations: t.max_iterations,
-                    loss: last_loss,
-                    e: None,
-                    bound: best.as_ref().map(|b| b.bound),
-                    eta,
-                    elapsed_s: elapsed(),
-                    fraction: Some(iteration as f64 / t.max_iterations as f64),
-                    simulator: self.cert.target.stats(),
-                });
-            }
-            if iteration % t.check_every == 0 || iteration == t.max_iterations {
+        // A warm start may already be good enough: it is checked before any step.
+        let mut check_now = warm && start_iter == 0;
+        loop {
+            if check_now {
                 let mlp = net.to_mlp();
                 let last_chance = iteration + t.check_every > t.max_iterations
-                    || elapsed()
-                        + 2.0
-                            * (elapsed() / (iteration - start_iter).max(1) as f64)
-                            * t.check_every as f64
-                        > t.time_limit_s;
+                    || (iteration > start_iter
+                        && elapsed()
+                            + 2.0
+                                * (elapsed() / (iteration - start_iter) as f64)
+                                * t.check_every as f64
+                            > t.time_limit_s);
                 let check = self.check(&mlp, &mut rng, run.cancel, last_chance);
                 if best.as_ref().is_none_or(|b| check.bound.is_below(b.bound)) {
                     best = Some(BestSoFar {
@@ -647,12 +626,51 @@ impl<'a> Trainer<'a> {
                     certified_passes = check.passes;
                     break;
                 }
-                checks.push((loss, check.bound.get()));
-                if stalled(&checks) {
-                    stop_reason = "training stalled: neither the loss nor the sampled bound fell by 5 % in 4 checks";
-                    break;
+                // The check of the warm start, before any step, has no loss.
+                if let Some(loss) = last_loss {
+                    checks.push((loss, check.bound.get()));
+                    if stalled(&checks) {
+                        stop_reason = "training stalled: neither the loss nor the sampled bound fell by 5 % in 4 checks";
+                        break;
+                    }
                 }
             }
+            if iteration >= t.max_iterations {
+                break;
+            }
+            if self.cert.target.failed() {
+                return Outcome::Cancelled;
+            }
+            if run.cancel.load(Ordering::Relaxed) {
+                // A cancel may be a shutdown that will resume: keep the work.
+                let mut seed = [0u8; 32];
+                rng.fill(&mut seed);
+                checkpoint(&net, &adam, iteration, &best, &history, seed);
+                return Outcome::Cancelled;
+            }
+            if elapsed() > t.time_limit_s {
+                stop_reason = "time limit reached";
+                break;
+            }
+            let loss = self.loss_and_grad(&net, &mut rng, &mut bt, t.batch_size);
+            adam.step(&mut net.params, &bt.grad);
+            iteration += 1;
+            last_loss = Some(loss);
+            if iteration % 50 == 0 {
+                (run.on_progress)(&Progress {
+                    phase: Phase::Training,
+                    iteration,
+                    max_iterations: t.max_iterations,
+                    loss: last_loss,
+                    e: None,
+                    bound: best.as_ref().map(|b| b.bound),
+                    eta,
+                    elapsed_s: elapsed(),
+                    fraction: Some(iteration as f64 / t.max_iterations as f64),
+                    simulator: self.cert.target.stats(),
+                });
+            }
+            check_now = iteration % t.check_every == 0 || iteration == t.max_iterations;
         }
         if run.cancel.load(Ordering::Relaxed) || self.cert.target.failed() {
             return Outcome::Cancelled;

@@ -266,6 +266,27 @@ pub struct TrainingSpec {
     pub seed: u64,
     pub check_every: u64,
     pub time_limit_s: f64,
+    /// Left out of the normalised document at its default, so jobs written
+    /// before it existed keep their hash.
+    #[serde(skip_serializing_if = "WarmStart::is_default")]
+    pub warm_start: WarmStart,
+}
+
+/// What the network starts from (docs/design.md §1.7).
+#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum WarmStart {
+    /// The least-squares affine controller, carried by always-active units.
+    #[default]
+    Affine,
+    /// The seeded random initialisation alone.
+    None,
+}
+
+impl WarmStart {
+    fn is_default(&self) -> bool {
+        *self == WarmStart::default()
+    }
 }
 
 impl Default for TrainingSpec {
@@ -277,6 +298,7 @@ impl Default for TrainingSpec {
             seed: 0,
             check_every: 500,
             time_limit_s: 600.0,
+            warm_start: WarmStart::default(),
         }
     }
 }

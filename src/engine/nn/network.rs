@@ -104,6 +104,69 @@ impl Network {
         self.dims.len() - 1
     }
 
+    /// Make the network compute `clamp(G·x + g, Û)` (`gain` `m × n` row-major)
+    /// on the whole state box, keeping the other units for training to use:
+    /// output `v` is carried by unit `v` of every hidden layer, whose input is
+    /// shifted to stay at least 1 above zero on the box, so that its ReLU is
+    /// the identity there and the sound bound pays no relaxation for it
+    /// (docs/design.md §1.7). The other units keep their random weights but
+    /// neither feed the carrying units nor the output, so the network starts
+    /// exactly at the affine map and the first gradient steps reach them
+    /// through the last layer. Returns `false` (and changes nothing) when a
+    /// hidden layer is narrower than the output.
+    pub fn start_affine(&mut self, gain: &[f64], offset: &[f64]) -> bool {
+        let (n, m, layers) = (self.dims[0], self.dims[self.layers()], self.layers());
+        if self.dims[1..layers].iter().any(|h| *h < m) {
+            return false;
+        }
+        // In the network's own coordinates: ξ = (x − c_in)·s_in in, z = (v − c_out)/s_out out.
+        let (weights, bias): (Vec<Vec<f32>>, Vec<f32>) = (0..m)
+            .map(|v| {
+                let s_out = f64::from(self.out_scale[v]);
+                let row: Vec<f64> = (0..n)
+                    .map(|j| gain[v * n + j] / f64::from(self.in_scale[j]) / s_out)
+                    .collect();
+                let at_centre: f64 = (0..n)
+                    .map(|j| gain[v * n + j] * f64::from(self.in_center[j]))
+                    .sum();
+                let b = (at_centre + offset[v] - f64::from(self.out_center[v])) / s_out;
+                (row.iter().map(|w| *w as f32).collect(), b as f32)
+            })
+            .unzip();
+        // The least the carrying unit's input reaches over ξ ∈ [−1, 1]ⁿ is
+        // `b − Σ|w|`; the shift lifts it to at least 1.
+        let shift: Vec<f32> = (0..m)
+            .map(|v| weights[v].iter().map(|w| w.abs()).sum::<f32>() - bias[v] + 1.0)
+            .collect();
+        for l in 0..layers {
+            let (rows, cols) = (self.dims[l + 1], self.dims[l]);
+            let (w_off, b_off) = self.offsets(l);
+            let first = l == 0;
+            let last = l + 1 == layers;
+            for r in 0..rows {
+                for c in 0..cols {
+                    let carrying_row = r < m;
+                    let carrying_col = c < m;
+                    let w = &mut self.params[w_off + r * cols + c];
+                    if first && carrying_row {
+                        *w = weights[r][c];
+                    } else if !first && (carrying_row || carrying_col || last) {
+                        *w = if r == c && carrying_row { 1.0 } else { 0.0 };
+                    }
+                }
+                if r < m {
+                    self.params[b_off + r] = match (first, last) {
+                        (true, true) => bias[r],
+                        (true, false) => bias[r] + shift[r],
+                        (false, true) => -shift[r],
+                        (false, false) => 0.0,
+                    };
+                }
+            }
+        }
+        true
+    }
+
     /// Offsets of layer `l`'s weights and biases in `params`.
     fn offsets(&self, l: usize) -> (usize, usize) {
         let mut off = 0;
@@ -318,6 +381,58 @@ mod tests {
             &[8, 8],
             7,
         )
+    }
+
+    /// The largest relaxation error of the output's affine form over the whole state box.
+    fn whole_box_relaxation(mlp: &Mlp, state: &BoxN) -> f64 {
+        let radii: Vec<f64> = state.widths().iter().map(|w| 0.5 * w).collect();
+        let mut ws = crate::engine::nn::mlp::EncloseWs::default();
+        mlp.enclose_batch(&state.center(), &radii, 1, &mut ws);
+        ws.out_err.iter().fold(0.0, |a, e| a.max(*e))
+    }
+
+    #[test]
+    fn an_affine_start_computes_the_map_and_leaves_no_unit_undecided() {
+        let state = BoxN::new(vec![-1.0, -2.0], vec![1.0, 0.0]);
+        let input = BoxN::new(vec![-5.0, -4.0], vec![5.0, 4.0]);
+        let (gain, offset) = ([0.7, -1.1, -2.0, 0.3], [0.2, -0.5]);
+        let mut net = Network::new(&state, &input, &[8, 8], 7);
+        let random = whole_box_relaxation(&net.to_mlp(), &state);
+        assert!(net.start_affine(&gain, &offset));
+        let mlp = net.to_mlp();
+        for i in 0..=20 {
+            for k in 0..=20 {
+                let x = [-1.0 + 0.1 * f64::from(i), -2.0 + 0.1 * f64::from(k)];
+                let y = mlp.eval(&x);
+                for v in 0..2 {
+                    let want = gain[2 * v] * x[0] + gain[2 * v + 1] * x[1] + offset[v];
+                    assert!((y[v] - want).abs() < 1e-5, "{x:?}: {y:?}");
+                }
+            }
+        }
+        // Every carrying unit stays active, the others do not reach the
+        // output: the affine form is exact on the whole box up to rounding,
+        // where the random start's is not.
+        let relaxation = whole_box_relaxation(&mlp, &state);
+        assert!(relaxation < 1e-9, "{relaxation}");
+        assert!(random > 1e-3, "{random}");
+    }
+
+    #[test]
+    fn an_affine_start_fits_a_network_without_hidden_layers_and_refuses_a_narrow_one() {
+        let state = BoxN::new(vec![-1.0], vec![1.0]);
+        let input = BoxN::new(vec![-3.0, -3.0], vec![3.0, 3.0]);
+        let mut plain = Network::new(&state, &input, &[], 1);
+        assert!(plain.start_affine(&[2.0, -1.0], &[0.5, 0.25]));
+        let y = plain.to_mlp().eval(&[0.5]);
+        assert!(
+            (y[0] - 1.5).abs() < 1e-6 && (y[1] + 0.25).abs() < 1e-6,
+            "{y:?}"
+        );
+        let mut narrow = Network::new(&state, &input, &[1], 1);
+        let before = narrow.params.clone();
+        assert!(!narrow.start_affine(&[2.0, -1.0], &[0.5, 0.25]));
+        assert_eq!(narrow.params, before);
     }
 
     #[test]
