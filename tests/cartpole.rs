@@ -5,15 +5,18 @@
 //! actuator (`v = k(x)/0.8`, written as a ReLU network, so no training is
 //! needed) certifies with dense sampling below the bound, while an inverse
 //! a quarter as strong does not; what the check verifies is never more than
-//! sampling allows. Cost: four source checks (~3 s each) and
-//! two local passes, a few seconds each in release mode.
+//! sampling allows; the warm start recovers that inverse and the trained run
+//! certifies at it. Cost: five source checks (~3 s each) and
+//! three local passes, a few seconds each in release mode.
 
 mod common;
 
 use std::sync::atomic::AtomicBool;
 
+use cbc_transfer::engine::learn::warm_start;
 use cbc_transfer::engine::model::system::Barrier;
 use cbc_transfer::engine::verify::certificate::Verdict;
+use cbc_transfer::engine::verify::certify::Certifier;
 use cbc_transfer::engine::{
     Job, Limits, MlpWeights,
     verify::{constants, source_check},
@@ -221,4 +224,32 @@ fn the_adaptive_check_never_verifies_more_than_sampling_allows() {
     violated["barrier"]["eta"] = json!(-worst * 1.001);
     let report = source_report(&job(&violated));
     assert!(!report.condition.passed, "{:#?}", report.condition);
+}
+
+/// The warm start is the exact inverse `k(x)/0.8`: the least-squares
+/// affine fit recovers the gain to the rounding of the fit (the clamps agree:
+/// `clamp(K·x/0.8, Û) = clamp(K·x, U)/0.8`).
+#[test]
+fn cartpole_warm_start_fits_the_exact_inverse() {
+    let doc = doc();
+    let job = job(&doc);
+    let consts = constants::compute(&job).unwrap();
+    let map = warm_start::fit(&job, &Certifier::new(&job, &consts), None).expect("a fit");
+    for (fitted, k) in map.gain.iter().zip(gain(&doc)) {
+        let err = (fitted - k / WEAK).abs();
+        assert!(
+            err <= 1e-9 * (k / WEAK).abs().max(1.0),
+            "{fitted} vs {}",
+            k / WEAK
+        );
+    }
+    assert!(map.offset[0].abs() <= 1e-9, "offset {}", map.offset[0]);
+}
+
+/// `cbc-transfer run examples/cartpole.json` as the README gives it:
+/// certified at the warm start, with dense sampling below the bound.
+#[test]
+fn cartpole_trained_certifies_at_its_warm_start() {
+    let cert = common::assert_trained_certifies(&job(&doc()), 20_000);
+    assert_eq!(cert.training["certified_at_iteration"], 0);
 }

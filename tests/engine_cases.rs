@@ -4,6 +4,8 @@
 //! condition; a controller that cannot work must end `not_certified`; a
 //! perturbed network must lose its certificate.
 
+mod common;
+
 use std::sync::atomic::AtomicBool;
 
 use cbc_transfer::engine::model::system::Barrier;
@@ -20,25 +22,6 @@ fn job(path: &str, edit: impl FnOnce(&mut serde_json::Value)) -> Job {
     let mut doc: serde_json::Value = serde_json::from_str(&text).unwrap();
     edit(&mut doc);
     Job::from_json(&doc, &Limits::default()).unwrap_or_else(|p| panic!("{path}: {p:?}"))
-}
-
-fn transfer(job: &Job) -> (MlpWeights, Certificate) {
-    let cancel = AtomicBool::new(false);
-    let control = RunControl {
-        cancel: &cancel,
-        on_progress: &|_| {},
-        on_checkpoint: &|_| {},
-        resume: None,
-        simulator: None,
-        shards: None,
-    };
-    match engine::transfer(job, &control).expect("transfer runs") {
-        Outcome::Finished {
-            controller,
-            certificate,
-        } => (controller, *certificate),
-        Outcome::Cancelled => panic!("not cancelled"),
-    }
 }
 
 /// Sample `count` states of `S = {x ∈ X : B(x) ≤ 0}`: half uniformly, half
@@ -194,7 +177,7 @@ fn assert_certified(job: &Job, weights: &MlpWeights, cert: &Certificate) {
 #[test]
 fn dc_motor_certifies_and_the_bound_holds_on_dense_samples() {
     let job = job("examples/dc-motor.json", |_| {});
-    let (w, cert) = transfer(&job);
+    let (w, cert) = common::transfer(&job);
     assert_certified(&job, &w, &cert);
     // the global bounds certify the motor too (docs/design.md §1.4).
     assert!(cert.bounds.paper < cert.eta);
@@ -203,15 +186,29 @@ fn dc_motor_certifies_and_the_bound_holds_on_dense_samples() {
 #[test]
 fn pendulum_certifies_with_the_local_bound_only() {
     let job = job("examples/pendulum.json", |_| {});
-    let (w, cert) = transfer(&job);
+    let (w, cert) = common::transfer(&job);
     assert_certified(&job, &w, &cert);
     assert!(cert.bounds.paper > cert.eta && cert.bounds.mismatch > cert.eta);
+}
+
+/// Training itself, not the warm start, certifies the pendulum from the
+/// random start (the default starts at the affine fit, which already
+/// certifies it before any step).
+#[test]
+fn pendulum_certifies_from_the_random_start_after_training() {
+    let job = job("examples/pendulum.json", |d| {
+        d["training"] = serde_json::json!({"warm_start": "none"});
+    });
+    let (w, cert) = common::transfer(&job);
+    assert_certified(&job, &w, &cert);
+    assert!(cert.training["certified_at_iteration"].as_u64() > Some(0));
+    assert_eq!(cert.training["warm_start"], "none");
 }
 
 #[test]
 fn drone_certifies_at_the_papers_eps() {
     let job = job("examples/drone.json", |_| {});
-    let (w, cert) = transfer(&job);
+    let (w, cert) = common::transfer(&job);
     assert_certified(&job, &w, &cert);
 }
 
@@ -220,7 +217,7 @@ fn a_too_heavy_pendulum_ends_not_certified_with_its_worst_cell() {
     let job = job("examples/pendulum-too-heavy.json", |d| {
         d["training"] = serde_json::json!({"max_iterations": 1000, "check_every": 500});
     });
-    let (_, cert) = transfer(&job);
+    let (_, cert) = common::transfer(&job);
     assert_eq!(cert.verdict, Verdict::NotCertified);
     assert!(cert.margin < 0.0, "margin {}", cert.margin);
     let worst = cert.worst_cell.as_ref().expect("a worst cell is reported");
@@ -236,17 +233,22 @@ fn a_too_heavy_pendulum_ends_not_certified_with_its_worst_cell() {
     assert!(map.failed_boxes.len() <= cbc_transfer::engine::verify::map::MAP_FAILED_BOXES);
     assert!(map.failed_boxes[0].ratio.is_none_or(|r| r >= 1.0));
     assert!(map.failed.iter().any(|&n| n > 0));
-    assert_eq!(cert.history.len(), 2);
+    // The warm start's check before the first step, then one per 500 steps.
+    assert_eq!(cert.history.len(), 3);
+    assert_eq!(cert.history[0].iteration, 0);
 }
 
 /// The core of the local bound: on random boxes of many sizes, at random
 /// points of the box, `‖d(x)‖` never exceeds the box's `δ` and the quantity
 /// the box's barrier-side bound covers never exceeds that bound.
 fn assert_box_bounds_hold(case: &str, centre_half_width: f64, sizes: std::ops::Range<f64>) {
+    // From the random start: a warm-started network is nearly affine, and
+    // these bounds must also hold where many units are undecided.
     let job = job(case, |d| {
-        d["training"] = serde_json::json!({"max_iterations": 300, "check_every": 300});
+        d["training"] =
+            serde_json::json!({"max_iterations": 300, "check_every": 300, "warm_start": "none"});
     });
-    let (w, _) = transfer(&job);
+    let (w, _) = common::transfer(&job);
     let khat = Mlp::from_weights(&w, None).unwrap();
     let consts = constants::compute(&job).unwrap();
     let cancel = AtomicBool::new(false);
@@ -311,7 +313,7 @@ fn the_directional_bound_of_a_box_holds_at_its_points() {
 #[test]
 fn a_perturbed_network_loses_its_certificate() {
     let job = job("examples/pendulum.json", |_| {});
-    let (w, cert) = transfer(&job);
+    let (w, cert) = common::transfer(&job);
     assert_eq!(cert.verdict, Verdict::Certified);
     let consts = constants::compute(&job).unwrap();
     let cancel = AtomicBool::new(false);

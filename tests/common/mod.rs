@@ -1,14 +1,16 @@
-//! What the tests of the generated LQR examples (`lqr_examples`, `cartpole`)
-//! share: a closed-form controller as a ReLU network, certified without
-//! training, and the sampled rise its bound must cover.
+//! What the engine's end-to-end tests share: a closed-form controller as a
+//! ReLU network, certified without training; the whole transfer as `run`
+//! does it; and the sampled rise a bound must cover. Each test binary uses
+//! part of it, hence the `dead_code` allowance.
+#![allow(dead_code)]
 
 use std::sync::atomic::AtomicBool;
 
 use cbc_transfer::engine::learn::train::Trainer;
 use cbc_transfer::engine::model::system::Barrier;
-use cbc_transfer::engine::verify::certificate::Verdict;
+use cbc_transfer::engine::verify::certificate::{Certificate, Verdict};
 use cbc_transfer::engine::{
-    Job, Mlp, MlpWeights,
+    self, Job, Mlp, MlpWeights, Outcome, RunControl,
     verify::{constants, source_check},
 };
 use rand::{Rng, SeedableRng};
@@ -102,4 +104,40 @@ pub fn linear_relu_weights(g: &[Vec<f64>], output_bounds: &serde_json::Value) ->
         "output_bounds": output_bounds,
     }))
     .unwrap()
+}
+
+/// The whole transfer of `job` as `cbc-transfer run` does it (source check,
+/// training from the job's warm start, final certificate).
+pub fn transfer(job: &Job) -> (MlpWeights, Certificate) {
+    let cancel = AtomicBool::new(false);
+    let control = RunControl {
+        cancel: &cancel,
+        on_progress: &|_| {},
+        on_checkpoint: &|_| {},
+        resume: None,
+        simulator: None,
+        shards: None,
+    };
+    match engine::transfer(job, &control).expect("transfer runs") {
+        Outcome::Finished {
+            controller,
+            certificate,
+        } => (controller, *certificate),
+        Outcome::Cancelled => panic!("not cancelled"),
+    }
+}
+
+/// The trained `job` must certify, with `samples` sampled rises below its
+/// bound; its certificate, for the caller's own checks.
+pub fn assert_trained_certifies(job: &Job, samples: usize) -> Certificate {
+    let (weights, cert) = transfer(job);
+    assert_eq!(cert.verdict, Verdict::Certified, "{:?}", cert.reason);
+    let khat = Mlp::from_weights(&weights, None).unwrap();
+    let rise = sampled_rise(job, &khat, samples, 11);
+    assert!(
+        rise <= cert.bound,
+        "sampled rise {rise} above the bound {}",
+        cert.bound
+    );
+    cert
 }

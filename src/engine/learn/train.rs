@@ -704,6 +704,7 @@ impl<'a> Trainer<'a> {
             "elapsed_s": elapsed(),
             "final_loss": last_loss,
             "seed": t.seed,
+            "warm_start": if warm { "affine" } else { "none" },
             "network": job.spec().network.hidden,
         });
         let mut certificate =
