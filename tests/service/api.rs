@@ -1771,7 +1771,9 @@ async fn the_heaviest_allowed_job_answers_health_and_cancel_promptly() {
     .await;
     let mut doc = example("dc-motor");
     doc["network"] = json!({"hidden": [1200, 1200]});
-    doc["training"] = json!({"max_iterations": 100_000, "check_every": 100_000});
+    // From the random start: the warm start would certify before training.
+    doc["training"] =
+        json!({"max_iterations": 100_000, "check_every": 100_000, "warm_start": "none"});
     let id = app.submit(&doc).await;
     app.wait_for(&id, |s| s == "running").await;
     // Past the network's initialisation, into the training steps.

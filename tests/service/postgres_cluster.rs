@@ -70,11 +70,14 @@ async fn both_engines_migrate_to_the_same_tables_and_columns() {
 }
 
 /// A job of the real engine that trains for a few seconds on a shared
-/// machine: the first certificate check comes after 1 500 iterations.
+/// machine: from the random start (the warm start would certify the motor
+/// before the first step), with the first certificate check after 1 500
+/// iterations.
 fn small_job(index: usize) -> Value {
     let mut doc = example("dc-motor");
     doc["name"] = json!(format!("fleet job {index}"));
-    doc["training"] = json!({ "check_every": 1500, "max_iterations": 6000, "seed": index });
+    doc["training"] =
+        json!({ "check_every": 1500, "max_iterations": 6000, "seed": index, "warm_start": "none" });
     doc
 }
 

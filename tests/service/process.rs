@@ -269,8 +269,9 @@ async fn a_killed_server_finishes_its_job_after_restart() {
     let client = reqwest::Client::new();
     let server = start(&db, free_port());
     let mut doc = example("dc-motor");
-    // A long first stretch of training, so the kill lands inside it.
-    doc["training"] = json!({ "check_every": 3000, "max_iterations": 6000 });
+    // A long first stretch of training from the random start (the warm
+    // start would certify before the first step), so the kill lands inside it.
+    doc["training"] = json!({ "check_every": 3000, "max_iterations": 6000, "warm_start": "none" });
     let id = submit(&client, &server.base, &doc).await;
     wait_for_job(&client, &server.base, &id, Duration::from_secs(120), |s| {
         s == "running"
@@ -499,7 +500,9 @@ async fn sigkill_in_every_phase_over_a_queue_of_jobs_loses_and_duplicates_nothin
     let mut server = start(&db, free_port());
     let mut long_training = example("dc-motor");
     long_training["name"] = json!("dc-motor, long training");
-    long_training["training"] = json!({ "check_every": 500, "max_iterations": 4000 });
+    // From the random start: the warm start certifies the motor before any step.
+    long_training["training"] =
+        json!({ "check_every": 500, "max_iterations": 4000, "warm_start": "none" });
     let docs = [example("pendulum"), long_training, example("dc-motor")];
     let mut ids = Vec::new();
     for doc in &docs {
