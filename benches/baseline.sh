@@ -1,25 +1,30 @@
 #!/usr/bin/env bash
-# The engine benchmark against the one of the commit before soundness II
-# (64157e7^, before rigorous point values and tightening), in one run on the
-# same machine state: dc-motor, pendulum and drone, old and current
-# alternating, RUNS times (default 3), medians printed.
+# The engine benchmark against an earlier commit, in one run on the same
+# machine state: per case, old and current alternate, and the table puts
+# their figures side by side (medians over the runs).
 #
-#   benches/baseline.sh                 # builds both, then runs them
-#   BASE_DIR=/path RUNS=5 benches/baseline.sh
+#   benches/baseline.sh                       # builds both, then runs them
+#   BASE_REV=64157e7^ CASES="dc-motor pendulum drone" RUNS=5 benches/baseline.sh
 #
-# The old commit is checked out as a detached worktree in BASE_DIR (default
-# target/baseline-worktree) with its own target directory, and built with its
-# own Cargo.lock (--locked). The verdict time is the current wall time less
-# tightening (new work that only sharpens the reported bound, reported
-# apart); the old commit has no tightening. Wall time is the whole transfer
-# (source check, training with its checks, final certificate); the local
-# pass column is one more full local pass on the final network, timed alone.
+# BASE_REV (default 454a157, the commit before the affine warm start and the
+# one-coordinate block split) is checked out as a detached worktree in
+# BASE_DIR (default target/baseline-worktree-REV) with its own target
+# directory and built with its own Cargo.lock (--locked). CASES (default the
+# paper's three and the two generated examples) are bench labels; each runs
+# RUNS times (default 3), except chain6 and cartpole, LONG_RUNS times
+# (default 1: before the warm start each spent its 300 s training budget and
+# a final pass of minutes). Wall time is the whole transfer (source check,
+# training with its checks, final certificate with tightening); bisections
+# are the final pass's refined boxes; peak RSS is the process's, reset
+# before each case.
 set -euo pipefail
 
 root=$(git -C "$(dirname "$0")" rev-parse --show-toplevel)
-base_rev=${BASE_REV:-64157e7^}
-base_dir=${BASE_DIR:-$root/target/baseline-worktree}
+base_rev=${BASE_REV:-454a157}
+base_dir=${BASE_DIR:-$root/target/baseline-worktree-${base_rev//[^A-Za-z0-9]/_}}
+cases=${CASES:-dc-motor pendulum drone chain6 cartpole}
 runs=${RUNS:-3}
+long_runs=${LONG_RUNS:-1}
 out=$(mktemp -d "${TMPDIR:-/tmp}/baseline-bench.XXXXXX")
 trap 'rm -rf "$out"' EXIT
 
@@ -34,15 +39,15 @@ bench_binary() {
         grep -o '"executable":"[^"]*"' | tail -1 | cut -d'"' -f4
 }
 
-# Runs a benchmark binary until its drone row is out (both print dc-motor,
-# pendulum, drone first; what follows is not compared), into file $1.
-run_three_cases() {
-    local file=$1
-    shift
+# Runs benchmark binary $3 in directory $2 on case $4 until that case's row
+# is out (the binary goes on to the rows its filter also matches, which are
+# not compared), into file $1.
+run_case() {
+    local file=$1 dir=$2 bin=$3 case=$4
     : >"$file"
-    "$@" >"$file" 2>/dev/null &
+    (cd "$dir" && exec "$bin" --bench "$case") >"$file" 2>/dev/null &
     local pid=$!
-    while kill -0 "$pid" 2>/dev/null && ! grep -q '^| drone |' "$file"; do
+    while kill -0 "$pid" 2>/dev/null && ! grep -q "^| $case[ |]" "$file"; do
         sleep 0.2
     done
     kill "$pid" 2>/dev/null || true
@@ -55,53 +60,51 @@ current_bin=${CURRENT_BIN:-$(bench_binary "$root")}
 echo "baseline $base_rev: $base_bin"
 echo "current $(git -C "$root" rev-parse --short HEAD): $current_bin"
 echo "load before: $(uptime)"
-for run in $(seq "$runs"); do
-    (cd "$base_dir" && run_three_cases "$out/base.$run" "$base_bin" --bench)
-    (cd "$root" && run_three_cases "$out/current.$run" "$current_bin" --bench dc-motor pendulum drone)
+for case in $cases; do
+    n=$runs
+    case $case in chain6 | cartpole) n=$long_runs ;; esac
+    for run in $(seq "$n"); do
+        run_case "$out/base.$case.$run" "$base_dir" "$base_bin" "$case"
+        run_case "$out/current.$case.$run" "$root" "$current_bin" "$case"
+    done
 done
 echo "load after: $(uptime)"
 
-python3 - "$out" "$runs" <<'EOF'
-import statistics, sys
+python3 - "$out" $cases <<'PY'
+import glob, statistics, sys
 
-out, runs = sys.argv[1], int(sys.argv[2])
+out, cases = sys.argv[1], sys.argv[2:]
 
-def rows(path):
-    """label -> cells of its table row."""
-    table = {}
+def row(path, case):
     for line in open(path):
         cells = [c.strip() for c in line.split("|")[1:-1]]
-        if cells and cells[0] in ("dc-motor", "pendulum", "drone"):
-            table[cells[0]] = cells
-    return table
+        if cells and cells[0].split()[0] == case:
+            return cells
+    raise SystemExit(f"{path}: no row for {case}")
 
-def figures(cells, current):
-    wall = float(cells[2])
-    local = float(cells[6].split()[0])
-    tight_s, tight_boxes = 0.0, 0
-    if current:
-        # "before -> after, N boxes, S s, Stop"
-        parts = [p.strip() for p in cells[13].split(",")]
-        tight_boxes = int(parts[1].split()[0])
-        tight_s = float(parts[2].split()[0])
-    return {"wall": wall, "verdict": wall - tight_s, "local": local,
-            "tight_s": tight_s, "tight_boxes": tight_boxes, "iterations": cells[3],
-            "verdict_name": cells[1]}
+def figures(cells):
+    # "before -> after, N boxes, S s, Stop"
+    tightening = [p.strip() for p in cells[13].split(",")]
+    return {"verdict": cells[1], "iterations": cells[3], "wall": float(cells[2]),
+            "tight_s": float(tightening[2].split()[0]),
+            "bisections": int(cells[10].split("/")[2].replace(" ", "")),
+            "bound": cells[8].split("/")[2].strip(), "rss": float(cells[-1])}
 
 med = statistics.median
-print(f"\n{runs} runs each, medians (seconds)\n")
-print("| case | verdict old / new | iterations old / new | wall old | wall new | "
-      "tightening new (boxes) | verdict time new (wall − tightening) | verdict new ÷ old | "
-      "local pass old / new | local new ÷ old |")
+print("\nmedians over the runs; seconds, MiB\n")
+print("| case | runs | verdict old / new | iterations old / new | local bound old / new "
+      "| wall old | wall new (tightening) | wall new ÷ old | bisections old / new "
+      "| peak RSS old / new |")
 print("|---|---|---|---|---|---|---|---|---|---|")
-for case in ("dc-motor", "pendulum", "drone"):
-    old = [figures(rows(f"{out}/base.{r}")[case], False) for r in range(1, runs + 1)]
-    new = [figures(rows(f"{out}/current.{r}")[case], True) for r in range(1, runs + 1)]
-    o = {k: med([f[k] for f in old]) for k in ("wall", "local")}
-    n = {k: med([f[k] for f in new]) for k in ("wall", "verdict", "local", "tight_s", "tight_boxes")}
-    print(f"| {case} | {old[0]['verdict_name']} / {new[0]['verdict_name']} "
+for case in cases:
+    old = [figures(row(p, case)) for p in sorted(glob.glob(f"{out}/base.{case}.*"))]
+    new = [figures(row(p, case)) for p in sorted(glob.glob(f"{out}/current.{case}.*"))]
+    m = lambda fs, k: med([f[k] for f in fs])
+    print(f"| {case} | {len(new)} | {old[0]['verdict']} / {new[0]['verdict']} "
           f"| {old[0]['iterations']} / {new[0]['iterations']} "
-          f"| {o['wall']:.2f} | {n['wall']:.2f} | {n['tight_s']:.2f} ({n['tight_boxes']:.0f}) "
-          f"| {n['verdict']:.2f} | {n['verdict'] / o['wall']:.2f} "
-          f"| {o['local']:.3f} / {n['local']:.3f} | {n['local'] / o['local']:.2f} |")
-EOF
+          f"| {old[0]['bound']} / {new[0]['bound']} "
+          f"| {m(old, 'wall'):.1f} | {m(new, 'wall'):.1f} ({m(new, 'tight_s'):.1f}) "
+          f"| {m(new, 'wall') / m(old, 'wall'):.2f} "
+          f"| {m(old, 'bisections'):.0f} / {m(new, 'bisections'):.0f} "
+          f"| {m(old, 'rss'):.0f} / {m(new, 'rss'):.0f} |")
+PY
