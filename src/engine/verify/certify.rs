@@ -187,6 +187,9 @@ pub struct BoxBounds {
     pub global: f64,
     /// Bounds the rise `B(f̂) − B(f)` at every point of the box.
     pub gradient: f64,
+    /// The bound at the box's centre alone: where it reaches η the box is
+    /// failed instead of bisected.
+    pub centre: f64,
 }
 
 /// What the local pass found. It serialises (see `verify::shard::encode`)
@@ -954,7 +957,11 @@ impl<'a> Certifier<'a> {
                 bound: global.min(gradient),
                 global: global.get(),
                 gradient: gradient.get(),
-                centre_bound: self.barrier_bound(centre, &fo, &signed_enclosure(signed, centre)),
+                centre_bound: self.barrier_bound(
+                    centre,
+                    &self.centre_next(&s.f, b, batch),
+                    &signed_enclosure(signed, centre),
+                ),
                 next_ok,
                 split,
                 affine,
@@ -965,6 +972,19 @@ impl<'a> Certifier<'a> {
         s.signed = signed;
         s.khat = khat_centres;
         out
+    }
+
+    /// The next state `f(c, k(c))` of box `b`'s centre alone, as computed
+    /// (`f`, `n × batch`) widened by its rounding bound: the bound at the
+    /// centre that no box containing it can beat, so that only it may stop
+    /// bisection (with the box's own next states it is as loose as the box).
+    fn centre_next(&self, f: &[f64], b: usize, batch: usize) -> Vec<Interval> {
+        (0..self.job.n())
+            .map(|j| {
+                let (y, e) = (f[j * batch + b], self.point.source[j]);
+                Interval::new((y - e).next_down(), (y + e).next_up())
+            })
+            .collect()
     }
 
     /// For a simulated target, how far `f̂(x, k̂(x))` may be from its value at
@@ -1008,6 +1028,7 @@ impl<'a> Certifier<'a> {
             delta: ev.delta,
             global: ev.global,
             gradient: ev.gradient,
+            centre: ev.centre_bound.get(),
         }
     }
 
