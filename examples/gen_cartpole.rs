@@ -1,9 +1,10 @@
-//! Writes `examples/cartpole.json`: a cart-pole balanced upright by the LQR
-//! controller of its linearisation (clamped to `U`), the LQR cost as the
-//! barrier, the *nonlinear* dynamics as expressions (explicit Euler). The sets
-//! and `η` are chosen from the linearised closed loop with room for the
-//! nonlinearity; nothing here is trusted — `cbc-transfer check` verifies the
-//! source certificate (adaptively, docs/design.md §1.6). Run with
+//! Writes `examples/cartpole.json` and `examples/cartpole-cubic.json`: a
+//! cart-pole balanced upright by the LQR controller of its linearisation
+//! (clamped to `U`), the LQR cost as the barrier, the *nonlinear* dynamics as
+//! expressions (explicit Euler). The sets and `η` are chosen from the
+//! linearised closed loop with room for the nonlinearity; nothing here is
+//! trusted — `cbc-transfer check` verifies the source certificate
+//! (adaptively, docs/design.md §1.6). Run with
 //! `cargo run --release --example gen_cartpole`.
 //!
 //! State (cart position, cart velocity, pole angle from upright, angular
@@ -13,6 +14,13 @@
 //! `v = clamp(k(x)/0.8, Û)` reproduces the source's next state on all of `X`,
 //! saturation included (a `Û` wider than that would make the mismatch real
 //! wherever `k` saturates — at cell centres just outside the ellipsoid).
+//!
+//! The cubic variant's target actuator also stiffens, force `0.8·v + c·v³`:
+//! the exact inverse solves `0.8·v + c·v³ = k(x)`, which is not affine, so
+//! the affine warm start (docs/design.md §1.7) is not enough and training
+//! has to learn the correction. `Û` ends where the force reaches `U`'s
+//! (the force grows with `v`), so the exact inverse is again inside `Û` and
+//! reproduces the source on all of `X`; the source side is the cart-pole's.
 
 use nalgebra::{DMatrix, DVector};
 use serde_json::{Value, json};
@@ -30,6 +38,10 @@ const LENGTH: f64 = 0.5;
 const ANGLE: f64 = 0.25;
 /// The target's actuator gain.
 const WEAK: f64 = 0.8;
+/// The cubic variant's stiffening `c`: large enough that the affine warm
+/// start's sampled bound reaches η (at 0.002 it stays below), small enough
+/// that a trained 2×64 network is certified within docs/design.md §4's 120 s.
+const CUBIC: f64 = 0.007;
 
 /// The discrete Riccati equation by fixed-point iteration; returns `(P, K)`
 /// with `u = −K·x` the optimal feedback.
@@ -100,20 +112,41 @@ fn linearised() -> (M, M) {
     (M::identity(4, 4) + ac * TAU, bc * TAU)
 }
 
-/// The nonlinear Euler step with force `a·u1`.
-fn dynamics(a: f64) -> Value {
-    json!({
-        "expressions": [
-            "x1 + tau*x2",
-            "x2 + tau*(a*u1 + mp*sin(x3)*(l*x4^2 - g*cos(x3)))/(mc + mp*sin(x3)^2)",
-            "x3 + tau*x4",
-            "x4 + tau*((mc + mp)*g*sin(x3) - cos(x3)*(a*u1 + mp*l*x4^2*sin(x3)))/(l*(mc + mp*sin(x3)^2))",
-        ],
-        "params": {"tau": TAU, "g": GRAVITY, "mc": CART, "mp": POLE, "l": LENGTH, "a": a},
-    })
+/// The nonlinear Euler step with force `a·u1 + c·u1³` (`c = 0` writes `a·u1`).
+fn dynamics(a: f64, c: f64) -> Value {
+    let force = if c == 0.0 { "a*u1" } else { "(a*u1 + c*u1^3)" };
+    let expressions = [
+        "x1 + tau*x2".to_string(),
+        format!("x2 + tau*({force} + mp*sin(x3)*(l*x4^2 - g*cos(x3)))/(mc + mp*sin(x3)^2)"),
+        "x3 + tau*x4".to_string(),
+        format!(
+            "x4 + tau*((mc + mp)*g*sin(x3) - cos(x3)*({force} + mp*l*x4^2*sin(x3)))/(l*(mc + mp*sin(x3)^2))"
+        ),
+    ];
+    let mut params = json!({"tau": TAU, "g": GRAVITY, "mc": CART, "mp": POLE, "l": LENGTH, "a": a});
+    if c != 0.0 {
+        params["c"] = json!(c);
+    }
+    json!({"expressions": expressions, "params": params})
 }
 
-fn cartpole() -> Value {
+/// The smallest `v` (to the last bit) with `a·v + c·v³ ≥ force`, for `c ≥ 0`:
+/// the end of `Û` at which the target's force reaches the source's largest.
+fn input_for(force: f64, a: f64, c: f64) -> f64 {
+    let (mut lo, mut hi) = (0.0, force / a);
+    while hi - lo > f64::EPSILON * hi {
+        let mid = 0.5 * (lo + hi);
+        if a * mid + c * mid.powi(3) < force {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    hi
+}
+
+/// The cart-pole whose target's force is `WEAK·v + cubic·v³`.
+fn cartpole(cubic: f64) -> Value {
     let (a, b) = linearised();
     let q = M::from_diagonal(&DVector::from_vec(vec![1.0, 1.0, 10.0, 1.0]));
     let (p, k) = dare(&a, &b, &q, &M::identity(1, 1));
@@ -126,7 +159,11 @@ fn cartpole() -> Value {
     let k_range = (&k * &p_inv * k.transpose())[(0, 0)].sqrt();
     // A whole number at least a quarter above k's range on the ellipsoid.
     let u_max = (1.25 * k_range).ceil();
-    let v_max = u_max / WEAK;
+    let v_max = if cubic == 0.0 {
+        u_max / WEAK
+    } else {
+        input_for(u_max, WEAK, cubic)
+    };
     // Half of the linear loop's contraction is left to the nonlinearity.
     let eta = round2(0.5 * lambda, false);
     let safe: Vec<f64> = extent
@@ -153,18 +190,23 @@ fn cartpole() -> Value {
     eprintln!(
         "cartpole: λ = {lambda:.4e}, η = {eta:.4e}, K = {k:?}, U = ±{u_max}, Û = ±{v_max}, state ±{state:?}"
     );
+    let name = if cubic == 0.0 {
+        format!("cart-pole upright: actuator 1 -> {WEAK}")
+    } else {
+        format!("cart-pole upright: actuator u -> {WEAK} u + {cubic} u^3")
+    };
     json!({
-        "name": "cart-pole upright: actuator 1 -> 0.8",
+        "name": name,
         "state_set": {"lower": neg(&state), "upper": state},
         "initial_set": {"boxes": [{"lower": neg(&initial), "upper": initial}]},
         "unsafe_set": {"outside": {"lower": neg(&safe), "upper": safe}},
         "source": {
-            "dynamics": dynamics(1.0),
+            "dynamics": dynamics(1.0, 0.0),
             "input_set": {"lower": [-u_max], "upper": [u_max]},
             "controller": {"linear": {"gain": rows(&(-&k))}},
         },
         "target": {
-            "dynamics": dynamics(WEAK),
+            "dynamics": dynamics(WEAK, cubic),
             "input_set": {"lower": [-v_max], "upper": [v_max]},
         },
         "barrier": {"quadratic": {"P": rows(&ps), "r": 1.0}, "eta": eta, "condition": "invariance"},
@@ -174,7 +216,9 @@ fn cartpole() -> Value {
 }
 
 fn main() {
-    let path = format!("{}/examples/cartpole.json", env!("CARGO_MANIFEST_DIR"));
-    let text = serde_json::to_string_pretty(&cartpole()).expect("json") + "\n";
-    std::fs::write(path, text).expect("write example");
+    for (file, cubic) in [("cartpole", 0.0), ("cartpole-cubic", CUBIC)] {
+        let path = format!("{}/examples/{file}.json", env!("CARGO_MANIFEST_DIR"));
+        let text = serde_json::to_string_pretty(&cartpole(cubic)).expect("json") + "\n";
+        std::fs::write(path, text).expect("write example");
+    }
 }

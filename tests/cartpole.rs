@@ -5,18 +5,24 @@
 //! actuator (`v = k(x)/0.8`, written as a ReLU network, so no training is
 //! needed) certifies with dense sampling below the bound, while an inverse
 //! a quarter as strong does not; what the check verifies is never more than
-//! sampling allows. Cost: four source checks (~3 s each) and
-//! two local passes, a few seconds each in release mode.
+//! sampling allows. The cubic variant (`examples/cartpole-cubic.json`),
+//! whose exact inverse is not affine, certifies only after training beyond
+//! the affine warm start, with dense sampling below its bound; the bound at
+//! a box's centre, which stops bisection, is never above what bisection
+//! around that centre reaches. Cost: five source checks (~3 s each), two
+//! local passes of a few seconds each and one training run (~40 s) in
+//! release mode.
 
 mod common;
 
 use std::sync::atomic::AtomicBool;
 
 use cbc_transfer::engine::model::system::Barrier;
+use cbc_transfer::engine::num::sets::BoxN;
 use cbc_transfer::engine::verify::certificate::Verdict;
 use cbc_transfer::engine::{
-    Job, Limits, MlpWeights,
-    verify::{constants, source_check},
+    self, Job, Limits, Mlp, MlpWeights, Outcome, RunControl,
+    verify::{certify::Certifier, constants, source_check},
 };
 use rand::{Rng, SeedableRng};
 use serde_json::{Value, json};
@@ -25,7 +31,11 @@ use serde_json::{Value, json};
 const WEAK: f64 = 0.8;
 
 fn doc() -> Value {
-    let path = format!("{}/examples/cartpole.json", env!("CARGO_MANIFEST_DIR"));
+    example("cartpole")
+}
+
+fn example(name: &str) -> Value {
+    let path = format!("{}/examples/{name}.json", env!("CARGO_MANIFEST_DIR"));
     serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
 }
 
@@ -221,4 +231,75 @@ fn the_adaptive_check_never_verifies_more_than_sampling_allows() {
     violated["barrier"]["eta"] = json!(-worst * 1.001);
     let report = source_report(&job(&violated));
     assert!(!report.condition.passed, "{:#?}", report.condition);
+}
+
+/// A box that stops bisection because its centre alone reaches η must be
+/// one that no bisection could rescue: the bound at the centre is never
+/// above that of a tiny box around it (it once used the whole box's next
+/// states, which on the thin ellipsoid failed cells whose centres' rise was
+/// half of η).
+#[test]
+fn the_bound_that_stops_bisection_is_that_of_the_centre_alone() {
+    let doc = doc();
+    let job = job(&doc);
+    let consts = constants::compute(&job).unwrap();
+    let cert = Certifier::new(&job, &consts);
+    let khat = Mlp::from_weights(&inverse(&doc, 0.9), None).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    let mut c = vec![0.0; 4];
+    for cell in cert.sample_cells(500, &mut rng) {
+        cert.grid.center(cell, &mut c);
+        let around = |half: &dyn Fn(usize) -> f64| {
+            BoxN::new(
+                (0..4).map(|j| c[j] - half(j)).collect(),
+                (0..4).map(|j| c[j] + half(j)).collect(),
+            )
+        };
+        let whole = cert.box_bound(&khat, &around(&|j| 0.5 * cert.grid.h[j]));
+        let tiny = cert.box_bound(&khat, &around(&|j| 1e-9 * cert.grid.h[j]));
+        let reachable = tiny.global.min(tiny.gradient);
+        assert!(
+            whole.centre <= reachable * (1.0 + 1e-6) + 1e-12,
+            "the cell at {c:?} stops at {} but a box around its centre reaches {reachable}",
+            whole.centre
+        );
+    }
+}
+
+/// A transfer to its end.
+fn transfer(job: &Job) -> (MlpWeights, Box<cbc_transfer::engine::Certificate>) {
+    let cancel = AtomicBool::new(false);
+    let control = RunControl {
+        cancel: &cancel,
+        on_progress: &|_| {},
+        on_checkpoint: &|_| {},
+        resume: None,
+        simulator: None,
+        shards: None,
+    };
+    match engine::transfer(job, &control).unwrap() {
+        Outcome::Finished {
+            controller,
+            certificate,
+        } => (controller, certificate),
+        Outcome::Cancelled => panic!("nothing cancels"),
+    }
+}
+
+/// The stiffening actuator: the affine warm start is not certified, the
+/// trained network is, and dense sampling stays below its bound.
+#[test]
+fn cartpole_cubic_certifies_after_training_and_dense_sampling_stays_below_the_bound() {
+    let job = job(&example("cartpole-cubic"));
+    let (weights, cert) = transfer(&job);
+    assert_eq!(cert.verdict, Verdict::Certified, "bound {}", cert.bound);
+    let at = cert.training["certified_at_iteration"].as_u64().unwrap();
+    assert!(at > 0, "the warm start alone must not certify it");
+    let khat = Mlp::from_weights(&weights, None).unwrap();
+    let rise = common::sampled_rise(&job, &khat, 100_000, 11);
+    assert!(
+        rise <= cert.bound,
+        "sampled rise {rise} above the bound {}",
+        cert.bound
+    );
 }
