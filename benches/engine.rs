@@ -604,6 +604,14 @@ fn main() {
             d["training"] = serde_json::json!({"time_limit_s": 300.0});
         }),
     );
+    // Its cubic actuator (the generator's second output): the exact inverse
+    // is not affine, so training has to go beyond the warm start.
+    bench(
+        "cartpole-cubic (budget 300 s)",
+        &job("cartpole-cubic", |d| {
+            d["training"] = serde_json::json!({"time_limit_s": 300.0});
+        }),
+    );
     // The paper's network on a bounded budget: a figure, not a promise.
     bench(
         "pendulum 4×200 (budget 120 s)",
