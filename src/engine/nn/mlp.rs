@@ -56,7 +56,7 @@ pub struct Layer {
     /// `|W|`, `|W|` row sums and column sums, kept for the interval passes.
     abs_w: Vec<f64>,
     row_sums: Vec<f64>,
-    col_sums: Vec<f64>,
+    pub(super) col_sums: Vec<f64>,
 }
 
 impl Layer {
@@ -357,7 +357,7 @@ impl Mlp {
 /// Error factor of a rounded dot product of `k` terms: `γ_k = k·u/(1 − k·u)`
 /// with `u = 2⁻⁵³`, taken for `k + 2` terms and enlarged by 1 % to absorb the
 /// rounding of the bound itself.
-fn gamma(k: usize) -> f64 {
+pub(super) fn gamma(k: usize) -> f64 {
     let ku = (k + 2) as f64 * f64::EPSILON * 0.5;
     1.01 * ku / (1.0 - ku)
 }
@@ -389,6 +389,11 @@ pub struct EncloseWs {
     zcst: Vec<f64>,
     zerr: Vec<f64>,
     slopes: Vec<Vec<Slope>>,
+    /// Per layer, `rows × batch`: the enclosure `[pre_lo, pre_hi]` of each
+    /// unit's pre-activation over its box (what the slopes were read from,
+    /// and what the backward bound of `nn::crown` relaxes over).
+    pub(super) pre_lo: Vec<Vec<f64>>,
+    pub(super) pre_hi: Vec<Vec<f64>>,
     gmid: Vec<f64>,
     grad: Vec<f64>,
     gmid2: Vec<f64>,
@@ -502,6 +507,8 @@ impl Mlp {
         ws.err.clear();
         ws.err.resize(n * batch, 0.0);
         ws.slopes.resize_with(self.layers.len(), Vec::new);
+        ws.pre_lo.resize_with(self.layers.len(), Vec::new);
+        ws.pre_hi.resize_with(self.layers.len(), Vec::new);
         ws.relax_share.clear();
         ws.relax_share.resize(bn, 0.0);
         for l in 0..self.layers.len() {
@@ -586,6 +593,8 @@ impl Mlp {
         let is_last = l + 1 == self.layers.len();
         let mut slopes = std::mem::take(&mut ws.slopes[l]);
         slopes.clear();
+        ws.pre_lo[l].resize(rows * batch, 0.0);
+        ws.pre_hi[l].resize(rows * batch, 0.0);
         if is_last {
             ws.out_lo.resize(rows * batch, 0.0);
             ws.out_hi.resize(rows * batch, 0.0);
@@ -621,6 +630,8 @@ impl Mlp {
                 let hi = (zc + rad).next_up();
                 let slope = Slope::over(lo, hi, floor, ceil);
                 slopes.push(slope);
+                ws.pre_lo[l][i] = lo;
+                ws.pre_hi[l][i] = hi;
                 let error = match slope {
                     Slope::Unknown if is_last => clamp_relaxation(lo, hi, floor, ceil)
                         .map_or(0.0, |g| 0.5 * g.gap_hi - 0.5 * g.gap_lo),
