@@ -435,10 +435,13 @@ fn bound_forms_of(label: &str, job: &Job) {
 }
 
 /// The six-state chain's final local pass alone, on a network of plain
-/// training steps (`cargo bench --bench engine -- chain-pass [iterations]
-/// [weights.json]`, 2 500 iterations by default; a weights file is read when
-/// it exists, else written): the pass's time, boxes per bisection depth,
-/// how many the affine form decided, its bound against η, and tightening.
+/// training steps from a random start (`warm_start: none`; `cargo bench
+/// --bench engine -- chain-pass [iterations] [weights.json]`, 2 500
+/// iterations by default; a weights file is read when it exists, else
+/// written): sampled cells' bounds with the mean-value form alone, with the
+/// affine form, and with the backward form too (the default), then with all
+/// three the pass's time, boxes per bisection depth, how many the affine and
+/// the backward form decided, its bound against η, and tightening.
 fn chain_pass() {
     let args: Vec<String> = std::env::args().collect();
     let iterations = args
@@ -446,7 +449,11 @@ fn chain_pass() {
         .find_map(|a| a.parse::<u64>().ok())
         .unwrap_or(2500);
     let cache = args.iter().find(|a| a.ends_with(".json"));
-    let job = job("chain6", |_| {});
+    // A random start: the affine warm start (docs/design.md §1.7) leaves
+    // almost no relaxation error, which is what this pass measures.
+    let job = job("chain6", |d| {
+        d["training"] = serde_json::json!({"warm_start": "none"});
+    });
     let cancel = AtomicBool::new(false);
     let consts = constants::compute(&job).expect("constants");
     let source = source_check::check(&job, &consts, &|_| {}, &cancel);
@@ -466,20 +473,34 @@ fn chain_pass() {
         }
     };
     let train_s = started.elapsed().as_secs_f64();
-    cell_bounds(&job, trainer.certifier(), &mlp);
+    for form in [
+        "mean value",
+        "mean value + affine",
+        "mean value + affine + backward",
+    ] {
+        let cert = Certifier::new(&job, &consts);
+        let cert = match form {
+            "mean value" => cert.mean_value_only(),
+            "mean value + affine" => cert.without_backward(),
+            _ => cert,
+        };
+        println!("{form}:");
+        cell_bounds(&job, &cert, &mlp);
+    }
     reset_peak_rss();
     let t0 = Instant::now();
     let cert = trainer.certifier();
     let mut local = cert.local_pass(&mlp, false, &cancel, &|_| {});
     let pass_s = t0.elapsed().as_secs_f64();
     println!(
-        "chain6: training {train_s:.1} s ({iterations} it), local pass {pass_s:.1} s: {} boxes, {} bisections, {} failed ({} at the centre, budget spent: {}), affine decided {}, bound {:.4e} vs eta {:.4e}",
+        "chain6: training {train_s:.1} s ({iterations} it), local pass {pass_s:.1} s: {} boxes, {} bisections, {} failed ({} at the centre, budget spent: {}), affine decided {}, backward decided {}, bound {:.4e} vs eta {:.4e}",
         local.boxes,
         local.refined,
         local.failed,
         local.failed_at_centre,
         local.budget_exhausted,
         local.affine_decided,
+        local.backward_decided,
         local.max_bound.get(),
         job.spec().barrier.eta,
     );

@@ -26,6 +26,7 @@ use crate::engine::model::Region;
 use crate::engine::model::job::Job;
 use crate::engine::model::spec::MethodSpec;
 use crate::engine::model::system::Barrier;
+use crate::engine::nn::crown::CrownWs;
 use crate::engine::nn::mlp::{EncloseWs, Mlp};
 use crate::engine::num::bound::Bound;
 use crate::engine::num::grid::Grid;
@@ -36,7 +37,7 @@ use crate::engine::verify::certificate::{Constant, Tightening, TighteningStop};
 use crate::engine::verify::constants::Constants;
 use crate::engine::verify::map::{MapFrame, MapRaster};
 use crate::engine::verify::source_check::{PointErrors, barrier_lower_near, sublevel_inside};
-use crate::engine::verify::spread::{BoxJacobians, RowSpread};
+use crate::engine::verify::spread::{BoxJacobians, Form, LinearBound, RowSpread};
 use crate::engine::verify::target::Target;
 use crate::engine::verify::tightening::{StallRule, tightening_effort};
 
@@ -153,8 +154,8 @@ struct BoxEval {
     centre_bound: Bound,
     next_ok: bool,
     split: usize,
-    /// The affine form bounded the worst row (for the pass's counts).
-    affine: bool,
+    /// The form that bounded the worst row (for the pass's counts).
+    form: Form,
 }
 
 /// The two bounds from `E` and the global constants (docs/design.md §1.4).
@@ -216,6 +217,9 @@ pub struct LocalResult {
     pub by_depth: Vec<u64>,
     #[serde(default)]
     pub affine_decided: u64,
+    /// Boxes whose worst row the backward form bounded.
+    #[serde(default)]
+    pub backward_decided: u64,
     /// The accepted leaves with the largest bounds (see [`TOP_LEAVES`]).
     top: Vec<Leaf>,
     /// The accepted leaf with the largest bound not in `top`.
@@ -376,6 +380,7 @@ impl LocalResult {
             *a += b;
         }
         self.affine_decided += o.affine_decided;
+        self.backward_decided += o.backward_decided;
         self.top.extend(o.top);
         self.top.extend(o.rest_worst);
         // As in `keep_leaf`: prune at twice the kept count, so that merging
@@ -432,12 +437,27 @@ pub struct Certifier<'a> {
     /// Bound rows of `d` by the affine form as well as by the mean-value
     /// form (the default); off only to measure what it gains.
     affine: bool,
+    /// The same for the backward form (on by default, and only with `affine`).
+    backward: bool,
     /// Runs the shards of a full local pass, possibly on other processes.
     pub(crate) shards: Option<&'a dyn ShardRunner>,
 }
 
+/// Box `b` of a batch as [`Certifier::evaluate`] enclosed it: centres and
+/// radii (`n × batch`), the computed `k̂` at the centres (`m̂ × batch`) and
+/// its rounding bound.
+struct BoxAt<'s> {
+    centres: &'s [f64],
+    radii: &'s [f64],
+    batch: usize,
+    b: usize,
+    khat_centres: &'s [f64],
+    khat_rounding: f64,
+}
+
 struct Scratch {
     enc: EncloseWs,
+    crown: CrownWs,
     a: Vec<f64>,
     z: Vec<f64>,
     centres: Vec<f64>,
@@ -456,6 +476,7 @@ impl Scratch {
     fn new() -> Scratch {
         Scratch {
             enc: EncloseWs::default(),
+            crown: CrownWs::default(),
             a: Vec::new(),
             z: Vec::new(),
             centres: Vec::new(),
@@ -555,6 +576,7 @@ impl<'a> Certifier<'a> {
             check_next: !(invariance && quad_inside),
             max_bisections: job.spec().certification.max_depth * job.n() as u32,
             affine: true,
+            backward: true,
             shards: None,
             batch: if target.known().is_some() {
                 BATCH
@@ -570,6 +592,17 @@ impl<'a> Certifier<'a> {
     pub fn mean_value_only(self) -> Certifier<'a> {
         Certifier {
             affine: false,
+            backward: false,
+            ..self
+        }
+    }
+
+    /// The same certifier without the backward form of
+    /// [`crate::engine::verify::spread`] (the mean-value and the affine form
+    /// only), so that the benchmark can show what it gains.
+    pub fn without_backward(self) -> Certifier<'a> {
+        Certifier {
+            backward: false,
             ..self
         }
     }
@@ -870,7 +903,7 @@ impl<'a> Certifier<'a> {
                     centre_bound: Bound::ZERO,
                     next_ok: false,
                     split: 0,
-                    affine: false,
+                    form: Form::MeanValue,
                 });
                 continue;
             }
@@ -895,6 +928,15 @@ impl<'a> Certifier<'a> {
                     }
                 })
                 .collect();
+            let at = BoxAt {
+                centres: &centres,
+                radii: &radii,
+                batch,
+                b,
+                khat_centres: &khat_centres,
+                khat_rounding,
+            };
+            let lines = self.backward_lines(khat, &at, &jfh, &s.enc, &mut s.crown);
             let jac = BoxJacobians {
                 jf: &jf,
                 jk: &jk,
@@ -905,8 +947,9 @@ impl<'a> Certifier<'a> {
                 khat_rho: &rho,
                 radius: &radius,
                 relax_share: &s.enc.relax_share[b * n..(b + 1) * n],
+                crown: &lines,
             };
-            let mut affine = false;
+            let mut form = Form::MeanValue;
             for r in 0..n {
                 // |d_r(x)| ≤ |d_r(x_c)| + (a bound of |d_r(x) − d_r(x_c)|).
                 let spread = match &simulated {
@@ -917,7 +960,7 @@ impl<'a> Certifier<'a> {
                         }
                         RowSpread {
                             spread: sum_up(&[row, *spread]),
-                            affine: false,
+                            form: Form::MeanValue,
                         }
                     }
                     None => jac.row_spread(r, &mut contribution),
@@ -925,7 +968,7 @@ impl<'a> Certifier<'a> {
                 rows[r] = sum_up(&[d_centre[b * n + r], spread.spread]);
                 if rows[r] > delta {
                     delta = rows[r];
-                    affine = spread.affine;
+                    form = spread.form;
                     worst_row.copy_from_slice(&contribution);
                 }
             }
@@ -957,7 +1000,7 @@ impl<'a> Certifier<'a> {
                 centre_bound: self.barrier_bound(centre, &fo, &signed_enclosure(signed, centre)),
                 next_ok,
                 split,
-                affine,
+                form,
             });
         }
         s.centres = centres;
@@ -965,6 +1008,56 @@ impl<'a> Certifier<'a> {
         s.signed = signed;
         s.khat = khat_centres;
         out
+    }
+
+    /// The network's backward lines (docs/design.md §1.4, "backward form")
+    /// for the rows of `f̂` whose `∂f̂_r/∂v` is a non-zero point `w` over
+    /// the box (`jfh`, `n × (n + m̂)`), each with an enclosure of `w·k̂(c)`
+    /// for the exact network: the computed `k̂(c)` within its rounding bound.
+    fn backward_lines<'w>(
+        &self,
+        khat: &Mlp,
+        at: &BoxAt,
+        jfh: &[Interval],
+        enc: &EncloseWs,
+        ws: &'w mut CrownWs,
+    ) -> Vec<Option<LinearBound<'w>>> {
+        let (n, mh) = (self.job.n(), self.job.m_target());
+        let mut lines = vec![None; n];
+        if !(self.affine && self.backward) {
+            return lines;
+        }
+        let (mut dirs, mut rows) = (Vec::new(), Vec::new());
+        for r in 0..n {
+            let w = &jfh[r * (n + mh) + n..(r + 1) * (n + mh)];
+            if w.iter().all(|v| v.lo() == v.hi()) && w.iter().any(|v| v.lo() != 0.0) {
+                dirs.extend(w.iter().map(|v| v.lo()));
+                rows.push(r);
+            }
+        }
+        if rows.is_empty() {
+            return lines;
+        }
+        khat.crown(enc, at.centres, at.radii, at.batch, at.b, &dirs, ws);
+        let ws = &*ws;
+        for (i, r) in rows.into_iter().enumerate() {
+            let centre = (0..mh).fold(Interval::ZERO, |s, v| {
+                let k = at.khat_centres[v * at.batch + at.b];
+                let k = Interval::new(
+                    (k - at.khat_rounding).next_down(),
+                    (k + at.khat_rounding).next_up(),
+                );
+                s + k * dirs[i * mh + v]
+            });
+            lines[r] = Some(LinearBound {
+                lower_coef: &ws.lower_coef[i * n..(i + 1) * n],
+                lower_cst: ws.lower_cst[i],
+                upper_coef: &ws.upper_coef[i * n..(i + 1) * n],
+                upper_cst: ws.upper_cst[i],
+                centre,
+            });
+        }
+        lines
     }
 
     /// For a simulated target, how far `f̂(x, k̂(x))` may be from its value at
@@ -1103,7 +1196,8 @@ impl<'a> Certifier<'a> {
                     res.by_depth.resize(depth as usize + 1, 0);
                 }
                 res.by_depth[depth as usize] += 1;
-                res.affine_decided += u64::from(ev.affine);
+                res.affine_decided += u64::from(ev.form == Form::Affine);
+                res.backward_decided += u64::from(ev.form == Form::Backward);
                 let facts = BoxFacts {
                     is_block: t.sub.is_none() && t.lo_idx != t.hi_idx,
                     depth,

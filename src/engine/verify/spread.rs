@@ -48,13 +48,36 @@ pub(super) struct BoxJacobians<'j> {
     /// `n`: each half-width's share of the network's relaxation error
     /// ([`crate::engine::nn::mlp::EncloseWs::relax_share`]), to choose a split.
     pub relax_share: &'j [f64],
+    /// `n`: per row whose `∂f̂_r/∂v` is a point `w` over the box, the
+    /// network's backward lines along `w` (the backward form).
+    pub crown: &'j [Option<LinearBound<'j>>],
+}
+
+/// `a_L·(x − c) + b_L ≤ w·k̂(x) ≤ a_U·(x − c) + b_U` on the box
+/// ([`crate::engine::nn::crown`]), and an enclosure of `w·k̂(c)` for the
+/// exact network.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct LinearBound<'j> {
+    pub lower_coef: &'j [f64],
+    pub lower_cst: f64,
+    pub upper_coef: &'j [f64],
+    pub upper_cst: f64,
+    pub centre: Interval,
+}
+
+/// Which form bounded a row.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Form {
+    MeanValue,
+    Affine,
+    Backward,
 }
 
 /// A row's bound of `|d_r(x) − d_r(c)|`, and which form gave it.
 #[derive(Debug, Clone, Copy)]
 pub(super) struct RowSpread {
     pub spread: f64,
-    pub affine: bool,
+    pub form: Form,
 }
 
 impl BoxJacobians<'_> {
@@ -86,11 +109,12 @@ impl BoxJacobians<'_> {
         weighted_sum(terms, self.radius, contribution)
     }
 
-    /// The smaller of the mean-value and the affine bound of
-    /// `|d_r(x) − d_r(c)|` on the box, with in `contribution` each
-    /// dimension's part of the form that decides (where a bisection helps
-    /// most): the mean-value terms, or the affine form's linear terms plus
-    /// its relaxation error split by [`BoxJacobians::relax_share`].
+    /// The smallest of the mean-value, the affine and (where the row has
+    /// lines) the backward bound of `|d_r(x) − d_r(c)|` on the box, with in
+    /// `contribution` each dimension's part of the form that decides (where
+    /// a bisection helps most): the mean-value terms, or the affine or
+    /// backward form's linear terms plus its relaxation error split by
+    /// [`BoxJacobians::relax_share`].
     pub fn row_spread(&self, r: usize, contribution: &mut [f64]) -> RowSpread {
         let (n, _, mh) = self.dims();
         let row = &self.jfh[r * (n + mh)..(r + 1) * (n + mh)];
@@ -101,42 +125,97 @@ impl BoxJacobians<'_> {
                 t - row[n + v] * Interval::new((mid - rad).next_down(), (mid + rad).next_up())
             })
         });
-        let spread_mv = weighted_sum(mean_value, self.radius, contribution);
-        let mut affine_terms = vec![0.0; n];
+        let mut best = RowSpread {
+            spread: weighted_sum(mean_value, self.radius, contribution),
+            form: Form::MeanValue,
+        };
+        let mut terms = vec![0.0; n];
         let affine = (0..n).map(|j| self.affine_entry(r, j));
-        let linear = weighted_sum(affine, self.radius, &mut affine_terms);
+        let linear = weighted_sum(affine, self.radius, &mut terms);
         let relaxation: Vec<f64> = (0..mh)
             .map(|v| mul_up(row[n + v].mag(), self.khat_rho[v]))
             .collect();
         let relaxation = sum_up(&relaxation);
-        let spread_affine = sum_up(&[linear, relaxation]);
-        // A NaN affine bound (an unbounded form) never wins the comparison.
-        if spread_affine >= spread_mv || spread_affine.is_nan() {
-            return RowSpread {
-                spread: spread_mv,
-                affine: false,
-            };
+        self.take_if_smaller(
+            &mut best,
+            Form::Affine,
+            linear,
+            relaxation,
+            &terms,
+            contribution,
+        );
+        if let Some(lines) = &self.crown[r] {
+            let (linear, gap) = backward_spread(lines, closed_loop, self.radius, &mut terms);
+            self.take_if_smaller(&mut best, Form::Backward, linear, gap, &terms, contribution);
         }
-        // The linear terms alone point nowhere when k̂ is near the exact
-        // inverse (they nearly cancel); the relaxation error is what a split
-        // shrinks, so each width gets its share of it (docs/design.md §1.4).
+        best
+    }
+
+    /// Make `linear + relaxation` the row's bound if it is below `best`
+    /// (a NaN, an unbounded form, never is), with its contribution: the
+    /// linear terms alone point nowhere when k̂ is near the exact inverse
+    /// (they nearly cancel); the relaxation error is what a split shrinks,
+    /// so each width gets its share of it (docs/design.md §1.4).
+    fn take_if_smaller(
+        &self,
+        best: &mut RowSpread,
+        form: Form,
+        linear: f64,
+        relaxation: f64,
+        terms: &[f64],
+        contribution: &mut [f64],
+    ) {
+        let spread = sum_up(&[linear, relaxation]);
+        if spread.is_nan() || spread >= best.spread {
+            return;
+        }
+        *best = RowSpread { spread, form };
         let shares: f64 = self.relax_share.iter().sum();
-        for ((c, t), share) in contribution
-            .iter_mut()
-            .zip(&affine_terms)
-            .zip(self.relax_share)
-        {
+        for ((c, t), share) in contribution.iter_mut().zip(terms).zip(self.relax_share) {
             *c = if shares > 0.0 {
                 t + relaxation * share / shares
             } else {
                 *t
             };
         }
-        RowSpread {
-            spread: spread_affine,
-            affine: true,
-        }
     }
+}
+
+/// The backward form of a row whose `∂f̂_r/∂v` is the point `w`: then
+/// `f̂_r(x, v) = g_r(x) + w·v` on the box times `[k̂](box)`, so with `T_j` the
+/// source-minus-target entries `[∂f/∂x + ∂f/∂u·J_k − ∂f̂/∂x]_rj`,
+/// `d_r(x) − d_r(c) ∈ T·(x − c) − w·k̂(x) + w·k̂(c)`, and the lines give
+/// `d_r(x) − d_r(c) ≤ Σ_j |T_j − a_L,j|·r_j + (sup w·k̂(c) − b_L)` and
+/// `≥ −Σ_j |T_j − a_U,j|·r_j − (b_U − inf w·k̂(c))`. Returns the linear
+/// part and the constant ("gap") of the larger side, its terms in `terms`.
+fn backward_spread(
+    lines: &LinearBound,
+    entry: impl Fn(usize) -> Interval,
+    radius: &[f64],
+    terms: &mut [f64],
+) -> (f64, f64) {
+    let centre_hi = lines.centre.hi().min(lines.upper_cst);
+    let centre_lo = lines.centre.lo().max(lines.lower_cst);
+    let side = |coef: &[f64], gap: f64, terms: &mut [f64]| {
+        let entries = (0..radius.len()).map(|j| entry(j) - Interval::point(coef[j]));
+        (weighted_sum(entries, radius, terms), gap)
+    };
+    let mut other = vec![0.0; radius.len()];
+    let above = side(
+        lines.lower_coef,
+        sum_up(&[centre_hi, -lines.lower_cst]),
+        terms,
+    );
+    let below = side(
+        lines.upper_coef,
+        sum_up(&[lines.upper_cst, -centre_lo]),
+        &mut other,
+    );
+    if sum_up(&[below.0, below.1]) > sum_up(&[above.0, above.1]) {
+        terms.copy_from_slice(&other);
+        return below;
+    }
+    above
 }
 
 /// `Σ_j |t_j|·r_j` rounded up (see the module's rounding note), each term in `terms_out`.
@@ -189,6 +268,7 @@ mod tests {
                 khat_rho,
                 radius: &[r],
                 relax_share: &ws.relax_share,
+                crown: &[None],
             };
             jac.row_spread(0, &mut contribution).spread
         };
