@@ -4,10 +4,11 @@
 //! when `B(f̂) − B(f) < η` there, which `L_B·‖d(x)‖ < η` implies. Three
 //! sound bounds are computed: `paper` and `mismatch` from `E` (the largest
 //! `‖d‖` at relevant ε-cell centres) and global constants, and `local`, a
-//! bound of each `|d_i|` per box — the smaller of the mean-value form (an
-//! interval Jacobian of the whole map `d`) and the affine form (the
-//! network's output affine form composed with the dynamics, see
-//! `verify::spread`) — turned into a bound on `B(f̂) − B(f)` by
+//! bound of each `|d_i|` per box — the smallest of the mean-value form (an
+//! interval Jacobian of the whole map `d`), the affine form (the
+//! network's output affine form composed with the dynamics) and the
+//! backward form (the network's backward lines along a row of `∂f̂/∂v`
+//! that is a point), see `verify::spread` — turned into a bound on `B(f̂) − B(f)` by
 //! [`Certifier::barrier_bound`].
 //!
 //! The local pass runs top-down: it starts from aligned blocks of ε cells,
@@ -41,6 +42,9 @@ use crate::engine::verify::spread::{BoxJacobians, Form, LinearBound, RowSpread};
 use crate::engine::verify::target::Target;
 use crate::engine::verify::tightening::{StallRule, tightening_effort};
 
+/// The backward form is computed for a row only where the affine form's
+/// relaxation error could move the box's bound by this fraction of `η`.
+const BACKWARD_FLOOR: f64 = 0.01;
 /// Boxes evaluated together in one batched enclosure.
 const BATCH: usize = 64;
 /// The same for a simulated target, where each batch is one simulator
@@ -936,7 +940,7 @@ impl<'a> Certifier<'a> {
                 khat_centres: &khat_centres,
                 khat_rounding,
             };
-            let lines = self.backward_lines(khat, &at, &jfh, &s.enc, &mut s.crown);
+            let lines = self.backward_lines(khat, &at, &jfh, &rho, &s.enc, &mut s.crown);
             let jac = BoxJacobians {
                 jf: &jf,
                 jk: &jk,
@@ -1014,11 +1018,16 @@ impl<'a> Certifier<'a> {
     /// for the rows of `f̂` whose `∂f̂_r/∂v` is a non-zero point `w` over
     /// the box (`jfh`, `n × (n + m̂)`), each with an enclosure of `w·k̂(c)`
     /// for the exact network: the computed `k̂(c)` within its rounding bound.
+    /// Only for rows where the affine form's relaxation term `Σ_v |w_v|·ρ_v`
+    /// could move the barrier-side bound by [`BACKWARD_FLOOR`] of `η`
+    /// (through `L_B`): elsewhere the backward pass would cost as much as
+    /// the forward one for nothing (a choice of effort, never of soundness).
     fn backward_lines<'w>(
         &self,
         khat: &Mlp,
         at: &BoxAt,
         jfh: &[Interval],
+        rho: &[f64],
         enc: &EncloseWs,
         ws: &'w mut CrownWs,
     ) -> Vec<Option<LinearBound<'w>>> {
@@ -1027,10 +1036,16 @@ impl<'a> Certifier<'a> {
         if !(self.affine && self.backward) {
             return lines;
         }
+        let floor = BACKWARD_FLOOR * self.job.spec().barrier.eta / self.l_b.value.get();
         let (mut dirs, mut rows) = (Vec::new(), Vec::new());
         for r in 0..n {
             let w = &jfh[r * (n + mh) + n..(r + 1) * (n + mh)];
-            if w.iter().all(|v| v.lo() == v.hi()) && w.iter().any(|v| v.lo() != 0.0) {
+            let relaxation: f64 = w.iter().zip(rho).map(|(w, p)| w.mag() * p).sum();
+            // `!(relaxation < floor)`: a NaN either way computes the lines.
+            if !(relaxation < floor)
+                && w.iter().all(|v| v.lo() == v.hi())
+                && w.iter().any(|v| v.lo() != 0.0)
+            {
                 dirs.extend(w.iter().map(|v| v.lo()));
                 rows.push(r);
             }

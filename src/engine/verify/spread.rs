@@ -1,6 +1,6 @@
 //! How far `d_r(x) = f_r(x, k(x)) − f̂_r(x, k̂(x))` may move from its value at
-//! a box's centre `c`, per row (docs/design.md §1.4, "local"): the smaller
-//! of two sound forms decides.
+//! a box's centre `c`, per row (docs/design.md §1.4, "local"): the smallest
+//! of three sound forms decides.
 //!
 //! - Mean value: `Σ_j |[J_d]_rj|·r_j` with `[J_d] = [∂f/∂x] + [∂f/∂u]·[J_k]
 //!   − [∂f̂/∂x] − [∂f̂/∂v]·[J_k̂]`, where `[J_k̂]` has slope `[0, 1]` at every
@@ -16,6 +16,10 @@
 //!   `A` is a point matrix, so for linear `f`, `f̂` and `k` the first sum is
 //!   that of the exact affine mismatch and the undecided ReLUs cost only
 //!   their relaxation error `e`, not a `[0, 1]` slope over the whole box.
+//! - Backward, where `∂f̂_r/∂v` is a point `w` over the box: the network's
+//!   lines along `w` ([`crate::engine::nn::crown`]) in place of the affine
+//!   form, see [`backward_spread`]; each unit is relaxed on the side the
+//!   row needs, so relaxation errors of opposite signs do not add.
 //!
 //! Rounding: the matrix entries are interval sums and products, rounded
 //! outward; each `|t|·r_j` and their sum of at most `n` terms is rounded to
