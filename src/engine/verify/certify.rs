@@ -1041,11 +1041,9 @@ impl<'a> Certifier<'a> {
         for r in 0..n {
             let w = &jfh[r * (n + mh) + n..(r + 1) * (n + mh)];
             let relaxation: f64 = w.iter().zip(rho).map(|(w, p)| w.mag() * p).sum();
-            // `!(relaxation < floor)`: a NaN either way computes the lines.
-            if !(relaxation < floor)
-                && w.iter().all(|v| v.lo() == v.hi())
-                && w.iter().any(|v| v.lo() != 0.0)
-            {
+            // A NaN either way computes the lines.
+            let matters = relaxation.partial_cmp(&floor) != Some(std::cmp::Ordering::Less);
+            if matters && w.iter().all(|v| v.lo() == v.hi()) && w.iter().any(|v| v.lo() != 0.0) {
                 dirs.extend(w.iter().map(|v| v.lo()));
                 rows.push(r);
             }
