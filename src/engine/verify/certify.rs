@@ -4,10 +4,11 @@
 //! when `B(f̂) − B(f) < η` there, which `L_B·‖d(x)‖ < η` implies. Three
 //! sound bounds are computed: `paper` and `mismatch` from `E` (the largest
 //! `‖d‖` at relevant ε-cell centres) and global constants, and `local`, a
-//! bound of each `|d_i|` per box — the smaller of the mean-value form (an
-//! interval Jacobian of the whole map `d`) and the affine form (the
-//! network's output affine form composed with the dynamics, see
-//! `verify::spread`) — turned into a bound on `B(f̂) − B(f)` by
+//! bound of each `|d_i|` per box — the smallest of the mean-value form (an
+//! interval Jacobian of the whole map `d`), the affine form (the
+//! network's output affine form composed with the dynamics) and the
+//! backward form (the network's backward lines along a row of `∂f̂/∂v`
+//! that is a point), see `verify::spread` — turned into a bound on `B(f̂) − B(f)` by
 //! [`Certifier::barrier_bound`].
 //!
 //! The local pass runs top-down: it starts from aligned blocks of ε cells,
@@ -26,6 +27,7 @@ use crate::engine::model::Region;
 use crate::engine::model::job::Job;
 use crate::engine::model::spec::MethodSpec;
 use crate::engine::model::system::Barrier;
+use crate::engine::nn::crown::CrownWs;
 use crate::engine::nn::mlp::{EncloseWs, Mlp};
 use crate::engine::num::bound::Bound;
 use crate::engine::num::grid::Grid;
@@ -36,10 +38,13 @@ use crate::engine::verify::certificate::{Constant, Tightening, TighteningStop};
 use crate::engine::verify::constants::Constants;
 use crate::engine::verify::map::{MapFrame, MapRaster};
 use crate::engine::verify::source_check::{PointErrors, barrier_lower_near, sublevel_inside};
-use crate::engine::verify::spread::{BoxJacobians, RowSpread};
+use crate::engine::verify::spread::{BoxJacobians, Form, LinearBound, RowSpread};
 use crate::engine::verify::target::Target;
 use crate::engine::verify::tightening::{StallRule, tightening_effort};
 
+/// The backward form is computed for a row only where the affine form's
+/// relaxation error could move the box's bound by this fraction of `η`.
+const BACKWARD_FLOOR: f64 = 0.01;
 /// Boxes evaluated together in one batched enclosure.
 const BATCH: usize = 64;
 /// The same for a simulated target, where each batch is one simulator
@@ -153,8 +158,8 @@ struct BoxEval {
     centre_bound: Bound,
     next_ok: bool,
     split: usize,
-    /// The affine form bounded the worst row (for the pass's counts).
-    affine: bool,
+    /// The form that bounded the worst row (for the pass's counts).
+    form: Form,
 }
 
 /// The two bounds from `E` and the global constants (docs/design.md §1.4).
@@ -219,6 +224,9 @@ pub struct LocalResult {
     pub by_depth: Vec<u64>,
     #[serde(default)]
     pub affine_decided: u64,
+    /// Boxes whose worst row the backward form bounded.
+    #[serde(default)]
+    pub backward_decided: u64,
     /// The accepted leaves with the largest bounds (see [`TOP_LEAVES`]).
     top: Vec<Leaf>,
     /// The accepted leaf with the largest bound not in `top`.
@@ -379,6 +387,7 @@ impl LocalResult {
             *a += b;
         }
         self.affine_decided += o.affine_decided;
+        self.backward_decided += o.backward_decided;
         self.top.extend(o.top);
         self.top.extend(o.rest_worst);
         // As in `keep_leaf`: prune at twice the kept count, so that merging
@@ -435,12 +444,27 @@ pub struct Certifier<'a> {
     /// Bound rows of `d` by the affine form as well as by the mean-value
     /// form (the default); off only to measure what it gains.
     affine: bool,
+    /// The same for the backward form (on by default, and only with `affine`).
+    backward: bool,
     /// Runs the shards of a full local pass, possibly on other processes.
     pub(crate) shards: Option<&'a dyn ShardRunner>,
 }
 
+/// Box `b` of a batch as [`Certifier::evaluate`] enclosed it: centres and
+/// radii (`n × batch`), the computed `k̂` at the centres (`m̂ × batch`) and
+/// its rounding bound.
+struct BoxAt<'s> {
+    centres: &'s [f64],
+    radii: &'s [f64],
+    batch: usize,
+    b: usize,
+    khat_centres: &'s [f64],
+    khat_rounding: f64,
+}
+
 struct Scratch {
     enc: EncloseWs,
+    crown: CrownWs,
     a: Vec<f64>,
     z: Vec<f64>,
     centres: Vec<f64>,
@@ -459,6 +483,7 @@ impl Scratch {
     fn new() -> Scratch {
         Scratch {
             enc: EncloseWs::default(),
+            crown: CrownWs::default(),
             a: Vec::new(),
             z: Vec::new(),
             centres: Vec::new(),
@@ -558,6 +583,7 @@ impl<'a> Certifier<'a> {
             check_next: !(invariance && quad_inside),
             max_bisections: job.spec().certification.max_depth * job.n() as u32,
             affine: true,
+            backward: true,
             shards: None,
             batch: if target.known().is_some() {
                 BATCH
@@ -573,6 +599,17 @@ impl<'a> Certifier<'a> {
     pub fn mean_value_only(self) -> Certifier<'a> {
         Certifier {
             affine: false,
+            backward: false,
+            ..self
+        }
+    }
+
+    /// The same certifier without the backward form of
+    /// [`crate::engine::verify::spread`] (the mean-value and the affine form
+    /// only), so that the benchmark can show what it gains.
+    pub fn without_backward(self) -> Certifier<'a> {
+        Certifier {
+            backward: false,
             ..self
         }
     }
@@ -873,7 +910,7 @@ impl<'a> Certifier<'a> {
                     centre_bound: Bound::ZERO,
                     next_ok: false,
                     split: 0,
-                    affine: false,
+                    form: Form::MeanValue,
                 });
                 continue;
             }
@@ -898,6 +935,15 @@ impl<'a> Certifier<'a> {
                     }
                 })
                 .collect();
+            let at = BoxAt {
+                centres: &centres,
+                radii: &radii,
+                batch,
+                b,
+                khat_centres: &khat_centres,
+                khat_rounding,
+            };
+            let lines = self.backward_lines(khat, &at, &jfh, &rho, &s.enc, &mut s.crown);
             let jac = BoxJacobians {
                 jf: &jf,
                 jk: &jk,
@@ -908,8 +954,9 @@ impl<'a> Certifier<'a> {
                 khat_rho: &rho,
                 radius: &radius,
                 relax_share: &s.enc.relax_share[b * n..(b + 1) * n],
+                crown: &lines,
             };
-            let mut affine = false;
+            let mut form = Form::MeanValue;
             for r in 0..n {
                 // |d_r(x)| ≤ |d_r(x_c)| + (a bound of |d_r(x) − d_r(x_c)|).
                 let spread = match &simulated {
@@ -920,7 +967,7 @@ impl<'a> Certifier<'a> {
                         }
                         RowSpread {
                             spread: sum_up(&[row, *spread]),
-                            affine: false,
+                            form: Form::MeanValue,
                         }
                     }
                     None => jac.row_spread(r, &mut contribution),
@@ -928,7 +975,7 @@ impl<'a> Certifier<'a> {
                 rows[r] = sum_up(&[d_centre[b * n + r], spread.spread]);
                 if rows[r] > delta {
                     delta = rows[r];
-                    affine = spread.affine;
+                    form = spread.form;
                     worst_row.copy_from_slice(&contribution);
                 }
             }
@@ -964,7 +1011,7 @@ impl<'a> Certifier<'a> {
                 ),
                 next_ok,
                 split,
-                affine,
+                form,
             });
         }
         s.centres = centres;
@@ -985,6 +1032,65 @@ impl<'a> Certifier<'a> {
                 Interval::new((y - e).next_down(), (y + e).next_up())
             })
             .collect()
+    }
+
+    /// The network's backward lines (docs/design.md §1.4, "backward form")
+    /// for the rows of `f̂` whose `∂f̂_r/∂v` is a non-zero point `w` over
+    /// the box (`jfh`, `n × (n + m̂)`), each with an enclosure of `w·k̂(c)`
+    /// for the exact network: the computed `k̂(c)` within its rounding bound.
+    /// Only for rows where the affine form's relaxation term `Σ_v |w_v|·ρ_v`
+    /// could move the barrier-side bound by [`BACKWARD_FLOOR`] of `η`
+    /// (through `L_B`): elsewhere the backward pass would cost as much as
+    /// the forward one for nothing (a choice of effort, never of soundness).
+    fn backward_lines<'w>(
+        &self,
+        khat: &Mlp,
+        at: &BoxAt,
+        jfh: &[Interval],
+        rho: &[f64],
+        enc: &EncloseWs,
+        ws: &'w mut CrownWs,
+    ) -> Vec<Option<LinearBound<'w>>> {
+        let (n, mh) = (self.job.n(), self.job.m_target());
+        let mut lines = vec![None; n];
+        if !(self.affine && self.backward) {
+            return lines;
+        }
+        let floor = BACKWARD_FLOOR * self.job.spec().barrier.eta / self.l_b.value.get();
+        let (mut dirs, mut rows) = (Vec::new(), Vec::new());
+        for r in 0..n {
+            let w = &jfh[r * (n + mh) + n..(r + 1) * (n + mh)];
+            let relaxation: f64 = w.iter().zip(rho).map(|(w, p)| w.mag() * p).sum();
+            // A NaN either way computes the lines.
+            let matters = relaxation.partial_cmp(&floor) != Some(std::cmp::Ordering::Less);
+            if matters && w.iter().all(|v| v.lo() == v.hi()) && w.iter().any(|v| v.lo() != 0.0) {
+                dirs.extend(w.iter().map(|v| v.lo()));
+                rows.push(r);
+            }
+        }
+        if rows.is_empty() {
+            return lines;
+        }
+        khat.crown(enc, at.centres, at.radii, at.batch, at.b, &dirs, ws);
+        let ws = &*ws;
+        for (i, r) in rows.into_iter().enumerate() {
+            let centre = (0..mh).fold(Interval::ZERO, |s, v| {
+                let k = at.khat_centres[v * at.batch + at.b];
+                let k = Interval::new(
+                    (k - at.khat_rounding).next_down(),
+                    (k + at.khat_rounding).next_up(),
+                );
+                s + k * dirs[i * mh + v]
+            });
+            lines[r] = Some(LinearBound {
+                lower_coef: &ws.lower_coef[i * n..(i + 1) * n],
+                lower_cst: ws.lower_cst[i],
+                upper_coef: &ws.upper_coef[i * n..(i + 1) * n],
+                upper_cst: ws.upper_cst[i],
+                centre,
+            });
+        }
+        lines
     }
 
     /// For a simulated target, how far `f̂(x, k̂(x))` may be from its value at
@@ -1124,7 +1230,8 @@ impl<'a> Certifier<'a> {
                     res.by_depth.resize(depth as usize + 1, 0);
                 }
                 res.by_depth[depth as usize] += 1;
-                res.affine_decided += u64::from(ev.affine);
+                res.affine_decided += u64::from(ev.form == Form::Affine);
+                res.backward_decided += u64::from(ev.form == Form::Backward);
                 let facts = BoxFacts {
                     is_block: t.sub.is_none() && t.lo_idx != t.hi_idx,
                     depth,
