@@ -588,6 +588,17 @@ fn main() {
     bench("dc-motor", &job("dc-motor", |_| {}));
     bench("pendulum", &job("pendulum", |_| {}));
     bench("drone", &job("drone", |_| {}));
+    // The warm start certifies the three cases at iteration 0; without it
+    // training and the local pass's refinement do the work, which is what
+    // these rows measure.
+    for case in ["pendulum", "drone"] {
+        bench(
+            &format!("{case}, no warm start"),
+            &job(case, |d| {
+                d["training"]["warm_start"] = serde_json::json!("none")
+            }),
+        );
+    }
     // The six-state chain (examples/gen_chain6.rs) on a bounded budget: where
     // the bound stops it, the row says so (verdict, bound against eta).
     bench(
