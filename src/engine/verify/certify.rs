@@ -11,8 +11,10 @@
 //! [`Certifier::barrier_bound`].
 //!
 //! The local pass runs top-down: it starts from aligned blocks of ε cells,
-//! splits a block that fails into its sub-blocks down to single cells, and
-//! splits cells geometrically up to `max_depth` more times. The mean-value
+//! splits a block that fails in two along one of its dimensions (by cells,
+//! down to single cells), and bisects cells geometrically up to
+//! `max_depth · n` more times, each time along the dimension that
+//! contributes most to the bound that decided. The mean-value
 //! bound holds for any box, so accepting a whole block is as sound as
 //! accepting each of its cells; it is just cheaper. Every leaf is either
 //! accepted (its bound below η) or a failure, and the certified bound is the
@@ -134,9 +136,9 @@ impl Pass<'_> {
     }
 }
 
-/// The local bound of one box, and the dimension whose half-width
-/// contributes most to the worst row (where a bisection helps most).
-#[derive(Debug, Clone, Copy)]
+/// The local bound of one box, and each dimension's part of the worst row
+/// (where a split helps most).
+#[derive(Debug, Clone)]
 struct BoxEval {
     delta: f64,
     /// The box's bound on `B(f̂) − B(f)`, see [`Certifier::barrier_bound`].
@@ -152,6 +154,10 @@ struct BoxEval {
     /// a heuristic for effort, never for soundness.
     centre_bound: Bound,
     next_ok: bool,
+    /// Per dimension, its half-width's term in the worst row's bound in the
+    /// form that decides it (all zero where the box could not be enclosed).
+    contribution: Vec<f64>,
+    /// The dimension with the largest of them: a sub-cell box's bisection.
     split: usize,
     /// The affine form bounded the worst row (for the pass's counts).
     affine: bool,
@@ -504,6 +510,48 @@ fn bisect_at(b: &BoxN, j: usize) -> (BoxN, BoxN) {
     lo.hi[j] = m;
     hi.lo[j] = m;
     (lo, hi)
+}
+
+/// The dimension along which a failing block of cells `lo..=hi` is halved:
+/// among those with more than one cell, the one whose term `contribution`
+/// says is largest (halving its width shrinks that term most); where no term
+/// tells (all zero, as when the box could not be enclosed), the one with the
+/// most cells; the lowest index on ties, so that the choice is deterministic.
+fn block_split_dim(lo: &[u64], hi: &[u64], contribution: &[f64]) -> Option<usize> {
+    let cells = |j: usize| hi[j] - lo[j] + 1;
+    // A NaN term says nothing about where to split.
+    let term = |j: usize| {
+        contribution
+            .get(j)
+            .copied()
+            .filter(|c| !c.is_nan())
+            .unwrap_or(0.0)
+    };
+    (0..lo.len()).filter(|&j| cells(j) > 1).max_by(|&a, &b| {
+        term(a)
+            .total_cmp(&term(b))
+            .then(cells(a).cmp(&cells(b)))
+            .then(b.cmp(&a))
+    })
+}
+
+/// Split a failing block of cells in two halves (by cells, so that blocks
+/// stay aligned with the grid) along [`block_split_dim`]: the halves
+/// partition the block's cells. Only blocks are split, and a block has a
+/// dimension of more than one cell.
+fn split_block(t: &Task, contribution: &[f64]) -> [Task; 2] {
+    let j = block_split_dim(&t.lo_idx, &t.hi_idx, contribution)
+        .expect("only a block of more than one cell is split");
+    let mid = t.lo_idx[j] + (t.hi_idx[j] - t.lo_idx[j] + 1).div_ceil(2);
+    let mut low = Task {
+        lo_idx: t.lo_idx.clone(),
+        hi_idx: t.hi_idx.clone(),
+        sub: None,
+    };
+    let mut high = low.clone();
+    low.hi_idx[j] = mid - 1;
+    high.lo_idx[j] = mid;
+    [low, high]
 }
 
 impl<'a> Certifier<'a> {
@@ -869,6 +917,7 @@ impl<'a> Certifier<'a> {
                     gradient: f64::INFINITY,
                     centre_bound: Bound::ZERO,
                     next_ok: false,
+                    contribution: vec![0.0; n],
                     split: 0,
                     affine: false,
                 });
@@ -956,6 +1005,7 @@ impl<'a> Certifier<'a> {
                 gradient: gradient.get(),
                 centre_bound: self.barrier_bound(centre, &fo, &signed_enclosure(signed, centre)),
                 next_ok,
+                contribution: worst_row.clone(),
                 split,
                 affine,
             });
@@ -1003,7 +1053,7 @@ impl<'a> Certifier<'a> {
     /// The local bounds of one box: `δ` with `‖d(x)‖ ≤ δ` for every `x` in
     /// it, and its bound on `B(f̂) − B(f)`.
     pub fn box_bound(&self, khat: &Mlp, b: &BoxN) -> BoxBounds {
-        let ev = self.evaluate(khat, std::slice::from_ref(b), &mut Scratch::new())[0];
+        let ev = &self.evaluate(khat, std::slice::from_ref(b), &mut Scratch::new())[0];
         BoxBounds {
             delta: ev.delta,
             global: ev.global,
@@ -1016,33 +1066,6 @@ impl<'a> Certifier<'a> {
             Some((b, _)) => b.clone(),
             None => self.grid.block(&t.lo_idx, &t.hi_idx),
         }
-    }
-
-    /// Split a block of cells in two along every dimension with more than one cell.
-    fn split_block(&self, t: &Task) -> Vec<Task> {
-        let n = self.job.n();
-        let mut out = vec![Task {
-            lo_idx: t.lo_idx.clone(),
-            hi_idx: t.hi_idx.clone(),
-            sub: None,
-        }];
-        for j in 0..n {
-            let (lo, hi) = (t.lo_idx[j], t.hi_idx[j]);
-            if hi > lo {
-                let mid = lo + (hi - lo + 1).div_ceil(2);
-                out = out
-                    .into_iter()
-                    .flat_map(|c| {
-                        let mut a = c.clone();
-                        let mut b = c;
-                        a.hi_idx[j] = mid - 1;
-                        b.lo_idx[j] = mid;
-                        [a, b]
-                    })
-                    .collect();
-            }
-        }
-        out
     }
 
     /// Run the local bound depth-first from the given tasks and merge what
@@ -1150,7 +1173,7 @@ impl<'a> Certifier<'a> {
                         continue;
                     }
                     Decision::SplitBlock => {
-                        stack.extend(self.split_block(&t));
+                        stack.extend(split_block(&t, &ev.contribution));
                         continue;
                     }
                     Decision::Bisect => {
@@ -1507,8 +1530,72 @@ impl<'a> Certifier<'a> {
 
 #[cfg(test)]
 mod tests {
-    use super::{BoxFacts, Decision, decide, may_meet_sublevel};
+    use super::{
+        BoxFacts, Decision, Task, block_split_dim, decide, may_meet_sublevel, split_block,
+    };
     use crate::engine::num::bound::Bound;
+
+    fn block(lo: &[u64], hi: &[u64]) -> Task {
+        Task {
+            lo_idx: lo.to_vec(),
+            hi_idx: hi.to_vec(),
+            sub: None,
+        }
+    }
+
+    /// Every cell of `t`, as index vectors.
+    fn cells(t: &Task) -> Vec<Vec<u64>> {
+        let mut out = vec![vec![]];
+        for (lo, hi) in t.lo_idx.iter().zip(&t.hi_idx) {
+            out = out
+                .into_iter()
+                .flat_map(|c| {
+                    (*lo..=*hi).map(move |i| {
+                        let mut c = c.clone();
+                        c.push(i);
+                        c
+                    })
+                })
+                .collect();
+        }
+        out
+    }
+
+    #[test]
+    fn a_failing_block_splits_in_two_along_the_dimension_that_contributes_most() {
+        let parent = block(&[4, 0, 8, 2], &[7, 0, 12, 3]);
+        // Dimension 1 contributes most but has one cell; dimension 2 is next.
+        let children = split_block(&parent, &[0.1, 0.9, 0.5, 0.2]);
+        assert_eq!(children.len(), 2);
+        for c in &children {
+            assert!(c.sub.is_none());
+            for j in [0, 1, 3] {
+                assert_eq!(
+                    (c.lo_idx[j], c.hi_idx[j]),
+                    (parent.lo_idx[j], parent.hi_idx[j])
+                );
+            }
+        }
+        assert_eq!((children[0].lo_idx[2], children[0].hi_idx[2]), (8, 10));
+        assert_eq!((children[1].lo_idx[2], children[1].hi_idx[2]), (11, 12));
+        // The children partition the parent's cells.
+        let mut split: Vec<Vec<u64>> = children.iter().flat_map(cells).collect();
+        split.sort();
+        let mut whole = cells(&parent);
+        whole.sort();
+        assert_eq!(split, whole);
+        assert_eq!(whole.len(), 4 * 5 * 2);
+    }
+
+    #[test]
+    fn a_block_without_a_deciding_term_splits_where_it_has_most_cells() {
+        let (lo, hi) = ([0, 0, 0], [1, 5, 5]);
+        assert_eq!(block_split_dim(&lo, &hi, &[0.0; 3]), Some(1));
+        assert_eq!(block_split_dim(&lo, &hi, &[f64::NAN, 0.0, 0.0]), Some(1));
+        assert_eq!(block_split_dim(&lo, &hi, &[1e-9, 0.0, 0.0]), Some(0));
+        assert_eq!(block_split_dim(&lo, &hi, &[]), Some(1));
+        assert_eq!(block_split_dim(&[3, 3], &[3, 3], &[1.0, 2.0]), None);
+    }
 
     fn cell(bound: f64) -> BoxFacts {
         BoxFacts {
