@@ -11,12 +11,13 @@
 //! [`Certifier::barrier_bound`].
 //!
 //! The local pass runs top-down: it starts from aligned blocks of ε cells,
-//! splits a block that fails in two along one of its dimensions (by cells,
-//! down to single cells), and bisects cells geometrically up to
-//! `max_depth · n` more times, each time along the dimension that
-//! contributes most to the bound that decided. The mean-value
-//! bound holds for any box, so accepting a whole block is as sound as
-//! accepting each of its cells; it is just cheaper. Every leaf is either
+//! halves a block that fails by cells along the dimension that contributes
+//! most to the bound that decided (or the few more its terms predict it
+//! takes, see [`split_dims`]), down to single cells, and bisects cells
+//! geometrically up to `max_depth · n` more times, each time along the
+//! dimension that contributes most. The mean-value bound holds for any
+//! box, so accepting a whole block is as sound as accepting each of its
+//! cells; it is just cheaper. Every leaf is either
 //! accepted (its bound below η) or a failure, and the certified bound is the
 //! largest leaf bound.
 
@@ -512,12 +513,24 @@ fn bisect_at(b: &BoxN, j: usize) -> (BoxN, BoxN) {
     (lo, hi)
 }
 
-/// The dimension along which a failing block of cells `lo..=hi` is halved:
-/// among those with more than one cell, the one whose term `contribution`
-/// says is largest (halving its width shrinks that term most); where no term
-/// tells (all zero, as when the box could not be enclosed), the one with the
-/// most cells; the lowest index on ties, so that the choice is deterministic.
-fn block_split_dim(lo: &[u64], hi: &[u64], contribution: &[f64]) -> Option<usize> {
+/// The dimensions along which a failing block of cells `lo..=hi` is halved.
+/// Candidates are those with more than one cell, best first: by decreasing
+/// term of `contribution` (the worst row's part per half-width, so halving
+/// a width removes about half its term), then by more cells (where no term
+/// tells, as when the box could not be enclosed), then by index, so that the
+/// choice is deterministic. It takes the fewest leading ones whose halving
+/// the terms predict brings the bound (taken as proportional to the worst
+/// row's `delta`) below `target`: one where the best alone may do, all where
+/// none can — a block that must go down to cells then gets there without
+/// evaluating the blocks in between. This only chooses work: every child is
+/// evaluated on its own box.
+fn split_dims(
+    lo: &[u64],
+    hi: &[u64],
+    contribution: &[f64],
+    (delta, bound): (f64, Bound),
+    target: f64,
+) -> Vec<usize> {
     let cells = |j: usize| hi[j] - lo[j] + 1;
     // A NaN term says nothing about where to split.
     let term = |j: usize| {
@@ -527,31 +540,43 @@ fn block_split_dim(lo: &[u64], hi: &[u64], contribution: &[f64]) -> Option<usize
             .filter(|c| !c.is_nan())
             .unwrap_or(0.0)
     };
-    (0..lo.len()).filter(|&j| cells(j) > 1).max_by(|&a, &b| {
-        term(a)
-            .total_cmp(&term(b))
-            .then(cells(a).cmp(&cells(b)))
-            .then(b.cmp(&a))
-    })
+    let mut dims: Vec<usize> = (0..lo.len()).filter(|&j| cells(j) > 1).collect();
+    dims.sort_by(|&a, &b| {
+        term(b)
+            .total_cmp(&term(a))
+            .then(cells(b).cmp(&cells(a)))
+            .then(a.cmp(&b))
+    });
+    let mut left = delta;
+    for (k, &j) in dims.iter().enumerate() {
+        left -= 0.5 * term(j);
+        // An unbounded δ or bound predicts nothing (NaN): all dimensions.
+        if bound.get() * (left / delta) < target {
+            dims.truncate(k + 1);
+            break;
+        }
+    }
+    dims
 }
 
-/// Split a failing block of cells in two halves (by cells, so that blocks
-/// stay aligned with the grid) along [`block_split_dim`]: the halves
-/// partition the block's cells. Only blocks are split, and a block has a
-/// dimension of more than one cell.
-fn split_block(t: &Task, contribution: &[f64]) -> [Task; 2] {
-    let j = block_split_dim(&t.lo_idx, &t.hi_idx, contribution)
-        .expect("only a block of more than one cell is split");
-    let mid = t.lo_idx[j] + (t.hi_idx[j] - t.lo_idx[j] + 1).div_ceil(2);
-    let mut low = Task {
-        lo_idx: t.lo_idx.clone(),
-        hi_idx: t.hi_idx.clone(),
-        sub: None,
-    };
-    let mut high = low.clone();
-    low.hi_idx[j] = mid - 1;
-    high.lo_idx[j] = mid;
-    [low, high]
+/// Split a block of cells in two along each of `dims` (by cells, so that
+/// blocks stay aligned with the grid): the children partition its cells.
+fn split_block(t: &Task, dims: &[usize]) -> Vec<Task> {
+    let mut out = vec![t.clone()];
+    for &j in dims {
+        let (lo, hi) = (t.lo_idx[j], t.hi_idx[j]);
+        let mid = lo + (hi - lo + 1).div_ceil(2);
+        out = out
+            .into_iter()
+            .flat_map(|c| {
+                let (mut low, mut high) = (c.clone(), c);
+                low.hi_idx[j] = mid - 1;
+                high.lo_idx[j] = mid;
+                [low, high]
+            })
+            .collect();
+    }
+    out
 }
 
 impl<'a> Certifier<'a> {
@@ -1173,7 +1198,14 @@ impl<'a> Certifier<'a> {
                         continue;
                     }
                     Decision::SplitBlock => {
-                        stack.extend(split_block(&t, &ev.contribution));
+                        let dims = split_dims(
+                            &t.lo_idx,
+                            &t.hi_idx,
+                            &ev.contribution,
+                            (ev.delta, ev.bound),
+                            BLOCK_ACCEPT * eta,
+                        );
+                        stack.extend(split_block(&t, &dims));
                         continue;
                     }
                     Decision::Bisect => {
@@ -1530,9 +1562,7 @@ impl<'a> Certifier<'a> {
 
 #[cfg(test)]
 mod tests {
-    use super::{
-        BoxFacts, Decision, Task, block_split_dim, decide, may_meet_sublevel, split_block,
-    };
+    use super::{BoxFacts, Decision, Task, decide, may_meet_sublevel, split_block, split_dims};
     use crate::engine::num::bound::Bound;
 
     fn block(lo: &[u64], hi: &[u64]) -> Task {
@@ -1561,14 +1591,33 @@ mod tests {
         out
     }
 
+    /// The children's cells, sorted, and whether each lies in the parent.
+    fn partition(parent: &Task, children: &[Task]) {
+        let mut split: Vec<Vec<u64>> = children.iter().flat_map(cells).collect();
+        split.sort();
+        let mut whole = cells(parent);
+        whole.sort();
+        assert_eq!(split, whole);
+        assert!(children.iter().all(|c| c.sub.is_none()));
+    }
+
     #[test]
     fn a_failing_block_splits_in_two_along_the_dimension_that_contributes_most() {
         let parent = block(&[4, 0, 8, 2], &[7, 0, 12, 3]);
-        // Dimension 1 contributes most but has one cell; dimension 2 is next.
-        let children = split_block(&parent, &[0.1, 0.9, 0.5, 0.2]);
+        // Dimension 1 contributes most but has one cell; dimension 2 is next,
+        // and halving it is predicted to bring 1.0 below 0.8.
+        let terms = [0.1, 0.9, 0.5, 0.2];
+        let dims = split_dims(
+            &parent.lo_idx,
+            &parent.hi_idx,
+            &terms,
+            (1.0, Bound::new(1.0)),
+            0.8,
+        );
+        assert_eq!(dims, [2]);
+        let children = split_block(&parent, &dims);
         assert_eq!(children.len(), 2);
         for c in &children {
-            assert!(c.sub.is_none());
             for j in [0, 1, 3] {
                 assert_eq!(
                     (c.lo_idx[j], c.hi_idx[j]),
@@ -1578,23 +1627,44 @@ mod tests {
         }
         assert_eq!((children[0].lo_idx[2], children[0].hi_idx[2]), (8, 10));
         assert_eq!((children[1].lo_idx[2], children[1].hi_idx[2]), (11, 12));
-        // The children partition the parent's cells.
-        let mut split: Vec<Vec<u64>> = children.iter().flat_map(cells).collect();
-        split.sort();
-        let mut whole = cells(&parent);
-        whole.sort();
-        assert_eq!(split, whole);
-        assert_eq!(whole.len(), 4 * 5 * 2);
+        partition(&parent, &children);
+        assert_eq!(cells(&parent).len(), 4 * 5 * 2);
+    }
+
+    #[test]
+    fn a_block_that_one_halving_cannot_save_splits_along_more_dimensions() {
+        let parent = block(&[4, 0, 8, 2], &[7, 0, 12, 3]);
+        let terms = [0.1, 0.9, 0.5, 0.2];
+        let (lo, hi) = (&parent.lo_idx, &parent.hi_idx);
+        // 1.0 − 0.25 − 0.1 = 0.65 < 0.7: the two best.
+        assert_eq!(
+            split_dims(lo, hi, &terms, (1.0, Bound::new(1.0)), 0.7),
+            [2, 3]
+        );
+        // Not even all three reach 0.5: all of them.
+        let all = split_dims(lo, hi, &terms, (1.0, Bound::new(1.0)), 0.5);
+        assert_eq!(all, [2, 3, 0]);
+        let children = split_block(&parent, &all);
+        assert_eq!(children.len(), 8);
+        partition(&parent, &children);
+        // An unbounded box predicts nothing: all of them.
+        let unbounded = (f64::INFINITY, Bound::INFINITY);
+        assert_eq!(split_dims(lo, hi, &terms, unbounded, 0.5).len(), 3);
     }
 
     #[test]
     fn a_block_without_a_deciding_term_splits_where_it_has_most_cells() {
-        let (lo, hi) = ([0, 0, 0], [1, 5, 5]);
-        assert_eq!(block_split_dim(&lo, &hi, &[0.0; 3]), Some(1));
-        assert_eq!(block_split_dim(&lo, &hi, &[f64::NAN, 0.0, 0.0]), Some(1));
-        assert_eq!(block_split_dim(&lo, &hi, &[1e-9, 0.0, 0.0]), Some(0));
-        assert_eq!(block_split_dim(&lo, &hi, &[]), Some(1));
-        assert_eq!(block_split_dim(&[3, 3], &[3, 3], &[1.0, 2.0]), None);
+        let (lo, hi) = ([0, 0, 0], [1, 5, 3]);
+        let one = (1.0, Bound::new(0.1));
+        assert_eq!(split_dims(&lo, &hi, &[0.0; 3], one, 0.5), [1]);
+        assert_eq!(split_dims(&lo, &hi, &[f64::NAN, 0.0, 0.0], one, 0.5), [1]);
+        assert_eq!(split_dims(&lo, &hi, &[1e-9, 0.0, 0.0], one, 0.5), [0]);
+        assert_eq!(split_dims(&lo, &hi, &[], one, 0.5), [1]);
+        assert_eq!(
+            split_dims(&lo, &hi, &[0.0; 3], (1.0, Bound::new(1.0)), 0.5),
+            [1, 2, 0]
+        );
+        assert!(split_dims(&[3, 3], &[3, 3], &[1.0, 2.0], one, 0.5).is_empty());
     }
 
     fn cell(bound: f64) -> BoxFacts {
