@@ -12,10 +12,13 @@
 //! [`Certifier::barrier_bound`].
 //!
 //! The local pass runs top-down: it starts from aligned blocks of ε cells,
-//! splits a block that fails into its sub-blocks down to single cells, and
-//! splits cells geometrically up to `max_depth` more times. The mean-value
-//! bound holds for any box, so accepting a whole block is as sound as
-//! accepting each of its cells; it is just cheaper. Every leaf is either
+//! halves a block that fails by cells along the dimension that contributes
+//! most to the bound that decided (or the few more its terms predict it
+//! takes, see [`split_dims`]), down to single cells, and bisects cells
+//! geometrically up to `max_depth · n` more times, each time along the
+//! dimension that contributes most. The mean-value bound holds for any
+//! box, so accepting a whole block is as sound as accepting each of its
+//! cells; it is just cheaper. Every leaf is either
 //! accepted (its bound below η) or a failure, and the certified bound is the
 //! largest leaf bound.
 
@@ -139,9 +142,9 @@ impl Pass<'_> {
     }
 }
 
-/// The local bound of one box, and the dimension whose half-width
-/// contributes most to the worst row (where a bisection helps most).
-#[derive(Debug, Clone, Copy)]
+/// The local bound of one box, and each dimension's part of the worst row
+/// (where a split helps most).
+#[derive(Debug, Clone)]
 struct BoxEval {
     delta: f64,
     /// The box's bound on `B(f̂) − B(f)`, see [`Certifier::barrier_bound`].
@@ -157,6 +160,10 @@ struct BoxEval {
     /// a heuristic for effort, never for soundness.
     centre_bound: Bound,
     next_ok: bool,
+    /// Per dimension, its half-width's term in the worst row's bound in the
+    /// form that decides it (all zero where the box could not be enclosed).
+    contribution: Vec<f64>,
+    /// The dimension with the largest of them: a sub-cell box's bisection.
     split: usize,
     /// The form that bounded the worst row (for the pass's counts).
     form: Form,
@@ -534,6 +541,72 @@ fn bisect_at(b: &BoxN, j: usize) -> (BoxN, BoxN) {
     (lo, hi)
 }
 
+/// The dimensions along which a failing block of cells `lo..=hi` is halved.
+/// Candidates are those with more than one cell, best first: by decreasing
+/// term of `contribution` (the worst row's part per half-width, so halving
+/// a width removes about half its term), then by more cells (where no term
+/// tells, as when the box could not be enclosed), then by index, so that the
+/// choice is deterministic. It takes the fewest leading ones whose halving
+/// the terms predict brings the bound (taken as proportional to the worst
+/// row's `delta`) below `target`: one where the best alone may do, all where
+/// none can — a block that must go down to cells then gets there without
+/// evaluating the blocks in between. This only chooses work: every child is
+/// evaluated on its own box.
+fn split_dims(
+    lo: &[u64],
+    hi: &[u64],
+    contribution: &[f64],
+    (delta, bound): (f64, Bound),
+    target: f64,
+) -> Vec<usize> {
+    let cells = |j: usize| hi[j] - lo[j] + 1;
+    // A NaN term says nothing about where to split.
+    let term = |j: usize| {
+        contribution
+            .get(j)
+            .copied()
+            .filter(|c| !c.is_nan())
+            .unwrap_or(0.0)
+    };
+    let mut dims: Vec<usize> = (0..lo.len()).filter(|&j| cells(j) > 1).collect();
+    dims.sort_by(|&a, &b| {
+        term(b)
+            .total_cmp(&term(a))
+            .then(cells(b).cmp(&cells(a)))
+            .then(a.cmp(&b))
+    });
+    let mut left = delta;
+    for (k, &j) in dims.iter().enumerate() {
+        left -= 0.5 * term(j);
+        // An unbounded δ or bound predicts nothing (NaN): all dimensions.
+        if bound.get() * (left / delta) < target {
+            dims.truncate(k + 1);
+            break;
+        }
+    }
+    dims
+}
+
+/// Split a block of cells in two along each of `dims` (by cells, so that
+/// blocks stay aligned with the grid): the children partition its cells.
+fn split_block(t: &Task, dims: &[usize]) -> Vec<Task> {
+    let mut out = vec![t.clone()];
+    for &j in dims {
+        let (lo, hi) = (t.lo_idx[j], t.hi_idx[j]);
+        let mid = lo + (hi - lo + 1).div_ceil(2);
+        out = out
+            .into_iter()
+            .flat_map(|c| {
+                let (mut low, mut high) = (c.clone(), c);
+                low.hi_idx[j] = mid - 1;
+                high.lo_idx[j] = mid;
+                [low, high]
+            })
+            .collect();
+    }
+    out
+}
+
 impl<'a> Certifier<'a> {
     pub fn new(job: &'a Job, consts: &'a Constants) -> Certifier<'a> {
         Self::with_target(job, consts, Target::of_job(job.model()))
@@ -909,6 +982,7 @@ impl<'a> Certifier<'a> {
                     gradient: f64::INFINITY,
                     centre_bound: Bound::ZERO,
                     next_ok: false,
+                    contribution: vec![0.0; n],
                     split: 0,
                     form: Form::MeanValue,
                 });
@@ -1010,6 +1084,7 @@ impl<'a> Certifier<'a> {
                     &signed_enclosure(signed, centre),
                 ),
                 next_ok,
+                contribution: worst_row.clone(),
                 split,
                 form,
             });
@@ -1129,7 +1204,7 @@ impl<'a> Certifier<'a> {
     /// The local bounds of one box: `δ` with `‖d(x)‖ ≤ δ` for every `x` in
     /// it, and its bound on `B(f̂) − B(f)`.
     pub fn box_bound(&self, khat: &Mlp, b: &BoxN) -> BoxBounds {
-        let ev = self.evaluate(khat, std::slice::from_ref(b), &mut Scratch::new())[0];
+        let ev = &self.evaluate(khat, std::slice::from_ref(b), &mut Scratch::new())[0];
         BoxBounds {
             delta: ev.delta,
             global: ev.global,
@@ -1143,33 +1218,6 @@ impl<'a> Certifier<'a> {
             Some((b, _)) => b.clone(),
             None => self.grid.block(&t.lo_idx, &t.hi_idx),
         }
-    }
-
-    /// Split a block of cells in two along every dimension with more than one cell.
-    fn split_block(&self, t: &Task) -> Vec<Task> {
-        let n = self.job.n();
-        let mut out = vec![Task {
-            lo_idx: t.lo_idx.clone(),
-            hi_idx: t.hi_idx.clone(),
-            sub: None,
-        }];
-        for j in 0..n {
-            let (lo, hi) = (t.lo_idx[j], t.hi_idx[j]);
-            if hi > lo {
-                let mid = lo + (hi - lo + 1).div_ceil(2);
-                out = out
-                    .into_iter()
-                    .flat_map(|c| {
-                        let mut a = c.clone();
-                        let mut b = c;
-                        a.hi_idx[j] = mid - 1;
-                        b.lo_idx[j] = mid;
-                        [a, b]
-                    })
-                    .collect();
-            }
-        }
-        out
     }
 
     /// Run the local bound depth-first from the given tasks and merge what
@@ -1278,7 +1326,14 @@ impl<'a> Certifier<'a> {
                         continue;
                     }
                     Decision::SplitBlock => {
-                        stack.extend(self.split_block(&t));
+                        let dims = split_dims(
+                            &t.lo_idx,
+                            &t.hi_idx,
+                            &ev.contribution,
+                            (ev.delta, ev.bound),
+                            BLOCK_ACCEPT * eta,
+                        );
+                        stack.extend(split_block(&t, &dims));
                         continue;
                     }
                     Decision::Bisect => {
@@ -1635,8 +1690,110 @@ impl<'a> Certifier<'a> {
 
 #[cfg(test)]
 mod tests {
-    use super::{BoxFacts, Decision, decide, may_meet_sublevel};
+    use super::{BoxFacts, Decision, Task, decide, may_meet_sublevel, split_block, split_dims};
     use crate::engine::num::bound::Bound;
+
+    fn block(lo: &[u64], hi: &[u64]) -> Task {
+        Task {
+            lo_idx: lo.to_vec(),
+            hi_idx: hi.to_vec(),
+            sub: None,
+        }
+    }
+
+    /// Every cell of `t`, as index vectors.
+    fn cells(t: &Task) -> Vec<Vec<u64>> {
+        let mut out = vec![vec![]];
+        for (lo, hi) in t.lo_idx.iter().zip(&t.hi_idx) {
+            out = out
+                .into_iter()
+                .flat_map(|c| {
+                    (*lo..=*hi).map(move |i| {
+                        let mut c = c.clone();
+                        c.push(i);
+                        c
+                    })
+                })
+                .collect();
+        }
+        out
+    }
+
+    /// The children's cells, sorted, and whether each lies in the parent.
+    fn partition(parent: &Task, children: &[Task]) {
+        let mut split: Vec<Vec<u64>> = children.iter().flat_map(cells).collect();
+        split.sort();
+        let mut whole = cells(parent);
+        whole.sort();
+        assert_eq!(split, whole);
+        assert!(children.iter().all(|c| c.sub.is_none()));
+    }
+
+    #[test]
+    fn a_failing_block_splits_in_two_along_the_dimension_that_contributes_most() {
+        let parent = block(&[4, 0, 8, 2], &[7, 0, 12, 3]);
+        // Dimension 1 contributes most but has one cell; dimension 2 is next,
+        // and halving it is predicted to bring 1.0 below 0.8.
+        let terms = [0.1, 0.9, 0.5, 0.2];
+        let dims = split_dims(
+            &parent.lo_idx,
+            &parent.hi_idx,
+            &terms,
+            (1.0, Bound::new(1.0)),
+            0.8,
+        );
+        assert_eq!(dims, [2]);
+        let children = split_block(&parent, &dims);
+        assert_eq!(children.len(), 2);
+        for c in &children {
+            for j in [0, 1, 3] {
+                assert_eq!(
+                    (c.lo_idx[j], c.hi_idx[j]),
+                    (parent.lo_idx[j], parent.hi_idx[j])
+                );
+            }
+        }
+        assert_eq!((children[0].lo_idx[2], children[0].hi_idx[2]), (8, 10));
+        assert_eq!((children[1].lo_idx[2], children[1].hi_idx[2]), (11, 12));
+        partition(&parent, &children);
+        assert_eq!(cells(&parent).len(), 4 * 5 * 2);
+    }
+
+    #[test]
+    fn a_block_that_one_halving_cannot_save_splits_along_more_dimensions() {
+        let parent = block(&[4, 0, 8, 2], &[7, 0, 12, 3]);
+        let terms = [0.1, 0.9, 0.5, 0.2];
+        let (lo, hi) = (&parent.lo_idx, &parent.hi_idx);
+        // 1.0 − 0.25 − 0.1 = 0.65 < 0.7: the two best.
+        assert_eq!(
+            split_dims(lo, hi, &terms, (1.0, Bound::new(1.0)), 0.7),
+            [2, 3]
+        );
+        // Not even all three reach 0.5: all of them.
+        let all = split_dims(lo, hi, &terms, (1.0, Bound::new(1.0)), 0.5);
+        assert_eq!(all, [2, 3, 0]);
+        let children = split_block(&parent, &all);
+        assert_eq!(children.len(), 8);
+        partition(&parent, &children);
+        // An unbounded box predicts nothing: all of them.
+        let unbounded = (f64::INFINITY, Bound::INFINITY);
+        assert_eq!(split_dims(lo, hi, &terms, unbounded, 0.5).len(), 3);
+    }
+
+    #[test]
+    fn a_block_without_a_deciding_term_splits_where_it_has_most_cells() {
+        let (lo, hi) = ([0, 0, 0], [1, 5, 3]);
+        let one = (1.0, Bound::new(0.1));
+        assert_eq!(split_dims(&lo, &hi, &[0.0; 3], one, 0.5), [1]);
+        assert_eq!(split_dims(&lo, &hi, &[f64::NAN, 0.0, 0.0], one, 0.5), [1]);
+        assert_eq!(split_dims(&lo, &hi, &[1e-9, 0.0, 0.0], one, 0.5), [0]);
+        assert_eq!(split_dims(&lo, &hi, &[], one, 0.5), [1]);
+        assert_eq!(
+            split_dims(&lo, &hi, &[0.0; 3], (1.0, Bound::new(1.0)), 0.5),
+            [1, 2, 0]
+        );
+        assert!(split_dims(&[3, 3], &[3, 3], &[1.0, 2.0], one, 0.5).is_empty());
+    }
 
     fn cell(bound: f64) -> BoxFacts {
         BoxFacts {
