@@ -6,13 +6,14 @@
 //!
 //! Cost: seven transfers of the case studies (about 20 s of CPU in release).
 
+mod common;
+
 use std::sync::Mutex;
-use std::sync::atomic::AtomicBool;
 
 use cbc_transfer::engine::verify::certificate::{Certificate, Verdict};
 use cbc_transfer::engine::verify::certify::LocalResult;
 use cbc_transfer::engine::verify::shard::{self, Shard, ShardRunner, ShardedPass};
-use cbc_transfer::engine::{self, Job, Limits, Outcome, RunControl};
+use cbc_transfer::engine::{Job, Limits};
 
 fn job(path: &str) -> Job {
     job_with(path, |_| {})
@@ -26,19 +27,7 @@ fn job_with(path: &str, edit: impl FnOnce(&mut serde_json::Value)) -> Job {
 }
 
 fn certificate(job: &Job, shards: Option<&dyn ShardRunner>) -> Certificate {
-    let cancel = AtomicBool::new(false);
-    let control = RunControl {
-        cancel: &cancel,
-        on_progress: &|_| {},
-        on_checkpoint: &|_| {},
-        resume: None,
-        simulator: None,
-        shards,
-    };
-    match engine::transfer(job, &control).expect("transfer runs") {
-        Outcome::Finished { certificate, .. } => *certificate,
-        Outcome::Cancelled => panic!("not cancelled"),
-    }
+    common::try_transfer(job, shards).expect("transfer runs").1
 }
 
 /// Runs every shard on its own, as separate processes would, and counts the

@@ -3,12 +3,12 @@
 //! escapes its rounding bound, and a verdict that rests on a declared
 //! constant says so.
 
+mod common;
+
 use std::sync::atomic::AtomicBool;
 
 use cbc_transfer::engine::verify::certificate::{Certificate, Verdict};
-use cbc_transfer::engine::{
-    self, EngineError, Job, Limits, Outcome, RunControl, verify::constants,
-};
+use cbc_transfer::engine::{self, EngineError, Job, Limits, verify::constants};
 use serde_json::{Value, json};
 
 fn one_dimensional(source: &str, target: &str, controller: Value, barrier: Value) -> Value {
@@ -38,19 +38,7 @@ fn parse(doc: &Value) -> Job {
 }
 
 fn transfer(job: &Job) -> Result<Certificate, EngineError> {
-    let cancel = AtomicBool::new(false);
-    let control = RunControl {
-        cancel: &cancel,
-        on_progress: &|_| {},
-        on_checkpoint: &|_| {},
-        resume: None,
-        simulator: None,
-        shards: None,
-    };
-    match engine::transfer(job, &control)? {
-        Outcome::Finished { certificate, .. } => Ok(*certificate),
-        Outcome::Cancelled => panic!("not cancelled"),
-    }
+    common::try_transfer(job, None).map(|(_, certificate)| certificate)
 }
 
 /// Repro 1: `k = sin(w(x1 − φ))` is −1 at every grid centre but +1 between

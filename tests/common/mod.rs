@@ -9,8 +9,9 @@ use std::sync::atomic::AtomicBool;
 use cbc_transfer::engine::learn::train::Trainer;
 use cbc_transfer::engine::model::system::Barrier;
 use cbc_transfer::engine::verify::certificate::{Certificate, Verdict};
+use cbc_transfer::engine::verify::shard::ShardRunner;
 use cbc_transfer::engine::{
-    self, Job, Mlp, MlpWeights, Outcome, RunControl,
+    self, EngineError, Job, Mlp, MlpWeights, Outcome, RunControl,
     verify::{constants, source_check},
 };
 use rand::{Rng, SeedableRng};
@@ -109,6 +110,15 @@ pub fn linear_relu_weights(g: &[Vec<f64>], output_bounds: &serde_json::Value) ->
 /// The whole transfer of `job` as `cbc-transfer run` does it (source check,
 /// training from the job's warm start, final certificate).
 pub fn transfer(job: &Job) -> (MlpWeights, Certificate) {
+    try_transfer(job, None).expect("transfer runs")
+}
+
+/// The same, with the local pass's shards run by `shards` where given, and
+/// the engine's refusal as an error.
+pub fn try_transfer(
+    job: &Job,
+    shards: Option<&dyn ShardRunner>,
+) -> Result<(MlpWeights, Certificate), EngineError> {
     let cancel = AtomicBool::new(false);
     let control = RunControl {
         cancel: &cancel,
@@ -116,13 +126,13 @@ pub fn transfer(job: &Job) -> (MlpWeights, Certificate) {
         on_checkpoint: &|_| {},
         resume: None,
         simulator: None,
-        shards: None,
+        shards,
     };
-    match engine::transfer(job, &control).expect("transfer runs") {
+    match engine::transfer(job, &control)? {
         Outcome::Finished {
             controller,
             certificate,
-        } => (controller, *certificate),
+        } => Ok((controller, *certificate)),
         Outcome::Cancelled => panic!("not cancelled"),
     }
 }

@@ -281,6 +281,7 @@ impl Mlp {
 #[cfg(test)]
 mod tests {
     use super::CrownWs;
+    use crate::engine::nn::mlp::tests::random_mlp;
     use crate::engine::nn::mlp::{EncloseWs, Layer, Mlp};
     use crate::engine::num::interval::Interval;
     use proptest::prelude::*;
@@ -342,25 +343,6 @@ mod tests {
             reach_down = reach_down.min(y - lo);
         }
         assert!(reach_up < 1e-12 && reach_down < 1e-12);
-    }
-
-    fn random_mlp(seed: u64, dims: &[usize]) -> Mlp {
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-        let layers = dims
-            .windows(2)
-            .map(|w| {
-                Layer::new(
-                    w[1],
-                    w[0],
-                    (0..w[0] * w[1])
-                        .map(|_| rng.random_range(-1.0..1.0))
-                        .collect(),
-                    (0..w[1]).map(|_| rng.random_range(-0.5..0.5)).collect(),
-                )
-            })
-            .collect();
-        let m = *dims.last().unwrap();
-        Mlp::new(layers, vec![-0.8; m], vec![0.8; m]).unwrap()
     }
 
     proptest! {

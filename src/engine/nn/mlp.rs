@@ -904,12 +904,14 @@ impl Slope {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use proptest::prelude::*;
     use rand::{Rng, SeedableRng};
 
-    fn random_mlp(seed: u64, dims: &[usize]) -> Mlp {
+    /// A network with weights in ±1, biases in ±0.5 and outputs clamped to
+    /// ±0.8, drawn with `seed`.
+    pub(crate) fn random_mlp(seed: u64, dims: &[usize]) -> Mlp {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let layers = dims
             .windows(2)
