@@ -71,6 +71,31 @@ impl ShardRunner for Doubling {
     }
 }
 
+/// Certifies each shard but the last without its last top-level block, and
+/// hands the results in under the plan's shards: what a node whose grid or
+/// block layout differed from ours would send.
+struct SkippingBlocks;
+
+impl ShardRunner for SkippingBlocks {
+    fn run(
+        &self,
+        pass: &ShardedPass,
+        local: &(dyn Fn(&Shard) -> LocalResult + Sync),
+    ) -> Option<Vec<(Shard, LocalResult)>> {
+        let (last, rest) = pass.plan.split_last()?;
+        let mut results: Vec<(Shard, LocalResult)> = rest
+            .iter()
+            .map(|s| {
+                let mut short = s.clone();
+                short.blocks.end -= 1;
+                (s.clone(), local(&short))
+            })
+            .collect();
+        results.push((last.clone(), local(last)));
+        Some(results)
+    }
+}
+
 fn assert_same(one: &Certificate, sharded: &Certificate, case: &str) {
     assert_eq!(one.verdict, sharded.verdict, "{case}: verdict");
     assert_eq!(
@@ -107,4 +132,16 @@ fn a_pass_with_a_shard_twice_and_one_missing_is_never_certified() {
     });
     let certificate = certificate(&job, Some(&Doubling));
     assert_eq!(certificate.verdict, Verdict::NotCertified);
+}
+
+#[test]
+fn a_pass_whose_shards_leave_out_blocks_is_never_certified() {
+    let job = job_with("examples/dc-motor.json", |doc| {
+        doc["training"] = serde_json::json!({ "check_every": 500, "max_iterations": 1000 });
+    });
+    // The same job certifies when every block is there (see above).
+    let certificate = certificate(&job, Some(&SkippingBlocks));
+    assert_eq!(certificate.verdict, Verdict::NotCertified);
+    let reason = certificate.reason.unwrap_or_default();
+    assert!(reason.contains("did not partition the grid"), "{reason}");
 }

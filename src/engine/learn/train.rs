@@ -428,6 +428,10 @@ impl<'a> Trainer<'a> {
                     ""
                 }
             ))
+        } else if let Some((decided, cells)) = local.cover_mismatch {
+            Some(format!(
+                "the local pass decided {decided} cells of a grid of {cells}: its boxes did not partition the grid (a defect, reported so that it cannot certify)"
+            ))
         } else if local.aborted {
             Some("the local pass was cancelled".into())
         } else {

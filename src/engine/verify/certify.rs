@@ -234,6 +234,18 @@ pub struct LocalResult {
     /// Boxes whose worst row the backward form bounded.
     #[serde(default)]
     pub backward_decided: u64,
+    /// Cells of the ε grid that the pass decided: counted once per block or
+    /// cell that was accepted, failed, shown irrelevant or bisected below
+    /// cell size (whose halves partition it by construction). A full pass
+    /// that did not stop early must count every cell of the grid exactly
+    /// once, or its blocks did not partition the grid (see
+    /// [`Self::check_cover`]).
+    #[serde(default)]
+    pub cells_decided: u64,
+    /// Set by [`Self::check_cover`] where the count is not the grid's:
+    /// (decided, grid cells). Such a pass is never complete.
+    #[serde(skip)]
+    pub cover_mismatch: Option<(u64, u64)>,
     /// The accepted leaves with the largest bounds (see [`TOP_LEAVES`]).
     top: Vec<Leaf>,
     /// The accepted leaf with the largest bound not in `top`.
@@ -369,6 +381,17 @@ impl LocalResult {
         }
     }
 
+    /// A full pass that ran to its end must have decided each of the
+    /// grid's `cells` once; where it did not (a defect in how blocks are
+    /// laid out or split, never a property of the controller), it is marked
+    /// incomplete, so that it cannot certify.
+    pub(crate) fn check_cover(&mut self, cells: u64) {
+        if !self.aborted && self.cells_decided != cells {
+            self.cover_mismatch = Some((self.cells_decided, cells));
+            self.aborted = true;
+        }
+    }
+
     fn note_worst(&mut self, w: WorstBox) {
         if self.worst.as_ref().is_none_or(|old| w.bound > old.bound) {
             self.worst = Some(w);
@@ -395,6 +418,7 @@ impl LocalResult {
         }
         self.affine_decided += o.affine_decided;
         self.backward_decided += o.backward_decided;
+        self.cells_decided += o.cells_decided;
         self.top.extend(o.top);
         self.top.extend(o.rest_worst);
         // As in `keep_leaf`: prune at twice the kept count, so that merging
@@ -585,6 +609,20 @@ fn split_dims(
         }
     }
     dims
+}
+
+/// The ε cells a task decides when it ends (accepted, failed, irrelevant or
+/// bisected): all of a block's, none for a box below cell size (its cell
+/// was counted when it was first bisected).
+fn grid_cells(t: &Task) -> u64 {
+    if t.sub.is_some() {
+        return 0;
+    }
+    t.lo_idx
+        .iter()
+        .zip(&t.hi_idx)
+        .map(|(lo, hi)| hi - lo + 1)
+        .product()
 }
 
 /// Split a block of cells in two along each of `dims` (by cells, so that
@@ -1265,6 +1303,8 @@ impl<'a> Certifier<'a> {
                 if self.relevant(&c, &r, &mut grad) {
                     boxes.push(b);
                     kept.push(t);
+                } else {
+                    res.cells_decided += grid_cells(&t);
                 }
             }
             if boxes.is_empty() {
@@ -1302,6 +1342,9 @@ impl<'a> Certifier<'a> {
                     decision = Decision::Fail;
                 }
                 let (delta, bound) = (ev.delta, ev.bound);
+                if decision != Decision::SplitBlock {
+                    res.cells_decided += grid_cells(&t);
+                }
                 match decision {
                     Decision::Accept => {
                         if pass.map {

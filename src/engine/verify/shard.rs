@@ -96,7 +96,9 @@ impl<'a> Certifier<'a> {
             .and_then(|runner| runner.run(&pass, &local));
         let results =
             sharded.unwrap_or_else(|| plan.par_iter().map(|s| (s.clone(), local(s))).collect());
-        merge_shards(&plan, results)
+        let mut merged = merge_shards(&plan, results);
+        merged.check_cover(self.grid.total());
+        merged
     }
 
     /// The local pass over one shard, as another process asks for it.
