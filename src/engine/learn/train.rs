@@ -562,6 +562,25 @@ impl<'a> Trainer<'a> {
         let mut certified_passes = None;
         let mut stop_reason = "iteration budget spent";
         let mut checks: Vec<(f64, f64)> = Vec::new();
+        // One progress report; what changes between reports is passed in.
+        let report = |phase: Phase,
+                      iteration: u64,
+                      loss: Option<f64>,
+                      (e, bound): (Option<f64>, Option<f64>),
+                      fraction: Option<f64>| {
+            (run.on_progress)(&Progress {
+                phase,
+                iteration,
+                max_iterations: t.max_iterations,
+                loss,
+                e,
+                bound,
+                eta,
+                elapsed_s: elapsed(),
+                fraction,
+                simulator: self.cert.target.stats(),
+            })
+        };
         let checkpoint = |net: &Network,
                           adam: &Adam,
                           iteration,
@@ -600,18 +619,13 @@ impl<'a> Trainer<'a> {
                         bound: check.bound.get(),
                     });
                 }
-                (run.on_progress)(&Progress {
-                    phase: Phase::Training,
+                report(
+                    Phase::Training,
                     iteration,
-                    max_iterations: t.max_iterations,
-                    loss: last_loss,
-                    e: Some(check.e),
-                    bound: Some(check.bound.get()),
-                    eta,
-                    elapsed_s: elapsed(),
-                    fraction: Some(iteration as f64 / t.max_iterations as f64),
-                    simulator: self.cert.target.stats(),
-                });
+                    last_loss,
+                    (Some(check.e), Some(check.bound.get())),
+                    Some(iteration as f64 / t.max_iterations as f64),
+                );
                 history::record(
                     &mut history,
                     HistoryPoint {
@@ -661,18 +675,13 @@ impl<'a> Trainer<'a> {
             iteration += 1;
             last_loss = Some(loss);
             if iteration % 50 == 0 {
-                (run.on_progress)(&Progress {
-                    phase: Phase::Training,
+                report(
+                    Phase::Training,
                     iteration,
-                    max_iterations: t.max_iterations,
-                    loss: last_loss,
-                    e: None,
-                    bound: best.as_ref().map(|b| b.bound),
-                    eta,
-                    elapsed_s: elapsed(),
-                    fraction: Some(iteration as f64 / t.max_iterations as f64),
-                    simulator: self.cert.target.stats(),
-                });
+                    last_loss,
+                    (None, best.as_ref().map(|b| b.bound)),
+                    Some(iteration as f64 / t.max_iterations as f64),
+                );
             }
             check_now = iteration % t.check_every == 0 || iteration == t.max_iterations;
         }
@@ -685,18 +694,13 @@ impl<'a> Trainer<'a> {
             net.params.clone_from(&b.params);
         }
         let certifying = |fraction: Option<f64>| {
-            (run.on_progress)(&Progress {
-                phase: Phase::Certifying,
+            report(
+                Phase::Certifying,
                 iteration,
-                max_iterations: t.max_iterations,
-                loss: last_loss,
-                e: None,
-                bound: best.as_ref().map(|b| b.bound),
-                eta,
-                elapsed_s: elapsed(),
+                last_loss,
+                (None, best.as_ref().map(|b| b.bound)),
                 fraction,
-                simulator: self.cert.target.stats(),
-            })
+            )
         };
         certifying(None);
         let mlp = net.to_mlp();
