@@ -102,14 +102,7 @@ fn sampled_rise(job: &Job, khat: &Mlp, count: usize) -> f64 {
 /// A transfer to its end (panics when cancelled: nothing cancels here).
 fn transfer(job: &Job) -> (cbc_transfer::engine::MlpWeights, Box<Certificate>) {
     let cancel = AtomicBool::new(false);
-    let control = RunControl {
-        cancel: &cancel,
-        on_progress: &|_| {},
-        on_checkpoint: &|_| {},
-        resume: None,
-        simulator: None,
-        shards: None,
-    };
+    let control = RunControl::quiet(&cancel);
     match engine::transfer(job, &control).expect("transfer") {
         Outcome::Finished {
             controller,
@@ -386,14 +379,7 @@ fn bound_forms() {
 
 fn bound_forms_of(label: &str, job: &Job) {
     let cancel = AtomicBool::new(false);
-    let control = RunControl {
-        cancel: &cancel,
-        on_progress: &|_| {},
-        on_checkpoint: &|_| {},
-        resume: None,
-        simulator: None,
-        shards: None,
-    };
+    let control = RunControl::quiet(&cancel);
     let started = Instant::now();
     let outcome = engine::transfer(job, &control).expect("transfer");
     let wall = started.elapsed().as_secs_f64();

@@ -350,12 +350,8 @@ fn a_resumed_run_reuses_its_source_report_only_from_the_same_engine() {
     let kept = std::sync::Mutex::new(None);
     let cancel = AtomicBool::new(false);
     let control = RunControl {
-        cancel: &cancel,
-        on_progress: &|_| {},
         on_checkpoint: &|c| *kept.lock().unwrap() = Some(c.clone()),
-        resume: None,
-        simulator: None,
-        shards: None,
+        ..RunControl::quiet(&cancel)
     };
     engine::transfer(&job, &control).expect("transfer runs");
     let mut checkpoint = kept
@@ -372,12 +368,8 @@ fn a_resumed_run_reuses_its_source_report_only_from_the_same_engine() {
 
     let resume_from = |checkpoint: engine::Checkpoint| {
         let control = RunControl {
-            cancel: &cancel,
-            on_progress: &|_| {},
-            on_checkpoint: &|_| {},
             resume: Some(checkpoint),
-            simulator: None,
-            shards: None,
+            ..RunControl::quiet(&cancel)
         };
         engine::transfer(&job, &control)
     };

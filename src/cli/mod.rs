@@ -402,14 +402,11 @@ pub fn run(args: RunArgs) -> ExitCode {
         Err(code) => return code,
     };
     let control = RunControl {
-        cancel: &cancel,
         on_progress: &on_progress,
-        on_checkpoint: &|_| {},
-        resume: None,
         simulator: sim
             .as_ref()
             .map(|s| s as &dyn engine::model::simulator::Simulator),
-        shards: None,
+        ..RunControl::quiet(&cancel)
     };
     let started = Instant::now();
     let outcome = engine::transfer(&job, &control);

@@ -121,12 +121,8 @@ pub fn try_transfer(
 ) -> Result<(MlpWeights, Certificate), EngineError> {
     let cancel = AtomicBool::new(false);
     let control = RunControl {
-        cancel: &cancel,
-        on_progress: &|_| {},
-        on_checkpoint: &|_| {},
-        resume: None,
-        simulator: None,
         shards,
+        ..RunControl::quiet(&cancel)
     };
     match engine::transfer(job, &control)? {
         Outcome::Finished {

@@ -375,14 +375,7 @@ fn one_node_certificate(doc: &Value) -> Value {
     use cbc_transfer::engine::{self, Job, Limits, Outcome, RunControl};
     let job = Job::from_json(doc, &Limits::default()).unwrap();
     let cancel = std::sync::atomic::AtomicBool::new(false);
-    let control = RunControl {
-        cancel: &cancel,
-        on_progress: &|_| {},
-        on_checkpoint: &|_| {},
-        resume: None,
-        simulator: None,
-        shards: None,
-    };
+    let control = RunControl::quiet(&cancel);
     match engine::transfer(&job, &control).unwrap() {
         Outcome::Finished { certificate, .. } => serde_json::to_value(*certificate).unwrap(),
         Outcome::Cancelled => panic!("not cancelled"),

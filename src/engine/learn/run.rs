@@ -107,6 +107,22 @@ pub struct RunControl<'a> {
     pub shards: Option<&'a dyn crate::engine::verify::shard::ShardRunner>,
 }
 
+impl<'a> RunControl<'a> {
+    /// A run that reports nothing, keeps no checkpoint, starts afresh and
+    /// certifies every shard here: set what a caller needs beyond that with
+    /// struct update syntax (`RunControl { resume, ..RunControl::quiet(&c) }`).
+    pub fn quiet(cancel: &'a AtomicBool) -> RunControl<'a> {
+        RunControl {
+            cancel,
+            on_progress: &|_| {},
+            on_checkpoint: &|_| {},
+            resume: None,
+            simulator: None,
+            shards: None,
+        }
+    }
+}
+
 /// How a transfer ended when it did not fail.
 #[derive(Debug, Clone)]
 pub enum Outcome {
