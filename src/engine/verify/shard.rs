@@ -9,13 +9,39 @@
 //! unsharded certificates are equal by construction. A shard's result is
 //! the [`LocalResult`] of its blocks, encoded exactly ([`encode`]).
 
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-
-use rayon::prelude::*;
-
 use crate::engine::nn::mlp::Mlp;
-use crate::engine::verify::certify::{Certifier, LocalResult};
-pub use crate::engine::verify::certify::{Shard, ShardRunner, ShardedPass};
+use crate::engine::verify::certify::result::LocalResult;
+
+/// One shard of a local pass: a range of top-level block numbers and the
+/// bisections below cell size it may make.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct Shard {
+    pub number: u64,
+    pub blocks: std::ops::Range<u64>,
+    pub budget: u64,
+}
+
+/// A full local pass to be certified in shards.
+pub struct ShardedPass<'p> {
+    pub khat: &'p Mlp,
+    pub plan: &'p [Shard],
+    /// Whether a shard stops at its first failed leaf (a training check).
+    pub stop_at_failure: bool,
+}
+
+/// Certifies the shards of a pass, possibly handing some to other
+/// processes. Called from the engine's threads.
+pub trait ShardRunner: Sync {
+    /// Every shard of `pass` with its result, running `local` for the shards
+    /// this process takes; `None` leaves the whole pass to the caller. A
+    /// result missing, doubled or not of the plan makes the pass incomplete
+    /// (`verify::shard::merge_shards`), never certified.
+    fn run(
+        &self,
+        pass: &ShardedPass,
+        local: &(dyn Fn(&Shard) -> LocalResult + Sync),
+    ) -> Option<Vec<(Shard, LocalResult)>>;
+}
 
 /// The number of shards a pass is cut into (fewer when it has fewer
 /// top-level blocks): enough for a few nodes to share, few enough that a
@@ -57,68 +83,6 @@ pub fn merge_shards(plan: &[Shard], mut results: Vec<(Shard, LocalResult)>) -> L
         .fold(LocalResult::default(), |all, (_, part)| all.merge(part));
     merged.prune_leaves();
     merged
-}
-
-impl<'a> Certifier<'a> {
-    /// The shards of this certifier's local pass of `khat`.
-    pub fn shard_plan(&self, khat: &Mlp) -> Vec<Shard> {
-        plan(self.top_block_layout().total, Certifier::split_budget(khat))
-    }
-
-    /// The full local pass as the shards of its plan, here or (through
-    /// the certifier's runner) wherever the runner sends them.
-    pub(crate) fn run_plan(
-        &self,
-        khat: &Mlp,
-        stop_at_failure: bool,
-        cancel: &AtomicBool,
-        progress: &(dyn Fn(f64) + Sync),
-    ) -> LocalResult {
-        let plan = self.shard_plan(khat);
-        let stop = AtomicBool::new(false);
-        let done = AtomicU64::new(0);
-        let total = plan.last().map_or(0, |s| s.blocks.end);
-        let local = |shard: &Shard| {
-            let stop = stop_at_failure.then_some(&stop);
-            self.local_blocks(khat, shard, stop, cancel, &|count| {
-                let finished = done.fetch_add(count, Ordering::Relaxed) + count;
-                progress(finished as f64 / total.max(1) as f64);
-            })
-        };
-        let pass = ShardedPass {
-            khat,
-            plan: &plan,
-            stop_at_failure,
-        };
-        let sharded = self
-            .shards
-            .filter(|_| self.target.known().is_some())
-            .and_then(|runner| runner.run(&pass, &local));
-        let results =
-            sharded.unwrap_or_else(|| plan.par_iter().map(|s| (s.clone(), local(s))).collect());
-        let mut merged = merge_shards(&plan, results);
-        merged.check_cover(self.grid.total());
-        merged
-    }
-
-    /// The local pass over one shard, as another process asks for it.
-    pub fn certify_shard(
-        &self,
-        khat: &Mlp,
-        shard: &Shard,
-        stop_at_failure: bool,
-        cancel: &AtomicBool,
-    ) -> LocalResult {
-        let stop = AtomicBool::new(false);
-        let stop = stop_at_failure.then_some(&stop);
-        self.local_blocks(khat, shard, stop, cancel, &|_| {})
-    }
-
-    /// This certifier with its full local passes run through `runner`.
-    pub fn with_shards(mut self, runner: Option<&'a dyn ShardRunner>) -> Certifier<'a> {
-        self.shards = runner;
-        self
-    }
 }
 
 /// A shard's result could not be read back.
