@@ -14,18 +14,17 @@ use axum::http::HeaderValue;
 use tokio::net::TcpListener;
 use tokio::sync::{Semaphore, watch};
 
-use crate::service::auth::Auth;
-use crate::service::config::Settings;
-use crate::service::db::Database;
-use crate::service::deployments;
-use crate::service::lifecycle;
-use crate::service::listener::ProblemListener;
+use crate::service::config::{Secret, Settings};
+use crate::service::http::auth::Auth;
+use crate::service::http::listener::ProblemListener;
+use crate::service::http::observe;
+use crate::service::http::state::{AppState, Shared};
 use crate::service::metrics::Metrics;
-use crate::service::observe;
-use crate::service::routes;
-use crate::service::snapshot::ControlSnapshot;
-use crate::service::state::{AppState, Shared};
-use crate::service::worker::{self, RunRegistry, WorkerContext};
+use crate::service::run::deployment_sync;
+use crate::service::run::snapshot::ControlSnapshot;
+use crate::service::run::sweep::Sweep;
+use crate::service::run::worker::{self, RunRegistry, WorkerContext};
+use crate::service::store::Database;
 
 pub struct Application {
     listener: TcpListener,
@@ -92,13 +91,13 @@ impl Application {
 
         let snapshot = Arc::new(
             if db.is_shared() {
-                ControlSnapshot::shared(deployments::STALE_AFTER)
+                ControlSnapshot::shared(deployment_sync::STALE_AFTER)
             } else {
                 ControlSnapshot::default()
             }
             .with_cache_capacity(settings.controller_cache),
         );
-        deployments::sync(&db, &snapshot)
+        deployment_sync::sync(&db, &snapshot)
             .await
             .context("loading the deployed controllers")?;
 
@@ -128,7 +127,10 @@ impl Application {
             snapshot,
             runs,
             metrics,
-            auth: Auth::new(settings.api_token.as_ref(), settings.control_token.as_ref()),
+            auth: Auth::new(
+                settings.api_token.as_ref().map(Secret::expose),
+                settings.control_token.as_ref().map(Secret::expose),
+            ),
             limits: settings.limits.clone(),
             max_queued_jobs: settings.max_queued_jobs,
             simulators: settings.simulators.clone(),
@@ -168,7 +170,7 @@ impl Application {
     /// The routes with their layers, as `run_until_stopped` serves them (no
     /// workers run): for driving requests through `oneshot` in tests.
     pub fn router(&self) -> axum::Router {
-        let router = routes::router(
+        let router = crate::service::http::router(
             self.state.clone(),
             self.settings.max_body_bytes,
             self.settings.request_timeout,
@@ -220,13 +222,15 @@ impl Application {
             shutdown_tx.subscribe(),
         ));
 
-        tasks.spawn(lifecycle::run_sweeper(
-            state.clone(),
-            settings.retention,
-            shutdown_tx.subscribe(),
-        ));
+        let sweep = Sweep {
+            db: state.db.clone(),
+            snapshot: state.snapshot.clone(),
+            retention: settings.retention,
+            idempotency_ttl: settings.idempotency_ttl,
+        };
+        tasks.spawn(sweep.run(shutdown_tx.subscribe()));
 
-        tasks.spawn(deployments::follow_changes(
+        tasks.spawn(deployment_sync::follow_changes(
             state.db.clone(),
             state.snapshot.clone(),
             state.runs.clone(),

@@ -11,7 +11,7 @@ use anyhow::{Context, bail};
 use crate::engine::Limits;
 use crate::service::app::Application;
 use crate::service::config::{Secret, Settings};
-use crate::service::db::DatabaseLocation;
+use crate::service::store::DatabaseLocation;
 use crate::service::telemetry::{self, LogFormat};
 
 #[derive(Debug, Clone, clap::Args)]
@@ -123,7 +123,7 @@ pub struct ServeArgs {
     pub idempotency_ttl: Duration,
     /// Controllers kept loaded for `/v1/controllers/{id}/control`, least
     /// recently used evicted first (deployed ones stay loaded regardless).
-    #[arg(long, env = "CBC_TRANSFER_CONTROLLER_CACHE", default_value_t = crate::service::snapshot::DEFAULT_CONTROLLER_CACHE)]
+    #[arg(long, env = "CBC_TRANSFER_CONTROLLER_CACHE", default_value_t = crate::service::run::snapshot::DEFAULT_CONTROLLER_CACHE)]
     pub controller_cache: std::num::NonZeroUsize,
     /// Lease of a running job, renewed by heartbeats; an expired lease
     /// means its worker is gone and the job is taken back.
@@ -354,7 +354,7 @@ pub fn backup(args: BackupArgs) -> anyhow::Result<()> {
         .build()
         .context("starting the async runtime")?;
     runtime
-        .block_on(crate::service::db::backup(db, &args.path))
+        .block_on(crate::service::store::backup(db, &args.path))
         .with_context(|| format!("backing up {} to {}", db.display(), args.path.display()))?;
     println!("backed up {} to {}", db.display(), args.path.display());
     Ok(())

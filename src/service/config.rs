@@ -9,9 +9,9 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use crate::engine;
-use crate::service::db::DatabaseLocation;
-use crate::service::snapshot::DEFAULT_CONTROLLER_CACHE;
-use crate::service::worker::{CbcEngine, TransferEngine};
+use crate::service::run::snapshot::DEFAULT_CONTROLLER_CACHE;
+use crate::service::run::worker::{CbcEngine, TransferEngine};
+use crate::service::store::DatabaseLocation;
 
 /// A token that never appears in logs or debug output.
 #[derive(Clone)]
@@ -64,7 +64,7 @@ pub struct Settings {
     /// Bound on every request except the event stream.
     pub request_timeout: Duration,
     /// Deaths of the server counted against one job before it is failed
-    /// (which count: [`crate::service::db::Database::recover_orphans`]).
+    /// (which count: [`crate::service::store::Database::recover_orphans`]).
     pub max_attempts: u32,
     /// Simulator origins (`scheme://host:port`) jobs may name
     /// (`CBC_TRANSFER_SIMULATORS`); a job naming any other is refused.

@@ -6,14 +6,13 @@ use std::collections::HashMap;
 use std::sync::{PoisonError, RwLock};
 use std::time::Duration;
 
-use axum::http::{Method, StatusCode};
 use metrics::{Counter, Gauge, Histogram};
 use metrics_exporter_prometheus::{
     Matcher, PrometheusBuilder, PrometheusHandle, PrometheusRecorder,
 };
 
 use crate::engine::model::simulator::SimulatorStats;
-use crate::service::db::JobStatus;
+use crate::service::store::JobStatus;
 
 pub const CONTROL_LATENCY: &str = "cbc_control_request_duration_seconds";
 const HTTP_REQUESTS: &str = "cbc_http_requests_total";
@@ -167,14 +166,8 @@ impl Metrics {
 
     /// One answered request under its route template (`route`), e.g.
     /// `/v1/jobs/{id}`.
-    pub fn http_request(
-        &self,
-        method: &Method,
-        route: &'static str,
-        status: StatusCode,
-        latency: Duration,
-    ) {
-        let key = (route, method_label(method), status.as_u16());
+    pub fn http_request(&self, method: &str, route: &'static str, status: u16, latency: Duration) {
+        let key = (route, method_label(method), status);
         let known = self
             .routes
             .read()
@@ -314,15 +307,9 @@ fn describe_operator_signals() {
 }
 
 /// Methods as labels: the ones the API uses, everything else as one.
-fn method_label(method: &Method) -> &'static str {
-    match *method {
-        Method::GET => "GET",
-        Method::POST => "POST",
-        Method::PUT => "PUT",
-        Method::DELETE => "DELETE",
-        Method::HEAD => "HEAD",
-        Method::OPTIONS => "OPTIONS",
-        Method::PATCH => "PATCH",
-        _ => "other",
-    }
+fn method_label(method: &str) -> &'static str {
+    ["GET", "POST", "PUT", "DELETE", "HEAD", "OPTIONS", "PATCH"]
+        .into_iter()
+        .find(|known| *known == method)
+        .unwrap_or("other")
 }

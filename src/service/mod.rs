@@ -1,36 +1,25 @@
-//! The network service around the engine (docs/design.md §3): HTTP API
-//! (axum), storage and job queue on SQLite or Postgres (sqlx), workers that
-//! run the engine on a dedicated CPU pool, and an in-memory snapshot that
-//! answers `/control`.
+//! The network service around the engine (docs/design.md §3). Its folders
+//! are floors, lowest first: [`store`] (SQLite or Postgres, the job queue),
+//! [`run`] (workers that run the engine, sharded certification, the
+//! `/control` snapshot and its sync, the retention sweep) and [`http`]
+//! (axum: routes, handlers, the one mapping of errors to problem+json). A
+//! floor imports only the floors below it; [`metrics`] sits between `store`
+//! and `run`, since every floor above the store counts into it. At the top,
+//! [`app`] builds and runs the whole, from [`config`]; [`cli`] wraps it for
+//! the binary, [`telemetry`] sets up logging.
 //!
-//! Start with [`Application::build`] and [`Application::run_until_stopped`];
-//! [`cli`] wraps them for the binary.
+//! Start with [`Application::build`] and [`Application::run_until_stopped`].
 
-mod api;
 pub mod app;
-pub mod auth;
-mod checks;
 pub mod cli;
 pub mod config;
-pub mod db;
-mod deployment_api;
-mod deployments;
-pub mod error;
-mod inspect;
-mod json;
-mod lifecycle;
-mod listener;
+pub mod http;
 mod metrics;
-mod observe;
-mod pages;
-pub mod routes;
-mod shards;
-mod snapshot;
-mod state;
+mod run;
+pub mod store;
 pub mod telemetry;
-pub mod worker;
 
 pub use app::Application;
 pub use config::{Secret, Settings};
-pub use error::ServiceError;
-pub use worker::{CbcEngine, TransferEngine};
+pub use http::error::ServiceError;
+pub use run::worker::{CbcEngine, TransferEngine};

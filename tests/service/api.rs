@@ -5,7 +5,7 @@ use std::collections::BTreeSet;
 use std::time::Duration;
 
 use crate::support::*;
-use cbc_transfer::service::routes::ROUTES;
+use cbc_transfer::service::http::routes::ROUTES;
 use cbc_transfer::service::{Secret, Settings};
 use futures::StreamExt;
 use serde_json::{Value, json};
@@ -1554,7 +1554,7 @@ async fn database_contents(pool: &sqlx::SqlitePool) -> Vec<Vec<String>> {
 /// and the widened CHECKs take the new verdict but nothing else.
 #[tokio::test]
 async fn a_database_of_the_first_schema_keeps_its_data_when_migrated() {
-    use cbc_transfer::service::db::MIGRATOR;
+    use cbc_transfer::service::store::MIGRATOR;
     use sqlx::sqlite::{SqliteConnectOptions, SqlitePoolOptions};
 
     let dir = tempfile::tempdir().unwrap();
@@ -1861,7 +1861,7 @@ fn openapi_documents_the_responses_every_route_can_give() {
     for route in ROUTES {
         let operation = &openapi()["paths"][route.path][route.verb.as_str().to_lowercase()];
         let responses = operation["responses"].as_object().unwrap();
-        let public = route.access == cbc_transfer::service::auth::Access::Public;
+        let public = route.access == cbc_transfer::service::http::auth::Access::Public;
         assert_eq!(
             responses.contains_key("401"),
             !public,

@@ -531,7 +531,7 @@ async fn the_lifecycle_runs_on_postgres_too() {
 /// nothing, not even its job); an expired one is.
 #[tokio::test]
 async fn a_live_key_is_never_taken_over_by_a_second_insert() {
-    use cbc_transfer::service::db::{Database, IdempotencyKey, Inserted, NewJob, ms_ago};
+    use cbc_transfer::service::store::{Database, IdempotencyKey, Inserted, NewJob, ms_ago};
     let dir = tempfile::tempdir().unwrap();
     let db = Database::open(&dir.path().join("cbc.db").into())
         .await

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 use crate::support::binary::{Server, free_port, start_with};
 use crate::support::postgres::Cluster;
 use crate::support::{example, is_terminal, wait_for_job};
-use cbc_transfer::service::db::{Database, DatabaseLocation};
+use cbc_transfer::service::store::{Database, DatabaseLocation};
 use serde_json::{Value, json};
 use sqlx::Row;
 

@@ -6,8 +6,8 @@
 use axum::Router;
 use axum::body::{Body, to_bytes};
 use axum::http::{Method, Request, StatusCode, header};
-use cbc_transfer::service::auth::Access;
-use cbc_transfer::service::routes::ROUTES;
+use cbc_transfer::service::http::auth::Access;
+use cbc_transfer::service::http::routes::ROUTES;
 use cbc_transfer::service::{Application, Secret};
 use serde_json::Value;
 use tower::ServiceExt;

@@ -15,57 +15,24 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::watch;
 
-use crate::engine::MlpWeights;
-use crate::engine::num::sets::BoxN;
-use crate::service::db::{Change, ChangeFeed, ControllerDocument, Database, not_found};
-use crate::service::error::ServiceError;
-use crate::service::snapshot::{ControlSnapshot, LoadedController};
-use crate::service::worker::RunRegistry;
+use crate::service::run::RunError;
+use crate::service::run::snapshot::ControlSnapshot;
+use crate::service::run::worker::RunRegistry;
+use crate::service::store::{Change, ChangeFeed, Database};
 
 /// How often every process reads the deployments even without a notification.
 pub const POLL: Duration = Duration::from_secs(1);
 /// How old the last complete read may be before deployment queries get 503.
 pub const STALE_AFTER: Duration = Duration::from_secs(5);
 
-/// The controller, from the snapshot or (once) from the database.
-/// Controllers never change once stored, so a cached one is never stale.
-pub async fn load_controller(
-    db: &Database,
-    snapshot: &ControlSnapshot,
-    id: &str,
-) -> Result<Arc<LoadedController>, ServiceError> {
-    if let Some(controller) = snapshot.controller(id) {
-        return Ok(controller);
-    }
-    let row = db
-        .controller(id)
-        .await?
-        .ok_or_else(|| not_found("controller", id))?;
-    let weights_text = db
-        .controller_document(id, ControllerDocument::Weights)
-        .await?
-        .ok_or_else(|| not_found("controller", id))?;
-    let weights: MlpWeights = serde_json::from_str(&weights_text)
-        .map_err(|e| ServiceError::Internal(format!("stored weights of {id} do not parse: {e}")))?;
-    let controller = Arc::new(LoadedController::from_weights(
-        row.id,
-        row.verdict,
-        row.assumptions,
-        BoxN::new(row.state_lower, row.state_upper),
-        &weights,
-    )?);
-    snapshot.insert_controller(controller.clone());
-    Ok(controller)
-}
-
 /// Read every deployment and apply those newer than the snapshot's;
 /// returns how many changed.
-pub async fn sync(db: &Database, snapshot: &ControlSnapshot) -> Result<usize, ServiceError> {
+pub async fn sync(db: &Database, snapshot: &ControlSnapshot) -> Result<usize, RunError> {
     let started = Instant::now();
     let mut changed = 0;
     for row in db.deployments().await? {
         if row.revision > snapshot.revision(&row.name) {
-            let controller = load_controller(db, snapshot, &row.controller_id).await?;
+            let controller = snapshot.load(db, &row.controller_id).await?;
             snapshot.deploy(&row.name, row.revision, controller);
             changed += 1;
         }

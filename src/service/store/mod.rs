@@ -14,6 +14,7 @@
 
 mod error;
 mod location;
+mod time;
 mod types;
 
 use std::path::Path;
@@ -28,10 +29,10 @@ use sqlx::sqlite::{
 
 pub use error::DbError;
 pub use location::DatabaseLocation;
+pub use time::{parse_time, stored_time};
 pub use types::{DeploymentName, InvalidDeploymentName, JobStatus};
 
 use crate::engine::verify::certificate::{Assumption, Verdict};
-use crate::service::error::ServiceError;
 
 /// The embedded SQLite migrations, applied at start.
 pub static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
@@ -935,44 +936,32 @@ pub enum ControllerDocument {
 /// Copy the live SQLite database into `target` with `VACUUM INTO`: a
 /// consistent snapshot taken through SQLite itself, safe while a server
 /// writes. (A Postgres store is backed up with Postgres's own tools.)
-pub async fn backup(database: &Path, target: &Path) -> Result<(), ServiceError> {
+pub async fn backup(database: &Path, target: &Path) -> Result<(), DbError> {
     if target.exists() {
-        return Err(ServiceError::Conflict(format!(
-            "{} already exists; refusing to overwrite it",
-            target.display()
-        )));
+        return Err(DbError::BackupExists(target.to_path_buf()));
     }
     if let Some(parent) = target.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent).map_err(|e| ServiceError::Internal(e.to_string()))?;
+        std::fs::create_dir_all(parent).map_err(|source| DbError::Directory {
+            path: parent.to_path_buf(),
+            source,
+        })?;
     }
-    let options = SqliteConnectOptions::from_str("sqlite:")
-        .map_err(DbError::from)?
+    let target_text = target.to_str().ok_or(DbError::BackupPathNotUtf8)?;
+    let options = SqliteConnectOptions::from_str("sqlite:")?
         .filename(database)
         .create_if_missing(false)
         .busy_timeout(Duration::from_secs(30));
     let pool = SqlitePoolOptions::new()
         .max_connections(1)
         .connect_with(options)
-        .await
-        .map_err(DbError::from)?;
-    let target_text = target
-        .to_str()
-        .ok_or_else(|| ServiceError::BadRequest("the backup path must be UTF-8".into()))?;
+        .await?;
     let result = sqlx::query("VACUUM INTO $1")
         .bind(target_text)
         .execute(&pool)
         .await;
     pool.close().await;
-    result.map_err(DbError::from)?;
+    result?;
     Ok(())
-}
-
-/// The 404 of a missing row.
-pub fn not_found(what: &'static str, id: &str) -> ServiceError {
-    ServiceError::NotFound {
-        what,
-        id: id.to_string(),
-    }
 }
 
 #[cfg(test)]

@@ -1,9 +1,8 @@
 //! The deployment handlers: names that serve a certified controller, every
 //! change of them kept, rollback in one call, and `If-Match` on the
 //! revision (the deployment's `ETag`) so that two operators cannot
-//! overwrite each other's change unknowingly.
-
-use std::time::Instant;
+//! overwrite each other's change unknowingly. `/control` through a name
+//! is in [`super::control`].
 
 use axum::Json;
 use axum::extract::rejection::QueryRejection;
@@ -13,18 +12,15 @@ use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
 
 use crate::engine::verify::certificate::Verdict;
-use crate::service::api::{
-    ControlAnswer, ControlRequest, control, loaded_controller, next_cursor, page_limit,
-    parse_cursor, record_control,
-};
-use crate::service::db::{
+use crate::service::http::error::{ServiceError, not_found};
+use crate::service::http::json::ApiJson;
+use crate::service::http::paging::{next_cursor, page_limit, parse_cursor};
+use crate::service::http::state::AppState;
+use crate::service::run::snapshot::LoadedController;
+use crate::service::store::{
     ChangeKind, ChangeRefused, DeploymentChange, DeploymentChangeRow, DeploymentName,
-    DeploymentRow, IfMatch, not_found,
+    DeploymentRow, IfMatch,
 };
-use crate::service::error::ServiceError;
-use crate::service::json::ApiJson;
-use crate::service::snapshot::LoadedController;
-use crate::service::state::AppState;
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -105,7 +101,7 @@ pub struct HistoryParams {
 }
 
 /// A name that cannot be valid names no deployment: 404, as for any other.
-fn existing_name(name: &str) -> Result<DeploymentName, ServiceError> {
+pub(super) fn existing_name(name: &str) -> Result<DeploymentName, ServiceError> {
     DeploymentName::parse(name).map_err(|_| not_found("deployment", name))
 }
 
@@ -199,7 +195,7 @@ async fn apply(
         .map_err(|refusal| refused(name, refusal))?;
     // A rollback's controller was deployable when first deployed, and
     // controllers never change: it needs no new consent.
-    let controller = loaded_controller(state, &row.controller_id).await?;
+    let controller = state.snapshot.load(&state.db, &row.controller_id).await?;
     state.snapshot.deploy(name, row.revision, controller);
     tracing::info!(
         deployment = %name,
@@ -249,7 +245,10 @@ pub async fn put_deployment(
     ApiJson(request): ApiJson<DeploymentRequest>,
 ) -> Result<Response, ServiceError> {
     let name = DeploymentName::parse(name).map_err(|e| ServiceError::invalid("", e.to_string()))?;
-    let controller = loaded_controller(&state, &request.controller_id).await?;
+    let controller = state
+        .snapshot
+        .load(&state.db, &request.controller_id)
+        .await?;
     check_deployable(&controller, request.accept_assumptions)?;
     let kind = ChangeKind::Deploy {
         controller_id: &controller.id,
@@ -319,24 +318,4 @@ pub async fn get_deployment(
         .await?
         .ok_or_else(|| not_found("deployment", &name))?;
     Ok(deployment_response(StatusCode::OK, row))
-}
-
-pub async fn control_deployment(
-    State(state): State<AppState>,
-    Path(name): Path<String>,
-    body: Result<ApiJson<ControlRequest>, ServiceError>,
-) -> Result<ControlAnswer, ServiceError> {
-    let started = Instant::now();
-    let result = async {
-        let ApiJson(request) = body?;
-        // One Arc for the whole query: a concurrent swap cannot mix controllers.
-        let controller = state
-            .snapshot
-            .deployment(&existing_name(&name)?)?
-            .ok_or_else(|| not_found("deployment", &name))?;
-        control(controller, request).await
-    }
-    .await;
-    record_control(&state, started, &result);
-    result
 }

@@ -1,7 +1,8 @@
 //! Sharded certification on a shared store (docs/design.md §8): the job's
 //! owner hands the shards of a large local pass to the shard queue
 //! ([`OwnerShards`]), certifies shards itself too and merges the results;
-//! idle workers of every process certify queued shards ([`certify_a_shard`]).
+//! idle workers of every process certify queued shards
+//! ([`ShardHelper::certify_a_shard`]).
 //!
 //! A shard's claim has a lease that a heartbeat renews; a process that dies
 //! mid-shard loses the lease and the shard is claimed again, and the result
@@ -16,12 +17,12 @@ use std::time::Duration;
 use tokio::sync::watch;
 use tracing::Instrument;
 
+use crate::engine::Limits;
 use crate::engine::verify::certify::{Certifier, LocalResult};
 use crate::engine::verify::constants::{self, Constants};
 use crate::engine::verify::shard::{self, Shard, ShardRunner, ShardedPass};
 use crate::engine::{Job, Mlp, MlpWeights};
-use crate::service::db::{ClaimedShard, Database, NewShard, ShardKey};
-use crate::service::worker::WorkerContext;
+use crate::service::store::{ClaimedShard, Database, NewShard, ShardKey};
 
 /// How often the owner looks whether the other processes' shards are in.
 const POLL: Duration = Duration::from_millis(100);
@@ -227,29 +228,40 @@ pub struct PreparedJob {
     consts: Constants,
 }
 
-/// Certify one queued shard of any job, if there is one; whether there was.
-pub async fn certify_a_shard(
-    ctx: &WorkerContext,
-    prepared: &mut Option<Arc<PreparedJob>>,
-    mut shutdown: watch::Receiver<bool>,
-) -> bool {
-    let claim = match ctx.db.claim_shard(ctx.lease, None).await {
-        Ok(Some(claim)) => claim,
-        Ok(None) => return false,
-        Err(error) => {
-            tracing::warn!(%error, "claiming a shard failed");
-            return false;
-        }
-    };
-    let span = tracing::info_span!("shard", job_id = %claim.key.job_id, shard = claim.key.number);
-    certify_claimed(ctx, prepared, claim, &mut shutdown)
-        .instrument(span)
-        .await;
-    true
+/// An idle worker's side: what it needs to certify any job's queued shards.
+pub struct ShardHelper<'a> {
+    pub db: &'a Database,
+    pub pool: &'a rayon::ThreadPool,
+    pub lease: Duration,
+    pub limits: &'a Limits,
+}
+
+impl ShardHelper<'_> {
+    /// Certify one queued shard of any job, if there is one; whether there was.
+    pub async fn certify_a_shard(
+        &self,
+        prepared: &mut Option<Arc<PreparedJob>>,
+        mut shutdown: watch::Receiver<bool>,
+    ) -> bool {
+        let claim = match self.db.claim_shard(self.lease, None).await {
+            Ok(Some(claim)) => claim,
+            Ok(None) => return false,
+            Err(error) => {
+                tracing::warn!(%error, "claiming a shard failed");
+                return false;
+            }
+        };
+        let span =
+            tracing::info_span!("shard", job_id = %claim.key.job_id, shard = claim.key.number);
+        certify_claimed(self, prepared, claim, &mut shutdown)
+            .instrument(span)
+            .await;
+        true
+    }
 }
 
 async fn certify_claimed(
-    ctx: &WorkerContext,
+    ctx: &ShardHelper<'_>,
     prepared: &mut Option<Arc<PreparedJob>>,
     claim: ClaimedShard,
     shutdown: &mut watch::Receiver<bool>,
@@ -276,7 +288,7 @@ async fn certify_claimed(
     // lease runs out and another process, or the owner itself, takes it.
     let certified = async {
         started.await.ok()?;
-        let renewal = keep_lease(&ctx.db, &claim.key, ctx.lease);
+        let renewal = keep_lease(ctx.db, &claim.key, ctx.lease);
         let result = done.await.ok();
         Some((result, renewal.stop()))
     };
@@ -289,7 +301,7 @@ async fn certify_claimed(
     };
     match result {
         Some(result) if !lost && !cancel.load(Ordering::Relaxed) => {
-            store(&ctx.db, &claim.key, &result).await
+            store(ctx.db, &claim.key, &result).await
         }
         _ => tracing::info!("shard not finished here; it will be claimed again"),
     }
@@ -297,7 +309,7 @@ async fn certify_claimed(
 
 /// The claimed shard's job (from `prepared` when it is the same job) and network.
 async fn prepare(
-    ctx: &WorkerContext,
+    ctx: &ShardHelper<'_>,
     prepared: &mut Option<Arc<PreparedJob>>,
     claim: &ClaimedShard,
 ) -> Result<(Arc<PreparedJob>, Arc<Mlp>), String> {

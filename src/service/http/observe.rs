@@ -12,8 +12,8 @@ use tower_http::compression::CompressionLayer;
 use tower_http::compression::predicate::{DefaultPredicate, Predicate, SizeAbove};
 use tower_http::cors::{AllowOrigin, CorsLayer};
 
-use crate::service::routes::{PAGE_PATHS, ROUTES};
-use crate::service::state::AppState;
+use crate::service::http::routes::{PAGE_PATHS, ROUTES};
+use crate::service::http::state::AppState;
 
 /// The metrics label of a request that matched no route (404s of unknown
 /// paths), so that probing paths cannot create new series.
@@ -48,7 +48,9 @@ pub async fn observe(State(state): State<AppState>, request: Request, next: Next
     let response = next.run(request).await;
     let latency = started.elapsed();
     let status = response.status();
-    state.metrics.http_request(&method, route, status, latency);
+    state
+        .metrics
+        .http_request(method.as_str(), route, status.as_u16(), latency);
     tracing::info!(
         target: "cbc_transfer::access",
         method = %method,

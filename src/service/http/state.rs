@@ -7,11 +7,11 @@ use std::time::Duration;
 use tokio::sync::{Semaphore, watch};
 
 use crate::engine::Limits;
-use crate::service::auth::Auth;
-use crate::service::db::Database;
+use crate::service::http::auth::Auth;
 use crate::service::metrics::Metrics;
-use crate::service::snapshot::ControlSnapshot;
-use crate::service::worker::RunRegistry;
+use crate::service::run::snapshot::ControlSnapshot;
+use crate::service::run::worker::RunRegistry;
+use crate::service::store::Database;
 
 pub type AppState = Arc<Shared>;
 

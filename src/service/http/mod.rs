@@ -1,10 +1,31 @@
-//! The one list of routes. The router is built from it, and a test compares
-//! it with the (method, path) pairs of `openapi.yaml`.
+//! The HTTP floor: the router built from [`routes::ROUTES`] with its layers
+//! (request ids, metrics and access log, tracing, compression, panics and
+//! every error as problem+json, body limits, timeouts, authorisation), one
+//! handler file per resource, and the one mapping of errors to HTTP
+//! ([`error`]). Nothing below this floor knows HTTP.
+
+pub mod auth;
+mod checks;
+mod control;
+mod controllers;
+mod deployments;
+pub mod error;
+mod immutable;
+mod inspect;
+mod jobs;
+mod json;
+pub mod listener;
+pub mod observe;
+mod operations;
+mod pages;
+mod paging;
+pub mod routes;
+pub mod state;
 
 use std::time::Duration;
 
 use axum::Router;
-use axum::extract::{DefaultBodyLimit, Request};
+use axum::extract::{DefaultBodyLimit, Request, State};
 use axum::http::{HeaderName, StatusCode, header};
 use axum::middleware::{self, Next};
 use axum::response::Response;
@@ -16,128 +37,43 @@ use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetReques
 use tower_http::timeout::TimeoutLayer;
 use tower_http::trace::TraceLayer;
 
-use crate::service::api;
-use crate::service::auth::{self, Access};
-use crate::service::checks;
-use crate::service::deployment_api;
-use crate::service::error::{PROBLEM_JSON, ServiceError, problem_for_status};
-use crate::service::inspect;
-use crate::service::json::BodyLimit;
-use crate::service::lifecycle;
-use crate::service::observe;
-use crate::service::pages;
-use crate::service::state::AppState;
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Verb {
-    Get,
-    Post,
-    Put,
-    Delete,
-}
-
-impl Verb {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Verb::Get => "GET",
-            Verb::Post => "POST",
-            Verb::Put => "PUT",
-            Verb::Delete => "DELETE",
-        }
-    }
-}
-
-/// A route as documented: what the OpenAPI test compares.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct RouteSpec {
-    pub verb: Verb,
-    /// In axum's and OpenAPI's shared `{param}` syntax.
-    pub path: &'static str,
-    pub access: Access,
-    /// Long-lived responses (server-sent events) get no request timeout.
-    pub streaming: bool,
-}
-
-const fn route(verb: Verb, path: &'static str, access: Access) -> RouteSpec {
-    RouteSpec {
-        verb,
-        path,
-        access,
-        streaming: false,
-    }
-}
-
-pub const ROUTES: &[RouteSpec] = &[
-    route(Verb::Post, "/v1/checks", Access::Write),
-    route(Verb::Post, "/v1/jobs", Access::Write),
-    route(Verb::Get, "/v1/jobs", Access::Read),
-    route(Verb::Get, "/v1/jobs/{id}", Access::Read),
-    route(Verb::Delete, "/v1/jobs/{id}", Access::Write),
-    route(Verb::Get, "/v1/jobs/{id}/document", Access::Read),
-    route(Verb::Get, "/v1/jobs/{id}/history", Access::Read),
-    route(Verb::Post, "/v1/jobs/{id}/cancel", Access::Write),
-    RouteSpec {
-        streaming: true,
-        ..route(Verb::Get, "/v1/jobs/{id}/events", Access::Read)
-    },
-    route(Verb::Get, "/v1/controllers", Access::Read),
-    route(Verb::Get, "/v1/controllers/{id}", Access::Read),
-    route(Verb::Delete, "/v1/controllers/{id}", Access::Write),
-    route(Verb::Get, "/v1/controllers/{id}/certificate", Access::Read),
-    route(Verb::Get, "/v1/controllers/{id}/weights", Access::Read),
-    route(Verb::Get, "/v1/controllers/{id}/map", Access::Read),
-    route(
-        Verb::Get,
-        "/v1/controllers/{id}/figures/{name}",
-        Access::Read,
-    ),
-    route(Verb::Get, "/v1/controllers/{id}/export", Access::Read),
-    route(Verb::Post, "/v1/controllers/{id}/control", Access::Read),
-    // Deployments: names, their history and rollback.
-    route(Verb::Get, "/v1/deployments", Access::Read),
-    route(Verb::Get, "/v1/deployments/{name}", Access::Read),
-    route(Verb::Put, "/v1/deployments/{name}", Access::Write),
-    route(Verb::Get, "/v1/deployments/{name}/history", Access::Read),
-    route(Verb::Post, "/v1/deployments/{name}/rollback", Access::Write),
-    route(Verb::Post, "/v1/deployments/{name}/control", Access::Read),
-    route(Verb::Get, "/healthz", Access::Public),
-    route(Verb::Get, "/readyz", Access::Public),
-    route(Verb::Get, "/metrics", Access::Read),
-];
+use crate::service::http::auth::Access;
+use crate::service::http::error::{PROBLEM_JSON, ServiceError, problem_for_status};
+use crate::service::http::json::BodyLimit;
+use crate::service::http::routes::{PAGE_PATHS, ROUTES, RouteSpec, Verb};
+use crate::service::http::state::AppState;
 
 /// The handler of each route in [`ROUTES`]; a route without one fails the
 /// router build (and so every test) instead of silently answering 404.
 fn handler(spec: &RouteSpec) -> MethodRouter<AppState> {
     match (spec.verb, spec.path) {
         (Verb::Post, "/v1/checks") => post(checks::post_check),
-        (Verb::Post, "/v1/jobs") => post(api::submit_job),
-        (Verb::Delete, "/v1/jobs/{id}") => delete(lifecycle::delete_job),
-        (Verb::Get, "/v1/jobs") => get(api::list_jobs),
-        (Verb::Get, "/v1/jobs/{id}") => get(api::get_job),
-        (Verb::Get, "/v1/jobs/{id}/document") => get(api::get_job_document),
+        (Verb::Post, "/v1/jobs") => post(jobs::submit_job),
+        (Verb::Delete, "/v1/jobs/{id}") => delete(jobs::delete_job),
+        (Verb::Get, "/v1/jobs") => get(jobs::list_jobs),
+        (Verb::Get, "/v1/jobs/{id}") => get(jobs::get_job),
+        (Verb::Get, "/v1/jobs/{id}/document") => get(jobs::get_job_document),
         (Verb::Get, "/v1/jobs/{id}/history") => get(inspect::get_history),
-        (Verb::Post, "/v1/jobs/{id}/cancel") => post(api::cancel_job),
-        (Verb::Get, "/v1/jobs/{id}/events") => get(api::job_events),
-        (Verb::Get, "/v1/controllers") => get(api::list_controllers),
-        (Verb::Get, "/v1/controllers/{id}") => get(api::get_controller),
-        (Verb::Delete, "/v1/controllers/{id}") => delete(lifecycle::delete_controller),
-        (Verb::Get, "/v1/controllers/{id}/certificate") => get(api::get_certificate),
-        (Verb::Get, "/v1/controllers/{id}/weights") => get(api::get_weights),
+        (Verb::Post, "/v1/jobs/{id}/cancel") => post(jobs::cancel_job),
+        (Verb::Get, "/v1/jobs/{id}/events") => get(jobs::job_events),
+        (Verb::Get, "/v1/controllers") => get(controllers::list_controllers),
+        (Verb::Get, "/v1/controllers/{id}") => get(controllers::get_controller),
+        (Verb::Delete, "/v1/controllers/{id}") => delete(controllers::delete_controller),
+        (Verb::Get, "/v1/controllers/{id}/certificate") => get(controllers::get_certificate),
+        (Verb::Get, "/v1/controllers/{id}/weights") => get(controllers::get_weights),
         (Verb::Get, "/v1/controllers/{id}/map") => get(inspect::get_map),
         (Verb::Get, "/v1/controllers/{id}/figures/{name}") => get(inspect::get_figure),
-        (Verb::Get, "/v1/controllers/{id}/export") => get(api::export_controller),
-        (Verb::Post, "/v1/controllers/{id}/control") => post(api::control_controller),
-        (Verb::Get, "/v1/deployments") => get(deployment_api::list_deployments),
-        (Verb::Get, "/v1/deployments/{name}") => get(deployment_api::get_deployment),
-        (Verb::Put, "/v1/deployments/{name}") => put(deployment_api::put_deployment),
-        (Verb::Get, "/v1/deployments/{name}/history") => get(deployment_api::deployment_history),
-        (Verb::Post, "/v1/deployments/{name}/rollback") => {
-            post(deployment_api::rollback_deployment)
-        }
-        (Verb::Post, "/v1/deployments/{name}/control") => post(deployment_api::control_deployment),
-        (Verb::Get, "/healthz") => get(api::healthz),
-        (Verb::Get, "/readyz") => get(api::readyz),
-        (Verb::Get, "/metrics") => get(api::metrics),
+        (Verb::Get, "/v1/controllers/{id}/export") => get(controllers::export_controller),
+        (Verb::Post, "/v1/controllers/{id}/control") => post(control::control_controller),
+        (Verb::Get, "/v1/deployments") => get(deployments::list_deployments),
+        (Verb::Get, "/v1/deployments/{name}") => get(deployments::get_deployment),
+        (Verb::Put, "/v1/deployments/{name}") => put(deployments::put_deployment),
+        (Verb::Get, "/v1/deployments/{name}/history") => get(deployments::deployment_history),
+        (Verb::Post, "/v1/deployments/{name}/rollback") => post(deployments::rollback_deployment),
+        (Verb::Post, "/v1/deployments/{name}/control") => post(control::control_deployment),
+        (Verb::Get, "/healthz") => get(operations::healthz),
+        (Verb::Get, "/readyz") => get(operations::readyz),
+        (Verb::Get, "/metrics") => get(operations::metrics),
         (verb, path) => panic!("route {} {path} is listed without a handler", verb.as_str()),
     }
 }
@@ -155,7 +91,7 @@ pub fn router(state: AppState, max_body_bytes: usize, request_timeout: Duration)
         // Outermost: unauthorised requests are refused before anything else runs.
         method_router = method_router.layer(middleware::from_fn_with_state(
             (state.clone(), spec.access),
-            auth::require,
+            require,
         ));
         router = router.route(spec.path, method_router);
     }
@@ -209,9 +145,6 @@ pub fn router(state: AppState, max_body_bytes: usize, request_timeout: Duration)
         .with_state(state)
 }
 
-/// The browser pages' routes, as metrics label them.
-pub const PAGE_PATHS: [&str; 5] = ["/", "/jobs/{id}", "/controllers/{id}", "/login", "/logout"];
-
 /// The browser pages (not part of the JSON API, so not in [`ROUTES`]): the
 /// login form is open, the rest needs read access (see `pages::require_read`).
 fn pages(
@@ -264,6 +197,19 @@ async fn problems_everywhere(request: Request, next: Next) -> Response {
         return problem_for_status(status, detail);
     }
     response
+}
+
+/// Refuse a request without the access its route needs.
+async fn require(
+    State((state, access)): State<(AppState, Access)>,
+    request: Request,
+    next: Next,
+) -> Result<Response, ServiceError> {
+    if state.auth.allows(access, auth::presented_token(&request)) {
+        Ok(next.run(request).await)
+    } else {
+        Err(ServiceError::Unauthorized)
+    }
 }
 
 /// A 503 is back-pressure (a full queue, too many submissions, not ready

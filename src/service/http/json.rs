@@ -11,7 +11,7 @@ use std::fmt;
 use serde::Deserialize;
 use serde::de::{DeserializeOwned, DeserializeSeed, Error as _, MapAccess, SeqAccess, Visitor};
 
-use crate::service::error::ServiceError;
+use crate::service::http::error::ServiceError;
 
 pub struct ApiJson<T>(pub T);
 

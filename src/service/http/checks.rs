@@ -25,11 +25,11 @@ use crate::engine::verify::constants;
 use crate::engine::verify::source_check::{self, SourceReport};
 use crate::engine::verify::target::Target;
 use crate::engine::{Job, Limits, Problem};
-use crate::service::api::check_simulator_allowed;
-use crate::service::error::ServiceError;
-use crate::service::json::ApiJson;
-use crate::service::state::AppState;
-use crate::service::worker::connect_simulator;
+use crate::service::http::error::ServiceError;
+use crate::service::http::jobs::check_simulator_allowed;
+use crate::service::http::json::ApiJson;
+use crate::service::http::state::AppState;
+use crate::service::run::worker::connect_simulator;
 
 /// The answer to a document whose source certificate holds.
 #[derive(Debug, Serialize)]

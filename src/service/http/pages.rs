@@ -17,11 +17,11 @@ use serde::Deserialize;
 
 use crate::engine::Certificate;
 use crate::plot::FIGURE_FILES;
-use crate::service::api::{JobView, job_view};
-use crate::service::auth::{self, Access, TOKEN_COOKIE};
-use crate::service::db::{ControllerDocument, not_found};
-use crate::service::error::ServiceError;
-use crate::service::state::AppState;
+use crate::service::http::auth::{self, Access, TOKEN_COOKIE};
+use crate::service::http::error::{ServiceError, not_found};
+use crate::service::http::jobs::{JobView, job_view};
+use crate::service::http::state::AppState;
+use crate::service::store::ControllerDocument;
 
 /// Jobs listed on `/` (newest first).
 const LISTED_JOBS: u32 = 100;

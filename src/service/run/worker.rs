@@ -18,10 +18,10 @@ use tracing::Instrument;
 use crate::engine::model::simulator::Simulator;
 use crate::engine::verify::shard::ShardRunner;
 use crate::engine::{self, Checkpoint, EngineError, Job, Limits, Outcome, Progress, RunControl};
-use crate::service::db::{ClaimedJob, Database, JobStatus, NewController};
 use crate::service::metrics::Metrics;
-use crate::service::shards::{OwnerShards, certify_a_shard};
-use crate::service::snapshot::{ControlSnapshot, LoadedController};
+use crate::service::run::shards::{OwnerShards, ShardHelper};
+use crate::service::run::snapshot::{ControlSnapshot, LoadedController};
+use crate::service::store::{ClaimedJob, Database, JobStatus, NewController};
 use crate::sim::HttpSimulator;
 
 /// The transfer pipeline as the workers see it. The real one is
@@ -102,6 +102,18 @@ pub struct WorkerContext {
     pub shard_min_blocks: Option<u64>,
 }
 
+impl WorkerContext {
+    /// What an idle worker needs to certify other jobs' shards.
+    fn shard_helper(&self) -> ShardHelper<'_> {
+        ShardHelper {
+            db: &self.db,
+            pool: &self.pool,
+            lease: self.lease,
+            limits: &self.limits,
+        }
+    }
+}
+
 enum EngineEvent {
     Checkpoint(Box<Checkpoint>),
     Done(Result<Outcome, EngineError>),
@@ -139,7 +151,10 @@ pub async fn run_worker(
                 // Idle: help with other jobs' shards before waiting.
                 if ctx.shard_min_blocks.is_some()
                     && ctx.db.is_shared()
-                    && certify_a_shard(&ctx, &mut prepared, shutdown.clone()).await
+                    && ctx
+                        .shard_helper()
+                        .certify_a_shard(&mut prepared, shutdown.clone())
+                        .await
                 {
                     continue;
                 }

@@ -8,13 +8,15 @@ use axum::http::HeaderMap;
 use axum::response::Response;
 use serde::{Deserialize, Serialize};
 
+use crate::engine::model::problem::summarize;
 use crate::engine::verify::history::HistoryPoint;
 use crate::engine::verify::map::CertificationMap;
 use crate::engine::{Certificate, Job, Limits, Mlp, MlpWeights};
 use crate::plot;
-use crate::service::db::{ControllerDocument, not_found};
-use crate::service::error::ServiceError;
-use crate::service::state::AppState;
+use crate::service::http::error::{ServiceError, not_found};
+use crate::service::http::immutable::immutable;
+use crate::service::http::state::AppState;
+use crate::service::store::ControllerDocument;
 
 #[derive(Debug, Serialize)]
 pub struct HistoryView {
@@ -87,12 +89,7 @@ pub async fn get_map(
         .map
         .ok_or_else(|| not_found("certification map of controller", &id))?;
     let body = serde_json::to_vec(&map).map_err(|e| ServiceError::Internal(e.to_string()))?;
-    Ok(crate::service::api::immutable(
-        &request,
-        "application/json",
-        body,
-        None,
-    ))
+    Ok(immutable(&request, "application/json", body, None))
 }
 
 /// The figure `name` (one of [`plot::FIGURE_FILES`]) of a controller,
@@ -135,12 +132,7 @@ pub async fn get_figure(
     })
     .await
     .map_err(|e| ServiceError::Internal(format!("figure task failed: {e}")))??;
-    Ok(crate::service::api::immutable(
-        &request,
-        "image/svg+xml",
-        svg.into_bytes(),
-        None,
-    ))
+    Ok(immutable(&request, "image/svg+xml", svg.into_bytes(), None))
 }
 
 fn draw_figure(
@@ -153,8 +145,7 @@ fn draw_figure(
     let internal = |what: &str, e: String| ServiceError::Internal(format!("stored {what}: {e}"));
     let spec: serde_json::Value =
         serde_json::from_str(spec).map_err(|e| internal("job", e.to_string()))?;
-    let job = Job::from_json(&spec, limits)
-        .map_err(|p| internal("job", crate::engine::model::problem::summarize(&p)))?;
+    let job = Job::from_json(&spec, limits).map_err(|p| internal("job", summarize(&p)))?;
     let weights: MlpWeights =
         serde_json::from_str(weights).map_err(|e| internal("weights", e.to_string()))?;
     let khat = Mlp::from_weights(&weights, Some(&job.spec().target.input_set))

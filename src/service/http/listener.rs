@@ -13,7 +13,7 @@ use axum::http::StatusCode;
 use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
 use tokio::net::{TcpListener, TcpStream};
 
-use crate::service::error::{PROBLEM_JSON, ServiceError};
+use crate::service::http::error::{PROBLEM_JSON, ServiceError};
 
 pub struct ProblemListener(pub TcpListener);
 

@@ -1,21 +1,15 @@
 //! Bearer-token authorisation. With no token configured every route is open
-//! (allowed on loopback only, see [`crate::service::Settings::check_exposure`]).
+//! (allowed on loopback only, see `Settings::check_exposure`).
 //! With any token configured every route but the health probes needs one:
 //! the API token grants everything, the control token reads and `/control`
 //! only. Tokens are compared as SHA-256 digests in constant time, so neither
 //! their content nor their length leaks through timing. The browser pages
 //! present the same token in a cookie (see [`TOKEN_COOKIE`]).
 
-use axum::extract::{Request, State};
+use axum::extract::Request;
 use axum::http::header;
-use axum::middleware::Next;
-use axum::response::Response;
 use sha2::{Digest, Sha256};
 use subtle::ConstantTimeEq;
-
-use crate::service::config::Secret;
-use crate::service::error::ServiceError;
-use crate::service::state::AppState;
 
 /// What a route needs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -33,8 +27,8 @@ pub struct Auth {
     control: Option<[u8; 32]>,
 }
 
-fn digest(secret: &Secret) -> [u8; 32] {
-    Sha256::digest(secret.expose().as_bytes()).into()
+fn digest(token: &str) -> [u8; 32] {
+    Sha256::digest(token.as_bytes()).into()
 }
 
 fn matches(expected: &Option<[u8; 32]>, presented: &[u8; 32]) -> bool {
@@ -42,7 +36,7 @@ fn matches(expected: &Option<[u8; 32]>, presented: &[u8; 32]) -> bool {
 }
 
 impl Auth {
-    pub fn new(api: Option<&Secret>, control: Option<&Secret>) -> Auth {
+    pub fn new(api: Option<&str>, control: Option<&str>) -> Auth {
         Auth {
             api: api.map(digest),
             control: control.map(digest),
@@ -101,16 +95,4 @@ pub fn cookie_token(headers: &axum::http::HeaderMap) -> Option<&str> {
 /// A bearer token first; a browser's cookie otherwise.
 pub fn presented_token(request: &Request) -> Option<&str> {
     bearer(request).or_else(|| cookie_token(request.headers()))
-}
-
-pub async fn require(
-    State((state, access)): State<(AppState, Access)>,
-    request: Request,
-    next: Next,
-) -> Result<Response, ServiceError> {
-    if state.auth.allows(access, presented_token(&request)) {
-        Ok(next.run(request).await)
-    } else {
-        Err(ServiceError::Unauthorized)
-    }
 }

@@ -1,12 +1,16 @@
-//! The service layer's one error type and its single mapping to HTTP:
-//! every error leaves as `application/problem+json` (RFC 9457).
+//! The HTTP floor's one error type and the single mapping to HTTP of its
+//! own errors and of the floors' below ([`DbError`], [`RunError`]): every
+//! error leaves as `application/problem+json` (RFC 9457).
 
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use serde::Serialize;
 
 use crate::engine::Problem;
+use crate::engine::model::problem::summarize;
 use crate::engine::verify::certificate::Assumption;
+use crate::service::run::RunError;
+use crate::service::store::DbError;
 
 pub const PROBLEM_JSON: &str = "application/problem+json";
 
@@ -73,12 +77,42 @@ pub enum ServiceError {
     #[error("{0}")]
     Unavailable(String),
     #[error("database error: {0}")]
-    Database(#[from] crate::service::db::DbError),
+    Database(#[from] DbError),
     #[error("internal error: {0}")]
     Internal(String),
 }
 
+/// The 404 of a missing row.
+pub fn not_found(what: &'static str, id: &str) -> ServiceError {
+    ServiceError::NotFound {
+        what,
+        id: id.to_string(),
+    }
+}
+
+impl From<RunError> for ServiceError {
+    fn from(error: RunError) -> ServiceError {
+        match error {
+            RunError::NotFound { what, id } => ServiceError::NotFound { what, id },
+            RunError::InvalidStates(problems) => ServiceError::unprocessable(problems),
+            RunError::Stale { .. } => ServiceError::Unavailable(error.to_string()),
+            RunError::Store(e) => ServiceError::Database(e),
+            RunError::InvalidWeights { .. } | RunError::UnreadableWeights { .. } => {
+                ServiceError::Internal(error.to_string())
+            }
+        }
+    }
+}
+
 impl ServiceError {
+    /// A 422 with every problem found, located by JSON pointer.
+    pub fn unprocessable(problems: Vec<Problem>) -> ServiceError {
+        ServiceError::Unprocessable {
+            summary: summarize(&problems),
+            problems,
+        }
+    }
+
     /// A 422 with one problem, for request bodies that parse but make no sense.
     pub fn invalid(path: impl Into<String>, message: impl Into<String>) -> ServiceError {
         let problem = Problem {

@@ -16,9 +16,9 @@ use serde::Serialize;
 
 use crate::engine::num::sets::BoxN;
 use crate::engine::verify::certificate::{Assumption, Verdict};
-use crate::engine::{Mlp, MlpWeights};
-use crate::service::db::DeploymentName;
-use crate::service::error::ServiceError;
+use crate::engine::{Mlp, MlpWeights, Problem};
+use crate::service::run::RunError;
+use crate::service::store::{ControllerDocument, Database, DeploymentName};
 
 pub struct LoadedController {
     pub id: String,
@@ -51,16 +51,16 @@ impl LoadedController {
         assumptions: Vec<Assumption>,
         state: BoxN,
         weights: &MlpWeights,
-    ) -> Result<LoadedController, ServiceError> {
+    ) -> Result<LoadedController, RunError> {
         let mlp = Mlp::from_weights(weights, None).map_err(|problems| {
             let list: Vec<String> = problems
                 .iter()
                 .map(|p| format!("{}: {}", p.path, p.message))
                 .collect();
-            ServiceError::Internal(format!(
-                "stored weights of controller {id} are invalid: {}",
-                list.join("; ")
-            ))
+            RunError::InvalidWeights {
+                id: id.clone(),
+                detail: list.join("; "),
+            }
         })?;
         let tail = serde_json::to_vec(&AnswerTail {
             certified: verdict == Verdict::Certified,
@@ -114,11 +114,11 @@ impl LoadedController {
         &self,
         states: &[Vec<f64>],
         path_of: impl Fn(usize) -> String,
-    ) -> Result<Vec<Vec<f64>>, ServiceError> {
+    ) -> Result<Vec<Vec<f64>>, RunError> {
         let mut problems = Vec::new();
         for (i, x) in states.iter().enumerate() {
             if x.len() != self.input_dim() {
-                problems.push(crate::engine::Problem {
+                problems.push(Problem {
                     path: path_of(i),
                     message: format!(
                         "has {} components; the controller's state has {}",
@@ -127,7 +127,7 @@ impl LoadedController {
                     ),
                 });
             } else if !self.state.contains(x) {
-                problems.push(crate::engine::Problem {
+                problems.push(Problem {
                     path: path_of(i),
                     message: format!(
                         "lies outside the state set X = [{:?}, {:?}]; the certificate says nothing there",
@@ -141,10 +141,7 @@ impl LoadedController {
             }
         }
         if !problems.is_empty() {
-            return Err(ServiceError::Unprocessable {
-                summary: crate::engine::model::problem::summarize(&problems),
-                problems,
-            });
+            return Err(RunError::InvalidStates(problems));
         }
         Ok(states.iter().map(|x| self.mlp.eval(x)).collect())
     }
@@ -171,27 +168,6 @@ pub struct ControlSnapshot {
     /// of the deployments began less than this long ago.
     stale_after: Option<Duration>,
     synced_at: RwLock<Option<Instant>>,
-}
-
-/// The snapshot has not been brought up to date for too long.
-#[derive(Debug)]
-pub struct Stale {
-    pub age: Option<Duration>,
-    pub limit: Duration,
-}
-
-impl From<Stale> for ServiceError {
-    fn from(stale: Stale) -> ServiceError {
-        let age = stale.age.map_or("never".to_string(), |a| {
-            format!("{:.1} s ago", a.as_secs_f64())
-        });
-        ServiceError::Unavailable(format!(
-            "this process last read the deployments from the database {age}, and answers \
-             deployment queries only within {:.0} s of that, so that it never serves a \
-             controller a deployment no longer names",
-            stale.limit.as_secs_f64()
-        ))
-    }
 }
 
 impl Default for ControlSnapshot {
@@ -226,6 +202,36 @@ impl ControlSnapshot {
         lock(&self.controllers).get(id).cloned()
     }
 
+    /// The controller, from the cache or (once) from the database.
+    /// Controllers never change once stored, so a cached one is never stale.
+    pub async fn load(&self, db: &Database, id: &str) -> Result<Arc<LoadedController>, RunError> {
+        if let Some(controller) = self.controller(id) {
+            return Ok(controller);
+        }
+        let row = db
+            .controller(id)
+            .await?
+            .ok_or_else(|| RunError::not_found("controller", id))?;
+        let weights_text = db
+            .controller_document(id, ControllerDocument::Weights)
+            .await?
+            .ok_or_else(|| RunError::not_found("controller", id))?;
+        let weights: MlpWeights =
+            serde_json::from_str(&weights_text).map_err(|source| RunError::UnreadableWeights {
+                id: id.to_string(),
+                source,
+            })?;
+        let controller = Arc::new(LoadedController::from_weights(
+            row.id,
+            row.verdict,
+            row.assumptions,
+            BoxN::new(row.state_lower, row.state_upper),
+            &weights,
+        )?);
+        self.insert_controller(controller.clone());
+        Ok(controller)
+    }
+
     /// Cache `controller`, evicting the least recently used one when full.
     pub fn insert_controller(&self, controller: Arc<LoadedController>) {
         lock(&self.controllers).put(controller.id.clone(), controller);
@@ -248,11 +254,11 @@ impl ControlSnapshot {
     pub fn deployment(
         &self,
         name: &DeploymentName,
-    ) -> Result<Option<Arc<LoadedController>>, Stale> {
+    ) -> Result<Option<Arc<LoadedController>>, RunError> {
         if let Some(limit) = self.stale_after {
             let age = read(&self.synced_at).map(|at| at.elapsed());
             if age.is_none_or(|age| age > limit) {
-                return Err(Stale { age, limit });
+                return Err(RunError::Stale { age, limit });
             }
         }
         Ok(read(&self.deployments)
