@@ -914,6 +914,12 @@ components:
         Cache-Control: { $ref: "#/components/headers/CacheControl" }
     Control:
       description: The control input(s), in the target's input set.
+      headers:
+        Snapshot-Age:
+          description: >-
+            Answers through a deployment only: seconds since this process
+            last read the deployments completely, as `snapshot_age_s`.
+          schema: { type: number, minimum: 0 }
       content:
         application/json:
           schema: { $ref: "#/components/schemas/ControlResponse" }
@@ -1721,6 +1727,16 @@ components:
           items: { type: string }
           description: Names of the declared constants a `certified_under_assumptions` verdict rests on.
         controller_id: { type: string }
+        snapshot_age_s:
+          type: number
+          minimum: 0
+          description: >-
+            Answers through a deployment only: seconds since this process last
+            read the deployments completely from a shared (Postgres) database;
+            0 on SQLite, where this process makes every change itself. While
+            the database is out of reach the snapshot keeps answering and this
+            grows, unless the operator set `CBC_TRANSFER_CONTROL_MAX_AGE_S`
+            (then 503 past it).
 
     # ----- deployments ----------------------------------------------------
     DeploymentRequest:

@@ -91,11 +91,12 @@ impl Application {
 
         let snapshot = Arc::new(
             if db.is_shared() {
-                ControlSnapshot::shared(deployment_sync::STALE_AFTER)
+                ControlSnapshot::shared()
             } else {
                 ControlSnapshot::default()
             }
-            .with_cache_capacity(settings.controller_cache),
+            .with_cache_capacity(settings.controller_cache)
+            .with_max_age(settings.control_max_age),
         );
         deployment_sync::sync(&db, &snapshot)
             .await

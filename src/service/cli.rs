@@ -125,6 +125,12 @@ pub struct ServeArgs {
     /// recently used evicted first (deployed ones stay loaded regardless).
     #[arg(long, env = "CBC_TRANSFER_CONTROLLER_CACHE", default_value_t = crate::service::run::snapshot::DEFAULT_CONTROLLER_CACHE)]
     pub controller_cache: std::num::NonZeroUsize,
+    /// Refuse deployment queries (503) once this process has not managed
+    /// to read the deployments from a shared (Postgres) database for this
+    /// long, in seconds; unset: keep answering from the last snapshot at any
+    /// age (each answer says how old it is).
+    #[arg(long, env = "CBC_TRANSFER_CONTROL_MAX_AGE_S")]
+    pub control_max_age_s: Option<f64>,
     /// Lease of a running job, renewed by heartbeats; an expired lease
     /// means its worker is gone and the job is taken back.
     #[arg(long, env = "CBC_TRANSFER_LEASE_S", default_value_t = 30.0)]
@@ -204,6 +210,10 @@ impl ServeArgs {
         settings.shutdown_timeout = positive("the shutdown timeout", self.shutdown_timeout_s)?;
         settings.request_timeout = positive("the request timeout", self.request_timeout_s)?;
         settings.lease = positive("the lease", self.lease_s)?;
+        settings.control_max_age = self
+            .control_max_age_s
+            .map(|s| positive("the control snapshot's maximum age", s))
+            .transpose()?;
         settings.shard_min_blocks = (self.shard_min_blocks > 0).then_some(self.shard_min_blocks);
         Ok(settings)
     }

@@ -82,6 +82,10 @@ pub struct Settings {
     /// Controllers kept loaded for `/v1/controllers/{id}/control` (deployed
     /// ones are held besides).
     pub controller_cache: NonZeroUsize,
+    /// Deployment queries are refused (503) once this process's snapshot of
+    /// the deployments is older (a shared store it cannot read); `None`:
+    /// answered at any age, saying how old.
+    pub control_max_age: Option<Duration>,
     /// The pipeline the workers run; tests substitute a scripted one.
     pub engine: Arc<dyn TransferEngine>,
     /// On Postgres, local passes of at least this many top-level blocks
@@ -135,6 +139,7 @@ impl Settings {
             retention: None,
             idempotency_ttl: DEFAULT_IDEMPOTENCY_TTL,
             controller_cache: DEFAULT_CONTROLLER_CACHE,
+            control_max_age: None,
             engine: Arc::new(CbcEngine),
             shard_min_blocks: Some(DEFAULT_SHARD_MIN_BLOCKS),
         }

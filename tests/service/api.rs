@@ -121,17 +121,18 @@ async fn whole_flow_with_scripted_engine() {
     assert_schema(&deployment, "Deployment");
     assert_eq!(deployment["revision"], 1);
 
-    let body: Value = app
+    let response = app
         .post_json(
             "/v1/deployments/motor-1/control",
             &json!({"x": [0.2, 0.05]}),
         )
-        .await
-        .json()
-        .await
-        .unwrap();
+        .await;
+    // On SQLite this process makes every change: its snapshot is never behind.
+    assert_eq!(response.headers()["snapshot-age"], "0");
+    let body: Value = response.json().await.unwrap();
     assert_schema(&body, "ControlResponse");
     assert_eq!(body["controller_id"], controller_id.as_str());
+    assert_eq!(body["snapshot_age_s"], 0.0);
 
     // Swap to a second controller: the name follows at once.
     let (_, second) = certified_controller(&app, "motor v2").await;

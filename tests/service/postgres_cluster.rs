@@ -257,8 +257,10 @@ async fn deploy(client: &reqwest::Client, base: &str, name: &str, controller_id:
 
 /// A process with no workers follows deployments made through another, the
 /// other follows those made through it (a rollback too), neither goes back
-/// to an older controller, an `If-Match` made stale by the other is refused, and once the database is gone the replica refuses deployment
-/// queries instead of serving what may have been replaced.
+/// to an older controller, an `If-Match` made stale by the other is refused,
+/// and once the database is gone the trainer keeps answering from its
+/// snapshot, saying how old it is, while the replica, whose operator set a
+/// maximum age, refuses deployment queries past it.
 #[tokio::test]
 async fn a_deployment_change_reaches_a_control_replica() {
     let Some(mut cluster) = Cluster::start() else {
@@ -266,7 +268,14 @@ async fn a_deployment_change_reaches_a_control_replica() {
     };
     let url = cluster.create_database("replica").await;
     let trainer = start_with(&url, free_port(), &[]);
-    let replica = start_with(&url, free_port(), &[("CBC_TRANSFER_CONTROL_ONLY", "true")]);
+    let replica = start_with(
+        &url,
+        free_port(),
+        &[
+            ("CBC_TRANSFER_CONTROL_ONLY", "true"),
+            ("CBC_TRANSFER_CONTROL_MAX_AGE_S", "3"),
+        ],
+    );
     let client = reqwest::Client::new();
     let mut controllers = Vec::new();
     for index in 0..2 {
@@ -355,10 +364,13 @@ async fn a_deployment_change_reaches_a_control_replica() {
         assert_eq!(status, 200, "{body}");
         assert!(
             started.elapsed() < Duration::from_secs(60),
-            "the replica kept answering without its database"
+            "the replica kept answering without its database past its maximum age"
         );
         tokio::time::sleep(Duration::from_millis(200)).await;
     }
+    let (status, body) = control_deployment(&client, &trainer.base, "arm").await;
+    assert_eq!(status, 200, "the default serves at any age: {body}");
+    assert!(body["snapshot_age_s"].as_f64().unwrap() > 3.0, "{body}");
     // Controllers never change once stored: asked for by id, it still answers.
     let by_id = format!("{}/v1/controllers/{}/control", replica.base, controllers[1]);
     let response = client

@@ -1,13 +1,16 @@
 //! `/control`: a controller's answer for one state or a batch, by
 //! controller id or through a deployment name. A query holds one `Arc` of
 //! the controller for its whole batch, so a concurrent deployment swap
-//! cannot mix two controllers in one answer.
+//! cannot mix two controllers in one answer. An answer through a
+//! deployment says how old the snapshot it came from is (`snapshot_age_s`
+//! and the `Snapshot-Age` header), which matters while the database is out
+//! of reach and the snapshot keeps answering.
 
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use axum::extract::{Path, State};
-use axum::http::header;
+use axum::http::{HeaderName, HeaderValue, header};
 use axum::response::{IntoResponse, Response};
 use serde::Deserialize;
 
@@ -16,7 +19,7 @@ use crate::service::http::error::{ServiceError, not_found};
 use crate::service::http::json::ApiJson;
 use crate::service::http::state::AppState;
 use crate::service::metrics::ControlOutcome;
-use crate::service::run::snapshot::LoadedController;
+use crate::service::run::snapshot::{LoadedController, age_seconds};
 
 /// Exactly one of `x` and `xs`; `null` is neither (the spec has no
 /// nullable fields), so it is refused rather than read as absent.
@@ -38,12 +41,26 @@ where
 }
 
 /// A `/control` answer, serialised by [`LoadedController::answer_one`] and
-/// [`LoadedController::answer_batch`] (see `ControlResponse` in openapi.yaml).
-pub struct ControlAnswer(Vec<u8>);
+/// [`LoadedController::answer_batch`] (see `ControlResponse` in openapi.yaml),
+/// with the age of the deployment snapshot it came from, if it did.
+pub struct ControlAnswer {
+    body: Vec<u8>,
+    snapshot_age: Option<Duration>,
+}
+
+/// Seconds since the answering process last read the deployments.
+pub const SNAPSHOT_AGE: HeaderName = HeaderName::from_static("snapshot-age");
 
 impl IntoResponse for ControlAnswer {
     fn into_response(self) -> Response {
-        ([(header::CONTENT_TYPE, "application/json")], self.0).into_response()
+        let mut response =
+            ([(header::CONTENT_TYPE, "application/json")], self.body).into_response();
+        if let Some(age) = self.snapshot_age {
+            let value = HeaderValue::from_str(&age_seconds(age).to_string())
+                .expect("a number is a valid header value");
+            response.headers_mut().insert(SNAPSHOT_AGE, value);
+        }
+        response
     }
 }
 
@@ -55,6 +72,7 @@ const INLINE_BATCH: usize = 64;
 async fn control(
     controller: Arc<LoadedController>,
     request: ControlRequest,
+    snapshot_age: Option<Duration>,
 ) -> Result<ControlAnswer, ServiceError> {
     let (states, single) = match (request.x, request.xs) {
         (Some(x), None) => (vec![x], true),
@@ -83,11 +101,12 @@ async fn control(
     // Serialising a large batch is work too: it is done with the evaluation.
     let answer = move |controller: &LoadedController| -> Result<ControlAnswer, ServiceError> {
         let outputs = controller.control(&states, path_of)?;
-        Ok(ControlAnswer(if single {
-            controller.answer_one(&outputs[0])
+        let body = if single {
+            controller.answer_one(&outputs[0], snapshot_age)
         } else {
-            controller.answer_batch(&outputs)
-        }))
+            controller.answer_batch(&outputs, snapshot_age)
+        };
+        Ok(ControlAnswer { body, snapshot_age })
     };
     if inline {
         answer(&controller)
@@ -123,7 +142,7 @@ pub async fn control_controller(
     let result = async {
         let ApiJson(request) = body?;
         let controller = state.snapshot.load(&state.db, &id).await?;
-        control(controller, request).await
+        control(controller, request, None).await
     }
     .await;
     record_control(&state, started, &result);
@@ -139,11 +158,11 @@ pub async fn control_deployment(
     let result = async {
         let ApiJson(request) = body?;
         // One Arc for the whole query: a concurrent swap cannot mix controllers.
-        let controller = state
+        let served = state
             .snapshot
             .deployment(&existing_name(&name)?)?
             .ok_or_else(|| not_found("deployment", &name))?;
-        control(controller, request).await
+        control(served.controller, request, Some(served.age)).await
     }
     .await;
     record_control(&state, started, &result);

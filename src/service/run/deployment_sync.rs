@@ -5,10 +5,10 @@
 //! the deployments again when a trigger's notification arrives
 //! (`LISTEN cbc_deployments`, milliseconds after the commit) and every
 //! [`POLL`] regardless, for notifications lost while its connection was
-//! down. A process whose last complete read began more than [`STALE_AFTER`]
-//! ago refuses deployment queries (503) rather than risk answering with a
-//! controller the deployment no longer names: that is the bound on how long
-//! a replaced controller can still be served anywhere.
+//! down. While the database is out of reach the snapshot keeps answering
+//! and grows older; `/control` says how old, and an operator may set an
+//! age past which deployment queries are refused
+//! ([`super::snapshot::ControlSnapshot::with_max_age`]).
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -22,8 +22,6 @@ use crate::service::store::{Change, ChangeFeed, Database};
 
 /// How often every process reads the deployments even without a notification.
 pub const POLL: Duration = Duration::from_secs(1);
-/// How old the last complete read may be before deployment queries get 503.
-pub const STALE_AFTER: Duration = Duration::from_secs(5);
 
 /// Read every deployment and apply those newer than the snapshot's;
 /// returns how many changed.

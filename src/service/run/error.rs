@@ -22,18 +22,15 @@ pub enum RunError {
     /// located in the request.
     #[error("{}", summarize(.0))]
     InvalidStates(Vec<Problem>),
-    /// The snapshot has not been brought up to date for too long.
+    /// The snapshot is older than the operator allows for deployment queries.
     #[error(
-        "this process last read the deployments from the database {}, and answers \
-         deployment queries only within {:.0} s of that, so that it never serves a \
-         controller a deployment no longer names",
-        age_in_words(.age),
+        "this process last read the deployments from the database {:.1} s ago, longer than \
+         the {:.1} s its operator allows for answering deployment queries (the database is \
+         out of reach, or reading it fails)",
+        .age.as_secs_f64(),
         .limit.as_secs_f64()
     )]
-    Stale {
-        age: Option<Duration>,
-        limit: Duration,
-    },
+    Stale { age: Duration, limit: Duration },
     #[error(transparent)]
     Store(#[from] DbError),
 }
@@ -45,10 +42,4 @@ impl RunError {
             id: id.to_string(),
         }
     }
-}
-
-fn age_in_words(age: &Option<Duration>) -> String {
-    age.map_or("never".to_string(), |a| {
-        format!("{:.1} s ago", a.as_secs_f64())
-    })
 }

@@ -81,25 +81,36 @@ impl LoadedController {
         })
     }
 
-    /// The JSON body of the `/control` answer for one state.
-    pub fn answer_one(&self, u: &[f64]) -> Vec<u8> {
-        self.answer(br#"{"u":"#, u, u.len())
+    /// The JSON body of the `/control` answer for one state; `age`, for an
+    /// answer through a deployment, is the age of the snapshot it came from.
+    pub fn answer_one(&self, u: &[f64], age: Option<Duration>) -> Vec<u8> {
+        self.answer(br#"{"u":"#, u, u.len(), age)
     }
 
     /// The JSON body of the `/control` answer for a batch of states.
-    pub fn answer_batch(&self, us: &[Vec<f64>]) -> Vec<u8> {
+    pub fn answer_batch(&self, us: &[Vec<f64>], age: Option<Duration>) -> Vec<u8> {
         let numbers = us.iter().map(|u| u.len() + 1).sum();
-        self.answer(br#"{"us":"#, us, numbers)
+        self.answer(br#"{"us":"#, us, numbers, age)
     }
 
-    /// `head`, the outputs, then the controller's precomputed fields.
-    /// `numbers` sizes the buffer: a shortest round-trip f64 and its
-    /// separator take at most 25 bytes.
-    fn answer<T: Serialize + ?Sized>(&self, head: &[u8], outputs: &T, numbers: usize) -> Vec<u8> {
-        let mut body = Vec::with_capacity(head.len() + 25 * numbers + 3 + self.answer_tail.len());
+    /// `head`, the outputs, the snapshot's age, then the controller's
+    /// precomputed fields. `numbers` sizes the buffer: a shortest
+    /// round-trip f64 and its separator take at most 25 bytes.
+    fn answer<T: Serialize + ?Sized>(
+        &self,
+        head: &[u8],
+        outputs: &T,
+        numbers: usize,
+        age: Option<Duration>,
+    ) -> Vec<u8> {
+        let capacity = head.len() + 25 * numbers + 40 + self.answer_tail.len();
+        let mut body = Vec::with_capacity(capacity);
         body.extend_from_slice(head);
         serde_json::to_writer(&mut body, outputs).expect("floats serialise into memory");
         body.push(b',');
+        if let Some(age) = age {
+            body.extend_from_slice(format!(r#""snapshot_age_s":{},"#, age_seconds(age)).as_bytes());
+        }
         body.extend_from_slice(&self.answer_tail);
         body
     }
@@ -147,6 +158,20 @@ impl LoadedController {
     }
 }
 
+/// A snapshot's age as `/control` reports it: seconds, to the millisecond.
+pub fn age_seconds(age: Duration) -> f64 {
+    (age.as_millis() as f64) / 1000.0
+}
+
+/// The controller behind a deployment name, and how old the snapshot it
+/// was read from is.
+pub struct Served {
+    pub controller: Arc<LoadedController>,
+    /// Since the last complete read of the deployments began (zero where
+    /// this process makes every change itself, on SQLite).
+    pub age: Duration,
+}
+
 /// A deployment as this process holds it: the controller and the revision
 /// of the row it was read from, so that a late reader never replaces a newer
 /// swap with an older one.
@@ -164,10 +189,14 @@ pub struct ControlSnapshot {
     controllers: Mutex<lru::LruCache<String, Arc<LoadedController>>>,
     deployments: RwLock<HashMap<DeploymentName, Deployed>>,
     /// Set when other processes change deployments too (a shared store):
-    /// deployment queries are answered only while the last complete read
-    /// of the deployments began less than this long ago.
-    stale_after: Option<Duration>,
+    /// then the snapshot is as old as its last complete read of them.
+    shared: bool,
+    /// Deployment queries are refused once the snapshot is older than this
+    /// (`None`, the default: answered at any age, saying how old).
+    max_age: Option<Duration>,
+    /// When the last complete read of the deployments began.
     synced_at: RwLock<Option<Instant>>,
+    created: Instant,
 }
 
 impl Default for ControlSnapshot {
@@ -175,19 +204,34 @@ impl Default for ControlSnapshot {
         ControlSnapshot {
             controllers: Mutex::new(lru::LruCache::new(DEFAULT_CONTROLLER_CACHE)),
             deployments: RwLock::default(),
-            stale_after: None,
+            shared: false,
+            max_age: None,
             synced_at: RwLock::default(),
+            created: Instant::now(),
         }
     }
 }
 
 impl ControlSnapshot {
     /// A snapshot of a store other processes change as well.
-    pub fn shared(stale_after: Duration) -> ControlSnapshot {
+    pub fn shared() -> ControlSnapshot {
         ControlSnapshot {
-            stale_after: Some(stale_after),
+            shared: true,
             ..ControlSnapshot::default()
         }
+    }
+
+    /// The same snapshot, refusing deployment queries once older than `max_age`.
+    pub fn with_max_age(self, max_age: Option<Duration>) -> ControlSnapshot {
+        ControlSnapshot { max_age, ..self }
+    }
+
+    /// How long ago the last complete read of the deployments began (since
+    /// the snapshot was made, before the first); `None` where this process
+    /// makes every change itself, so the snapshot is never behind.
+    pub fn age(&self) -> Option<Duration> {
+        self.shared
+            .then(|| read(&self.synced_at).unwrap_or(self.created).elapsed())
     }
 
     /// The same snapshot with a cache of `capacity` controllers.
@@ -250,20 +294,22 @@ impl ControlSnapshot {
         lock(&self.controllers).len()
     }
 
-    /// The controller behind `name`, if this snapshot is fresh enough to say.
-    pub fn deployment(
-        &self,
-        name: &DeploymentName,
-    ) -> Result<Option<Arc<LoadedController>>, RunError> {
-        if let Some(limit) = self.stale_after {
-            let age = read(&self.synced_at).map(|at| at.elapsed());
-            if age.is_none_or(|age| age > limit) {
-                return Err(RunError::Stale { age, limit });
-            }
+    /// The controller behind `name` as this snapshot holds it, unless the
+    /// snapshot is older than the operator allows. While the database is
+    /// out of reach the last controller read keeps answering: every deployed
+    /// controller is certified, and no answer would leave the plant without
+    /// an input at all.
+    pub fn deployment(&self, name: &DeploymentName) -> Result<Option<Served>, RunError> {
+        let age = self.age().unwrap_or_default();
+        if let Some(limit) = self.max_age
+            && age > limit
+        {
+            return Err(RunError::Stale { age, limit });
         }
-        Ok(read(&self.deployments)
-            .get(name)
-            .map(|d| d.controller.clone()))
+        Ok(read(&self.deployments).get(name).map(|d| Served {
+            controller: d.controller.clone(),
+            age,
+        }))
     }
 
     /// The revision held for `name` (0: none).
@@ -348,8 +394,39 @@ mod tests {
         snapshot.insert_controller(controller("d"));
         assert!(snapshot.controller("a").is_none());
         let deployed = snapshot.deployment(&name).unwrap().expect("still deployed");
-        assert_eq!(deployed.id, "a");
+        assert_eq!(deployed.controller.id, "a");
+        assert_eq!(
+            deployed.age,
+            Duration::ZERO,
+            "SQLite's snapshot is never behind"
+        );
         snapshot.remove_controllers(&["c".into(), "d".into()]);
         assert_eq!(snapshot.cached_controllers(), 0);
+    }
+
+    #[test]
+    fn a_shared_snapshot_answers_at_any_age_unless_a_maximum_is_set() {
+        let name = DeploymentName::parse("prod").unwrap();
+        let old = Instant::now() - Duration::from_secs(60);
+        for max_age in [None, Some(Duration::from_secs(10))] {
+            let snapshot = ControlSnapshot::shared().with_max_age(max_age);
+            snapshot.deploy(&name, 1, controller("a"));
+            snapshot.mark_synced(old);
+            match snapshot.deployment(&name) {
+                Ok(Some(served)) => {
+                    assert!(max_age.is_none());
+                    assert!(served.age >= Duration::from_secs(60));
+                }
+                Err(RunError::Stale { age, limit }) => {
+                    assert_eq!(Some(limit), max_age);
+                    assert!(age >= Duration::from_secs(60));
+                }
+                Ok(None) => panic!("deployed"),
+                Err(e) => panic!("{e}"),
+            }
+            snapshot.mark_synced(Instant::now());
+            let served = snapshot.deployment(&name).unwrap().unwrap();
+            assert!(served.age < Duration::from_secs(10));
+        }
     }
 }
