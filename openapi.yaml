@@ -45,6 +45,13 @@ info:
     `CBC_TRANSFER_REQUEST_TIMEOUT_S`. Every response carries `x-request-id`
     (the client's, if it sent one).
 
+    **Outages**: while the database is unreachable or its disk is full,
+    requests that need it get 503 (`…:database-unavailable`, `…:disk-full`)
+    with `Retry-After`, and `/readyz` says not ready; deployment queries keep
+    answering from this process's snapshot and say how old it is
+    (`snapshot_age_s`, `Snapshot-Age`), unless `CBC_TRANSFER_CONTROL_MAX_AGE_S`
+    sets an age past which they get 503 instead.
+
     **Transport**: answers of 1 KiB or more are gzip-compressed for clients
     that send `Accept-Encoding: gzip` (never event streams; single `/control`
     answers are far smaller). CORS is off unless `CBC_TRANSFER_CORS_ORIGINS`
@@ -212,6 +219,7 @@ paths:
         "400": { $ref: "#/components/responses/BadRequest" }
         "401": { $ref: "#/components/responses/Unauthorized" }
         "500": { $ref: "#/components/responses/Internal" }
+        "503": { $ref: "#/components/responses/Unavailable" }
   /v1/jobs/{id}:
     get:
       tags: [jobs]
@@ -238,6 +246,7 @@ paths:
         "401": { $ref: "#/components/responses/Unauthorized" }
         "404": { $ref: "#/components/responses/NotFound" }
         "500": { $ref: "#/components/responses/Internal" }
+        "503": { $ref: "#/components/responses/Unavailable" }
     delete:
       tags: [jobs]
       operationId: deleteJob
@@ -255,6 +264,7 @@ paths:
         "404": { $ref: "#/components/responses/NotFound" }
         "409": { $ref: "#/components/responses/DeletedDeployed" }
         "500": { $ref: "#/components/responses/Internal" }
+        "503": { $ref: "#/components/responses/Unavailable" }
   /v1/jobs/{id}/document:
     get:
       tags: [jobs]
@@ -281,6 +291,7 @@ paths:
         "401": { $ref: "#/components/responses/Unauthorized" }
         "404": { $ref: "#/components/responses/NotFound" }
         "500": { $ref: "#/components/responses/Internal" }
+        "503": { $ref: "#/components/responses/Unavailable" }
   /v1/jobs/{id}/history:
     get:
       tags: [jobs]
@@ -303,6 +314,7 @@ paths:
         "401": { $ref: "#/components/responses/Unauthorized" }
         "404": { $ref: "#/components/responses/NotFound" }
         "500": { $ref: "#/components/responses/Internal" }
+        "503": { $ref: "#/components/responses/Unavailable" }
   /v1/jobs/{id}/cancel:
     post:
       tags: [jobs]
@@ -323,6 +335,7 @@ paths:
         "404": { $ref: "#/components/responses/NotFound" }
         "409": { $ref: "#/components/responses/Conflict" }
         "500": { $ref: "#/components/responses/Internal" }
+        "503": { $ref: "#/components/responses/Unavailable" }
   /v1/jobs/{id}/events:
     get:
       tags: [jobs]
@@ -358,6 +371,7 @@ paths:
         "401": { $ref: "#/components/responses/Unauthorized" }
         "404": { $ref: "#/components/responses/NotFound" }
         "500": { $ref: "#/components/responses/Internal" }
+        "503": { $ref: "#/components/responses/Unavailable" }
   /v1/controllers:
     get:
       tags: [controllers]
@@ -413,6 +427,7 @@ paths:
         "400": { $ref: "#/components/responses/BadRequest" }
         "401": { $ref: "#/components/responses/Unauthorized" }
         "500": { $ref: "#/components/responses/Internal" }
+        "503": { $ref: "#/components/responses/Unavailable" }
   /v1/controllers/{id}:
     get:
       tags: [controllers]
@@ -428,6 +443,7 @@ paths:
         "401": { $ref: "#/components/responses/Unauthorized" }
         "404": { $ref: "#/components/responses/NotFound" }
         "500": { $ref: "#/components/responses/Internal" }
+        "503": { $ref: "#/components/responses/Unavailable" }
     delete:
       tags: [controllers]
       operationId: deleteController
@@ -442,6 +458,7 @@ paths:
         "404": { $ref: "#/components/responses/NotFound" }
         "409": { $ref: "#/components/responses/DeletedDeployed" }
         "500": { $ref: "#/components/responses/Internal" }
+        "503": { $ref: "#/components/responses/Unavailable" }
   /v1/controllers/{id}/certificate:
     get:
       tags: [controllers]
@@ -463,6 +480,7 @@ paths:
         "401": { $ref: "#/components/responses/Unauthorized" }
         "404": { $ref: "#/components/responses/NotFound" }
         "500": { $ref: "#/components/responses/Internal" }
+        "503": { $ref: "#/components/responses/Unavailable" }
   /v1/controllers/{id}/weights:
     get:
       tags: [controllers]
@@ -487,6 +505,7 @@ paths:
         "401": { $ref: "#/components/responses/Unauthorized" }
         "404": { $ref: "#/components/responses/NotFound" }
         "500": { $ref: "#/components/responses/Internal" }
+        "503": { $ref: "#/components/responses/Unavailable" }
   /v1/controllers/{id}/map:
     get:
       tags: [controllers]
@@ -511,6 +530,7 @@ paths:
         "401": { $ref: "#/components/responses/Unauthorized" }
         "404": { $ref: "#/components/responses/NotFound" }
         "500": { $ref: "#/components/responses/Internal" }
+        "503": { $ref: "#/components/responses/Unavailable" }
   /v1/controllers/{id}/figures/{name}:
     get:
       tags: [controllers]
@@ -543,6 +563,7 @@ paths:
         "401": { $ref: "#/components/responses/Unauthorized" }
         "404": { $ref: "#/components/responses/NotFound" }
         "500": { $ref: "#/components/responses/Internal" }
+        "503": { $ref: "#/components/responses/Unavailable" }
   /v1/controllers/{id}/export:
     get:
       tags: [controllers]
@@ -593,6 +614,7 @@ paths:
         "401": { $ref: "#/components/responses/Unauthorized" }
         "404": { $ref: "#/components/responses/NotFound" }
         "500": { $ref: "#/components/responses/Internal" }
+        "503": { $ref: "#/components/responses/Unavailable" }
   /v1/controllers/{id}/control:
     post:
       tags: [controllers]
@@ -619,6 +641,7 @@ paths:
         "415": { $ref: "#/components/responses/UnsupportedMediaType" }
         "422": { $ref: "#/components/responses/Unprocessable" }
         "500": { $ref: "#/components/responses/Internal" }
+        "503": { $ref: "#/components/responses/Unavailable" }
   /v1/deployments:
     get:
       tags: [deployments]
@@ -632,6 +655,7 @@ paths:
               schema: { $ref: "#/components/schemas/DeploymentList" }
         "401": { $ref: "#/components/responses/Unauthorized" }
         "500": { $ref: "#/components/responses/Internal" }
+        "503": { $ref: "#/components/responses/Unavailable" }
   /v1/deployments/{name}:
     get:
       tags: [deployments]
@@ -652,6 +676,7 @@ paths:
         "401": { $ref: "#/components/responses/Unauthorized" }
         "404": { $ref: "#/components/responses/NotFound" }
         "500": { $ref: "#/components/responses/Internal" }
+        "503": { $ref: "#/components/responses/Unavailable" }
     put:
       tags: [deployments]
       operationId: putDeployment
@@ -701,6 +726,7 @@ paths:
         "415": { $ref: "#/components/responses/UnsupportedMediaType" }
         "422": { $ref: "#/components/responses/Unprocessable" }
         "500": { $ref: "#/components/responses/Internal" }
+        "503": { $ref: "#/components/responses/Unavailable" }
   /v1/deployments/{name}/history:
     get:
       tags: [deployments]
@@ -749,6 +775,7 @@ paths:
         "401": { $ref: "#/components/responses/Unauthorized" }
         "404": { $ref: "#/components/responses/NotFound" }
         "500": { $ref: "#/components/responses/Internal" }
+        "503": { $ref: "#/components/responses/Unavailable" }
   /v1/deployments/{name}/rollback:
     post:
       tags: [deployments]
@@ -778,6 +805,7 @@ paths:
         "409": { $ref: "#/components/responses/Conflict" }
         "412": { $ref: "#/components/responses/PreconditionFailed" }
         "500": { $ref: "#/components/responses/Internal" }
+        "503": { $ref: "#/components/responses/Unavailable" }
   /v1/deployments/{name}/control:
     post:
       tags: [deployments]
@@ -857,6 +885,7 @@ paths:
               schema: { type: string }
         "401": { $ref: "#/components/responses/Unauthorized" }
         "500": { $ref: "#/components/responses/Internal" }
+        "503": { $ref: "#/components/responses/Unavailable" }
 
 components:
   securitySchemes:
@@ -1030,7 +1059,13 @@ components:
               - { path: /eps, message: must be a finite number > 0 }
               - { path: /barrier/eta, message: must be > 0 }
     Unavailable:
-      description: Overloaded (queue full, too many submissions), not ready, or (deployment queries) out of touch with a shared database. Retry after `Retry-After` seconds.
+      description: >-
+        Overloaded (queue full, too many submissions), not ready, the database
+        unreachable (`type` `…:database-unavailable`) or its disk full
+        (`…:disk-full`: nothing was written, what is stored is intact), or
+        (deployment queries, only where `CBC_TRANSFER_CONTROL_MAX_AGE_S` is
+        set) a snapshot of the deployments older than that. Retry after
+        `Retry-After` seconds.
       headers:
         Retry-After:
           schema: { type: integer }

@@ -126,6 +126,14 @@ impl Metrics {
             metrics::describe_gauge!("cbc_jobs", "Jobs by status");
             metrics::describe_gauge!("cbc_queue_depth", "Jobs waiting for a worker");
             metrics::describe_gauge!("cbc_workers_alive", "Worker tasks running");
+            metrics::describe_gauge!(
+                "cbc_database_reachable",
+                "1 when the database answered this scrape's job counts, 0 when it was unreachable"
+            );
+            metrics::describe_gauge!(
+                "cbc_deployment_snapshot_age_seconds",
+                "Since this process last read the deployments completely (shared store only)"
+            );
             describe_operator_signals();
             metrics::gauge!("cbc_build_info", "version" => env!("CARGO_PKG_VERSION")).set(1.0);
             Handles {
@@ -245,6 +253,17 @@ impl Metrics {
 
     pub fn workers_alive(&self, n: usize) {
         self.handles.workers_alive.set(n as f64);
+    }
+
+    /// Whether the database answered the job counts of this scrape, and
+    /// the age of the deployment snapshot (on a shared store).
+    pub fn database(&self, reachable: bool, snapshot_age: Option<Duration>) {
+        metrics::with_local_recorder(&self.recorder, || {
+            metrics::gauge!("cbc_database_reachable").set(if reachable { 1.0 } else { 0.0 });
+            if let Some(age) = snapshot_age {
+                metrics::gauge!("cbc_deployment_snapshot_age_seconds").set(age.as_secs_f64());
+            }
+        });
     }
 
     /// Render, after setting the gauges that are read from the database.

@@ -145,6 +145,7 @@ impl ServiceError {
             ServiceError::Overloaded(_) | ServiceError::Unavailable(_) => {
                 StatusCode::SERVICE_UNAVAILABLE
             }
+            ServiceError::Database(e) if e.is_transient() => StatusCode::SERVICE_UNAVAILABLE,
             ServiceError::Database(_) | ServiceError::Internal(_) => {
                 StatusCode::INTERNAL_SERVER_ERROR
             }
@@ -169,6 +170,8 @@ impl ServiceError {
             ServiceError::Unauthorized => "unauthorized",
             ServiceError::Overloaded(_) => "overloaded",
             ServiceError::Unavailable(_) => "unavailable",
+            ServiceError::Database(DbError::Unavailable(_)) => "database-unavailable",
+            ServiceError::Database(DbError::DiskFull(_)) => "disk-full",
             ServiceError::Database(_) | ServiceError::Internal(_) => "internal",
         }
     }
@@ -234,11 +237,24 @@ impl ServiceError {
         let status = self.status();
         // Server-side failures are logged in full and answered vaguely: the
         // database's message may carry paths and SQL.
-        let detail = if status.is_server_error() && status != StatusCode::SERVICE_UNAVAILABLE {
-            tracing::error!(error = %self, "request failed");
-            "the server failed to handle the request; see its log".to_string()
-        } else {
-            self.to_string()
+        let detail = match &self {
+            ServiceError::Database(error @ DbError::Unavailable(_)) => {
+                tracing::warn!(%error, "request refused: the database is unreachable");
+                "the database is unreachable, so this request was not carried out; retry \
+                 shortly (deployment queries keep answering from this process's snapshot)"
+                    .to_string()
+            }
+            ServiceError::Database(error @ DbError::DiskFull(_)) => {
+                tracing::error!(%error, "request refused: the database's disk is full");
+                "the database's disk is full, so nothing was written (what is stored is \
+                 intact); retry once its operator has freed space"
+                    .to_string()
+            }
+            _ if status.is_server_error() && status != StatusCode::SERVICE_UNAVAILABLE => {
+                tracing::error!(error = %self, "request failed");
+                "the server failed to handle the request; see its log".to_string()
+            }
+            _ => self.to_string(),
         };
         let kind = format!("urn:cbc-transfer:problem:{}", self.kind());
         let (problems, assumptions) = match self {

@@ -2,6 +2,7 @@
 //! database and its migrations, the workers) and the Prometheus metrics.
 
 use std::sync::atomic::Ordering;
+use std::time::Duration;
 
 use axum::Json;
 use axum::extract::State;
@@ -32,12 +33,28 @@ pub struct Readiness {
     pub workers: String,
 }
 
+/// How long readiness waits for the database: an orchestrator's probe
+/// must get an answer, not a hung request, while the database is away.
+const READY_TIMEOUT: Duration = Duration::from_secs(2);
+
 pub async fn readyz(State(state): State<AppState>) -> Result<Json<Readiness>, ServiceError> {
     let mut failures = Vec::new();
-    let database = match state.db.check_ready().await {
+    let checked = tokio::time::timeout(READY_TIMEOUT, state.db.check_ready()).await;
+    let database = match checked.unwrap_or_else(|_| {
+        Err(format!(
+            "database unreachable: no answer within {} s",
+            READY_TIMEOUT.as_secs()
+        ))
+    }) {
         Ok(()) => "ok".to_string(),
         Err(e) => {
             failures.push(e.clone());
+            if let Some(age) = state.snapshot.age() {
+                failures.push(format!(
+                    "deployment queries are answered from a snapshot {:.1} s old",
+                    age.as_secs_f64()
+                ));
+            }
             e
         }
     };
@@ -62,7 +79,20 @@ pub async fn readyz(State(state): State<AppState>) -> Result<Json<Readiness>, Se
 }
 
 pub async fn metrics(State(state): State<AppState>) -> Result<Response, ServiceError> {
-    let counts = state.db.count_by_status().await?;
+    // Scraped most when something is wrong: without the database, the
+    // job counts are left out rather than the whole answer.
+    let counts = match state.db.count_by_status().await {
+        Ok(counts) => Some(counts),
+        Err(error) if error.is_transient() => {
+            tracing::warn!(%error, "metrics without job counts: the database is unreachable");
+            None
+        }
+        Err(error) => return Err(error.into()),
+    };
+    state
+        .metrics
+        .database(counts.is_some(), state.snapshot.age());
+    let counts = counts.unwrap_or_default();
     state
         .metrics
         .workers_alive(state.workers_alive.load(Ordering::Relaxed));

@@ -960,7 +960,15 @@ pub async fn backup(database: &Path, target: &Path) -> Result<(), DbError> {
         .execute(&pool)
         .await;
     pool.close().await;
-    result?;
+    if let Err(error) = result {
+        // A copy cut short (a full disk) is no backup: leave nothing that
+        // could be mistaken for one. The target did not exist before.
+        let _ = std::fs::remove_file(target);
+        return Err(match DbError::from(error) {
+            DbError::DiskFull(_) => DbError::BackupDiskFull(target.to_path_buf()),
+            other => other,
+        });
+    }
     Ok(())
 }
 
