@@ -218,7 +218,7 @@ impl Application {
         }
         tasks.spawn(worker::run_reaper(
             state.db.clone(),
-            (settings.lease / 2).max(Duration::from_millis(100)),
+            settings.lease,
             settings.max_attempts,
             shutdown_tx.subscribe(),
         ));

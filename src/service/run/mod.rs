@@ -2,11 +2,13 @@
 //! engine on the training pool ([`worker`]), sharded certification on a
 //! shared store ([`shards`]), the in-memory controllers `/control` answers
 //! from ([`snapshot`]) kept in step with the deployments table
-//! ([`deployment_sync`]), and the retention sweep ([`sweep`]). Errors are
+//! ([`deployment_sync`]), and the retention sweep ([`sweep`]); the writes
+//! that end a piece of work are retried through an outage ([`retry`]). Errors are
 //! [`RunError`]; nothing here knows HTTP.
 
 pub mod deployment_sync;
 mod error;
+pub mod retry;
 pub mod shards;
 pub mod snapshot;
 pub mod sweep;

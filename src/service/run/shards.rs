@@ -22,10 +22,13 @@ use crate::engine::verify::certify::{Certifier, LocalResult};
 use crate::engine::verify::constants::{self, Constants};
 use crate::engine::verify::shard::{self, Shard, ShardRunner, ShardedPass};
 use crate::engine::{Job, Mlp, MlpWeights};
+use crate::service::run::retry::through_outage;
 use crate::service::store::{ClaimedShard, Database, NewShard, ShardKey};
 
 /// How often the owner looks whether the other processes' shards are in.
 const POLL: Duration = Duration::from_millis(100);
+/// How long the owner waits after the database failed to answer.
+const ERROR_BACKOFF: Duration = Duration::from_secs(1);
 
 /// The owner's side: runs on the engine thread of the job's run.
 pub struct OwnerShards {
@@ -126,21 +129,24 @@ impl OwnerShards {
                     Ok(_) => tokio::time::sleep(POLL).await,
                     Err(error) => {
                         tracing::warn!(%error, "reading the pass's progress failed");
-                        tokio::time::sleep(POLL).await;
+                        tokio::time::sleep(ERROR_BACKOFF).await;
                     }
                 },
                 Err(error) => {
                     tracing::warn!(%error, "claiming a shard failed");
-                    tokio::time::sleep(POLL).await;
+                    tokio::time::sleep(ERROR_BACKOFF).await;
                 }
             }
         }
     }
 
     /// The stored results; an unreadable one is left out, which leaves the
-    /// pass incomplete (never certified).
+    /// pass incomplete (never certified). Read through an outage: the
+    /// results are all in, and losing them to a dropped connection would
+    /// make a pass that holds look incomplete.
     async fn read_results(&self, name: &str) -> Vec<(Shard, LocalResult)> {
-        let rows = match self.db.shard_results(&self.job_id, name).await {
+        let read = || self.db.shard_results(&self.job_id, name);
+        let rows = match through_outage("reading the shard results", read).await {
             Ok(rows) => rows,
             Err(error) => {
                 tracing::error!(%error, "reading the shard results failed");
@@ -172,7 +178,9 @@ fn shard_of(claim: &ClaimedShard) -> Shard {
 }
 
 async fn store(db: &Database, key: &ShardKey, result: &LocalResult) {
-    match db.finish_shard(key, &shard::encode(result)).await {
+    let encoded = shard::encode(result);
+    let write = || db.finish_shard(key, &encoded);
+    match through_outage("storing a shard result", write).await {
         Ok(true) => tracing::debug!(shard = key.number, "shard certified"),
         Ok(false) => tracing::warn!(shard = key.number, "shard claimed again; result dropped"),
         Err(error) => tracing::warn!(%error, "storing a shard result failed"),

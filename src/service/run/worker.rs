@@ -19,6 +19,7 @@ use crate::engine::model::simulator::Simulator;
 use crate::engine::verify::shard::ShardRunner;
 use crate::engine::{self, Checkpoint, EngineError, Job, Limits, Outcome, Progress, RunControl};
 use crate::service::metrics::Metrics;
+use crate::service::run::retry::through_outage;
 use crate::service::run::shards::{OwnerShards, ShardHelper};
 use crate::service::run::snapshot::{ControlSnapshot, LoadedController};
 use crate::service::store::{ClaimedJob, Database, JobStatus, NewController};
@@ -377,7 +378,15 @@ impl<'c> Run<'c> {
             checkpoint_text.as_deref(),
         );
         match saved.await {
-            Ok(()) => self.flushed = Some(progress),
+            Ok(true) => self.flushed = Some(progress),
+            Ok(false) => {
+                // Fenced: another run claimed the job after this one's lease
+                // ran out (this process was stopped, or cut off).
+                tracing::warn!(
+                    "this run's write was refused: another run holds the job now; stopping this run"
+                );
+                self.request_stop(StopReason::LostLease);
+            }
             Err(error) => tracing::warn!(%error, "saving progress failed"),
         }
     }
@@ -509,7 +518,7 @@ fn run_outcome(result: &Result<Outcome, EngineError>, stop: Option<StopReason>) 
 }
 
 async fn hand_back(ctx: &WorkerContext, id: &str, attempt: i64) {
-    match ctx.db.hand_back(id, attempt).await {
+    match through_outage("handing the job back", || ctx.db.hand_back(id, attempt)).await {
         Err(error) => {
             tracing::error!(%error, "could not hand the job back; it will be recovered at start")
         }
@@ -530,11 +539,11 @@ async fn finish(
     // Located problems of a job that failed because of its document.
     let problems = (!problems.is_empty())
         .then(|| serde_json::to_string(problems).expect("problems serialise"));
-    match ctx
-        .db
-        .finish_job(id, attempt, status, error, problems.as_deref())
-        .await
-    {
+    let write = || {
+        ctx.db
+            .finish_job(id, attempt, status, error, problems.as_deref())
+    };
+    match through_outage("recording the end of the job", write).await {
         Ok(()) => {
             ctx.metrics.job_finished(status);
             tracing::info!(status = status.as_str(), "job ended");
@@ -594,11 +603,11 @@ async fn store_controller(
         weights: &weights_text,
         certificate: &certificate_text,
     };
-    match ctx
-        .db
-        .finish_with_controller(attempt, &record, progress_text.as_deref())
-        .await
-    {
+    let write = || {
+        ctx.db
+            .finish_with_controller(attempt, &record, progress_text.as_deref())
+    };
+    match through_outage("storing the controller", write).await {
         Ok(true) => {
             ctx.snapshot.insert_controller(Arc::new(loaded));
             let status = JobStatus::from(verdict);
@@ -616,28 +625,50 @@ async fn store_controller(
             );
         }
         Ok(false) => tracing::warn!("another run owns the job now; this result is dropped"),
-        Err(error) => {
-            tracing::error!(%error, "storing the controller failed; the job will be retried")
-        }
+        Err(error) => tracing::error!(
+            %error,
+            "storing the controller failed; the job runs again from its last checkpoint once its lease runs out"
+        ),
     }
 }
 
 /// Take back jobs whose lease expired, until `shutdown`.
+///
+/// After the database was out of reach, nothing is taken back for one
+/// `lease`: every run's heartbeats failed too, so their leases ran out
+/// without any process having died, and the runs still alive renew them
+/// within a quarter lease of the database's return. Taking them back at
+/// once would only make every job run again from its last checkpoint.
 pub async fn run_reaper(
     db: Database,
-    every: Duration,
+    lease: Duration,
     max_attempts: u32,
     mut shutdown: watch::Receiver<bool>,
 ) {
-    let mut tick = tokio::time::interval(every);
+    let mut tick = tokio::time::interval((lease / 2).max(Duration::from_millis(100)));
+    let mut unreachable_at: Option<Instant> = None;
     loop {
         tokio::select! {
-            _ = tick.tick() => match db.reap_expired(max_attempts).await {
-                Ok(r) if r != Default::default() => tracing::warn!(?r, "took back jobs with expired leases"),
-                Ok(_) => {}
-                Err(error) => tracing::warn!(%error, "lease reaper failed"),
-            },
+            _ = tick.tick() => {}
             _ = shutdown.changed() => return,
+        }
+        if unreachable_at.is_some_and(|at| at.elapsed() < lease) {
+            if db.check_ready().await.is_err() {
+                unreachable_at = Some(Instant::now());
+            }
+            continue;
+        }
+        match db.reap_expired(max_attempts).await {
+            Ok(r) if r != Default::default() => {
+                tracing::warn!(?r, "took back jobs with expired leases")
+            }
+            Ok(_) => {}
+            Err(error) => {
+                if error.is_transient() {
+                    unreachable_at = Some(Instant::now());
+                }
+                tracing::warn!(%error, "lease reaper failed");
+            }
         }
     }
 }

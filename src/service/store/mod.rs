@@ -590,13 +590,15 @@ impl Database {
         }))
     }
 
+    /// Store a run's progress (and checkpoint); `false`: fenced, another
+    /// run holds the job now, and nothing was written.
     pub async fn save_progress(
         &self,
         id: &str,
         attempt: i64,
         progress: &str,
         checkpoint: Option<&str>,
-    ) -> Result<(), DbError> {
+    ) -> Result<bool, DbError> {
         let sql = format!(
             "UPDATE jobs SET progress = $1, checkpoint = COALESCE($2, checkpoint),
                  run_checkpoints = run_checkpoints + CASE WHEN $2 IS NULL THEN 0 ELSE 1 END,
@@ -658,7 +660,7 @@ impl Database {
              WHERE id = $1 AND attempts = $2 AND status = $5",
             now = self.dialect().now
         );
-        on_writer!(self, |pool| {
+        let affected = on_writer!(self, |pool| {
             sqlx::query(sqlx::AssertSqlSafe(sql))
                 .bind(id)
                 .bind(attempt)
@@ -669,7 +671,7 @@ impl Database {
                 .await?
                 .rows_affected()
         });
-        Ok(())
+        Ok(affected == 1)
     }
 
     /// Store the controller and its certificate and end the job, atomically.
