@@ -20,6 +20,20 @@ pub enum DbError {
     Query(sqlx::Error),
     #[error("migrating the database failed: {0}")]
     Migrate(#[from] sqlx::migrate::MigrateError),
+    /// The database was migrated by a newer release than this binary.
+    #[error(
+        "this database was migrated by {written_by} (schema version {applied}), which is newer \
+         than this binary, cbc-transfer {binary} (schema versions up to {known}); run \
+         {written_by} or later, or restore the backup taken before the upgrade"
+    )]
+    Downgrade {
+        /// `cbc-transfer X.Y.Z`, or "a newer cbc-transfer" when the
+        /// database does not say.
+        written_by: String,
+        applied: i64,
+        binary: &'static str,
+        known: i64,
+    },
     #[error("creating the directory {path}: {source}")]
     Directory {
         path: PathBuf,

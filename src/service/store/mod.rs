@@ -58,6 +58,8 @@ struct Dialect {
     queue_lock: Option<&'static str>,
     /// Milliseconds since a row's `created_at`, as a whole number.
     age_ms: &'static str,
+    /// 1 when sqlx's migrations table exists, else 0.
+    has_migrations_table: &'static str,
 }
 
 const SQLITE: Dialect = Dialect {
@@ -66,6 +68,8 @@ const SQLITE: Dialect = Dialect {
     assumptions: "json_extract(certificate, '$.assumptions')",
     queue_lock: None,
     age_ms: "CAST((julianday('now') - julianday(created_at)) * 86400000 AS INTEGER)",
+    has_migrations_table: "SELECT COUNT(*) FROM sqlite_master \
+                           WHERE type = 'table' AND name = '_sqlx_migrations'",
 };
 
 const POSTGRES: Dialect = Dialect {
@@ -76,6 +80,8 @@ const POSTGRES: Dialect = Dialect {
     queue_lock: Some("SELECT pg_advisory_xact_lock(7240321)"),
     age_ms: "CAST(EXTRACT(EPOCH FROM (statement_timestamp() - CAST(created_at AS timestamptz))) \
              * 1000 AS BIGINT)",
+    has_migrations_table: "SELECT COUNT(*) FROM information_schema.tables \
+                           WHERE table_schema = current_schema() AND table_name = '_sqlx_migrations'",
 };
 
 #[derive(Clone)]
@@ -339,14 +345,15 @@ impl Database {
             .max_connections(1)
             .connect_with(sqlite_options(path))
             .await?;
-        MIGRATOR.run(&writer).await?;
         let reader = SqlitePoolOptions::new()
             .max_connections(4)
             .connect_with(sqlite_options(path).create_if_missing(false))
             .await?;
-        Ok(Database {
+        let db = Database {
             pools: Pools::Sqlite { writer, reader },
-        })
+        };
+        db.migrate().await?;
+        Ok(db)
     }
 
     /// Processes that start together migrate one after another: sqlx holds
@@ -357,10 +364,73 @@ impl Database {
             .acquire_timeout(Duration::from_secs(10))
             .connect_with(options.clone())
             .await?;
-        POSTGRES_MIGRATOR.run(&pool).await?;
-        Ok(Database {
+        let db = Database {
             pools: Pools::Postgres(pool),
-        })
+        };
+        db.migrate().await?;
+        Ok(db)
+    }
+
+    /// Apply the embedded migrations, after refusing a database that a newer
+    /// release has migrated (one with migrations this binary does not
+    /// know): its old code would misread the new schema. The release that
+    /// applies a migration records itself, so that an older one can name it.
+    async fn migrate(&self) -> Result<(), DbError> {
+        let migrator = self.migrator();
+        let known: Vec<i64> = migrator.iter().map(|m| m.version).collect();
+        let applied = self.applied_migrations().await?;
+        if let Some(&unknown) = applied.iter().filter(|v| !known.contains(v)).max() {
+            return Err(DbError::Downgrade {
+                written_by: self.migrated_by().await,
+                applied: unknown,
+                binary: env!("CARGO_PKG_VERSION"),
+                known: known.iter().copied().max().unwrap_or_default(),
+            });
+        }
+        on_writer!(self, |pool| migrator.run(pool).await?);
+        if applied.len() < known.len() {
+            let sql = format!(
+                "INSERT INTO service_version (id, version, migrated_at) VALUES (1, $1, {now})
+                 ON CONFLICT (id) DO UPDATE SET version = excluded.version,
+                     migrated_at = excluded.migrated_at",
+                now = self.dialect().now
+            );
+            on_writer!(self, |pool| {
+                sqlx::query(sqlx::AssertSqlSafe(sql))
+                    .bind(env!("CARGO_PKG_VERSION"))
+                    .execute(pool)
+                    .await?
+                    .rows_affected()
+            });
+        }
+        Ok(())
+    }
+
+    /// The versions of the migrations applied so far (none in a new database).
+    async fn applied_migrations(&self) -> Result<Vec<i64>, DbError> {
+        let exists = self.dialect().has_migrations_table;
+        let sql = "SELECT version FROM _sqlx_migrations ORDER BY version";
+        Ok(on_writer!(self, |pool| {
+            let tables: i64 = sqlx::query_scalar(exists).fetch_one(pool).await?;
+            if tables == 0 {
+                Vec::new()
+            } else {
+                sqlx::query_scalar(sql).fetch_all(pool).await?
+            }
+        }))
+    }
+
+    /// Who last migrated this database, in words for the downgrade message.
+    async fn migrated_by(&self) -> String {
+        let sql = "SELECT version FROM service_version WHERE id = 1";
+        let version: Result<Option<String>, sqlx::Error> =
+            on_reader!(self, |pool| sqlx::query_scalar(sql)
+                .fetch_optional(pool)
+                .await);
+        match version {
+            Ok(Some(version)) => format!("cbc-transfer {version}"),
+            _ => "a newer cbc-transfer".to_string(),
+        }
     }
 
     fn dialect(&self) -> &'static Dialect {
@@ -606,7 +676,7 @@ impl Database {
              WHERE id = $3 AND attempts = $4 AND status = $5",
             now = self.dialect().now
         );
-        on_writer!(self, |pool| {
+        let affected = on_writer!(self, |pool| {
             sqlx::query(sqlx::AssertSqlSafe(sql))
                 .bind(progress)
                 .bind(checkpoint)
@@ -617,7 +687,7 @@ impl Database {
                 .await?
                 .rows_affected()
         });
-        Ok(())
+        Ok(affected == 1)
     }
 
     /// End a run with a terminal status other than a controller result.
@@ -660,7 +730,7 @@ impl Database {
              WHERE id = $1 AND attempts = $2 AND status = $5",
             now = self.dialect().now
         );
-        let affected = on_writer!(self, |pool| {
+        on_writer!(self, |pool| {
             sqlx::query(sqlx::AssertSqlSafe(sql))
                 .bind(id)
                 .bind(attempt)
@@ -671,7 +741,7 @@ impl Database {
                 .await?
                 .rows_affected()
         });
-        Ok(affected == 1)
+        Ok(())
     }
 
     /// Store the controller and its certificate and end the job, atomically.
