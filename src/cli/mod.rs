@@ -595,11 +595,8 @@ pub fn verify(args: VerifyArgs) -> ExitCode {
             fresh.verdict, stored.verdict
         ));
     }
-    if (fresh.bound - stored.bound).abs() > 1e-9 * stored.bound.abs().max(1e-12) {
-        mismatches.push(format!(
-            "the recomputed bound {:.9e} differs from the stored {:.9e}",
-            fresh.bound, stored.bound
-        ));
+    if let Some(mismatch) = bound_mismatch(&fresh, &stored, written_by.as_deref()) {
+        mismatches.push(mismatch);
     }
     if mismatches.is_empty() {
         println!("verified: the certificate holds for this job and controller");
@@ -609,6 +606,45 @@ pub fn verify(args: VerifyArgs) -> ExitCode {
             eprintln!("mismatch: {m}");
         }
         ExitCode::from(MISMATCH)
+    }
+}
+
+/// Whether the recomputed bound contradicts the stored one. This version's
+/// own certificates must be reproduced to 1e-9 (the pass is deterministic).
+/// A certificate of another release was computed by other bounds, so the
+/// same number is not to be expected: what it claims is "bound < η", which
+/// holds when this version proves a bound at most as large (every bound is
+/// an upper bound); a larger one means this version cannot prove the claim.
+/// A `not_certified` verdict claims nothing, so its bound only has to agree
+/// in verdict.
+fn bound_mismatch(
+    fresh: &Certificate,
+    stored: &Certificate,
+    written_by: Option<&str>,
+) -> Option<String> {
+    let this = env!("CARGO_PKG_VERSION");
+    let tolerance = 1e-9 * stored.bound.abs().max(1e-12);
+    match written_by.filter(|v| *v != this) {
+        None if (fresh.bound - stored.bound).abs() > tolerance => Some(format!(
+            "the recomputed bound {:.9e} differs from the stored {:.9e}",
+            fresh.bound, stored.bound
+        )),
+        None => None,
+        Some(other) => {
+            println!(
+                "note: written by cbc-transfer {other}, whose bound was {:.6e}; this version \
+                 ({this}) proves {:.6e}",
+                stored.bound, fresh.bound
+            );
+            let claims = stored.verdict != Verdict::NotCertified;
+            (claims && fresh.bound > stored.bound + tolerance).then(|| {
+                format!(
+                    "cbc-transfer {other} claimed the bound {:.9e}, which this version does not \
+                     prove (it finds {:.9e})",
+                    stored.bound, fresh.bound
+                )
+            })
+        }
     }
 }
 
