@@ -355,6 +355,7 @@ async fn every_request_leaves_an_access_line() {
     let server = binary::Server {
         child,
         base: format!("http://127.0.0.1:{port}"),
+        log: Some(log.clone()),
     };
     let client = reqwest::Client::new();
     let started = std::time::Instant::now();

@@ -434,6 +434,7 @@ async fn back_pressure_is_no_error_and_a_log_file_has_no_colours() {
     let server = Server {
         child,
         base: format!("http://127.0.0.1:{port}"),
+        log: Some(log_path.clone()),
     };
     let started = Instant::now();
     while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {

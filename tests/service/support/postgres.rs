@@ -19,6 +19,16 @@ pub struct Cluster {
     running: bool,
 }
 
+/// The server's options: its socket in the cluster's directory only, and
+/// no durability (a throw-away cluster; `-m immediate` still loses the
+/// connections, which is what the tests need).
+fn server_options(dir: &Path) -> String {
+    format!(
+        "-k {} -c listen_addresses='' -c fsync=off -c synchronous_commit=off",
+        path_str(dir)
+    )
+}
+
 fn postgres_bin() -> Option<PathBuf> {
     if let Some(dir) = std::env::var_os("CBC_TRANSFER_PG_BIN") {
         return Some(PathBuf::from(dir));
@@ -85,12 +95,17 @@ impl Cluster {
                 "--no-sync",
             ],
         );
-        let options = format!(
-            "-k {} -c listen_addresses='' -c fsync=off -c synchronous_commit=off",
-            path_str(cluster.dir.path())
-        );
-        let log = cluster.dir.path().join("server.log");
-        cluster.run(
+        cluster.start_again();
+        Some(cluster)
+    }
+
+    /// Start the server (again, after [`Cluster::stop`]); returns once it
+    /// accepts connections.
+    pub fn start_again(&mut self) {
+        let data = self.data();
+        let options = server_options(self.dir.path());
+        let log = self.dir.path().join("server.log");
+        self.run(
             "pg_ctl",
             &[
                 "-D",
@@ -103,8 +118,33 @@ impl Cluster {
                 "start",
             ],
         );
-        cluster.running = true;
-        Some(cluster)
+        self.running = true;
+    }
+
+    /// `pg_ctl restart -m immediate`: every connection is cut as in a
+    /// crash, and the server recovers and accepts connections again.
+    pub fn restart_immediately(&mut self) {
+        let data = self.data();
+        let options = server_options(self.dir.path());
+        // With a log file, as at start: the server must not inherit pg_ctl's
+        // output, which `run` reads to its end.
+        let log = self.dir.path().join("server.log");
+        self.run(
+            "pg_ctl",
+            &[
+                "-D",
+                path_str(&data),
+                "-l",
+                path_str(&log),
+                "-m",
+                "immediate",
+                "-o",
+                &options,
+                "-w",
+                "restart",
+            ],
+        );
+        self.running = true;
     }
 
     fn data(&self) -> PathBuf {
