@@ -1,6 +1,8 @@
 //! Criterion benches of the engine's kernels: the batched expression
 //! evaluator, the f32 training step's matrix products (matrixmultiply
-//! against a plain loop, the measurement behind choosing the crate), and the
+//! against a plain loop, and the gemm crate against matrixmultiply on the
+//! products of a 2×64 and a 4×200 step: the measurements behind choosing
+//! the crates), and the
 //! sound batched interval enclosure of a 2×64 network.
 //! `cargo bench --bench kernels`.
 
@@ -8,6 +10,7 @@ use std::collections::BTreeMap;
 
 use cbc_transfer::engine::expr::{Program, Scratch};
 use cbc_transfer::engine::nn::mlp::{EncloseWs, Layer, Mlp};
+use cbc_transfer::engine::num::gemm::sgemm;
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use rand::{Rng, SeedableRng};
 
@@ -68,8 +71,42 @@ fn naive_sgemm(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32]
     }
 }
 
+/// matrixmultiply's sgemm with the strides of `num::gemm::sgemm`.
+#[allow(clippy::too_many_arguments)]
+fn matrixmultiply_sgemm(
+    (m, k, n): (usize, usize, usize),
+    a: &[f32],
+    sa: (isize, isize),
+    b: &[f32],
+    sb: (isize, isize),
+    c: &mut [f32],
+) {
+    assert!(a.len() >= m * k && b.len() >= k * n && c.len() >= m * n);
+    // SAFETY: dense m × k, k × n and m × n matrices in the slices, whatever
+    // the order of their strides.
+    unsafe {
+        matrixmultiply::sgemm(
+            m,
+            k,
+            n,
+            1.0,
+            a.as_ptr(),
+            sa.0,
+            sa.1,
+            b.as_ptr(),
+            sb.0,
+            sb.1,
+            0.0,
+            c.as_mut_ptr(),
+            n as isize,
+            1,
+        )
+    }
+}
+
 fn matmul(c: &mut Criterion) {
-    // The hidden layer of a 2×64 network on a batch of 1024.
+    // The hidden layer of a 2×64 network on a batch of 1024, plain loops
+    // against a kernel.
     let (m, k, n) = (64, 64, 1024);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
     let a: Vec<f32> = (0..m * k).map(|_| rng.random_range(-1.0..1.0)).collect();
@@ -78,23 +115,14 @@ fn matmul(c: &mut Criterion) {
     let mut g = c.benchmark_group("sgemm 64x64x1024");
     g.throughput(Throughput::Elements((2 * m * k * n) as u64));
     g.bench_function("matrixmultiply", |bench| {
-        bench.iter(|| unsafe {
-            // SAFETY: row-major matrices of the stated shapes in the slices.
-            matrixmultiply::sgemm(
-                m,
-                k,
-                n,
-                1.0,
-                a.as_ptr(),
-                k as isize,
-                1,
-                b.as_ptr(),
-                n as isize,
-                1,
-                0.0,
-                out.as_mut_ptr(),
-                n as isize,
-                1,
+        bench.iter(|| {
+            matrixmultiply_sgemm(
+                (m, k, n),
+                &a,
+                (k as isize, 1),
+                &b,
+                (n as isize, 1),
+                &mut out,
             )
         })
     });
@@ -102,6 +130,68 @@ fn matmul(c: &mut Criterion) {
         bench.iter(|| naive_sgemm(m, k, n, &a, &b, &mut out))
     });
     g.finish();
+    // The three products of a training step on one core's half of a batch
+    // of 1024, as `nn::network` lays them out (sample-major): the measurement
+    // behind training on the gemm crate.
+    for width in [64usize, 200] {
+        let batch = 512;
+        let w: Vec<f32> = (0..width * width)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
+        let act: Vec<f32> = (0..batch * width)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
+        let dz: Vec<f32> = (0..batch * width)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
+        let mut out = vec![0.0f32; batch * width];
+        let wi = width as isize;
+        type Product<'a> = (
+            &'a str,
+            (usize, usize, usize),
+            &'a [f32],
+            (isize, isize),
+            &'a [f32],
+            (isize, isize),
+        );
+        let products: [Product; 3] = [
+            (
+                "forward Z = A·Wᵀ",
+                (batch, width, width),
+                &act,
+                (wi, 1),
+                &w,
+                (1, wi),
+            ),
+            (
+                "weights dW = dZᵀ·A",
+                (width, batch, width),
+                &dz,
+                (1, wi),
+                &act,
+                (wi, 1),
+            ),
+            (
+                "inputs dA = dZ·W",
+                (batch, width, width),
+                &dz,
+                (wi, 1),
+                &w,
+                (wi, 1),
+            ),
+        ];
+        let mut g = c.benchmark_group(format!("training products, width {width}, 512 samples"));
+        g.throughput(Throughput::Elements((2 * width * width * batch) as u64));
+        for (name, (m, k, n), a, sa, b, sb) in products {
+            g.bench_function(format!("{name}, gemm"), |bench| {
+                bench.iter(|| sgemm(m, k, n, a, sa, b, sb, 0.0, &mut out))
+            });
+            g.bench_function(format!("{name}, matrixmultiply"), |bench| {
+                bench.iter(|| matrixmultiply_sgemm((m, k, n), a, sa, b, sb, &mut out))
+            });
+        }
+        g.finish();
+    }
 }
 
 fn enclosure(c: &mut Criterion) {
