@@ -6,7 +6,11 @@
 //! shared and noisy. `-- rates` prints the kernels' rates alone, `-- relevance`
 //! the relevant-cell counts of the first-order and the box bound, `-- bound`
 //! the local pass with and without the affine form (see `bound_forms`),
-//! `-- chain-pass` the six-state chain's cell bounds and final pass alone.
+//! `-- chain-pass` the six-state chain's cell bounds and final pass alone,
+//! `-- training` the training step in the four configurations of the
+//! PyTorch comparison (2×64 and 4×200, batch 1024 and 4096; also printed
+//! first by the full run), `-- passes` the `E` and local passes at 2×64 and
+//! 4×200 with their cost per weight.
 
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
@@ -140,7 +144,8 @@ fn bench(label: &str, job: &Job) {
         .certifier()
         .local_pass(&mlp, false, &cancel, &|_| {});
     let local_s = t1.elapsed().as_secs_f64();
-    let rate = trainer.training_rate(300);
+    let (iterations, seconds) = trainer.training_rate(20, 300, f64::INFINITY);
+    let rate = iterations as f64 / seconds;
     let rise = sampled_rise(job, &mlp, 1_000_000);
     let tightening = certificate.tightening.unwrap_or_default();
     println!(
@@ -299,8 +304,120 @@ fn rates() {
         let cancel = AtomicBool::new(false);
         let source = source_check::check(&job, &consts, &|_| {}, &cancel);
         let trainer = Trainer::new(&job, &consts, &source);
-        trainer.training_rate(50);
-        println!("{case}: {:.0} it/s", trainer.training_rate(1000));
+        let (iterations, seconds) = trainer.training_rate(50, 1000, f64::INFINITY);
+        println!("{case}: {:.0} it/s", iterations as f64 / seconds);
+    }
+}
+
+/// The training step alone in the PyTorch peer's four configurations
+/// (`cargo bench --bench engine -- training [2x64|4x200] [b1024|b4096] [N]`):
+/// the pendulum from a random start, Adam at 10⁻³, f32, the engine's threads;
+/// 20 steps of warm-up, then steps for 5 s (or exactly `N`, for instruction
+/// counts under callgrind). Prints it/s and samples/s per configuration,
+/// and the CPU time per step of both threads (over the warm-up too): on a
+/// loaded machine the wall-clock rate is noise, the CPU time much less.
+fn training_table() {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let fixed = args.iter().find_map(|a| a.parse::<u64>().ok());
+    let wanted = |label: &str| {
+        let picks: Vec<&String> = args
+            .iter()
+            .filter(|a| a.starts_with('b') || a.contains('x'))
+            .collect();
+        picks
+            .iter()
+            .all(|p| label.split(' ').any(|part| part == p.as_str()))
+    };
+    println!("| network | batch | iterations | s | it/s | samples/s | CPU ms per step |");
+    println!("|---|---|---|---|---|---|---|");
+    for hidden in [vec![64, 64], vec![200; 4]] {
+        for batch in [1024usize, 4096] {
+            let name = format!("{}x{}", hidden.len(), hidden[0]);
+            if !wanted(&format!("{name} b{batch}")) {
+                continue;
+            }
+            let job = job("pendulum", |d| {
+                d["network"] = serde_json::json!({ "hidden": hidden });
+                d["training"] = serde_json::json!({
+                    "batch_size": batch, "learning_rate": 1e-3, "warm_start": "none"
+                });
+                // The steps do not use the source check's report: a coarse
+                // grid keeps the set-up short (under callgrind too).
+                d["source_check"]["eps"] = serde_json::json!(0.01);
+            });
+            let consts = constants::compute(&job).expect("constants");
+            let cancel = AtomicBool::new(false);
+            let source = source_check::check(&job, &consts, &|_| {}, &cancel);
+            let trainer = Trainer::new(&job, &consts, &source);
+            let (warmup, limit, seconds) = match fixed {
+                Some(n) => (0, n, f64::INFINITY),
+                None => (20, u64::MAX, 5.0),
+            };
+            let cpu = cpu_seconds();
+            let (done, secs) = trainer.training_rate(warmup, limit, seconds);
+            let cpu_ms = (cpu_seconds() - cpu) * 1e3 / (done + warmup).max(1) as f64;
+            let rate = done as f64 / secs;
+            println!(
+                "| {name} | {batch} | {done} | {secs:.2} | {rate:.1} | {:.0} | {cpu_ms:.3} |",
+                rate * batch as f64
+            );
+        }
+    }
+}
+
+/// CPU seconds of this process so far (all threads): load on a shared
+/// machine stretches wall time, far less the work the process does.
+fn cpu_seconds() -> f64 {
+    let mut usage = std::mem::MaybeUninit::<libc::rusage>::zeroed();
+    // SAFETY: getrusage fills the struct it is given.
+    let usage = unsafe {
+        libc::getrusage(libc::RUSAGE_SELF, usage.as_mut_ptr());
+        usage.assume_init()
+    };
+    let secs = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+    secs(usage.ru_utime) + secs(usage.ru_stime)
+}
+
+/// The `E` pass and the full local pass of the pendulum at 2×64 and at the
+/// paper's 4×200 (`cargo bench --bench engine -- passes [iterations]`), on
+/// the warm start trained on for 200 steps (or `iterations`): cells/s,
+/// boxes/s, and the cost per box and weight, in wall and CPU time.
+fn passes() {
+    let iterations = std::env::args()
+        .find_map(|a| a.parse::<u64>().ok())
+        .unwrap_or(200);
+    println!(
+        "| network | weights | E pass s (CPU s) | cells/s | relevant cells/s | ns CPU per relevant cell and weight | local pass s (CPU s) | boxes | boxes/s | ns CPU per box and weight |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|---|");
+    for hidden in [vec![64, 64], vec![200; 4]] {
+        let job = job("pendulum", |d| {
+            d["network"] = serde_json::json!({ "hidden": hidden });
+        });
+        let cancel = AtomicBool::new(false);
+        let consts = constants::compute(&job).expect("constants");
+        let source = source_check::check(&job, &consts, &|_| {}, &cancel);
+        let trainer = Trainer::new(&job, &consts, &source);
+        let mlp = trainer.train_plain(iterations);
+        let weights: usize = mlp.layers().iter().map(|l| l.rows * (l.cols + 1)).sum();
+        let cert = trainer.certifier();
+        let (t0, c0) = (Instant::now(), cpu_seconds());
+        let centre = cert.centre_pass(&mlp, &cancel);
+        let (e_s, e_cpu) = (t0.elapsed().as_secs_f64(), cpu_seconds() - c0);
+        let (t1, c1) = (Instant::now(), cpu_seconds());
+        let local = cert.local_pass(&mlp, false, &cancel, &|_| {});
+        let (l_s, l_cpu) = (t1.elapsed().as_secs_f64(), cpu_seconds() - c1);
+        println!(
+            "| {}x{} | {weights} | {e_s:.2} ({e_cpu:.2}) | {:.3e} | {:.3e} | {:.3} | {l_s:.2} ({l_cpu:.2}) | {} | {:.3e} | {:.3} |",
+            hidden.len(),
+            hidden[0],
+            cert.grid.total() as f64 / e_s,
+            centre.relevant as f64 / e_s,
+            e_cpu * 1e9 / centre.relevant as f64 / weights as f64,
+            local.boxes,
+            local.boxes as f64 / l_s,
+            l_cpu * 1e9 / local.boxes as f64 / weights as f64,
+        );
     }
 }
 
@@ -561,6 +678,14 @@ fn main() {
         chain_pass();
         return;
     }
+    if std::env::args().any(|a| a == "training") {
+        training_table();
+        return;
+    }
+    if std::env::args().any(|a| a == "passes") {
+        passes();
+        return;
+    }
     if std::env::args().any(|a| a == "rates") {
         rates();
         return;
@@ -588,6 +713,7 @@ fn main() {
             .find(|l| l.starts_with("model name"))
             .unwrap_or("cpu: unknown")
     );
+    training_table();
     println!(
         "| case | verdict | wall s | iterations | train it/s | E pass M cells/s | local pass s (rate) | E | paper / mismatch / local | eta | cells total / relevant / refined | sampled max B(f̂) − B(f) | tightness (bound ÷ sampled) | tightening | peak RSS MiB |"
     );

@@ -63,7 +63,8 @@ fn stalled(checks: &[(f64, f64)]) -> bool {
     !(fell(|c| c.0) || fell(|c| c.1))
 }
 
-/// Buffers of one half of a mini-batch (each half runs on its own core).
+/// Buffers of one half of a mini-batch (each half runs on its own core),
+/// sized once: a step allocates no batch-sized memory.
 struct Half {
     xs: Vec<f32>,
     targets: Vec<f32>,
@@ -72,12 +73,18 @@ struct Half {
     cols: Vec<Vec<f32>>,
     fh: Vec<Vec<f32>>,
     ju: Vec<Vec<f32>>,
+    /// One centre and its source input `[x; k(x)]`, then the batch's as
+    /// columns and their source next states `f(x, k(x))`.
+    point: Vec<f64>,
+    xu: Vec<Vec<f64>>,
+    f: Vec<Vec<f64>>,
     ws: Workspace,
     expr: ExprScratch<f32>,
+    expr64: ExprScratch<f64>,
 }
 
 impl Half {
-    fn new(n: usize, mh: usize, size: usize) -> Half {
+    fn new(n: usize, m: usize, mh: usize, size: usize) -> Half {
         Half {
             xs: vec![0.0; n * size],
             targets: vec![0.0; n * size],
@@ -86,26 +93,34 @@ impl Half {
             cols: vec![vec![0.0; size]; n + mh],
             fh: vec![vec![0.0; size]; n],
             ju: vec![vec![0.0; size]; n * mh],
+            point: vec![0.0; n + m],
+            xu: vec![vec![0.0; size]; n + m],
+            f: vec![vec![0.0; size]; n],
             ws: Workspace::default(),
             expr: ExprScratch::default(),
+            expr64: ExprScratch::default(),
         }
     }
 }
 
 /// Per-iteration buffers of the loss and its gradient: the batch is split
-/// in two halves evaluated in parallel, and their gradients are summed.
+/// in two halves evaluated in parallel, and Adam sums their gradients.
 struct Batch {
     halves: [Half; 2],
-    grad: Vec<f32>,
 }
 
 impl Batch {
-    fn new(n: usize, mh: usize, size: usize) -> Batch {
+    fn new(n: usize, m: usize, mh: usize, size: usize) -> Batch {
         let half = size.div_ceil(2);
         Batch {
-            halves: [Half::new(n, mh, half), Half::new(n, mh, half)],
-            grad: Vec::new(),
+            halves: [Half::new(n, m, mh, half), Half::new(n, m, mh, half)],
         }
+    }
+
+    /// One Adam step on the gradient of the last [`Trainer::loss_and_grad`].
+    fn step(&self, net: &mut Network, adam: &mut Adam) {
+        let [h0, h1] = &self.halves;
+        adam.step(&mut net.params, &h0.ws.grad, &h1.ws.grad);
     }
 }
 
@@ -191,9 +206,6 @@ impl<'a> Trainer<'a> {
             }
         };
         let (la, lb) = rayon::join(|| half(0, h0), || half(1, h1));
-        bt.grad.clear();
-        bt.grad
-            .extend(h0.ws.grad.iter().zip(&h1.ws.grad).map(|(x, y)| x + y));
         (la + lb) / size as f64
     }
 
@@ -207,20 +219,31 @@ impl<'a> Trainer<'a> {
         total: usize,
         bt: &mut Half,
     ) -> f64 {
-        let (n, m, mh) = (self.job.n(), self.job.m_source(), self.job.m_target());
+        let (n, mh) = (self.job.n(), self.job.m_target());
         let model = self.job.model();
         let size = cells.len();
-        let mut c = vec![0.0; n];
-        let mut xu = vec![0.0; n + m];
-        let mut f = vec![0.0; n];
+        // `[x; k(x)]` point by point (the controller has no batch form),
+        // then `f` on the whole batch: the same operations in the same
+        // order as point by point.
         for (b, cell) in cells.iter().enumerate() {
-            self.cert.grid.center(*cell, &mut c);
-            xu[..n].copy_from_slice(&c);
-            model.controller.eval(&c, &mut xu[n..]);
-            model.source.eval(&xu, &mut f);
-            for j in 0..n {
-                bt.xs[j * size + b] = c[j] as f32;
-                bt.targets[j * size + b] = f[j] as f32;
+            let (x, u) = bt.point.split_at_mut(n);
+            self.cert.grid.center(*cell, x);
+            model.controller.eval(x, u);
+            for (col, v) in bt.xu.iter_mut().zip(&bt.point) {
+                col[b] = *v;
+            }
+        }
+        {
+            let xu: Vec<&[f64]> = bt.xu.iter().map(|c| &c[..size]).collect();
+            let mut f: Vec<&mut [f64]> = bt.f.iter_mut().map(|c| &mut c[..size]).collect();
+            model.source.eval_batch(&xu, &mut f, &mut bt.expr64);
+        }
+        for j in 0..n {
+            let rows = bt.xs[j * size..(j + 1) * size].iter_mut();
+            let targets = bt.targets[j * size..(j + 1) * size].iter_mut();
+            for ((x, t), (c, f)) in rows.zip(targets).zip(bt.xu[j].iter().zip(&bt.f[j])) {
+                *x = *c as f32;
+                *t = *f as f32;
             }
         }
         net.forward(&bt.xs[..n * size], size, &mut bt.ws, &mut bt.v[..mh * size]);
@@ -497,25 +520,56 @@ impl<'a> Trainer<'a> {
         }
     }
 
-    /// Training throughput: run `iterations` plain steps (no certificate
-    /// checks) from a fresh network and return the iterations per second.
-    pub fn training_rate(&self, iterations: u64) -> f64 {
+    /// Training throughput: after `warmup` plain steps (no certificate
+    /// checks) from a fresh network, the iterations per second of the next
+    /// `iterations`, stopping early once `seconds` have passed (at least 5
+    /// steps); the start (warm-start fit, buffers) is not timed. Returns
+    /// (iterations timed, seconds).
+    pub fn training_rate(&self, warmup: u64, iterations: u64, seconds: f64) -> (u64, f64) {
+        let t = &self.job.spec().training;
+        let (mut net, mut adam, mut rng, mut bt) = self.plain_start();
+        let mut step = || {
+            self.loss_and_grad(&net, &mut rng, &mut bt, t.batch_size);
+            bt.step(&mut net, &mut adam);
+        };
+        (0..warmup).for_each(|_| step());
         let started = Instant::now();
-        self.train_plain(iterations);
-        iterations as f64 / started.elapsed().as_secs_f64()
+        let mut done = 0;
+        while done < iterations && (done < 5 || started.elapsed().as_secs_f64() < seconds) {
+            step();
+            done += 1;
+        }
+        (done, started.elapsed().as_secs_f64())
+    }
+
+    /// What plain training steps start from: a fresh network, its Adam
+    /// state, the seeded generator and the batch buffers.
+    fn plain_start(&self) -> (Network, Adam, ChaCha8Rng, Batch) {
+        let t = &self.job.spec().training;
+        let (net, _) = self.initial_network();
+        let adam = Adam::new(net.params.len(), t.learning_rate);
+        let rng = ChaCha8Rng::seed_from_u64(t.seed);
+        (
+            net,
+            adam,
+            rng,
+            Batch::new(
+                self.job.n(),
+                self.job.m_source(),
+                self.job.m_target(),
+                t.batch_size,
+            ),
+        )
     }
 
     /// `iterations` plain training steps (no certificate checks) from a
     /// fresh network: the network the benchmark measures passes on.
     pub fn train_plain(&self, iterations: u64) -> Mlp {
         let t = &self.job.spec().training;
-        let (mut net, _) = self.initial_network();
-        let mut adam = Adam::new(net.params.len(), t.learning_rate);
-        let mut rng = ChaCha8Rng::seed_from_u64(t.seed);
-        let mut bt = Batch::new(self.job.n(), self.job.m_target(), t.batch_size);
+        let (mut net, mut adam, mut rng, mut bt) = self.plain_start();
         for _ in 0..iterations {
             self.loss_and_grad(&net, &mut rng, &mut bt, t.batch_size);
-            adam.step(&mut net.params, &bt.grad);
+            bt.step(&mut net, &mut adam);
         }
         net.to_mlp()
     }
@@ -555,7 +609,7 @@ impl<'a> Trainer<'a> {
             }
         }
         let elapsed = || elapsed0 + started.elapsed().as_secs_f64();
-        let mut bt = Batch::new(job.n(), job.m_target(), t.batch_size);
+        let mut bt = Batch::new(job.n(), job.m_source(), job.m_target(), t.batch_size);
         let mut last_loss = None;
         let mut iteration = start_iter;
         let mut certified_at = None;
@@ -671,7 +725,7 @@ impl<'a> Trainer<'a> {
                 break;
             }
             let loss = self.loss_and_grad(&net, &mut rng, &mut bt, t.batch_size);
-            adam.step(&mut net.params, &bt.grad);
+            bt.step(&mut net, &mut adam);
             iteration += 1;
             last_loss = Some(loss);
             if iteration % 50 == 0 {
@@ -743,24 +797,21 @@ fn regression_half_loss(
 ) -> f64 {
     let n = data.xs.len() / data.len.max(1);
     let mh = data.us.len() / data.len.max(1);
-    let mut targets = vec![0.0f32; mh * size];
+    // The targets wait in `dv`, which the residuals then overwrite.
     for b in 0..size {
         let p = rng.random_range(0..data.len.max(1));
         for j in 0..n {
             h.xs[j * size + b] = data.xs[j * data.len + p];
         }
         for k in 0..mh {
-            targets[k * size + b] = data.us[k * data.len + p];
+            h.dv[k * size + b] = data.us[k * data.len + p];
         }
     }
     net.forward(&h.xs[..n * size], size, &mut h.ws, &mut h.v[..mh * size]);
     let scale = 1.0 / total as f32;
     let mut loss = 0.0f64;
-    for (dv, (v, t)) in h.dv[..mh * size]
-        .iter_mut()
-        .zip(h.v[..mh * size].iter().zip(&targets))
-    {
-        let r = v - t;
+    for (dv, v) in h.dv[..mh * size].iter_mut().zip(&h.v[..mh * size]) {
+        let r = v - *dv;
         loss += 0.5 * (r as f64) * (r as f64);
         *dv = scale * r;
     }
@@ -770,7 +821,39 @@ fn regression_half_loss(
 
 #[cfg(test)]
 mod tests {
-    use super::{STALL_CHECKS, stalled};
+    use super::{STALL_CHECKS, Trainer, stalled};
+    use crate::engine::model::job::{Job, Limits};
+    use crate::engine::verify::{constants, source_check};
+
+    /// Plain steps from one seed give the same network bit for bit, with
+    /// the batch split over two cores and Adam on two for the larger one;
+    /// another seed gives another network.
+    #[test]
+    fn training_is_deterministic_for_a_seed() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/examples/pendulum.json");
+        let text = std::fs::read_to_string(path).expect("example");
+        let weights = |hidden: serde_json::Value, seed: u64| {
+            let mut doc: serde_json::Value = serde_json::from_str(&text).expect("json");
+            doc["network"] = serde_json::json!({ "hidden": hidden });
+            doc["training"] = serde_json::json!({
+                "batch_size": 37, "seed": seed, "warm_start": "none"
+            });
+            doc["source_check"]["eps"] = serde_json::json!(0.01);
+            let job = Job::from_json(&doc, &Limits::default()).expect("valid job");
+            let consts = constants::compute(&job).expect("constants");
+            let cancel = std::sync::atomic::AtomicBool::new(false);
+            let source = source_check::check(&job, &consts, &|_| {}, &cancel);
+            Trainer::new(&job, &consts, &source)
+                .train_plain(15)
+                .to_weights()
+                .sha256()
+        };
+        for hidden in [serde_json::json!([16, 16]), serde_json::json!([200, 200])] {
+            let first = weights(hidden.clone(), 3);
+            assert_eq!(first, weights(hidden.clone(), 3), "{hidden}");
+            assert_ne!(first, weights(hidden, 4));
+        }
+    }
 
     #[test]
     fn training_stops_only_after_checks_without_progress() {

@@ -1,5 +1,5 @@
 //! The trainable controller network `k̂` in f32: batched forward and backward
-//! passes on `matrixmultiply`'s sgemm, Adam, seeded initialisation, and the
+//! passes on sgemm (`num::gemm`), Adam, seeded initialisation, and the
 //! export to the exact f64 [`Mlp`] that is certified and served.
 //!
 //! Inputs are normalised to `[-1, 1]` and outputs scaled from `[-1, 1]` to the
@@ -31,31 +31,32 @@ pub struct Network {
     output_box: BoxN,
 }
 
-/// Buffers of one forward/backward pass, reused across iterations.
+/// Buffers of one forward/backward pass, reused across iterations. Inside
+/// the network a batch is sample-major (`batch × width`, one row per
+/// sample): every product then reads its operands along their contiguous
+/// dimension, and a layer's bias and ReLU are one pass along each row.
 #[derive(Debug, Default)]
 pub struct Workspace {
-    /// Pre-activations per layer, `width × batch`.
-    z: Vec<Vec<f32>>,
-    /// Activations per layer (index 0 is the normalised input).
+    /// Activations per layer (index 0 is the normalised input), `batch × width`.
     a: Vec<Vec<f32>>,
+    /// The last layer's affine output (before scaling and the clamp), `batch × m`.
+    y: Vec<f32>,
+    /// `∂L/∂z` of the layer being differentiated and `∂L/∂a` of the one
+    /// below it, each `batch × (widest layer)`; swapped layer by layer.
     dz: Vec<f32>,
     da: Vec<f32>,
+    /// `∂L/∂params` in the layout of `Network::params`, every entry
+    /// rewritten by each backward pass.
     pub grad: Vec<f32>,
 }
 
-/// A sum in eight independent lanes: the sequential `iter().sum()` of f32
-/// cannot be vectorised (float addition is not associative) and was a
-/// tenth of the backward pass.
-fn sum_f32(xs: &[f32]) -> f32 {
-    let mut lanes = [0.0f32; 8];
-    let chunks = xs.chunks_exact(8);
-    let tail: f32 = chunks.remainder().iter().sum();
-    for c in chunks {
-        for (l, v) in lanes.iter_mut().zip(c) {
-            *l += v;
-        }
+/// `len` elements of `v` to be overwritten: grows `v` once, never clears it
+/// (a batch reuses its buffers, so a step writes no memory twice).
+fn room(v: &mut Vec<f32>, len: usize) -> &mut [f32] {
+    if v.len() < len {
+        v.resize(len, 0.0);
     }
-    lanes.iter().sum::<f32>() + tail
+    &mut v[..len]
 }
 
 impl Network {
@@ -176,51 +177,63 @@ impl Network {
         (off, off + self.dims[l] * self.dims[l + 1])
     }
 
+    /// Layer `l`'s weights (`rows × cols`, row-major) and biases.
+    fn layer(&self, l: usize) -> (&[f32], &[f32]) {
+        let (rows, cols) = (self.dims[l + 1], self.dims[l]);
+        let (w_off, b_off) = self.offsets(l);
+        (
+            &self.params[w_off..w_off + rows * cols],
+            &self.params[b_off..b_off + rows],
+        )
+    }
+
     /// Forward pass on `xs` (`n × batch`, row-major: one row per coordinate);
     /// returns the clamped outputs `m × batch`.
     pub fn forward(&self, xs: &[f32], batch: usize, ws: &mut Workspace, out: &mut [f32]) {
         let layers = self.layers();
-        ws.z.resize_with(layers, Vec::new);
+        let (n, m) = (self.dims[0], self.dims[layers]);
         ws.a.resize_with(layers, Vec::new);
-        let n = self.dims[0];
-        ws.a[0].resize(n * batch, 0.0);
-        for j in 0..n {
-            for b in 0..batch {
-                ws.a[0][j * batch + b] = (xs[j * batch + b] - self.in_center[j]) * self.in_scale[j];
+        let input = room(&mut ws.a[0], batch * n);
+        for (b, row) in input.chunks_exact_mut(n).enumerate() {
+            for (j, v) in row.iter_mut().enumerate() {
+                *v = (xs[j * batch + b] - self.in_center[j]) * self.in_scale[j];
             }
         }
         for l in 0..layers {
             let (rows, cols) = (self.dims[l + 1], self.dims[l]);
-            let (w_off, b_off) = self.offsets(l);
-            let w = &self.params[w_off..w_off + rows * cols];
-            let bias = &self.params[b_off..b_off + rows];
-            let z = &mut ws.z[l];
-            z.resize(rows * batch, 0.0);
-            for r in 0..rows {
-                z[r * batch..(r + 1) * batch].fill(bias[r]);
-            }
+            let (w, bias) = self.layer(l);
+            // Z = A·Wᵀ, then the bias (and for a hidden layer the ReLU) in one pass.
+            let (below, above) = ws.a.split_at_mut(l + 1);
+            let z = if l + 1 < layers {
+                room(&mut above[0], batch * rows)
+            } else {
+                room(&mut ws.y, batch * rows)
+            };
+            let a = &below[l][..batch * cols];
             sgemm(
-                rows,
-                cols,
                 batch,
-                w,
+                cols,
+                rows,
+                a,
                 (cols as isize, 1),
-                &ws.a[l],
-                (batch as isize, 1),
-                1.0,
+                w,
+                (1, cols as isize),
+                0.0,
                 z,
             );
-            if l + 1 < layers {
-                let next = &mut ws.a[l + 1];
-                next.clear();
-                next.extend(z.iter().map(|v| v.max(0.0)));
+            for row in z.chunks_exact_mut(rows) {
+                if l + 1 < layers {
+                    row.iter_mut()
+                        .zip(bias)
+                        .for_each(|(v, b)| *v = (*v + b).max(0.0));
+                } else {
+                    row.iter_mut().zip(bias).for_each(|(v, b)| *v += b);
+                }
             }
         }
-        let y = &ws.z[layers - 1];
-        let m = self.dims[layers];
-        for j in 0..m {
-            for b in 0..batch {
-                let v = y[j * batch + b] * self.out_scale[j] + self.out_center[j];
+        for (b, row) in ws.y[..batch * m].chunks_exact(m).enumerate() {
+            for (j, y) in row.iter().enumerate() {
+                let v = y * self.out_scale[j] + self.out_center[j];
                 out[j * batch + b] = v.clamp(self.out_lo[j], self.out_hi[j]);
             }
         }
@@ -231,64 +244,79 @@ impl Network {
     /// where it is active.
     pub fn backward(&self, d_out: &[f32], batch: usize, ws: &mut Workspace) {
         let layers = self.layers();
-        ws.grad.clear();
-        ws.grad.resize(self.params.len(), 0.0);
         let m = self.dims[layers];
-        ws.dz.resize(m * batch, 0.0);
-        let y = &ws.z[layers - 1];
-        for j in 0..m {
-            for b in 0..batch {
-                let i = j * batch + b;
-                let v = y[i] * self.out_scale[j] + self.out_center[j];
-                ws.dz[i] = if v > self.out_lo[j] && v < self.out_hi[j] {
-                    d_out[i] * self.out_scale[j]
+        let widest = self.dims.iter().copied().max().unwrap_or(0);
+        room(&mut ws.grad, self.params.len());
+        room(&mut ws.dz, batch * widest);
+        room(&mut ws.da, batch * widest);
+        let (_, b_last) = self.offsets(layers - 1);
+        let db = &mut ws.grad[b_last..b_last + m];
+        db.fill(0.0);
+        for (b, (dz, y)) in ws.dz[..batch * m]
+            .chunks_exact_mut(m)
+            .zip(ws.y.chunks_exact(m))
+            .enumerate()
+        {
+            for j in 0..m {
+                let v = y[j] * self.out_scale[j] + self.out_center[j];
+                let inside = v > self.out_lo[j] && v < self.out_hi[j];
+                dz[j] = if inside {
+                    d_out[j * batch + b] * self.out_scale[j]
                 } else {
                     0.0
                 };
+                db[j] += dz[j];
             }
         }
         for l in (0..layers).rev() {
             let (rows, cols) = (self.dims[l + 1], self.dims[l]);
-            let (w_off, b_off) = self.offsets(l);
-            // dW = dZ · Aᵀ
+            let (w_off, _) = self.offsets(l);
+            let dz = &ws.dz[..batch * rows];
+            let a = &ws.a[l][..batch * cols];
+            // dW = dZᵀ·A (its bias gradient was summed when dZ was made).
+            let dw = &mut ws.grad[w_off..w_off + rows * cols];
             sgemm(
                 rows,
                 batch,
                 cols,
-                &ws.dz,
-                (batch as isize, 1),
-                &ws.a[l],
-                (1, batch as isize),
+                dz,
+                (1, rows as isize),
+                a,
+                (cols as isize, 1),
                 0.0,
-                &mut ws.grad[w_off..w_off + rows * cols],
+                dw,
             );
-            for (g, dz) in ws.grad[b_off..b_off + rows]
-                .iter_mut()
-                .zip(ws.dz.chunks_exact(batch))
-            {
-                *g = sum_f32(dz);
+            if l == 0 {
+                break;
             }
-            if l > 0 {
-                // dA = Wᵀ · dZ, then through the ReLU.
-                ws.da.resize(cols * batch, 0.0);
-                sgemm(
-                    cols,
-                    rows,
-                    batch,
-                    &self.params[w_off..w_off + rows * cols],
-                    (1, cols as isize),
-                    &ws.dz,
-                    (batch as isize, 1),
-                    0.0,
-                    &mut ws.da,
-                );
-                ws.dz.resize(cols * batch, 0.0);
-                // A bit mask instead of a branch, so that the loop vectorises.
-                for ((dz, z), da) in ws.dz.iter_mut().zip(&ws.z[l - 1]).zip(&ws.da) {
-                    let keep = (-i32::from(*z > 0.0)) as u32;
-                    *dz = f32::from_bits(da.to_bits() & keep);
+            // dA = dZ·W, then through the ReLU below (a unit is active
+            // exactly where its activation is positive), summing that
+            // layer's bias gradient in the same pass.
+            let w = &self.params[w_off..w_off + rows * cols];
+            let da = &mut ws.da[..batch * cols];
+            sgemm(
+                batch,
+                rows,
+                cols,
+                dz,
+                (rows as isize, 1),
+                w,
+                (cols as isize, 1),
+                0.0,
+                da,
+            );
+            let (_, b_below) = self.offsets(l - 1);
+            let db = &mut ws.grad[b_below..b_below + cols];
+            db.fill(0.0);
+            for (g, act) in da.chunks_exact_mut(cols).zip(a.chunks_exact(cols)) {
+                for ((g, act), s) in g.iter_mut().zip(act).zip(db.iter_mut()) {
+                    // A bit mask instead of a branch, so that the loop vectorises.
+                    let keep = (-i32::from(*act > 0.0)) as u32;
+                    *g = f32::from_bits(g.to_bits() & keep);
+                    *s += *g;
                 }
             }
+            std::mem::swap(&mut ws.dz, &mut ws.da);
         }
     }
 
@@ -353,20 +381,53 @@ impl Adam {
         }
     }
 
-    pub fn step(&mut self, params: &mut [f32], grad: &[f32]) {
-        const B1: f32 = 0.9;
-        const B2: f32 = 0.999;
-        const EPS: f32 = 1e-8;
+    /// One step on the gradient `grad_a + grad_b` (the two halves of a
+    /// batch: adding them here saves a pass). One fused pass over the
+    /// parameters, split over two cores when there are enough of them.
+    pub fn step(&mut self, params: &mut [f32], grad_a: &[f32], grad_b: &[f32]) {
         self.t += 1;
-        let c1 = 1.0 - B1.powi(self.t.min(1 << 20) as i32);
-        let c2 = 1.0 - B2.powi(self.t.min(1 << 20) as i32);
+        let c1 = 1.0 - ADAM_B1.powi(self.t.min(1 << 20) as i32);
+        let c2 = 1.0 - ADAM_B2.powi(self.t.min(1 << 20) as i32);
         let step = self.lr * c2.sqrt() / c1;
-        for i in 0..params.len() {
-            let g = grad[i];
-            self.m[i] = B1 * self.m[i] + (1.0 - B1) * g;
-            self.v[i] = B2 * self.v[i] + (1.0 - B2) * g * g;
-            params[i] -= step * self.m[i] / (self.v[i].sqrt() + EPS);
+        let len = params.len();
+        assert!(grad_a.len() == len && grad_b.len() == len && self.m.len() == len);
+        let split = if len >= PARALLEL_ADAM { len / 2 } else { len };
+        let (p0, p1) = params.split_at_mut(split);
+        let (m0, m1) = self.m.split_at_mut(split);
+        let (v0, v1) = self.v.split_at_mut(split);
+        let (a0, a1) = grad_a.split_at(split);
+        let (b0, b1) = grad_b.split_at(split);
+        if p1.is_empty() {
+            adam_pass(step, p0, (m0, v0), a0, b0);
+        } else {
+            rayon::join(
+                || adam_pass(step, p0, (m0, v0), a0, b0),
+                || adam_pass(step, p1, (m1, v1), a1, b1),
+            );
         }
+    }
+}
+
+const ADAM_B1: f32 = 0.9;
+const ADAM_B2: f32 = 0.999;
+const ADAM_EPS: f32 = 1e-8;
+/// Parameters from which Adam's pass is worth a second core (a 2×64
+/// network has 4 481, the paper's 4×200 121 401).
+const PARALLEL_ADAM: usize = 32_768;
+
+fn adam_pass(
+    step: f32,
+    params: &mut [f32],
+    (m, v): (&mut [f32], &mut [f32]),
+    ga: &[f32],
+    gb: &[f32],
+) {
+    let moments = m.iter_mut().zip(v.iter_mut());
+    for ((p, (m, v)), (ga, gb)) in params.iter_mut().zip(moments).zip(ga.iter().zip(gb)) {
+        let g = ga + gb;
+        *m = ADAM_B1 * *m + (1.0 - ADAM_B1) * g;
+        *v = ADAM_B2 * *v + (1.0 - ADAM_B2) * g * g;
+        *p -= step * *m / (v.sqrt() + ADAM_EPS);
     }
 }
 
@@ -464,6 +525,68 @@ mod tests {
         }
     }
 
+    /// The gradient of a batch, and Adam's step on it, whatever was in the
+    /// buffers before: an empty half of a batch contributes exactly zero,
+    /// and a batch split in two halves steps as the whole batch does.
+    #[test]
+    fn halves_of_a_batch_sum_to_its_gradient_and_an_empty_half_to_zero() {
+        let net = net();
+        let xs = [0.3f32, -0.9, 0.7, -0.5, -1.5, -0.2, -0.1, -1.0];
+        let d = [0.5f32, -0.2, 0.1, 0.3];
+        let grad = |xs: &[f32], d: &[f32], ws: &mut Workspace| {
+            let batch = d.len();
+            let mut out = vec![0.0; batch];
+            net.forward(xs, batch, ws, &mut out);
+            net.backward(d, batch, ws);
+            ws.grad.clone()
+        };
+        let mut ws = Workspace::default();
+        let whole = grad(&xs, &d, &mut ws);
+        // The same workspace, now dirty, on an empty batch.
+        assert!(grad(&[], &[], &mut ws).iter().all(|g| *g == 0.0));
+        let first = grad(&[xs[0], xs[1], xs[4], xs[5]], &d[..2], &mut ws);
+        let second = grad(
+            &[xs[2], xs[3], xs[6], xs[7]],
+            &d[2..],
+            &mut Workspace::default(),
+        );
+        for i in 0..whole.len() {
+            assert!((first[i] + second[i] - whole[i]).abs() < 1e-5, "{i}");
+        }
+        let (mut split, mut joined) = (net.clone(), net.clone());
+        let mut adam = Adam::new(net.params.len(), 1e-2);
+        adam.step(&mut split.params, &first, &second);
+        let mut adam = Adam::new(net.params.len(), 1e-2);
+        adam.step(&mut joined.params, &whole, &vec![0.0; whole.len()]);
+        for (a, b) in split.params.iter().zip(&joined.params) {
+            assert!((a - b).abs() < 1e-6);
+        }
+    }
+
+    /// Adam on a large network takes its two-core path: the same step, bit
+    /// for bit, as two networks of half the size each stepped on one core.
+    #[test]
+    fn adam_steps_the_same_on_one_core_and_on_two() {
+        let len = 2 * (PARALLEL_ADAM - 1);
+        let grad: Vec<f32> = (0..len)
+            .map(|i| ((i * 7919) % 1000) as f32 * 1e-3 - 0.5)
+            .collect();
+        let zeros = vec![0.0; len];
+        let mut two = vec![0.25f32; len];
+        let mut adam = Adam::new(len, 1e-3);
+        let half = len / 2;
+        let mut halves = [vec![0.25f32; half], vec![0.25f32; half]];
+        let mut adams = [Adam::new(half, 1e-3), Adam::new(half, 1e-3)];
+        for _ in 0..3 {
+            adam.step(&mut two, &grad, &zeros);
+            for (k, (p, a)) in halves.iter_mut().zip(&mut adams).enumerate() {
+                let g = &grad[k * half..(k + 1) * half];
+                a.step(p, g, &zeros[..half]);
+            }
+        }
+        assert_eq!(two, halves.concat());
+    }
+
     #[test]
     fn gradient_matches_finite_differences() {
         let mut net = net();
@@ -485,6 +608,7 @@ mod tests {
         let d: Vec<f32> = out.iter().zip(&target).map(|(o, t)| o - t).collect();
         net.backward(&d, batch, &mut ws);
         let grad = ws.grad.clone();
+        assert_eq!(grad.len(), net.params.len());
         for i in (0..net.params.len()).step_by(7) {
             let h = 1e-2f32;
             let p = net.params[i];
