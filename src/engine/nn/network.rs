@@ -257,15 +257,15 @@ impl Network {
             .zip(ws.y.chunks_exact(m))
             .enumerate()
         {
-            for j in 0..m {
-                let v = y[j] * self.out_scale[j] + self.out_center[j];
+            for (j, ((dz, y), db)) in dz.iter_mut().zip(y).zip(db.iter_mut()).enumerate() {
+                let v = y * self.out_scale[j] + self.out_center[j];
                 let inside = v > self.out_lo[j] && v < self.out_hi[j];
-                dz[j] = if inside {
+                *dz = if inside {
                     d_out[j * batch + b] * self.out_scale[j]
                 } else {
                     0.0
                 };
-                db[j] += dz[j];
+                *db += *dz;
             }
         }
         for l in (0..layers).rev() {
@@ -550,8 +550,8 @@ mod tests {
             &d[2..],
             &mut Workspace::default(),
         );
-        for i in 0..whole.len() {
-            assert!((first[i] + second[i] - whole[i]).abs() < 1e-5, "{i}");
+        for (i, ((a, b), w)) in first.iter().zip(&second).zip(&whole).enumerate() {
+            assert!((a + b - w).abs() < 1e-5, "{i}");
         }
         let (mut split, mut joined) = (net.clone(), net.clone());
         let mut adam = Adam::new(net.params.len(), 1e-2);

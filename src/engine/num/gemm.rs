@@ -173,14 +173,9 @@ mod tests {
             sgemm(m, k, n, &a, strides(sa), &b, strides(sb), 0.0, &mut c);
             let mut acc = vec![1.0; m * n];
             sgemm(m, k, n, &a, strides(sa), &b, strides(sb), 1.0, &mut acc);
-            for i in 0..m * n {
-                assert!(
-                    (c[i] - want[i]).abs() < 1e-5,
-                    "{sa:?} {sb:?}: {} vs {}",
-                    c[i],
-                    want[i]
-                );
-                assert!((acc[i] - 1.0 - want[i]).abs() < 1e-5);
+            for ((c, acc), want) in c.iter().zip(&acc).zip(&want) {
+                assert!((c - want).abs() < 1e-5, "{sa:?} {sb:?}: {c} vs {want}");
+                assert!((acc - 1.0 - want).abs() < 1e-5);
             }
         }
         // An empty inner dimension: the product is zero.
