@@ -9,7 +9,16 @@
 # pull an image can read its layers.
 #
 # tests/deploy_consistency.rs keeps this file, compose.yaml and .dockerignore
-# in agreement with the binary's own command line.
+# in agreement with the binary's own command line; .ci/docker-suite builds it
+# and runs the image.
+
+# Where the runtime stage takes the binary from: the `builder` stage below
+# (the default), or an image that already holds it at the same path. CI has
+# built the release binary on the same Debian release before it builds the
+# image, so it passes `--build-arg BINARY_FROM=<an image with that binary>`
+# instead of compiling the crate a second time; BuildKit then skips the
+# stages the runtime does not use.
+ARG BINARY_FROM=builder
 
 # The builder is Debian 12 (glibc 2.36); the runtime stage below must be the
 # same release, or the binary may need a newer glibc than the runtime has.
@@ -32,6 +41,8 @@ COPY . .
 # The build .ci/run does.
 RUN cargo build --release --locked
 
+FROM ${BINARY_FROM} AS binary
+
 # Nothing is installed: the binary links only libc, libm and libgcc_s, which
 # the base image has; SQLite is compiled in; it makes no outbound TLS
 # connections, so it needs no CA certificates.
@@ -43,7 +54,7 @@ RUN groupadd --gid 10001 cbc-transfer \
         --home-dir /nonexistent --shell /usr/sbin/nologin cbc-transfer \
     && mkdir /data \
     && chown 10001:10001 /data
-COPY --from=builder /app/target/release/cbc-transfer /usr/local/bin/cbc-transfer
+COPY --from=binary /app/target/release/cbc-transfer /usr/local/bin/cbc-transfer
 COPY examples /usr/share/cbc-transfer/examples
 ENV CBC_TRANSFER_BIND=0.0.0.0:8080 \
     CBC_TRANSFER_DB=/data/cbc-transfer.db

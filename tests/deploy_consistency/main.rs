@@ -1,7 +1,13 @@
-//! The Dockerfile, compose.yaml and .dockerignore against the binary they
-//! package. No Docker engine runs where the tests do, so a wrong port, a
-//! misspelt variable or a health check the binary does not understand would
-//! otherwise show only when someone deploys.
+//! The Dockerfile, the compose files and .dockerignore against the binary
+//! they package, and the binary started as compose would start each service
+//! (`rendered`). The image itself is built and run by `.ci/docker-suite`,
+//! where a Docker engine can be started; these run wherever the tests do,
+//! so a wrong port, a misspelt variable, an empty token or a health check
+//! the binary does not understand shows before anyone deploys.
+
+mod dockerfile;
+mod ignore;
+mod rendered;
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::net::{SocketAddr, TcpListener};
@@ -12,13 +18,19 @@ use std::time::Duration;
 
 use serde_yaml::Value;
 
-const BIN: &str = env!("CARGO_BIN_EXE_cbc-transfer");
+use dockerfile::{
+    Dockerfile, cargo_build, command_words, debian_release, dockerfile, exposed_ports,
+    image_healthcheck, shell_words,
+};
+use ignore::{DockerIgnore, declared_target_files, files_below};
+
+pub(crate) const BIN: &str = env!("CARGO_BIN_EXE_cbc-transfer");
 const SERVICE: &str = "cbc-transfer";
 /// Variables the process reads outside its command line (tracing's filter,
 /// std's backtraces).
 const OTHER_VARIABLES: [&str; 2] = ["RUST_LOG", "RUST_BACKTRACE"];
 
-fn read(name: &str) -> String {
+pub(crate) fn read(name: &str) -> String {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join(name);
     std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("reading {}: {e}", path.display()))
 }
@@ -35,6 +47,14 @@ fn binary() -> Command {
         }
     }
     command
+}
+
+pub(crate) fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
 }
 
 fn run(command: &mut Command) -> Output {
@@ -94,253 +114,6 @@ fn serve_default(flag: &str) -> String {
     entry[start..].split(']').next().unwrap().to_string()
 }
 
-// ---------------------------------------------------------------- Dockerfile
-
-#[derive(Debug)]
-struct Instruction {
-    keyword: String,
-    args: String,
-}
-
-#[derive(Debug)]
-struct Stage {
-    base: String,
-    name: Option<String>,
-    instructions: Vec<Instruction>,
-}
-
-impl Stage {
-    fn label(&self) -> &str {
-        self.name.as_deref().unwrap_or(&self.base)
-    }
-
-    fn all(&self, keyword: &'static str) -> impl Iterator<Item = &Instruction> {
-        self.instructions
-            .iter()
-            .filter(move |i| i.keyword == keyword)
-    }
-
-    /// The one that takes effect: Docker keeps the last.
-    fn last(&self, keyword: &'static str) -> Option<&Instruction> {
-        self.all(keyword).last()
-    }
-
-    fn env(&self) -> BTreeMap<String, String> {
-        let mut env = BTreeMap::new();
-        for instruction in self.all("ENV") {
-            let words = shell_words(&instruction.args);
-            if words.first().is_some_and(|w| w.contains('=')) {
-                for word in words {
-                    let (k, v) = word
-                        .split_once('=')
-                        .unwrap_or_else(|| panic!("ENV {}: {word} is not K=V", instruction.args));
-                    env.insert(k.to_string(), v.to_string());
-                }
-            } else if let Some((k, v)) = instruction.args.trim().split_once(char::is_whitespace) {
-                env.insert(k.to_string(), v.trim().to_string());
-            }
-        }
-        env
-    }
-
-    /// The commands of its RUN instructions, split at `&&` and `;`.
-    fn commands(&self) -> Vec<Vec<String>> {
-        self.all("RUN")
-            .flat_map(|i| {
-                i.args
-                    .split("&&")
-                    .flat_map(|part| part.split(';'))
-                    .map(shell_words)
-                    .collect::<Vec<_>>()
-            })
-            .collect()
-    }
-}
-
-struct Dockerfile {
-    stages: Vec<Stage>,
-}
-
-impl Dockerfile {
-    fn parse(text: &str) -> Dockerfile {
-        let mut logical = Vec::new();
-        let mut pending = String::new();
-        for line in text.lines() {
-            let trimmed = line.trim();
-            // Docker drops comment lines even inside a continuation.
-            if trimmed.starts_with('#') || (trimmed.is_empty() && pending.is_empty()) {
-                continue;
-            }
-            match trimmed.strip_suffix('\\') {
-                Some(part) => {
-                    pending.push_str(part);
-                    pending.push(' ');
-                }
-                None => {
-                    pending.push_str(trimmed);
-                    logical.push(std::mem::take(&mut pending));
-                }
-            }
-        }
-        let mut stages: Vec<Stage> = Vec::new();
-        for line in logical.iter().filter(|l| !l.trim().is_empty()) {
-            let (keyword, args) = line.split_once(char::is_whitespace).unwrap_or((line, ""));
-            let keyword = keyword.to_ascii_uppercase();
-            if keyword == "FROM" {
-                let words: Vec<&str> = args
-                    .split_whitespace()
-                    .filter(|w| !w.starts_with("--"))
-                    .collect();
-                let name = match words.as_slice() {
-                    [_] => None,
-                    [_, r#as, name] if r#as.eq_ignore_ascii_case("as") => Some(name.to_string()),
-                    _ => panic!("Dockerfile: cannot read `FROM {args}`"),
-                };
-                stages.push(Stage {
-                    base: words[0].to_string(),
-                    name,
-                    instructions: Vec::new(),
-                });
-            } else if let Some(stage) = stages.last_mut() {
-                stage.instructions.push(Instruction {
-                    keyword,
-                    args: args.trim().to_string(),
-                });
-            } else {
-                assert_eq!(
-                    keyword, "ARG",
-                    "Dockerfile: {keyword} before the first FROM"
-                );
-            }
-        }
-        assert!(!stages.is_empty(), "the Dockerfile has no FROM");
-        Dockerfile { stages }
-    }
-
-    fn stage(&self, name: &str) -> Option<&Stage> {
-        self.stages.iter().find(|s| s.name.as_deref() == Some(name))
-    }
-
-    /// The last stage is the image `docker build` produces.
-    fn runtime(&self) -> &Stage {
-        self.stages.last().unwrap()
-    }
-
-    /// The stage that runs `cargo build`.
-    fn builder(&self) -> &Stage {
-        self.stages
-            .iter()
-            .find(|s| s.commands().iter().any(|c| c.starts_with(&cargo_build())))
-            .expect("no Dockerfile stage runs `cargo build`")
-    }
-
-    /// The registry image a stage starts from, through `FROM <stage>`.
-    fn external_base<'a>(&'a self, stage: &'a Stage) -> &'a str {
-        match self.stage(&stage.base) {
-            Some(parent) => self.external_base(parent),
-            None => &stage.base,
-        }
-    }
-}
-
-fn dockerfile() -> &'static Dockerfile {
-    static FILE: OnceLock<Dockerfile> = OnceLock::new();
-    FILE.get_or_init(|| Dockerfile::parse(&read("Dockerfile")))
-}
-
-fn cargo_build() -> Vec<String> {
-    vec!["cargo".into(), "build".into()]
-}
-
-/// Words as a POSIX shell splits them: quotes group, backslash escapes.
-fn shell_words(text: &str) -> Vec<String> {
-    let mut words = Vec::new();
-    let mut word = String::new();
-    let mut in_word = false;
-    let mut quote = None;
-    let mut chars = text.chars();
-    while let Some(c) = chars.next() {
-        match (quote, c) {
-            (Some(q), c) if c == q => quote = None,
-            (Some('"'), '\\') | (None, '\\') => word.extend(chars.next()),
-            (Some(_), c) => word.push(c),
-            (None, '"' | '\'') => {
-                quote = Some(c);
-                in_word = true;
-            }
-            (None, c) if c.is_whitespace() => {
-                if in_word {
-                    words.push(std::mem::take(&mut word));
-                    in_word = false;
-                }
-            }
-            (None, c) => {
-                word.push(c);
-                in_word = true;
-            }
-        }
-    }
-    if in_word {
-        words.push(word);
-    }
-    words
-}
-
-/// An exec-form JSON array, or shell form split into words.
-fn command_words(args: &str) -> Vec<String> {
-    if args.trim_start().starts_with('[') {
-        serde_json::from_str(args).unwrap_or_else(|e| panic!("not a JSON array: {args}: {e}"))
-    } else {
-        shell_words(args)
-    }
-}
-
-/// The argv of the image's HEALTHCHECK, without its options and `CMD`.
-fn image_healthcheck() -> Vec<String> {
-    let runtime = dockerfile().runtime();
-    let args = &runtime
-        .last("HEALTHCHECK")
-        .expect("the runtime stage has no HEALTHCHECK")
-        .args;
-    let mut rest = args.trim();
-    while rest.starts_with("--") {
-        rest = rest
-            .split_once(char::is_whitespace)
-            .map_or("", |(_, r)| r)
-            .trim_start();
-    }
-    let command = rest
-        .strip_prefix("CMD")
-        .unwrap_or_else(|| panic!("HEALTHCHECK {args}: expected CMD"));
-    command_words(command)
-}
-
-fn exposed_ports() -> BTreeSet<u16> {
-    dockerfile()
-        .runtime()
-        .all("EXPOSE")
-        .flat_map(|i| shell_words(&i.args))
-        .map(|p| {
-            let number = p.strip_suffix("/tcp").unwrap_or(&p);
-            number
-                .parse()
-                .unwrap_or_else(|_| panic!("EXPOSE {p}: not a TCP port"))
-        })
-        .collect()
-}
-
-/// The Debian release an image is built on, from its tag.
-fn debian_release(image: &str) -> &'static str {
-    const RELEASES: [&str; 6] = ["buster", "bullseye", "bookworm", "trixie", "forky", "duke"];
-    let tag = image.rsplit_once(':').map_or("", |(_, tag)| tag);
-    RELEASES
-        .into_iter()
-        .find(|r| tag.contains(r))
-        .unwrap_or_else(|| {
-            panic!("cannot tell the Debian release of {image}; use a tag that names it")
-        })
-}
-
 // ---------------------------------------------------------------- compose.yaml
 
 fn compose() -> &'static Value {
@@ -357,7 +130,7 @@ fn service() -> &'static Value {
     service
 }
 
-fn string(value: &Value) -> String {
+pub(crate) fn string(value: &Value) -> String {
     match value {
         Value::String(s) => s.clone(),
         Value::Number(n) => n.to_string(),
@@ -386,48 +159,17 @@ fn compose_environment() -> BTreeMap<String, String> {
     }
 }
 
-/// A value as compose gives it to the container when the operator set only
-/// what `${NAME:?…}` requires: `${NAME:-default}` is the default.
-fn interpolate(value: &str) -> String {
-    let mut out = String::new();
-    let mut rest = value;
-    while let Some(i) = rest.find('$') {
-        out.push_str(&rest[..i]);
-        rest = &rest[i + 1..];
-        if let Some(after) = rest.strip_prefix('$') {
-            out.push('$');
-            rest = after;
-        } else if let Some(body) = rest.strip_prefix('{') {
-            let end = body.find('}').expect("an unclosed ${ in compose.yaml");
-            let expression = &body[..end];
-            rest = &body[end + 1..];
-            let modifier = expression.find([':', '-', '?']);
-            match modifier.map(|m| &expression[m..]) {
-                Some(m) if m.starts_with(":-") => out.push_str(&m[2..]),
-                Some(m) if m.starts_with('-') => out.push_str(&m[1..]),
-                Some(m) if m.starts_with(":?") || m.starts_with('?') => {
-                    out.push_str("set-by-the-operator")
-                }
-                _ => {}
-            }
-        } else {
-            let end = rest
-                .find(|c: char| !(c.is_ascii_alphanumeric() || c == '_'))
-                .unwrap_or(rest.len());
-            rest = &rest[end..];
-        }
-    }
-    out.push_str(rest);
-    out
-}
-
-/// The container's variables: the image's ENV, overridden by compose.
-fn container_environment() -> BTreeMap<String, String> {
-    let mut env = dockerfile().runtime().env();
-    for (k, v) in compose_environment() {
-        env.insert(k, interpolate(&v));
-    }
-    env
+/// The container's variables as compose renders them with the token set,
+/// or `None` when no renderer runs here (`rendered::renderer`).
+fn container_environment() -> Option<&'static BTreeMap<String, String>> {
+    static RENDERED: OnceLock<Option<BTreeMap<String, String>>> = OnceLock::new();
+    RENDERED
+        .get_or_init(|| {
+            let token = [("CBC_TRANSFER_API_TOKEN", "set-by-the-operator")];
+            let file = rendered::rendered("compose.yaml", "", &token)?;
+            Some(rendered::container_environment(&file["services"][SERVICE]))
+        })
+        .as_ref()
 }
 
 fn compose_container_ports() -> Vec<u16> {
@@ -520,135 +262,6 @@ fn compose_duration(text: &str) -> Duration {
     total
 }
 
-// ---------------------------------------------------------------- .dockerignore
-
-/// The build context's filter, as BuildKit applies it: the last pattern that
-/// matches a path or one of its parent directories decides.
-struct DockerIgnore {
-    patterns: Vec<(bool, Vec<String>)>,
-}
-
-impl DockerIgnore {
-    fn parse(text: &str) -> DockerIgnore {
-        let patterns = text
-            .lines()
-            .map(str::trim)
-            .filter(|l| !l.is_empty() && !l.starts_with('#'))
-            .map(|line| {
-                let (negated, pattern) = match line.strip_prefix('!') {
-                    Some(p) => (true, p.trim()),
-                    None => (false, line),
-                };
-                let segments = pattern
-                    .split('/')
-                    .filter(|s| !s.is_empty() && *s != ".")
-                    .map(String::from)
-                    .collect();
-                (negated, segments)
-            })
-            .collect();
-        DockerIgnore { patterns }
-    }
-
-    fn excludes(&self, path: &str) -> bool {
-        let segments: Vec<&str> = path.split('/').collect();
-        let mut excluded = false;
-        for (negated, pattern) in &self.patterns {
-            if (1..=segments.len()).any(|n| glob(pattern, &segments[..n])) {
-                excluded = !negated;
-            }
-        }
-        excluded
-    }
-}
-
-fn glob(pattern: &[String], path: &[&str]) -> bool {
-    match pattern.split_first() {
-        None => path.is_empty(),
-        Some((first, rest)) if first == "**" => (0..=path.len()).any(|i| glob(rest, &path[i..])),
-        Some((first, rest)) => {
-            !path.is_empty()
-                && wildcard(first.as_bytes(), path[0].as_bytes())
-                && glob(rest, &path[1..])
-        }
-    }
-}
-
-fn wildcard(pattern: &[u8], name: &[u8]) -> bool {
-    match pattern.split_first() {
-        None => name.is_empty(),
-        Some((b'*', rest)) => (0..=name.len()).any(|i| wildcard(rest, &name[i..])),
-        Some((b'?', rest)) => !name.is_empty() && wildcard(rest, &name[1..]),
-        Some((c, rest)) => name.first() == Some(c) && wildcard(rest, &name[1..]),
-    }
-}
-
-/// Files below `dir`, relative to the crate, with `/` separators.
-fn files_below(dir: &str) -> Vec<String> {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let mut files = Vec::new();
-    let mut pending = vec![root.join(dir)];
-    while let Some(dir) = pending.pop() {
-        for entry in std::fs::read_dir(&dir).unwrap_or_else(|e| panic!("{}: {e}", dir.display())) {
-            let path = entry.unwrap().path();
-            if path.is_dir() {
-                pending.push(path);
-            } else {
-                let relative = path.strip_prefix(root).unwrap();
-                files.push(relative.to_string_lossy().replace('\\', "/"));
-            }
-        }
-    }
-    files
-}
-
-/// The files of the targets Cargo.toml declares with `[[bench]]`, `[[test]]`,
-/// `[[example]]` or `[[bin]]`: cargo refuses the manifest if one is missing,
-/// whereas targets it only discovers may be absent.
-fn declared_target_files() -> Vec<String> {
-    let manifest = read("Cargo.toml");
-    let mut targets: Vec<(String, BTreeMap<String, String>)> = Vec::new();
-    let mut in_target = false;
-    for line in manifest.lines().map(str::trim) {
-        if let Some(kind) = line.strip_prefix("[[").and_then(|l| l.strip_suffix("]]")) {
-            targets.push((kind.trim().to_string(), BTreeMap::new()));
-            in_target = true;
-        } else if line.starts_with('[') {
-            in_target = false;
-        } else if let (true, Some((key, value))) = (in_target, line.split_once('=')) {
-            let value = value.trim().trim_matches('"').to_string();
-            targets
-                .last_mut()
-                .unwrap()
-                .1
-                .insert(key.trim().to_string(), value);
-        }
-    }
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    targets
-        .into_iter()
-        .map(|(kind, keys)| {
-            if let Some(path) = keys.get("path") {
-                return path.clone();
-            }
-            let dir = match kind.as_str() {
-                "bench" => "benches",
-                "test" => "tests",
-                "example" => "examples",
-                "bin" => "src/bin",
-                other => panic!("Cargo.toml: unexpected [[{other}]]"),
-            };
-            let name = &keys[&"name".to_string()];
-            let single = format!("{dir}/{name}.rs");
-            if root.join(&single).exists() {
-                single
-            } else {
-                format!("{dir}/{name}/main.rs")
-            }
-        })
-        .collect()
-}
-
 // ---------------------------------------------------------------- the tests
 
 #[test]
@@ -661,13 +274,26 @@ fn the_ports_agree() {
     );
     let port = *exposed.first().unwrap();
 
+    let targets = compose_container_ports();
+    assert!(
+        targets.contains(&port),
+        "compose.yaml publishes container ports {targets:?} but the Dockerfile exposes {port}"
+    );
+    assert!(
+        targets.iter().all(|t| *t == port),
+        "compose.yaml publishes container ports {targets:?}; the server listens only on {port}"
+    );
+
     let image_bind = dockerfile()
         .runtime()
         .env()
         .get("CBC_TRANSFER_BIND")
         .cloned()
         .expect("the Dockerfile sets no CBC_TRANSFER_BIND; the default is loopback only");
-    let effective_bind = container_environment()["CBC_TRANSFER_BIND"].clone();
+    let Some(container) = container_environment() else {
+        return;
+    };
+    let effective_bind = container["CBC_TRANSFER_BIND"].clone();
     for (whose, bind) in [
         ("the Dockerfile's", &image_bind),
         ("the container's (compose over image)", &effective_bind),
@@ -685,22 +311,12 @@ fn the_ports_agree() {
             "{whose} CBC_TRANSFER_BIND is {bind}: published ports reach only 0.0.0.0 or [::]"
         );
     }
-
-    let targets = compose_container_ports();
-    assert!(
-        targets.contains(&port),
-        "compose.yaml publishes container ports {targets:?} but the Dockerfile exposes {port}"
-    );
-    assert!(
-        targets.iter().all(|t| *t == port),
-        "compose.yaml publishes container ports {targets:?}; the server listens only on {port}"
-    );
 }
 
 #[test]
 fn every_variable_is_one_the_binary_reads() {
     let known = binary_variables();
-    for file in ["Dockerfile", "compose.yaml"] {
+    for file in ["Dockerfile", "compose.yaml", "deploy/cluster/compose.yaml"] {
         let text = read(file);
         for (i, _) in text.match_indices("CBC_TRANSFER_") {
             let end = text[i..]
@@ -727,21 +343,6 @@ fn every_variable_is_one_the_binary_reads() {
             "{whose} sets {name}, which the binary does not read; it reads {known:?} and {OTHER_VARIABLES:?}"
         );
     }
-}
-
-/// The container's variables are given to the real parser. `--lease-s 0` makes
-/// `serve` stop, after every value has been parsed, at the last check before
-/// it opens the database, so nothing is started.
-#[test]
-fn the_binary_accepts_the_containers_configuration() {
-    let env = container_environment();
-    let out = run(binary().args(["serve", "--lease-s", "0"]).envs(&env));
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        out.status.code() == Some(1) && stderr.contains("the lease must be a positive"),
-        "the binary rejects the container's configuration: exit {:?}: {stderr}\n(the container's variables: {env:?})",
-        out.status.code()
-    );
 }
 
 #[test]
@@ -856,10 +457,21 @@ fn the_image_runs_the_server_from_its_path() {
         .name
         .as_deref()
         .expect("the builder stage has no name");
+    // The runtime copies from the builder, or from a stage that is the
+    // builder unless a build argument names another image (`BINARY_FROM`).
+    let from_builder = |stage: &str| {
+        stage == builder_name
+            || dockerfile().stage(stage).is_some_and(|s| {
+                s.base == builder_name && s.instructions.iter().all(|i| i.keyword == "ARG")
+            })
+    };
     let copy = runtime
         .all("COPY")
         .map(|i| shell_words(&i.args))
-        .find(|w| w.iter().any(|w| *w == format!("--from={builder_name}")))
+        .find(|w| {
+            w.iter()
+                .any(|w| w.strip_prefix("--from=").is_some_and(from_builder))
+        })
         .unwrap_or_else(|| panic!("the runtime stage copies nothing from {builder_name}"));
     let paths: Vec<&String> = copy.iter().filter(|w| !w.starts_with("--")).collect();
     let (source, destination) = (paths[0], paths[paths.len() - 1]);
@@ -887,7 +499,10 @@ fn the_image_runs_the_server_from_its_path() {
 
 #[test]
 fn the_volume_holds_the_database() {
-    let db = container_environment()
+    let Some(container) = container_environment() else {
+        return;
+    };
+    let db = container
         .get("CBC_TRANSFER_DB")
         .cloned()
         .expect("neither the Dockerfile nor compose.yaml sets CBC_TRANSFER_DB");
@@ -1074,7 +689,10 @@ fn the_build_context_has_what_the_build_needs() {
 
 #[test]
 fn the_grace_period_outlasts_the_shutdown() {
-    let timeout_s = container_environment()
+    let Some(container) = container_environment() else {
+        return;
+    };
+    let timeout_s = container
         .get("CBC_TRANSFER_SHUTDOWN_TIMEOUT_S")
         .cloned()
         .unwrap_or_else(|| serve_default("--shutdown-timeout-s"));
@@ -1105,9 +723,6 @@ fn the_parsers_read_what_docker_reads() {
         shell_words(r#"a "b c" 'd e' f\ g"#),
         ["a", "b c", "d e", "f g"]
     );
-    assert_eq!(interpolate("${A:?set it}"), "set-by-the-operator");
-    assert_eq!(interpolate("x${A:-1}y$$z$B"), "x1y$z");
-    assert_eq!(interpolate("${A}"), "");
     assert_eq!(compose_duration("1m30s"), Duration::from_secs(90));
     assert_eq!(compose_duration("500ms"), Duration::from_millis(500));
     let ignore = DockerIgnore::parse("*\n!src/\n**/*.db\n");
