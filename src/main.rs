@@ -1,7 +1,8 @@
 //! The `cbc-transfer` command line: `check`, `run`, `verify`, `plot` and `export`
 //! on job documents and controllers, `simulate` (a reference simulator); `serve` (the default) runs the HTTP
 //! service, `healthcheck` probes it and `backup` copies its database;
-//! `submit`, `status`, `deploy` and `control` are its client. Usage errors
+//! `submit`, `status`, `list`, `cancel`, `check --remote`, `deploy`,
+//! `undeploy`, `rollback`, `history` and `control` are its client. Usage errors
 //! exit 64, every other code is `run`'s (see `cli`).
 
 use std::process::ExitCode;
@@ -37,13 +38,23 @@ enum Command {
     /// Write a certified controller as C99 source or an ONNX model.
     Export(cli::ExportArgs),
     /// Submit a job document to a running service (and with --wait, follow it to its end).
-    Submit(cli::client::SubmitArgs),
+    Submit(cli::client::jobs::SubmitArgs),
     /// Show a job on a running service.
-    Status(cli::client::StatusArgs),
+    Status(cli::client::jobs::StatusArgs),
+    /// List the jobs, controllers or deployments of a running service, newest first.
+    List(cli::client::jobs::ListArgs),
+    /// Cancel a queued or running job on a running service.
+    Cancel(cli::client::jobs::CancelArgs),
     /// Deploy a certified controller under a name on a running service.
-    Deploy(cli::client::DeployArgs),
+    Deploy(cli::client::deployments::DeployArgs),
+    /// Undeploy a name on a running service (its history stays).
+    Undeploy(cli::client::deployments::ChangeArgs),
+    /// Point a deployment back at what its current revision replaced.
+    Rollback(cli::client::deployments::ChangeArgs),
+    /// A deployment's changes, newest first.
+    History(cli::client::deployments::HistoryArgs),
     /// Ask a deployment of a running service for the control input at a state.
-    Control(cli::client::ControlArgs),
+    Control(cli::client::deployments::ControlArgs),
     /// Run the HTTP service (the default).
     Serve(Box<ServeArgs>),
     /// GET /healthz; exit nonzero unless it answers 2xx.
@@ -92,15 +103,53 @@ fn main() -> ExitCode {
         Some(Command::Plot(a)) => cli::plot(a),
         Some(Command::Simulate(a)) => cli::simulate(a),
         Some(Command::Export(a)) => cli::export(a),
-        Some(Command::Submit(a)) => cli::client::submit(a),
-        Some(Command::Status(a)) => cli::client::status(a),
-        Some(Command::Deploy(a)) => cli::client::deploy(a),
-        Some(Command::Control(a)) => cli::client::control(a),
+        Some(Command::Submit(a)) => cli::client::jobs::submit(a),
+        Some(Command::Status(a)) => cli::client::jobs::status(a),
+        Some(Command::List(a)) => cli::client::jobs::list(a),
+        Some(Command::Cancel(a)) => cli::client::jobs::cancel(a),
+        Some(Command::Deploy(a)) => cli::client::deployments::deploy(a),
+        Some(Command::Undeploy(a)) => cli::client::deployments::undeploy(a),
+        Some(Command::Rollback(a)) => cli::client::deployments::rollback(a),
+        Some(Command::History(a)) => cli::client::deployments::history(a),
+        Some(Command::Control(a)) => cli::client::deployments::control(a),
         Some(Command::Serve(a)) => exit(service::serve(*a)),
         Some(Command::Healthcheck(a)) => exit(service::healthcheck(a)),
         Some(Command::Backup(a)) => exit(service::backup(a)),
         None => exit(service::serve(
             ServeDefaults::parse_from(["cbc-transfer"]).args,
         )),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(words: &[&str]) -> Result<Args, clap::Error> {
+        Args::try_parse_from(std::iter::once("cbc-transfer").chain(words.iter().copied()))
+    }
+
+    #[test]
+    fn a_state_may_start_with_a_negative_coordinate() {
+        for words in [
+            &["control", "motor-1", "--x", "-0.01,0.02"][..],
+            &["control", "motor-1", "--x=-0.01,0.02"],
+            &["control", "--x", "-0.01,0.02", "motor-1"],
+        ] {
+            let Ok(Args {
+                command: Some(Command::Control(args)),
+            }) = parse(words)
+            else {
+                panic!("{words:?} does not parse");
+            };
+            assert_eq!((args.name.as_str(), args.x), ("motor-1", vec![-0.01, 0.02]));
+        }
+        assert!(parse(&["control", "motor-1", "--x", "-0.01,oops"]).is_err());
+    }
+
+    #[test]
+    fn local_check_refuses_client_flags_without_remote() {
+        assert!(parse(&["check", "job.json", "--json"]).is_err());
+        assert!(parse(&["check", "job.json", "--remote", "--json"]).is_ok());
     }
 }

@@ -26,6 +26,20 @@ use cbc_transfer::sim::{self, HttpSimulator};
 pub struct CheckArgs {
     /// The job document (JSON).
     pub job: PathBuf,
+    /// Let a running service check it (`POST /v1/checks`) instead of this process.
+    #[arg(long)]
+    pub remote: bool,
+    /// With --remote: the service's base URL (ignored without it, so that
+    /// CBC_TRANSFER_SERVER in the environment leaves a local check local).
+    #[arg(
+        long,
+        env = "CBC_TRANSFER_SERVER",
+        default_value = "http://127.0.0.1:8080"
+    )]
+    pub server: String,
+    /// With --remote: print the service's JSON answer.
+    #[arg(long, requires = "remote")]
+    pub json: bool,
 }
 
 #[derive(clap::Args)]
@@ -242,6 +256,13 @@ fn print_condition(name: &str, r: &source_check::ConditionReport) {
 }
 
 pub fn check(args: CheckArgs) -> ExitCode {
+    if args.remote {
+        let client = client::ClientArgs {
+            server: args.server,
+            json: args.json,
+        };
+        return client::jobs::check(&args.job, &client);
+    }
     let job = match load_job(&args.job) {
         Ok(j) => j,
         Err(code) => return code,
@@ -361,8 +382,8 @@ pub fn run(args: RunArgs) -> ExitCode {
     let last_line = std::sync::Mutex::new((Instant::now(), None::<Phase>));
     let on_progress = |p: &Progress| {
         let msg = format!(
-            "{:?}{} loss {} E {} bound {} eta {:.3e}",
-            p.phase,
+            "{}{} loss {} E {} bound {} eta {:.3e}",
+            p.phase.as_str(),
             p.fraction
                 .map(|f| format!(" {:.0}%", 100.0 * f))
                 .unwrap_or_default(),
@@ -464,8 +485,10 @@ pub fn run(args: RunArgs) -> ExitCode {
 
 fn print_certificate(c: &Certificate) {
     println!(
-        "verdict      {:?} (method {}, margin {:+.3e})",
-        c.verdict, c.method, c.margin
+        "verdict      {} (method {}, margin {:+.3e})",
+        c.verdict.as_str(),
+        c.method,
+        c.margin
     );
     println!("eta          {:.6e}", c.eta);
     println!(
@@ -591,8 +614,9 @@ pub fn verify(args: VerifyArgs) -> ExitCode {
     print_certificate(&fresh);
     if fresh.verdict != stored.verdict {
         mismatches.push(format!(
-            "the recomputed verdict is {:?}, the stored one {:?}",
-            fresh.verdict, stored.verdict
+            "the recomputed verdict is {}, the stored one {}",
+            fresh.verdict.as_str(),
+            stored.verdict.as_str()
         ));
     }
     if (fresh.bound - stored.bound).abs() > 1e-9 * stored.bound.abs().max(1e-12) {

@@ -19,6 +19,17 @@ pub enum Phase {
     Certifying,
 }
 
+impl Phase {
+    /// The name the API and the CLI give it (its serde name).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Phase::SourceCheck => "source_check",
+            Phase::Training => "training",
+            Phase::Certifying => "certifying",
+        }
+    }
+}
+
 /// A progress report; `E` and `bound` are known only after a certificate check.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Progress {
