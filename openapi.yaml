@@ -94,6 +94,7 @@ paths:
             application/json:
               schema: { $ref: "#/components/schemas/CheckReport" }
         "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
         "408": { $ref: "#/components/responses/Timeout" }
         "413": { $ref: "#/components/responses/PayloadTooLarge" }
         "415": { $ref: "#/components/responses/UnsupportedMediaType" }
@@ -156,6 +157,7 @@ paths:
               example: { id: 5f0c6a4e-2a43-4a4f-9f8e-2f8a4d2c1b10, status: queued }
         "400": { $ref: "#/components/responses/BadRequest" }
         "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
         "413": { $ref: "#/components/responses/PayloadTooLarge" }
         "415": { $ref: "#/components/responses/UnsupportedMediaType" }
         "422":
@@ -252,6 +254,7 @@ paths:
       responses:
         "204": { description: Deleted. }
         "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
         "404": { $ref: "#/components/responses/NotFound" }
         "409": { $ref: "#/components/responses/DeletedDeployed" }
         "500": { $ref: "#/components/responses/Internal" }
@@ -320,6 +323,7 @@ paths:
             application/json:
               schema: { $ref: "#/components/schemas/Job" }
         "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
         "404": { $ref: "#/components/responses/NotFound" }
         "409": { $ref: "#/components/responses/Conflict" }
         "500": { $ref: "#/components/responses/Internal" }
@@ -439,6 +443,7 @@ paths:
       responses:
         "204": { description: Deleted. }
         "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
         "404": { $ref: "#/components/responses/NotFound" }
         "409": { $ref: "#/components/responses/DeletedDeployed" }
         "500": { $ref: "#/components/responses/Internal" }
@@ -547,42 +552,62 @@ paths:
     get:
       tags: [controllers]
       operationId: exportController
-      summary: The controller as C99 source (bit-exact) or an ONNX model (approximate).
+      summary: The controller as C99 source (bit-exact) and its header, or an ONNX model (approximate).
       description: |
         `format=c`: one self-contained C99 file defining
-        `void cbc_<first 16 hex digits of controller_sha256>(const double x[n], double u[m])`,
-        with the weights as exact hexadecimal literals and the output clamp;
-        no allocation, no library calls. Compiled as the file says (no FMA
+        `int <symbol>(const double x[n], double u[m])` (`cbc_control` unless
+        `symbol` says otherwise, so the calling code does not change at a
+        redeploy), with the weights as exact hexadecimal literals, the output
+        clamp, and the state set X and the input set Û as constants
+        (`<symbol>_x_lower`, `_x_upper`, `_u_lower`, `_u_upper`). It returns 0
+        and sets `u` for a state in X; for a state with a NaN or infinite
+        coordinate it returns `<SYMBOL>_NOT_FINITE` (2), for another state
+        outside X `<SYMBOL>_OUTSIDE_X` (1), and leaves `u` untouched. No
+        allocation, no library calls. Compiled as the file says (no FMA
         contraction, no `-ffast-math`, `FLT_EVAL_METHOD == 0`), it computes
         exactly what `/control` answers, to the last bit: this is the
-        certified function.
+        certified function. `format=h`: the header to include (the entry
+        point, the dimensions `<SYMBOL>_X_DIM`/`_U_DIM`, the constants and
+        the return codes).
 
         `format=onnx`: an ONNX model (IR 8, opset 17) in double precision:
         `Gemm` and `Relu` per layer, then `Clip` (or `Max`/`Min` when the
         outputs have different bounds); input `x` of shape `[batch, n]`,
-        output `u` of shape `[batch, m]`, the sha256s and the verdict in its
-        metadata. An approximation: runtimes may sum in another order or
-        fuse multiply-adds, so outputs can differ from `/control` in the last
-        bits (the tests bound the difference by 1e-12 relative to the
-        magnitude of the sums).
+        output `u` of shape `[batch, m]`; its metadata carries the sha256s,
+        the verdict, the assumptions, `state_set` and `input_set` (JSON). An
+        approximation: runtimes may sum in another order or fuse
+        multiply-adds, so outputs can differ from `/control` in the last bits
+        (the tests bound the difference by 1e-12 relative to the magnitude of
+        the sums).
 
-        Both carry the certificate's verdict; the certificate holds only on
-        the job's state set X.
+        Every file opens with the sha256s of the job and the weights, the
+        verdict and its assumptions. A controller that is not `certified` is
+        exported only with `allow_uncertified=true` (409 otherwise), and its
+        file then says so in its first line (ONNX: metadata `warning`).
       parameters:
         - { $ref: "#/components/parameters/ControllerId" }
         - name: format
           in: query
           required: true
-          schema: { type: string, enum: [c, onnx] }
+          schema: { type: string, enum: [c, h, onnx] }
+        - name: symbol
+          in: query
+          required: false
+          description: The entry point's name, a C identifier (default `cbc_control`).
+          schema: { type: string, pattern: "^[A-Za-z][A-Za-z0-9_]{0,39}$", default: cbc_control }
+        - name: allow_uncertified
+          in: query
+          required: false
+          schema: { type: boolean, default: false }
         - { $ref: "#/components/parameters/IfNoneMatch" }
       responses:
         "200":
-          description: The exported file, as an attachment named `cbc_<prefix>.c` or `.onnx`.
+          description: The exported file, as an attachment named `<symbol>.c`, `.h` or `.onnx`.
           headers:
             ETag: { $ref: "#/components/headers/ETag" }
             Cache-Control: { $ref: "#/components/headers/CacheControl" }
             Content-Disposition:
-              schema: { type: string, example: 'attachment; filename="cbc_3f9a0c1d2b4e5f60.c"' }
+              schema: { type: string, example: 'attachment; filename="cbc_control.c"' }
           content:
             text/x-c:
               schema: { type: string }
@@ -592,6 +617,11 @@ paths:
         "400": { $ref: "#/components/responses/BadRequest" }
         "401": { $ref: "#/components/responses/Unauthorized" }
         "404": { $ref: "#/components/responses/NotFound" }
+        "409":
+          description: The controller is not `certified` and `allow_uncertified` is not set.
+          content:
+            application/problem+json:
+              schema: { $ref: "#/components/schemas/Problem" }
         "500": { $ref: "#/components/responses/Internal" }
   /v1/controllers/{id}/control:
     post:
@@ -694,6 +724,7 @@ paths:
             application/json:
               schema: { $ref: "#/components/schemas/Deployment" }
         "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
         "404": { $ref: "#/components/responses/NotFound" }
         "409": { $ref: "#/components/responses/DeployConflict" }
         "412": { $ref: "#/components/responses/PreconditionFailed" }
@@ -774,6 +805,7 @@ paths:
             application/json:
               schema: { $ref: "#/components/schemas/Deployment" }
         "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
         "404": { $ref: "#/components/responses/NotFound" }
         "409": { $ref: "#/components/responses/Conflict" }
         "412": { $ref: "#/components/responses/PreconditionFailed" }
@@ -926,6 +958,13 @@ components:
                        assumptions: [L_B_hull], controller_id: 7c1d2e3f-4a5b-4c6d-8e7f-9a0b1c2d3e4f }
     BadRequest:
       description: Malformed query parameters.
+      content:
+        application/problem+json:
+          schema: { $ref: "#/components/schemas/Problem" }
+    Forbidden:
+      description: >-
+        A valid token that does not grant this route: the control token may read and
+        query controllers, never change anything.
       content:
         application/problem+json:
           schema: { $ref: "#/components/schemas/Problem" }
@@ -1399,14 +1438,20 @@ components:
         id: { type: string }
         status: { $ref: "#/components/schemas/JobStatus" }
     Progress:
-      description: The last progress report; `E` and `bound` are known after a certificate check.
+      description: >-
+        The last progress report; `E` and `bound` are known after a certificate check,
+        and once the job has a controller they are its final certificate's.
       type: object
       additionalProperties: false
       required: [phase, iteration, max_iterations, loss, E, bound, eta, elapsed_s, fraction]
       properties:
         phase:
+          description: >-
+            What the job is doing while it runs; `ended` once its status is its end
+            (certified, certified_under_assumptions, not_certified, failed, cancelled).
+            Null before the first report.
           oneOf:
-            - { type: string, enum: [source_check, training, certifying] }
+            - { type: string, enum: [source_check, training, certifying, ended] }
             - { type: "null" }
         iteration: { type: integer, minimum: 0 }
         max_iterations: { type: integer, minimum: 0 }

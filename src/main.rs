@@ -35,8 +35,9 @@ enum Command {
     Plot(cli::PlotArgs),
     /// Serve a job's source or target dynamics over the simulator protocol.
     Simulate(cli::SimulateArgs),
-    /// Write a certified controller as C99 source or an ONNX model.
-    Export(cli::ExportArgs),
+    /// Write a certified controller as C99 source and header, or an ONNX model
+    /// (from files, or from a running service).
+    Export(cli::export::ExportArgs),
     /// Submit a job document to a running service (and with --wait, follow it to its end).
     Submit(cli::client::jobs::SubmitArgs),
     /// Show a job on a running service.
@@ -102,7 +103,7 @@ fn main() -> ExitCode {
         Some(Command::Verify(a)) => cli::verify(a),
         Some(Command::Plot(a)) => cli::plot(a),
         Some(Command::Simulate(a)) => cli::simulate(a),
-        Some(Command::Export(a)) => cli::export(a),
+        Some(Command::Export(a)) => cli::export::export(a),
         Some(Command::Submit(a)) => cli::client::jobs::submit(a),
         Some(Command::Status(a)) => cli::client::jobs::status(a),
         Some(Command::List(a)) => cli::client::jobs::list(a),

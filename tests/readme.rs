@@ -90,7 +90,8 @@ fn steps(block: &Block) -> Vec<Step> {
             }
             expect = Some(pattern.to_string());
         } else if let (Some(pattern), Some(more)) = (&mut expect, trimmed.strip_prefix("#  ")) {
-            pattern.push_str(more);
+            pattern.push(' ');
+            pattern.push_str(more.trim());
         } else {
             if let Some(previous) = expect.take() {
                 steps.push(Step {
@@ -124,43 +125,28 @@ fn matches(pattern: &str, output: &str) -> bool {
     fn squash(text: &str) -> String {
         text.chars().filter(|c| !c.is_whitespace()).collect()
     }
-    fn from(parts: &[String], output: &str, start: usize, anchored: bool) -> bool {
+    /// Can `parts` be found in order in `output` from `start` on? Every
+    /// part floats: the first because a pattern may be met anywhere, the
+    /// others because a `…` comes before each.
+    fn from(parts: &[String], output: &str, start: usize) -> bool {
         let Some((first, rest)) = parts.split_first() else {
             return true;
         };
         if first.is_empty() {
-            return from(rest, output, start, false);
+            return from(rest, output, start);
         }
         let mut at = start;
         while let Some(found) = output[at..].find(first.as_str()) {
             let position = at + found;
-            if anchored && position != start {
-                return false;
-            }
-            if from(rest, output, position + first.len(), true) {
+            if from(rest, output, position + first.len()) {
                 return true;
             }
             at = position + first.chars().next().map_or(1, char::len_utf8);
         }
         false
     }
-    // Parts after the first follow a `…`, so they float; the first floats
-    // because a pattern may be met anywhere in the output.
     let parts: Vec<String> = squash(pattern).split('…').map(str::to_string).collect();
-    let output = squash(output);
-    let (first, rest) = parts.split_first().unwrap();
-    let mut at = 0;
-    while let Some(found) = output[at..].find(first.as_str()) {
-        let position = at + found;
-        if from(rest, &output, position + first.len(), false) {
-            return true;
-        }
-        at = position + first.chars().next().map_or(1, char::len_utf8);
-        if first.is_empty() {
-            return false;
-        }
-    }
-    false
+    from(&parts, &squash(output), 0)
 }
 
 fn free_port() -> u16 {
@@ -310,6 +296,8 @@ fn patterns_match_as_documented() {
     assert!(matches("a…c", "a b a c"));
     assert!(!matches("c…a", "a b c"));
     assert!(matches("…", "anything"));
+    assert!(matches("[[…],[…]],x", "[[1],[2]],x"));
+    assert!(!matches("[[…],[…]],x", "[[1]],x"));
     assert!(matches("etag: \"1\"", "etag: \"1\"\r\n"));
 }
 

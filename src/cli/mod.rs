@@ -5,6 +5,7 @@
 //! a usage error; [`client`] speaks to a running service with the same codes.
 
 pub mod client;
+pub mod export;
 
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
@@ -18,7 +19,6 @@ use cbc_transfer::engine::{
     self, EngineError, Job, Limits, Mlp, MlpWeights, Outcome, Phase, Progress, RunControl,
     verify::{constants, source_check},
 };
-use cbc_transfer::export::{self, ExportError, Format};
 use cbc_transfer::plot;
 use cbc_transfer::sim::{self, HttpSimulator};
 
@@ -99,22 +99,6 @@ pub struct SimulateArgs {
     /// Exit after answering this many calls (to test a client's failure handling).
     #[arg(long)]
     pub stop_after: Option<u64>,
-}
-
-#[derive(clap::Args)]
-pub struct ExportArgs {
-    /// The controller's weights document (controller.json from `run`).
-    #[arg(long)]
-    pub controller: PathBuf,
-    /// Its certificate (certificate.json from `run`); it must pin these weights.
-    #[arg(long)]
-    pub certificate: PathBuf,
-    /// `c`: one C99 file, bit-exact with /control; `onnx`: a double-precision ONNX model.
-    #[arg(long, value_parser = ["c", "onnx"])]
-    pub format: String,
-    /// Where to write the file [default: cbc_<sha256 prefix>.c or .onnx here].
-    #[arg(long)]
-    pub out: Option<PathBuf>,
 }
 
 const INTERNAL: u8 = 1;
@@ -715,32 +699,4 @@ pub fn plot(args: PlotArgs) -> ExitCode {
             ExitCode::from(INTERNAL)
         }
     }
-}
-
-pub fn export(args: ExportArgs) -> ExitCode {
-    let (weights, certificate) = match load_controller(&args.controller, &args.certificate) {
-        Ok(loaded) => loaded,
-        Err(code) => return code,
-    };
-    let format = Format::parse(&args.format).expect("clap admits only known formats");
-    let exported = match export::export(&weights, &certificate, format) {
-        Ok(e) => e,
-        Err(e @ ExportError::Mismatch { .. }) => {
-            eprintln!("mismatch: {e}");
-            return ExitCode::from(MISMATCH);
-        }
-        Err(e) => {
-            eprintln!("error: {e}");
-            return ExitCode::from(INVALID);
-        }
-    };
-    let out = args
-        .out
-        .unwrap_or_else(|| PathBuf::from(&exported.file_name));
-    if let Err(e) = std::fs::write(&out, &exported.bytes) {
-        eprintln!("error: {}: {e}", out.display());
-        return ExitCode::from(INTERNAL);
-    }
-    println!("wrote {} ({} bytes)", out.display(), exported.bytes.len());
-    ExitCode::SUCCESS
 }

@@ -1,26 +1,40 @@
-//! The controller as one self-contained C99 file that computes exactly what
-//! `/control` answers, to the last bit.
+//! The controller as C99 for firmware: one self-contained source file that
+//! computes exactly what `/control` answers, to the last bit, behind a
+//! stable entry point, and a header for the calling code.
+//!
+//! `int <symbol>(const double x[n], double u[m])` returns 0 and sets `u`
+//! for a state in the job's state set `X`; for a state with a NaN or
+//! infinite coordinate it returns `<SYMBOL>_NOT_FINITE` and for a finite
+//! state outside `X` `<SYMBOL>_OUTSIDE_X`, leaving `u` untouched: the
+//! certificate says nothing there, and `/control` refuses such a state
+//! too. The name is `cbc_control` unless asked otherwise, so firmware that
+//! includes the header and calls it does not change at a redeploy.
 //!
 //! Bit equality needs the same operations in the same order with the same
-//! roundings, so the file mirrors [`Mlp::eval`] (the served evaluation)
-//! operation for operation: per unit `s = −0.0`, `s += w_j·a_j` for `j` in
-//! order, `s += b`, ReLU as `s > 0 ? s : 0`, then the clamp as two
-//! comparisons. Weights are hexadecimal floating literals, which C99 defines
-//! to be exact (a decimal literal is only "nearest or adjacent"). What C
-//! could still change is guarded in the file: contraction of `a*b + c` into a
-//! fused multiply-add (off by pragma; `-ffp-contract=off` is documented for
-//! compilers that ignore the pragma), `-ffast-math` (an `#error`) and excess
-//! precision (an `#error` unless `FLT_EVAL_METHOD` leaves `double` as
-//! `double`: 0, or 16, 32 or 64 as GCC reports with AVX512-FP16).
+//! roundings, so the file mirrors [`Mlp::eval`](crate::engine::Mlp::eval)
+//! (the served evaluation) operation for operation: per unit `s = −0.0`,
+//! `s += w_j·a_j` for `j` in order, `s += b`, ReLU as `s > 0 ? s : 0`, then
+//! the clamp as two comparisons. Weights are hexadecimal floating literals,
+//! which C99 defines to be exact (a decimal literal is only "nearest or
+//! adjacent"). What C could still change is guarded in the file:
+//! contraction of `a*b + c` into a fused multiply-add (off by pragma;
+//! `-ffp-contract=off` is documented for compilers that ignore the pragma),
+//! `-ffast-math` (an `#error`) and excess precision (an `#error` unless
+//! `FLT_EVAL_METHOD` leaves `double` as `double`: 0, or 16, 32 or 64 as GCC
+//! reports with AVX512-FP16).
 
 use std::fmt::Write;
 
-use crate::engine::Mlp;
-use crate::export::Origin;
+use crate::export::Subject;
 
-/// `v` as a C99 hexadecimal floating constant, exact for every finite `v`.
+/// `v` as a C99 hexadecimal floating constant, exact for every finite `v`;
+/// an infinity (an absent bound) as `HUGE_VAL`, which C99 makes +∞ where
+/// the type has one.
 pub fn hex_literal(v: f64) -> String {
-    assert!(v.is_finite(), "only finite values have C literals");
+    if v.is_infinite() {
+        return if v > 0.0 { "HUGE_VAL" } else { "-HUGE_VAL" }.into();
+    }
+    assert!(v.is_finite(), "NaN has no C literal");
     let bits = v.to_bits();
     let sign = if bits >> 63 == 1 { "-" } else { "" };
     let exponent = ((bits >> 52) & 0x7ff) as i64;
@@ -48,13 +62,118 @@ fn literals(w: &mut String, values: &[f64]) {
     }
 }
 
-/// The C source of `mlp`, whose function is named by [`Origin::symbol`].
-pub fn source(mlp: &Mlp, origin: &Origin) -> String {
-    let name = origin.symbol();
+/// `[a, b] × [c, d]` in shortest round-trip decimals, for the comments.
+fn box_text(lower: &[f64], upper: &[f64]) -> String {
+    let sides: Vec<String> = lower
+        .iter()
+        .zip(upper)
+        .map(|(l, u)| format!("[{l:?}, {u:?}]"))
+        .collect();
+    sides.join(" x ")
+}
+
+/// The comment block both files open with: the warning first if the
+/// controller is not certified, then where it comes from and what it is.
+fn preamble(subject: &Subject, file: &str) -> String {
+    let origin = &subject.origin;
+    let mlp = &subject.mlp;
+    let shape: Vec<String> = std::iter::once(mlp.input_dim().to_string())
+        .chain(mlp.layers().iter().map(|l| l.rows.to_string()))
+        .collect();
+    let mut out = String::new();
+    if let Some(warning) = origin.warning() {
+        let _ = writeln!(out, "/* {warning}. */");
+    }
+    let assumptions = if origin.assumptions.is_empty() {
+        "none".to_string()
+    } else {
+        origin.assumptions.join(", ")
+    };
+    let _ = write!(
+        out,
+        r#"/*
+ * {file}: a neural controller exported by cbc-transfer {tool}.
+ *
+ *   controller sha256  {controller}
+ *   job sha256         {job}
+ *   verdict            {verdict} (certificate written by cbc-transfer {version})
+ *   assumptions        {assumptions}
+ *   state set X        {x}
+ *   input set U-hat    {u}
+ *   network            {shape} (ReLU)
+ */
+"#,
+        tool = env!("CARGO_PKG_VERSION"),
+        controller = origin.controller_sha256,
+        job = origin.job_sha256,
+        verdict = origin.verdict,
+        version = origin.version,
+        x = box_text(&subject.state_set.lower, &subject.state_set.upper),
+        u = box_text(mlp.lower(), mlp.upper()),
+        shape = shape.join(" -> "),
+    );
+    out
+}
+
+/// The macros and declarations both files share (the header is this, the
+/// source repeats it so that it compiles alone).
+fn declarations(subject: &Subject) -> String {
+    let name = &subject.symbol;
     let upper = name.to_uppercase();
-    let (n, m) = (mlp.input_dim(), mlp.output_dim());
+    let (n, m) = (subject.mlp.input_dim(), subject.mlp.output_dim());
+    format!(
+        r#"#define {upper}_X_DIM {n}
+#define {upper}_U_DIM {m}
+/* What {name} returns: 0, u set; or one of these, u untouched. */
+#define {upper}_OK 0
+#define {upper}_OUTSIDE_X 1
+#define {upper}_NOT_FINITE 2
+
+/* The state set X the certificate holds on, and the input set U-hat. */
+extern const double {name}_x_lower[{upper}_X_DIM];
+extern const double {name}_x_upper[{upper}_X_DIM];
+extern const double {name}_u_lower[{upper}_U_DIM];
+extern const double {name}_u_upper[{upper}_U_DIM];
+
+int {name}(const double x[{upper}_X_DIM], double u[{upper}_U_DIM]);
+"#
+    )
+}
+
+/// The header: include it and call `<symbol>`; it names no weights, so it
+/// changes only when the plant's dimensions do.
+pub fn header(subject: &Subject) -> String {
+    let name = &subject.symbol;
+    let guard = format!("{}_H", name.to_uppercase());
+    let mut out = preamble(subject, &format!("{name}.h"));
+    let _ = write!(
+        out,
+        r#"
+#ifndef {guard}
+#define {guard}
+
+#ifdef __cplusplus
+extern "C" {{
+#endif
+
+{declarations}
+#ifdef __cplusplus
+}}
+#endif
+
+#endif /* {guard} */
+"#,
+        declarations = declarations(subject),
+    );
+    out
+}
+
+/// The source of the entry point, the constants and the network.
+pub fn source(subject: &Subject) -> String {
+    let name = &subject.symbol;
+    let upper = name.to_uppercase();
+    let mlp = &subject.mlp;
     let layers = mlp.layers().len();
-    let width = mlp.layers().iter().map(|l| l.rows).max().unwrap_or(m);
     let mut formula = "x".to_string();
     for l in 1..=layers {
         formula = if l < layers {
@@ -63,34 +182,23 @@ pub fn source(mlp: &Mlp, origin: &Origin) -> String {
             format!("W{l} {formula} + b{l}")
         };
     }
-    let shape: Vec<String> = std::iter::once(n.to_string())
-        .chain(mlp.layers().iter().map(|l| l.rows.to_string()))
-        .collect();
-
-    let mut out = String::new();
+    let mut out = preamble(subject, &format!("{name}.c"));
     let w = &mut out;
     // Writing to a String cannot fail.
     let _ = write!(
         w,
         r#"/*
- * {name}: a neural controller exported by cbc-transfer {tool}.
- *
- *   controller sha256  {controller}
- *   job sha256         {job}
- *   verdict            {verdict} (certificate written by cbc-transfer {version})
- *   network            {shape} (ReLU)
- *
- *   void {name}(const double x[{n}], double u[{m}]);
- *
- * Sets u = clamp(f(x), lower, upper) for the state x, where
+ * For a state x in X (every coordinate within its bounds, ends included),
+ * {name} sets u = clamp(f(x), u_lower, u_upper) with
  *
  *   f(x) = {formula}
  *
  * the function the certificate with the sha256s above is about, computed
- * exactly as the service's /control computes it, to the last bit. The
- * certificate holds only for states in the job's state set X; /control
- * refuses any other state, and so should the caller. x and u may overlap.
- * No allocation, no library calls, no global state: reentrant.
+ * exactly as the service's /control computes it, to the last bit, and
+ * returns {upper}_OK. For a state with a NaN or infinite coordinate it
+ * returns {upper}_NOT_FINITE, for another state outside X {upper}_OUTSIDE_X,
+ * and leaves u untouched: the certificate says nothing there. x and u may
+ * overlap. No allocation, no library calls, no global state: reentrant.
  *
  * Bit equality with /control needs IEEE 754 binary64 arithmetic rounded to
  * nearest, evaluated as written: no excess precision (FLT_EVAL_METHOD 0,
@@ -109,6 +217,7 @@ pub fn source(mlp: &Mlp, origin: &Origin) -> String {
  */
 
 #include <float.h>
+#include <math.h> /* HUGE_VAL only */
 
 #if defined(__FAST_MATH__)
 #error "{name}.c must not be compiled with -ffast-math: it reorders the sums"
@@ -124,20 +233,27 @@ pub fn source(mlp: &Mlp, origin: &Origin) -> String {
 #pragma STDC FP_CONTRACT OFF
 #endif
 
-#define {upper}_INPUT_DIM {n}
-#define {upper}_OUTPUT_DIM {m}
-
-void {name}(const double x[{n}], double u[{m}]);
-"#,
-        tool = env!("CARGO_PKG_VERSION"),
-        controller = origin.controller_sha256,
-        job = origin.job_sha256,
-        verdict = origin.verdict,
-        version = origin.version,
-        shape = shape.join(" -> "),
+{declarations}"#,
+        declarations = declarations(subject),
     );
+    for (which, values) in [
+        ("x_lower", &subject.state_set.lower[..]),
+        ("x_upper", &subject.state_set.upper[..]),
+        ("u_lower", mlp.lower()),
+        ("u_upper", mlp.upper()),
+    ] {
+        let _ = writeln!(w, "\nconst double {name}_{which}[{}] = {{", values.len());
+        literals(w, values);
+        let _ = writeln!(w, "}};");
+    }
+    weights(w, subject);
+    entry_point(w, subject);
+    out
+}
 
-    for (l, layer) in mlp.layers().iter().enumerate() {
+fn weights(w: &mut String, subject: &Subject) {
+    let name = &subject.symbol;
+    for (l, layer) in subject.mlp.layers().iter().enumerate() {
         let _ = writeln!(
             w,
             "\n/* layer {}: {} x {}, row-major */\nstatic const double {name}_w{}[{}] = {{",
@@ -160,7 +276,15 @@ void {name}(const double x[{n}], double u[{m}]);
         literals(w, &layer.b);
         let _ = writeln!(w, "}};");
     }
+}
 
+fn entry_point(w: &mut String, subject: &Subject) {
+    let name = &subject.symbol;
+    let upper = name.to_uppercase();
+    let mlp = &subject.mlp;
+    let (n, m) = (mlp.input_dim(), mlp.output_dim());
+    let layers = mlp.layers().len();
+    let width = mlp.layers().iter().map(|l| l.rows).max().unwrap_or(m);
     let _ = write!(
         w,
         r#"
@@ -179,10 +303,18 @@ static void {name}_layer(int rows, int cols, const double *w,
     }}
 }}
 
-void {name}(const double x[{n}], double u[{m}])
+int {name}(const double x[{upper}_X_DIM], double u[{upper}_U_DIM])
 {{
     /* The last layer also writes here, so x is read before u is written. */
     double a[{width}], z[{width}];
+    int i;
+    /* x - x is 0 exactly for a finite x, NaN for an infinite or NaN one. */
+    for (i = 0; i < {n}; i++)
+        if (!(x[i] - x[i] == 0.0))
+            return {upper}_NOT_FINITE;
+    for (i = 0; i < {n}; i++)
+        if (!(x[i] >= {name}_x_lower[i] && x[i] <= {name}_x_upper[i]))
+            return {upper}_OUTSIDE_X;
 "#
     );
     // Layer l writes a or z in turn and reads what layer l - 1 wrote.
@@ -202,18 +334,21 @@ void {name}(const double x[{n}], double u[{m}])
     let last = buffer(layers - 1);
     for j in 0..m {
         let _ = writeln!(w, "    u[{j}] = {last}[{j}];");
-        // An infinite bound never takes effect, and has no C99 literal.
+        // An infinite bound never takes effect.
         if mlp.lower()[j].is_finite() {
-            let lower = hex_literal(mlp.lower()[j]);
-            let _ = writeln!(w, "    if (u[{j}] < {lower}) u[{j}] = {lower};");
+            let _ = writeln!(
+                w,
+                "    if (u[{j}] < {name}_u_lower[{j}]) u[{j}] = {name}_u_lower[{j}];"
+            );
         }
         if mlp.upper()[j].is_finite() {
-            let upper = hex_literal(mlp.upper()[j]);
-            let _ = writeln!(w, "    if (u[{j}] > {upper}) u[{j}] = {upper};");
+            let _ = writeln!(
+                w,
+                "    if (u[{j}] > {name}_u_upper[{j}]) u[{j}] = {name}_u_upper[{j}];"
+            );
         }
     }
-    out.push_str("}\n");
-    out
+    let _ = writeln!(w, "    return {upper}_OK;\n}}");
 }
 
 #[cfg(test)]
@@ -230,5 +365,6 @@ mod tests {
         assert_eq!(hex_literal(f64::MAX), "0x1.fffffffffffffp+1023");
         assert_eq!(hex_literal(f64::MIN_POSITIVE), "0x1p-1022");
         assert_eq!(hex_literal(5e-324), "0x0.0000000000001p-1022");
+        assert_eq!(hex_literal(f64::NEG_INFINITY), "-HUGE_VAL");
     }
 }

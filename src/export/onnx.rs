@@ -1,6 +1,10 @@
 //! The controller as an ONNX model in double precision: `Gemm` and `Relu`
 //! per layer, then the clamp (`Clip` when every output has the same bounds,
-//! else `Max` and `Min` against per-output bound vectors). Opset 17.
+//! else `Max` and `Min` against per-output bound vectors). Opset 17. The
+//! metadata carries the sha256s, the verdict, its assumptions, the state
+//! set `X` and the input set `Û` (as JSON), and a `warning` for a
+//! controller that is not `certified`; a graph cannot refuse a state, so
+//! the caller checks `X` with those bounds.
 //!
 //! This approximates the certified function rather than reproducing it: a
 //! runtime may sum the products of a `Gemm` in any order and fuse them, so
@@ -11,8 +15,7 @@
 
 use prost::Message;
 
-use crate::engine::Mlp;
-use crate::export::Origin;
+use crate::export::Subject;
 
 const IR_VERSION: i64 = 8;
 const OPSET: i64 = 17;
@@ -190,7 +193,8 @@ fn batch_of(name: &str, width: usize) -> ValueInfoProto {
 }
 
 /// The serialised model: input `x` (`batch × n`), output `u` (`batch × m`).
-pub fn model(mlp: &Mlp, origin: &Origin) -> Vec<u8> {
+pub fn model(subject: &Subject) -> Vec<u8> {
+    let (mlp, origin) = (&subject.mlp, &subject.origin);
     let (n, m) = (mlp.input_dim(), mlp.output_dim());
     let layers = mlp.layers().len();
     let mut nodes = Vec::new();
@@ -239,17 +243,46 @@ pub fn model(mlp: &Mlp, origin: &Origin) -> Vec<u8> {
         nodes.push(node("Min", &["raised", "upper"], "u"));
     }
 
+    let set = |lower: &[f64], upper: &[f64]| {
+        // JSON has no infinity: an absent bound is null.
+        let side = |v: &[f64]| -> Vec<Option<f64>> {
+            v.iter().map(|b| b.is_finite().then_some(*b)).collect()
+        };
+        serde_json::json!({ "lower": side(lower), "upper": side(upper) }).to_string()
+    };
+    let state_set = set(&subject.state_set.lower, &subject.state_set.upper);
+    let input_set = set(mlp.lower(), mlp.upper());
+    let warning = origin.warning();
     let doc = format!(
-        "u = clamp(network(x), lower, upper) for a batch of states x; controller sha256 {}, \
+        "{}u = clamp(network(x), lower, upper) for a batch of states x; controller sha256 {}, \
          job sha256 {}, verdict {}. An approximation of the certified function: a runtime \
          may sum in another order than /control; the C export of the same controller is \
-         bit-exact. The certificate holds only for states in the job's state set X.",
-        origin.controller_sha256, origin.job_sha256, origin.verdict
+         bit-exact. The certificate holds only for states in the state set X = {state_set} \
+         (metadata `state_set`): check each state against it before use.",
+        warning
+            .as_ref()
+            .map(|w| format!("{w}. "))
+            .unwrap_or_default(),
+        origin.controller_sha256,
+        origin.job_sha256,
+        origin.verdict
     );
     let entry = |key: &str, value: &str| StringStringEntryProto {
         key: key.into(),
         value: value.into(),
     };
+    let mut metadata = vec![
+        entry("controller_sha256", &origin.controller_sha256),
+        entry("job_sha256", &origin.job_sha256),
+        entry("verdict", &origin.verdict),
+        entry("assumptions", &origin.assumptions.join(",")),
+        entry("state_set", &state_set),
+        entry("input_set", &input_set),
+        entry("certificate_version", &origin.version),
+    ];
+    if let Some(warning) = &warning {
+        metadata.insert(0, entry("warning", warning));
+    }
     ModelProto {
         ir_version: IR_VERSION,
         producer_name: "cbc-transfer".into(),
@@ -257,7 +290,7 @@ pub fn model(mlp: &Mlp, origin: &Origin) -> Vec<u8> {
         doc_string: doc.clone(),
         graph: Some(GraphProto {
             node: nodes,
-            name: origin.symbol(),
+            name: subject.symbol.clone(),
             initializer: initializers,
             doc_string: doc,
             input: vec![batch_of("x", n)],
@@ -267,12 +300,7 @@ pub fn model(mlp: &Mlp, origin: &Origin) -> Vec<u8> {
             domain: String::new(),
             version: OPSET,
         }],
-        metadata_props: vec![
-            entry("controller_sha256", &origin.controller_sha256),
-            entry("job_sha256", &origin.job_sha256),
-            entry("verdict", &origin.verdict),
-            entry("certificate_version", &origin.version),
-        ],
+        metadata_props: metadata,
     }
     .encode_to_vec()
 }

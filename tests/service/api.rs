@@ -1228,7 +1228,8 @@ async fn bearer_tokens_guard_writes_and_reads() {
         .send()
         .await
         .unwrap();
-    assert_problem(response, 401).await;
+    // A valid token without the right: forbidden, not unauthenticated.
+    assert_problem(response, 403).await;
     let response = app
         .client
         .post(app.url("/v1/jobs"))
@@ -1281,7 +1282,12 @@ async fn a_control_token_alone_leaves_no_route_open() {
     })
     .await;
     let doc = job_document("unguarded?", 5, 5);
-    for token in [None, Some("control-secret"), Some("wrong")] {
+    // No token or a wrong one: 401; the control token: 403.
+    for (token, refused) in [
+        (None, 401),
+        (Some("control-secret"), 403),
+        (Some("wrong"), 401),
+    ] {
         let with = |request: reqwest::RequestBuilder| match token {
             Some(t) => request.bearer_auth(t),
             None => request,
@@ -1290,7 +1296,7 @@ async fn a_control_token_alone_leaves_no_route_open() {
             .send()
             .await
             .unwrap();
-        assert_problem(response, 401).await;
+        assert_problem(response, refused).await;
         let response = with(
             app.client
                 .post(app.url("/v1/jobs/some-job/cancel"))
@@ -1299,7 +1305,7 @@ async fn a_control_token_alone_leaves_no_route_open() {
         .send()
         .await
         .unwrap();
-        assert_problem(response, 401).await;
+        assert_problem(response, refused).await;
         let response = with(
             app.client
                 .put(app.url("/v1/deployments/d"))
@@ -1308,7 +1314,7 @@ async fn a_control_token_alone_leaves_no_route_open() {
         .send()
         .await
         .unwrap();
-        assert_problem(response, 401).await;
+        assert_problem(response, refused).await;
     }
     assert_problem(app.get("/v1/jobs").await, 401).await;
     let response = app
@@ -1854,8 +1860,9 @@ async fn requests_are_read_as_the_spec_says() {
     app.stop().await;
 }
 
-/// Every route that needs a token documents its 401, and every route its
-/// 500: the responses the server can always give.
+/// Every route that needs a token documents its 401, every write route its
+/// 403 (the control token), and every route its 500: the responses the
+/// server can always give.
 #[test]
 fn openapi_documents_the_responses_every_route_can_give() {
     for route in ROUTES {
@@ -1866,6 +1873,14 @@ fn openapi_documents_the_responses_every_route_can_give() {
             responses.contains_key("401"),
             !public,
             "{} {}",
+            route.verb.as_str(),
+            route.path
+        );
+        let write = route.access == cbc_transfer::service::http::auth::Access::Write;
+        assert_eq!(
+            responses.contains_key("403"),
+            write,
+            "403 of {} {}",
             route.verb.as_str(),
             route.path
         );
@@ -1939,7 +1954,7 @@ async fn the_login_cookie_grants_what_its_token_grants() {
     // A control token reads but never writes, in a cookie as in a header.
     let job = job_document("cookie", 20, 10);
     let submit = |cookie: &str| with(cookie, plain.post(app.url("/v1/jobs")).json(&job));
-    assert_eq!(submit(&control).await.unwrap().status(), 401);
+    assert_eq!(submit(&control).await.unwrap().status(), 403);
     assert_eq!(submit(&api).await.unwrap().status(), 202);
     assert_eq!(submit("cbc_token=forged").await.unwrap().status(), 401);
     app.stop().await;

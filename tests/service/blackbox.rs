@@ -201,7 +201,7 @@ fn a_declared_input_constant_below_the_truth_is_refuted_before_training_with_a_w
     assert!(stderr.contains("/target/lipschitz/u"), "{stderr}");
     assert!(stderr.contains("too small: between ["), "{stderr}");
     assert!(
-        !stderr.contains("Training"),
+        !stderr.contains("training"),
         "refuted before training: {stderr}"
     );
     assert!(!out.join("certificate.json").exists());

@@ -134,13 +134,12 @@ async fn submit_wait_status_deploy_and_control() {
     let output = client(&server, &["deploy", "motor", "no-such-controller"], token);
     assert_eq!(output.status.code(), Some(2), "{output:?}");
 
-    // No token, an unknown job, no server: errors of the service or the
-    // connection, exit 1.
+    // No token, no server: exit 1; an unknown job is the request's fault, 2.
     let output = client(&server, &["status", id], None);
     assert_eq!(output.status.code(), Some(1), "{output:?}");
     assert!(stderr(&output).contains("401"), "{output:?}");
     let output = client(&server, &["status", "no-such-job"], token);
-    assert_eq!(output.status.code(), Some(1), "{output:?}");
+    assert_eq!(output.status.code(), Some(2), "{output:?}");
     assert!(stderr(&output).contains("404"), "{output:?}");
     let output = Command::new(BIN)
         .args(["status", id, "--server"])

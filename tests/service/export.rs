@@ -15,7 +15,7 @@ use crate::support::{example, is_terminal, wait_for_job};
 use cbc_transfer::engine::model::spec::BoxSpec;
 use cbc_transfer::engine::nn::mlp::LayerWeights;
 use cbc_transfer::engine::{Mlp, MlpWeights};
-use cbc_transfer::export::{self, Format};
+use cbc_transfer::export::{Format, Options, Subject};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde_json::{Value, json};
@@ -128,43 +128,41 @@ fn read_f64s(bytes: &[u8], width: usize) -> Vec<Vec<f64>> {
         .collect()
 }
 
-/// Compile `source` with a driver that maps binary states on stdin to
-/// binary controls on stdout, and run it on `states`.
+/// Compile `source` (with its `header`) and a driver that maps binary
+/// states on stdin to binary controls on stdout, and run it on `states`,
+/// every one of which the entry point must accept.
 fn run_c(
     dir: &Path,
-    source: &[u8],
+    (source, header): (&[u8], &[u8]),
     flags: &[&str],
     states: &[Vec<f64>],
     m: usize,
 ) -> Vec<Vec<f64>> {
-    let text = std::str::from_utf8(source).unwrap();
-    let start = text.find("\nvoid cbc_").expect("a function cbc_…") + "\nvoid ".len();
-    let symbol = &text[start..start + text[start..].find('(').unwrap()];
-    let n = states[0].len();
     let tag = flags.join("").replace(['-', '=', ' '], "");
-    let controller = dir.join(format!("{symbol}.c"));
+    let controller = dir.join("cbc_control.c");
     std::fs::write(&controller, source).unwrap();
+    std::fs::write(dir.join("cbc_control.h"), header).unwrap();
     let driver = dir.join("driver.c");
     std::fs::write(
         &driver,
-        format!(
-            r#"#include <stdio.h>
-void {symbol}(const double x[{n}], double u[{m}]);
-int main(void) {{
-    double x[{n}], u[{m}];
-    while (fread(x, sizeof x[0], {n}, stdin) == {n}) {{
-        {symbol}(x, u);
-        if (fwrite(u, sizeof u[0], {m}, stdout) != {m}) return 1;
-    }}
+        r#"#include <stdio.h>
+#include "cbc_control.h"
+int main(void) {
+    double x[CBC_CONTROL_X_DIM], u[CBC_CONTROL_U_DIM];
+    while (fread(x, sizeof x[0], CBC_CONTROL_X_DIM, stdin) == CBC_CONTROL_X_DIM) {
+        if (cbc_control(x, u) != CBC_CONTROL_OK) return 2;
+        if (fwrite(u, sizeof u[0], CBC_CONTROL_U_DIM, stdout) != CBC_CONTROL_U_DIM) return 1;
+    }
     return 0;
-}}
-"#
-        ),
+}
+"#,
     )
     .unwrap();
     let program = dir.join(format!("controller-{tag}"));
     let output = Command::new("cc")
         .args(flags)
+        .arg("-I")
+        .arg(dir)
         .arg(&controller)
         .arg(&driver)
         .arg("-o")
@@ -182,7 +180,7 @@ int main(void) {{
         .stdin(std::fs::File::open(&input).unwrap())
         .output()
         .unwrap();
-    assert!(output.status.success());
+    assert!(output.status.success(), "the driver: {output:?}");
     read_f64s(&output.stdout, m)
 }
 
@@ -210,11 +208,12 @@ async fn c_export_is_bit_exact_with_control() {
     let base = format!("{}/v1/controllers/{id}", server.base);
 
     let (lower, upper, m) = state_set(&client, &base).await;
-    let source = get(&client, &format!("{base}/export?format=c"))
-        .await
-        .bytes()
-        .await
-        .unwrap();
+    let fetch = |format: &'static str| {
+        let (client, url) = (client.clone(), format!("{base}/export?format={format}"));
+        async move { get(&client, &url).await.bytes().await.unwrap() }
+    };
+    let (source, header) = (fetch("c").await, fetch("h").await);
+    let files = (&source[..], &header[..]);
 
     // 2·10⁴ states through the real /control, in batches of its maximum.
     let states = states_in(&lower, &upper, 20_000, 1);
@@ -231,7 +230,7 @@ async fn c_export_is_bit_exact_with_control() {
         served.extend(serde_json::from_value::<Vec<Vec<f64>>>(body["us"].clone()).unwrap());
     }
     for flags in C_BUILDS {
-        let compiled = run_c(dir.path(), &source, flags, &states, m);
+        let compiled = run_c(dir.path(), files, flags, &states, m);
         assert_eq!(compiled.len(), states.len());
         let first_difference = bits(&compiled)
             .iter()
@@ -254,23 +253,33 @@ async fn c_export_is_bit_exact_with_control() {
     let mlp = Mlp::from_weights(&weights, None).unwrap();
     let states = states_in(&lower, &upper, 100_000, 2);
     let expected: Vec<Vec<f64>> = states.iter().map(|x| mlp.eval(x)).collect();
-    let compiled = run_c(dir.path(), &source, C_BUILDS[0], &states, m);
+    let compiled = run_c(dir.path(), files, C_BUILDS[0], &states, m);
     assert!(bits(&compiled) == bits(&expected));
 
-    // The CLI writes the same file from the same documents, and refuses
-    // weights that are not the certified ones.
+    // The CLI writes the same files from the same documents (the job's, for
+    // X), and refuses weights that are not the certified ones.
     let certificate_text = get(&client, &format!("{base}/certificate"))
         .await
         .text()
         .await
         .unwrap();
+    let controller: Value = get(&client, &base).await.json().await.unwrap();
+    let job_url = format!(
+        "{}/v1/jobs/{}/document",
+        server.base,
+        controller["job_id"].as_str().unwrap()
+    );
+    let job_text = get(&client, &job_url).await.text().await.unwrap();
     let files = dir.path();
     std::fs::write(files.join("controller.json"), &weights_text).unwrap();
     std::fs::write(files.join("certificate.json"), &certificate_text).unwrap();
+    std::fs::write(files.join("job.json"), &job_text).unwrap();
     let exported = files.join("exported.c");
     let cli = |controller: &str| {
         Command::new(BIN)
             .arg("export")
+            .arg("--job")
+            .arg(files.join("job.json"))
             .arg("--controller")
             .arg(files.join(controller))
             .arg("--certificate")
@@ -283,6 +292,10 @@ async fn c_export_is_bit_exact_with_control() {
     let output = cli("controller.json");
     assert!(output.status.success(), "{output:?}");
     assert_eq!(std::fs::read(&exported).unwrap(), source.to_vec());
+    assert_eq!(
+        std::fs::read(exported.with_extension("h")).unwrap(),
+        header.to_vec()
+    );
     let mut tampered: Value = serde_json::from_str(&weights_text).unwrap();
     tampered["layers"][0]["biases"][0] = json!(0.5);
     std::fs::write(files.join("tampered.json"), tampered.to_string()).unwrap();
@@ -343,20 +356,47 @@ fn certificate_for(weights: &MlpWeights) -> Value {
     })
 }
 
+/// The adversarial networks' states and their box.
+const ADVERSARIAL_LOWER: [f64; 3] = [-3.0, -1e-3, -1.0];
+const ADVERSARIAL_UPPER: [f64; 3] = [3.0, 1e-3, 1.0];
+
+/// An uncertified network's export: refused unless allowed, and then
+/// marked as such in its first line.
+fn uncertified(weights: &MlpWeights) -> Subject {
+    let certificate = certificate_for(weights);
+    let state_set = BoxSpec {
+        lower: ADVERSARIAL_LOWER.to_vec(),
+        upper: ADVERSARIAL_UPPER.to_vec(),
+    };
+    assert!(Subject::new(weights, &certificate, &state_set, &Options::default()).is_err());
+    let allowed = Options {
+        allow_uncertified: true,
+        ..Options::default()
+    };
+    let subject = Subject::new(weights, &certificate, &state_set, &allowed).unwrap();
+    for format in [Format::C, Format::Header] {
+        let text = String::from_utf8(subject.export(format).bytes).unwrap();
+        assert!(text.starts_with("/* NOT CERTIFIED"), "{text}");
+    }
+    subject
+}
+
 /// Unclamped (infinite bounds: no comparison in C) and clamped from both sides.
 #[test]
 fn c_export_is_bit_exact_on_an_adversarial_network() {
     let dir = tempfile::tempdir().unwrap();
-    let states = states_in(&[-3.0, -1e-3, -1.0], &[3.0, 1e-3, 1.0], 20_000, 3);
+    let states = states_in(&ADVERSARIAL_LOWER, &ADVERSARIAL_UPPER, 20_000, 3);
     let free = adversarial_weights(7);
     let mut clamped = free.clone();
     clamp_some(&mut clamped, &states);
     for weights in [free, clamped] {
-        let exported = export::export(&weights, &certificate_for(&weights), Format::C).unwrap();
+        let subject = uncertified(&weights);
+        let (source, header) = (subject.export(Format::C), subject.export(Format::Header));
         let mlp = Mlp::from_weights(&weights, None).unwrap();
         let expected: Vec<Vec<f64>> = states.iter().map(|x| mlp.eval(x)).collect();
         for flags in C_BUILDS {
-            let compiled = run_c(dir.path(), &exported.bytes, flags, &states, 2);
+            let files = (&source.bytes[..], &header.bytes[..]);
+            let compiled = run_c(dir.path(), files, flags, &states, 2);
             let first_difference = bits(&compiled)
                 .iter()
                 .zip(bits(&expected))
@@ -416,7 +456,12 @@ import onnx
 import onnxruntime as ort
 
 model_path, states_path, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
-onnx.checker.check_model(onnx.load(model_path), full_check=True)
+model = onnx.load(model_path)
+onnx.checker.check_model(model, full_check=True)
+meta = {p.key: p.value for p in model.metadata_props}
+for key in ("controller_sha256", "job_sha256", "verdict", "assumptions", "state_set", "input_set"):
+    assert key in meta, (key, meta)
+assert (meta["verdict"] == "certified") == ("warning" not in meta), meta
 session = ort.InferenceSession(model_path, providers=["CPUExecutionProvider"])
 x = np.fromfile(states_path, dtype="<f8").reshape(-1, n)
 (u,) = session.run(["u"], {"x": x})
@@ -512,12 +557,12 @@ async fn onnx_export_runs_in_onnx_runtime() {
 
     // Per-output bounds take the Max/Min path instead of Clip; no bounds
     // leave Clip without inputs.
-    let states = states_in(&[-3.0, -1e-3, -1.0], &[3.0, 1e-3, 1.0], 20_000, 5);
+    let states = states_in(&ADVERSARIAL_LOWER, &ADVERSARIAL_UPPER, 20_000, 5);
     let free = adversarial_weights(11);
     let mut clamped = free.clone();
     clamp_some(&mut clamped, &states);
     for weights in [free, clamped] {
-        let exported = export::export(&weights, &certificate_for(&weights), Format::Onnx).unwrap();
+        let exported = uncertified(&weights).export(Format::Onnx);
         let mlp = Mlp::from_weights(&weights, None).unwrap();
         let got = run_onnx(dir.path(), &exported.bytes, &states, 2);
         let worst = assert_close(&mlp, &states, &got);

@@ -4,7 +4,7 @@
 //! - `router`: the router through `oneshot`, no socket (auth, 404/405, problems);
 //! - `api`, `flow`, `lifecycle`, `ops`: an application in this process on a
 //!   real port and SQLite;
-//! - `process`, `cli_client`, `export`, `browser`, `blackbox`: the real binary
+//! - `process`, `cli_client`, `export`, `firmware`, `browser`, `blackbox`: the real binary
 //!   (and a C compiler, ONNX Runtime, Chromium, simulator processes);
 //! - `postgres_cluster`: several processes on a throw-away PostgreSQL.
 
@@ -15,6 +15,7 @@ mod blackbox;
 mod browser;
 mod cli_client;
 mod export;
+mod firmware;
 mod flow;
 mod lifecycle;
 mod ops;

@@ -219,13 +219,13 @@ async fn a_change_made_with_the_api_token_is_recorded_as_such() {
             .json(&json!({ "controller_id": controller }))
             .send()
     };
-    assert_problem(put("ops-control").await.unwrap(), 401).await;
+    assert_problem(put("ops-control").await.unwrap(), 403).await;
     assert_eq!(put("ops-api").await.unwrap().status(), 201);
     let rollback = auth(
         app.client.post(app.url("/v1/deployments/arm/rollback")),
         "ops-control",
     );
-    assert_problem(rollback.send().await.unwrap(), 401).await;
+    assert_problem(rollback.send().await.unwrap(), 403).await;
     let history: Value = auth(
         app.client.get(app.url("/v1/deployments/arm/history")),
         "ops-control",

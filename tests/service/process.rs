@@ -185,7 +185,7 @@ async fn tokens_from_files() {
                 .json(&doc)
         )
         .await,
-        401
+        403
     );
     server.signal("TERM");
     assert!(server.wait().success());

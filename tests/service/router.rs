@@ -82,13 +82,22 @@ async fn every_route_refuses_a_missing_or_wrong_token_by_its_access_level() {
         for (token, allowed) in cases {
             let (status, problem) = send(&router, request(verb.clone(), &path, *token)).await;
             let what = format!("{} {path} with {token:?}", spec.verb.as_str());
-            if *allowed {
-                assert_ne!(status, StatusCode::UNAUTHORIZED, "{what}");
+            // A valid token without the right is 403; none or a wrong one 401.
+            let refused = if *token == Some(CONTROL_TOKEN) {
+                StatusCode::FORBIDDEN
             } else {
-                assert_eq!(status, StatusCode::UNAUTHORIZED, "{what}");
+                StatusCode::UNAUTHORIZED
+            };
+            if *allowed {
+                assert!(
+                    ![StatusCode::UNAUTHORIZED, StatusCode::FORBIDDEN].contains(&status),
+                    "{what}"
+                );
+            } else {
+                assert_eq!(status, refused, "{what}");
                 let problem = problem.unwrap_or_else(|| panic!("{what}: not problem+json"));
                 assert_schema(&problem, "Problem");
-                assert_eq!(problem["status"], 401, "{what}");
+                assert_eq!(problem["status"], refused.as_u16(), "{what}");
             }
         }
     }

@@ -37,7 +37,7 @@ pub struct ClientArgs {
 }
 
 #[derive(Debug, thiserror::Error)]
-enum ClientError {
+pub(super) enum ClientError {
     #[error("{0}")]
     Input(String),
     #[error("cannot reach {url}: {source}")]
@@ -74,21 +74,21 @@ impl ClientError {
 
 /// What a request may carry besides its method and path.
 #[derive(Default)]
-struct Request<'a> {
-    body: Option<&'a Value>,
+pub(super) struct Request<'a> {
+    pub(super) body: Option<&'a Value>,
     /// A deployment revision for `If-Match` (sent as the quoted ETag).
-    if_match: Option<u64>,
-    query: &'a [(&'a str, String)],
+    pub(super) if_match: Option<u64>,
+    pub(super) query: &'a [(&'a str, String)],
 }
 
-struct Client {
+pub(super) struct Client {
     http: reqwest::Client,
     base: String,
     token: Option<String>,
 }
 
 impl Client {
-    fn new(args: &ClientArgs) -> Client {
+    pub(super) fn new(args: &ClientArgs) -> Client {
         Client {
             http: reqwest::Client::new(),
             base: args.server.trim_end_matches('/').to_string(),
@@ -98,7 +98,7 @@ impl Client {
         }
     }
 
-    async fn send(
+    pub(super) async fn send(
         &self,
         method: Method,
         path: &str,
@@ -159,7 +159,7 @@ impl Client {
         Ok(serde_json::from_str(&text).unwrap_or(Value::String(text)))
     }
 
-    async fn get(&self, path: &str) -> Result<Value, ClientError> {
+    pub(super) async fn get(&self, path: &str) -> Result<Value, ClientError> {
         self.call(Method::GET, path, Request::default()).await
     }
 }
@@ -167,7 +167,7 @@ impl Client {
 /// Run one client command on a small runtime and turn its outcome into an
 /// exit code; errors go to stderr (with every located problem of a 422),
 /// and with `--json` the problem document also to stdout.
-fn execute<F>(json: bool, command: F) -> ExitCode
+pub(super) fn execute<F>(json: bool, command: F) -> ExitCode
 where
     F: std::future::Future<Output = Result<u8, ClientError>>,
 {
@@ -232,7 +232,7 @@ fn encode(text: &str) -> String {
 /// A path segment as given on the command line, encoded so that a URL
 /// reads it as one segment; `.` and `..` (which a URL resolves away,
 /// encoded or not) are refused.
-fn segment(text: &str) -> Result<String, ClientError> {
+pub(super) fn segment(text: &str) -> Result<String, ClientError> {
     if text.is_empty() || text == "." || text == ".." {
         return Err(ClientError::Input(format!(
             "{text:?} is not an id or a name"

@@ -49,6 +49,12 @@ impl Auth {
     }
 
     pub fn allows(&self, access: Access, token: Option<&str>) -> bool {
+        self.decide(access, token) == Decision::Allowed
+    }
+
+    /// Allowed, or why not: no valid token (401), or a valid one that does
+    /// not grant this access (403: the control token asking to write).
+    pub fn decide(&self, access: Access, token: Option<&str>) -> Decision {
         let presented: Option<[u8; 32]> = token.map(|t| Sha256::digest(t.as_bytes()).into());
         let api_ok = presented.as_ref().is_some_and(|p| matches(&self.api, p));
         let control_ok = presented
@@ -57,13 +63,27 @@ impl Auth {
         // A control token alone must not leave writes open: that would give
         // strangers more than the holders of the token.
         let secured = self.is_secured();
-        match access {
+        let granted = match access {
             Access::Public => true,
             _ if !secured => true,
             Access::Write => api_ok,
             Access::Read => api_ok || control_ok,
+        };
+        if granted {
+            Decision::Allowed
+        } else if control_ok {
+            Decision::Forbidden
+        } else {
+            Decision::Unauthenticated
         }
     }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Decision {
+    Allowed,
+    Unauthenticated,
+    Forbidden,
 }
 
 /// The cookie the browser pages' login form sets: it holds the token

@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
 use crate::engine::MlpWeights;
+use crate::engine::model::spec::BoxSpec;
 use crate::engine::verify::certificate::{Assumption, Verdict};
 use crate::export::{self, Format};
 use crate::service::http::error::{ServiceError, not_found};
@@ -175,8 +176,14 @@ pub async fn get_weights(
 #[serde(deny_unknown_fields)]
 pub struct ExportParams {
     format: Option<String>,
+    symbol: Option<String>,
+    #[serde(default)]
+    allow_uncertified: bool,
 }
 
+/// `?format=c|h|onnx[&symbol=…][&allow_uncertified=true]`: the source, its
+/// header or the model, with the controller's state set `X`; a controller
+/// that is not `certified` only when allowed (409 otherwise).
 pub async fn export_controller(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -184,12 +191,28 @@ pub async fn export_controller(
     request: HeaderMap,
 ) -> Result<Response, ServiceError> {
     let Query(params) = params.map_err(|e| ServiceError::BadRequest(e.body_text()))?;
+    let formats = export::Format::NAMES.join(", ");
     let name = params
         .format
-        .ok_or_else(|| ServiceError::BadRequest("give ?format=c or ?format=onnx".into()))?;
+        .ok_or_else(|| ServiceError::BadRequest(format!("give ?format= one of {formats}")))?;
     let format = Format::parse(&name).ok_or_else(|| {
-        ServiceError::BadRequest(format!("unknown export format {name:?}: c or onnx"))
+        ServiceError::BadRequest(format!("unknown export format {name:?}: one of {formats}"))
     })?;
+    let options = export::Options {
+        symbol: params
+            .symbol
+            .unwrap_or_else(|| export::DEFAULT_SYMBOL.into()),
+        allow_uncertified: params.allow_uncertified,
+    };
+    let row = state
+        .db
+        .controller(&id)
+        .await?
+        .ok_or_else(|| not_found("controller", &id))?;
+    let state_set = BoxSpec {
+        lower: row.state_lower,
+        upper: row.state_upper,
+    };
     let weights = controller_document(&state, &id, ControllerDocument::Weights).await?;
     let certificate = controller_document(&state, &id, ControllerDocument::Certificate).await?;
     let stored = |what: &str, e: serde_json::Error| {
@@ -199,11 +222,19 @@ pub async fn export_controller(
     let certificate: Value =
         serde_json::from_str(&certificate).map_err(|e| stored("certificate", e))?;
     // A wide network has ~10^5 weights to format: off the runtime.
-    let exported =
-        tokio::task::spawn_blocking(move || export::export(&weights, &certificate, format))
-            .await
-            .map_err(|e| ServiceError::Internal(format!("export task failed: {e}")))?
-            .map_err(|e| ServiceError::Internal(format!("controller {id}: {e}")))?;
+    let exported = tokio::task::spawn_blocking(move || {
+        export::Subject::new(&weights, &certificate, &state_set, &options)
+            .map(|subject| subject.export(format))
+    })
+    .await
+    .map_err(|e| ServiceError::Internal(format!("export task failed: {e}")))?
+    .map_err(|e| match e {
+        export::ExportError::Uncertified { .. } => {
+            ServiceError::Conflict(format!("controller {id}: {e}"))
+        }
+        export::ExportError::Symbol(_) => ServiceError::BadRequest(e.to_string()),
+        _ => ServiceError::Internal(format!("controller {id}: {e}")),
+    })?;
     Ok(immutable(
         &request,
         format.content_type(),

@@ -72,6 +72,9 @@ pub enum ServiceError {
     UriTooLong,
     #[error("a valid bearer token is required")]
     Unauthorized,
+    /// A valid token that does not grant the route (the control token writing).
+    #[error("this token may read and query controllers but not change anything; use the API token")]
+    Forbidden,
     #[error("{0}")]
     Overloaded(String),
     #[error("{0}")]
@@ -142,6 +145,7 @@ impl ServiceError {
             ServiceError::HeadTooLarge => StatusCode::REQUEST_HEADER_FIELDS_TOO_LARGE,
             ServiceError::UriTooLong => StatusCode::URI_TOO_LONG,
             ServiceError::Unauthorized => StatusCode::UNAUTHORIZED,
+            ServiceError::Forbidden => StatusCode::FORBIDDEN,
             ServiceError::Overloaded(_) | ServiceError::Unavailable(_) => {
                 StatusCode::SERVICE_UNAVAILABLE
             }
@@ -167,6 +171,7 @@ impl ServiceError {
             ServiceError::HeadTooLarge => "head-too-large",
             ServiceError::UriTooLong => "uri-too-long",
             ServiceError::Unauthorized => "unauthorized",
+            ServiceError::Forbidden => "forbidden",
             ServiceError::Overloaded(_) => "overloaded",
             ServiceError::Unavailable(_) => "unavailable",
             ServiceError::Database(_) | ServiceError::Internal(_) => "internal",

@@ -35,9 +35,14 @@ pub struct JobAccepted {
     pub status: JobStatus,
 }
 
+/// The phase of a job that has ended.
+const ENDED: &str = "ended";
+
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct ProgressView {
-    pub phase: Option<Phase>,
+    /// The engine's phase while the job runs; `ended` once it has a status
+    /// that is its end (the last report's phase would say it still runs).
+    pub phase: Option<&'static str>,
     pub iteration: u64,
     pub max_iterations: u64,
     pub loss: Option<f64>,
@@ -80,9 +85,16 @@ impl JobView {
             .progress
             .as_deref()
             .and_then(|text| serde_json::from_str(text).ok());
+        let phase = |p: Phase| {
+            if row.status.is_terminal() {
+                ENDED
+            } else {
+                p.as_str()
+            }
+        };
         let progress = match live.or(stored) {
             Some(p) => ProgressView {
-                phase: Some(p.phase),
+                phase: Some(phase(p.phase)),
                 iteration: p.iteration,
                 max_iterations: p.max_iterations,
                 loss: p.loss,

@@ -205,10 +205,10 @@ async fn require(
     request: Request,
     next: Next,
 ) -> Result<Response, ServiceError> {
-    if state.auth.allows(access, auth::presented_token(&request)) {
-        Ok(next.run(request).await)
-    } else {
-        Err(ServiceError::Unauthorized)
+    match state.auth.decide(access, auth::presented_token(&request)) {
+        auth::Decision::Allowed => Ok(next.run(request).await),
+        auth::Decision::Unauthenticated => Err(ServiceError::Unauthorized),
+        auth::Decision::Forbidden => Err(ServiceError::Forbidden),
     }
 }
 

@@ -580,6 +580,13 @@ async fn store_controller(
     };
     let weights_text = serde_json::to_string(&weights).expect("weights serialise");
     let certificate_text = serde_json::to_string(&certificate).expect("certificates serialise");
+    // The job resource reports the final certificate's bound and E, not
+    // those of the last check before tightening.
+    let final_progress = final_progress.map(|p| Progress {
+        bound: Some(certificate.bound),
+        e: Some(certificate.e),
+        ..p
+    });
     let progress_text =
         final_progress.map(|p| serde_json::to_string(&p).expect("progress serialises"));
     let record = NewController {
