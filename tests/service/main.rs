@@ -6,7 +6,9 @@
 //!   real port and SQLite;
 //! - `process`, `cli_client`, `export`, `firmware`, `browser`, `blackbox`: the real binary
 //!   (and a C compiler, ONNX Runtime, Chromium, simulator processes);
-//! - `postgres_cluster`: several processes on a throw-away PostgreSQL.
+//! - `postgres_cluster`: several processes on a throw-away PostgreSQL;
+//! - `faults`: the parts around the service fail (Postgres restarts, a node
+//!   frozen past its lease, a full disk, the last release's data, load).
 
 mod support;
 
@@ -15,6 +17,7 @@ mod blackbox;
 mod browser;
 mod cli_client;
 mod export;
+mod faults;
 mod firmware;
 mod flow;
 mod lifecycle;
