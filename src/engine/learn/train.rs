@@ -187,7 +187,14 @@ impl<'a> Trainer<'a> {
                     let cells = self.cert.sample_cells(sizes[k], &mut rng);
                     self.half_loss(net, target, &cells, size, h)
                 }
-                None => regression_half_loss(net, self.inverse(), sizes[k], size, &mut rng, h),
+                None => inverse::half_loss(
+                    net,
+                    self.inverse(),
+                    (sizes[k], size),
+                    &mut rng,
+                    (&mut h.xs, &mut h.v, &mut h.dv),
+                    &mut h.ws,
+                ),
             }
         };
         let (la, lb) = rayon::join(|| half(0, h0), || half(1, h1));
@@ -728,44 +735,6 @@ impl<'a> Trainer<'a> {
             certificate: Box::new(certificate),
         }
     }
-}
-
-/// One half of a mini-batch for a simulated target: `size` random points of
-/// the regression data, the loss `½‖k̂(x) − u*‖²` and, in `h.ws.grad`, its
-/// share of the gradient of the mean over `total`.
-fn regression_half_loss(
-    net: &Network,
-    data: &InverseData,
-    size: usize,
-    total: usize,
-    rng: &mut ChaCha8Rng,
-    h: &mut Half,
-) -> f64 {
-    let n = data.xs.len() / data.len.max(1);
-    let mh = data.us.len() / data.len.max(1);
-    let mut targets = vec![0.0f32; mh * size];
-    for b in 0..size {
-        let p = rng.random_range(0..data.len.max(1));
-        for j in 0..n {
-            h.xs[j * size + b] = data.xs[j * data.len + p];
-        }
-        for k in 0..mh {
-            targets[k * size + b] = data.us[k * data.len + p];
-        }
-    }
-    net.forward(&h.xs[..n * size], size, &mut h.ws, &mut h.v[..mh * size]);
-    let scale = 1.0 / total as f32;
-    let mut loss = 0.0f64;
-    for (dv, (v, t)) in h.dv[..mh * size]
-        .iter_mut()
-        .zip(h.v[..mh * size].iter().zip(&targets))
-    {
-        let r = v - t;
-        loss += 0.5 * (r as f64) * (r as f64);
-        *dv = scale * r;
-    }
-    net.backward(&h.dv[..mh * size], size, &mut h.ws);
-    loss
 }
 
 #[cfg(test)]
