@@ -20,7 +20,7 @@ use nalgebra::{DMatrix, DVector};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::engine::learn::inverse::InverseData;
+use crate::engine::learn::inverse::{self, InverseData};
 use crate::engine::model::job::Job;
 use crate::engine::model::system::Dynamics;
 use crate::engine::num::sets::BoxN;
@@ -91,27 +91,47 @@ impl Point<'_> {
 
 /// The fitted affine map, or `None` when the fit does not apply (too many
 /// unknowns, no points, or a non-finite loss).
+///
+/// A known target's fit starts from the affine fit of one branch of its
+/// inverse (`inverse::compute` through the compiled `f̂`), not from the
+/// centre of `Û`: where `∂f̂/∂v` vanishes at the centre (a thrust `c·v·|v|`
+/// at 0) Gauss–Newton from there cannot move, and where several inputs reach
+/// the goal it would pick among them per point.
 pub fn fit(job: &Job, cert: &Certifier, inverse: Option<&InverseData>) -> Option<AffineMap> {
     let (n, mh) = (job.n(), job.m_target());
     if mh * (n + 1) > MAX_UNKNOWNS {
         return None;
     }
-    let points = points(job, cert, inverse);
+    let input = job.target_input();
+    // Start from the centre of Û, where a fresh network's output sits.
+    let mut centre = DMatrix::<f64>::zeros(mh, n + 1);
+    for (v, c) in input.center().iter().enumerate() {
+        centre[(v, n)] = *c;
+    }
+    let theta = match inverse {
+        Some(data) => solve(&input_points(job, data), centre, input)?,
+        None => {
+            let seed = job.spec().training.seed ^ 0x5eed_affe;
+            let branch = inverse::compute(job, cert, &mut ChaCha8Rng::seed_from_u64(seed));
+            let start = solve(&input_points(job, &branch), centre.clone(), input).unwrap_or(centre);
+            solve(&next_state_points(job, cert), start, input)?
+        }
+    };
+    Some(physical(&theta, job.state()))
+}
+
+/// Gauss–Newton from `theta` on `points`; `None` without points or with a
+/// non-finite loss.
+fn solve(points: &[Point], mut theta: DMatrix<f64>, input: &BoxN) -> Option<DMatrix<f64>> {
     if points.is_empty() {
         return None;
     }
-    let input = job.target_input();
-    // Start from the centre of Û, where a fresh network's output sits.
-    let mut theta = DMatrix::<f64>::zeros(mh, n + 1);
-    for (v, c) in input.center().iter().enumerate() {
-        theta[(v, n)] = *c;
-    }
-    let mut loss = total_loss(&points, &theta, input);
+    let mut loss = total_loss(points, &theta, input);
     for _ in 0..STEPS {
-        let Some(step) = gauss_newton_step(&points, &theta, input) else {
+        let Some(step) = gauss_newton_step(points, &theta, input) else {
             break;
         };
-        let Some((next, next_loss)) = line_search(&points, &theta, &step, input, loss) else {
+        let Some((next, next_loss)) = line_search(points, &theta, &step, input, loss) else {
             break;
         };
         let gain = loss - next_loss;
@@ -121,40 +141,44 @@ pub fn fit(job: &Job, cert: &Certifier, inverse: Option<&InverseData>) -> Option
             break;
         }
     }
-    loss.is_finite().then(|| physical(&theta, job.state()))
+    loss.is_finite().then_some(theta)
 }
 
-/// Relevant cell centres with their goals: the source's next states for a
-/// known target, the regression data of a simulated one.
-fn points<'j>(job: &Job, cert: &Certifier<'j>, inverse: Option<&InverseData>) -> Vec<Point<'j>> {
-    let (n, m) = (job.n(), job.m_source());
+/// The state normalised to `[-1, 1]` per coordinate, with a trailing 1.
+fn features(job: &Job, x: &[f64]) -> Vec<f64> {
     let state = job.state();
-    let normalise = |x: &[f64]| -> Vec<f64> {
-        let (c, w) = (state.center(), state.widths());
-        let mut f: Vec<f64> = (0..n)
-            .map(|j| (x[j] - c[j]) / (0.5 * w[j]).max(1e-12))
-            .collect();
-        f.push(1.0);
-        f
-    };
-    if let Some(data) = inverse {
-        let mh = job.m_target();
-        return (0..data.len)
-            .map(|p| {
-                let x: Vec<f64> = (0..n)
-                    .map(|j| f64::from(data.xs[j * data.len + p]))
-                    .collect();
-                let best = (0..mh)
-                    .map(|v| f64::from(data.us[v * data.len + p]))
-                    .collect();
-                Point {
-                    features: normalise(&x),
-                    x,
-                    goal: Goal::Input(best),
-                }
-            })
-            .collect();
-    }
+    let (c, w) = (state.center(), state.widths());
+    let mut f: Vec<f64> = (0..x.len())
+        .map(|j| (x[j] - c[j]) / (0.5 * w[j]).max(1e-12))
+        .collect();
+    f.push(1.0);
+    f
+}
+
+/// The points of a branch of the inverse, each asking for its input.
+fn input_points<'j>(job: &Job, data: &InverseData) -> Vec<Point<'j>> {
+    let (n, mh) = (job.n(), job.m_target());
+    (0..data.len)
+        .map(|p| {
+            let x: Vec<f64> = (0..n)
+                .map(|j| f64::from(data.xs[j * data.len + p]))
+                .collect();
+            let best = (0..mh)
+                .map(|v| f64::from(data.us[v * data.len + p]))
+                .collect();
+            Point {
+                features: features(job, &x),
+                x,
+                goal: Goal::Input(best),
+            }
+        })
+        .collect()
+}
+
+/// Relevant cell centres of a known target, each asking for the source's
+/// next state.
+fn next_state_points<'j>(job: &Job, cert: &Certifier<'j>) -> Vec<Point<'j>> {
+    let (n, m) = (job.n(), job.m_source());
     let Some(target) = cert.target.known() else {
         return Vec::new();
     };
@@ -172,7 +196,7 @@ fn points<'j>(job: &Job, cert: &Certifier<'j>, inverse: Option<&InverseData>) ->
             let mut next = vec![0.0; n];
             model.source.eval(&xu, &mut next);
             Point {
-                features: normalise(&x),
+                features: features(job, &x),
                 x,
                 goal: Goal::NextState { target, next },
             }
