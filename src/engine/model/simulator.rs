@@ -41,6 +41,10 @@ pub struct SimulatorStats {
     /// Seconds spent waiting for answers, summed over concurrent calls'
     /// wall time as the engine saw it.
     pub wait_s: f64,
+    /// States answered from states already simulated (the same state and
+    /// input), without a call.
+    #[serde(default)]
+    pub reused: u64,
 }
 
 /// `x⁺ = f̂(x, u)` for a batch of states, as the simulator answers it.

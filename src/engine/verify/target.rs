@@ -6,16 +6,49 @@
 //! kept and stops every pass that checks [`Target::failed`]; the caller turns
 //! it into an error, so no verdict is computed from a partial answer.
 
-use std::sync::OnceLock;
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Mutex, OnceLock};
 
 use crate::engine::model::simulator::{Simulator, SimulatorError, SimulatorStats};
 use crate::engine::model::system::Dynamics;
+
+/// Memory for states already simulated (keys and answers together).
+const SEEN_BYTES: usize = 128 << 20;
 
 /// A target seen only at points; the certifier bounds it between points
 /// with the declared `L_x̂`, `L_û` of the job's constants.
 pub struct Simulated<'a> {
     pub sim: &'a dyn Simulator,
     failure: OnceLock<SimulatorError>,
+    seen: Seen,
+}
+
+/// Next states already simulated, by the exact bits of the state and the
+/// input: a point asked again — a cell centre that the centre pass and the
+/// local pass of the same network both evaluate, the sample check's cells
+/// in the full pass after it — is answered from here instead of the
+/// simulator. Only the same state and input (bit for bit) reuse an answer,
+/// so what a bound rests on is exactly what the simulator said for that
+/// point; a simulator is a function of `(x, u)` (docs/design.md §6). Full,
+/// it keeps what it has and asks the simulator for the rest.
+struct Seen {
+    map: Mutex<HashMap<Box<[u64]>, Box<[f64]>>>,
+    reused: AtomicU64,
+}
+
+impl Seen {
+    fn new() -> Seen {
+        Seen {
+            map: Mutex::new(HashMap::new()),
+            reused: AtomicU64::new(0),
+        }
+    }
+}
+
+/// The key of row `b`: the bits of its state and input.
+fn key(x: &[&[f64]], v: &[&[f64]], b: usize) -> Box<[u64]> {
+    x.iter().chain(v).map(|c| c[b].to_bits()).collect()
 }
 
 pub enum Target<'a> {
@@ -31,6 +64,7 @@ impl<'a> Target<'a> {
         Target::Simulated(Simulated {
             sim,
             failure: OnceLock::new(),
+            seen: Seen::new(),
         })
     }
 
@@ -67,9 +101,14 @@ impl<'a> Target<'a> {
         }
     }
 
+    /// The simulator's counts, with the states answered from those it had
+    /// already simulated.
     pub fn stats(&self) -> Option<SimulatorStats> {
         match self {
-            Target::Simulated(s) => Some(s.sim.stats()),
+            Target::Simulated(s) => Some(SimulatorStats {
+                reused: s.seen.reused.load(Ordering::Relaxed),
+                ..s.sim.stats()
+            }),
             _ => None,
         }
     }
@@ -85,49 +124,130 @@ impl<'a> Target<'a> {
         out: &mut [&mut [f64]],
         scratch: &mut crate::engine::expr::Scratch<f64>,
     ) {
-        let (sim, failure) = match self {
+        let (batch, n) = (x.first().map_or(0, |c| c.len()), out.len());
+        let answer = match self {
             Target::Known(d) => {
                 let cols: Vec<&[f64]> = x.iter().chain(v).copied().collect();
                 d.eval_batch(&cols, out, scratch);
                 return;
             }
-            Target::Simulated(s) => (Some(s.sim), &s.failure),
-            Target::Unconnected(f) => (None, f),
-        };
-        let batch = x.first().map_or(0, |c| c.len());
-        let n = out.len();
-        let answer = match (sim, failure.get()) {
-            (Some(sim), None) => {
-                let rows = |cols: &[&[f64]]| -> Vec<f64> {
-                    (0..batch)
-                        .flat_map(|b| cols.iter().map(move |c| c[b]))
-                        .collect()
-                };
-                match sim.step(&rows(x), &rows(v), batch) {
-                    Ok(next) if next.len() == batch * n => Some(next),
-                    Ok(next) => {
-                        let _ = failure.set(SimulatorError::WrongLength {
-                            expected: batch * n,
-                            got: next.len(),
-                        });
-                        None
-                    }
-                    Err(e) => {
-                        let _ = failure.set(e);
-                        None
-                    }
-                }
-            }
-            (None, None) => {
-                let _ = failure.set(SimulatorError::NotConnected);
+            Target::Simulated(s) if s.failure.get().is_none() => s.step_reusing(x, v, batch, n),
+            Target::Simulated(_) => None,
+            Target::Unconnected(f) => {
+                let _ = f.set(SimulatorError::NotConnected);
                 None
             }
-            (_, Some(_)) => None,
         };
         for (i, col) in out.iter_mut().enumerate() {
             for (b, o) in col.iter_mut().enumerate() {
                 *o = answer.as_ref().map_or(f64::NAN, |next| next[b * n + i]);
             }
         }
+    }
+}
+
+impl Simulated<'_> {
+    /// The next states of `batch` rows (row-major), those seen before from
+    /// [`Seen`], the others in one step of the simulator; `None` (and the
+    /// failure kept) when that step fails.
+    fn step_reusing(&self, x: &[&[f64]], v: &[&[f64]], batch: usize, n: usize) -> Option<Vec<f64>> {
+        let mut next = vec![f64::NAN; batch * n];
+        let mut missing = Vec::new();
+        {
+            let map = self.seen.map.lock().unwrap_or_else(|e| e.into_inner());
+            for b in 0..batch {
+                match map.get(&key(x, v, b)) {
+                    Some(found) => next[b * n..(b + 1) * n].copy_from_slice(found),
+                    None => missing.push(b),
+                }
+            }
+        }
+        let reused = (batch - missing.len()) as u64;
+        self.seen.reused.fetch_add(reused, Ordering::Relaxed);
+        if missing.is_empty() {
+            return Some(next);
+        }
+        let rows = |cols: &[&[f64]]| -> Vec<f64> {
+            missing
+                .iter()
+                .flat_map(|&b| cols.iter().map(move |c| c[b]))
+                .collect()
+        };
+        let answer = match self.sim.step(&rows(x), &rows(v), missing.len()) {
+            Ok(answer) if answer.len() == missing.len() * n => answer,
+            Ok(answer) => {
+                let _ = self.failure.set(SimulatorError::WrongLength {
+                    expected: missing.len() * n,
+                    got: answer.len(),
+                });
+                return None;
+            }
+            Err(e) => {
+                let _ = self.failure.set(e);
+                return None;
+            }
+        };
+        let entry = 8 * (x.len() + v.len() + n) + 64;
+        let mut map = self.seen.map.lock().unwrap_or_else(|e| e.into_inner());
+        for (&b, row) in missing.iter().zip(answer.chunks_exact(n)) {
+            next[b * n..(b + 1) * n].copy_from_slice(row);
+            if (map.len() + 1) * entry <= SEEN_BYTES {
+                map.insert(key(x, v, b), row.into());
+            }
+        }
+        Some(next)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Mutex;
+
+    use super::Target;
+    use crate::engine::model::simulator::{Simulator, SimulatorError, SimulatorStats};
+
+    /// `x⁺ = x + u` in one dimension, counting the states it is asked.
+    #[derive(Default)]
+    struct Shift {
+        asked: Mutex<u64>,
+    }
+
+    impl Simulator for Shift {
+        fn step(&self, x: &[f64], u: &[f64], rows: usize) -> Result<Vec<f64>, SimulatorError> {
+            *self.asked.lock().unwrap() += rows as u64;
+            Ok(x.iter().zip(u).map(|(a, b)| a + b).collect())
+        }
+
+        fn stats(&self) -> SimulatorStats {
+            SimulatorStats {
+                states: *self.asked.lock().unwrap(),
+                ..SimulatorStats::default()
+            }
+        }
+    }
+
+    fn ask(target: &Target, x: &[f64], v: &[f64]) -> Vec<f64> {
+        let mut out = vec![0.0; x.len()];
+        target.eval_columns(&[x], &[v], &mut [&mut out], &mut Default::default());
+        out
+    }
+
+    #[test]
+    fn a_state_asked_again_is_reused_only_under_the_same_input() {
+        let sim = Shift::default();
+        let target = Target::simulated(&sim);
+        assert_eq!(ask(&target, &[1.0, 2.0], &[0.5, 0.5]), [1.5, 2.5]);
+        // The same states under other inputs are new points: simulated.
+        assert_eq!(ask(&target, &[1.0, 2.0], &[0.25, 0.5]), [1.25, 2.5]);
+        let stats = target.stats().unwrap();
+        assert_eq!((stats.states, stats.reused), (3, 1));
+        // A state and input seen before, bit for bit, is not asked again.
+        assert_eq!(ask(&target, &[2.0, 1.0], &[0.5, 0.5]), [2.5, 1.5]);
+        let stats = target.stats().unwrap();
+        assert_eq!((stats.states, stats.reused), (3, 3));
+        // -0.0 and 0.0 are different bits: asked, though equal as numbers.
+        assert_eq!(ask(&target, &[1.0], &[-0.0]), [1.0]);
+        assert_eq!(ask(&target, &[1.0], &[0.0]), [1.0]);
+        assert_eq!(target.stats().unwrap().states, 5);
     }
 }
