@@ -51,10 +51,10 @@ const BACKWARD_FLOOR: f64 = 0.01;
 /// Boxes evaluated together in one batched enclosure.
 const BATCH: usize = 64;
 /// The same for a simulated target, where each batch is one simulator
-/// round trip: larger, so that the calls are few.
-const SIMULATED_BATCH: usize = 1024;
-/// Boxes tightening may evaluate for a simulated target (64 simulator calls).
-const SIMULATED_TIGHTENING_BOXES: u64 = 64 * SIMULATED_BATCH as u64;
+/// round trip: the simulator's `max_batch`, up to this many boxes.
+const SIMULATED_BATCH: usize = 4096;
+/// Boxes tightening may evaluate for a simulated target.
+const SIMULATED_TIGHTENING_BOXES: u64 = 65_536;
 /// Blocks above cell level are accepted only with this fraction of η to
 /// spare, so that the reported bound is not pressed against η by coarse boxes.
 const BLOCK_ACCEPT: f64 = 0.5;
@@ -219,6 +219,11 @@ pub struct LocalResult {
     /// can help).
     pub failed_at_centre: u64,
     pub refined: u64,
+    /// Cells of the ε grid that were bisected below cell size: with the
+    /// boxes below cell size (`by_depth[1..]`), what the refinement of one
+    /// cell costs (for a simulated target, one simulated state per box).
+    #[serde(default)]
+    pub cells_refined: u64,
     pub boxes: u64,
     pub aborted: bool,
     /// The split budget ran out, so some failures were not refined further.
@@ -407,6 +412,7 @@ impl LocalResult {
         self.next_failed += o.next_failed;
         self.failed_at_centre += o.failed_at_centre;
         self.refined += o.refined;
+        self.cells_refined += o.cells_refined;
         self.boxes += o.boxes;
         self.aborted |= o.aborted;
         self.budget_exhausted |= o.budget_exhausted;
@@ -696,10 +702,9 @@ impl<'a> Certifier<'a> {
             affine: true,
             backward: true,
             shards: None,
-            batch: if target.known().is_some() {
-                BATCH
-            } else {
-                SIMULATED_BATCH
+            batch: match &job.spec().target.dynamics.simulator {
+                Some(sim) if target.known().is_none() => sim.max_batch.clamp(1, SIMULATED_BATCH),
+                _ => BATCH,
             },
             target,
         }
@@ -918,10 +923,20 @@ impl<'a> Certifier<'a> {
             }
             s.centres.clear();
             let mut g = std::mem::take(&mut s.grad);
+            // A simulated target's centres are computed as the local pass
+            // computes a cell's (the midpoint of its box), so that the
+            // simulator's answers serve both (verify::target's reuse).
+            let simulated = self.target.known().is_none();
             self.grid.for_each_center(range, |cell, c| {
                 if self.relevant(c, &self.radius, &mut g) {
                     cells.push(cell);
-                    s.centres.extend_from_slice(c);
+                    if simulated {
+                        let b = self.grid.cell(cell);
+                        s.centres
+                            .extend((0..n).map(|j| 0.5 * b.lo[j] + 0.5 * b.hi[j]));
+                    } else {
+                        s.centres.extend_from_slice(c);
+                    }
                 }
             });
             s.grad = g;
@@ -1381,6 +1396,7 @@ impl<'a> Certifier<'a> {
                     }
                     Decision::Bisect => {
                         res.refined += 1;
+                        res.cells_refined += u64::from(depth == 0);
                         let (lo, hi) = bisect_at(&b, ev.split);
                         stack.extend([lo, hi].map(|c| Task {
                             lo_idx: t.lo_idx.clone(),
@@ -1421,7 +1437,11 @@ impl<'a> Certifier<'a> {
     pub(crate) fn top_block_layout(&self) -> TopBlocks {
         let min_count = *self.grid.counts.iter().min().unwrap_or(&1);
         let mut k = 0u32;
-        while k < 5 && (min_count >> (k + 1)) >= 8 {
+        // A simulated target starts at cells: the centre pass has simulated
+        // every relevant cell centre already (verify::target reuses those
+        // answers), while a block's centre would be one more state each.
+        let simulated = self.target.known().is_none();
+        while !simulated && k < 5 && (min_count >> (k + 1)) >= 8 {
             k += 1;
         }
         let side = 1u64 << k;
