@@ -1213,7 +1213,9 @@ components:
         black box the service POSTs `{"x": [[...]], "u": [[...]]}` to and that
         answers 200 `{"next": [[...]]}`, one row per state in order. Failed
         calls (status, shape, non-finite number, timeout) are retried with
-        backoff a bounded number of times, then the job fails naming the call.
+        backoff a bounded number of times, then the job fails naming the call
+        (and, for a non-finite number, the state and input it answered; a
+        bare `NaN` or `Infinity` token, as Python writes one, counts as such).
         The service calls only origins listed in its setting
         CBC_TRANSFER_SIMULATORS (any other is a 422). A simulated target needs
         `target.lipschitz.x` and `.u` declared (they are assumptions: the
@@ -1424,7 +1426,8 @@ components:
         simulator:
           description: >-
             For a target known only through a simulator, what was asked of it so far
-            (answered calls, retried attempts, states simulated, seconds spent waiting).
+            (answered calls, retried attempts, states simulated, seconds spent waiting,
+            and states answered from states already simulated, without a call).
           type: object
           additionalProperties: false
           required: [calls, retries, states, wait_s]
@@ -1433,6 +1436,7 @@ components:
             retries: { type: integer, minimum: 0 }
             states: { type: integer, minimum: 0 }
             wait_s: { type: number, minimum: 0 }
+            reused: { type: integer, minimum: 0 }
     Job:
       type: object
       additionalProperties: false
@@ -1613,7 +1617,9 @@ components:
         simulator:
           description: >-
             For a simulated target: what the transfer asked of the simulator (answered
-            calls, retried attempts, states simulated, seconds spent waiting). Absent otherwise.
+            calls, retried attempts, states simulated, seconds spent waiting, states
+            answered from states already simulated — the same state and input, bit for
+            bit — without a call). Absent otherwise.
           type: object
           required: [calls, retries, states, wait_s]
           properties:
@@ -1621,6 +1627,20 @@ components:
             retries: { type: integer, minimum: 0 }
             states: { type: integer, minimum: 0 }
             wait_s: { type: number, minimum: 0 }
+            reused: { type: integer, minimum: 0 }
+        simulation:
+          description: >-
+            For a simulated target: where its states went. `cells_per_state` is the
+            relevant cells over the states simulated in the whole transfer;
+            `cells_refined` the cells the final local pass bisected below cell size and
+            `states_per_refined_cell` the boxes below cell size (one simulated state
+            each) per such cell. Absent otherwise.
+          type: object
+          required: [cells_per_state, cells_refined, states_per_refined_cell]
+          properties:
+            cells_per_state: { type: number, minimum: 0 }
+            cells_refined: { type: integer, minimum: 0 }
+            states_per_refined_cell: { type: number, minimum: 0 }
         training: {}
         history:
           type: array

@@ -374,8 +374,8 @@ pub fn run(args: RunArgs) -> ExitCode {
             .simulator
             .map(|s| {
                 format!(
-                    " simulator {} calls {} states {:.1} s waited",
-                    s.calls, s.states, s.wait_s
+                    " simulator {} calls {} states ({} reused) {:.1} s waited",
+                    s.calls, s.states, s.reused, s.wait_s
                 )
             })
             .unwrap_or_default();
@@ -482,6 +482,18 @@ fn print_certificate(c: &Certificate) {
         "cells        total {}  relevant {}  refined {}  boxes evaluated {}",
         c.cells.total, c.cells.relevant, c.cells.refined, c.cells.boxes_evaluated
     );
+    if let (Some(s), Some(e)) = (&c.simulator, &c.simulation) {
+        println!(
+            "simulator    {} calls  {} states ({} reused)  {:.1} s waited  {:.3} cells per state  {} cells refined at {:.1} states each",
+            s.calls,
+            s.states,
+            s.reused,
+            s.wait_s,
+            e.cells_per_state,
+            e.cells_refined,
+            e.states_per_refined_cell
+        );
+    }
     if let Some(w) = &c.worst_cell {
         println!(
             "worst box    lower {:?} upper {:?} delta {:.6e} bound {:.6e}",

@@ -17,13 +17,14 @@ use crate::engine::learn::run::{
 };
 use crate::engine::learn::warm_start;
 use crate::engine::model::job::Job;
+use crate::engine::model::simulator::SimulatorStats;
 use crate::engine::model::spec::{MethodSpec, WarmStart};
 use crate::engine::model::system::Dynamics;
 use crate::engine::nn::mlp::Mlp;
 use crate::engine::nn::network::{Adam, Network, Workspace};
 use crate::engine::num::bound::Bound;
 use crate::engine::verify::certificate::{
-    Bounds, Cells, Certificate, NextStates, Verdict, WorstCell,
+    Bounds, Cells, Certificate, NextStates, SimulationEffort, Verdict, WorstCell,
 };
 use crate::engine::verify::certify::{CentrePass, Certifier, GlobalBounds, LocalResult};
 use crate::engine::verify::constants::Constants;
@@ -494,6 +495,7 @@ impl<'a> Trainer<'a> {
             assumptions: self.cert.consts.assumptions.clone(),
             tightening,
             simulator: self.cert.target.stats(),
+            simulation: simulation_effort(self.cert.target.stats(), centre.relevant, &local),
             warnings: self.cert.consts.warnings.clone(),
             training,
             history: Vec::new(),
@@ -735,6 +737,21 @@ impl<'a> Trainer<'a> {
             certificate: Box::new(certificate),
         }
     }
+}
+
+/// Where a simulated target's states went (none for a known target).
+fn simulation_effort(
+    stats: Option<SimulatorStats>,
+    relevant: u64,
+    local: &LocalResult,
+) -> Option<SimulationEffort> {
+    let stats = stats?;
+    let below: u64 = local.by_depth.iter().skip(1).sum();
+    Some(SimulationEffort {
+        cells_per_state: relevant as f64 / stats.states.max(1) as f64,
+        cells_refined: local.cells_refined,
+        states_per_refined_cell: below as f64 / local.cells_refined.max(1) as f64,
+    })
 }
 
 #[cfg(test)]

@@ -158,6 +158,9 @@ pub struct Certificate {
     /// transfer asked of the simulator.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub simulator: Option<crate::engine::model::simulator::SimulatorStats>,
+    /// For a simulated target: where the simulated states went.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub simulation: Option<SimulationEffort>,
     pub training: serde_json::Value,
     /// Loss, `E` and the bound at each certificate check of training
     /// (empty in certificates of 0.3.0 and for `verify`'s recomputation).
@@ -213,4 +216,19 @@ mod tests {
         }
         assert_eq!(Verdict::parse("certified_maybe"), None);
     }
+}
+
+/// Where a simulated target's states went (docs/design.md §6): how many
+/// relevant cells each simulated state decided over the whole transfer, and
+/// what refining a cell below cell size cost in the final local pass.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
+pub struct SimulationEffort {
+    /// Relevant cells ÷ states simulated (training, checks and the final
+    /// certificate together; states answered from earlier ones not counted).
+    pub cells_per_state: f64,
+    /// Cells of the final local pass bisected below cell size.
+    pub cells_refined: u64,
+    /// Boxes below cell size ÷ cells refined: the simulated states one
+    /// refined cell cost.
+    pub states_per_refined_cell: f64,
 }

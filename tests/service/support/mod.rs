@@ -191,6 +191,7 @@ fn certificate(
         warnings: vec![],
         tightening: None,
         simulator: None,
+        simulation: None,
         training: json!({ "resumed_from": resumed_from }),
         history: checkpoint(job.spec().training.max_iterations).history,
         map: None,
