@@ -38,7 +38,7 @@ struct StepRequest<'a> {
 
 #[derive(serde::Deserialize)]
 struct StepAnswer {
-    next: Vec<Vec<f64>>,
+    next: Vec<Vec<Option<f64>>>,
 }
 
 /// A job's simulator over HTTP: batches of at most `max_batch` states, at
@@ -104,10 +104,19 @@ impl HttpSimulator {
         if status != reqwest::StatusCode::OK {
             return Err(format!("status {status}: {}", quote(&text)));
         }
-        let parsed: StepAnswer = serde_json::from_str(&text)
-            .map_err(|e| format!("not {{\"next\": [[…]]}} ({e}): {}", quote(&text)))?;
-        check_rows(&parsed.next, rows, self.n)?;
-        Ok(parsed.next.into_iter().flatten().collect())
+        let next = parse_rows(&text)?;
+        let states = Rows {
+            x,
+            u,
+            n: self.n,
+            m: self.m,
+        };
+        check_rows(&next, rows, &states)?;
+        Ok(next
+            .into_iter()
+            .flatten()
+            .map(|v| v.unwrap_or(f64::NAN))
+            .collect())
     }
 
     /// One call with its retries.
@@ -154,8 +163,38 @@ impl HttpSimulator {
     }
 }
 
-/// Every row present, `n` long and finite.
-fn check_rows(next: &[Vec<f64>], rows: usize, n: usize) -> Result<(), String> {
+/// The states and inputs of one call, to name the state a bad row answers.
+struct Rows<'a> {
+    x: &'a [f64],
+    u: &'a [f64],
+    n: usize,
+    m: usize,
+}
+
+/// The rows of `next`. A simulator written in Python answers a non-finite
+/// number as the bare token `NaN` or `Infinity`, which is not JSON: such an
+/// answer is read again with those tokens as `null`, so that the error can
+/// name the state whose answer was not a number.
+fn parse_rows(text: &str) -> Result<Vec<Vec<Option<f64>>>, String> {
+    let strict = |t: &str| serde_json::from_str::<StepAnswer>(t);
+    match strict(text) {
+        Ok(answer) => Ok(answer.next),
+        Err(e) => {
+            let lenient = text
+                .replace("-Infinity", "null")
+                .replace("Infinity", "null")
+                .replace("NaN", "null");
+            strict(&lenient)
+                .map(|answer| answer.next)
+                .map_err(|_| format!("not {{\"next\": [[…]]}} ({e}): {}", quote(text)))
+        }
+    }
+}
+
+/// Every row present, `n` long and finite; a row that is not names its
+/// state and input.
+fn check_rows(next: &[Vec<Option<f64>>], rows: usize, states: &Rows) -> Result<(), String> {
+    let n = states.n;
     if next.len() != rows {
         return Err(format!(
             "{} rows in `next`, {rows} states were sent",
@@ -169,8 +208,12 @@ fn check_rows(next: &[Vec<f64>], rows: usize, n: usize) -> Result<(), String> {
                 row.len()
             ));
         }
-        if let Some(j) = row.iter().position(|v| !v.is_finite()) {
-            return Err(format!("row {i} of `next` has a non-finite number at {j}"));
+        if let Some(j) = row.iter().position(|v| !v.is_some_and(f64::is_finite)) {
+            let x = &states.x[i * n..(i + 1) * n];
+            let u = &states.u[i * states.m..(i + 1) * states.m];
+            return Err(format!(
+                "row {i} of `next` has a non-finite number at {j}: the answer for the state x = {x:?} under the input u = {u:?}"
+            ));
         }
     }
     Ok(())
