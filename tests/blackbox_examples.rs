@@ -110,13 +110,12 @@ fn barrier(doc: &Value, x: &[f64]) -> f64 {
         )
         .unwrap();
     let y: Vec<f64> = x.iter().zip(&c).map(|(a, b)| a - b).collect();
-    let mut v = -q["r"].as_f64().unwrap();
-    for i in 0..y.len() {
-        for j in 0..y.len() {
-            v += y[i] * p[i][j] * y[j];
-        }
-    }
-    v
+    let quadratic: f64 = y
+        .iter()
+        .zip(&p)
+        .map(|(yi, row)| yi * row.iter().zip(&y).map(|(pij, yj)| pij * yj).sum::<f64>())
+        .sum();
+    quadratic - q["r"].as_f64().unwrap()
 }
 
 /// The target condition of invariance, `B(f̂(x, k̂(x))) ≤ 0` on `{B ≤ 0}`,
