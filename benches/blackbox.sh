@@ -9,7 +9,7 @@ BIN=target/release/cbc-transfer
 PORT=${PORT:-19177}
 OUT=$(mktemp -d /tmp/blackbox-bench.XXXXXX)
 SIM=
-trap '[ -n "$SIM" ] && kill $SIM; rm -rf "$OUT"' EXIT
+trap 'if [ -n "$SIM" ]; then kill $SIM; fi; rm -rf "$OUT"' EXIT
 figures() {
   python3 - "$1" "$2" "$3" <<'PY'
 import json, sys
@@ -31,11 +31,13 @@ PY
 }
 # example name, simulator script
 CASES="pendulum-wrapped:pendulum_wrapped hover:hover thrusters2:thrusters2 thrusters4:thrusters4 pendulum-blackbox:pendulum"
-[ $# -gt 0 ] && CASES=$(for want in "$@"; do for c in $CASES; do [ "${c%%:*}" = "$want" ] && echo "$c"; done; done)
+if [ $# -gt 0 ]; then
+  CASES=$(for want in "$@"; do for c in $CASES; do if [ "${c%%:*}" = "$want" ]; then echo "$c"; fi; done; done)
+fi
 for c in $CASES; do
   name=${c%%:*}; script=${c#*:}
   expressions=examples/simulators/$name-expressions.json
-  [ "$name" = pendulum-blackbox ] && expressions=examples/pendulum.json
+  if [ "$name" = pendulum-blackbox ]; then expressions=examples/pendulum.json; fi
   start=$(date +%s.%N)
   "$BIN" run "$expressions" --out "$OUT/$name-expr" --no-figures >/dev/null 2>&1 || true
   end=$(date +%s.%N)
