@@ -34,7 +34,11 @@ impl<'a> Certifier<'a> {
     fn top_block_layout(&self) -> TopBlocks {
         let min_count = *self.grid.counts.iter().min().unwrap_or(&1);
         let mut k = 0u32;
-        while k < 5 && (min_count >> (k + 1)) >= 8 {
+        // A simulated target starts at cells: the centre pass has simulated
+        // every relevant cell centre already (verify::target reuses those
+        // answers), while a block's centre would be one more state each.
+        let simulated = self.target.known().is_none();
+        while !simulated && k < 5 && (min_count >> (k + 1)) >= 8 {
             k += 1;
         }
         let side = 1u64 << k;

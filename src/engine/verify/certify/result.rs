@@ -27,6 +27,11 @@ pub struct LocalResult {
     /// can help).
     pub failed_at_centre: u64,
     pub refined: u64,
+    /// Cells of the ε grid that were bisected below cell size: with the
+    /// boxes below cell size (`by_depth[1..]`), what the refinement of one
+    /// cell costs (for a simulated target, one simulated state per box).
+    #[serde(default)]
+    pub cells_refined: u64,
     pub boxes: u64,
     pub aborted: bool,
     /// The split budget ran out, so some failures were not refined further.
@@ -152,6 +157,7 @@ impl LocalResult {
         self.next_failed += o.next_failed;
         self.failed_at_centre += o.failed_at_centre;
         self.refined += o.refined;
+        self.cells_refined += o.cells_refined;
         self.boxes += o.boxes;
         self.aborted |= o.aborted;
         self.budget_exhausted |= o.budget_exhausted;

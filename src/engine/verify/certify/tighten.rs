@@ -13,10 +13,10 @@ use super::Certifier;
 use super::decision::bisect_at;
 use super::evaluation::Scratch;
 use super::result::{Leaf, LocalResult, WorstBox};
-use super::{BATCH, SIMULATED_BATCH};
+use super::BATCH;
 
-/// Boxes tightening may evaluate for a simulated target (64 simulator calls).
-const SIMULATED_TIGHTENING_BOXES: u64 = 64 * SIMULATED_BATCH as u64;
+/// Boxes tightening may evaluate for a simulated target.
+const SIMULATED_TIGHTENING_BOXES: u64 = 65_536;
 
 impl Certifier<'_> {
     /// After the verdict, bisect the worst accepted leaves to bring the
