@@ -9,11 +9,11 @@ use crate::engine::num::sets::BoxN;
 use crate::engine::verify::certificate::{Tightening, TighteningStop};
 use crate::engine::verify::tightening::{StallRule, tightening_effort};
 
+use super::BATCH;
 use super::Certifier;
 use super::decision::bisect_at;
 use super::evaluation::Scratch;
 use super::result::{Leaf, LocalResult, WorstBox};
-use super::BATCH;
 
 /// Boxes tightening may evaluate for a simulated target.
 const SIMULATED_TIGHTENING_BOXES: u64 = 65_536;
