@@ -57,8 +57,8 @@ pub use result::{Leaf, LocalResult, WorstBox};
 /// Boxes evaluated together in one batched enclosure.
 const BATCH: usize = 64;
 /// The same for a simulated target, where each batch is one simulator
-/// round trip: larger, so that the calls are few.
-const SIMULATED_BATCH: usize = 1024;
+/// round trip: the simulator's `max_batch`, up to this many boxes.
+const SIMULATED_BATCH: usize = 4096;
 
 pub struct Certifier<'a> {
     pub job: &'a Job,
@@ -147,10 +147,9 @@ impl<'a> Certifier<'a> {
             affine: true,
             backward: true,
             shards: None,
-            batch: if target.known().is_some() {
-                BATCH
-            } else {
-                SIMULATED_BATCH
+            batch: match &job.spec().target.dynamics.simulator {
+                Some(sim) if target.known().is_none() => sim.max_batch.clamp(1, SIMULATED_BATCH),
+                _ => BATCH,
             },
             target,
         }

@@ -200,6 +200,7 @@ impl Certifier<'_> {
             }
             Decision::Bisect => {
                 res.refined += 1;
+                res.cells_refined += u64::from(depth == 0);
                 let (lo, hi) = bisect_at(&b, ev.split);
                 stack.extend([lo, hi].map(|c| Task {
                     lo_idx: t.lo_idx.clone(),
