@@ -12,9 +12,11 @@ use std::time::Duration;
 
 use serde_json::{Value, json};
 
-use super::{client_with_timeout, deploy, eventually, get_json, motor_job, submit, training_job};
+use super::{
+    client_with_timeout, deploy, eventually, get_json, get_text, motor_job, submit, training_job,
+    wait_terminal,
+};
 use crate::support::binary::{BIN, free_port, start_logged};
-use crate::support::is_terminal;
 
 /// A tmpfs of `size` mounted at `dir`, unmounted on drop.
 struct SmallDisk {
@@ -107,17 +109,6 @@ async fn put_deployment(
     )
 }
 
-async fn wait_terminal(client: &reqwest::Client, base: &str, id: &str) -> Value {
-    eventually("the job ends", Duration::from_secs(300), || async {
-        let (_, job) = get_json(client, &format!("{base}/v1/jobs/{id}")).await;
-        job["status"]
-            .as_str()
-            .is_some_and(is_terminal)
-            .then_some(job)
-    })
-    .await
-}
-
 #[tokio::test]
 async fn a_full_disk_refuses_writes_keeps_what_is_stored_and_recovers_by_itself() {
     let dir = tempfile::tempdir().unwrap();
@@ -136,23 +127,11 @@ async fn a_full_disk_refuses_writes_keeps_what_is_stored_and_recovers_by_itself(
     assert_eq!(stored_job["status"], "certified", "{stored_job}");
     let controller = stored_job["controller_id"].as_str().unwrap().to_string();
     let certificate_url = format!("{base}/v1/controllers/{controller}/certificate");
-    let certificate = client
-        .get(&certificate_url)
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let certificate = get_text(&client, &certificate_url).await;
     deploy(&client, &base, "arm", &controller).await;
 
     // A job that trains while the disk fills (its progress is written each second).
-    let running = submit(
-        &client,
-        &base,
-        &training_job("trains through", 6000, 3),
-    )
-    .await;
+    let running = submit(&client, &base, &training_job("trains through", 6000, 3)).await;
     eventually("the job trains", Duration::from_secs(180), || async {
         let (_, job) = get_json(&client, &format!("{base}/v1/jobs/{running}")).await;
         (job["progress"]["iteration"].as_u64() > Some(250)).then_some(())
@@ -234,14 +213,7 @@ async fn a_full_disk_refuses_writes_keeps_what_is_stored_and_recovers_by_itself(
         wait_terminal(&client, &base, &later).await["status"],
         "certified"
     );
-    let again = client
-        .get(&certificate_url)
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let again = get_text(&client, &certificate_url).await;
     assert_eq!(again, certificate, "a stored certificate changed");
     assert_eq!(integrity(&db).await, "ok");
     let output = Command::new(BIN)

@@ -2,10 +2,11 @@
 //! real processes: Postgres restarts under two nodes (`postgres_outage`), a
 //! node is frozen past its lease (`partition`), SQLite's disk fills
 //! (`disk_full`), a database of the last release meets this binary
-//! (`upgrade`). The suite runs alone with
-//! `cargo test --release --test service faults::`.
+//! (`upgrade`), and load that does not stop (`load`). The suite runs alone
+//! with `cargo test --release --test service faults::`.
 
 mod disk_full;
+mod load;
 mod partition;
 mod postgres_outage;
 mod upgrade;
@@ -14,7 +15,7 @@ use std::time::{Duration, Instant};
 
 use serde_json::{Value, json};
 
-use crate::support::example;
+use crate::support::{example, is_terminal};
 
 /// The DC motor, named `name`, with `training` merged over its own.
 pub fn motor_job(name: &str, training: Value) -> Value {
@@ -64,6 +65,40 @@ pub async fn get_json(client: &reqwest::Client, url: &str) -> (u16, Value) {
     let response = client.get(url).send().await.expect("GET");
     let status = response.status().as_u16();
     (status, response.json().await.unwrap_or(Value::Null))
+}
+
+/// Wait until job `id` has ended (a bounded wait: a job that never ends
+/// fails the test); its view.
+pub async fn wait_terminal(client: &reqwest::Client, base: &str, id: &str) -> Value {
+    eventually("the job ends", Duration::from_secs(300), || async {
+        let (_, job) = get_json(client, &format!("{base}/v1/jobs/{id}")).await;
+        job["status"]
+            .as_str()
+            .is_some_and(is_terminal)
+            .then_some(job)
+    })
+    .await
+}
+
+/// As [`wait_terminal`], for a job that must end with a verdict.
+pub async fn wait_verdict(client: &reqwest::Client, base: &str, id: &str) -> Value {
+    let job = wait_terminal(client, base, id).await;
+    assert!(
+        job["status"] == "certified" || job["status"] == "not_certified",
+        "{job}"
+    );
+    job
+}
+
+/// The body of a GET that must succeed.
+pub async fn get_text(client: &reqwest::Client, url: &str) -> String {
+    let response = client.get(url).send().await.expect("GET");
+    assert!(
+        response.status().is_success(),
+        "{url}: {}",
+        response.status()
+    );
+    response.text().await.unwrap()
 }
 
 pub async fn deploy(client: &reqwest::Client, base: &str, name: &str, controller_id: &str) {

@@ -7,7 +7,9 @@ use std::time::Duration;
 
 use sqlx::Row;
 
-use super::{client_with_timeout, eventually, get_json, metric, submit, training_job};
+use super::{
+    client_with_timeout, eventually, get_json, metric, submit, training_job, wait_verdict,
+};
 use crate::support::binary::{free_port, start_logged};
 use crate::support::postgres::Cluster;
 
@@ -30,14 +32,10 @@ async fn a_frozen_node_past_its_lease_loses_its_job_to_another_and_writes_nothin
     let id = submit(&client, &stale.base, &doc).await;
     let job_url = format!("{}/v1/jobs/{id}", stale.base);
     // Well into its training, with its progress written under its attempt.
-    eventually(
-        "the job trains",
-        Duration::from_secs(180),
-        || async {
-            let (_, job) = get_json(&client, &job_url).await;
-            (job["progress"]["iteration"].as_u64() > Some(500)).then_some(())
-        },
-    )
+    eventually("the job trains", Duration::from_secs(180), || async {
+        let (_, job) = get_json(&client, &job_url).await;
+        (job["progress"]["iteration"].as_u64() > Some(500)).then_some(())
+    })
     .await;
     let owner = start_logged(&url, free_port(), &envs, &dir.path().join("owner.log"));
 
@@ -68,15 +66,7 @@ async fn a_frozen_node_past_its_lease_loses_its_job_to_another_and_writes_nothin
         || async { (metric(&client, &stale.base, lost).await == 1.0).then_some(()) },
     )
     .await;
-    let job = eventually("the job ends", Duration::from_secs(300), || async {
-        let (_, job) = get_json(&client, &format!("{}/v1/jobs/{id}", owner.base)).await;
-        crate::support::is_terminal(job["status"].as_str()?).then_some(job)
-    })
-    .await;
-    assert!(
-        job["status"] == "certified" || job["status"] == "not_certified",
-        "{job}"
-    );
+    let job = wait_verdict(&client, &owner.base, &id).await;
     assert_eq!(job["attempts"], 2, "{job}");
 
     // One controller, stored by the new owner; the stale node finished nothing.

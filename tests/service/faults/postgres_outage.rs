@@ -8,9 +8,11 @@ use std::time::{Duration, Instant};
 
 use serde_json::{Value, json};
 
-use super::{client_with_timeout, deploy, eventually, get_json, motor_job, submit, training_job};
+use super::{
+    client_with_timeout, deploy, eventually, get_json, motor_job, submit, training_job,
+    wait_terminal, wait_verdict,
+};
 use crate::support::binary::{Server, free_port, start_logged};
-use crate::support::is_terminal;
 use crate::support::postgres::Cluster;
 
 /// Every request of the service is bounded by this (the setting)...
@@ -180,14 +182,7 @@ async fn postgres_stopped_and_restarted_under_two_nodes_loses_nothing() {
 
     // A deployment to answer through while the database is away.
     let first = submit(&client, &nodes[0].base, &motor_job("deployed", json!({}))).await;
-    let done = super::eventually("the first job ends", Duration::from_secs(180), || async {
-        let (_, job) = get_json(&client, &format!("{}/v1/jobs/{first}", nodes[0].base)).await;
-        job["status"]
-            .as_str()
-            .is_some_and(is_terminal)
-            .then_some(job)
-    })
-    .await;
+    let done = wait_terminal(&client, &nodes[0].base, &first).await;
     assert_eq!(done["status"], "certified", "{done}");
     deploy(
         &client,
@@ -252,18 +247,7 @@ async fn postgres_stopped_and_restarted_under_two_nodes_loses_nothing() {
 
     let base = &nodes[0].base;
     for id in &ids {
-        let job = eventually("every job ends", Duration::from_secs(300), || async {
-            let (_, job) = get_json(&client, &format!("{base}/v1/jobs/{id}")).await;
-            job["status"]
-                .as_str()
-                .is_some_and(is_terminal)
-                .then_some(job)
-        })
-        .await;
-        assert!(
-            job["status"] == "certified" || job["status"] == "not_certified",
-            "{job}"
-        );
+        let job = wait_verdict(&client, base, id).await;
         let controller = job["controller_id"].as_str().expect("a controller");
         let certificate = format!("{base}/v1/controllers/{controller}/certificate");
         assert_eq!(get_json(&client, &certificate).await.0, 200);

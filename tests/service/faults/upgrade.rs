@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 use cbc_transfer::service::store::MIGRATOR;
 use serde_json::{Value, json};
 
-use super::{client_with_timeout, eventually, get_json};
+use super::{client_with_timeout, get_json, get_text, wait_verdict};
 use crate::support::binary::{BIN, free_port, start_logged};
 use crate::support::is_terminal;
 
@@ -63,14 +63,7 @@ async fn verify(client: &reqwest::Client, base: &str, job: &str, controller: &st
             format!("/v1/controllers/{controller}/certificate"),
         ),
     ] {
-        let text = client
-            .get(format!("{base}{path}"))
-            .send()
-            .await
-            .unwrap()
-            .text()
-            .await
-            .unwrap();
+        let text = get_text(client, &format!("{base}{path}")).await;
         let file = dir.join(format!("{controller}-{name}.json"));
         std::fs::write(&file, text).unwrap();
         files.push(file);
@@ -133,23 +126,12 @@ async fn a_database_of_release_0_2_0_opens_and_a_newer_one_is_refused() {
     // checkpoint, the queued one runs, and both end with a verdict.
     for (id, job) in jobs {
         let status = job["status"].as_str().unwrap();
-        let url = format!("{base}/v1/jobs/{id}");
         if is_terminal(status) {
+            let url = format!("{base}/v1/jobs/{id}");
             assert_eq!(get_json(&client, &url).await.1["status"], status, "{id}");
             continue;
         }
-        let ended = eventually("the job ends", Duration::from_secs(300), || async {
-            let (_, view) = get_json(&client, &url).await;
-            view["status"]
-                .as_str()
-                .is_some_and(is_terminal)
-                .then_some(view)
-        })
-        .await;
-        assert!(
-            ended["status"] == "certified" || ended["status"] == "not_certified",
-            "{ended}"
-        );
+        wait_verdict(&client, &base, id).await;
     }
     let log = server.log_text();
     let resumed: Option<u64> = log.split("resume_from=").nth(1).and_then(|rest| {

@@ -102,48 +102,32 @@ impl Cluster {
     /// Start the server (again, after [`Cluster::stop`]); returns once it
     /// accepts connections.
     pub fn start_again(&mut self) {
-        let data = self.data();
-        let options = server_options(self.dir.path());
-        let log = self.dir.path().join("server.log");
-        self.run(
-            "pg_ctl",
-            &[
-                "-D",
-                path_str(&data),
-                "-l",
-                path_str(&log),
-                "-o",
-                &options,
-                "-w",
-                "start",
-            ],
-        );
-        self.running = true;
+        self.start_server(&["start"]);
     }
 
     /// `pg_ctl restart -m immediate`: every connection is cut as in a
     /// crash, and the server recovers and accepts connections again.
     pub fn restart_immediately(&mut self) {
+        self.start_server(&["-m", "immediate", "restart"]);
+    }
+
+    /// `pg_ctl … -w <action>` with the server's options and a log file (the
+    /// server must not inherit pg_ctl's output, which `run` reads to its end).
+    fn start_server(&mut self, action: &[&str]) {
         let data = self.data();
         let options = server_options(self.dir.path());
-        // With a log file, as at start: the server must not inherit pg_ctl's
-        // output, which `run` reads to its end.
         let log = self.dir.path().join("server.log");
-        self.run(
-            "pg_ctl",
-            &[
-                "-D",
-                path_str(&data),
-                "-l",
-                path_str(&log),
-                "-m",
-                "immediate",
-                "-o",
-                &options,
-                "-w",
-                "restart",
-            ],
-        );
+        let mut args = vec![
+            "-D",
+            path_str(&data),
+            "-l",
+            path_str(&log),
+            "-o",
+            &options,
+            "-w",
+        ];
+        args.extend_from_slice(action);
+        self.run("pg_ctl", &args);
         self.running = true;
     }
 
