@@ -236,8 +236,19 @@ async fn postgres_stopped_and_restarted_under_two_nodes_loses_nothing() {
     for node in &nodes {
         wait_ready(&client, node).await;
     }
-    let (_, _, age) = control_arm(&client, &nodes[1].base).await;
-    assert!(age.unwrap() < 3.0, "the snapshot is read again: {age:?}");
+    // The deployment sync reads the table again at its next poll after its
+    // connection comes back (bounded, not timed).
+    for node in &nodes {
+        eventually(
+            "the snapshot is read again",
+            Duration::from_secs(30),
+            || async {
+                let (_, _, age) = control_arm(&client, &node.base).await;
+                (age.expect("an age") < 3.0).then_some(())
+            },
+        )
+        .await;
+    }
 
     // A crash and a restart of the database while the training jobs run.
     cluster.restart_immediately();
