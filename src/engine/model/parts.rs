@@ -14,7 +14,7 @@ use crate::engine::model::spec::{
 };
 use crate::engine::model::system::{Barrier, Controller, Dynamics, state_vars};
 use crate::engine::nn::mlp::{Mlp, MlpWeights};
-use crate::engine::num::quadratic::Quadratic;
+use crate::engine::num::quadratic::{FormError, Quadratic};
 use crate::engine::num::sets::{BoxN, BoxSpec};
 
 pub(super) fn push(
@@ -427,8 +427,11 @@ pub(super) fn barrier(problems: &mut Vec<Problem>, bar: &BarrierSpec, n: usize) 
 
 fn quadratic(problems: &mut Vec<Problem>, q: &QuadraticSpec, n: usize) -> Option<Quadratic> {
     let path = "/barrier/quadratic/P";
-    let matrix_ok =
-        check_matrix(problems, path, &q.p, n, n) && check_symmetric(problems, path, &q.p, n);
+    let symmetric = if check_matrix(problems, path, &q.p, n, n) {
+        symmetric_part(problems, path, &q.p, n)
+    } else {
+        None
+    };
     let r_ok = q.r.is_finite() && q.r > 0.0;
     if !r_ok {
         push(
@@ -449,37 +452,73 @@ fn quadratic(problems: &mut Vec<Problem>, q: &QuadraticSpec, n: usize) -> Option
         Some(c) => Some(DVector::from_column_slice(c)),
         None => Some(DVector::zeros(n)),
     };
-    if !matrix_ok {
-        return None;
-    }
-    let p = DMatrix::from_fn(n, n, |i, j| q.p[i][j]);
+    let p = symmetric?;
     let centre_or_origin = center.clone().unwrap_or_else(|| DVector::zeros(n));
-    let built = Quadratic::new(p, q.r, centre_or_origin);
-    if built.is_none() {
-        push(
-            problems,
-            path,
-            "P must be positive definite (its Cholesky factorisation fails)",
-        );
+    match Quadratic::new(p, q.r, centre_or_origin) {
+        Ok(built) => Some(built).filter(|_| r_ok && center.is_some()),
+        Err(FormError::NotPositiveDefinite) => {
+            let message = "P must be positive definite: Cholesky's recurrence in interval \
+                 arithmetic does not prove it (P is indefinite, singular, or too close to \
+                 singular to tell in double precision)";
+            push(problems, path, message);
+            None
+        }
+        Err(FormError::Asymmetric) => {
+            push(problems, path, "P must be symmetric");
+            None
+        }
     }
-    built.filter(|_| r_ok && center.is_some())
 }
 
-fn check_symmetric(problems: &mut Vec<Problem>, path: &str, p: &[Vec<f64>], n: usize) -> bool {
-    let asymmetric = (0..n)
-        .flat_map(|i| (0..i).map(move |j| (i, j)))
-        .rfind(|&(i, j)| {
+/// `B = (x−c)ᵀP(x−c) − r` depends on `P` only through its symmetric part
+/// `S = (P + Pᵀ)/2`, so a triangular `P` (or any other way of writing the
+/// same form) is read as `S`, once, here: nothing downstream sees `P`.
+/// `S` must be exact — `P[i][j] + P[j][i]` a double whose half is one — so
+/// that the form checked is the form written; otherwise the entry pair is a
+/// problem that says how to write it.
+fn symmetric_part(
+    problems: &mut Vec<Problem>,
+    path: &str,
+    p: &[Vec<f64>],
+    n: usize,
+) -> Option<DMatrix<f64>> {
+    let mut s = DMatrix::from_fn(n, n, |i, j| p[i][j]);
+    let before = problems.len();
+    for i in 0..n {
+        for j in 0..i {
             let (a, b) = (p[i][j], p[j][i]);
-            (a - b).abs() > 1e-12 * (1.0 + a.abs().max(b.abs()))
-        });
-    if let Some((i, j)) = asymmetric {
-        let message = format!(
-            "P must be symmetric: P[{i}][{j}] = {} but P[{j}][{i}] = {}",
-            p[i][j], p[j][i]
-        );
-        push(problems, format!("{path}/{i}/{j}"), message);
+            match exact_mean(a, b) {
+                Some(mean) => {
+                    s[(i, j)] = mean;
+                    s[(j, i)] = mean;
+                }
+                None => {
+                    let message = format!(
+                        "P[{i}][{j}] = {a:?} and P[{j}][{i}] = {b:?}: the barrier depends only on \
+                         their mean, which is not exactly a double; write P symmetric (both \
+                         entries equal, e.g. {:?})",
+                        0.5 * a + 0.5 * b
+                    );
+                    push(problems, format!("{path}/{i}/{j}"), message);
+                }
+            }
+        }
     }
-    asymmetric.is_none()
+    (problems.len() == before).then_some(s)
+}
+
+/// `(a + b)/2` when it is exactly a double (the sum rounds to nothing and
+/// halving it does not underflow), else `None`.
+fn exact_mean(a: f64, b: f64) -> Option<f64> {
+    if a == b {
+        return Some(a);
+    }
+    let sum = a + b;
+    // Knuth's two-sum: the rounding error of `a + b`, exactly.
+    let b_virtual = sum - a;
+    let error = (a - (sum - b_virtual)) + (b - b_virtual);
+    let mean = 0.5 * sum;
+    (sum.is_finite() && error == 0.0 && 2.0 * mean == sum).then_some(mean)
 }
 
 #[cfg(test)]
@@ -516,6 +555,50 @@ mod tests {
 
         let (built, paths) = controller(one_neuron(None), &input);
         assert!(built.is_some() && paths.is_empty(), "{paths:?}");
+    }
+
+    fn quadratic_barrier(p: serde_json::Value) -> (Option<Barrier>, Vec<Problem>) {
+        let spec: BarrierSpec =
+            serde_json::from_value(json!({"quadratic": {"P": p, "r": 1.0}, "eta": 0.1})).unwrap();
+        let mut problems = Vec::new();
+        (barrier(&mut problems, &spec, 2), problems)
+    }
+
+    /// An upper- or lower-triangular `P` writes the same form as its
+    /// symmetric part, at any scale: all three read as one matrix.
+    #[test]
+    fn a_triangular_p_is_read_as_its_symmetric_part() {
+        for s in [1.0, 2f64.powi(-40)] {
+            let want = DMatrix::from_row_slice(2, 2, &[2.0 * s, 0.5 * s, 0.5 * s, 1.0 * s]);
+            for p in [
+                json!([[2.0 * s, 1.0 * s], [0.0, 1.0 * s]]),
+                json!([[2.0 * s, 0.0], [1.0 * s, 1.0 * s]]),
+                json!([[2.0 * s, 0.5 * s], [0.5 * s, 1.0 * s]]),
+            ] {
+                let (built, problems) = quadratic_barrier(p.clone());
+                assert!(problems.is_empty(), "{p}: {problems:?}");
+                let Some(Barrier::Quadratic(q)) = built else {
+                    panic!("{p}: not a quadratic barrier")
+                };
+                assert_eq!(q.p, want, "{p}");
+            }
+        }
+    }
+
+    /// A pair whose mean is not a double would change the form if rounded:
+    /// refused at its entry, with the way to write it.
+    #[test]
+    fn an_asymmetric_p_whose_mean_rounds_is_refused_at_its_entry() {
+        let a = 1.0 + f64::EPSILON;
+        let (built, problems) = quadratic_barrier(json!([[2.0, 1.0], [a, 2.0]]));
+        assert!(built.is_none());
+        assert_eq!(problems.len(), 1, "{problems:?}");
+        assert_eq!(problems[0].path, "/barrier/quadratic/P/1/0");
+        assert!(
+            problems[0].message.contains("write P symmetric"),
+            "{}",
+            problems[0].message
+        );
     }
 
     #[test]

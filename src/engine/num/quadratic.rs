@@ -20,6 +20,21 @@ fn sqrt_up(x: f64) -> f64 {
     x.max(0.0).sqrt().next_up()
 }
 
+/// Why a matrix cannot be the `P` of a quadratic barrier.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FormError {
+    /// `P ≠ Pᵀ`. Every routine here reads one symmetric matrix — its value
+    /// `yᵀPy`, its gradient `2Py = (P + Pᵀ)y`, its Cholesky factor (which
+    /// reads a triangle) — so an asymmetric one would make them describe
+    /// different forms; job validation passes `P`'s symmetric part.
+    Asymmetric,
+    /// Cholesky's recurrence in interval arithmetic does not prove `P`
+    /// positive definite (it is not, or is too close to singular to tell).
+    NotPositiveDefinite,
+}
+
+/// `B(x) = (x−c)ᵀP(x−c) − r` with `P` symmetric and proven positive definite
+/// (built only by [`Quadratic::new`], which checks both).
 #[derive(Debug, Clone)]
 pub struct Quadratic {
     pub p: DMatrix<f64>,
@@ -35,15 +50,24 @@ pub struct Quadratic {
 }
 
 impl Quadratic {
-    /// `P` must be symmetric positive definite (checked by job validation).
-    pub fn new(p: DMatrix<f64>, r: f64, c: DVector<f64>) -> Option<Quadratic> {
-        let chol = p.clone().cholesky()?;
+    /// `P` must be exactly symmetric and provably positive definite; both
+    /// decisions are invariant under scaling `P` by a power of two, so a
+    /// form is accepted at `P ~ 1e-12` exactly when it is at `P ~ 1`.
+    pub fn new(p: DMatrix<f64>, r: f64, c: DVector<f64>) -> Result<Quadratic, FormError> {
+        if p != p.transpose() {
+            return Err(FormError::Asymmetric);
+        }
+        let n = c.len();
+        let enclosed: Vec<Interval> = p.transpose().iter().map(|v| Interval::point(*v)).collect();
+        if !proven_positive_definite(&enclosed, n) {
+            return Err(FormError::NotPositiveDefinite);
+        }
+        let chol = p.clone().cholesky().ok_or(FormError::NotPositiveDefinite)?;
         let l = chol.l();
         let p_inv = chol.inverse();
-        let n = c.len();
         let p_rows = (0..n * n).map(|k| p[(k / n, k % n)]).collect();
         let inverse_norm = verified_inverse_norm(&p, &p_inv);
-        Some(Quadratic {
+        Ok(Quadratic {
             p,
             r,
             c,
@@ -94,7 +118,7 @@ impl Quadratic {
         value
     }
 
-    /// `∇B = 2P(x − c)` at a point, enclosed.
+    /// `∇B = (P + Pᵀ)(x − c) = 2P(x − c)` at a point (`P` is symmetric), enclosed.
     fn gradient_enclosed(&self, x: &[f64]) -> Vec<Interval> {
         let n = self.dim();
         (0..n)
@@ -141,7 +165,7 @@ impl Quadratic {
         (n as f64 + 4.0) * f64::EPSILON * magnitude * (1.0 + 4.0 * f64::EPSILON) + f64::MIN_POSITIVE
     }
 
-    /// `∇B(x) = 2P(x − c)`.
+    /// `∇B(x) = (P + Pᵀ)(x − c) = 2P(x − c)` (`P` is symmetric).
     pub fn gradient(&self, x: &[f64], out: &mut [f64]) {
         let n = self.dim();
         for i in 0..n {
@@ -232,8 +256,11 @@ impl Quadratic {
             let sol = pff.cholesky()?.solve(&rhs);
             for (a, &j) in free.iter().enumerate() {
                 let v = sol[a] + self.c[j];
-                // A near-feasible point only lowers the minimum: the safe side.
-                let tol = 1e-9 * (1.0 + b.hi[j].abs().max(b.lo[j].abs()));
+                // Any point of the box gives a sound bound (the convexity
+                // bound at it); the tolerance, relative to the box's width so
+                // that it means the same at every scale, only decides which
+                // active sets are tried.
+                let tol = 1e-9 * (b.hi[j] - b.lo[j]);
                 if v < b.lo[j] - tol || v > b.hi[j] + tol {
                     return None;
                 }
@@ -266,8 +293,10 @@ impl Quadratic {
             lin += 2.0 * py.abs() * radius[i];
             magnitude += yi.abs() * abs_py + 2.0 * abs_py * radius[i];
         }
-        // Each term carries at most (n + 3) roundings of relative 2⁻⁵³.
-        let slack = (n + 4) as f64 * f64::EPSILON * magnitude;
+        // Each term carries at most (n + 3) roundings of relative 2⁻⁵³; a
+        // product that underflows errs by up to 2⁻¹⁰⁷⁵ absolutely instead,
+        // which the floor of `MIN_POSITIVE` covers for `n² < 2⁵²`.
+        let slack = (n + 4) as f64 * f64::EPSILON * magnitude + f64::MIN_POSITIVE;
         (quad - self.r - lin - slack).next_down()
     }
 
@@ -393,36 +422,95 @@ impl Quadratic {
     /// `max { B(A(x−c) + c) − (1−γ)·B(x) : B(x) ≤ 0 }` for a linear closed
     /// loop that fixes the centre: with `y = x − c` the objective is
     /// `yᵀ(AᵀPA − (1−γ)P)y − γr`, whose maximum over `yᵀPy ≤ r` is
-    /// `r·max(λ_max(L⁻¹(AᵀPA)L⁻ᵀ) − (1−γ), 0) − γr` with `P = LLᵀ`.
-    pub fn max_linear_step_on_sublevel(&self, a_cl: &DMatrix<f64>, gamma: f64) -> f64 {
+    /// `r·max(λ − (1−γ), 0) − γr` with `λ` the largest generalised
+    /// eigenvalue of `(AᵀPA, P)`. `None` when no bound of `λ` could be
+    /// proven (the caller then checks on a grid).
+    pub fn max_linear_step_on_sublevel(&self, a_cl: &DMatrix<f64>, gamma: f64) -> Option<f64> {
+        let lambda = self.pencil_eigenvalue_bound(a_cl)?;
+        let excess = sum_up(&[lambda, -sum_down(&[1.0, -gamma])]).max(0.0);
+        Some(sum_up(&[mul_up(self.r, excess), mul_up(-gamma, self.r)]))
+    }
+
+    /// A proven upper bound `μ` of the largest generalised eigenvalue of
+    /// `(AᵀPA, P)`. The eigenvalue solver's estimate (of
+    /// `L⁻¹AᵀPAL⁻ᵀ`, `P = LLᵀ`) is only a guess: `μ` is accepted once
+    /// `μP − AᵀPA`, enclosed in intervals, is proven positive definite by
+    /// interval Cholesky — then `yᵀAᵀPAy < μ·yᵀPy` for every `y ≠ 0`,
+    /// whatever the solver's or the factor's errors. The slack above the
+    /// guess starts at `2⁻⁴⁰` of `M`'s size (a pencil, like `M`, is
+    /// unchanged when the states are scaled) and grows 16-fold per try.
+    fn pencil_eigenvalue_bound(&self, a_cl: &DMatrix<f64>) -> Option<f64> {
+        let n = self.dim();
         let apa = a_cl.transpose() * &self.p * a_cl;
-        let l_inv = self
-            .l
-            .clone()
-            .try_inverse()
-            .expect("Cholesky factor of a positive definite matrix is invertible");
-        let m = &l_inv * apa * l_inv.transpose();
+        let l_inv = self.l.clone().try_inverse()?;
+        let m = &l_inv * &apa * l_inv.transpose();
         let sym = (&m + m.transpose()) * 0.5;
-        let lambda = sym
+        let guess = sym
             .symmetric_eigenvalues()
             .iter()
             .copied()
             .fold(f64::NEG_INFINITY, f64::max);
-        // The solver's error, and that of forming M through L⁻¹, grow with
-        // the size of M's entries and the condition of P: the slack is
-        // relative to both, not to λ (which may be near 0).
-        let p_norm = inf_norm_rows(
-            self.p
-                .row_iter()
-                .map(|row| row.iter().copied().collect::<Vec<_>>()),
-        );
-        let condition = mul_up(p_norm, self.inverse_norm);
-        let n = self.dim() as f64;
-        let slack = mul_up(64.0 * (n + 1.0) * f64::EPSILON * condition, m.norm());
-        let lambda = sum_up(&[lambda, slack]);
-        let excess = sum_up(&[lambda, -(1.0 - gamma)]).max(0.0);
-        sum_up(&[mul_up(self.r, excess), -gamma * self.r])
+        if !guess.is_finite() {
+            return None;
+        }
+        let enclosed_apa = self.enclose_congruence(a_cl);
+        let size = sym.amax().max(guess.abs());
+        let mut slack = (size * 2f64.powi(-40)).max(f64::MIN_POSITIVE);
+        for _ in 0..12 {
+            let mu = sum_up(&[guess, slack]);
+            let q: Vec<Interval> = (0..n * n)
+                .map(|k| Interval::point(self.p_rows[k]) * mu - enclosed_apa[k])
+                .collect();
+            if proven_positive_definite(&q, n) {
+                return Some(mu);
+            }
+            slack *= 16.0;
+        }
+        None
     }
+
+    /// `AᵀPA` in interval arithmetic, row-major.
+    fn enclose_congruence(&self, a: &DMatrix<f64>) -> Vec<Interval> {
+        let n = self.dim();
+        let pa: Vec<Interval> = (0..n * n)
+            .map(|k| {
+                let (i, j) = (k / n, k % n);
+                (0..n).fold(Interval::ZERO, |s, t| {
+                    s + Interval::point(self.p_rows[i * n + t]) * a[(t, j)]
+                })
+            })
+            .collect();
+        (0..n * n)
+            .map(|k| {
+                let (i, j) = (k / n, k % n);
+                (0..n).fold(Interval::ZERO, |s, t| s + pa[t * n + j] * a[(t, i)])
+            })
+            .collect()
+    }
+}
+
+/// Whether every symmetric matrix whose entries lie in the intervals `a`
+/// (row-major `n × n`; only the lower triangle is read) is positive
+/// definite: Cholesky's recurrence run in interval arithmetic contains the
+/// exact recurrence of each of them, so pivots whose enclosures stay above
+/// 0 prove it. (A floating-point factorisation that succeeds proves
+/// nothing near singularity, and an absolute threshold on its pivots would
+/// depend on the scale of `P`.)
+fn proven_positive_definite(a: &[Interval], n: usize) -> bool {
+    let mut l = vec![Interval::ZERO; n * n];
+    for j in 0..n {
+        let pivot = (0..j).fold(a[j * n + j], |s, k| s - l[j * n + k].sqr());
+        if !(pivot.lo() > 0.0 && pivot.is_finite()) {
+            return false;
+        }
+        let root = pivot.sqrt();
+        l[j * n + j] = root;
+        for i in j + 1..n {
+            let s = (0..j).fold(a[i * n + j], |s, k| s - l[i * n + k] * l[j * n + k]);
+            l[i * n + j] = s / root;
+        }
+    }
+    true
 }
 
 /// A verified upper bound of `‖P⁻¹‖_∞` from an approximate inverse `Z`:
@@ -467,6 +555,74 @@ mod tests {
             DVector::zeros(2),
         )
         .unwrap()
+    }
+
+    #[test]
+    fn only_a_symmetric_positive_definite_matrix_is_a_form() {
+        let form =
+            |p: &[f64]| Quadratic::new(DMatrix::from_row_slice(2, 2, p), 1.0, DVector::zeros(2));
+        assert_eq!(
+            form(&[2.0, 1.0, 0.0, 2.0]).err(),
+            Some(FormError::Asymmetric)
+        );
+        assert_eq!(
+            form(&[1.0, 2.0, 2.0, 1.0]).err(),
+            Some(FormError::NotPositiveDefinite)
+        );
+        // Singular: f64 Cholesky may pass or fail on rounding; intervals refuse it.
+        assert_eq!(
+            form(&[1.0, 1.0, 1.0, 1.0]).err(),
+            Some(FormError::NotPositiveDefinite)
+        );
+        assert!(form(&[1.0, 0.5, 0.5, 1.0]).is_ok());
+    }
+
+    /// The decision and every closed form scale with `P`: a form that is
+    /// accepted at `P ~ 1` is accepted at `P ~ 1e-12` and `1e12` (powers of
+    /// two, so that the scaled matrices are exact), with the same extents
+    /// up to the scale. An absolute threshold on pivots or on asymmetry
+    /// would not be.
+    #[test]
+    fn positive_definiteness_is_decided_alike_at_every_scale() {
+        for b in [1.0 - 2f64.powi(-30), 1.0, 1.0 + 2f64.powi(-30)] {
+            let unit = [1.0, b, b, 1.0];
+            let at_unit =
+                Quadratic::new(DMatrix::from_row_slice(2, 2, &unit), 1.0, DVector::zeros(2));
+            for k in [-40, 40] {
+                let s = 2f64.powi(k);
+                let p = DMatrix::from_row_slice(2, 2, &unit.map(|v| v * s));
+                let scaled = Quadratic::new(p, 1.0, DVector::zeros(2));
+                assert_eq!(scaled.is_ok(), at_unit.is_ok(), "b = {b}, scale 2^{k}");
+                if let (Ok(a), Ok(c)) = (&at_unit, &scaled) {
+                    let (ha, hc) = (a.sublevel_half_widths(), c.sublevel_half_widths());
+                    let ratio = hc[0] / ha[0] * s.sqrt();
+                    assert!((ratio - 1.0).abs() < 1e-9, "b = {b}: {ratio}");
+                }
+            }
+            assert_eq!(at_unit.is_ok(), b < 1.0, "b = {b}");
+        }
+    }
+
+    /// The step bound contains the exact largest generalised eigenvalue and
+    /// is close to it, for a loop that rotates as well as contracts.
+    #[test]
+    fn the_step_bound_contains_the_exact_eigenvalue() {
+        let p = DMatrix::from_row_slice(2, 2, &[2.0, 0.5, 0.5, 1.0]);
+        let q = Quadratic::new(p.clone(), 1.0, DVector::zeros(2)).unwrap();
+        let a = DMatrix::from_row_slice(2, 2, &[0.6, -0.3, 0.2, 0.7]);
+        let apa = a.transpose() * &p * &a;
+        // max over the unit circle of yᵀAᵀPAy / yᵀPy, densely.
+        let sampled = (0..100_000)
+            .map(|k| {
+                let t = std::f64::consts::PI * k as f64 / 100_000.0;
+                let y = DVector::from_column_slice(&[t.cos(), t.sin()]);
+                (y.transpose() * &apa * &y)[0] / (y.transpose() * &p * &y)[0]
+            })
+            .fold(f64::NEG_INFINITY, f64::max);
+        // γ = 1: the bound is r·max(λ, 0) − r.
+        let bound = q.max_linear_step_on_sublevel(&a, 1.0).unwrap() + 1.0;
+        assert!(bound >= sampled, "{bound} < {sampled}");
+        assert!(bound - sampled < 1e-9, "{bound} vs {sampled}");
     }
 
     #[test]

@@ -208,10 +208,14 @@ fn exact_condition(model: &Model, job: &Job) -> Option<(f64, String)> {
     }
     let a_cl = &aff.a + &aff.b * gain;
     let fixed = &a_cl * &q.c + &aff.b * offset + &aff.c - &q.c;
-    if fixed.amax() > 1e-12 * (1.0 + q.c.amax()) {
+    // Only a gate for this path (the residual's effect is bounded soundly
+    // below), relative to the ellipsoid's extent so that it opens at every
+    // scale of the states alike.
+    let extent = q.sublevel_half_widths().into_iter().fold(0.0, f64::max);
+    if fixed.amax() > 1e-9 * extent {
         return None;
     }
-    let max = q.max_linear_step_on_sublevel(&a_cl, model.condition.gamma);
+    let max = q.max_linear_step_on_sublevel(&a_cl, model.condition.gamma)?;
     let max = sum_up(&[max, fixed_point_residual_term(q, &a_cl, &aff, gain, offset)]);
     Some((
         -max,
