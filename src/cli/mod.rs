@@ -497,8 +497,18 @@ fn print_certificate(c: &Certificate) {
 fn print_assumptions(assumptions: &[engine::verify::certificate::Assumption], warnings: &[String]) {
     for a in assumptions {
         println!(
-            "ASSUMPTION   {} = {} (declared at {}; nothing could be derived): largest sampled quotient {:.6} over {} pairs",
-            a.constant, a.value, a.path, a.evidence.max_quotient, a.evidence.pairs
+            "ASSUMPTION   {} = {} (declared at {}; nothing could be derived): largest sampled quotient {:.6} (rounding {:.1e}{}) over {} pairs",
+            a.constant,
+            a.value,
+            a.path,
+            a.evidence.max_quotient,
+            a.evidence.rounding,
+            if a.excess_within_rounding {
+                ", above the declaration by less than that"
+            } else {
+                ""
+            },
+            a.evidence.pairs
         );
     }
     for w in warnings {

@@ -47,6 +47,11 @@ pub struct Assumption {
     pub path: String,
     pub value: f64,
     pub evidence: Evidence,
+    /// The largest sampled quotient exceeds `value`, but by no more than the
+    /// rounding of the map's computed values can explain (`evidence.rounding`):
+    /// not a refutation, and said here so that no reader takes it for none.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub excess_within_rounding: bool,
 }
 
 /// Sampled difference quotients of a declared constant. Sampling can refute
@@ -55,6 +60,12 @@ pub struct Assumption {
 pub struct Evidence {
     pub pairs: u64,
     pub max_quotient: f64,
+    /// How far `max_quotient` may lie above the exact quotient of its pair:
+    /// the rounding of the map's two computed values (a bound over the
+    /// domain) and of the quotient itself. A quotient refutes a declaration
+    /// only by more than this.
+    #[serde(default)]
+    pub rounding: f64,
     /// The pair of points where the largest quotient was seen.
     pub witness: [Vec<f64>; 2],
 }

@@ -16,7 +16,7 @@ use crate::engine::model::system::{Barrier, Controller, Dynamics, children};
 use crate::engine::model::{job::Job, problem::Problem};
 use crate::engine::nn::mlp::EncloseWs;
 use crate::engine::num::bound::Bound;
-use crate::engine::num::interval::{Interval, inf_norm_rows};
+use crate::engine::num::interval::{Interval, inf_norm_rows, mul_up, sum_down};
 use crate::engine::num::sets::BoxN;
 use crate::engine::verify::certificate::{Assumption, Constant, Evidence, Provenance};
 use crate::engine::verify::target::Target;
@@ -392,14 +392,31 @@ impl Constants {
 /// Pairs drawn to test one declared constant: half far apart, half close.
 const SAMPLED_PAIRS: usize = 8000;
 
+/// What sampling saw of a declared constant: the evidence the certificate
+/// keeps (the largest computed quotient, its rounding, its pair) and the
+/// largest *proven* lower bound of an exact quotient, with its pair, which
+/// is what refutes.
+struct Sampled {
+    evidence: Evidence,
+    proven: (f64, [Vec<f64>; 2]),
+}
+
 /// The largest sampled difference quotient `‖g(p) − g(q)‖ / ‖p_V − q_V‖`
 /// of `g` over a box, where `q` differs from `p` only in the coordinates
 /// `vary`, and `p` is drawn from the whole box: a constant that must hold
 /// for every value of the other coordinates is tested at random values of
 /// them, never on a slice through the centre. Half the partners are drawn
 /// anywhere, half within 1e-4 of the box's width (where a local slope
-/// shows). An undefined quotient (NaN) counts as unbounded.
-fn sampled_quotient(b: &BoxN, vary: std::ops::Range<usize>, seed: u64, g: BatchMap) -> Evidence {
+/// shows). An undefined quotient (NaN) counts as unbounded. `errors[i]`
+/// bounds how far the computed `g_i` may lie from the exact one anywhere
+/// in the box (0 for a simulator, whose answers are `f̂` by definition).
+fn sampled_quotient(
+    b: &BoxN,
+    vary: std::ops::Range<usize>,
+    seed: u64,
+    g: BatchMap,
+    errors: &[f64],
+) -> Sampled {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let n = b.dim();
     let draw = |rng: &mut ChaCha8Rng, j: usize| {
@@ -437,33 +454,61 @@ fn sampled_quotient(b: &BoxN, vary: std::ops::Range<usize>, seed: u64, g: BatchM
     let mut best = Evidence {
         pairs: 0,
         max_quotient: 0.0,
+        rounding: 0.0,
         witness: [b.lo.clone(), b.hi.clone()],
     };
+    let mut proven = (0.0, [b.lo.clone(), b.hi.clone()]);
     for ((p, q, den), at) in pairs.into_iter().zip(values.chunks_exact(2)) {
         best.pairs += 1;
-        let num = at[0]
-            .iter()
-            .zip(&at[1])
-            .map(|(a, c)| (a - c).abs())
-            .fold(Bound::ZERO, |acc, v| acc.max(Bound::new(v)))
-            .get();
-        let quotient = num / den;
+        let (quotient, lower) = quotient_with_lower_bound(&at[0], &at[1], den, errors);
         if quotient > best.max_quotient {
             best.max_quotient = quotient;
-            best.witness = [p, q];
+            best.rounding = (quotient - lower).next_up();
+            best.witness = [p.clone(), q.clone()];
+        }
+        if lower > proven.0 {
+            proven = (lower, [p, q]);
         }
     }
-    best
+    Sampled {
+        evidence: best,
+        proven,
+    }
+}
+
+/// The computed quotient `max_i |a_i − c_i| / den` (NaN when a value is)
+/// and a lower bound of the exact one: each computed value is within
+/// `errors[i]` of the exact, the subtraction and `den = |p_j − q_j|` of two
+/// doubles round by a relative `u` at most, and the bound is rounded down.
+fn quotient_with_lower_bound(a: &[f64], c: &[f64], den: f64, errors: &[f64]) -> (f64, f64) {
+    let mut num = Bound::ZERO;
+    let mut num_lower: f64 = 0.0;
+    for ((a, c), e) in a.iter().zip(c).zip(errors) {
+        let d = (a - c).abs();
+        num = num.max(Bound::new(d));
+        let exact_at_least = sum_down(&[(d * (1.0 - f64::EPSILON)).next_down(), -mul_up(2.0, *e)]);
+        num_lower = num_lower.max(exact_at_least);
+    }
+    let quotient = num.get() / den;
+    let den_upper = (den * (1.0 + f64::EPSILON)).next_up();
+    let lower = if num_lower > 0.0 {
+        (num_lower / den_upper).next_down()
+    } else {
+        0.0
+    };
+    (quotient, lower)
 }
 
 /// What a declaration is reconciled with: its name in the certificate, its
-/// JSON path, the box it holds over, the coordinates it is about, and the map.
+/// JSON path, the box it holds over, the coordinates it is about, the map,
+/// and the map's rounding bound per output over the box.
 struct Declaration<'a> {
     name: &'static str,
     path: &'static str,
     domain: &'a BoxN,
     vary: std::ops::Range<usize>,
     map: BatchMap<'a>,
+    errors: &'a [f64],
 }
 
 /// The constants policy (ARCHITECTURE.md, "Constants"): a derived or exact
@@ -481,20 +526,30 @@ fn reconcile(
     let Some(value) = declared else {
         return derived;
     };
-    let evidence = sampled_quotient(d.domain, d.vary, 7, d.map);
-    // Quotients of f64 values carry rounding noise far below 1e-9 relative;
-    // a refutation must be a real excess (and a NaN quotient is one).
-    let excess = evidence.max_quotient > value * (1.0 + 1e-9);
-    if excess || evidence.max_quotient.is_nan() {
-        let [a, c] = &evidence.witness;
+    let Sampled { evidence, proven } = sampled_quotient(d.domain, d.vary, 7, d.map, d.errors);
+    // A refutation is an excess that the rounding of the computed values
+    // cannot explain (a NaN quotient is one): the exact quotient of the pair
+    // is proven above the declaration.
+    let refutation = if evidence.max_quotient.is_nan() {
+        Some((f64::NAN, evidence.witness.clone()))
+    } else {
+        (proven.0 > value).then_some(proven)
+    };
+    if let Some((lower, [a, c])) = refutation {
         out.problems.push(Problem {
             path: d.path.into(),
             message: format!(
-                "declared Lipschitz constant {value} is too small: between {a:?} and {c:?} the difference quotient is {:.6}",
-                evidence.max_quotient
+                "declared Lipschitz constant {value} is too small: between {a:?} and {c:?} the difference quotient is at least {lower:.9} (after its rounding)"
             ),
         });
         return derived;
+    }
+    let excess_within_rounding = evidence.max_quotient > value;
+    if excess_within_rounding {
+        out.warnings.push(format!(
+            "{} (at {}): the largest sampled quotient {:.12} exceeds the declared {value} by less than its rounding {:.3e}: not a refutation",
+            d.name, d.path, evidence.max_quotient, evidence.rounding
+        ));
     }
     if derived.value.get().is_finite() {
         if value < derived.value.get() {
@@ -512,10 +567,48 @@ fn reconcile(
         path: d.path.into(),
         value,
         evidence,
+        excess_within_rounding,
     });
     Constant {
         value: Bound::new(value),
         provenance: Provenance::Declared,
+    }
+}
+
+/// Rounding bounds of the maps whose declared constants are sampled, per
+/// output over their domains (+∞ where none could be computed: then only a
+/// NaN quotient refutes).
+struct MapErrors {
+    source: Vec<f64>,
+    target: Vec<f64>,
+    controller: Vec<f64>,
+}
+
+impl MapErrors {
+    fn of(job: &Job, target: &Target) -> MapErrors {
+        let model = job.model();
+        let (n, m) = (job.n(), job.m_source());
+        let xu = job.state().product(job.source_input()).intervals();
+        let xv = job.state().product(job.target_input()).intervals();
+        let unbounded = |len| vec![f64::INFINITY; len];
+        MapErrors {
+            source: model
+                .source
+                .rounding_bound(&xu)
+                .unwrap_or_else(|_| unbounded(n)),
+            // A simulator's answer is `f̂` by definition: nothing to bound.
+            target: match target.known() {
+                Some(t) => t.rounding_bound(&xv).unwrap_or_else(|_| unbounded(n)),
+                None => vec![0.0; n],
+            },
+            controller: vec![
+                model
+                    .controller
+                    .rounding_bound(&job.state().intervals())
+                    .unwrap_or(f64::INFINITY);
+                m
+            ],
+        }
     }
 }
 
@@ -587,29 +680,52 @@ pub fn compute_with(
     let src_l = job.spec().source.lipschitz.clone().unwrap_or_default();
     let tgt_l = job.spec().target.lipschitz.clone().unwrap_or_default();
     let mut found = Reconciled::default();
-    let declare = |name, path, domain, vary, map| Declaration {
+    let errors = MapErrors::of(job, target);
+    let declare = |name, path, domain, vary, map, errors| Declaration {
         name,
         path,
         domain,
         vary,
         map,
+        errors,
     };
     let l_x = reconcile(
         l_x,
         src_l.x,
-        declare("L_x", "/source/lipschitz/x", &xu, 0..n, &source_map),
+        declare(
+            "L_x",
+            "/source/lipschitz/x",
+            &xu,
+            0..n,
+            &source_map,
+            &errors.source,
+        ),
         &mut found,
     );
     let l_u = reconcile(
         l_u,
         src_l.u,
-        declare("L_u", "/source/lipschitz/u", &xu, n..n + m, &source_map),
+        declare(
+            "L_u",
+            "/source/lipschitz/u",
+            &xu,
+            n..n + m,
+            &source_map,
+            &errors.source,
+        ),
         &mut found,
     );
     let l_xh = reconcile(
         l_xh,
         tgt_l.x,
-        declare("L_x_hat", "/target/lipschitz/x", &xv, 0..n, &target_map),
+        declare(
+            "L_x_hat",
+            "/target/lipschitz/x",
+            &xv,
+            0..n,
+            &target_map,
+            &errors.target,
+        ),
         &mut found,
     );
     let l_uh = reconcile(
@@ -621,6 +737,7 @@ pub fn compute_with(
             &xv,
             n..n + mh,
             &target_map,
+            &errors.target,
         ),
         &mut found,
     );
@@ -633,6 +750,7 @@ pub fn compute_with(
             x,
             0..n,
             &controller_map,
+            &errors.controller,
         ),
         &mut found,
     );
@@ -669,10 +787,21 @@ pub fn compute_with(
         }
     }
     let barrier_map = |ps: &[Vec<f64>]| ps.iter().map(|p| vec![model.barrier.value(p)]).collect();
+    let barrier_errors = [model
+        .barrier
+        .rounding_bound(&h.intervals())
+        .unwrap_or(f64::INFINITY)];
     let l_b_hull = reconcile(
         barrier_constant_on_box(&model.barrier, &h, cancel),
         job.spec().barrier.lipschitz,
-        declare("L_B_hull", "/barrier/lipschitz", &h, 0..n, &barrier_map),
+        declare(
+            "L_B_hull",
+            "/barrier/lipschitz",
+            &h,
+            0..n,
+            &barrier_map,
+            &barrier_errors,
+        ),
         &mut found,
     );
     let l_b_sublevel = match &model.barrier {

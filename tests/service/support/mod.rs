@@ -135,8 +135,10 @@ pub fn scripted_assumption() -> Assumption {
         evidence: Evidence {
             pairs: 4096,
             max_quotient: 2.25,
+            rounding: 0.0,
             witness: [vec![0.1, -0.05], vec![0.125, -0.05]],
         },
+        excess_within_rounding: false,
     }
 }
 
