@@ -185,6 +185,8 @@ fn verify_accepts_a_run_and_refuses_tampered_weights() {
     assert_eq!(changed.status.code(), Some(4));
     assert!(String::from_utf8_lossy(&changed.stderr).contains("the job differs"));
 
+    weights_are_checked_against_the_job(dir.path(), &verify);
+
     // one changed weight is refused
     let path = dir.path().join("controller.json");
     let mut weights: serde_json::Value =
@@ -195,4 +197,124 @@ fn verify_accepts_a_run_and_refuses_tampered_weights() {
     let tampered = verify("examples/dc-motor.json");
     assert_eq!(tampered.status.code(), Some(4));
     assert!(String::from_utf8_lossy(&tampered.stderr).contains("the controller differs"));
+}
+
+/// Each field of a weights document tampered with, its sha recomputed and
+/// written into the certificate (what a tamperer who can rewrite both does):
+/// a field that does not fit the job is refused by name (exit 4, or 2 for a
+/// document that is not a network), anything else gets a certificate
+/// recomputed from scratch for the new weights (exit 0 when it is the stored
+/// one, 4 when it differs), never the stored verdict on trust.
+fn weights_are_checked_against_the_job(
+    dir: &std::path::Path,
+    verify: &dyn Fn(&str) -> std::process::Output,
+) {
+    use serde_json::json;
+    let weights_path = dir.join("controller.json");
+    let certificate_path = dir.join("certificate.json");
+    let original = std::fs::read_to_string(&weights_path).unwrap();
+    let stored = std::fs::read_to_string(&certificate_path).unwrap();
+    type Tamper = fn(&mut serde_json::Value);
+    let cases: [(&str, Tamper, &[i32], &str); 8] = [
+        (
+            "input_dim",
+            |w| w["input_dim"] = json!(3),
+            &[4],
+            "/input_dim",
+        ),
+        (
+            "output_dim",
+            |w| w["output_dim"] = json!(2),
+            &[4],
+            "/output_dim",
+        ),
+        (
+            "activation",
+            |w| w["activation"] = json!("tanh"),
+            &[2],
+            "/activation",
+        ),
+        (
+            "a wider clamp above",
+            |w| {
+                w["output_bounds"]["upper"][0] =
+                    json!(w["output_bounds"]["upper"][0].as_f64().unwrap() + 1.0)
+            },
+            &[4],
+            "/output_bounds/upper/0",
+        ),
+        (
+            "a wider clamp below",
+            |w| {
+                w["output_bounds"]["lower"][0] =
+                    json!(w["output_bounds"]["lower"][0].as_f64().unwrap() - 1.0)
+            },
+            &[4],
+            "/output_bounds/lower/0",
+        ),
+        (
+            "no clamp",
+            |w| {
+                w.as_object_mut().unwrap().remove("output_bounds");
+            },
+            &[4],
+            "/output_bounds",
+        ),
+        (
+            "a narrower clamp",
+            |w| {
+                w["output_bounds"]["upper"][0] =
+                    json!(w["output_bounds"]["upper"][0].as_f64().unwrap() * 0.5)
+            },
+            &[0, 4],
+            "",
+        ),
+        (
+            "a first-layer weight",
+            |w| {
+                w["layers"][0]["weights"][0][0] =
+                    json!(w["layers"][0]["weights"][0][0].as_f64().unwrap() + 1e-3)
+            },
+            &[0, 4],
+            "",
+        ),
+    ];
+    for (what, tamper, codes, named) in cases {
+        let mut weights: serde_json::Value = serde_json::from_str(&original).unwrap();
+        tamper(&mut weights);
+        let parsed: cbc_transfer::engine::MlpWeights =
+            serde_json::from_value(weights.clone()).expect("still a weights document");
+        let mut certificate: serde_json::Value = serde_json::from_str(&stored).unwrap();
+        certificate["controller_sha256"] = json!(parsed.sha256());
+        std::fs::write(&weights_path, weights.to_string()).unwrap();
+        std::fs::write(&certificate_path, certificate.to_string()).unwrap();
+        let out = verify("examples/dc-motor.json");
+        let (stdout, stderr) = (
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr),
+        );
+        let code = out.status.code().unwrap_or(-1);
+        assert!(
+            codes.contains(&code),
+            "{what}: exit {code}\n{stdout}\n{stderr}"
+        );
+        assert!(
+            !stderr.contains("controller differs"),
+            "{what}: the sha was updated\n{stderr}"
+        );
+        if named.is_empty() {
+            // Recomputed, never trusted: the certificate printed is the fresh one.
+            assert!(
+                stdout.contains("verdict"),
+                "{what}: no recomputed certificate\n{stdout}"
+            );
+        } else {
+            assert!(
+                stderr.contains(named),
+                "{what}: {named} not named\n{stderr}"
+            );
+        }
+    }
+    std::fs::write(&weights_path, original).unwrap();
+    std::fs::write(&certificate_path, stored).unwrap();
 }

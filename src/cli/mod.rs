@@ -12,6 +12,7 @@ use std::process::ExitCode;
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
+use cbc_transfer::engine::model::served::served_controller_problems;
 use cbc_transfer::engine::verify::certificate::{Certificate, Verdict};
 use cbc_transfer::engine::verify::target::Target;
 use cbc_transfer::engine::{
@@ -558,12 +559,22 @@ pub fn verify(args: VerifyArgs) -> ExitCode {
             stored.controller_sha256
         ));
     }
-    let mlp = match Mlp::from_weights(&weights, Some(&job.spec().target.input_set)) {
-        Ok(m) if m.input_dim() == job.n() && m.output_dim() == job.m_target() => m,
-        Ok(_) => {
-            eprintln!("error: the controller's dimensions do not match the job");
-            return ExitCode::from(INVALID);
+    // The weights are checked against the job, not trusted because their
+    // sha matches the certificate beside them (both can be rewritten).
+    let misfits = served_controller_problems(&job, &weights);
+    if !misfits.is_empty() {
+        for p in misfits {
+            eprintln!(
+                "mismatch: {}{}: {}",
+                args.controller.display(),
+                p.path,
+                p.message
+            );
         }
+        return ExitCode::from(MISMATCH);
+    }
+    let mlp = match Mlp::from_weights(&weights, None) {
+        Ok(m) => m,
         Err(problems) => {
             for p in problems {
                 eprintln!(

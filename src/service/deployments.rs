@@ -15,8 +15,9 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::watch;
 
-use crate::engine::MlpWeights;
-use crate::engine::num::sets::BoxN;
+use crate::engine::model::problem::summarize;
+use crate::engine::model::served::served_controller_problems;
+use crate::engine::{Job, Limits, MlpWeights};
 use crate::service::db::{Change, ChangeFeed, ControllerDocument, Database, not_found};
 use crate::service::error::ServiceError;
 use crate::service::snapshot::{ControlSnapshot, LoadedController};
@@ -47,15 +48,39 @@ pub async fn load_controller(
         .ok_or_else(|| not_found("controller", id))?;
     let weights: MlpWeights = serde_json::from_str(&weights_text)
         .map_err(|e| ServiceError::Internal(format!("stored weights of {id} do not parse: {e}")))?;
+    let job = stored_job(db, &row.job_id).await?;
+    let misfits = served_controller_problems(&job, &weights);
+    if !misfits.is_empty() {
+        return Err(ServiceError::Unprocessable {
+            summary: format!(
+                "the stored weights of controller {id} do not fit its job: {}",
+                summarize(&misfits)
+            ),
+            problems: misfits,
+        });
+    }
     let controller = Arc::new(LoadedController::from_weights(
         row.id,
         row.verdict,
         row.assumptions,
-        BoxN::new(row.state_lower, row.state_upper),
+        job.state().clone(),
         &weights,
     )?);
     snapshot.insert_controller(controller.clone());
     Ok(controller)
+}
+
+/// The job a stored controller was trained for, read again: what its
+/// weights are checked against.
+async fn stored_job(db: &Database, job_id: &str) -> Result<Job, ServiceError> {
+    let text = db
+        .job_document(job_id)
+        .await?
+        .ok_or_else(|| not_found("job", job_id))?;
+    let internal = |e: String| ServiceError::Internal(format!("stored job {job_id}: {e}"));
+    let doc: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| internal(e.to_string()))?;
+    Job::from_json(&doc, &Limits::none()).map_err(|p| internal(summarize(&p)))
 }
 
 /// Read every deployment and apply those newer than the snapshot's;

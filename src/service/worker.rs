@@ -15,6 +15,8 @@ use std::time::{Duration, Instant};
 use tokio::sync::{Notify, mpsc, watch};
 use tracing::Instrument;
 
+use crate::engine::model::problem::summarize;
+use crate::engine::model::served::served_controller_problems;
 use crate::engine::model::simulator::Simulator;
 use crate::engine::verify::shard::ShardRunner;
 use crate::engine::{self, Checkpoint, EngineError, Job, Limits, Outcome, Progress, RunControl};
@@ -549,6 +551,15 @@ async fn store_controller(
     } = finished;
     let verdict = certificate.verdict;
     let controller_id = uuid::Uuid::new_v4().to_string();
+    let misfits = served_controller_problems(job, &weights);
+    if !misfits.is_empty() {
+        let message = format!(
+            "the engine returned weights that do not fit the job: {}",
+            summarize(&misfits)
+        );
+        finish(ctx, id, attempt, JobStatus::Failed, Some(&message), &[]).await;
+        return;
+    }
     let loaded = match LoadedController::from_weights(
         controller_id.clone(),
         verdict,

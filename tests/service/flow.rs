@@ -147,3 +147,65 @@ async fn a_declared_constant_gives_a_conditional_deployment() {
     }
     app.stop().await;
 }
+
+/// Stored weights are checked against their job when a controller is
+/// loaded, not trusted because their sha matches the stored certificate:
+/// a clamp widened past `Û`, sha and certificate rewritten to match, is
+/// refused by `/control` with the field it names.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn stored_weights_that_do_not_fit_their_job_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let real = |s: &mut cbc_transfer::service::Settings| {
+        s.engine = Arc::new(CbcEngine);
+        s.threads = 2;
+    };
+    let app = spawn_app_in(dir.path(), real).await;
+    let id = app.submit(&example("dc-motor")).await;
+    let job = app.wait_for(&id, is_terminal).await;
+    assert_eq!(job["status"], "certified", "{job}");
+    let controller_id = job["controller_id"].as_str().unwrap().to_string();
+    let db_path = app.db_path.clone();
+    app.stop().await;
+
+    let pool = sqlx::SqlitePool::connect(&format!("sqlite:{}", db_path.display()))
+        .await
+        .unwrap();
+    let (weights, certificate): (String, String) =
+        sqlx::query_as("SELECT weights, certificate FROM controllers WHERE id = ?1")
+            .bind(&controller_id)
+            .fetch_one(&pool)
+            .await
+            .unwrap();
+    let mut weights: Value = serde_json::from_str(&weights).unwrap();
+    weights["output_bounds"]["upper"][0] = json!(5.0);
+    let sha = serde_json::from_value::<cbc_transfer::engine::MlpWeights>(weights.clone())
+        .unwrap()
+        .sha256();
+    let mut certificate: Value = serde_json::from_str(&certificate).unwrap();
+    certificate["controller_sha256"] = json!(sha);
+    sqlx::query(
+        "UPDATE controllers SET weights = ?1, certificate = ?2, controller_sha256 = ?3 WHERE id = ?4",
+    )
+    .bind(weights.to_string())
+    .bind(certificate.to_string())
+    .bind(&sha)
+    .bind(&controller_id)
+    .execute(&pool)
+    .await
+    .unwrap();
+    pool.close().await;
+
+    let app = spawn_app_in(dir.path(), real).await;
+    let response = app
+        .post_json(
+            &format!("/v1/controllers/{controller_id}/control"),
+            &json!({"x": [0.05, -0.01]}),
+        )
+        .await;
+    let problem = assert_problem(response, 422).await;
+    assert_eq!(
+        problem["problems"][0]["path"], "/output_bounds/upper/0",
+        "{problem}"
+    );
+    app.stop().await;
+}

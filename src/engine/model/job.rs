@@ -52,6 +52,23 @@ impl Default for Limits {
     }
 }
 
+impl Limits {
+    /// No limit: for reading again a job that was accepted before (its
+    /// cost was checked at submission, against limits that may have
+    /// changed since), to check what is served for it.
+    pub fn none() -> Limits {
+        Limits {
+            max_cells: u64::MAX,
+            max_job_memory_bytes: u64::MAX,
+            max_pass_memory_bytes: u64::MAX,
+            max_step_work: u64::MAX,
+            max_pass_work: u64::MAX,
+            max_iterations: u64::MAX,
+            max_time_limit_s: f64::INFINITY,
+        }
+    }
+}
+
 /// Longest job name, in characters.
 pub const MAX_NAME_CHARS: usize = 200;
 

@@ -1,14 +1,16 @@
 //! The job document and what it compiles to: serde types (`spec`), validation
 //! into a typed [`job::Job`] with every [`problem::Problem`] located by its
 //! JSON pointer, and the compiled dynamics, controller, barrier and
-//! condition (`system`, `compiled`), the plane the pictures show (`plane`), and the interface of a target known
-//! only through a simulator (`simulator`). Imports `num`, `expr` and `nn`.
+//! condition (`system`, `compiled`), the plane the pictures show (`plane`), the interface of a target known
+//! only through a simulator (`simulator`), and the check of a served
+//! controller's weights against its job (`served`). Imports `num`, `expr` and `nn`.
 
 pub mod compiled;
 pub mod job;
 mod parts;
 pub mod plane;
 pub mod problem;
+pub mod served;
 pub mod simulator;
 pub mod spec;
 pub mod system;
