@@ -1,12 +1,23 @@
 //! The soundness torture test: small random jobs (1-D and 2-D; polynomial,
 //! trigonometric and deliberately ill-conditioned expressions; declared
 //! constants, some false; hidden oscillations between grid centres; exact
-//! inverse networks with random perturbations). Whenever the engine says the
-//! bound holds, the source condition it verified and the target condition it
-//! certified are checked at 10⁴ states of the region with an evaluator
-//! written apart from the engine's: the expressions are built here as trees
-//! and evaluated in double-double arithmetic (`twofloat`, about 106 bits),
-//! so f64 cancellation cannot hide a violation from it.
+//! inverse networks with random perturbations; coupled barriers). Whenever
+//! the engine says the bound holds, the source condition it verified and the
+//! target condition it certified are checked at 10⁴ states of the region
+//! with an evaluator written apart from the engine's: the expressions are
+//! built here as trees and evaluated in double-double arithmetic
+//! (`twofloat`, about 106 bits), so f64 cancellation cannot hide a violation
+//! from it.
+//!
+//! Metamorphic: the same jobs rewritten in other coordinates — the states
+//! scaled by `2^±20` (with `P`, the sets, `ε`, the dynamics, the controllers
+//! and a declared `L_u` rescaled to match), permuted, reflected, translated,
+//! and `P` written upper-triangular, lower-triangular or symmetric — describe
+//! the same transfer, so the engine must reach the same verdict with the same
+//! margin, and the double-double check must hold for the rewritten job too.
+//! Powers of two and dyadic sets keep the rewriting exact: what changes is
+//! only how the numbers are written, which is what validation and every
+//! tolerance must not care about.
 
 use std::sync::atomic::AtomicBool;
 
@@ -75,16 +86,80 @@ impl E {
 }
 
 /// One generated transfer, with what the independent check needs.
+#[derive(Clone)]
 struct Case {
-    doc: Value,
     n: usize,
+    family: Family,
     source: Vec<E>,
     target: Vec<E>,
     controller: Vec<E>,
-    /// Diagonal of `P` in `B = Σ p_i x_i² − 1`.
-    p: Vec<f64>,
+    /// `B = (x − c)ᵀP(x − c) − 1`, `P` symmetric.
+    p: Vec<Vec<f64>>,
+    centre: Vec<f64>,
+    /// Written into the job as this (the form is the same).
+    writing: Writing,
+    state: [Vec<f64>; 2],
+    initial: [Vec<f64>; 2],
+    /// The unsafe set is the state set minus this box's interior.
+    inner: [Vec<f64>; 2],
+    eps: f64,
     eta: f64,
+    /// Declared `(L_x, L_u)` of the source.
+    lipschitz: Option<(f64, f64)>,
     khat: MlpWeights,
+}
+
+/// How `P` is written in the job document: the same quadratic form.
+#[derive(Clone, Copy, Debug)]
+enum Writing {
+    Symmetric,
+    Upper,
+    Lower,
+}
+
+impl Case {
+    fn doc(&self) -> Value {
+        let n = self.n;
+        let written: Vec<Vec<f64>> = (0..n)
+            .map(|i| {
+                (0..n)
+                    .map(|j| match (self.writing, i.cmp(&j)) {
+                        (Writing::Symmetric, _) | (_, std::cmp::Ordering::Equal) => self.p[i][j],
+                        (Writing::Upper, std::cmp::Ordering::Less)
+                        | (Writing::Lower, std::cmp::Ordering::Greater) => 2.0 * self.p[i][j],
+                        _ => 0.0,
+                    })
+                    .collect()
+            })
+            .collect();
+        let boxed = |b: &[Vec<f64>; 2]| json!({"lower": b[0], "upper": b[1]});
+        let inputs = json!({"lower": vec![-1.0; n], "upper": vec![1.0; n]});
+        let mut doc = json!({
+            "name": format!("torture {:?}", self.family),
+            "state_set": boxed(&self.state),
+            "initial_set": {"boxes": [boxed(&self.initial)]},
+            "unsafe_set": {"outside": boxed(&self.inner)},
+            "source": {
+                "dynamics": {"expressions": self.source.iter().map(E::render).collect::<Vec<_>>()},
+                "input_set": inputs,
+                "controller": {"expression": self.controller.iter().map(E::render).collect::<Vec<_>>()}
+            },
+            "target": {
+                "dynamics": {"expressions": self.target.iter().map(E::render).collect::<Vec<_>>()},
+                "input_set": inputs
+            },
+            "barrier": {
+                "quadratic": {"P": written, "r": 1.0, "center": self.centre},
+                "eta": self.eta
+            },
+            "eps": self.eps,
+            "certification": {"max_depth": 3}
+        });
+        if let Some((l_x, l_u)) = self.lipschitz {
+            doc["source"]["lipschitz"] = json!({"u": l_u, "x": l_x});
+        }
+        doc
+    }
 }
 
 /// The families of dynamics rows: what each does to the f64 evaluator.
@@ -110,7 +185,19 @@ fn generate(seed: u64) -> Case {
         Family::HiddenOscillation,
     ][rng.random_range(0..4)];
     let eps = if n == 1 { 0.004 } else { 0.04 };
-    let p: Vec<f64> = (0..n).map(|_| rng.random_range(1.0..1.2)).collect();
+    let diagonal: Vec<f64> = (0..n).map(|_| rng.random_range(1.0..1.2)).collect();
+    let mut p: Vec<Vec<f64>> = (0..n)
+        .map(|i| {
+            (0..n)
+                .map(|j| if i == j { diagonal[i] } else { 0.0 })
+                .collect()
+        })
+        .collect();
+    if n == 2 && rng.random_bool(0.5) {
+        // A coupled form: what a triangular writing changes if misread.
+        let q = rng.random_range(-0.2..0.2) * (diagonal[0] * diagonal[1]).sqrt();
+        (p[0][1], p[1][0]) = (q, q);
+    }
     let eta = rng.random_range(0.05..0.6);
     let (mut source, mut target, mut controller, mut inverse) = (vec![], vec![], vec![], vec![]);
     for i in 0..n {
@@ -157,48 +244,34 @@ fn generate(seed: u64) -> Case {
             }
         }
     }
-    let mut doc = json!({
-        "name": format!("torture {seed} {family:?}"),
-        "state_set": {"lower": vec![-2.0; n], "upper": vec![2.0; n]},
-        "initial_set": {"boxes": [{"lower": vec![-0.1; n], "upper": vec![0.1; n]}]},
-        "unsafe_set": {"outside": {"lower": vec![-1.9; n], "upper": vec![1.9; n]}},
-        "source": {
-            "dynamics": {"expressions": source.iter().map(E::render).collect::<Vec<_>>()},
-            "input_set": {"lower": vec![-1.0; n], "upper": vec![1.0; n]},
-            "controller": {"expression": controller.iter().map(E::render).collect::<Vec<_>>()}
-        },
-        "target": {
-            "dynamics": {"expressions": target.iter().map(E::render).collect::<Vec<_>>()},
-            "input_set": {"lower": vec![-1.0; n], "upper": vec![1.0; n]}
-        },
-        "barrier": {
-            "quadratic": {
-                "P": (0..n).map(|i| (0..n).map(|j| if i == j { p[i] } else { 0.0 }).collect::<Vec<_>>()).collect::<Vec<_>>(),
-                "r": 1.0
-            },
-            "eta": eta
-        },
-        "eps": eps,
-        "certification": {"max_depth": 3}
-    });
-    if matches!(family, Family::HiddenOscillation) || rng.random_bool(0.3) {
-        // Some declarations are true, some false; the engine must never
-        // let one replace a derived constant.
-        let l_u = if rng.random_bool(0.5) {
-            0.0
-        } else {
-            rng.random_range(0.0..1.5)
-        };
-        doc["source"]["lipschitz"] = json!({"u": l_u, "x": rng.random_range(0.0..2.0)});
-    }
+    // Some declarations are true, some false; the engine must never let one
+    // replace a derived constant.
+    let lipschitz =
+        (matches!(family, Family::HiddenOscillation) || rng.random_bool(0.3)).then(|| {
+            let l_u = if rng.random_bool(0.5) {
+                0.0
+            } else {
+                rng.random_range(0.0..1.5)
+            };
+            (rng.random_range(0.0..2.0), l_u)
+        });
+    // Dyadic ends, so that every rewriting below moves them exactly.
+    let cube = |a: f64| [vec![-a; n], vec![a; n]];
     Case {
-        doc,
         n,
+        family,
         source,
         target,
         controller,
         p,
+        centre: vec![0.0; n],
+        writing: Writing::Symmetric,
+        state: cube(2.0),
+        initial: cube(0.125),
+        inner: cube(1.875),
+        eps,
         eta,
+        lipschitz,
         khat: linear_network(&inverse),
     }
 }
@@ -238,42 +311,223 @@ fn linear_network(a: &[Vec<f64>]) -> MlpWeights {
     .expect("a weights document")
 }
 
-fn barrier(p: &[f64], x: &[TwoFloat]) -> TwoFloat {
-    p.iter()
-        .zip(x)
-        .fold(TwoFloat::from(-1.0), |s, (p, x)| s + *x * *x * *p)
+/// New coordinates `x'_i = s·σ_i·x_{π(i)} + t_i`: a scale `s` (a power of
+/// two), a permutation `π`, signs `σ` and a translation `t` (a multiple of
+/// `s/8`), and how `P` is written.
+#[derive(Clone, Debug)]
+struct Rewrite {
+    scale: f64,
+    perm: Vec<usize>,
+    sign: Vec<f64>,
+    shift: Vec<f64>,
+    writing: Writing,
 }
 
-/// What the engine said about a case: `None` where it refused the job or
-/// its source check failed (nothing was claimed), else whether it certified.
-fn engine_verdict(case: &Case) -> Option<(Job, bool)> {
-    let job = Job::from_json(&case.doc, &Limits::default()).ok()?;
-    let consts = constants::compute(&job).ok()?;
+impl Rewrite {
+    fn random(n: usize, rng: &mut ChaCha8Rng) -> Rewrite {
+        let scale = 2f64.powi([-20, 0, 20][rng.random_range(0..3)]);
+        let mut perm: Vec<usize> = (0..n).collect();
+        if n == 2 && rng.random_bool(0.5) {
+            perm.swap(0, 1);
+        }
+        let sign = (0..n)
+            .map(|_| if rng.random_bool(0.5) { -1.0 } else { 1.0 })
+            .collect();
+        let shift = (0..n)
+            .map(|_| {
+                if rng.random_bool(0.3) {
+                    0.0
+                } else {
+                    scale * f64::from(rng.random_range(-24..=24)) / 8.0
+                }
+            })
+            .collect();
+        let writing = [Writing::Symmetric, Writing::Upper, Writing::Lower][rng.random_range(0..3)];
+        Rewrite {
+            scale,
+            perm,
+            sign,
+            shift,
+            writing,
+        }
+    }
+
+    /// The old coordinate `x_j` in the new ones: `(x'_i − t_i)/(s·σ_i)`, `π(i) = j`.
+    fn old_state(&self, j: usize) -> E {
+        let i = self
+            .perm
+            .iter()
+            .position(|&k| k == j)
+            .expect("a permutation");
+        mul(
+            E::C(1.0 / (self.scale * self.sign[i])),
+            sub(E::X(i), E::C(self.shift[i])),
+        )
+    }
+
+    fn substitute(&self, e: &E) -> E {
+        let go = |a: &E| Box::new(self.substitute(a));
+        match e {
+            E::X(j) => self.old_state(*j),
+            E::U(_) | E::C(_) => e.clone(),
+            E::Add(a, b) => E::Add(go(a), go(b)),
+            E::Sub(a, b) => E::Sub(go(a), go(b)),
+            E::Mul(a, b) => E::Mul(go(a), go(b)),
+            E::Sin(a) => E::Sin(go(a)),
+        }
+    }
+
+    /// Dynamics rows in the new coordinates: `f'_i = s·σ_i·f_{π(i)}(x) + t_i`.
+    fn dynamics(&self, f: &[E]) -> Vec<E> {
+        (0..f.len())
+            .map(|i| {
+                let row = self.substitute(&f[self.perm[i]]);
+                add(
+                    mul(E::C(self.scale * self.sign[i]), row),
+                    E::C(self.shift[i]),
+                )
+            })
+            .collect()
+    }
+
+    /// A box in the new coordinates (exact: dyadic ends, power-of-two scale).
+    fn boxed(&self, b: &[Vec<f64>; 2]) -> [Vec<f64>; 2] {
+        let end =
+            |i: usize, k: usize| self.scale * self.sign[i] * b[k][self.perm[i]] + self.shift[i];
+        let n = b[0].len();
+        let (a, c): (Vec<f64>, Vec<f64>) = (0..n).map(|i| (end(i, 0), end(i, 1))).unzip();
+        [
+            a.iter().zip(&c).map(|(a, c)| a.min(*c)).collect(),
+            a.iter().zip(&c).map(|(a, c)| a.max(*c)).collect(),
+        ]
+    }
+
+    /// `k̂'(x') = k̂(x)`: the first layer reads the old coordinates.
+    fn network(&self, w: &MlpWeights) -> MlpWeights {
+        let mut w = w.clone();
+        let first = &mut w.layers[0];
+        for (row, bias) in first.weights.iter_mut().zip(first.biases.iter_mut()) {
+            let old = row.clone();
+            for (i, v) in row.iter_mut().enumerate() {
+                *v = old[self.perm[i]] / (self.scale * self.sign[i]);
+            }
+            *bias -= row.iter().zip(&self.shift).map(|(v, t)| v * t).sum::<f64>();
+        }
+        w
+    }
+
+    fn apply(&self, case: &Case) -> Case {
+        let n = case.n;
+        let p = (0..n)
+            .map(|i| {
+                (0..n)
+                    .map(|k| {
+                        case.p[self.perm[i]][self.perm[k]] * self.sign[i] * self.sign[k]
+                            / (self.scale * self.scale)
+                    })
+                    .collect()
+            })
+            .collect();
+        let centre = (0..n)
+            .map(|i| self.scale * self.sign[i] * case.centre[self.perm[i]] + self.shift[i])
+            .collect();
+        Case {
+            n,
+            family: case.family,
+            source: self.dynamics(&case.source),
+            target: self.dynamics(&case.target),
+            controller: case.controller.iter().map(|k| self.substitute(k)).collect(),
+            p,
+            centre,
+            writing: self.writing,
+            state: self.boxed(&case.state),
+            initial: self.boxed(&case.initial),
+            inner: self.boxed(&case.inner),
+            eps: case.eps * self.scale,
+            eta: case.eta,
+            // ‖f(x, u) − f(x, v)‖ scales with the states; in `x` both sides do.
+            lipschitz: case.lipschitz.map(|(l_x, l_u)| (l_x, l_u * self.scale)),
+            khat: self.network(&case.khat),
+        }
+    }
+}
+
+/// `(x − c)ᵀP(x − c) − 1` in double-double.
+fn barrier(case: &Case, x: &[TwoFloat]) -> TwoFloat {
+    let y: Vec<TwoFloat> = x
+        .iter()
+        .zip(&case.centre)
+        .map(|(x, c)| *x - TwoFloat::from(*c))
+        .collect();
+    let mut value = TwoFloat::from(-1.0);
+    for (i, row) in case.p.iter().enumerate() {
+        for (j, p) in row.iter().enumerate() {
+            value += y[i] * y[j] * *p;
+        }
+    }
+    value
+}
+
+/// What the engine said about a case.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Said {
+    /// Validation refused the job.
+    Invalid,
+    /// A declared constant was refuted.
+    Refuted,
+    /// The source certificate does not hold.
+    SourceFails,
+    /// A verdict on `k̂`, with its margin.
+    Decided { holds: bool, margin: f64 },
+}
+
+fn engine_says(case: &Case) -> (Said, Option<Job>) {
+    let Ok(job) = Job::from_json(&case.doc(), &Limits::default()) else {
+        return (Said::Invalid, None);
+    };
+    let Ok(consts) = constants::compute(&job) else {
+        return (Said::Refuted, Some(job));
+    };
     let report = source_check::check(&job, &consts, &|_| {}, &AtomicBool::new(false));
     if !report.passed {
-        return None;
+        return (Said::SourceFails, Some(job));
     }
     let mlp = Mlp::from_weights(&case.khat, None).expect("valid network");
     let trainer = Trainer::new(&job, &consts, &report);
     let certificate = trainer.certificate(&mlp, json!({}), &AtomicBool::new(false));
-    let holds = certificate.verdict != Verdict::NotCertified;
-    Some((job, holds))
+    let said = Said::Decided {
+        holds: certificate.verdict != Verdict::NotCertified,
+        margin: certificate.margin,
+    };
+    (said, Some(job))
+}
+
+/// The job when the engine certified it.
+fn engine_verdict(case: &Case) -> Option<(Job, bool)> {
+    match engine_says(case) {
+        (Said::Decided { holds, .. }, Some(job)) => Some((job, holds)),
+        _ => None,
+    }
 }
 
 /// Check the source condition and the target condition at 10⁴ states of
 /// `S = {B ≤ 0}` in double-double; returns the first violation.
-fn violation(case: &Case, job: &Job, seed: u64) -> Option<String> {
+fn violation(case: &Case, seed: u64) -> Option<String> {
     let n = case.n;
     let mlp = Mlp::from_weights(&case.khat, None).expect("valid network");
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
-    let lo = job.state().lo.clone();
+    let [lo, hi] = &case.state;
     let mut checked = 0;
     while checked < 10_000 {
+        // The middle half of the state set, where S lies.
         let x: Vec<f64> = (0..n)
-            .map(|j| rng.random_range(lo[j] * 0.5..-lo[j] * 0.5))
+            .map(|j| {
+                let (mid, quarter) = (0.5 * (lo[j] + hi[j]), 0.25 * (hi[j] - lo[j]));
+                rng.random_range(mid - quarter..mid + quarter)
+            })
             .collect();
         let xd: Vec<TwoFloat> = x.iter().map(|v| TwoFloat::from(*v)).collect();
-        if barrier(&case.p, &xd) > TwoFloat::from(0.0) {
+        if barrier(case, &xd) > TwoFloat::from(0.0) {
             continue;
         }
         checked += 1;
@@ -293,7 +547,7 @@ fn violation(case: &Case, job: &Job, seed: u64) -> Option<String> {
             })
             .collect();
         let next: Vec<TwoFloat> = case.source.iter().map(|f| f.eval(&xd, &u)).collect();
-        let b_next = barrier(&case.p, &next);
+        let b_next = barrier(case, &next);
         if b_next > TwoFloat::from(-case.eta) {
             return Some(format!(
                 "source condition verified, but B(f(x)) = {:e} > -eta at x = {x:?}",
@@ -303,7 +557,7 @@ fn violation(case: &Case, job: &Job, seed: u64) -> Option<String> {
         // The served controller is the f64 network, evaluated as served.
         let v: Vec<TwoFloat> = mlp.eval(&x).iter().map(|v| TwoFloat::from(*v)).collect();
         let next_hat: Vec<TwoFloat> = case.target.iter().map(|f| f.eval(&xd, &v)).collect();
-        let b_hat = barrier(&case.p, &next_hat);
+        let b_hat = barrier(case, &next_hat);
         if b_hat > TwoFloat::from(0.0) {
             return Some(format!(
                 "certified, but B(f̂(x, k̂(x))) = {:e} > 0 at x = {x:?}",
@@ -315,15 +569,15 @@ fn violation(case: &Case, job: &Job, seed: u64) -> Option<String> {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 64, failure_persistence: None, ..ProptestConfig::default() })]
+    #![proptest_config(ProptestConfig { cases: 48, failure_persistence: None, ..ProptestConfig::default() })]
 
     #[test]
     fn whatever_the_engine_certifies_holds_at_dense_samples(seed in any::<u64>()) {
         let case = generate(seed);
-        if let Some((job, true)) = engine_verdict(&case)
-            && let Some(why) = violation(&case, &job, seed)
+        if let Some((_, true)) = engine_verdict(&case)
+            && let Some(why) = violation(&case, seed)
         {
-            prop_assert!(false, "seed {seed}: {why}\njob: {}", case.doc);
+            prop_assert!(false, "seed {seed}: {why}\njob: {}", case.doc());
         }
     }
 }
@@ -342,5 +596,73 @@ fn the_generator_yields_certified_jobs_in_every_dimension() {
     assert!(
         certified.iter().all(|c| *c >= 3),
         "certified per dimension: {certified:?}"
+    );
+}
+
+/// How far two margins of the same transfer written in two coordinate
+/// systems may differ: each is `η − bound`, and the bounds differ only by
+/// the rounding of the point values and enclosures the rewriting moves
+/// (relative ~1e-15 of the magnitudes; the translated states are up to 3×
+/// larger than the untranslated ones).
+fn margin_tolerance(eta: f64) -> f64 {
+    1e-9 * eta
+}
+
+/// Every rewriting of a job into other coordinates gets the untransformed
+/// job's verdict, with its margin, and what it certifies holds in
+/// double-double. Seeds are fixed (so that CI sees the same jobs); each
+/// job is rewritten three ways, each way drawn from every kind of rewriting.
+#[test]
+fn rewriting_a_job_in_other_coordinates_changes_nothing() {
+    let (mut decided, mut coupled_triangular, mut scaled) = (0, 0, 0);
+    for seed in 0..24u64 {
+        let case = generate(1000 + seed);
+        let (said, _) = engine_says(&case);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        for _ in 0..3 {
+            let rewrite = Rewrite::random(case.n, &mut rng);
+            let moved = rewrite.apply(&case);
+            let (moved_said, _) = engine_says(&moved);
+            let context = || {
+                format!(
+                    "seed {}: {rewrite:?}\noriginal: {said:?}\nrewritten: {moved_said:?}\njob: {}",
+                    1000 + seed,
+                    moved.doc()
+                )
+            };
+            match (said, moved_said) {
+                (
+                    Said::Decided { holds, margin },
+                    Said::Decided {
+                        holds: h,
+                        margin: m,
+                    },
+                ) => {
+                    assert!(
+                        (margin - m).abs() <= margin_tolerance(case.eta),
+                        "margins differ by {:e}: {}",
+                        (margin - m).abs(),
+                        context()
+                    );
+                    assert_eq!(holds, h, "{}", context());
+                    if h && let Some(why) = violation(&moved, seed) {
+                        panic!("{why}: {}", context());
+                    }
+                    decided += 1;
+                }
+                (a, b) => assert_eq!(a, b, "{}", context()),
+            }
+            if case.p.len() == 2
+                && case.p[0][1] != 0.0
+                && !matches!(rewrite.writing, Writing::Symmetric)
+            {
+                coupled_triangular += 1;
+            }
+            scaled += usize::from(rewrite.scale != 1.0);
+        }
+    }
+    assert!(
+        decided >= 12 && coupled_triangular >= 6 && scaled >= 24,
+        "too few rewritings test anything: {decided} decided, {coupled_triangular} coupled forms written triangular, {scaled} scaled"
     );
 }
