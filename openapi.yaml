@@ -601,7 +601,10 @@ paths:
       description: |
         Every state must have the controller's dimension and lie in the job's
         state set X (the certificate says nothing outside it): otherwise 422
-        listing the offending states. At most 10000 states per query.
+        listing the offending states. At most 10000 states per query. A
+        controller whose stored weights do not fit its job (dimensions, an
+        output clamp outside the target's input set) is never served: 422
+        naming the weights field.
       parameters: [{ $ref: "#/components/parameters/ControllerId" }]
       requestBody:
         required: true
@@ -1354,7 +1357,17 @@ components:
           additionalProperties: false
           required: [P, r]
           properties:
-            P: { $ref: "#/components/schemas/Matrix" }
+            P:
+              allOf: [{ $ref: "#/components/schemas/Matrix" }]
+              description: >-
+                n×n, positive definite. `B` depends only on the symmetric part `(P + Pᵀ)/2`, and
+                that is how `P` is read, once, by everything: symmetric, upper-triangular
+                (`P[i][j] = 2·S[i][j]` above the diagonal, 0 below) and lower-triangular
+                writings of the same form are the same barrier. Each pair's mean
+                `(P[i][j] + P[j][i])/2` must be exactly a double (it is when the pair is equal or
+                one of it is 0), or the entry is refused with the way to write it. Positive
+                definiteness is proven by Cholesky's recurrence in interval arithmetic, so it is
+                decided alike at every scale of `P`.
             r: { type: number }
             center: { type: array, items: { type: number }, description: Default the origin. }
         expression: { type: string }
@@ -1364,7 +1377,14 @@ components:
         condition: { $ref: "#/components/schemas/Condition" }
         lipschitz: { type: number, minimum: 0, description: "Declared; checked by sampling, used only where none can be derived (see SystemLipschitz)." }
     Weights:
-      description: A ReLU MLP, `clamp(W_L σ(… σ(W_1 x + b_1) …) + b_L, output_bounds)`.
+      description: >-
+        A ReLU MLP, `clamp(W_L σ(… σ(W_1 x + b_1) …) + b_L, output_bounds)`. As a served
+        controller (`/control`, `cbc-transfer verify`) it is checked against its job, never
+        trusted because its sha matches its certificate: `input_dim` must be the state's
+        dimension, `output_dim` the target input's, and `output_bounds` must be given and lie
+        inside the target's input set (a refusal names the field: 422, or exit 4 from
+        `verify`). Normalisation is folded into the first and last layers; there is no
+        separate field for it.
       type: object
       additionalProperties: false
       required: [input_dim, output_dim, activation, layers]
@@ -1493,14 +1513,32 @@ components:
         constant: { type: string, description: "Its name, e.g. L_B_hull or L_u_hat." }
         path: { type: string, description: Where the job declares it (a JSON pointer). }
         value: { type: number }
+        excess_within_rounding:
+          type: boolean
+          default: false
+          description: >-
+            Present (true) when the largest sampled quotient exceeds `value` by no more than
+            `evidence.rounding`: rounding of the computed values can explain the excess, so it
+            does not refute the declaration.
         evidence:
           type: object
           additionalProperties: false
           required: [pairs, max_quotient, witness]
-          description: Sampled difference quotients; sampling can refute a constant, never prove it.
+          description: >-
+            Sampled difference quotients; sampling can refute a constant, never prove it. A
+            declaration is refuted (the job is refused, naming the pair) when some pair's exact
+            quotient is proven above it: its computed quotient less that pair's rounding bound.
           properties:
             pairs: { type: integer, minimum: 0 }
             max_quotient: { type: number }
+            rounding:
+              type: number
+              minimum: 0
+              default: 0
+              description: >-
+                How far `max_quotient` may lie above the exact quotient of its pair: the rounding
+                bound of the map's two computed values over the domain (0 for a simulator, whose
+                answers are the target by definition) and of the quotient itself.
             witness:
               type: array
               minItems: 2

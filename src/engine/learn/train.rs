@@ -480,7 +480,7 @@ impl<'a> Trainer<'a> {
             },
             worst_cell: worst,
             rounding: format!(
-                "interval ends rounded outward by one ulp per operation (libm results by {} ulps); point values of f, f̂, k, k̂ and B carry a bound on their rounding error over the whole box (a forward error analysis relative to the magnitudes of the terms); closed forms of the quadratic barrier in interval arithmetic with a verified inverse of P, its largest generalised eigenvalue widened by a slack scaled by the condition of P; bounds rounded up, margins down",
+                "interval ends rounded outward by one ulp per operation (libm results by {} ulps); point values of f, f̂, k, k̂ and B carry a bound on their rounding error over the whole box (a forward error analysis relative to the magnitudes of the terms); closed forms of the quadratic barrier in interval arithmetic with a verified inverse of P, P positive definite and its largest generalised eigenvalue bound both proven by interval Cholesky; declared constants refuted only by more than their quotients' rounding; bounds rounded up, margins down",
                 crate::engine::num::interval::LIBM_ULPS,
             ),
             reason,
