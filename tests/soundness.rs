@@ -144,7 +144,14 @@ fn a_verdict_that_rests_on_a_declared_constant_is_conditional() {
         (a.constant.as_str(), a.path.as_str()),
         ("L_B_hull", "/barrier/lipschitz")
     );
-    assert!(a.evidence.pairs > 1000 && a.evidence.max_quotient <= 1.0 + 1e-9);
+    // |x| has slope 1 exactly: whatever the f64 quotients show above it lies
+    // within their rounding, and the assumption says whether one did.
+    let e = &a.evidence;
+    assert!(
+        e.pairs > 1000 && e.max_quotient - e.rounding <= 1.0,
+        "{e:?}"
+    );
+    assert_eq!(a.excess_within_rounding, e.max_quotient > 1.0);
     let text = serde_json::to_value(&certificate).unwrap();
     assert_eq!(text["verdict"], "certified_under_assumptions");
 }

@@ -463,7 +463,7 @@ fn sampled_quotient(
         let (quotient, lower) = quotient_with_lower_bound(&at[0], &at[1], den, errors);
         if quotient > best.max_quotient {
             best.max_quotient = quotient;
-            best.rounding = (quotient - lower).next_up();
+            best.rounding = (quotient - lower).max(0.0).next_up();
             best.witness = [p.clone(), q.clone()];
         }
         if lower > proven.0 {
@@ -476,15 +476,19 @@ fn sampled_quotient(
     }
 }
 
-/// The computed quotient `max_i |a_i − c_i| / den` (NaN when a value is)
-/// and a lower bound of the exact one: each computed value is within
-/// `errors[i]` of the exact, the subtraction and `den = |p_j − q_j|` of two
-/// doubles round by a relative `u` at most, and the bound is rounded down.
+/// The computed quotient `max_i |a_i − c_i| / den` and a lower bound of the
+/// exact one: each computed value is within `errors[i]` of the exact, the
+/// subtraction and `den = |p_j − q_j|` of two doubles round by a relative
+/// `u` at most, and the bound is rounded down. An undefined difference
+/// (NaN) makes both unbounded: it refutes any declaration.
 fn quotient_with_lower_bound(a: &[f64], c: &[f64], den: f64, errors: &[f64]) -> (f64, f64) {
     let mut num = Bound::ZERO;
     let mut num_lower: f64 = 0.0;
     for ((a, c), e) in a.iter().zip(c).zip(errors) {
         let d = (a - c).abs();
+        if d.is_nan() {
+            return (f64::INFINITY, f64::INFINITY);
+        }
         num = num.max(Bound::new(d));
         let exact_at_least = sum_down(&[(d * (1.0 - f64::EPSILON)).next_down(), -mul_up(2.0, *e)]);
         num_lower = num_lower.max(exact_at_least);
@@ -528,18 +532,19 @@ fn reconcile(
     };
     let Sampled { evidence, proven } = sampled_quotient(d.domain, d.vary, 7, d.map, d.errors);
     // A refutation is an excess that the rounding of the computed values
-    // cannot explain (a NaN quotient is one): the exact quotient of the pair
-    // is proven above the declaration.
-    let refutation = if evidence.max_quotient.is_nan() {
-        Some((f64::NAN, evidence.witness.clone()))
-    } else {
-        (proven.0 > value).then_some(proven)
-    };
-    if let Some((lower, [a, c])) = refutation {
+    // cannot explain (an undefined quotient is one): the exact quotient of
+    // the pair is proven above the declaration.
+    if proven.0 > value {
+        let (lower, [a, c]) = proven;
+        let quotient = if lower.is_finite() {
+            format!("is at least {lower:.9} (after its rounding)")
+        } else {
+            "is undefined or unbounded".into()
+        };
         out.problems.push(Problem {
             path: d.path.into(),
             message: format!(
-                "declared Lipschitz constant {value} is too small: between {a:?} and {c:?} the difference quotient is at least {lower:.9} (after its rounding)"
+                "declared Lipschitz constant {value} is too small: between {a:?} and {c:?} the difference quotient {quotient}"
             ),
         });
         return derived;
@@ -827,4 +832,45 @@ pub fn compute_with(
         assumptions: found.assumptions,
         warnings: found.warnings,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `g(x) = (1 + 1e-11)·x` declared 1-Lipschitz: computed exactly (a
+    /// simulator's answer, no rounding to allow for) the excess refutes;
+    /// with values that may be off by 1e-9, pairs 1e-4 apart cannot tell
+    /// 1e-11 from rounding, so the excess is reported, not taken for a proof.
+    #[test]
+    fn a_quotient_refutes_only_beyond_its_rounding() {
+        let b = BoxN::new(vec![0.0], vec![1.0]);
+        let slope = 1.0 + 1e-11;
+        let g = |ps: &[Vec<f64>]| ps.iter().map(|p| vec![slope * p[0]]).collect();
+        let exact = sampled_quotient(&b, 0..1, 7, &g, &[0.0]);
+        assert!(exact.proven.0 > 1.0, "{:?}", exact.proven);
+        assert!(exact.evidence.max_quotient > 1.0 && exact.evidence.rounding < 1e-14);
+        let rounded = sampled_quotient(&b, 0..1, 7, &g, &[1e-9]);
+        assert!(rounded.proven.0 < 1.0, "{:?}", rounded.proven);
+        let e = &rounded.evidence;
+        assert!(
+            e.max_quotient > 1.0 && e.max_quotient - e.rounding <= 1.0,
+            "{e:?}"
+        );
+    }
+
+    /// The lower bound never exceeds the exact quotient, here where the
+    /// computed values are off by exactly their bound.
+    #[test]
+    fn the_lower_bound_of_a_quotient_is_below_the_exact_one() {
+        let (err, den) = (1e-6, 1e-3);
+        // Exact values 0 and 1e-3 (quotient 1), computed 1e-6 apart from them.
+        let (quotient, lower) = quotient_with_lower_bound(&[-err], &[1e-3 + err], den, &[err]);
+        assert!(
+            quotient > 1.0 && lower <= 1.0 && lower > 0.99,
+            "{quotient} {lower}"
+        );
+        let undefined = quotient_with_lower_bound(&[f64::NAN], &[0.0], den, &[0.0]);
+        assert_eq!(undefined, (f64::INFINITY, f64::INFINITY));
+    }
 }
