@@ -85,47 +85,38 @@ fn verdict(doc: &Value, khat: &MlpWeights) -> Result<Verdict, String> {
     Ok(certificate.verdict)
 }
 
-/// The source `x' = x/2` (the input enters only the target's second
-/// coordinate, with gain `δ`) satisfies invariance with `η = 0.7` in any
-/// form. A controller that pushes by `δ` near a point `p` of `S` where
-/// `y₁ = 0`: there the misread gradient `2P(x − c)` has no second
-/// component, the true `(P + Pᵀ)(x − c)` has `2·S₀₁·y₀`, so the rise that
-/// breaks the condition at `p` went unseen (local bound 0.64 < η).
-#[test]
-fn a_controller_wrong_where_a_misread_gradient_is_flat_is_not_certified() {
-    let delta = 8e5;
-    let doc = linear_job(
-        "misread gradient",
-        [[0.5, 0.0], [0.0, 0.5]],
-        [0.0, delta],
-        6e6,
-    );
-    let (p, rho) = ([1.3717e6, 0.0], 5e4);
+/// The plant `x' = x/2 + (0, δ)·u` on `±6e6` and a controller `k̂` that is
+/// 1 at `p` and 0 outside an ℓ1 ball of radius `ρ` around it: `p` lies in
+/// `S` and `k̂(p)` takes its next state out of `S` (`B` there above
+/// `rise`), so the target condition is false; the engine must not certify.
+fn pushed_out_at(name: &str, delta: f64, p: [f64; 2], rho: f64, rise: f64) {
+    let doc = linear_job(name, [[0.5, 0.0], [0.0, 0.5]], [0.0, delta], 6e6);
     let form = [[0.5e-12, 0.9e-12], [0.0, 0.5e-12]];
-    // p is in S, and k̂(p) = 1 takes its next state out of S.
-    assert!(barrier(&form, p) < -0.05);
-    assert!(barrier(&form, [0.5 * p[0], 0.5 * p[1] + delta]) > 0.04);
-    assert_eq!(verdict(&doc, &bump(p, rho)), Ok(Verdict::NotCertified));
+    assert!(barrier(&form, p) < -0.04, "{name}: p is not inside S");
+    let next = [0.5 * p[0], 0.5 * p[1] + delta];
+    assert!(barrier(&form, next) > rise, "{name}: k̂(p) keeps p in S");
+    assert_eq!(
+        verdict(&doc, &bump(p, rho)),
+        Ok(Verdict::NotCertified),
+        "{name}"
+    );
 }
 
-/// The same plant with `δ = 1.5e6`, and the controller wrong only inside
-/// the cell `[1.425e6, 1.5e6] × [−7.5e4, 0]`: its lower bound of `B` with
-/// the misread gradient was 0.015 > 0, so the cell was taken not to meet
-/// `S` and never checked, though `B(p) = −0.047` at its point `p`.
+/// The source `x' = x/2` satisfies invariance with `η = 0.7` in any form.
+/// At `p`, `y₁ = 0`: the misread gradient `2P(x − c)` has no second
+/// component there, the true `(P + Pᵀ)(x − c)` has `2·S₀₁·y₀`, so the rise
+/// that breaks the condition went unseen (local bound 0.64 < η).
+#[test]
+fn a_controller_wrong_where_a_misread_gradient_is_flat_is_not_certified() {
+    pushed_out_at("misread gradient", 8e5, [1.3717e6, 0.0], 5e4, 0.04);
+}
+
+/// Wrong only inside the cell `[1.425e6, 1.5e6] × [−7.5e4, 0]`: its lower
+/// bound of `B` with the misread gradient was 0.015 > 0, so the cell was
+/// taken not to meet `S` and never checked, though `B(p) = −0.047`.
 #[test]
 fn a_controller_wrong_in_a_cell_a_misread_relevance_test_drops_is_not_certified() {
-    let delta = 1.5e6;
-    let doc = linear_job(
-        "misread relevance",
-        [[0.5, 0.0], [0.0, 0.5]],
-        [0.0, delta],
-        6e6,
-    );
-    let (p, rho) = ([1.437e6, -6.3e4], 1e4);
-    let form = [[0.5e-12, 0.9e-12], [0.0, 0.5e-12]];
-    assert!(barrier(&form, p) < -0.04);
-    assert!(barrier(&form, [0.5 * p[0], 0.5 * p[1] + delta]) > 1.0);
-    assert_eq!(verdict(&doc, &bump(p, rho)), Ok(Verdict::NotCertified));
+    pushed_out_at("misread relevance", 1.5e6, [1.437e6, -6.3e4], 1e4, 1.0);
 }
 
 /// The unsafe slab `x₁ ≥ 1.4e6` meets `S`: its true minimum of `B` is −0.58.

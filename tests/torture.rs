@@ -615,6 +615,7 @@ fn margin_tolerance(eta: f64) -> f64 {
 #[test]
 fn rewriting_a_job_in_other_coordinates_changes_nothing() {
     let (mut decided, mut coupled_triangular, mut scaled) = (0, 0, 0);
+    let mut widest: f64 = 0.0;
     for seed in 0..24u64 {
         let case = generate(1000 + seed);
         let (said, _) = engine_says(&case);
@@ -645,6 +646,7 @@ fn rewriting_a_job_in_other_coordinates_changes_nothing() {
                         context()
                     );
                     assert_eq!(holds, h, "{}", context());
+                    widest = widest.max((margin - m).abs() / case.eta);
                     if h && let Some(why) = violation(&moved, seed) {
                         panic!("{why}: {}", context());
                     }
@@ -661,6 +663,10 @@ fn rewriting_a_job_in_other_coordinates_changes_nothing() {
             scaled += usize::from(rewrite.scale != 1.0);
         }
     }
+    eprintln!(
+        "{decided} rewritings decided, {coupled_triangular} coupled forms written triangular, \
+         {scaled} scaled; largest margin difference {widest:e} η"
+    );
     assert!(
         decided >= 12 && coupled_triangular >= 6 && scaled >= 24,
         "too few rewritings test anything: {decided} decided, {coupled_triangular} coupled forms written triangular, {scaled} scaled"

@@ -563,27 +563,15 @@ pub fn verify(args: VerifyArgs) -> ExitCode {
     // sha matches the certificate beside them (both can be rewritten).
     let misfits = served_controller_problems(&job, &weights);
     if !misfits.is_empty() {
-        for p in misfits {
-            eprintln!(
-                "mismatch: {}{}: {}",
-                args.controller.display(),
-                p.path,
-                p.message
-            );
-        }
+        let located = misfits.into_iter().map(|p| (p.path, p.message));
+        print_weights_problems("mismatch", &args.controller, located);
         return ExitCode::from(MISMATCH);
     }
     let mlp = match Mlp::from_weights(&weights, None) {
         Ok(m) => m,
         Err(problems) => {
-            for p in problems {
-                eprintln!(
-                    "error: {}{}: {}",
-                    args.controller.display(),
-                    p.path,
-                    p.message
-                );
-            }
+            let located = problems.into_iter().map(|p| (p.path, p.message));
+            print_weights_problems("error", &args.controller, located);
             return ExitCode::from(INVALID);
         }
     };
@@ -630,6 +618,17 @@ pub fn verify(args: VerifyArgs) -> ExitCode {
             eprintln!("mismatch: {m}");
         }
         ExitCode::from(MISMATCH)
+    }
+}
+
+/// `kind: file/path: message` for each problem of a weights document.
+fn print_weights_problems(
+    kind: &str,
+    file: &Path,
+    problems: impl IntoIterator<Item = (String, String)>,
+) {
+    for (path, message) in problems {
+        eprintln!("{kind}: {}{path}: {message}", file.display());
     }
 }
 

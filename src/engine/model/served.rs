@@ -46,7 +46,7 @@ pub fn served_controller_problems(job: &Job, w: &MlpWeights) -> Vec<Problem> {
         return problems;
     }
     for i in 0..mh {
-        if !(bounds.lower[i] >= u.lo[i]) {
+        if bounds.lower[i].is_nan() || bounds.lower[i] < u.lo[i] {
             let message = format!(
                 "{:?} lies below the target's input set's lower end {:?}: the controller \
                  would answer outside it, where nothing was checked",
@@ -54,7 +54,7 @@ pub fn served_controller_problems(job: &Job, w: &MlpWeights) -> Vec<Problem> {
             );
             push(format!("/output_bounds/lower/{i}"), message);
         }
-        if !(bounds.upper[i] <= u.hi[i]) {
+        if bounds.upper[i].is_nan() || bounds.upper[i] > u.hi[i] {
             let message = format!(
                 "{:?} lies above the target's input set's upper end {:?}: the controller \
                  would answer outside it, where nothing was checked",
