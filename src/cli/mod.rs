@@ -13,6 +13,7 @@ use std::process::ExitCode;
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
+use cbc_transfer::engine::model::served::served_controller_problems;
 use cbc_transfer::engine::verify::certificate::{Certificate, Verdict};
 use cbc_transfer::engine::verify::target::Target;
 use cbc_transfer::engine::{
@@ -516,8 +517,18 @@ fn print_certificate(c: &Certificate) {
 fn print_assumptions(assumptions: &[engine::verify::certificate::Assumption], warnings: &[String]) {
     for a in assumptions {
         println!(
-            "ASSUMPTION   {} = {} (declared at {}; nothing could be derived): largest sampled quotient {:.6} over {} pairs",
-            a.constant, a.value, a.path, a.evidence.max_quotient, a.evidence.pairs
+            "ASSUMPTION   {} = {} (declared at {}; nothing could be derived): largest sampled quotient {:.6} (rounding {:.1e}{}) over {} pairs",
+            a.constant,
+            a.value,
+            a.path,
+            a.evidence.max_quotient,
+            a.evidence.rounding,
+            if a.excess_within_rounding {
+                ", above the declaration by less than that"
+            } else {
+                ""
+            },
+            a.evidence.pairs
         );
     }
     for w in warnings {
@@ -567,21 +578,19 @@ pub fn verify(args: VerifyArgs) -> ExitCode {
             stored.controller_sha256
         ));
     }
-    let mlp = match Mlp::from_weights(&weights, Some(&job.spec().target.input_set)) {
-        Ok(m) if m.input_dim() == job.n() && m.output_dim() == job.m_target() => m,
-        Ok(_) => {
-            eprintln!("error: the controller's dimensions do not match the job");
-            return ExitCode::from(INVALID);
-        }
+    // The weights are checked against the job, not trusted because their
+    // sha matches the certificate beside them (both can be rewritten).
+    let misfits = served_controller_problems(&job, &weights);
+    if !misfits.is_empty() {
+        let located = misfits.into_iter().map(|p| (p.path, p.message));
+        print_weights_problems("mismatch", &args.controller, located);
+        return ExitCode::from(MISMATCH);
+    }
+    let mlp = match Mlp::from_weights(&weights, None) {
+        Ok(m) => m,
         Err(problems) => {
-            for p in problems {
-                eprintln!(
-                    "error: {}{}: {}",
-                    args.controller.display(),
-                    p.path,
-                    p.message
-                );
-            }
+            let located = problems.into_iter().map(|p| (p.path, p.message));
+            print_weights_problems("error", &args.controller, located);
             return ExitCode::from(INVALID);
         }
     };
@@ -629,6 +638,17 @@ pub fn verify(args: VerifyArgs) -> ExitCode {
             eprintln!("mismatch: {m}");
         }
         ExitCode::from(MISMATCH)
+    }
+}
+
+/// `kind: file/path: message` for each problem of a weights document.
+fn print_weights_problems(
+    kind: &str,
+    file: &Path,
+    problems: impl IntoIterator<Item = (String, String)>,
+) {
+    for (path, message) in problems {
+        eprintln!("{kind}: {}{path}: {message}", file.display());
     }
 }
 

@@ -95,14 +95,19 @@ pub fn not_found(what: &'static str, id: &str) -> ServiceError {
 
 impl From<RunError> for ServiceError {
     fn from(error: RunError) -> ServiceError {
+        let message = error.to_string();
         match error {
             RunError::NotFound { what, id } => ServiceError::NotFound { what, id },
             RunError::InvalidStates(problems) => ServiceError::unprocessable(problems),
-            RunError::Stale { .. } => ServiceError::Unavailable(error.to_string()),
+            RunError::WeightsDoNotFitJob { problems, .. } => ServiceError::Unprocessable {
+                summary: message,
+                problems,
+            },
+            RunError::Stale { .. } => ServiceError::Unavailable(message),
             RunError::Store(e) => ServiceError::Database(e),
-            RunError::InvalidWeights { .. } | RunError::UnreadableWeights { .. } => {
-                ServiceError::Internal(error.to_string())
-            }
+            RunError::InvalidWeights { .. }
+            | RunError::UnreadableWeights { .. }
+            | RunError::UnreadableJob { .. } => ServiceError::Internal(message),
         }
     }
 }

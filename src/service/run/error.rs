@@ -18,6 +18,14 @@ pub enum RunError {
         id: String,
         source: serde_json::Error,
     },
+    /// Stored weights that make a network but not one for their job (a
+    /// dimension, the normalisation, an output clamp outside `Û`), each
+    /// problem located in the weights document.
+    #[error("the stored weights of controller {id} do not fit its job: {}", summarize(.problems))]
+    WeightsDoNotFitJob { id: String, problems: Vec<Problem> },
+    /// A stored job document that no longer reads as a job.
+    #[error("stored job {id} does not read as a job: {detail}")]
+    UnreadableJob { id: String, detail: String },
     /// States a controller was asked about that it cannot answer for, each
     /// located in the request.
     #[error("{}", summarize(.0))]

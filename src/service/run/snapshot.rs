@@ -16,7 +16,9 @@ use serde::Serialize;
 
 use crate::engine::num::sets::BoxN;
 use crate::engine::verify::certificate::{Assumption, Verdict};
-use crate::engine::{Mlp, MlpWeights, Problem};
+use crate::engine::model::problem::summarize;
+use crate::engine::model::served::served_controller_problems;
+use crate::engine::{Job, Limits, Mlp, MlpWeights, Problem};
 use crate::service::run::RunError;
 use crate::service::store::{ControllerDocument, Database, DeploymentName};
 
@@ -181,6 +183,22 @@ impl Default for ControlSnapshot {
     }
 }
 
+/// The job a stored controller was trained for, read again: what its
+/// weights are checked against.
+async fn stored_job(db: &Database, job_id: &str) -> Result<Job, RunError> {
+    let unreadable = |detail: String| RunError::UnreadableJob {
+        id: job_id.to_string(),
+        detail,
+    };
+    let text = db
+        .job_document(job_id)
+        .await?
+        .ok_or_else(|| RunError::not_found("job", job_id))?;
+    let doc: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| unreadable(e.to_string()))?;
+    Job::from_json(&doc, &Limits::none()).map_err(|problems| unreadable(summarize(&problems)))
+}
+
 impl ControlSnapshot {
     /// A snapshot of a store other processes change as well.
     pub fn shared(stale_after: Duration) -> ControlSnapshot {
@@ -221,6 +239,17 @@ impl ControlSnapshot {
                 id: id.to_string(),
                 source,
             })?;
+        // The sha only says the weights are the ones certified, not that
+        // they fit the job: a decision rests on every field, so each is
+        // checked against the job they were trained for.
+        let job = stored_job(db, &row.job_id).await?;
+        let misfits = served_controller_problems(&job, &weights);
+        if !misfits.is_empty() {
+            return Err(RunError::WeightsDoNotFitJob {
+                id: id.to_string(),
+                problems: misfits,
+            });
+        }
         let controller = Arc::new(LoadedController::from_weights(
             row.id,
             row.verdict,
