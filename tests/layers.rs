@@ -1,49 +1,59 @@
-//! The engine's folders are layers: each imports only the folders below it,
-//! and no two modules import each other, directly or round a longer cycle.
-//! A fitness function over the source text — rustc allows both, so nothing
-//! else would notice when a change breaks the rule.
+//! The library's top-level modules and folders are layers: the top-level
+//! modules (the engine imports none of the others), the engine's six
+//! folders, lowest first, and the service's floors. Each imports only what
+//! lies below it, nothing below the service's HTTP floor knows HTTP, and no
+//! two modules of the library import each other, directly or round a longer
+//! cycle. A fitness function over the source text — rustc allows all of it,
+//! so nothing else would notice when a change breaks a rule.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
-/// Lowest first. A folder may import any folder before it in this list.
+/// Lowest first. An engine folder may import any folder before it here.
 const LAYERS: [&str; 6] = ["num", "expr", "nn", "model", "verify", "learn"];
 
 /// The crate's other top-level modules; the engine must import none of them.
-const OUTSIDE_ENGINE: [&str; 5] = ["cli", "export", "service", "plot", "sim"];
+const OUTSIDE_ENGINE: [&str; 4] = ["export", "service", "plot", "sim"];
 
-/// A module of the engine as a path below `engine`: `["verify", "certify"]`,
-/// `["verify"]` for a folder's `mod.rs`, `[]` for the engine's own `mod.rs`.
+/// What each top-level module of the library may import besides itself.
+const TOP_LEVEL: [(&str, &[&str]); 5] = [
+    ("engine", &[]),
+    ("sim", &["engine"]),
+    ("export", &["engine"]),
+    ("plot", &["engine"]),
+    ("service", &["engine", "sim", "export", "plot"]),
+];
+
+/// The service's floors, lowest first: a floor imports only the floors
+/// before it. Everything else at the service's top (`app`, `cli`, `config`,
+/// `telemetry`, `mod.rs`) may import any floor, and no floor names it.
+const FLOORS: [&str; 4] = ["store", "metrics", "run", "http"];
+
+/// What only the HTTP floor and the top may name: the web framework, its
+/// layers and server, and status codes.
+const HTTP_NAMES: [&str; 6] = [
+    "axum",
+    "tower",
+    "tower_http",
+    "hyper",
+    "StatusCode",
+    "IntoResponse",
+];
+
+/// A module as a path below the crate root: `["engine", "verify", "certify"]`,
+/// `["service", "http"]` for a folder's `mod.rs`, `[]` for `lib.rs`.
 type ModPath = Vec<String>;
 
-fn rank(layer: Option<&String>) -> usize {
-    match layer {
-        Some(name) => LAYERS
-            .iter()
-            .position(|l| l == name)
-            .unwrap_or_else(|| panic!("folder `{name}` is not in LAYERS")),
-        None => LAYERS.len(),
-    }
-}
-
-/// Every `crate::engine::…` and `super::…` path a file names, resolved to a
-/// module path, with the `crate::…` roots outside the engine kept as
-/// `["..", root]`.
+/// Every `crate::…` and `super::…` path a file names, resolved to a path
+/// below the crate root.
 fn references(module: &ModPath, source: &str) -> Vec<ModPath> {
     let mut found = Vec::new();
     // A file's inline test module is one level deeper: its `super` is the
     // file itself, so only the text before it resolves `super` as the file's.
     let before_tests = source.split("#[cfg(test)]").next().unwrap_or("");
-    for (n, line) in source.lines().map(str::trim).enumerate() {
-        if line.starts_with("//") {
-            continue;
-        }
+    for (n, line) in code_lines(source) {
         for (i, _) in line.match_indices("crate::") {
-            let rest = &line[i + "crate::".len()..];
-            match rest.strip_prefix("engine::") {
-                Some(inner) => found.extend(expand(&[], inner)),
-                None => found.push(vec!["..".into(), ident(rest)]),
-            }
+            found.extend(expand(&[], &line[i + "crate::".len()..]));
         }
         for (i, _) in line.match_indices("super::") {
             let in_tests = n >= before_tests.lines().count();
@@ -68,6 +78,15 @@ fn references(module: &ModPath, source: &str) -> Vec<ModPath> {
         }
     }
     found
+}
+
+/// The lines that are code, numbered, without comment lines.
+fn code_lines(source: &str) -> impl Iterator<Item = (usize, &str)> {
+    source
+        .lines()
+        .map(str::trim)
+        .enumerate()
+        .filter(|(_, line)| !line.starts_with("//"))
 }
 
 /// `a::b::{c, d::e}` below `base` → the module paths `base/a/b/c`,
@@ -133,20 +152,38 @@ fn split_top_level(s: &str) -> Vec<&str> {
     items
 }
 
-/// What one file may not import, in words; empty when it keeps the rule.
-fn violations(module: &ModPath, refs: &[ModPath]) -> Vec<String> {
+/// `path` without its first segment when that is `root`.
+fn below<'a>(root: &str, path: &'a [String]) -> Option<&'a [String]> {
+    path.split_first()
+        .filter(|(first, _)| first.as_str() == root)
+        .map(|(_, rest)| rest)
+}
+
+fn rank(layer: Option<&String>) -> usize {
+    match layer {
+        Some(name) => LAYERS
+            .iter()
+            .position(|l| l == name)
+            .unwrap_or_else(|| panic!("folder `{name}` is not in LAYERS")),
+        None => LAYERS.len(),
+    }
+}
+
+/// What one engine file (`module` below `engine`) may not import, in
+/// words; empty when it keeps the rule.
+fn engine_violations(module: &[String], refs: &[ModPath]) -> Vec<String> {
     let own = rank(module.first());
     let mut wrong = Vec::new();
     for target in refs {
-        if target.first().map(String::as_str) == Some("..") {
-            if OUTSIDE_ENGINE.contains(&target[1].as_str()) {
-                wrong.push(format!(
-                    "imports crate::{} from inside the engine",
-                    target[1]
-                ));
+        let Some(target) = below("engine", target) else {
+            if let Some(root) = target
+                .first()
+                .filter(|r| OUTSIDE_ENGINE.contains(&r.as_str()))
+            {
+                wrong.push(format!("imports crate::{root} from inside the engine"));
             }
             continue;
-        }
+        };
         let layer = target.first().filter(|l| LAYERS.contains(&l.as_str()));
         let higher = match layer {
             Some(_) => rank(layer) > own,
@@ -163,22 +200,80 @@ fn violations(module: &ModPath, refs: &[ModPath]) -> Vec<String> {
     wrong
 }
 
-fn engine_sources() -> Vec<(ModPath, String)> {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("src/engine");
+/// The floor of a service module: its position in [`FLOORS`], or
+/// `FLOORS.len()` for the top.
+fn floor(first: Option<&String>) -> usize {
+    first
+        .and_then(|name| FLOORS.iter().position(|f| f == name))
+        .unwrap_or(FLOORS.len())
+}
+
+/// What one service file (`module` below `service`, its text `source`) may
+/// not import or name, in words; empty when it keeps the rules.
+fn service_violations(module: &[String], refs: &[ModPath], source: &str) -> Vec<String> {
+    let own = floor(module.first());
+    if own == FLOORS.len() {
+        return Vec::new();
+    }
+    let mut wrong = Vec::new();
+    for target in refs.iter().filter_map(|t| below("service", t)) {
+        let theirs = floor(target.first());
+        if theirs == FLOORS.len() {
+            wrong.push(format!(
+                "names service::{}, the top, from a floor",
+                target.join("::")
+            ));
+        } else if theirs > own {
+            wrong.push(format!(
+                "imports service::{} from a lower floor",
+                target.join("::")
+            ));
+        }
+    }
+    let http = floor(Some(&"http".to_string()));
+    if own < http {
+        for name in names(source).intersection(&HTTP_NAMES.iter().map(|n| n.to_string()).collect())
+        {
+            wrong.push(format!("names `{name}` below the HTTP floor"));
+        }
+    }
+    wrong
+}
+
+/// The identifiers of a file's code (comments left out).
+fn names(source: &str) -> BTreeSet<String> {
+    code_lines(source)
+        .flat_map(|(_, line)| {
+            let code = line.split("//").next().unwrap_or("");
+            code.split(|c: char| !(c.is_alphanumeric() || c == '_'))
+                .filter(|word| !word.is_empty())
+                .map(String::from)
+                .collect::<Vec<_>>()
+        })
+        .collect()
+}
+
+/// Every file of the library (`src/` without the binary's `main.rs` and
+/// `cli/`), as its module path and text.
+fn library_sources() -> Vec<(ModPath, String)> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
     let mut files = Vec::new();
     collect(&root, &mut files);
     files
         .into_iter()
-        .map(|path| {
+        .filter_map(|path| {
             let rel = path.strip_prefix(&root).unwrap().with_extension("");
             let mut module: ModPath = rel
                 .components()
                 .map(|c| c.as_os_str().to_string_lossy().into_owned())
                 .collect();
-            if module.last().map(String::as_str) == Some("mod") {
+            if matches!(module.first().map(String::as_str), Some("main" | "cli")) {
+                return None;
+            }
+            if matches!(module.last().map(String::as_str), Some("mod" | "lib")) {
                 module.pop();
             }
-            (module, std::fs::read_to_string(&path).unwrap())
+            Some((module, std::fs::read_to_string(&path).unwrap()))
         })
         .collect()
 }
@@ -194,26 +289,72 @@ fn collect(dir: &Path, out: &mut Vec<PathBuf>) {
     }
 }
 
+/// What one file of the top-level module `root` may not import, in words.
+fn top_level_violations(root: &str, refs: &[ModPath]) -> Vec<String> {
+    let (_, allowed) = TOP_LEVEL
+        .iter()
+        .find(|(name, _)| *name == root)
+        .unwrap_or_else(|| panic!("top-level module `{root}` is not in TOP_LEVEL"));
+    refs.iter()
+        .filter_map(|target| target.first())
+        .filter(|name| name.as_str() != root && !allowed.contains(&name.as_str()))
+        .filter(|name| TOP_LEVEL.iter().any(|(top, _)| top == name))
+        .map(|name| format!("imports crate::{name}"))
+        .collect()
+}
+
+#[test]
+fn every_top_level_module_imports_only_the_modules_it_may() {
+    let mut wrong = Vec::new();
+    for (module, source) in library_sources() {
+        let Some(root) = module.first() else {
+            continue;
+        };
+        for why in top_level_violations(root, &references(&module, &source)) {
+            wrong.push(format!("{}: {why}", module.join("::")));
+        }
+    }
+    assert!(
+        wrong.is_empty(),
+        "import rule broken:\n{}",
+        wrong.join("\n")
+    );
+}
+
 #[test]
 fn every_engine_module_imports_only_layers_below_its_own() {
     let mut wrong = Vec::new();
-    for (module, source) in engine_sources() {
-        let refs = references(&module, &source);
-        for why in violations(&module, &refs) {
-            wrong.push(format!("engine::{}: {why}", module.join("::")));
+    for (module, source) in library_sources() {
+        let Some(inner) = below("engine", &module) else {
+            continue;
+        };
+        for why in engine_violations(inner, &references(&module, &source)) {
+            wrong.push(format!("{}: {why}", module.join("::")));
         }
     }
     assert!(wrong.is_empty(), "layer rule broken:\n{}", wrong.join("\n"));
 }
 
-/// Edges between the files of the engine (a folder's `mod.rs` counts as
-/// its folder), and a search for a cycle among them.
 #[test]
-fn no_two_engine_modules_import_each_other() {
-    let sources = engine_sources();
-    let modules: BTreeSet<ModPath> = sources.iter().map(|(m, _)| m.clone()).collect();
+fn every_service_floor_imports_only_floors_below_it_and_knows_no_http_below_http() {
+    let mut wrong = Vec::new();
+    for (module, source) in library_sources() {
+        let Some(inner) = below("service", &module) else {
+            continue;
+        };
+        for why in service_violations(inner, &references(&module, &source), &source) {
+            wrong.push(format!("{}: {why}", module.join("::")));
+        }
+    }
+    assert!(wrong.is_empty(), "floor rule broken:\n{}", wrong.join("\n"));
+}
+
+/// Edges between the library's files (a folder's `mod.rs` counts as its
+/// folder), from each to the module it names.
+fn edges(sources: &[(ModPath, String)]) -> BTreeMap<ModPath, BTreeSet<ModPath>> {
+    let modules: BTreeSet<&ModPath> = sources.iter().map(|(m, _)| m).collect();
     let mut edges: BTreeMap<ModPath, BTreeSet<ModPath>> = BTreeMap::new();
-    for (module, source) in &sources {
+    for (module, source) in sources {
         for target in references(module, source) {
             // The longest prefix of the path that is a module of ours.
             let hit = (1..=target.len())
@@ -225,7 +366,14 @@ fn no_two_engine_modules_import_each_other() {
             }
         }
     }
-    if let Some(cycle) = find_cycle(&edges) {
+    edges
+}
+
+/// No cycle anywhere in the library: inside the engine, inside the
+/// service, and between the top-level modules.
+#[test]
+fn no_two_library_modules_import_each_other() {
+    if let Some(cycle) = find_cycle(&edges(&library_sources())) {
         let names: Vec<String> = cycle.iter().map(|m| m.join("::")).collect();
         panic!("module cycle: {}", names.join(" → "));
     }
@@ -265,38 +413,88 @@ fn module(path: &str) -> ModPath {
     path.split("::").map(String::from).collect()
 }
 
-/// The checks above must be able to fail: these are the mistakes they guard.
+/// The engine's checks above must be able to fail: these are the mistakes
+/// they guard.
 #[test]
 fn the_rule_catches_an_upward_import_and_a_cycle() {
-    let num = module("num::grid");
-    let upward = references(&num, "use crate::engine::verify::certify::Certifier;");
-    assert_eq!(violations(&num, &upward).len(), 1);
-    let grouped = references(
-        &num,
-        "use crate::engine::{num::sets::BoxN, model::job::Job};",
+    let num = module("engine::num::grid");
+    let check = |module: &ModPath, line: &str| {
+        engine_violations(&module[1..], &references(module, line)).len()
+    };
+    assert_eq!(
+        check(&num, "use crate::engine::verify::certify::Certifier;"),
+        1
     );
-    assert_eq!(violations(&num, &grouped).len(), 1, "{grouped:?}");
-    let to_root = references(&num, "use crate::engine::EngineError;");
-    assert_eq!(violations(&num, &to_root).len(), 1);
-    let outside = references(&num, "use crate::service::db::Db;");
-    assert_eq!(violations(&num, &outside).len(), 1);
-    let folder_root = module("verify");
-    let via_super = references(&folder_root, "use super::Progress;");
-    assert_eq!(violations(&folder_root, &via_super).len(), 1);
+    let grouped = "use crate::engine::{num::sets::BoxN, model::job::Job};";
+    assert_eq!(check(&num, grouped), 1, "{grouped}");
+    assert_eq!(check(&num, "use crate::engine::EngineError;"), 1);
+    assert_eq!(check(&num, "use crate::service::store::Database;"), 1);
+    assert_eq!(check(&module("engine::verify"), "use super::Progress;"), 1);
 
-    let downward = references(
-        &module("verify::certify"),
-        "use crate::engine::num::grid::Grid;",
-    );
-    assert!(violations(&module("verify::certify"), &downward).is_empty());
-    let sibling = references(&module("expr::eval"), "use super::tape::Op;");
-    assert_eq!(sibling, vec![module("expr::tape::Op")]);
+    let certify = module("engine::verify::certify");
+    assert_eq!(check(&certify, "use crate::engine::num::grid::Grid;"), 0);
+    let sibling = references(&module("engine::expr::eval"), "use super::tape::Op;");
+    assert_eq!(sibling, vec![module("engine::expr::tape::Op")]);
 
-    let (a, b) = (module("verify::a"), module("verify::b"));
+    let (a, b) = (module("engine::verify::a"), module("engine::verify::b"));
     let edges = BTreeMap::from([
         (a.clone(), BTreeSet::from([b.clone()])),
         (b.clone(), BTreeSet::from([a.clone()])),
     ]);
     assert!(find_cycle(&edges).is_some());
     assert!(find_cycle(&BTreeMap::from([(a, BTreeSet::from([b]))])).is_none());
+
+    let plot = references(&module("plot::state"), "use crate::service::Settings;");
+    assert_eq!(top_level_violations("plot", &plot).len(), 1);
+    let engine = references(&module("plot::state"), "use crate::engine::Certificate;");
+    assert!(top_level_violations("plot", &engine).is_empty());
+}
+
+/// The service's checks must be able to fail too.
+#[test]
+fn the_floor_rule_catches_an_upward_import_the_top_http_below_http_and_a_cycle() {
+    let check = |path: &str, source: &str| {
+        let module = module(path);
+        service_violations(&module[1..], &references(&module, source), source)
+    };
+    let store = "service::store::deployments";
+    assert_eq!(
+        check(store, "use crate::service::http::error::ServiceError;").len(),
+        1
+    );
+    assert_eq!(
+        check(store, "use crate::service::metrics::Metrics;").len(),
+        1
+    );
+    assert_eq!(
+        check("service::run::worker", "use crate::service::Settings;").len(),
+        1
+    );
+    let grouped = "use crate::service::{store::Database, http::state::AppState};";
+    assert_eq!(check("service::run::sweep", grouped).len(), 1);
+    assert_eq!(
+        check("service::store", "use super::config::Settings;").len(),
+        1
+    );
+    let framework = "use axum::http::StatusCode;\nfn f() -> StatusCode { todo!() }";
+    assert_eq!(check("service::run::snapshot", framework).len(), 2);
+    assert!(check("service::run::snapshot", "// axum answers StatusCode::OK").is_empty());
+
+    assert!(check("service::http::jobs", framework).is_empty());
+    assert!(check("service::http::jobs", "use crate::service::run::RunError;").is_empty());
+    assert!(check("service::metrics", "use crate::service::store::JobStatus;").is_empty());
+    assert!(check("service::app", "use crate::service::http::router;").is_empty());
+
+    let sources = vec![
+        (
+            module("service::http::control"),
+            "use crate::service::http::deployments::existing_name;".to_string(),
+        ),
+        (
+            module("service::http::deployments"),
+            "use super::control::ControlAnswer;".to_string(),
+        ),
+    ];
+    assert!(find_cycle(&edges(&sources)).is_some());
+    assert!(find_cycle(&edges(&sources[..1])).is_none());
 }

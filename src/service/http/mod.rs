@@ -14,13 +14,13 @@ mod immutable;
 mod inspect;
 mod jobs;
 mod json;
-pub mod listener;
-pub mod observe;
+pub(crate) mod listener;
+pub(crate) mod observe;
 mod operations;
 mod pages;
 mod paging;
 pub mod routes;
-pub mod state;
+pub(crate) mod state;
 
 use std::time::Duration;
 
