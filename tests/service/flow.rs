@@ -1,51 +1,33 @@
 //! The whole flow with the real engine: the DC motor case study is
 //! submitted, trained, certified, queried and deployed.
 
-use std::sync::Arc;
-
 use crate::support::*;
-use cbc_transfer::service::CbcEngine;
 use serde_json::{Value, json};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn dc_motor_is_certified_queried_and_deployed() {
     let dir = tempfile::tempdir().unwrap();
-    let app = spawn_app_in(dir.path(), |s| {
-        s.engine = Arc::new(CbcEngine);
-        s.threads = 2;
-    })
-    .await;
-    let id = app.submit(&example("dc-motor")).await;
-    let job = app.wait_for(&id, is_terminal).await;
+    let app = spawn_app_in(dir.path(), real_engine).await;
+    let job = app.run(&example("dc-motor")).await;
     assert_eq!(job["status"], "certified", "{job}");
     assert!(job["progress"]["bound"].as_f64().unwrap() < 0.35, "{job}");
     let controller_id = job["controller_id"].as_str().unwrap().to_string();
 
-    let certificate: Value = app
-        .get(&format!("/v1/controllers/{controller_id}/certificate"))
-        .await
-        .json()
-        .await
-        .unwrap();
+    let certificate = app.certificate(&controller_id).await;
     assert_schema(&certificate, "Certificate");
     assert_eq!(certificate["verdict"], "certified");
     assert!(certificate["margin"].as_f64().unwrap() > 0.0);
 
-    let weights: Value = app
-        .get(&format!("/v1/controllers/{controller_id}/weights"))
-        .await
-        .json()
-        .await
-        .unwrap();
+    let weights = app
+        .get_json(&format!("/v1/controllers/{controller_id}/weights"))
+        .await;
     assert_schema(&weights, "Weights");
     assert_eq!(weights["input_dim"], 2);
 
     // The answers lie in the target's input set [-1, 1].
+    let states = json!({"xs": [[0.0, 0.0], [0.05, -0.01], [-0.1, 0.02]]});
     let body: Value = app
-        .post_json(
-            &format!("/v1/controllers/{controller_id}/control"),
-            &json!({"xs": [[0.0, 0.0], [0.05, -0.01], [-0.1, 0.02]]}),
-        )
+        .control(&controller_id, &states)
         .await
         .json()
         .await
@@ -55,30 +37,11 @@ async fn dc_motor_is_certified_queried_and_deployed() {
         let u = u[0].as_f64().unwrap();
         assert!((-1.0..=1.0).contains(&u), "{body}");
     }
-    let response = app
-        .post_json(
-            &format!("/v1/controllers/{controller_id}/control"),
-            &json!({"x": [0.9, 0.0]}),
-        )
-        .await;
+    let response = app.control(&controller_id, &json!({"x": [0.9, 0.0]})).await;
     assert_problem(response, 422).await;
 
-    let response = app
-        .put_json(
-            "/v1/deployments/motor",
-            &json!({"controller_id": controller_id}),
-        )
-        .await;
-    assert_eq!(response.status(), 201);
-    let through: Value = app
-        .post_json(
-            "/v1/deployments/motor/control",
-            &json!({"x": [0.05, -0.01]}),
-        )
-        .await
-        .json()
-        .await
-        .unwrap();
+    assert_eq!(app.deploy("motor", &controller_id).await.status(), 201);
+    let through = app.served("motor", &[0.05, -0.01]).await;
     assert_eq!(through["u"][0], body["us"][1][0]);
     assert_eq!(through["certified"], true);
     assert_eq!(through["verdict"], "certified");
@@ -91,41 +54,25 @@ async fn dc_motor_is_certified_queried_and_deployed() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_declared_constant_gives_a_conditional_deployment() {
     let dir = tempfile::tempdir().unwrap();
-    let app = spawn_app_in(dir.path(), |s| {
-        s.engine = Arc::new(CbcEngine);
-        s.threads = 2;
-    })
-    .await;
-    let id = app.submit(&example("declared-barrier-constant")).await;
-    let job = app.wait_for(&id, is_terminal).await;
-    assert_eq!(job["status"], "certified_under_assumptions", "{job}");
-    let controller_id = job["controller_id"].as_str().unwrap().to_string();
+    let app = spawn_app_in(dir.path(), real_engine).await;
+    let (_, controller_id) = app
+        .controller_of(
+            &example("declared-barrier-constant"),
+            "certified_under_assumptions",
+        )
+        .await;
 
-    let certificate: Value = app
-        .get(&format!("/v1/controllers/{controller_id}/certificate"))
-        .await
-        .json()
-        .await
-        .unwrap();
+    let certificate = app.certificate(&controller_id).await;
     assert_schema(&certificate, "Certificate");
     assert_eq!(certificate["verdict"], "certified_under_assumptions");
     let assumptions = certificate["assumptions"].clone();
     assert_eq!(assumptions[0]["constant"], "L_B_hull", "{certificate}");
 
-    let refused = app
-        .put_json(
-            "/v1/deployments/barrier",
-            &json!({"controller_id": controller_id}),
-        )
-        .await;
-    let problem = assert_problem(refused, 409).await;
+    let problem = assert_problem(app.deploy("barrier", &controller_id).await, 409).await;
     assert_eq!(problem["assumptions"], assumptions);
 
     let response = app
-        .put_json(
-            "/v1/deployments/barrier",
-            &json!({"controller_id": controller_id, "accept_assumptions": true}),
-        )
+        .deploy_accepting_assumptions("barrier", &controller_id)
         .await;
     assert_eq!(response.status(), 201);
     for path in [

@@ -4,38 +4,21 @@
 //! grid); the jobs run the scripted engine, except one that must fail its
 //! real source check (a few milliseconds).
 
-use std::sync::Arc;
 use std::time::Duration;
 
 use crate::support::*;
-use cbc_transfer::service::CbcEngine;
+use cbc_transfer::service::Settings;
+use reqwest::{Method, Response};
 use serde_json::{Value, json};
 
-async fn certified_controller(app: &TestApp, name: &str) -> (String, String) {
-    let id = app.submit(&job_document(name, 20, 10)).await;
-    let job = app.wait_for(&id, is_terminal).await;
-    assert_eq!(job["status"], "certified", "{job}");
-    (id, job["controller_id"].as_str().unwrap().to_string())
-}
-
-async fn delete(app: &TestApp, path: &str) -> reqwest::Response {
-    app.client
-        .delete(app.url(path))
-        .send()
-        .await
-        .expect("DELETE")
-}
-
+/// Deploy, which must succeed.
 async fn deploy(app: &TestApp, name: &str, controller_id: &str) {
-    let path = format!("/v1/deployments/{name}");
-    let response = app
-        .put_json(&path, &json!({ "controller_id": controller_id }))
-        .await;
+    let response = app.deploy(name, controller_id).await;
     assert!(response.status().is_success(), "{}", response.status());
 }
 
 /// The paths of a 422's problems.
-async fn problem_paths(response: reqwest::Response) -> Vec<String> {
+async fn problem_paths(response: Response) -> Vec<String> {
     let problem = assert_problem(response, 422).await;
     problem["problems"]
         .as_array()
@@ -63,7 +46,7 @@ async fn checks_refuse_the_invalid_examples_with_their_paths_and_queue_nothing()
         let paths = problem_paths(response).await;
         assert!(paths.iter().any(|p| p == expected), "{name}: {paths:?}");
     }
-    let jobs: Value = app.get("/v1/jobs").await.json().await.unwrap();
+    let jobs = app.get_json("/v1/jobs").await;
     assert_eq!(jobs["items"], json!([]), "a check queued a job");
     app.stop().await;
 }
@@ -102,10 +85,9 @@ async fn a_check_reports_constants_with_provenance_and_the_source_certificate() 
 #[tokio::test]
 async fn a_job_that_fails_its_source_check_carries_located_problems() {
     let dir = tempfile::tempdir().unwrap();
-    let app = spawn_app_in(dir.path(), |s| s.engine = Arc::new(CbcEngine)).await;
+    let app = spawn_app_in(dir.path(), real_engine).await;
     // Accepted at once: the source check is the worker's.
-    let id = app.submit(&invalid_example("drone-paper-eta")).await;
-    let job = app.wait_for(&id, is_terminal).await;
+    let job = app.run(&invalid_example("drone-paper-eta")).await;
     assert_eq!(job["status"], "failed", "{job}");
     let paths: Vec<&str> = job["problems"]
         .as_array()
@@ -119,7 +101,7 @@ async fn a_job_that_fails_its_source_check_carries_located_problems() {
         "{job}"
     );
     // Stored, so listed and read back alike.
-    let list: Value = app.get("/v1/jobs").await.json().await.unwrap();
+    let list = app.get_json("/v1/jobs").await;
     assert_eq!(list["items"][0]["problems"], job["problems"]);
     app.stop().await;
 }
@@ -128,12 +110,12 @@ async fn a_job_that_fails_its_source_check_carries_located_problems() {
 async fn deleting_refuses_what_a_deployment_names_and_takes_the_rest() {
     let dir = tempfile::tempdir().unwrap();
     let app = spawn_app_in(dir.path(), |_| {}).await;
-    let (deployed_job, deployed) = certified_controller(&app, "deployed motor").await;
-    let (other_job, other) = certified_controller(&app, "other motor").await;
+    let (deployed_job, deployed) = app.certified_controller("deployed motor").await;
+    let (other_job, other) = app.certified_controller("other motor").await;
     deploy(&app, "prod", &deployed).await;
 
     let refused = assert_problem(
-        delete(&app, &format!("/v1/controllers/{deployed}")).await,
+        app.delete(&format!("/v1/controllers/{deployed}")).await,
         409,
     )
     .await;
@@ -141,54 +123,38 @@ async fn deleting_refuses_what_a_deployment_names_and_takes_the_rest() {
         refused["detail"].as_str().unwrap().contains("prod"),
         "{refused}"
     );
-    assert_problem(delete(&app, &format!("/v1/jobs/{deployed_job}")).await, 409).await;
+    assert_problem(app.delete(&format!("/v1/jobs/{deployed_job}")).await, 409).await;
     assert_eq!(
         app.job(&deployed_job).await["controller_id"],
         json!(deployed)
     );
 
     // Queried once, so cached: the delete must drop it from the cache too.
-    let control = format!("/v1/controllers/{other}/control");
-    assert_eq!(
-        app.post_json(&control, &json!({"x": [0.1, 0.0]}))
-            .await
-            .status(),
-        200
-    );
-    let response = delete(&app, &format!("/v1/controllers/{other}")).await;
+    let state = json!({"x": [0.1, 0.0]});
+    assert_eq!(app.control(&other, &state).await.status(), 200);
+    let response = app.delete(&format!("/v1/controllers/{other}")).await;
     assert_eq!(response.status(), 204);
     assert_problem(app.get(&format!("/v1/controllers/{other}")).await, 404).await;
-    assert_problem(
-        app.post_json(&control, &json!({"x": [0.1, 0.0]})).await,
-        404,
-    )
-    .await;
+    assert_problem(app.control(&other, &state).await, 404).await;
     assert!(app.job(&other_job).await.get("controller_id").is_none());
     assert_eq!(
-        delete(&app, &format!("/v1/jobs/{other_job}"))
-            .await
-            .status(),
+        app.delete(&format!("/v1/jobs/{other_job}")).await.status(),
         204
     );
     assert_problem(app.get(&format!("/v1/jobs/{other_job}")).await, 404).await;
-    assert_problem(delete(&app, &format!("/v1/jobs/{other_job}")).await, 404).await;
+    assert_problem(app.delete(&format!("/v1/jobs/{other_job}")).await, 404).await;
 
     // Once the name points elsewhere, the first job goes with its controller.
-    let (_, replacement) = certified_controller(&app, "replacement motor").await;
+    let (_, replacement) = app.certified_controller("replacement motor").await;
     deploy(&app, "prod", &replacement).await;
     assert_eq!(
-        delete(&app, &format!("/v1/jobs/{deployed_job}"))
+        app.delete(&format!("/v1/jobs/{deployed_job}"))
             .await
             .status(),
         204
     );
     assert_problem(app.get(&format!("/v1/controllers/{deployed}")).await, 404).await;
-    let body: Value = app
-        .post_json("/v1/deployments/prod/control", &json!({"x": [0.1, 0.0]}))
-        .await
-        .json()
-        .await
-        .unwrap();
+    let body = app.served("prod", &[0.1, 0.0]).await;
     assert_eq!(body["controller_id"], json!(replacement));
     app.stop().await;
 }
@@ -205,12 +171,12 @@ async fn deleting_a_running_or_queued_job_cancels_it_and_stores_nothing() {
     let queued = app.submit(&job_document("waiting motor", 20, 10)).await;
     assert_eq!(app.job(&queued).await["status"], "queued");
     for id in [&queued, &running] {
-        assert_eq!(delete(&app, &format!("/v1/jobs/{id}")).await.status(), 204);
+        assert_eq!(app.delete(&format!("/v1/jobs/{id}")).await.status(), 204);
         assert_problem(app.get(&format!("/v1/jobs/{id}")).await, 404).await;
     }
     // The worker is free again: the long run stopped instead of finishing.
-    let (next, _) = certified_controller(&app, "next motor").await;
-    let controllers: Value = app.get("/v1/controllers").await.json().await.unwrap();
+    let (next, _) = app.certified_controller("next motor").await;
+    let controllers = app.get_json("/v1/controllers").await;
     let owners: Vec<&Value> = controllers["items"]
         .as_array()
         .unwrap()
@@ -225,10 +191,10 @@ async fn deleting_a_running_or_queued_job_cancels_it_and_stores_nothing() {
 async fn retention_deletes_ended_jobs_that_are_not_deployed() {
     let dir = tempfile::tempdir().unwrap();
     let app = spawn_app_in(dir.path(), |_| {}).await;
-    let (kept_job, kept) = certified_controller(&app, "deployed motor").await;
-    let (gone_job, gone) = certified_controller(&app, "old motor").await;
+    let (kept_job, kept) = app.certified_controller("deployed motor").await;
+    let (gone_job, gone) = app.certified_controller("old motor").await;
     let failed = app.submit(&job_document("failing motor", 5, 5)).await;
-    app.wait_for(&failed, is_terminal).await;
+    app.wait(&failed).await;
     deploy(&app, "prod", &kept).await;
     app.stop().await;
 
@@ -243,12 +209,7 @@ async fn retention_deletes_ended_jobs_that_are_not_deployed() {
     assert_problem(app.get(&format!("/v1/controllers/{gone}")).await, 404).await;
     assert_eq!(app.job(&kept_job).await["controller_id"], json!(kept));
     assert_eq!(app.job(&running).await["status"], "running");
-    let body: Value = app
-        .post_json("/v1/deployments/prod/control", &json!({"x": [0.1, 0.0]}))
-        .await
-        .json()
-        .await
-        .unwrap();
+    let body = app.served("prod", &[0.1, 0.0]).await;
     assert_eq!(body["controller_id"], json!(kept));
     app.stop().await;
 }
@@ -269,16 +230,13 @@ async fn controllers_evicted_from_a_small_cache_still_answer() {
     let dir = tempfile::tempdir().unwrap();
     let capacity = std::num::NonZeroUsize::new(1).unwrap();
     let app = spawn_app_in(dir.path(), |s| s.controller_cache = capacity).await;
-    let (_, first) = certified_controller(&app, "first motor").await;
-    let (_, second) = certified_controller(&app, "second motor").await;
+    let (_, first) = app.certified_controller("first motor").await;
+    let (_, second) = app.certified_controller("second motor").await;
     deploy(&app, "prod", &first).await;
     // Each query evicts the other controller; every answer is still its own.
     for id in [&first, &second, &first, &second] {
         let body: Value = app
-            .post_json(
-                &format!("/v1/controllers/{id}/control"),
-                &json!({"x": [0.25, 0.0]}),
-            )
+            .control(id, &json!({"x": [0.25, 0.0]}))
             .await
             .json()
             .await
@@ -287,12 +245,7 @@ async fn controllers_evicted_from_a_small_cache_still_answer() {
             (&body["controller_id"], &body["u"]),
             (&json!(id), &json!([0.25]))
         );
-        let deployed: Value = app
-            .post_json("/v1/deployments/prod/control", &json!({"x": [0.25, 0.0]}))
-            .await
-            .json()
-            .await
-            .unwrap();
+        let deployed = app.served("prod", &[0.25, 0.0]).await;
         assert_eq!(deployed["controller_id"], json!(first));
     }
     app.stop().await;
@@ -302,15 +255,10 @@ async fn controllers_evicted_from_a_small_cache_still_answer() {
 async fn controllers_filter_by_creation_time() {
     let dir = tempfile::tempdir().unwrap();
     let app = spawn_app_in(dir.path(), |_| {}).await;
-    let (_, first) = certified_controller(&app, "first motor").await;
+    let (_, first) = app.certified_controller("first motor").await;
     tokio::time::sleep(Duration::from_millis(5)).await;
-    let (_, second) = certified_controller(&app, "second motor").await;
-    let created: Value = app
-        .get(&format!("/v1/controllers/{second}"))
-        .await
-        .json()
-        .await
-        .unwrap();
+    let (_, second) = app.certified_controller("second motor").await;
+    let created = app.controller(&second).await;
     let at = created["created_at"].as_str().unwrap();
     let ids = |page: Value| -> Vec<String> {
         page["items"]
@@ -371,23 +319,21 @@ fn shift_to_plus_one(at: &str) -> String {
     )
 }
 
-async fn submit_with_key(app: &TestApp, key: &str, doc: &Value) -> reqwest::Response {
+async fn submit_with_key(app: &TestApp, key: &str, doc: &Value) -> Response {
     submit_text(app, key, doc.to_string()).await
 }
 
-async fn submit_text(app: &TestApp, key: &str, body: String) -> reqwest::Response {
-    app.client
-        .post(app.url("/v1/jobs"))
+async fn submit_text(app: &TestApp, key: &str, body: String) -> Response {
+    let request = app
+        .request(Method::POST, "/v1/jobs")
         .header("Idempotency-Key", key)
         .header("content-type", "application/json")
-        .body(body)
-        .send()
-        .await
-        .expect("POST")
+        .body(body);
+    send(request).await
 }
 
 /// The id and Location of a 202.
-async fn accepted(response: reqwest::Response) -> (String, String) {
+async fn accepted(response: Response) -> (String, String) {
     assert_eq!(response.status(), 202);
     let location = response.headers()["location"].to_str().unwrap().to_string();
     let body: Value = response.json().await.unwrap();
@@ -411,7 +357,7 @@ async fn a_retried_submission_returns_the_first_job() {
         submit_with_key(&app, "key-2", &doc)
     );
     assert_eq!(accepted(a).await, accepted(b).await);
-    let jobs: Value = app.get("/v1/jobs").await.json().await.unwrap();
+    let jobs = app.get_json("/v1/jobs").await;
     assert_eq!(jobs["items"].as_array().unwrap().len(), 2, "{jobs}");
 
     let other = job_document("another motor", 20, 10);
@@ -431,7 +377,7 @@ async fn a_retried_submission_returns_the_first_job() {
     assert_problem(submit_with_key(&app, &"k".repeat(256), &doc).await, 400).await;
 
     // A retry after the job ended answers its status now.
-    app.wait_for(&first.0, is_terminal).await;
+    app.wait(&first.0).await;
     let response = submit_with_key(&app, "key-1", &doc).await;
     assert_eq!(response.status(), 202);
     let body: Value = response.json().await.unwrap();
@@ -466,38 +412,30 @@ async fn the_lifecycle_runs_on_postgres_too() {
     };
     let url = cluster.create_database("lifecycle").await;
     let dir = tempfile::tempdir().unwrap();
-    let on_postgres = |s: &mut cbc_transfer::service::Settings| s.database = url.parse().unwrap();
+    let on_postgres = |s: &mut Settings| s.database = url.parse().unwrap();
     let app = spawn_app_in(dir.path(), on_postgres).await;
-    let (kept_job, kept) = certified_controller(&app, "deployed motor").await;
-    let (gone_job, gone) = certified_controller(&app, "other motor").await;
+    let (kept_job, kept) = app.certified_controller("deployed motor").await;
+    let (gone_job, gone) = app.certified_controller("other motor").await;
     deploy(&app, "prod", &kept).await;
-    assert_problem(delete(&app, &format!("/v1/controllers/{kept}")).await, 409).await;
-    assert_problem(delete(&app, &format!("/v1/jobs/{kept_job}")).await, 409).await;
-    let created: Value = app
-        .get(&format!("/v1/controllers/{gone}"))
-        .await
-        .json()
-        .await
-        .unwrap();
-    let after: Value = app
-        .get(&format!(
+    assert_problem(app.delete(&format!("/v1/controllers/{kept}")).await, 409).await;
+    assert_problem(app.delete(&format!("/v1/jobs/{kept_job}")).await, 409).await;
+    let created = app.controller(&gone).await;
+    let after = app
+        .get_json(&format!(
             "/v1/controllers?created_after={}",
             created["created_at"].as_str().unwrap()
         ))
-        .await
-        .json()
-        .await
-        .unwrap();
+        .await;
     assert_eq!(after["items"][0]["id"], json!(gone));
     assert_eq!(after["items"].as_array().unwrap().len(), 1);
     assert_eq!(
-        delete(&app, &format!("/v1/controllers/{gone}"))
+        app.delete(&format!("/v1/controllers/{gone}"))
             .await
             .status(),
         204
     );
     assert_eq!(
-        delete(&app, &format!("/v1/jobs/{gone_job}")).await.status(),
+        app.delete(&format!("/v1/jobs/{gone_job}")).await.status(),
         204
     );
 
@@ -510,8 +448,8 @@ async fn the_lifecycle_runs_on_postgres_too() {
     let other = job_document("failing motor", 5, 5);
     assert_problem(submit_with_key(&app, "pg-key", &other).await, 422).await;
     let failed = app.submit(&other).await;
-    app.wait_for(&failed, is_terminal).await;
-    app.wait_for(&first.0, is_terminal).await;
+    app.wait(&failed).await;
+    app.wait(&first.0).await;
     app.stop().await;
 
     let app = spawn_app_in(dir.path(), |s| {

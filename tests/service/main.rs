@@ -1,23 +1,35 @@
 //! Every test that runs the service, as one test binary: the crate is linked
 //! once for all of them (each binary used to link it again) and they share
-//! `support`. Modules by what they run against:
+//! `support` (an application in this process, the real binary, a throw-away
+//! PostgreSQL, and a small client of the API). Modules by what they run
+//! against:
 //! - `router`: the router through `oneshot`, no socket (auth, 404/405, problems);
-//! - `api`, `flow`, `lifecycle`, `ops`: an application in this process on a
-//!   real port and SQLite;
+//! - by resource, an application in this process on a real port and SQLite:
+//!   `jobs`, `controllers`, `deployments`, `assumptions` (a verdict under
+//!   assumptions through all of them), `errors`, `auth`, `restarts`, `ops`,
+//!   `lifecycle` (checks, deletes, retention, idempotency), `flow` (the real
+//!   engine), and `openapi` (the spec against the code);
 //! - `process`, `cli_client`, `export`, `browser`, `blackbox`: the real binary
 //!   (and a C compiler, ONNX Runtime, Chromium, simulator processes);
 //! - `postgres_cluster`: several processes on a throw-away PostgreSQL.
 
 mod support;
 
-mod api;
+mod assumptions;
+mod auth;
 mod blackbox;
 mod browser;
 mod cli_client;
+mod controllers;
+mod deployments;
+mod errors;
 mod export;
 mod flow;
+mod jobs;
 mod lifecycle;
+mod openapi;
 mod ops;
 mod postgres_cluster;
 mod process;
+mod restarts;
 mod router;

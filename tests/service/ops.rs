@@ -1,242 +1,73 @@
-//! Deployments with history and rollback, and what operators see (per-route
-//! metrics, the access log, gzip, CORS), against a real listener on a real
-//! SQLite file with the scripted engine. About 5 s: four short scripted jobs.
+//! What operators see: health and readiness, request ids, the metrics (by
+//! route template, after a job and control queries), the access log of the
+//! real binary, gzip for large answers, and CORS, against a real listener
+//! on a real SQLite file with the scripted engine.
 
 use std::io::Read;
 
 use crate::support::binary;
 use crate::support::*;
 use cbc_transfer::service::{Application, Secret};
+use reqwest::{Method, Response};
 use serde_json::{Value, json};
 
-async fn certified_controller(app: &TestApp, name: &str) -> (String, String) {
-    let id = app.submit(&job_document(name, 20, 10)).await;
-    let job = app.wait_for(&id, is_terminal).await;
-    assert_eq!(job["status"], "certified", "{job}");
-    (id, job["controller_id"].as_str().unwrap().to_string())
-}
-
-/// Send a change with a known request id and an optional `If-Match`.
-async fn change(request: reqwest::RequestBuilder, if_match: Option<&str>) -> reqwest::Response {
-    let mut request = request.header("x-request-id", "ops-test-change");
-    if let Some(tag) = if_match {
-        request = request.header("if-match", tag);
-    }
-    request.send().await.unwrap()
-}
-
-async fn put(
-    app: &TestApp,
-    name: &str,
-    controller: &str,
-    if_match: Option<&str>,
-) -> reqwest::Response {
-    let request = app
-        .client
-        .put(app.url(&format!("/v1/deployments/{name}")))
-        .json(&json!({ "controller_id": controller }));
-    change(request, if_match).await
-}
-
-async fn rollback(app: &TestApp, name: &str, if_match: Option<&str>) -> reqwest::Response {
-    let request = app
-        .client
-        .post(app.url(&format!("/v1/deployments/{name}/rollback")));
-    change(request, if_match).await
-}
-
-/// The deployment's revision, checked against its `ETag`.
-async fn deployed(response: reqwest::Response, status: u16) -> (i64, String) {
-    assert_eq!(response.status(), status);
-    let etag = response.headers()["etag"].to_str().unwrap().to_string();
-    let body: Value = response.json().await.unwrap();
-    assert_schema(&body, "Deployment");
-    let revision = body["revision"].as_i64().unwrap();
-    assert_eq!(etag, format!("\"{revision}\""));
-    (
-        revision,
-        body["controller_id"].as_str().unwrap().to_string(),
-    )
-}
-
-async fn served_by(app: &TestApp, name: &str) -> String {
-    let body: Value = app
-        .post_json(
-            &format!("/v1/deployments/{name}/control"),
-            &json!({"x": [0.1, 0.0]}),
-        )
-        .await
-        .json()
-        .await
-        .unwrap();
-    body["controller_id"].as_str().unwrap().to_string()
-}
-
-async fn history(app: &TestApp, query: &str) -> Value {
-    let response = app
-        .get(&format!("/v1/deployments/arm/history{query}"))
-        .await;
-    assert_eq!(response.status(), 200);
-    let body: Value = response.json().await.unwrap();
-    assert_schema(&body, "DeploymentHistory");
-    body
-}
-
 #[tokio::test]
-async fn deployments_keep_their_history_roll_back_and_honour_if_match() {
+async fn health_readiness_and_request_ids() {
     let dir = tempfile::tempdir().unwrap();
     let app = spawn_app_in(dir.path(), |_| {}).await;
-    let (_, a) = certified_controller(&app, "first").await;
-    let (_, b) = certified_controller(&app, "second").await;
+    let response = app.get("/healthz").await;
+    assert_eq!(response.status(), 200);
+    assert!(response.headers().contains_key("x-request-id"));
+    assert_schema(&response.json().await.unwrap(), "Health");
 
-    assert_problem(rollback(&app, "arm", None).await, 404).await;
-    assert_problem(app.get("/v1/deployments/arm/history").await, 404).await;
-    // `*` needs the deployment to exist.
-    assert_problem(put(&app, "arm", &a, Some("*")).await, 412).await;
+    let response = app.get("/readyz").await;
+    assert_eq!(response.status(), 200);
+    assert_schema(&response.json().await.unwrap(), "Readiness");
 
-    assert_eq!(
-        deployed(put(&app, "arm", &a, None).await, 201).await,
-        (1, a.clone())
-    );
-    let (revision, _) = deployed(app.get("/v1/deployments/arm").await, 200).await;
-    assert_eq!(revision, 1);
-    let body = assert_problem(rollback(&app, "arm", None).await, 409).await;
-    assert!(
-        body["detail"]
-            .as_str()
-            .unwrap()
-            .contains("nothing to roll back"),
-        "{body}"
-    );
-
-    // A stale or weak tag changes nothing.
-    for stale in ["\"2\"", "W/\"1\"", "1", "\"1\"x"] {
-        let body = assert_problem(put(&app, "arm", &b, Some(stale)).await, 412).await;
-        assert!(
-            body["detail"].as_str().unwrap().contains("\"1\""),
-            "{stale}: {body}"
-        );
-    }
-    assert_eq!(served_by(&app, "arm").await, a);
-    assert_eq!(
-        deployed(put(&app, "arm", &b, Some("\"7\", \"1\"")).await, 200).await,
-        (2, b.clone())
-    );
-    assert_eq!(served_by(&app, "arm").await, b);
-
-    assert_problem(rollback(&app, "arm", Some("\"1\"")).await, 412).await;
-    assert_eq!(served_by(&app, "arm").await, b);
-    assert_eq!(
-        deployed(rollback(&app, "arm", Some("\"2\"")).await, 200).await,
-        (3, a.clone())
-    );
-    assert_eq!(served_by(&app, "arm").await, a);
-    // A second rollback undoes the first.
-    assert_eq!(
-        deployed(rollback(&app, "arm", None).await, 200).await,
-        (4, b.clone())
-    );
-    assert_eq!(served_by(&app, "arm").await, b);
-
-    let all = history(&app, "").await;
-    let entries: Vec<(i64, &str, Value, &str)> = all["items"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|e| {
-            (
-                e["revision"].as_i64().unwrap(),
-                e["action"].as_str().unwrap(),
-                e["from_controller_id"].clone(),
-                e["to_controller_id"].as_str().unwrap(),
-            )
-        })
-        .collect();
-    assert_eq!(
-        entries,
-        vec![
-            (4, "rollback", json!(a), b.as_str()),
-            (3, "rollback", json!(b), a.as_str()),
-            (2, "deploy", json!(a), b.as_str()),
-            (1, "deploy", Value::Null, a.as_str()),
-        ]
-    );
-    for entry in all["items"].as_array().unwrap() {
-        assert_eq!(entry["changed_by"], "anonymous", "{entry}");
-        assert_eq!(entry["request_id"], "ops-test-change", "{entry}");
-    }
-    assert!(all.get("next_cursor").is_none(), "{all}");
-
-    let first = history(&app, "?limit=3").await;
-    assert_eq!(first["items"].as_array().unwrap().len(), 3);
-    assert_eq!(first["next_cursor"], "2");
-    let rest = history(&app, "?limit=3&cursor=2").await;
-    assert_eq!(rest["items"][0]["revision"], 1);
-    assert!(rest.get("next_cursor").is_none(), "{rest}");
-    assert_problem(app.get("/v1/deployments/arm/history?cursor=x").await, 400).await;
+    let response = send(
+        app.request(Method::GET, "/healthz")
+            .header("x-request-id", "trace-me-42"),
+    )
+    .await;
+    assert_eq!(response.headers()["x-request-id"], "trace-me-42");
     app.stop().await;
 }
 
-/// With tokens set, the history names the API token as the one who changed it.
 #[tokio::test]
-async fn a_change_made_with_the_api_token_is_recorded_as_such() {
+async fn metrics_move_after_a_job_and_a_control_query() {
     let dir = tempfile::tempdir().unwrap();
-    let app = spawn_app_in(dir.path(), |s| {
-        s.api_token = Some(Secret::new("ops-api"));
-        s.control_token = Some(Secret::new("ops-control"));
-    })
-    .await;
-    let auth = |request: reqwest::RequestBuilder, token: &str| request.bearer_auth(token);
-    let doc = job_document("tokened", 20, 10);
-    let accepted: Value = auth(app.client.post(app.url("/v1/jobs")), "ops-api")
-        .json(&doc)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
-    let id = accepted["id"].as_str().unwrap();
-    let job = loop {
-        let job: Value = auth(
-            app.client.get(app.url(&format!("/v1/jobs/{id}"))),
-            "ops-control",
-        )
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
-        if is_terminal(job["status"].as_str().unwrap()) {
-            break job;
-        }
-        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
-    };
-    let controller = job["controller_id"].as_str().unwrap();
-    let put = |token: &'static str| {
-        auth(app.client.put(app.url("/v1/deployments/arm")), token)
-            .json(&json!({ "controller_id": controller }))
-            .send()
-    };
-    assert_problem(put("ops-control").await.unwrap(), 401).await;
-    assert_eq!(put("ops-api").await.unwrap().status(), 201);
-    let rollback = auth(
-        app.client.post(app.url("/v1/deployments/arm/rollback")),
-        "ops-control",
+    let app = spawn_app_in(dir.path(), |_| {}).await;
+    let before = app.metrics().await;
+    assert!(before.contains("cbc_build_info{version=\""), "{before}");
+    let (_, controller_id) = app.certified_controller("measured").await;
+    let response = app.control(&controller_id, &json!({"x": [0.0, 0.0]})).await;
+    assert_eq!(response.status(), 200);
+    app.control(&controller_id, &json!({"x": [9.0, 0.0]})).await;
+    let after = app.metrics().await;
+    assert_eq!(
+        metric(&after, "cbc_control_requests_total{status=\"ok\"}"),
+        1.0
     );
-    assert_problem(rollback.send().await.unwrap(), 401).await;
-    let history: Value = auth(
-        app.client.get(app.url("/v1/deployments/arm/history")),
-        "ops-control",
-    )
-    .send()
-    .await
-    .unwrap()
-    .json()
-    .await
-    .unwrap();
-    assert_eq!(history["items"][0]["changed_by"], "api", "{history}");
+    assert_eq!(
+        metric(&after, "cbc_control_requests_total{status=\"rejected\"}"),
+        1.0
+    );
+    assert_eq!(
+        metric(&after, "cbc_control_request_duration_seconds_count"),
+        2.0
+    );
+    assert_eq!(metric(&after, "cbc_training_iterations_total"), 20.0);
+    assert_eq!(
+        metric(&after, "cbc_certification_cells_total{kind=\"relevant\"}"),
+        40.0
+    );
+    assert_eq!(metric(&after, "cbc_jobs{status=\"certified\"}"), 1.0);
+    assert_eq!(
+        metric(&after, "cbc_jobs_finished_total{status=\"certified\"}"),
+        1.0
+    );
+    assert_eq!(metric(&after, "cbc_queue_depth"), 0.0);
+    assert_eq!(metric(&after, "cbc_workers_alive"), 1.0);
     app.stop().await;
 }
 
@@ -256,13 +87,13 @@ fn series(metrics: &str, parts: &[&str]) -> f64 {
 async fn requests_are_counted_by_route_template() {
     let dir = tempfile::tempdir().unwrap();
     let app = spawn_app_in(dir.path(), |_| {}).await;
-    let (job_id, _) = certified_controller(&app, "observed").await;
+    let (job_id, _) = app.certified_controller("observed").await;
     for _ in 0..2 {
         assert_eq!(app.get(&format!("/v1/jobs/{job_id}")).await.status(), 200);
     }
     assert_eq!(app.get("/v1/jobs/no-such-job").await.status(), 404);
     assert_eq!(app.get("/no/such/route").await.status(), 404);
-    let metrics = app.get("/metrics").await.text().await.unwrap();
+    let metrics = app.metrics().await;
 
     let template = "route=\"/v1/jobs/{id}\"";
     let get = "method=\"GET\"";
@@ -404,67 +235,65 @@ fn gunzip(bytes: &[u8]) -> Vec<u8> {
 async fn large_answers_are_gzipped_for_clients_that_ask() {
     let dir = tempfile::tempdir().unwrap();
     let app = spawn_app_in(dir.path(), |_| {}).await;
-    let (job_id, controller) = certified_controller(&app, "compressed").await;
+    let (job_id, controller) = app.certified_controller("compressed").await;
     let control = |states: Value, gzip: bool| {
-        let mut request = app
-            .client
-            .post(app.url(&format!("/v1/controllers/{controller}/control")))
-            .json(&states);
+        let path = format!("/v1/controllers/{controller}/control");
+        let mut request = app.request(Method::POST, &path).json(&states);
         if gzip {
             request = request.header("accept-encoding", "gzip");
         }
-        request.send()
+        send(request)
     };
     let xs: Vec<Value> = (0..200).map(|i| json!([0.001 * i as f64, 0.0])).collect();
     let batch = json!({ "xs": xs });
-    let plain = control(batch.clone(), false).await.unwrap();
+    let plain = control(batch.clone(), false).await;
     assert!(plain.headers().get("content-encoding").is_none());
     let plain = plain.bytes().await.unwrap();
     assert!(plain.len() > 1024, "the answer is small: {}", plain.len());
-    let zipped = control(batch, true).await.unwrap();
+    let zipped = control(batch, true).await;
     assert_eq!(zipped.headers()["content-encoding"], "gzip");
     let zipped = zipped.bytes().await.unwrap();
     assert!(zipped.len() < plain.len());
     assert_eq!(gunzip(&zipped), plain.to_vec());
 
     // Small answers and event streams go as they are.
-    let single = control(json!({"x": [0.1, 0.0]}), true).await.unwrap();
+    let single = control(json!({"x": [0.1, 0.0]}), true).await;
     assert_eq!(single.status(), 200);
     assert!(single.headers().get("content-encoding").is_none());
-    let events = app
-        .client
-        .get(app.url(&format!("/v1/jobs/{job_id}/events")))
-        .header("accept-encoding", "gzip")
-        .send()
-        .await
-        .unwrap();
+    let events = send(
+        app.request(Method::GET, &format!("/v1/jobs/{job_id}/events"))
+            .header("accept-encoding", "gzip"),
+    )
+    .await;
     assert_eq!(events.headers()["content-type"], "text/event-stream");
     assert!(events.headers().get("content-encoding").is_none());
     app.stop().await;
 }
 
-async fn preflight(app: &TestApp, origin: &str) -> reqwest::Response {
-    app.client
-        .request(reqwest::Method::OPTIONS, app.url("/v1/deployments/arm"))
+async fn preflight(app: &TestApp, origin: &str) -> Response {
+    let request = app
+        .request(Method::OPTIONS, "/v1/deployments/arm")
         .header("origin", origin)
         .header("access-control-request-method", "PUT")
         .header(
             "access-control-request-headers",
             "authorization, if-match, content-type",
-        )
-        .send()
-        .await
-        .unwrap()
+        );
+    send(request).await
 }
 
-async fn cross_origin_get(app: &TestApp, origin: &str) -> reqwest::Response {
-    app.client
-        .get(app.url("/v1/deployments"))
+async fn cross_origin_get(app: &TestApp, origin: &str) -> Response {
+    let request = app
+        .request(Method::GET, "/v1/deployments")
         .header("origin", origin)
-        .bearer_auth("ops-api")
-        .send()
-        .await
-        .unwrap()
+        .bearer_auth("ops-api");
+    send(request).await
+}
+
+/// The origin an answer allows, if any.
+fn allowed_origin(answer: &Response) -> Option<&str> {
+    let value = answer.headers().get("access-control-allow-origin")?;
+    Some(value.to_str().unwrap())
 }
 
 #[tokio::test]
@@ -474,19 +303,9 @@ async fn cors_is_off_by_default_and_on_for_listed_origins_only() {
     let app = spawn_app_in(dir.path(), |s| s.api_token = Some(Secret::new("ops-api"))).await;
     let answer = cross_origin_get(&app, origin).await;
     assert_eq!(answer.status(), 200);
-    assert!(
-        answer
-            .headers()
-            .get("access-control-allow-origin")
-            .is_none()
-    );
+    assert_eq!(allowed_origin(&answer), None);
     let answer = preflight(&app, origin).await;
-    assert!(
-        answer
-            .headers()
-            .get("access-control-allow-origin")
-            .is_none()
-    );
+    assert_eq!(allowed_origin(&answer), None);
     assert!(!answer.status().is_success());
     app.stop().await;
 
@@ -497,7 +316,7 @@ async fn cors_is_off_by_default_and_on_for_listed_origins_only() {
     })
     .await;
     let answer = cross_origin_get(&app, origin).await;
-    assert_eq!(answer.headers()["access-control-allow-origin"], origin);
+    assert_eq!(allowed_origin(&answer), Some(origin));
     let exposed = answer.headers()["access-control-expose-headers"]
         .to_str()
         .unwrap();
@@ -505,7 +324,7 @@ async fn cors_is_off_by_default_and_on_for_listed_origins_only() {
     // A preflight carries no credentials and is answered before authorisation.
     let answer = preflight(&app, origin).await;
     assert!(answer.status().is_success(), "{}", answer.status());
-    assert_eq!(answer.headers()["access-control-allow-origin"], origin);
+    assert_eq!(allowed_origin(&answer), Some(origin));
     let methods = answer.headers()["access-control-allow-methods"]
         .to_str()
         .unwrap();
@@ -517,19 +336,9 @@ async fn cors_is_off_by_default_and_on_for_listed_origins_only() {
 
     let stranger = "https://evil.example.net";
     let answer = cross_origin_get(&app, stranger).await;
-    assert!(
-        answer
-            .headers()
-            .get("access-control-allow-origin")
-            .is_none()
-    );
+    assert_eq!(allowed_origin(&answer), None);
     let answer = preflight(&app, stranger).await;
-    assert!(
-        answer
-            .headers()
-            .get("access-control-allow-origin")
-            .is_none()
-    );
+    assert_eq!(allowed_origin(&answer), None);
     app.stop().await;
 }
 

@@ -122,19 +122,27 @@ async fn count_running(client: &reqwest::Client, base: &str) -> usize {
     list["items"].as_array().map_or(0, Vec::len)
 }
 
+/// A throw-away cluster (kept alive by the caller) with a database `name`
+/// and three processes on it with a 3 s lease; `None` where PostgreSQL is
+/// not installed.
+async fn three_processes(name: &str) -> Option<(Cluster, String, Vec<Server>)> {
+    let cluster = Cluster::start()?;
+    let url = cluster.create_database(name).await;
+    let envs = [("CBC_TRANSFER_LEASE_S", "3")];
+    let servers = (0..3)
+        .map(|_| start_with(&url, free_port(), &envs))
+        .collect();
+    Some((cluster, url, servers))
+}
+
 /// Three processes, one worker each: the jobs spread over them; one is
 /// killed while all three train; its job is taken back after the lease and
 /// finished elsewhere; every job ends with exactly one controller.
 #[tokio::test]
 async fn three_processes_share_the_queue_and_lose_nothing_to_a_kill() {
-    let Some(cluster) = Cluster::start() else {
+    let Some((_cluster, url, mut servers)) = three_processes("fleet").await else {
         return;
     };
-    let url = cluster.create_database("fleet").await;
-    let envs = [("CBC_TRANSFER_LEASE_S", "3")];
-    let mut servers: Vec<Server> = (0..3)
-        .map(|_| start_with(&url, free_port(), &envs))
-        .collect();
     let client = reqwest::Client::new();
     let mut ids = Vec::new();
     for index in 0..6 {
@@ -449,14 +457,9 @@ async fn kill_a_holder_mid_shard(
 /// Costs about 30 s: the drone trained twice, once here and once sharded.
 #[tokio::test]
 async fn a_sharded_certificate_survives_a_kill_mid_shard_and_equals_one_node() {
-    let Some(cluster) = Cluster::start() else {
+    let Some((_cluster, url, mut servers)) = three_processes("shards").await else {
         return;
     };
-    let url = cluster.create_database("shards").await;
-    let envs = [("CBC_TRANSFER_LEASE_S", "3")];
-    let mut servers: Vec<Server> = (0..3)
-        .map(|_| start_with(&url, free_port(), &envs))
-        .collect();
     let client = reqwest::Client::new();
     let doc = example("drone");
     let id = submit(&client, &servers[0].base, &doc).await;

@@ -1,9 +1,12 @@
 //! Shared helpers of the service integration tests: an application on a real
-//! TCP port with a real SQLite file, a scripted engine, and validation of
-//! responses against `openapi.yaml`.
+//! TCP port with a real SQLite file, a scripted engine, a small client of
+//! the API (`client`), and validation of responses against `openapi.yaml`.
 
 pub mod binary;
+mod client;
 pub mod postgres;
+
+pub use client::send;
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -20,7 +23,7 @@ use cbc_transfer::engine::verify::history::HistoryPoint;
 use cbc_transfer::engine::{
     Checkpoint, EngineError, Job, MlpWeights, Outcome, Phase, Problem, Progress, RunControl,
 };
-use cbc_transfer::service::{Application, Settings, TransferEngine};
+use cbc_transfer::service::{Application, CbcEngine, Settings, TransferEngine};
 use serde_json::{Value, json};
 use tokio::sync::oneshot;
 
@@ -233,6 +236,17 @@ pub fn settings_in(dir: &Path) -> Settings {
     settings
 }
 
+/// The scripted engine, `step` per iteration (the default is 2 ms).
+pub fn scripted(settings: &mut Settings, step: Duration) {
+    settings.engine = Arc::new(ScriptedEngine { step });
+}
+
+/// The real engine, on both cores.
+pub fn real_engine(settings: &mut Settings) {
+    settings.engine = Arc::new(CbcEngine);
+    settings.threads = 2;
+}
+
 /// An application with the scripted engine on a database in `dir`.
 pub async fn spawn_app_in(dir: &Path, configure: impl FnOnce(&mut Settings)) -> TestApp {
     let mut settings = settings_in(dir);
@@ -265,10 +279,6 @@ pub async fn spawn_with(settings: Settings) -> TestApp {
 }
 
 impl TestApp {
-    pub fn url(&self, path: &str) -> String {
-        format!("{}{path}", self.base)
-    }
-
     /// Graceful stop; returns when the application has fully stopped.
     pub async fn stop(mut self) {
         if let Some(stop) = self.stop.take() {
@@ -278,55 +288,6 @@ impl TestApp {
             .await
             .expect("the application task joins")
             .expect("the application stops cleanly");
-    }
-
-    pub async fn get(&self, path: &str) -> reqwest::Response {
-        self.client.get(self.url(path)).send().await.expect("GET")
-    }
-
-    pub async fn post_json(&self, path: &str, body: &Value) -> reqwest::Response {
-        self.client
-            .post(self.url(path))
-            .json(body)
-            .send()
-            .await
-            .expect("POST")
-    }
-
-    pub async fn put_json(&self, path: &str, body: &Value) -> reqwest::Response {
-        self.client
-            .put(self.url(path))
-            .json(body)
-            .send()
-            .await
-            .expect("PUT")
-    }
-
-    pub async fn submit(&self, doc: &Value) -> String {
-        let response = self.post_json("/v1/jobs", doc).await;
-        assert_eq!(
-            response.status(),
-            202,
-            "{}",
-            response.text().await.unwrap_or_default()
-        );
-        let body: Value = response.json().await.unwrap();
-        assert_schema(&body, "JobAccepted");
-        body["id"].as_str().unwrap().to_string()
-    }
-
-    pub async fn job(&self, id: &str) -> Value {
-        let response = self.get(&format!("/v1/jobs/{id}")).await;
-        assert_eq!(response.status(), 200);
-        let body: Value = response.json().await.unwrap();
-        assert_schema(&body, "Job");
-        body
-    }
-
-    /// Poll until the job's status satisfies `done` (generous bound: the
-    /// machine is shared; this is not a timing assertion).
-    pub async fn wait_for(&self, id: &str, done: impl Fn(&str) -> bool) -> Value {
-        wait_for_job(&self.client, &self.base, id, Duration::from_secs(120), done).await
     }
 }
 
@@ -397,4 +358,12 @@ pub async fn assert_problem(response: reqwest::Response, status: u16) -> Value {
     assert_schema(&body, "Problem");
     assert_eq!(body["status"], status);
     body
+}
+
+/// The value of the series `name_and_labels` in Prometheus text (0 when
+/// it is absent).
+pub fn metric(text: &str, name_and_labels: &str) -> f64 {
+    text.lines()
+        .find_map(|line| line.strip_prefix(name_and_labels)?.trim().parse().ok())
+        .unwrap_or(0.0)
 }
