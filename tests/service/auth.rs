@@ -37,7 +37,8 @@ async fn bearer_tokens_guard_writes_and_reads() {
                 .json(&doc),
         )
     };
-    assert_problem(submit("control-secret").await, 401).await;
+    // A valid token without the right: forbidden, not unauthenticated.
+    assert_problem(submit("control-secret").await, 403).await;
     assert_problem(submit("api-secret-but-longer").await, 401).await;
     let response = submit("api-secret").await;
     assert_eq!(response.status(), 202);
@@ -69,7 +70,12 @@ async fn a_control_token_alone_leaves_no_route_open() {
     })
     .await;
     let doc = job_document("unguarded?", 5, 5);
-    for token in [None, Some("control-secret"), Some("wrong")] {
+    // No token or a wrong one: 401; the control token: 403.
+    for (token, refused) in [
+        (None, 401),
+        (Some("control-secret"), 403),
+        (Some("wrong"), 401),
+    ] {
         for (method, path, body) in [
             (Method::POST, "/v1/jobs", doc.clone()),
             (Method::POST, "/v1/jobs/some-job/cancel", json!({})),
@@ -80,7 +86,7 @@ async fn a_control_token_alone_leaves_no_route_open() {
             ),
         ] {
             let request = bearer(app.request(method, path).json(&body), token);
-            assert_problem(send(request).await, 401).await;
+            assert_problem(send(request).await, refused).await;
         }
     }
     assert_problem(app.get("/v1/jobs").await, 401).await;
@@ -203,7 +209,7 @@ async fn the_login_cookie_grants_what_its_token_grants() {
     // A control token reads but never writes, in a cookie as in a header.
     let job = job_document("cookie", 20, 10);
     let submit = |cookie: &str| with(cookie, plain.post(app.url("/v1/jobs")).json(&job));
-    assert_eq!(submit(&control).await.unwrap().status(), 401);
+    assert_eq!(submit(&control).await.unwrap().status(), 403);
     assert_eq!(submit(&api).await.unwrap().status(), 202);
     assert_eq!(submit("cbc_token=forged").await.unwrap().status(), 401);
     app.stop().await;

@@ -187,10 +187,10 @@ async fn a_change_made_with_the_api_token_is_recorded_as_such() {
         let request = as_holder(Method::PUT, "/v1/deployments/arm", token);
         send(request.json(&json!({ "controller_id": controller })))
     };
-    assert_problem(put("ops-control").await, 401).await;
+    assert_problem(put("ops-control").await, 403).await;
     assert_eq!(put("ops-api").await.status(), 201);
     let rollback = as_holder(Method::POST, "/v1/deployments/arm/rollback", "ops-control");
-    assert_problem(send(rollback).await, 401).await;
+    assert_problem(send(rollback).await, 403).await;
     let history: Value = send(as_holder(
         Method::GET,
         "/v1/deployments/arm/history",

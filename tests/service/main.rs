@@ -9,8 +9,9 @@
 //!   assumptions through all of them), `errors`, `auth`, `restarts`, `ops`,
 //!   `lifecycle` (checks, deletes, retention, idempotency), `flow` (the real
 //!   engine), and `openapi` (the spec against the code);
-//! - `process`, `cli_client`, `export`, `browser`, `blackbox`: the real binary
-//!   (and a C compiler, ONNX Runtime, Chromium, simulator processes);
+//! - `process`, `cli_client`, `export`, `firmware`, `browser`, `blackbox`: the
+//!   real binary (and a C compiler, ONNX Runtime, Chromium, simulator
+//!   processes);
 //! - `postgres_cluster`: several processes on a throw-away PostgreSQL.
 
 mod support;
@@ -24,6 +25,7 @@ mod controllers;
 mod deployments;
 mod errors;
 mod export;
+mod firmware;
 mod flow;
 mod jobs;
 mod lifecycle;

@@ -61,8 +61,9 @@ fn openapi_defaults_match_the_engine() {
     }
 }
 
-/// Every route that needs a token documents its 401, and every route its
-/// 500: the responses the server can always give.
+/// Every route that needs a token documents its 401, every write route its
+/// 403 (the control token), and every route its 500: the responses the
+/// server can always give.
 #[test]
 fn openapi_documents_the_responses_every_route_can_give() {
     for route in ROUTES {
@@ -73,6 +74,14 @@ fn openapi_documents_the_responses_every_route_can_give() {
             responses.contains_key("401"),
             !public,
             "{} {}",
+            route.verb.as_str(),
+            route.path
+        );
+        let write = route.access == Access::Write;
+        assert_eq!(
+            responses.contains_key("403"),
+            write,
+            "403 of {} {}",
             route.verb.as_str(),
             route.path
         );
