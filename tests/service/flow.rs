@@ -102,15 +102,8 @@ async fn a_declared_constant_gives_a_conditional_deployment() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn stored_weights_that_do_not_fit_their_job_are_refused() {
     let dir = tempfile::tempdir().unwrap();
-    let real = |s: &mut cbc_transfer::service::Settings| {
-        s.engine = Arc::new(CbcEngine);
-        s.threads = 2;
-    };
-    let app = spawn_app_in(dir.path(), real).await;
-    let id = app.submit(&example("dc-motor")).await;
-    let job = app.wait_for(&id, is_terminal).await;
-    assert_eq!(job["status"], "certified", "{job}");
-    let controller_id = job["controller_id"].as_str().unwrap().to_string();
+    let app = spawn_app_in(dir.path(), real_engine).await;
+    let (_, controller_id) = app.controller_of(&example("dc-motor"), "certified").await;
     let db_path = app.db_path.clone();
     app.stop().await;
 
@@ -142,12 +135,9 @@ async fn stored_weights_that_do_not_fit_their_job_are_refused() {
     .unwrap();
     pool.close().await;
 
-    let app = spawn_app_in(dir.path(), real).await;
+    let app = spawn_app_in(dir.path(), real_engine).await;
     let response = app
-        .post_json(
-            &format!("/v1/controllers/{controller_id}/control"),
-            &json!({"x": [0.05, -0.01]}),
-        )
+        .control(&controller_id, &json!({"x": [0.05, -0.01]}))
         .await;
     let problem = assert_problem(response, 422).await;
     assert_eq!(

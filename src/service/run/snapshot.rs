@@ -14,10 +14,10 @@ use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
-use crate::engine::num::sets::BoxN;
-use crate::engine::verify::certificate::{Assumption, Verdict};
 use crate::engine::model::problem::summarize;
 use crate::engine::model::served::served_controller_problems;
+use crate::engine::num::sets::BoxN;
+use crate::engine::verify::certificate::{Assumption, Verdict};
 use crate::engine::{Job, Limits, Mlp, MlpWeights, Problem};
 use crate::service::run::RunError;
 use crate::service::store::{ControllerDocument, Database, DeploymentName};
