@@ -1142,7 +1142,18 @@ components:
                 `affine`: the network starts as the least-squares affine
                 controller (carried by units that stay active on the whole
                 state box) and is checked before the first step; `none`: the
-                seeded random start alone.
+                seeded random start alone. For a family the fit is over drawn
+                members (docs/design.md §9.2).
+            family_loss:
+              type: string
+              enum: [mean, worst]
+              default: mean
+              description: |
+                For a target family (docs/design.md §9.2): `mean`, each batch element
+                under its own drawn member (a corner of Θ half the time), the paper's
+                MSE over them; `worst`, each element under up to nine members, the
+                MSE of the worst one. No effect for one plant; absent from the
+                normalised document at its default.
         certification:
           type: object
           additionalProperties: false
@@ -1162,6 +1173,15 @@ components:
                 bisected max_depth·n times (n the state dimension), always along the
                 dimension that contributes most to its bound — the resolution of
                 max_depth rounds of splitting every dimension.
+            robustness:
+              type: boolean
+              default: false
+              description: >-
+                Search the largest scale s of the family's tolerances (θ₀ + s·(Θ − θ₀),
+                s·W) for which the same controller certifies, by bisection over at most
+                five full passes (docs/design.md §9.4); reported in the certificate's
+                `family.robustness`. Needs a family (an interval or a disturbance) of
+                known plants. Absent from the normalised document when false.
         figures:
           type: object
           additionalProperties: false
@@ -1238,15 +1258,36 @@ components:
         expressions: { type: array, items: { type: string } }
         params:
           type: object
-          additionalProperties: { type: number }
+          description: >-
+            Named constants of the expressions. In the target a value may be an
+            interval `[lower, upper]` (lower ≤ upper, both finite; equal ends are the
+            number): the target is then the family of every plant with its
+            parameters in those intervals, and a certificate holds for every member
+            (docs/design.md §9). An interval in the source is a problem at its path.
+          additionalProperties: { $ref: "#/components/schemas/ParamValue" }
           default: {}
+          example: { tau: 0.01, R: [1.14, 1.26], L: [0.52, 0.58], J: 0.05, b: 1.0, K: 0.01 }
         linear:
           type: object
           additionalProperties: false
           required: [A, B]
+          description: >-
+            `x+ = A x + B u`; in the target an entry may be an interval `[lower, upper]`
+            (a family of plants, as for `params`).
           properties:
-            A: { $ref: "#/components/schemas/Matrix" }
-            B: { $ref: "#/components/schemas/Matrix" }
+            A: { $ref: "#/components/schemas/ParamMatrix" }
+            B: { $ref: "#/components/schemas/ParamMatrix" }
+    ParamValue:
+      description: A number, or (in the target) an interval `[lower, upper]`.
+      oneOf:
+        - type: number
+        - type: array
+          items: { type: number }
+          minItems: 2
+          maxItems: 2
+    ParamMatrix:
+      type: array
+      items: { type: array, items: { $ref: "#/components/schemas/ParamValue" } }
     Matrix:
       type: array
       items: { type: array, items: { type: number } }
@@ -1324,6 +1365,12 @@ components:
         dynamics: { $ref: "#/components/schemas/Dynamics" }
         input_set: { $ref: "#/components/schemas/Box" }
         lipschitz: { $ref: "#/components/schemas/SystemLipschitz" }
+        disturbance:
+          description: >-
+            A box W (state dimension) added to every next state of the target: the
+            certificate holds for every w in W (docs/design.md §9). Absent: no
+            disturbance.
+          allOf: [{ $ref: "#/components/schemas/Box" }]
     Condition:
       description: |
         `decrease` (γ = 0 on X, the paper's form), `invariance` (γ = 1 on the
@@ -1630,9 +1677,74 @@ components:
             Loss, E and the bound at each certificate check of training (empty in certificates
             written by 0.3.0 or older and in those `verify` recomputes).
         map: { $ref: "#/components/schemas/CertificationMap" }
+        family: { $ref: "#/components/schemas/FamilyReport" }
         controller_sha256: { type: string }
         job_sha256: { type: string }
         version: { type: string }
+    FamilyInfo:
+      type: object
+      required: [parameters]
+      properties:
+        parameters:
+          type: array
+          description: The intervals of Θ (empty for one plant), each with its document path.
+          items:
+            type: object
+            additionalProperties: false
+            required: [name, path, lower, upper]
+            properties:
+              name: { type: string, description: "The parameter, or `A[i][j]` / `B[i][j]`." }
+              path: { type: string }
+              lower: { type: number }
+              upper: { type: number }
+        disturbance: { $ref: "#/components/schemas/Box" }
+    FamilyReport:
+      description: >-
+        The family of plants and the disturbance W the certificate holds for (absent for
+        one plant without a disturbance), what no single controller removes, and how far
+        beyond the stated tolerances the controller holds (docs/design.md §9).
+      allOf:
+        - { $ref: "#/components/schemas/FamilyInfo" }
+        - type: object
+          properties:
+            irreducible: { $ref: "#/components/schemas/Irreducible" }
+            robustness:
+              type: object
+              additionalProperties: false
+              required: [scale, searched, passes, statement]
+              properties:
+                scale: { type: number, minimum: 0, description: The largest scale a pass certified (0 when none). }
+                searched: { type: array, items: { type: number }, minItems: 2, maxItems: 2 }
+                passes:
+                  type: array
+                  items:
+                    type: object
+                    additionalProperties: false
+                    required: [scale, certified, bound, boxes]
+                    properties:
+                      scale: { type: number }
+                      certified: { type: boolean }
+                      bound: { type: [number, "null"] }
+                      boxes: { type: integer, minimum: 0 }
+                statement: { type: string }
+    Irreducible:
+      description: >-
+        Lower bounds, before training, of what no single controller removes: the mismatch
+        min_v max_{θ,w} ‖f − f̂_θ(x, v) − w‖ and the rise of B over the source's next state,
+        at the states bounded. `impossible` (rise ≥ η at a state of R) refuses the job.
+      type: object
+      additionalProperties: false
+      required: [mismatch, mismatch_at, rise, rise_at, eta, allowance, members, states, impossible]
+      properties:
+        mismatch: { type: number, minimum: 0 }
+        mismatch_at: { type: array, items: { type: number } }
+        rise: { type: [number, "null"] }
+        rise_at: { type: array, items: { type: number } }
+        eta: { type: number }
+        allowance: { type: number, description: "η / L_B, the mismatch a global bound allows." }
+        members: { type: integer, minimum: 0 }
+        states: { type: integer, minimum: 0 }
+        impossible: { type: boolean }
     JobHistory:
       type: object
       additionalProperties: false
@@ -1720,6 +1832,11 @@ components:
           minItems: 1
           items: { type: string }
           description: Names of the declared constants a `certified_under_assumptions` verdict rests on.
+        family:
+          description: >-
+            The family of plants (and disturbance) the answering controller is certified
+            for; absent for one plant.
+          allOf: [{ $ref: "#/components/schemas/FamilyInfo" }]
         controller_id: { type: string }
 
     # ----- deployments ----------------------------------------------------
@@ -1815,6 +1932,7 @@ components:
           items: { $ref: "#/components/schemas/Assumption" }
         warnings: { type: array, items: { type: string } }
         source: { $ref: "#/components/schemas/SourceReport" }
+        family: { $ref: "#/components/schemas/FamilyReport" }
         elapsed_s: { type: number, minimum: 0 }
     SourceReport:
       type: object

@@ -92,7 +92,8 @@ fn sampled_rise(job: &Job, khat: &Mlp, count: usize) -> f64 {
             .model()
             .target
             .as_ref()
-            .expect("the benchmarked cases have known targets");
+            .and_then(|t| t.single())
+            .expect("the benchmarked cases have one known target");
         target.eval(&xv, &mut fh);
         worst = worst.max(q.value(&fh) - q.value(&f));
     }

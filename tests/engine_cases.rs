@@ -71,7 +71,11 @@ fn next_states(job: &Job, khat: &Mlp, x: &[f64]) -> (Vec<f64>, Vec<f64>) {
     let mut xv = x.to_vec();
     xv.extend(khat.eval(x));
     let mut fh = vec![0.0; n];
-    let target = model.target.as_ref().expect("the cases have known targets");
+    let target = model
+        .target
+        .as_ref()
+        .and_then(|t| t.single())
+        .expect("the cases have one known target");
     target.eval(&xv, &mut fh);
     (f, fh)
 }

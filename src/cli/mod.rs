@@ -12,6 +12,7 @@ use std::process::ExitCode;
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
+use cbc_transfer::engine::model::family::FamilyInfo;
 use cbc_transfer::engine::verify::certificate::{Certificate, Verdict};
 use cbc_transfer::engine::verify::target::Target;
 use cbc_transfer::engine::{
@@ -187,7 +188,16 @@ pub fn simulate(args: SimulateArgs) -> ExitCode {
     let dynamics = if args.system == "source" {
         Some(job.model().source.clone())
     } else {
-        job.model().target.clone()
+        match &job.model().target {
+            Some(family) if family.single().is_none() => {
+                eprintln!(
+                    "error: the job's target is a family of plants ({}); a simulator serves one: give each parameter a number",
+                    FamilyInfo::new(Some(family), None).describe()
+                );
+                return ExitCode::from(INVALID);
+            }
+            target => target.as_ref().and_then(|t| t.single()).cloned(),
+        }
     };
     let Some(dynamics) = dynamics else {
         eprintln!("error: the job's {} is itself a simulator", args.system);
@@ -324,12 +334,47 @@ pub fn check(args: CheckArgs) -> ExitCode {
         },
         report.next_states_method
     );
+    let family = engine::verify::family::report(&job, &consts);
+    if let Some(f) = &family {
+        print_family(f);
+    }
     println!("checked in {:.2} s", started.elapsed().as_secs_f64());
-    match report.failure() {
-        None => ExitCode::SUCCESS,
-        Some(why) => {
-            eprintln!("error: the source certificate does not hold: {why}");
-            ExitCode::from(INVALID)
+    if let Some(why) = report.failure() {
+        eprintln!("error: the source certificate does not hold: {why}");
+        return ExitCode::from(INVALID);
+    }
+    let refusal = family
+        .as_ref()
+        .and_then(|f| f.irreducible.as_ref())
+        .map(|i| engine::verify::family::refusal(i, &job))
+        .unwrap_or_default();
+    if !refusal.is_empty() {
+        for p in refusal {
+            eprintln!("error: the transfer is impossible: {p}");
+        }
+        return ExitCode::from(INVALID);
+    }
+    ExitCode::SUCCESS
+}
+
+/// The family a job describes, and what no controller removes from it.
+fn print_family(f: &engine::verify::certificate::FamilyReport) {
+    println!("family       {}", f.family.describe());
+    if let Some(i) = &f.irreducible {
+        println!(
+            "irreducible  mismatch >= {:.6e} (eta/L_B = {:.6e}) at {:?}",
+            i.mismatch, i.allowance, i.mismatch_at
+        );
+        match i.rise {
+            Some(r) => println!(
+                "             rise of B >= {r:.6e} for every input (eta = {:.6e}) at {:?}; {} states bounded, {} members each{}",
+                i.eta,
+                i.rise_at,
+                i.states,
+                i.members,
+                if i.impossible { ": IMPOSSIBLE" } else { "" }
+            ),
+            None => println!("             rise of B: no state could be bounded"),
         }
     }
 }
@@ -451,7 +496,11 @@ pub fn run(args: RunArgs) -> ExitCode {
             eprintln!("cancelled");
             ExitCode::from(INTERNAL)
         }
-        Err(e @ (EngineError::Invalid(_) | EngineError::SourceCheckFailed(_))) => {
+        Err(
+            e @ (EngineError::Invalid(_)
+            | EngineError::SourceCheckFailed(_)
+            | EngineError::Impossible(_)),
+        ) => {
             eprintln!("error: {e}");
             ExitCode::from(INVALID)
         }
@@ -490,6 +539,17 @@ fn print_certificate(c: &Certificate) {
     }
     if let Some(r) = &c.reason {
         println!("reason       {r}");
+    }
+    if let Some(f) = &c.family {
+        print_family(f);
+        if let Some(r) = &f.robustness {
+            let passes: Vec<String> = r
+                .passes
+                .iter()
+                .map(|p| format!("{}×: {}", p.scale, if p.certified { "yes" } else { "no" }))
+                .collect();
+            println!("robustness   {} ({})", r.statement, passes.join(", "));
+        }
     }
     print_assumptions(&c.assumptions, &c.warnings);
 }

@@ -32,6 +32,9 @@ pub enum EngineError {
     /// Each failed condition, located in the job document.
     #[error("source certificate does not hold: {}", model::problem::summarize(.0))]
     SourceCheckFailed(Vec<Problem>),
+    /// No controller can be certified (a target family too wide, docs/design.md §9.3).
+    #[error("the transfer is impossible: {}", model::problem::summarize(.0))]
+    Impossible(Vec<Problem>),
     #[error("internal error: {0}")]
     Internal(String),
     /// The simulated target could not be asked: the job fails, no verdict.
@@ -91,6 +94,12 @@ pub fn transfer(job: &Job, run: &RunControl) -> Result<Outcome, EngineError> {
     }
     let trainer =
         learn::train::Trainer::with_target(job, &consts, &source, target).with_shards(run.shards);
+    if let Some(irreducible) = trainer.irreducible() {
+        let problems = verify::family::refusal(irreducible, job);
+        if !problems.is_empty() {
+            return Err(EngineError::Impossible(problems));
+        }
+    }
     let outcome = trainer.run(run, started);
     simulator_failure(&trainer.certifier().target)?;
     Ok(outcome)

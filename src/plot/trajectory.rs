@@ -74,8 +74,9 @@ pub fn starts(job: &Job) -> Vec<Vec<f64>> {
     out
 }
 
-/// One step of a closed loop (the target's loops only where [`loops`] has them).
-fn step(job: &Job, khat: &Mlp, which: Loop, x: &[f64]) -> Vec<f64> {
+/// One step of a closed loop (the target's loops only where [`loops`] has
+/// them); a target family's member is `member` (θ, and `w` added).
+fn step(job: &Job, khat: &Mlp, which: Loop, x: &[f64], member: (&[f64], &[f64])) -> Vec<f64> {
     let model = job.model();
     let target = || {
         model
@@ -100,24 +101,41 @@ fn step(job: &Job, khat: &Mlp, which: Loop, x: &[f64]) -> Vec<f64> {
             }
             xu.extend(u);
             if which == Loop::SourceUnderK {
-                &model.source
-            } else {
-                target()
+                let mut next = vec![0.0; job.n()];
+                model.source.eval(&xu, &mut next);
+                return next;
             }
+            target()
         }
     };
     let mut next = vec![0.0; job.n()];
-    dynamics.eval(&xu, &mut next);
+    dynamics.eval(&xu, member.0, &mut next);
+    next.iter_mut().zip(member.1).for_each(|(y, w)| *y += w);
     next
 }
 
 /// A trajectory until [`STEPS`] or the first state outside `X` (kept, so
-/// that an escape shows).
-pub fn simulate(job: &Job, khat: &Mlp, which: Loop, start: &[f64]) -> Vec<Vec<f64>> {
+/// that an escape shows). For a target family, each trajectory follows one
+/// member drawn with `seed` (corners half the time) and a disturbance drawn
+/// anew at each step: a picture of some members, never a claim about all.
+pub fn simulate(job: &Job, khat: &Mlp, which: Loop, start: &[f64], seed: u64) -> Vec<Vec<f64>> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let theta = job
+        .model()
+        .target
+        .as_ref()
+        .map(|t| t.draw_member(&mut rng))
+        .unwrap_or_default();
+    let disturbance = job.model().disturbance.as_ref();
     let mut path = vec![start.to_vec()];
     for _ in 0..STEPS {
         let x = path.last().expect("a path starts with its start");
-        let next = step(job, khat, which, x);
+        let w: Vec<f64> = disturbance.map_or_else(Vec::new, |w| {
+            (0..w.dim())
+                .map(|j| rng.random_range(w.lo[j]..=w.hi[j]))
+                .collect()
+        });
+        let next = step(job, khat, which, x, (&theta, &w));
         let inside = next.iter().all(|v| v.is_finite()) && job.state().contains(&next);
         if next.iter().all(|v| v.is_finite()) {
             path.push(next);
@@ -153,8 +171,8 @@ pub fn draw(job: &Job, slice: &Slice, khat: &Mlp) -> Result<String, PlotError> {
         let starts = starts(job);
         for which in loops(job) {
             let (colour, width) = (which.colour(), which.width());
-            let paths = starts.iter().map(|s| {
-                let path = simulate(job, khat, which, s);
+            let paths = starts.iter().enumerate().map(|(k, s)| {
+                let path = simulate(job, khat, which, s, k as u64);
                 PathElement::new(
                     path.iter().map(|x| (x[i], x[j])).collect::<Vec<_>>(),
                     colour.stroke_width(width),

@@ -19,9 +19,10 @@ use serde_json::Value;
 
 use crate::engine::model::problem::summarize;
 use crate::engine::model::simulator::Simulator;
-use crate::engine::verify::certificate::Assumption;
+use crate::engine::verify::certificate::{Assumption, FamilyReport};
 use crate::engine::verify::certify::Certifier;
 use crate::engine::verify::constants;
+use crate::engine::verify::family as engine_family;
 use crate::engine::verify::source_check::{self, SourceReport};
 use crate::engine::verify::target::Target;
 use crate::engine::{Job, Limits, Problem};
@@ -45,6 +46,9 @@ pub struct CheckReport {
     /// Declared constants that were not used, in words.
     pub warnings: Vec<String>,
     pub source: SourceReport,
+    /// The target family and its irreducible mismatch (absent for one plant).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub family: Option<FamilyReport>,
     pub elapsed_s: f64,
 }
 
@@ -141,6 +145,13 @@ fn check(
     if !problems.is_empty() {
         return Err(unprocessable(problems));
     }
+    let family = engine_family::report(&job, &consts);
+    if let Some(irreducible) = family.as_ref().and_then(|f| f.irreducible.as_ref()) {
+        let problems = engine_family::refusal(irreducible, &job);
+        if !problems.is_empty() {
+            return Err(unprocessable(problems));
+        }
+    }
     Ok(CheckReport {
         name: job.spec().name.clone(),
         job_sha256: job.sha256().to_string(),
@@ -160,6 +171,7 @@ fn check(
         assumptions: consts.assumptions.clone(),
         warnings: consts.warnings.clone(),
         source,
+        family,
         elapsed_s: started.elapsed().as_secs_f64(),
     })
 }

@@ -16,7 +16,9 @@ use std::time::{Duration, Instant};
 use tokio::sync::watch;
 
 use crate::engine::MlpWeights;
+use crate::engine::model::family::FamilyInfo;
 use crate::engine::num::sets::BoxN;
+use crate::engine::verify::certificate::FamilyReport;
 use crate::service::db::{Change, ChangeFeed, ControllerDocument, Database, not_found};
 use crate::service::error::ServiceError;
 use crate::service::snapshot::{ControlSnapshot, LoadedController};
@@ -47,15 +49,39 @@ pub async fn load_controller(
         .ok_or_else(|| not_found("controller", id))?;
     let weights: MlpWeights = serde_json::from_str(&weights_text)
         .map_err(|e| ServiceError::Internal(format!("stored weights of {id} do not parse: {e}")))?;
-    let controller = Arc::new(LoadedController::from_weights(
-        row.id,
-        row.verdict,
-        row.assumptions,
-        BoxN::new(row.state_lower, row.state_upper),
-        &weights,
-    )?);
+    let family = stored_family(db, id).await?;
+    let controller = Arc::new(
+        LoadedController::from_weights(
+            row.id,
+            row.verdict,
+            row.assumptions,
+            BoxN::new(row.state_lower, row.state_upper),
+            &weights,
+        )?
+        .with_family(family),
+    );
     snapshot.insert_controller(controller.clone());
     Ok(controller)
+}
+
+/// The family a stored certificate holds for (`None` for one plant, and
+/// for certificates written before families existed).
+async fn stored_family(db: &Database, id: &str) -> Result<Option<FamilyInfo>, ServiceError> {
+    let Some(text) = db
+        .controller_document(id, ControllerDocument::Certificate)
+        .await?
+    else {
+        return Ok(None);
+    };
+    #[derive(serde::Deserialize)]
+    struct FamilyOnly {
+        #[serde(default)]
+        family: Option<FamilyReport>,
+    }
+    let parsed: FamilyOnly = serde_json::from_str(&text).map_err(|e| {
+        ServiceError::Internal(format!("stored certificate of {id} does not parse: {e}"))
+    })?;
+    Ok(parsed.family.map(|f| f.family))
 }
 
 /// Read every deployment and apply those newer than the snapshot's;

@@ -14,6 +14,7 @@ use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
+use crate::engine::model::family::FamilyInfo;
 use crate::engine::num::sets::BoxN;
 use crate::engine::verify::certificate::{Assumption, Verdict};
 use crate::engine::{Mlp, MlpWeights};
@@ -26,6 +27,9 @@ pub struct LoadedController {
     /// What a `certified_under_assumptions` verdict rests on.
     pub assumptions: Vec<Assumption>,
     pub state: BoxN,
+    /// The family of plants (and disturbance) the certificate holds for;
+    /// `None` for one plant.
+    pub family: Option<FamilyInfo>,
     mlp: Mlp,
     /// The end of every `/control` answer, which depends on the controller
     /// only: serialised once here rather than at every query.
@@ -41,6 +45,9 @@ struct AnswerTail<'a> {
     verdict: Verdict,
     #[serde(skip_serializing_if = "Vec::is_empty")]
     assumptions: Vec<&'a str>,
+    /// The plants the answer is certified for, when they are a family.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    family: Option<&'a FamilyInfo>,
     controller_id: &'a str,
 }
 
@@ -62,23 +69,41 @@ impl LoadedController {
                 list.join("; ")
             ))
         })?;
-        let tail = serde_json::to_vec(&AnswerTail {
-            certified: verdict == Verdict::Certified,
-            verdict,
-            assumptions: assumptions.iter().map(|a| a.constant.as_str()).collect(),
-            controller_id: &id,
-        })
-        .expect("the answer's tail serialises");
-        // `{"certified":…}` without its opening brace: it follows the outputs.
-        let answer_tail = tail[1..].to_vec();
-        Ok(LoadedController {
+        let mut loaded = LoadedController {
             id,
             verdict,
             assumptions,
             state,
+            family: None,
             mlp,
-            answer_tail,
+            answer_tail: Vec::new(),
+        };
+        loaded.answer_tail = loaded.tail();
+        Ok(loaded)
+    }
+
+    /// The same controller, its answers carrying the family it is certified for.
+    pub fn with_family(mut self, family: Option<FamilyInfo>) -> LoadedController {
+        self.family = family.filter(|f| !f.is_single());
+        self.answer_tail = self.tail();
+        self
+    }
+
+    /// `{"certified":…}` without its opening brace: it follows the outputs.
+    fn tail(&self) -> Vec<u8> {
+        let tail = serde_json::to_vec(&AnswerTail {
+            certified: self.verdict == Verdict::Certified,
+            verdict: self.verdict,
+            assumptions: self
+                .assumptions
+                .iter()
+                .map(|a| a.constant.as_str())
+                .collect(),
+            family: self.family.as_ref(),
+            controller_id: &self.id,
         })
+        .expect("the answer's tail serialises");
+        tail[1..].to_vec()
     }
 
     /// The JSON body of the `/control` answer for one state.

@@ -402,9 +402,9 @@ impl<'c> Run<'c> {
                 tracing::warn!(%error, "job failed");
                 let message = error.to_string();
                 let problems = match &error {
-                    EngineError::Invalid(problems) | EngineError::SourceCheckFailed(problems) => {
-                        problems.as_slice()
-                    }
+                    EngineError::Invalid(problems)
+                    | EngineError::SourceCheckFailed(problems)
+                    | EngineError::Impossible(problems) => problems.as_slice(),
                     _ => &[],
                 };
                 finish(
@@ -556,7 +556,7 @@ async fn store_controller(
         job.state().clone(),
         &weights,
     ) {
-        Ok(loaded) => loaded,
+        Ok(loaded) => loaded.with_family(certificate.family.as_ref().map(|f| f.family.clone())),
         Err(error) => {
             let message = format!("the engine returned unusable weights: {error}");
             finish(ctx, id, attempt, JobStatus::Failed, Some(&message), &[]).await;

@@ -25,7 +25,7 @@ pub fn sampled_rise(job: &Job, khat: &Mlp, count: usize, seed: u64) -> f64 {
     };
     let (n, m) = (job.n(), job.m_source());
     let hull = q.sublevel_hull();
-    let target = job.model().target.as_ref().unwrap();
+    let target = job.model().target.as_ref().unwrap().single().unwrap();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let mut worst = f64::NEG_INFINITY;
     let (mut f, mut fh) = (vec![0.0; n], vec![0.0; n]);

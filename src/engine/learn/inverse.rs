@@ -63,6 +63,12 @@ pub fn compute(job: &Job, cert: &Certifier, rng: &mut ChaCha8Rng) -> InverseData
         xu[..n].copy_from_slice(p);
         job.model().controller.eval(p, &mut xu[n..]);
         job.model().source.eval(&xu, goal);
+        // Aim at f − w_c: the disturbance only shifts every next state.
+        if let Some(w) = cert.disturbance() {
+            for (g, c) in goal.iter_mut().zip(w.center()) {
+                *g -= c;
+            }
+        }
     }
     let g = per_dimension(mh);
     let count = g.pow(mh as u32);
@@ -109,7 +115,7 @@ pub fn compute(job: &Job, cert: &Certifier, rng: &mut ChaCha8Rng) -> InverseData
             let v: Vec<&[f64]> = v_cols.iter().map(Vec::as_slice).collect();
             let mut out: Vec<&mut [f64]> = next.iter_mut().map(Vec::as_mut_slice).collect();
             cert.target
-                .eval_columns(&x, &v, &mut out, &mut Default::default());
+                .eval_columns((&x, &v, &[]), &mut out, &mut Default::default());
         }
         if cert.target.failed() {
             break;

@@ -5,6 +5,7 @@
 //! Imports every folder below it.
 
 pub mod inverse;
+pub mod members;
 pub mod run;
 pub mod train;
 pub mod warm_start;

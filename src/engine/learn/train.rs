@@ -12,18 +12,20 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::engine::expr::Scratch as ExprScratch;
 use crate::engine::learn::inverse::{self, InverseData};
+use crate::engine::learn::members;
 use crate::engine::learn::run::{
     BestSoFar, Checkpoint, KeptSourceReport, Outcome, Phase, Progress, RunControl,
 };
 use crate::engine::learn::warm_start;
+use crate::engine::model::family::Family;
+use crate::engine::model::family::FamilyInfo;
 use crate::engine::model::job::Job;
 use crate::engine::model::spec::{MethodSpec, WarmStart};
-use crate::engine::model::system::Dynamics;
 use crate::engine::nn::mlp::Mlp;
 use crate::engine::nn::network::{Adam, Network, Workspace};
 use crate::engine::num::bound::Bound;
 use crate::engine::verify::certificate::{
-    Bounds, Cells, Certificate, NextStates, Verdict, WorstCell,
+    Bounds, Cells, Certificate, FamilyReport, Irreducible, NextStates, Verdict, WorstCell,
 };
 use crate::engine::verify::certify::{CentrePass, Certifier, GlobalBounds, LocalResult};
 use crate::engine::verify::constants::Constants;
@@ -31,6 +33,7 @@ use crate::engine::verify::history::{self, HistoryPoint};
 use crate::engine::verify::shard::ShardRunner;
 use crate::engine::verify::source_check::SourceReport;
 use crate::engine::verify::target::Target;
+use crate::engine::verify::{family, robustness};
 
 /// Cells in the sample a certificate check starts with.
 const SAMPLE_CELLS: usize = 1024;
@@ -69,23 +72,27 @@ struct Half {
     targets: Vec<f32>,
     v: Vec<f32>,
     dv: Vec<f32>,
+    /// `x`, `v`, then a family's parameters (one member per element).
     cols: Vec<Vec<f32>>,
     fh: Vec<Vec<f32>>,
     ju: Vec<Vec<f32>>,
+    /// The worst member's `fh` and `ju` so far (`family_loss: "worst"`).
+    worst: members::Worst,
     ws: Workspace,
     expr: ExprScratch<f32>,
 }
 
 impl Half {
-    fn new(n: usize, mh: usize, size: usize) -> Half {
+    fn new(n: usize, mh: usize, p: usize, size: usize) -> Half {
         Half {
             xs: vec![0.0; n * size],
             targets: vec![0.0; n * size],
             v: vec![0.0; mh * size],
             dv: vec![0.0; mh * size],
-            cols: vec![vec![0.0; size]; n + mh],
+            cols: vec![vec![0.0; size]; n + mh + p],
             fh: vec![vec![0.0; size]; n],
             ju: vec![vec![0.0; size]; n * mh],
+            worst: members::Worst::default(),
             ws: Workspace::default(),
             expr: ExprScratch::default(),
         }
@@ -100,10 +107,10 @@ struct Batch {
 }
 
 impl Batch {
-    fn new(n: usize, mh: usize, size: usize) -> Batch {
+    fn new(n: usize, mh: usize, p: usize, size: usize) -> Batch {
         let half = size.div_ceil(2);
         Batch {
-            halves: [Half::new(n, mh, half), Half::new(n, mh, half)],
+            halves: [Half::new(n, mh, p, half), Half::new(n, mh, p, half)],
             grad: Vec::new(),
         }
     }
@@ -126,6 +133,8 @@ pub struct Trainer<'a> {
     relevant: std::sync::OnceLock<u64>,
     /// For a simulated target: the regression data `k̂` is fitted to.
     inverse: std::sync::OnceLock<InverseData>,
+    /// For a family: what no controller removes (docs/design.md §9.3).
+    irreducible: std::sync::OnceLock<Option<Irreducible>>,
 }
 
 impl<'a> Trainer<'a> {
@@ -145,7 +154,42 @@ impl<'a> Trainer<'a> {
             source,
             relevant: std::sync::OnceLock::new(),
             inverse: std::sync::OnceLock::new(),
+            irreducible: std::sync::OnceLock::new(),
         }
+    }
+
+    /// The family's irreducible mismatch, computed at first use (`None`
+    /// for one plant without a disturbance, or a simulated target).
+    pub fn irreducible(&self) -> Option<&Irreducible> {
+        self.irreducible
+            .get_or_init(|| family::irreducible(self.job, &self.cert, self.cert.disturbance()))
+            .as_ref()
+    }
+
+    /// The family section of the certificate: Θ and `W`, the irreducible
+    /// mismatch and, when the job asks, the robustness search.
+    fn family_report(
+        &self,
+        mlp: &Mlp,
+        certified: bool,
+        cancel: &AtomicBool,
+    ) -> Option<FamilyReport> {
+        let model = self.job.model();
+        let info = FamilyInfo::new(model.target.as_ref(), model.disturbance.as_ref());
+        if info.is_single() {
+            return None;
+        }
+        let robustness = self
+            .job
+            .spec()
+            .certification
+            .robustness
+            .then(|| robustness::search(self.job, mlp, certified, cancel));
+        Some(FamilyReport {
+            family: info,
+            irreducible: self.irreducible().cloned(),
+            robustness,
+        })
     }
 
     /// Run the full local passes through `runner` (see `verify::shard`).
@@ -185,7 +229,9 @@ impl<'a> Trainer<'a> {
             match self.cert.target.known() {
                 Some(target) => {
                     let cells = self.cert.sample_cells(sizes[k], &mut rng);
-                    self.half_loss(net, target, &cells, size, h)
+                    let loss = self.job.spec().training.family_loss;
+                    let sets = members::sets(target, loss, cells.len(), &mut rng);
+                    self.half_loss(net, (target, &sets), &cells, size, h)
                 }
                 None => regression_half_loss(net, self.inverse(), sizes[k], size, &mut rng, h),
             }
@@ -198,11 +244,13 @@ impl<'a> Trainer<'a> {
     }
 
     /// The summed loss of `cells` and, in `bt.ws.grad`, its share of the
-    /// gradient of the mean loss over `total` cells.
+    /// gradient of the mean loss over `total` cells. `sets` are the members
+    /// each element is evaluated under (one set, or for the worst-case loss
+    /// several, of which each element keeps its worst; docs/design.md §9.2).
     fn half_loss(
         &self,
         net: &Network,
-        target: &Dynamics,
+        (target, sets): (&Family, &[Vec<f32>]),
         cells: &[u64],
         total: usize,
         bt: &mut Half,
@@ -218,6 +266,12 @@ impl<'a> Trainer<'a> {
             xu[..n].copy_from_slice(&c);
             model.controller.eval(&c, &mut xu[n..]);
             model.source.eval(&xu, &mut f);
+            if let Some(w) = self.cert.disturbance() {
+                // Aim at f − w_c: the disturbance only shifts every next state.
+                for (f, c) in f.iter_mut().zip(w.center()) {
+                    *f -= c;
+                }
+            }
             for j in 0..n {
                 bt.xs[j * size + b] = c[j] as f32;
                 bt.targets[j * size + b] = f[j] as f32;
@@ -230,11 +284,21 @@ impl<'a> Trainer<'a> {
         for k in 0..mh {
             bt.cols[n + k][..size].copy_from_slice(&bt.v[k * size..(k + 1) * size]);
         }
-        {
+        for (k, set) in sets.iter().enumerate() {
+            for (q, col) in bt.cols[n + mh..].iter_mut().enumerate() {
+                col[..size].copy_from_slice(&set[q * size..(q + 1) * size]);
+            }
             let cols: Vec<&[f32]> = bt.cols.iter().map(|c| &c[..size]).collect();
             let mut fh: Vec<&mut [f32]> = bt.fh.iter_mut().map(|c| &mut c[..size]).collect();
             let mut ju: Vec<&mut [f32]> = bt.ju.iter_mut().map(|c| &mut c[..size]).collect();
             target.jacobian_u_batch(&cols, &mut fh, &mut ju, &mut bt.expr);
+            if sets.len() > 1 {
+                bt.worst
+                    .keep(k, (&bt.fh, &bt.ju), &bt.targets[..n * size], size);
+            }
+        }
+        if sets.len() > 1 {
+            bt.worst.restore(&mut bt.fh, &mut bt.ju, size);
         }
         let scale = 1.0 / total as f32;
         let mut loss = 0.0f64;
@@ -446,6 +510,7 @@ impl<'a> Trainer<'a> {
             bound: w.bound.get(),
         });
         let controller = mlp.to_weights();
+        let family = self.family_report(mlp, ok, cancel);
         Certificate {
             verdict: match (ok, !self.cert.consts.assumptions.is_empty()) {
                 (false, _) => Verdict::NotCertified,
@@ -491,6 +556,7 @@ impl<'a> Trainer<'a> {
             training,
             history: Vec::new(),
             map: local.map.take().map(|m| m.finish(&self.cert.map_frame)),
+            family,
             controller_sha256: controller.sha256(),
             job_sha256: job.sha256().into(),
             version: env!("CARGO_PKG_VERSION").into(),
@@ -512,7 +578,12 @@ impl<'a> Trainer<'a> {
         let (mut net, _) = self.initial_network();
         let mut adam = Adam::new(net.params.len(), t.learning_rate);
         let mut rng = ChaCha8Rng::seed_from_u64(t.seed);
-        let mut bt = Batch::new(self.job.n(), self.job.m_target(), t.batch_size);
+        let mut bt = Batch::new(
+            self.job.n(),
+            self.job.m_target(),
+            self.family_dim(),
+            t.batch_size,
+        );
         for _ in 0..iterations {
             self.loss_and_grad(&net, &mut rng, &mut bt, t.batch_size);
             adam.step(&mut net.params, &bt.grad);
@@ -522,6 +593,11 @@ impl<'a> Trainer<'a> {
 
     pub fn certifier(&self) -> &Certifier<'a> {
         &self.cert
+    }
+
+    /// The dimension of the target family's Θ (0 for one plant or a simulator).
+    fn family_dim(&self) -> usize {
+        self.cert.target.known().map_or(0, Family::p)
     }
 
     /// Train until certified, out of budget, or cancelled.
@@ -555,7 +631,7 @@ impl<'a> Trainer<'a> {
             }
         }
         let elapsed = || elapsed0 + started.elapsed().as_secs_f64();
-        let mut bt = Batch::new(job.n(), job.m_target(), t.batch_size);
+        let mut bt = Batch::new(job.n(), job.m_target(), self.family_dim(), t.batch_size);
         let mut last_loss = None;
         let mut iteration = start_iter;
         let mut certified_at = None;

@@ -21,8 +21,8 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::engine::learn::inverse::InverseData;
+use crate::engine::model::family::Family;
 use crate::engine::model::job::Job;
-use crate::engine::model::system::Dynamics;
 use crate::engine::num::sets::BoxN;
 use crate::engine::verify::certify::Certifier;
 
@@ -44,9 +44,11 @@ pub struct AffineMap {
 
 /// What one training point asks of `v` at its state `x`.
 enum Goal<'g> {
-    /// `f̂(x, v)` should reach the source's next state.
+    /// `f̂_θ(x, v)` of member `theta` should reach the source's next state
+    /// (less the disturbance's centre).
     NextState {
-        target: &'g Dynamics,
+        target: &'g Family,
+        theta: Vec<f64>,
         next: Vec<f64>,
     },
     /// `v` should be the simulator's best input (a simulated target).
@@ -71,12 +73,16 @@ impl Point<'_> {
                 jac.clear();
                 jac.extend((0..mh * mh).map(|k| f64::from(u8::from(k / mh == k % mh))));
             }
-            Goal::NextState { target, next } => {
+            Goal::NextState {
+                target,
+                theta,
+                next,
+            } => {
                 let n = self.x.len();
                 let xv: Vec<f64> = self.x.iter().chain(v).copied().collect();
                 r.resize(n, 0.0);
                 let mut full = vec![0.0; n * (n + mh)];
-                target.jacobian(&xv, r, &mut full);
+                target.jacobian(&xv, theta, r, &mut full);
                 for (ri, goal) in r.iter_mut().zip(next) {
                     *ri -= goal;
                 }
@@ -160,7 +166,9 @@ fn points<'j>(job: &Job, cert: &Certifier<'j>, inverse: Option<&InverseData>) ->
     };
     let model = job.model();
     let seed = job.spec().training.seed ^ 0x5eed_affe;
-    let cells = cert.sample_cells(POINTS, &mut ChaCha8Rng::seed_from_u64(seed));
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let cells = cert.sample_cells(POINTS, &mut rng);
+    let centre = cert.disturbance().map(BoxN::center);
     let mut xu = vec![0.0; n + m];
     cells
         .iter()
@@ -171,10 +179,20 @@ fn points<'j>(job: &Job, cert: &Certifier<'j>, inverse: Option<&InverseData>) ->
             model.controller.eval(&x, &mut xu[n..]);
             let mut next = vec![0.0; n];
             model.source.eval(&xu, &mut next);
+            if let Some(c) = &centre {
+                next.iter_mut().zip(c).for_each(|(y, c)| *y -= c);
+            }
+            // One member per point (none drawn for one plant): the least
+            // squares is then over the family (docs/design.md §9.2).
+            let theta = target.draw_member(&mut rng);
             Point {
                 features: normalise(&x),
                 x,
-                goal: Goal::NextState { target, next },
+                goal: Goal::NextState {
+                    target,
+                    theta,
+                    next,
+                },
             }
         })
         .collect()

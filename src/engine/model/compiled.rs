@@ -2,7 +2,8 @@
 //! condition form — assembled from what `parts` parsed, once every
 //! expression is known to be defined on the whole state set.
 
-use crate::engine::expr::DomainError;
+use crate::engine::expr::{DomainError, Program};
+use crate::engine::model::family::Family;
 use crate::engine::model::problem::Problem;
 use crate::engine::model::spec::{ConditionSpec, JobSpec, RegionSpec};
 use crate::engine::model::system::{Barrier, Controller, Dynamics, children};
@@ -56,7 +57,11 @@ pub struct Model {
     pub source: Dynamics,
     /// `None` when the target is known only through a simulator
     /// (`spec.target.dynamics.simulator`): it is then seen only at points.
-    pub target: Option<Dynamics>,
+    /// Otherwise the family of plants `f̂_θ`, `θ ∈ Θ` (one plant when no
+    /// value is an interval).
+    pub target: Option<Family>,
+    /// `W`, added to every next state of the target (docs/design.md §9).
+    pub disturbance: Option<BoxN>,
     pub controller: Controller,
     pub barrier: Barrier,
     pub condition: Condition,
@@ -100,9 +105,10 @@ impl Model {
     /// bytes one thread's scratch for each takes (derivatives with respect to
     /// every state and input).
     pub fn expression_scratch(&self) -> Vec<(&'static str, f64)> {
-        let dynamics = |path, d: Option<&Dynamics>| match d {
-            Some(Dynamics::Expr(p)) => Some((path, p.scratch_bytes(p.n_vars()))),
-            _ => None,
+        let dynamics = |path, d: Option<&Program>| d.map(|p| (path, p.scratch_bytes(p.n_vars())));
+        let source = match &self.source {
+            Dynamics::Expr(p) => Some(p),
+            Dynamics::Linear { .. } => None,
         };
         let controller = match &self.controller {
             Controller::Expr { program, .. } => Some((
@@ -116,9 +122,12 @@ impl Model {
             _ => None,
         };
         [
-            dynamics("/source/dynamics", Some(&self.source)),
+            dynamics("/source/dynamics", source),
             // A simulated target has no program here.
-            dynamics("/target/dynamics", self.target.as_ref()),
+            dynamics(
+                "/target/dynamics",
+                self.target.as_ref().and_then(Family::program),
+            ),
             controller,
             barrier,
         ]
@@ -132,7 +141,8 @@ impl Model {
 /// source controller and the barrier.
 pub struct Parts {
     pub source: Dynamics,
-    pub target: Option<Dynamics>,
+    pub target: Option<Family>,
+    pub disturbance: Option<BoxN>,
     pub controller: Controller,
     pub barrier: Barrier,
 }
@@ -158,14 +168,20 @@ pub fn build(
         });
         push_domain(problems, "/source/dynamics/expressions", "dynamics", found);
     }
-    if let Some(Dynamics::Expr(p)) = &parts.target {
+    // Over every member of a family: the box is bisected, Θ taken whole.
+    if let Some(family) = parts.target.as_ref().filter(|f| f.program().is_some()) {
         let b = state.product(target_input);
-        let found = domain_problem(&b, depth, &|xu| {
+        let found = domain_problem(&b, depth, &|xv| {
             let mut out = vec![Interval::ZERO; n];
             let mut jac = vec![Interval::ZERO; n * (n + mh)];
-            p.jacobian_interval(xu, &(0..n + mh).collect::<Vec<_>>(), &mut out, &mut jac)
+            family.enclose_jacobian(xv, &mut out, &mut jac)
         });
-        push_domain(problems, "/target/dynamics/expressions", "dynamics", found);
+        let what = if family.p() > 0 {
+            "dynamics (for some member of the family)"
+        } else {
+            "dynamics"
+        };
+        push_domain(problems, "/target/dynamics/expressions", what, found);
     }
 
     domain_checks(
@@ -178,6 +194,7 @@ pub fn build(
     Some(Model {
         source: parts.source,
         target: parts.target,
+        disturbance: parts.disturbance,
         controller: parts.controller,
         barrier: parts.barrier,
         condition: Condition::from_spec(spec.barrier.condition),

@@ -6,6 +6,7 @@ use serde_json::Value;
 use sha2::{Digest, Sha256};
 
 use crate::engine::model::compiled::{self, Model};
+use crate::engine::model::family;
 use crate::engine::model::parts::{self, ParsedDynamics};
 use crate::engine::model::plane::Plane;
 use crate::engine::model::problem::Problem;
@@ -575,6 +576,25 @@ fn check_black_box(c: &mut Collector, spec: &JobSpec) {
     }
 }
 
+/// The robustness search scales a family of known plants (docs/design.md §9.4).
+fn check_robustness(c: &mut Collector, spec: &JobSpec, target: Option<&ParsedDynamics>) {
+    if !spec.certification.robustness {
+        return;
+    }
+    let path = "/certification/robustness";
+    match target {
+        Some(ParsedDynamics::Simulated) => c.push(
+            path,
+            "the robustness search scales a family of known plants; a simulated target has no parameters to scale",
+        ),
+        Some(ParsedDynamics::Known(f)) if f.p() == 0 && spec.target.disturbance.is_none() => c.push(
+            path,
+            "needs a family to scale: give a target parameter (or a linear entry) as an interval [lower, upper], or a target.disturbance",
+        ),
+        _ => {}
+    }
+}
+
 fn check_lipschitz(c: &mut Collector, path: &str, l: &Option<SystemLipschitzSpec>) {
     if let Some(l) = l {
         for (name, v) in [("x", l.x), ("u", l.u)] {
@@ -685,16 +705,22 @@ fn check_spec(spec: JobSpec, limits: &Limits, c: &mut Collector) -> Option<Job> 
         &mut c.problems,
         "/source/dynamics",
         &spec.source.dynamics,
-        n,
-        m_source,
+        (n, m_source),
+        false,
     );
     let target_dynamics = parts::dynamics(
         &mut c.problems,
         "/target/dynamics",
         &spec.target.dynamics,
-        n,
-        m_target,
+        (n, m_target),
+        true,
     );
+    let disturbance = spec
+        .target
+        .disturbance
+        .as_ref()
+        .map(|w| family::disturbance(&mut c.problems, w, n));
+    check_robustness(c, &spec, target_dynamics.as_ref());
     check_lipschitz(c, "/source/lipschitz", &spec.source.lipschitz);
     check_lipschitz(c, "/target/lipschitz", &spec.target.lipschitz);
     check_black_box(c, &spec);
@@ -799,9 +825,15 @@ fn check_spec(spec: JobSpec, limits: &Limits, c: &mut Collector) -> Option<Job> 
     let target_input = target_input?;
     let plane = plane.ok()?;
     let (controller, barrier) = (controller?, barrier?);
-    // A simulated source is refused by `check_black_box`.
+    // A simulated source is refused by `check_black_box`, an interval in
+    // the source by `parts::dynamics`.
     let ParsedDynamics::Known(source) = source_dynamics? else {
         return None;
+    };
+    let source = source.into_single()?;
+    let disturbance = match disturbance {
+        Some(w) => Some(w?),
+        None => None,
     };
     let target = match target_dynamics? {
         ParsedDynamics::Known(target) => Some(target),
@@ -813,6 +845,7 @@ fn check_spec(spec: JobSpec, limits: &Limits, c: &mut Collector) -> Option<Job> 
     let parts = compiled::Parts {
         source,
         target,
+        disturbance,
         controller,
         barrier,
     };

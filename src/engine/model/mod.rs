@@ -5,6 +5,7 @@
 //! only through a simulator (`simulator`). Imports `num`, `expr` and `nn`.
 
 pub mod compiled;
+pub mod family;
 pub mod job;
 mod parts;
 pub mod plane;

@@ -7,10 +7,11 @@
 use nalgebra::{DMatrix, DVector};
 
 use crate::engine::expr::Program;
+use crate::engine::model::family::{self, Family};
 use crate::engine::model::problem::Problem;
 use crate::engine::model::spec::{
     BarrierSpec, ConditionSpec, ControllerSpec, DynamicsSpec, LinearControllerSpec,
-    LinearDynamicsSpec, QuadraticSpec, SimulatorSpec,
+    LinearDynamicsSpec, ParamValue, QuadraticSpec, SimulatorSpec,
 };
 use crate::engine::model::system::{Barrier, Controller, Dynamics, state_vars};
 use crate::engine::nn::mlp::{Mlp, MlpWeights};
@@ -57,20 +58,22 @@ pub(super) fn check_matrix(
     problems.len() == before
 }
 
-/// Dynamics as a job gives them: known (expressions or linear), or only
+/// Dynamics as a job gives them: known (expressions or linear; for the
+/// target a family of plants when some values are intervals), or only
 /// through a simulator.
 pub(super) enum ParsedDynamics {
-    Known(Dynamics),
+    Known(Family),
     Simulated,
 }
 
-/// `x' = f(x, u)` with `n` states and `m` inputs, under `path`.
+/// `x' = f(x, u)` with `n` states and `m` inputs, under `path`; intervals
+/// among the values only where `family` allows them (the target).
 pub(super) fn dynamics(
     problems: &mut Vec<Problem>,
     path: &str,
     d: &DynamicsSpec,
-    n: usize,
-    m: usize,
+    (n, m): (usize, usize),
+    family: bool,
 ) -> Option<ParsedDynamics> {
     if let Some(sim) = &d.simulator {
         if d.expressions.is_some() || d.linear.is_some() || !d.params.is_empty() {
@@ -79,6 +82,9 @@ pub(super) fn dynamics(
         }
         return check_simulator(problems, &format!("{path}/simulator"), sim)
             .then_some(ParsedDynamics::Simulated);
+    }
+    if !family {
+        refuse_intervals(problems, path, d);
     }
     let known = match (&d.expressions, &d.linear) {
         (Some(_), Some(_)) => {
@@ -100,13 +106,35 @@ pub(super) fn dynamics(
     known.map(ParsedDynamics::Known)
 }
 
+/// The source is the one system the certificate was made for: an interval
+/// there is a problem at its path.
+fn refuse_intervals(problems: &mut Vec<Problem>, path: &str, d: &DynamicsSpec) {
+    let message = "an interval makes a family of plants, which only the target may be: the source is the one system its certificate holds for";
+    for (k, v) in &d.params {
+        if v.point().is_none() {
+            push(problems, format!("{path}/params/{k}"), message);
+        }
+    }
+    if let Some(lin) = &d.linear {
+        for (label, matrix) in [("A", &lin.a), ("B", &lin.b)] {
+            for (i, row) in matrix.iter().enumerate() {
+                for (j, v) in row.iter().enumerate() {
+                    if v.point().is_none() {
+                        push(problems, format!("{path}/linear/{label}/{i}/{j}"), message);
+                    }
+                }
+            }
+        }
+    }
+}
+
 fn expression_dynamics(
     problems: &mut Vec<Problem>,
     path: &str,
     d: &DynamicsSpec,
     exprs: &[String],
     (n, m): (usize, usize),
-) -> Option<Dynamics> {
+) -> Option<Family> {
     let before = problems.len();
     if exprs.len() != n {
         let message = format!(
@@ -115,10 +143,7 @@ fn expression_dynamics(
         );
         push(problems, format!("{path}/expressions"), message);
     }
-    for (k, v) in &d.params {
-        if !v.is_finite() {
-            push(problems, format!("{path}/params/{k}"), "must be finite");
-        }
+    for k in d.params.keys() {
         if is_reserved_name(k, n, m) {
             let message = "a parameter may not be named like a variable, a function or `pi`";
             push(problems, format!("{path}/params/{k}"), message);
@@ -127,17 +152,7 @@ fn expression_dynamics(
     if problems.len() != before {
         return None;
     }
-    match Dynamics::from_expressions(exprs, &d.params, n, m) {
-        Ok(dynamics) => Some(dynamics),
-        Err(e) => {
-            push(
-                problems,
-                format!("{path}/expressions/{}", e.expression),
-                e.to_string(),
-            );
-            None
-        }
-    }
+    family::expression_family(problems, path, d, exprs, (n, m))
 }
 
 fn linear_dynamics(
@@ -146,7 +161,7 @@ fn linear_dynamics(
     d: &DynamicsSpec,
     lin: &LinearDynamicsSpec,
     (n, m): (usize, usize),
-) -> Option<Dynamics> {
+) -> Option<Family> {
     if !d.params.is_empty() {
         push(
             problems,
@@ -154,12 +169,25 @@ fn linear_dynamics(
             "params apply to `expressions` only",
         );
     }
-    let a_ok = check_matrix(problems, &format!("{path}/linear/A"), &lin.a, n, n);
-    let b_ok = check_matrix(problems, &format!("{path}/linear/B"), &lin.b, n, m);
-    (a_ok && b_ok).then(|| Dynamics::Linear {
-        a: DMatrix::from_fn(n, n, |i, j| lin.a[i][j]),
-        b: DMatrix::from_fn(n, m, |i, j| lin.b[i][j]),
-    })
+    // The shapes first (each entry's value is checked by `linear_family`).
+    let shape = |matrix: &[Vec<ParamValue>]| -> Vec<Vec<f64>> {
+        matrix.iter().map(|r| vec![0.0; r.len()]).collect()
+    };
+    let a_ok = check_matrix(problems, &format!("{path}/linear/A"), &shape(&lin.a), n, n);
+    let b_ok = check_matrix(problems, &format!("{path}/linear/B"), &shape(&lin.b), n, m);
+    if !(a_ok && b_ok) {
+        return None;
+    }
+    match family::linear_family(problems, path, lin, (n, m))? {
+        Some(family) => Some(family),
+        None => {
+            let entry = |v: &ParamValue| v.point().unwrap_or(f64::NAN);
+            Some(Family::single_plant(Dynamics::Linear {
+                a: DMatrix::from_fn(n, n, |i, j| entry(&lin.a[i][j])),
+                b: DMatrix::from_fn(n, m, |i, j| entry(&lin.b[i][j])),
+            }))
+        }
+    }
 }
 
 /// Largest `max_batch` and `concurrency` of a simulator, and its longest timeout.

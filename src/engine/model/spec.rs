@@ -31,9 +31,77 @@ pub struct UnsafeSpec {
 #[serde(deny_unknown_fields)]
 pub struct LinearDynamicsSpec {
     #[serde(rename = "A")]
-    pub a: Vec<Vec<f64>>,
+    pub a: Vec<Vec<ParamValue>>,
     #[serde(rename = "B")]
-    pub b: Vec<Vec<f64>>,
+    pub b: Vec<Vec<ParamValue>>,
+}
+
+/// A parameter or a linear entry: a number, or (in the target only) an
+/// interval written `[lower, upper]`, which makes the target a family of
+/// plants (docs/design.md §9). A number serialises as it always did, so a
+/// job without intervals keeps its hash.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ParamValue {
+    Point(f64),
+    /// As written; validation requires two finite numbers, lower ≤ upper.
+    Interval(Vec<f64>),
+}
+
+impl ParamValue {
+    /// The number, when it is one.
+    pub fn point(&self) -> Option<f64> {
+        match self {
+            ParamValue::Point(v) => Some(*v),
+            ParamValue::Interval(_) => None,
+        }
+    }
+}
+
+impl From<f64> for ParamValue {
+    fn from(v: f64) -> Self {
+        ParamValue::Point(v)
+    }
+}
+
+impl Serialize for ParamValue {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        match self {
+            ParamValue::Point(v) => s.serialize_f64(*v),
+            ParamValue::Interval(v) => v.serialize(s),
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for ParamValue {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct Visit;
+        impl<'de> serde::de::Visitor<'de> for Visit {
+            type Value = ParamValue;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("a number or an interval [lower, upper]")
+            }
+            fn visit_f64<E>(self, v: f64) -> Result<ParamValue, E> {
+                Ok(ParamValue::Point(v))
+            }
+            fn visit_i64<E>(self, v: i64) -> Result<ParamValue, E> {
+                Ok(ParamValue::Point(v as f64))
+            }
+            fn visit_u64<E>(self, v: u64) -> Result<ParamValue, E> {
+                Ok(ParamValue::Point(v as f64))
+            }
+            fn visit_seq<A: serde::de::SeqAccess<'de>>(
+                self,
+                mut seq: A,
+            ) -> Result<ParamValue, A::Error> {
+                let mut v = Vec::new();
+                while let Some(x) = seq.next_element::<f64>()? {
+                    v.push(x);
+                }
+                Ok(ParamValue::Interval(v))
+            }
+        }
+        d.deserialize_any(Visit)
+    }
 }
 
 /// Exactly one of `expressions` (with `params`), `linear`, or (for the
@@ -44,7 +112,7 @@ pub struct DynamicsSpec {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub expressions: Option<Vec<String>>,
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
-    pub params: BTreeMap<String, f64>,
+    pub params: BTreeMap<String, ParamValue>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub linear: Option<LinearDynamicsSpec>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -173,6 +241,9 @@ pub struct TargetSpec {
     pub input_set: BoxSpec,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub lipschitz: Option<SystemLipschitzSpec>,
+    /// A box `W` added to every next state (docs/design.md §9).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub disturbance: Option<BoxSpec>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -270,6 +341,25 @@ pub struct TrainingSpec {
     /// before it existed keep their hash.
     #[serde(skip_serializing_if = "WarmStart::is_default")]
     pub warm_start: WarmStart,
+    /// How a family's members enter the loss (docs/design.md §9.2); left
+    /// out at its default like `warm_start`.
+    #[serde(skip_serializing_if = "FamilyLoss::is_default")]
+    pub family_loss: FamilyLoss,
+}
+
+/// The loss over a family's members: the mean over draws, or each state's worst member.
+#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum FamilyLoss {
+    #[default]
+    Mean,
+    Worst,
+}
+
+impl FamilyLoss {
+    fn is_default(&self) -> bool {
+        *self == FamilyLoss::default()
+    }
 }
 
 /// What the network starts from (docs/design.md §1.7).
@@ -299,6 +389,7 @@ impl Default for TrainingSpec {
             check_every: 500,
             time_limit_s: 600.0,
             warm_start: WarmStart::default(),
+            family_loss: FamilyLoss::default(),
         }
     }
 }
@@ -316,6 +407,10 @@ pub enum MethodSpec {
 pub struct CertificationSpec {
     pub method: MethodSpec,
     pub max_depth: u32,
+    /// Search the largest scale of the family's tolerances that still
+    /// certifies (docs/design.md §9.4); left out when false.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub robustness: bool,
 }
 
 impl Default for CertificationSpec {
@@ -323,6 +418,7 @@ impl Default for CertificationSpec {
         CertificationSpec {
             method: MethodSpec::Local,
             max_depth: 4,
+            robustness: false,
         }
     }
 }

@@ -4,6 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::engine::model::family::FamilyInfo;
 use crate::engine::num::bound::Bound;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -167,9 +168,74 @@ pub struct Certificate {
     /// coordinates (absent in certificates of 0.3.0).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub map: Option<crate::engine::verify::map::CertificationMap>,
+    /// The family of plants and the disturbance it holds for, with what no
+    /// controller removes and (when asked) how far beyond the stated
+    /// tolerances it holds (absent for one plant without a disturbance).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub family: Option<FamilyReport>,
     pub controller_sha256: String,
     pub job_sha256: String,
     pub version: String,
+}
+
+/// The family a certificate covers (docs/design.md §9).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FamilyReport {
+    /// Θ's intervals and `W`.
+    #[serde(flatten)]
+    pub family: FamilyInfo,
+    /// Computed before training (absent for a simulated target).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub irreducible: Option<Irreducible>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub robustness: Option<Robustness>,
+}
+
+/// What no single controller removes from the family, as lower bounds
+/// (docs/design.md §9.3).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Irreducible {
+    /// A lower bound of `max_x min_v max_{θ,w} ‖f(x, k(x)) − f̂_θ(x, v) − w‖`
+    /// over the states bounded (state units).
+    pub mismatch: f64,
+    /// Where it was found.
+    pub mismatch_at: Vec<f64>,
+    /// The same for the rise `B(f̂_θ(x, v) + w) − B(f(x, k(x)))`: the rise
+    /// no input avoids (absent when no state could be bounded).
+    pub rise: Option<f64>,
+    pub rise_at: Vec<f64>,
+    /// `η`, and `η / L_B`: the mismatch a global bound allows.
+    pub eta: f64,
+    pub allowance: f64,
+    /// Members `(θ, w)` examined, and states bounded.
+    pub members: usize,
+    pub states: usize,
+    /// `rise ≥ η` at a state of `R`: no controller can be certified.
+    pub impossible: bool,
+}
+
+/// How far the same controller holds: the largest scale `s` of the
+/// tolerances (`θ₀ + s·(Θ − θ₀)`, `s·W`) a pass certified (docs/design.md §9.4).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Robustness {
+    /// The largest scale certified (0 when none was).
+    pub scale: f64,
+    /// The interval searched.
+    pub searched: [f64; 2],
+    /// Each pass, in the order run.
+    pub passes: Vec<ScalePass>,
+    /// In words, e.g. "holds for every plant within 1.75× the stated tolerances".
+    pub statement: String,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ScalePass {
+    pub scale: f64,
+    pub certified: bool,
+    /// The pass's bound (≥ η where it stopped at a failed box; null when
+    /// unbounded).
+    pub bound: Option<f64>,
+    pub boxes: u64,
 }
 
 /// What tightening did (`verify::certify::Certifier::tighten`).

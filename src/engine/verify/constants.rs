@@ -109,6 +109,20 @@ fn image_hull(d: &Dynamics, b: &BoxN) -> Option<BoxN> {
     hull
 }
 
+/// `image + W`, rounded outward.
+fn plus_disturbance(image: &BoxN, w: Option<&BoxN>) -> BoxN {
+    let Some(w) = w else {
+        return image.clone();
+    };
+    let sum: Vec<Interval> = image
+        .intervals()
+        .into_iter()
+        .zip(w.intervals())
+        .map(|(a, b)| a + b)
+        .collect();
+    BoxN::from_intervals(&sum)
+}
+
 fn hull(a: &BoxN, b: &BoxN) -> BoxN {
     BoxN::new(
         (0..a.dim()).map(|j| a.lo[j].min(b.lo[j])).collect(),
@@ -128,8 +142,15 @@ fn point_row_norm(jac: &[f64], rows: usize, width: usize, cols: std::ops::Range<
     inf_norm_rows((0..rows).map(|i| cols.clone().map(move |j| jac[i * width + j])))
 }
 
-/// `(L_x, L_u)` of dynamics over `X × U`.
-fn dynamics_constants(d: &Dynamics, xu: &BoxN, cancel: &AtomicBool) -> (Constant, Constant) {
+/// `(L_x, L_u)` of dynamics over `X × U`: `L_u` over the first `inputs`
+/// columns after the state's (a family's program has its parameters after
+/// them, and `xu` then holds Θ too, so both are suprema over the members).
+fn dynamics_constants(
+    d: &Dynamics,
+    xu: &BoxN,
+    inputs: usize,
+    cancel: &AtomicBool,
+) -> (Constant, Constant) {
     let (n, m) = (d.n(), d.m());
     let w = n + m;
     let exact = matches!(d, Dynamics::Linear { .. });
@@ -159,7 +180,7 @@ fn dynamics_constants(d: &Dynamics, xu: &BoxN, cancel: &AtomicBool) -> (Constant
             },
         }
     };
-    (part(0..n), part(n..w))
+    (part(0..n), part(n..n + inputs))
 }
 
 /// `L_Δx = sup ‖∂f/∂x(x,u) − ∂f̂/∂x(x,v)‖` over `X × U × Û`.
@@ -295,8 +316,9 @@ pub fn barrier_constant_on_box(b: &Barrier, over: &BoxN, cancel: &AtomicBool) ->
     }
 }
 
-/// `f̂` at points `[x; v]` through the target (NaN rows after a failed call).
-fn target_at(target: &Target, n: usize, points: &[Vec<f64>]) -> Vec<Vec<f64>> {
+/// `f̂` at points `[x; v]` (`[x; v; θ]` for a family) through the target
+/// (NaN rows after a failed call); `mh` inputs.
+fn target_at(target: &Target, (n, mh): (usize, usize), points: &[Vec<f64>]) -> Vec<Vec<f64>> {
     let Some(width) = points.first().map(Vec::len) else {
         return Vec::new();
     };
@@ -306,8 +328,9 @@ fn target_at(target: &Target, n: usize, points: &[Vec<f64>]) -> Vec<Vec<f64>> {
     let col_refs: Vec<&[f64]> = cols.iter().map(Vec::as_slice).collect();
     let mut out = vec![vec![0.0; points.len()]; n];
     let mut out_refs: Vec<&mut [f64]> = out.iter_mut().map(Vec::as_mut_slice).collect();
-    let (x, v) = col_refs.split_at(n);
-    target.eval_columns(x, v, &mut out_refs, &mut Default::default());
+    let (x, rest) = col_refs.split_at(n);
+    let (v, theta) = rest.split_at(mh);
+    target.eval_columns((x, v, theta), &mut out_refs, &mut Default::default());
     (0..points.len())
         .map(|b| out.iter().map(|c| c[b]).collect())
         .collect()
@@ -326,7 +349,7 @@ fn simulated_image(target: &Target, xv: &BoxN, n: usize, l_x: f64, l_u: f64) -> 
         crate::engine::num::interval::mul_up(l_x, half(0..n)),
         crate::engine::num::interval::mul_up(l_u, half(n..xv.dim())),
     ]);
-    let at = target_at(target, n, &[c]).pop()?;
+    let at = target_at(target, (n, xv.dim() - n), &[c]).pop()?;
     if !spread.is_finite() || at.iter().any(|v| !v.is_finite()) {
         return None;
     }
@@ -548,20 +571,39 @@ pub fn compute_with(
     target: &Target,
     cancel: &AtomicBool,
 ) -> Result<Constants, Vec<Problem>> {
+    compute_for(job, target, job.model().disturbance.as_ref(), cancel)
+}
+
+/// [`compute_with`] for the family `target` holds and the disturbance `w`
+/// (a scaled family of the robustness search, docs/design.md §9.4). The
+/// target's constants are suprema over `X × Û × Θ` (§9.1) and the hull
+/// holds every member's image plus `W`.
+pub fn compute_for(
+    job: &Job,
+    target: &Target,
+    w: Option<&BoxN>,
+    cancel: &AtomicBool,
+) -> Result<Constants, Vec<Problem>> {
     let model = job.model();
     let x = job.state();
     let xu = x.product(job.source_input());
-    let xv = x.product(job.target_input());
-    let (l_x, l_u) = dynamics_constants(&model.source, &xu, cancel);
     let known = target.known();
+    // `X × Û`, times Θ for a family (the declarations are sampled there too).
+    let xv = match known {
+        Some(t) => t.extended(&x.product(job.target_input())).1,
+        None => x.product(job.target_input()),
+    };
+    let (l_x, l_u) = dynamics_constants(&model.source, &xu, job.m_source(), cancel);
     let (l_xh, l_uh) = known.map_or((UNBOUNDED, UNBOUNDED), |t| {
-        dynamics_constants(t, &xv, cancel)
+        dynamics_constants(t.extended(&xv).0, &xv, job.m_target(), cancel)
     });
     let l_dx = known.map_or(UNBOUNDED, |t| {
+        let (dynamics, _) = t.extended(&xv);
+        let v_theta = job.target_input().product(&t.theta_box());
         mismatch_constant(
             &model.source,
-            t,
-            (x, job.source_input(), job.target_input()),
+            dynamics,
+            (x, job.source_input(), &v_theta),
             cancel,
         )
     });
@@ -574,7 +616,7 @@ pub fn compute_with(
         o
     };
     let source_map = |ps: &[Vec<f64>]| ps.iter().map(|p| eval(&model.source, p)).collect();
-    let target_map = |ps: &[Vec<f64>]| target_at(target, n, ps);
+    let target_map = |ps: &[Vec<f64>]| target_at(target, (n, mh), ps);
     let controller_map = |ps: &[Vec<f64>]| {
         ps.iter()
             .map(|p| {
@@ -653,9 +695,10 @@ pub fn compute_with(
     let images = [
         image_hull(&model.source, &xu),
         match known {
-            Some(t) => image_hull(t, &xv),
+            Some(t) => image_hull(t.extended(&xv).0, &xv),
             None => simulated_image(target, &xv, n, l_xh.value.get(), l_uh.value.get()),
-        },
+        }
+        .map(|image| plus_disturbance(&image, w)),
     ];
     for image in images {
         match image {

@@ -7,9 +7,11 @@
 pub mod certificate;
 pub mod certify;
 pub mod constants;
+pub mod family;
 pub mod history;
 pub mod map;
 pub mod precision;
+pub mod robustness;
 pub mod shard;
 pub mod source_check;
 mod source_refine;

@@ -7,6 +7,7 @@
 //! for `k̂`) by a forward error analysis over the box, so the batched f64
 //! passes keep their speed; see `Program::rounding_bound`, `Mlp::rounding_bound`.
 
+use crate::engine::model::family::Family;
 use crate::engine::model::job::Job;
 use crate::engine::nn::mlp::Mlp;
 use crate::engine::num::interval::{Interval, mul_up, sum_up};
@@ -37,6 +38,12 @@ fn or_unbounded<T>(r: Result<T, crate::engine::expr::DomainError>, unbounded: T)
 
 impl PointErrors {
     pub fn new(job: &Job, consts: &Constants) -> PointErrors {
+        Self::for_target(job, consts, job.model().target.as_ref())
+    }
+
+    /// For the family `target` (a scaled one in the robustness search):
+    /// its rows' rounding over `X × Û × Θ`.
+    pub fn for_target(job: &Job, consts: &Constants, target: Option<&Family>) -> PointErrors {
         let model = job.model();
         let x = job.state().intervals();
         let xu = job.state().product(job.source_input()).intervals();
@@ -50,7 +57,7 @@ impl PointErrors {
                 .map(|e| sum_up(&[e, k_effect]))
                 .collect();
         // A simulator's answer is `f̂` by definition: it has no rounding to bound.
-        let target = match &model.target {
+        let target = match target {
             Some(known) => or_unbounded(known.rounding_bound(&xv), vec![f64::INFINITY; n]),
             None => vec![0.0; n],
         };

@@ -8,8 +8,8 @@
 
 use std::sync::OnceLock;
 
+use crate::engine::model::family::Family;
 use crate::engine::model::simulator::{Simulator, SimulatorError, SimulatorStats};
-use crate::engine::model::system::Dynamics;
 
 /// A target seen only at points; the certifier bounds it between points
 /// with the declared `L_x̂`, `L_û` of the job's constants.
@@ -19,7 +19,8 @@ pub struct Simulated<'a> {
 }
 
 pub enum Target<'a> {
-    Known(&'a Dynamics),
+    /// Compiled: one plant, or a family `f̂_θ`, `θ ∈ Θ`.
+    Known(&'a Family),
     Simulated(Simulated<'a>),
     /// The job's target is a simulator but the caller connected none: every
     /// evaluation fails with [`SimulatorError::NotConnected`].
@@ -46,7 +47,7 @@ impl<'a> Target<'a> {
         Target::Unconnected(OnceLock::new())
     }
 
-    pub fn known(&self) -> Option<&'a Dynamics> {
+    pub fn known(&self) -> Option<&'a Family> {
         match self {
             Target::Known(d) => Some(d),
             _ => None,
@@ -74,20 +75,21 @@ impl<'a> Target<'a> {
         }
     }
 
-    /// `f̂` at a batch of points: `x` holds `n` columns, `v` `mh` columns
-    /// (each `batch` long), `out` receives `n` columns. After a failed call
-    /// `out` is NaN (which every bound treats as unbounded) and the failure
-    /// is kept.
+    /// `f̂_θ` at a batch of points: `x` holds `n` columns, `v` `mh` columns,
+    /// `theta` one column per parameter of a family (none otherwise: each
+    /// point names its member), each `batch` long; `out` receives `n`
+    /// columns. After a failed call `out` is NaN (which every bound treats
+    /// as unbounded) and the failure is kept.
     pub fn eval_columns(
         &self,
-        x: &[&[f64]],
-        v: &[&[f64]],
+        (x, v, theta): (&[&[f64]], &[&[f64]], &[&[f64]]),
         out: &mut [&mut [f64]],
         scratch: &mut crate::engine::expr::Scratch<f64>,
     ) {
         let (sim, failure) = match self {
             Target::Known(d) => {
-                let cols: Vec<&[f64]> = x.iter().chain(v).copied().collect();
+                assert_eq!(theta.len(), d.p(), "one column per parameter of the family");
+                let cols: Vec<&[f64]> = x.iter().chain(v).chain(theta).copied().collect();
                 d.eval_batch(&cols, out, scratch);
                 return;
             }

@@ -194,6 +194,7 @@ fn certificate(
         training: json!({ "resumed_from": resumed_from }),
         history: checkpoint(job.spec().training.max_iterations).history,
         map: None,
+        family: None,
         controller_sha256: controller.sha256(),
         job_sha256: job.sha256().to_string(),
         version: "scripted".into(),

@@ -2,6 +2,7 @@
 //! network and the dynamics over each box, each row's spread in the form
 //! that bounds it best (`verify::spread`), and the barrier-side bound.
 
+use crate::engine::model::family::Family;
 use crate::engine::nn::crown::CrownWs;
 use crate::engine::nn::mlp::{EncloseWs, Mlp};
 use crate::engine::num::bound::Bound;
@@ -183,25 +184,83 @@ impl Certifier<'_> {
         let v_cols: Vec<&[f64]> = s.khat.chunks_exact(batch).collect();
         let mut f: Vec<&mut [f64]> = s.f.chunks_exact_mut(batch).collect();
         model.source.eval_batch(&xu, &mut f, &mut s.expr);
-        let mut fh: Vec<&mut [f64]> = s.fh.chunks_exact_mut(batch).collect();
-        self.target
-            .eval_columns(&x_cols, &v_cols, &mut fh, &mut s.expr);
+        // A family's members are enclosed at each centre instead (below).
+        let family = self.target.known().filter(|t| t.p() > 0);
+        if family.is_none() {
+            let mut fh: Vec<&mut [f64]> = s.fh.chunks_exact_mut(batch).collect();
+            self.target
+                .eval_columns((&x_cols, &v_cols, &[]), &mut fh, &mut s.expr);
+        }
         let khat_err = self
             .point
             .khat(khat, self.job.state(), self.consts.l_uh.value.get());
+        s.signed.resize(n * batch, 0.0);
+        if family.is_some() || self.disturbance.is_some() {
+            self.family_mismatch(family, xs, batch, khat_err, s, out);
+            return;
+        }
         let row_err: Vec<f64> = (0..n)
             .map(|i| sum_up(&[self.point.source[i], self.point.target[i], khat_err]))
             .collect();
         // |f − f̂| computed is within a relative u of the exact difference of
         // the two computed values; the sum with the error bound rounds once.
         let widen = 1.0 + 2.0 * f64::EPSILON;
-        s.signed.resize(n * batch, 0.0);
         for b in 0..batch {
             for i in 0..n {
                 let (f, fh) = (s.f[i * batch + b], s.fh[i * batch + b]);
                 s.signed[b * n + i] = f - fh;
                 let v = ((f - fh).abs() + row_err[i]) * widen;
                 out[b * n + i] = if v.is_nan() { f64::INFINITY } else { v };
+            }
+        }
+    }
+
+    /// [`Self::mismatch_at`] for a family of plants or a disturbance
+    /// (docs/design.md §9.1): per centre and row the enclosure
+    /// `D = [f ± e] − F̂ − W` of `d_{θ,w}(c)` over every member, `F̂` the
+    /// interval evaluation of `f̂` over `{c} × {k̂(c)} × Θ` (or, for one
+    /// plant, its computed point value within its rounding bound); the
+    /// signed value is `D`'s midpoint `m` and the row bound
+    /// `|m| + rad D + khat_err`, so that `m ± (bound − |m|)` contains `D`.
+    fn family_mismatch(
+        &self,
+        family: Option<&Family>,
+        xs: &[f64],
+        batch: usize,
+        khat_err: f64,
+        s: &mut Scratch,
+        out: &mut [f64],
+    ) {
+        let (n, mh) = (self.job.n(), self.job.m_target());
+        let mut xv = vec![Interval::ZERO; n + mh];
+        let mut fh = vec![Interval::ZERO; n];
+        for b in 0..batch {
+            if let Some(family) = family {
+                for j in 0..n {
+                    xv[j] = Interval::point(xs[j * batch + b]);
+                }
+                for v in 0..mh {
+                    xv[n + v] = Interval::point(s.khat[v * batch + b]);
+                }
+                if family.enclose(&xv, &mut fh).is_err() {
+                    fh.fill(Interval::ENTIRE);
+                }
+            } else {
+                for (i, y) in fh.iter_mut().enumerate() {
+                    *y = Interval::centered(s.fh[i * batch + b], self.point.target[i]);
+                }
+            }
+            for i in 0..n {
+                let f = Interval::centered(s.f[i * batch + b], self.point.source[i]);
+                let mut d = f - fh[i];
+                if let Some(w) = &self.disturbance {
+                    d = d - Interval::new(w.lo[i], w.hi[i]);
+                }
+                let m = d.mid();
+                let radius = (d.hi() - m).max(m - d.lo()).next_up();
+                let bound = sum_up(&[m.abs(), radius, khat_err]);
+                s.signed[b * n + i] = if m.is_finite() { m } else { 0.0 };
+                out[b * n + i] = if bound.is_nan() { f64::INFINITY } else { bound };
             }
         }
     }
@@ -332,6 +391,11 @@ impl Certifier<'_> {
             for (j, y) in w.fho.iter_mut().enumerate() {
                 let c = s.fh[j * batch + b];
                 *y = Interval::new((c - spread).next_down(), (c + spread).next_up());
+            }
+        }
+        if let Some(dist) = &self.disturbance {
+            for (j, y) in w.fho.iter_mut().enumerate() {
+                *y = *y + Interval::new(dist.lo[j], dist.hi[j]);
             }
         }
         let next_ok = !self.check_next

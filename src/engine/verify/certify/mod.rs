@@ -43,6 +43,7 @@ use crate::engine::model::Region;
 use crate::engine::model::job::Job;
 use crate::engine::model::system::Barrier;
 use crate::engine::num::grid::Grid;
+use crate::engine::num::sets::BoxN;
 use crate::engine::verify::certificate::Constant;
 use crate::engine::verify::constants::Constants;
 use crate::engine::verify::map::MapFrame;
@@ -83,8 +84,10 @@ pub struct Certifier<'a> {
     directional: Option<(Vec<f64>, f64)>,
     /// Rounding bounds of the point values of `f`, `k`, `f̂` and `B`.
     point: PointErrors,
-    /// `f̂` as compiled dynamics or through a simulator.
+    /// `f̂` as compiled dynamics (one plant or a family) or through a simulator.
     pub target: Target<'a>,
+    /// `W`, added to every next state of the target (docs/design.md §9).
+    disturbance: Option<BoxN>,
     /// Boxes per batched evaluation.
     batch: usize,
     /// Bound rows of `d` by the affine form as well as by the mean-value
@@ -132,7 +135,8 @@ impl<'a> Certifier<'a> {
             _ => None,
         };
         Certifier {
-            point: PointErrors::new(job, consts),
+            point: PointErrors::for_target(job, consts, target.known()),
+            disturbance: model.disturbance.clone(),
             map_frame: MapFrame::new(job.state(), job.plane().axes()),
             directional,
             sample_lo,
@@ -154,6 +158,25 @@ impl<'a> Certifier<'a> {
             },
             target,
         }
+    }
+
+    /// The same certifier for another family and disturbance (a scaled one
+    /// of the robustness search): its point errors follow the family.
+    pub fn for_family(
+        job: &'a Job,
+        consts: &'a Constants,
+        target: Target<'a>,
+        disturbance: Option<BoxN>,
+    ) -> Certifier<'a> {
+        Certifier {
+            disturbance,
+            ..Self::with_target(job, consts, target)
+        }
+    }
+
+    /// `W`, when the target has one.
+    pub fn disturbance(&self) -> Option<&BoxN> {
+        self.disturbance.as_ref()
     }
 
     /// The same certifier with the affine form of [`crate::engine::verify::spread`]
