@@ -20,10 +20,12 @@ use crate::engine::learn::warm_start;
 use crate::engine::model::family::Family;
 use crate::engine::model::family::FamilyInfo;
 use crate::engine::model::job::Job;
-use crate::engine::model::spec::{MethodSpec, WarmStart};
+use crate::engine::model::spec::{FamilyLoss, MethodSpec, WarmStart};
+use crate::engine::model::system::Barrier;
 use crate::engine::nn::mlp::Mlp;
 use crate::engine::nn::network::{Adam, Network, Workspace};
 use crate::engine::num::bound::Bound;
+use crate::engine::num::sets::BoxN;
 use crate::engine::verify::certificate::{
     Bounds, Cells, Certificate, FamilyReport, Irreducible, NextStates, Verdict, WorstCell,
 };
@@ -76,8 +78,8 @@ struct Half {
     cols: Vec<Vec<f32>>,
     fh: Vec<Vec<f32>>,
     ju: Vec<Vec<f32>>,
-    /// The worst member's `fh` and `ju` so far (`family_loss: "worst"`).
-    worst: members::Worst,
+    /// Every member set's `fh` and `ju` (a family only).
+    members: members::Members,
     ws: Workspace,
     expr: ExprScratch<f32>,
 }
@@ -92,7 +94,7 @@ impl Half {
             cols: vec![vec![0.0; size]; n + mh + p],
             fh: vec![vec![0.0; size]; n],
             ju: vec![vec![0.0; size]; n * mh],
-            worst: members::Worst::default(),
+            members: members::Members::default(),
             ws: Workspace::default(),
             expr: ExprScratch::default(),
         }
@@ -229,8 +231,7 @@ impl<'a> Trainer<'a> {
             match self.cert.target.known() {
                 Some(target) => {
                     let cells = self.cert.sample_cells(sizes[k], &mut rng);
-                    let loss = self.job.spec().training.family_loss;
-                    let sets = members::sets(target, loss, cells.len(), &mut rng);
+                    let sets = members::sets(target, cells.len(), &mut rng);
                     self.half_loss(net, (target, &sets), &cells, size, h)
                 }
                 None => regression_half_loss(net, self.inverse(), sizes[k], size, &mut rng, h),
@@ -245,8 +246,9 @@ impl<'a> Trainer<'a> {
 
     /// The summed loss of `cells` and, in `bt.ws.grad`, its share of the
     /// gradient of the mean loss over `total` cells. `sets` are the members
-    /// each element is evaluated under (one set, or for the worst-case loss
-    /// several, of which each element keeps its worst; docs/design.md §9.2).
+    /// each element is evaluated under (one empty set for one plant); a
+    /// family's loss is [`members::Members::loss`], aimed inward
+    /// (docs/design.md §9.2).
     fn half_loss(
         &self,
         net: &Network,
@@ -284,6 +286,7 @@ impl<'a> Trainer<'a> {
         for k in 0..mh {
             bt.cols[n + k][..size].copy_from_slice(&bt.v[k * size..(k + 1) * size]);
         }
+        let family = sets.len() > 1 || self.cert.disturbance().is_some();
         for (k, set) in sets.iter().enumerate() {
             for (q, col) in bt.cols[n + mh..].iter_mut().enumerate() {
                 col[..size].copy_from_slice(&set[q * size..(q + 1) * size]);
@@ -292,15 +295,35 @@ impl<'a> Trainer<'a> {
             let mut fh: Vec<&mut [f32]> = bt.fh.iter_mut().map(|c| &mut c[..size]).collect();
             let mut ju: Vec<&mut [f32]> = bt.ju.iter_mut().map(|c| &mut c[..size]).collect();
             target.jacobian_u_batch(&cols, &mut fh, &mut ju, &mut bt.expr);
-            if sets.len() > 1 {
-                bt.worst
-                    .keep(k, (&bt.fh, &bt.ju), &bt.targets[..n * size], size);
+            if family {
+                bt.members.store(k, (&bt.fh, &bt.ju), size);
             }
         }
-        if sets.len() > 1 {
-            bt.worst.restore(&mut bt.fh, &mut bt.ju, size);
-        }
         let scale = 1.0 / total as f32;
+        if family {
+            let radius = self
+                .cert
+                .disturbance()
+                .map(BoxN::widths)
+                .unwrap_or_default();
+            let radius: Vec<f64> = radius.iter().map(|w| 0.5 * w).collect();
+            let quadratic = match &model.barrier {
+                Barrier::Quadratic(q) => Some(q),
+                _ => None,
+            };
+            let targets = &mut bt.targets[..n * size];
+            bt.members
+                .aim_inward(sets.len(), targets, (quadratic, &radius), size);
+            let worst = self.job.spec().training.family_loss == FamilyLoss::Worst;
+            let loss = bt.members.loss(
+                (sets.len(), worst),
+                targets,
+                &mut bt.dv[..mh * size],
+                (scale, size),
+            );
+            net.backward(&bt.dv[..mh * size], size, &mut bt.ws);
+            return loss;
+        }
         let mut loss = 0.0f64;
         bt.dv[..mh * size].fill(0.0);
         for i in 0..n {
