@@ -46,12 +46,11 @@ pub fn refusal(irreducible: &Irreducible, job: &Job) -> Vec<Problem> {
     if !irreducible.impossible {
         return Vec::new();
     }
-    let path = if job.spec().target.disturbance.is_some()
-        && job.model().target.as_ref().is_none_or(|t| t.p() == 0)
-    {
-        "/target/disturbance"
-    } else {
-        "/target/dynamics"
+    let parameters = job.model().target.as_ref().is_some_and(|t| t.p() > 0);
+    let path = match (parameters, job.spec().target.disturbance.is_some()) {
+        (true, true) => "/target",
+        (false, true) => "/target/disturbance",
+        _ => "/target/dynamics",
     };
     vec![Problem {
         path: path.into(),
