@@ -18,6 +18,9 @@ pub struct Simulated<'a> {
     failure: OnceLock<SimulatorError>,
 }
 
+/// Columns of a batch, one slice per coordinate.
+pub type Columns<'c> = &'c [&'c [f64]];
+
 pub enum Target<'a> {
     /// Compiled: one plant, or a family `f̂_θ`, `θ ∈ Θ`.
     Known(&'a Family),
@@ -82,7 +85,7 @@ impl<'a> Target<'a> {
     /// as unbounded) and the failure is kept.
     pub fn eval_columns(
         &self,
-        (x, v, theta): (&[&[f64]], &[&[f64]], &[&[f64]]),
+        (x, v, theta): (Columns<'_>, Columns<'_>, Columns<'_>),
         out: &mut [&mut [f64]],
         scratch: &mut crate::engine::expr::Scratch<f64>,
     ) {
