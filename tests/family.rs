@@ -41,9 +41,51 @@ fn motor_next(x: &[f64], u: f64, (r, l): (f64, f64), w: &[f64]) -> [f64; 2] {
     ]
 }
 
-fn motor_source(x: &[f64], u: f64) -> [f64; 2] {
+/// The source's closed loop `f(x, k(x))`, its controller saturated to `U`.
+fn motor_source(x: &[f64]) -> [f64; 2] {
+    let g = [-8.999999850439867, -0.09411190649127962];
+    let u = (g[0] * x[0] + g[1] * x[1]).clamp(-1.0, 1.0);
     motor_next(x, u, (1.0, 0.5), &[0.0, 0.0])
 }
+
+/// The pendulum's target, written here apart from the engine: `m`, `l` a
+/// member, `w` its disturbance.
+fn pendulum_next(x: &[f64], u: f64, (m, l): (f64, f64), w: &[f64]) -> [f64; 2] {
+    let (tau, g) = (0.01, 9.8);
+    [
+        x[0] + tau * x[1] + w[0],
+        x[1] + g * tau / l * (x[0] + u / (m * l * l)).sin() + w[1],
+    ]
+}
+
+fn pendulum_source(x: &[f64]) -> [f64; 2] {
+    let g = [-1.8921475829418992, -1.1430001672225867];
+    let u = (g[0] * x[0] + g[1] * x[1]).clamp(-10.0, 10.0);
+    pendulum_next(x, u, (1.0, 1.0), &[0.0, 0.0])
+}
+
+/// A member's next state: the state, the input, θ and `w`.
+type MemberStep = fn(&[f64], f64, (f64, f64), &[f64]) -> [f64; 2];
+
+/// A plant of the tests: its two interval parameters' names, the target
+/// with a member and a disturbance, and the source's closed loop.
+struct Plant {
+    names: [&'static str; 2],
+    target: MemberStep,
+    source: fn(&[f64]) -> [f64; 2],
+}
+
+const MOTOR: Plant = Plant {
+    names: ["R", "L"],
+    target: motor_next,
+    source: motor_source,
+};
+
+const PENDULUM: Plant = Plant {
+    names: ["m", "l"],
+    target: pendulum_next,
+    source: pendulum_source,
+};
 
 /// 200 members of Θ × W (corners of Θ and of W half the time, else
 /// uniform), each checked at `states` random states of `S` (half of them in
@@ -51,7 +93,13 @@ fn motor_source(x: &[f64], u: f64) -> [f64; 2] {
 /// `B(f̂_θ(x, k̂(x)) + w) ≤ 0`, the next state inside `X`, and the rise over
 /// the source's next state below the certificate's bound. Returns the
 /// largest rise seen.
-fn check_members(job: &Job, cert: &Certificate, khat: &Mlp, w: [f64; 2], states: usize) -> f64 {
+fn check_members(
+    (plant, job): (&Plant, &Job),
+    cert: &Certificate,
+    khat: &Mlp,
+    w: [f64; 2],
+    states: usize,
+) -> f64 {
     let Barrier::Quadratic(q) = &job.model().barrier else {
         panic!("quadratic barrier");
     };
@@ -61,11 +109,7 @@ fn check_members(job: &Job, cert: &Certificate, khat: &Mlp, w: [f64; 2], states:
         cbc_transfer::engine::model::spec::ParamValue::Interval(v) => (v[0], v[1]),
         cbc_transfer::engine::model::spec::ParamValue::Point(v) => (v, v),
     };
-    let (r_range, l_range) = (range("R"), range("L"));
-    let k_src = |x: &[f64]| {
-        let g = [-8.999999850439867, -0.09411190649127962];
-        (g[0] * x[0] + g[1] * x[1]).clamp(-1.0, 1.0)
-    };
+    let (a_range, b_range) = (range(plant.names[0]), range(plant.names[1]));
     let mut rng = ChaCha8Rng::seed_from_u64(28);
     let pick = |rng: &mut ChaCha8Rng, (lo, hi): (f64, f64), corner: bool| {
         if corner {
@@ -78,8 +122,8 @@ fn check_members(job: &Job, cert: &Certificate, khat: &Mlp, w: [f64; 2], states:
     for member in 0..200 {
         let corner = member % 2 == 0;
         let theta = (
-            pick(&mut rng, r_range, corner),
-            pick(&mut rng, l_range, corner),
+            pick(&mut rng, a_range, corner),
+            pick(&mut rng, b_range, corner),
         );
         let wm = [
             pick(&mut rng, (-w[0], w[0]), corner),
@@ -98,16 +142,18 @@ fn check_members(job: &Job, cert: &Certificate, khat: &Mlp, w: [f64; 2], states:
                 continue;
             }
             checked += 1;
-            let next = motor_next(&x, khat.eval(&x)[0], theta, &wm);
+            let next = (plant.target)(&x, khat.eval(&x)[0], theta, &wm);
             let b_next = q.value(&next);
             assert!(
                 b_next <= 0.0 && job.state().contains(&next),
-                "member R, L = {theta:?}, w = {wm:?}: B(f̂(x)) = {b_next:e} at x = {x:?}, next {next:?}"
+                "member {:?} = {theta:?}, w = {wm:?}: B(f̂(x)) = {b_next:e} at x = {x:?}, next {next:?}",
+                plant.names
             );
-            let rise = b_next - q.value(&motor_source(&x, k_src(&x)));
+            let rise = b_next - q.value(&(plant.source)(&x));
             assert!(
                 rise <= cert.bound,
-                "member R, L = {theta:?}, w = {wm:?}: rise {rise:e} above the certified bound {:e} at x = {x:?}",
+                "member {:?} = {theta:?}, w = {wm:?}: rise {rise:e} above the certified bound {:e} at x = {x:?}",
+                plant.names,
                 cert.bound
             );
             worst = worst.max(rise);
@@ -236,7 +282,7 @@ fn the_motor_family_holds_for_every_sampled_member_and_disturbance() {
         .expect("computed before training");
     assert!(!irreducible.impossible && irreducible.mismatch > 0.0);
     let khat = Mlp::from_weights(&weights, None).unwrap();
-    let worst = check_members(&job, &cert, &khat, w, 500);
+    let worst = check_members((&MOTOR, &job), &cert, &khat, w, 500);
     assert!(worst > 0.0, "the members do raise B: {worst}");
 }
 
@@ -317,5 +363,16 @@ fn the_robustness_search_reports_how_far_the_controller_holds() {
             .unwrap(),
         ..cert.clone()
     };
-    check_members(&wide, &at_scale, &khat, [0.0, 0.0], 200);
+    check_members((&MOTOR, &wide), &at_scale, &khat, [0.0, 0.0], 200);
+}
+
+#[test]
+fn the_pendulum_family_holds_for_every_sampled_member_and_disturbance() {
+    let job = job(&example("pendulum-family.json"));
+    let (weights, cert) = common::transfer(&job);
+    assert_eq!(cert.verdict, Verdict::Certified, "{:?}", cert.reason);
+    let khat = Mlp::from_weights(&weights, None).unwrap();
+    let w = [1e-4, 1e-4];
+    let worst = check_members((&PENDULUM, &job), &cert, &khat, w, 200);
+    assert!(worst > 0.0, "the members do raise B: {worst}");
 }
