@@ -1,9 +1,11 @@
 //! The soundness torture test: small random jobs (1-D and 2-D; polynomial,
 //! trigonometric and deliberately ill-conditioned expressions; declared
 //! constants, some false; hidden oscillations between grid centres; exact
-//! inverse networks with random perturbations). Whenever the engine says the
-//! bound holds, the source condition it verified and the target condition it
-//! certified are checked at 10⁴ states of the region with an evaluator
+//! inverse networks with random perturbations; target families with interval
+//! coefficients and a disturbance box). Whenever the engine says the bound
+//! holds, the source condition it verified and the target condition it
+//! certified (for a family, at a member and a disturbance drawn per state) are
+//! checked at 10⁴ states of the region with an evaluator
 //! written apart from the engine's: the expressions are built here as trees
 //! and evaluated in double-double arithmetic (`twofloat`, about 106 bits),
 //! so f64 cancellation cannot hide a violation from it.
@@ -29,6 +31,8 @@ enum E {
     X(usize),
     U(usize),
     C(f64),
+    /// A parameter of the target family (`th1`, `th2`, …).
+    P(usize),
     Add(Box<E>, Box<E>),
     Sub(Box<E>, Box<E>),
     Mul(Box<E>, Box<E>),
@@ -54,6 +58,7 @@ impl E {
             E::X(i) => format!("x{}", i + 1),
             E::U(i) => format!("u{}", i + 1),
             E::C(c) => format!("({c:?})"),
+            E::P(i) => format!("th{}", i + 1),
             E::Add(a, b) => format!("({} + {})", a.render(), b.render()),
             E::Sub(a, b) => format!("({} - {})", a.render(), b.render()),
             E::Mul(a, b) => format!("({} * {})", a.render(), b.render()),
@@ -62,14 +67,21 @@ impl E {
     }
 
     fn eval(&self, x: &[TwoFloat], u: &[TwoFloat]) -> TwoFloat {
+        self.eval_member(x, u, &[])
+    }
+
+    /// The value for the family's member `theta`.
+    fn eval_member(&self, x: &[TwoFloat], u: &[TwoFloat], theta: &[f64]) -> TwoFloat {
+        let ev = |e: &E| e.eval_member(x, u, theta);
         match self {
             E::X(i) => x[*i],
             E::U(i) => u[*i],
             E::C(c) => TwoFloat::from(*c),
-            E::Add(a, b) => a.eval(x, u) + b.eval(x, u),
-            E::Sub(a, b) => a.eval(x, u) - b.eval(x, u),
-            E::Mul(a, b) => a.eval(x, u) * b.eval(x, u),
-            E::Sin(a) => a.eval(x, u).sin(),
+            E::P(i) => TwoFloat::from(theta[*i]),
+            E::Add(a, b) => ev(a) + ev(b),
+            E::Sub(a, b) => ev(a) - ev(b),
+            E::Mul(a, b) => ev(a) * ev(b),
+            E::Sin(a) => ev(a).sin(),
         }
     }
 }
@@ -85,6 +97,11 @@ struct Case {
     p: Vec<f64>,
     eta: f64,
     khat: MlpWeights,
+    /// The target family's parameter intervals `th1, th2, …` (empty for
+    /// one plant) and the disturbance's radius per row (`W` a centred box;
+    /// empty without one).
+    theta: Vec<(f64, f64)>,
+    w: Vec<f64>,
 }
 
 /// The families of dynamics rows: what each does to the f64 evaluator.
@@ -113,6 +130,13 @@ fn generate(seed: u64) -> Case {
     let p: Vec<f64> = (0..n).map(|_| rng.random_range(1.0..1.2)).collect();
     let eta = rng.random_range(0.05..0.6);
     let (mut source, mut target, mut controller, mut inverse) = (vec![], vec![], vec![], vec![]);
+    // Half the cases (but hidden oscillations) have a target family: each
+    // row's ĉ and b̂ become intervals around the nominal ones.
+    // Drawn from a generator of their own, so that a case without a family
+    // is the case it always was.
+    let mut family_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x0fa3_11e5);
+    let is_family = !matches!(family, Family::HiddenOscillation) && family_rng.random_bool(0.5);
+    let mut theta: Vec<(f64, f64)> = Vec::new();
     for i in 0..n {
         // Cancelling rows come close to the identity, where f64's loss of
         // `x` matters most to the source condition.
@@ -125,10 +149,10 @@ fn generate(seed: u64) -> Case {
         let b_hat = b * rng.random_range(0.7..1.3);
         let c_hat = c + rng.random_range(-0.05..0.05);
         let g = rng.random_range(-0.9..0.3);
-        let state = |c: f64| match family {
-            Family::Cancelling => mul(E::C(c), sub(add(E::X(i), E::C(big)), E::C(big))),
-            Family::Trigonometric => add(mul(E::C(c), E::X(i)), mul(E::C(0.1), sin(E::X(i)))),
-            _ => mul(E::C(c), E::X(i)),
+        let state = |c: E| match family {
+            Family::Cancelling => mul(c, sub(add(E::X(i), E::C(big)), E::C(big))),
+            Family::Trigonometric => add(mul(c, E::X(i)), mul(E::C(0.1), sin(E::X(i)))),
+            _ => mul(c, E::X(i)),
         };
         match family {
             Family::HiddenOscillation => {
@@ -146,8 +170,17 @@ fn generate(seed: u64) -> Case {
                 inverse.push(vec![0.0; n]);
             }
             _ => {
-                source.push(add(state(c), mul(E::C(b), E::U(i))));
-                target.push(add(state(c_hat), mul(E::C(b_hat), E::U(i))));
+                source.push(add(state(E::C(c)), mul(E::C(b), E::U(i))));
+                let (c_coef, b_coef) = if is_family {
+                    let dc = family_rng.random_range(0.0..0.02);
+                    let db = family_rng.random_range(0.0..0.05);
+                    theta.push((c_hat - dc, c_hat + dc));
+                    theta.push((b_hat * (1.0 - db), b_hat * (1.0 + db)));
+                    (E::P(theta.len() - 2), E::P(theta.len() - 1))
+                } else {
+                    (E::C(c_hat), E::C(b_hat))
+                };
+                target.push(add(state(c_coef), mul(b_coef, E::U(i))));
                 controller.push(mul(E::C(g), E::X(i)));
                 // The exact inverse, v = (b·g·x + (c − ĉ)·x)/b̂ (ignoring the
                 // saturation), times a random factor near 1.
@@ -191,6 +224,23 @@ fn generate(seed: u64) -> Case {
         };
         doc["source"]["lipschitz"] = json!({"u": l_u, "x": rng.random_range(0.0..2.0)});
     }
+    let params: serde_json::Map<String, Value> = theta
+        .iter()
+        .enumerate()
+        .map(|(q, (lo, hi))| (format!("th{}", q + 1), json!([lo, hi])))
+        .collect();
+    if !params.is_empty() {
+        doc["target"]["dynamics"]["params"] = Value::Object(params);
+    }
+    let w: Vec<f64> = if is_family && family_rng.random_bool(0.5) {
+        (0..n).map(|_| family_rng.random_range(0.0..0.01)).collect()
+    } else {
+        Vec::new()
+    };
+    if !w.is_empty() {
+        let lower: Vec<f64> = w.iter().map(|r| -r).collect();
+        doc["target"]["disturbance"] = json!({"lower": lower, "upper": w});
+    }
     Case {
         doc,
         n,
@@ -200,6 +250,8 @@ fn generate(seed: u64) -> Case {
         p,
         eta,
         khat: linear_network(&inverse),
+        theta,
+        w,
     }
 }
 
@@ -302,11 +354,29 @@ fn violation(case: &Case, job: &Job, seed: u64) -> Option<String> {
         }
         // The served controller is the f64 network, evaluated as served.
         let v: Vec<TwoFloat> = mlp.eval(&x).iter().map(|v| TwoFloat::from(*v)).collect();
-        let next_hat: Vec<TwoFloat> = case.target.iter().map(|f| f.eval(&xd, &v)).collect();
+        // A family: a member and a disturbance per state, a corner of Θ
+        // and of W half the time.
+        let corner = rng.random_bool(0.5);
+        let mut pick = |r: (f64, f64)| match corner {
+            true if rng.random_bool(0.5) => r.1,
+            true => r.0,
+            false if r.0 < r.1 => rng.random_range(r.0..=r.1),
+            false => r.0,
+        };
+        let theta: Vec<f64> = case.theta.iter().map(|r| pick(*r)).collect();
+        let w: Vec<f64> = case.w.iter().map(|r| pick((-r, *r))).collect();
+        let next_hat: Vec<TwoFloat> = case
+            .target
+            .iter()
+            .enumerate()
+            .map(|(i, f)| {
+                f.eval_member(&xd, &v, &theta) + TwoFloat::from(w.get(i).copied().unwrap_or(0.0))
+            })
+            .collect();
         let b_hat = barrier(&case.p, &next_hat);
         if b_hat > TwoFloat::from(0.0) {
             return Some(format!(
-                "certified, but B(f̂(x, k̂(x))) = {:e} > 0 at x = {x:?}",
+                "certified, but B(f̂_θ(x, k̂(x)) + w) = {:e} > 0 at x = {x:?}, θ = {theta:?}, w = {w:?}",
                 b_hat.hi()
             ));
         }
@@ -332,15 +402,16 @@ proptest! {
 /// property above checks nothing.
 #[test]
 fn the_generator_yields_certified_jobs_in_every_dimension() {
-    let mut certified = [0, 0];
+    let (mut certified, mut families) = ([0, 0], 0);
     for seed in 0..40 {
         let case = generate(seed);
         if let Some((_, true)) = engine_verdict(&case) {
             certified[case.n - 1] += 1;
+            families += usize::from(!case.theta.is_empty());
         }
     }
     assert!(
-        certified.iter().all(|c| *c >= 3),
-        "certified per dimension: {certified:?}"
+        certified.iter().all(|c| *c >= 3) && families >= 3,
+        "certified per dimension: {certified:?}, of them families: {families}"
     );
 }
