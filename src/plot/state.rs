@@ -31,7 +31,13 @@ pub fn draw(job: &Job, slice: &Slice, certificate: &Certificate) -> Result<Strin
             Some(_) => "map: max over the other coordinates".to_string(),
             None => "no map in this certificate".to_string(),
         };
-        let caption = format!("State set{}; {map_note}", slice.describe());
+        // A family's map holds for every member; the scale says how far.
+        let robustness = certificate
+            .family
+            .as_ref()
+            .and_then(|f| f.robustness.as_ref())
+            .map_or(String::new(), |r| format!("; {}", r.statement));
+        let caption = format!("State set{}; {map_note}{robustness}", slice.describe());
         let mut chart = plane_chart(&main, job, slice, caption)?;
         if let Some(map) = &certificate.map {
             draw_map(&mut chart, map)?;

@@ -16,6 +16,7 @@ use axum::response::{Html, IntoResponse, Redirect, Response};
 use serde::Deserialize;
 
 use crate::engine::Certificate;
+use crate::engine::verify::certificate::FamilyReport;
 use crate::plot::FIGURE_FILES;
 use crate::service::http::auth::{self, Access, TOKEN_COOKIE};
 use crate::service::http::error::{ServiceError, not_found};
@@ -220,6 +221,9 @@ async fn certificate_section(state: &AppState, controller: &str) -> Result<Strin
         );
     }
     out += "</div>";
+    if let Some(family) = &c.family {
+        out += &family_section(family);
+    }
     out += "<h3>Bounds</h3><table id=\"bounds\"><tr><th>bound</th><th>value</th><th>η</th><th></th></tr>";
     out += &bound_row("paper", Some(c.bounds.paper), c.eta);
     out += &bound_row("mismatch", Some(c.bounds.mismatch), c.eta);
@@ -234,6 +238,47 @@ async fn certificate_section(state: &AppState, controller: &str) -> Result<Strin
         );
     }
     Ok(out + "</table>")
+}
+
+/// Θ, `W`, the irreducible mismatch and the robustness scale of a family's
+/// certificate.
+fn family_section(report: &FamilyReport) -> String {
+    let mut out = String::from(
+        "<h3>Family</h3><table id=\"family\"><tr><th>parameter</th><th>lower</th><th>upper</th></tr>",
+    );
+    for p in &report.family.parameters {
+        out += &format!(
+            "<tr><td>{}</td><td>{}</td><td>{}</td></tr>",
+            escape(&p.name),
+            p.lower,
+            p.upper
+        );
+    }
+    if let Some(w) = &report.family.disturbance {
+        out += &format!(
+            "<tr><td>W (disturbance)</td><td>{:?}</td><td>{:?}</td></tr>",
+            w.lower, w.upper
+        );
+    }
+    out += "</table>";
+    if let Some(i) = &report.irreducible {
+        let rise = i.rise.map_or("-".to_string(), |r| format!("{r:.3e}"));
+        out += &format!(
+            "<p>irreducible mismatch ≥ {:.3e} (allowance η/L_B {:.3e}), rise no input avoids ≥ {rise} (η {:.3e})</p>",
+            i.mismatch, i.allowance, i.eta
+        );
+    }
+    if let Some(r) = &report.robustness {
+        out += &format!(
+            "<p id=\"robustness\">robustness: <b>{}</b> (scale {:.3}, searched [{}, {}], {} passes)</p>",
+            escape(&r.statement),
+            r.scale,
+            r.searched[0],
+            r.searched[1],
+            r.passes.len()
+        );
+    }
+    out
 }
 
 /// Sends the form's state to `/control` and shows the answer.
