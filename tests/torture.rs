@@ -172,8 +172,12 @@ fn generate(seed: u64) -> Case {
             _ => {
                 source.push(add(state(E::C(c)), mul(E::C(b), E::U(i))));
                 let (c_coef, b_coef) = if is_family {
-                    let dc = family_rng.random_range(0.0..0.02);
-                    let db = family_rng.random_range(0.0..0.05);
+                    // Narrow families mostly, so that many certify; wide
+                    // ones, where only the enclosure over Θ keeps the
+                    // engine from certifying what some member breaks.
+                    let wide = family_rng.random_bool(0.3);
+                    let dc = family_rng.random_range(0.0..if wide { 0.4 } else { 0.02 });
+                    let db = family_rng.random_range(0.0..if wide { 0.6 } else { 0.05 });
                     theta.push((c_hat - dc, c_hat + dc));
                     theta.push((b_hat * (1.0 - db), b_hat * (1.0 + db)));
                     (E::P(theta.len() - 2), E::P(theta.len() - 1))
