@@ -9,14 +9,14 @@ use crate::engine::num::sets::BoxN;
 use crate::engine::verify::certificate::{Tightening, TighteningStop};
 use crate::engine::verify::tightening::{StallRule, tightening_effort};
 
+use super::BATCH;
 use super::Certifier;
 use super::decision::bisect_at;
 use super::evaluation::Scratch;
 use super::result::{Leaf, LocalResult, WorstBox};
-use super::{BATCH, SIMULATED_BATCH};
 
-/// Boxes tightening may evaluate for a simulated target (64 simulator calls).
-const SIMULATED_TIGHTENING_BOXES: u64 = 64 * SIMULATED_BATCH as u64;
+/// Boxes tightening may evaluate for a simulated target.
+const SIMULATED_TIGHTENING_BOXES: u64 = 65_536;
 
 impl Certifier<'_> {
     /// After the verdict, bisect the worst accepted leaves to bring the
