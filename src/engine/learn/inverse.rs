@@ -92,13 +92,19 @@ fn simulate(cert: &Certifier, n: usize, xs: &[f64], us: &[f64]) -> Option<Vec<f6
     };
     let x_cols: Vec<Vec<f64>> = (0..n).map(|j| column(xs, n, j)).collect();
     let v_cols: Vec<Vec<f64>> = (0..mh).map(|k| column(us, mh, k)).collect();
+    // A family's branch is its nominal member's: the warm start is only
+    // where training starts (over the members), never what is certified.
+    let theta_cols: Vec<Vec<f64>> = cert.target.known().map_or(Vec::new(), |family| {
+        family.nominal().iter().map(|t| vec![*t; rows]).collect()
+    });
     let mut out = vec![vec![0.0; rows]; n];
     {
         let x: Vec<&[f64]> = x_cols.iter().map(Vec::as_slice).collect();
         let v: Vec<&[f64]> = v_cols.iter().map(Vec::as_slice).collect();
+        let theta: Vec<&[f64]> = theta_cols.iter().map(Vec::as_slice).collect();
         let mut o: Vec<&mut [f64]> = out.iter_mut().map(Vec::as_mut_slice).collect();
         cert.target
-            .eval_columns((&x, &v, &[]), &mut o, &mut Default::default());
+            .eval_columns((&x, &v, &theta), &mut o, &mut Default::default());
     }
     if cert.target.failed() {
         return None;
