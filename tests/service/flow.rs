@@ -147,3 +147,75 @@ async fn a_declared_constant_gives_a_conditional_deployment() {
     }
     app.stop().await;
 }
+
+/// A family of plants through the service: the certificate lists Θ and the
+/// robustness scale, the job page shows them, and every `/control` answer
+/// (directly and through a deployment) carries the family the controller
+/// is certified for.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_family_is_certified_shown_and_carried_by_control() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), |s| {
+        s.engine = Arc::new(CbcEngine);
+        s.threads = 2;
+    })
+    .await;
+    let mut doc = example("dc-motor-family");
+    doc["certification"] = json!({"robustness": true});
+    let id = app.submit(&doc).await;
+    let job = app.wait_for(&id, is_terminal).await;
+    assert_eq!(job["status"], "certified", "{job}");
+    let controller_id = job["controller_id"].as_str().unwrap().to_string();
+    let certificate: Value = app
+        .get(&format!("/v1/controllers/{controller_id}/certificate"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_schema(&certificate, "Certificate");
+    let family = &certificate["family"];
+    assert_eq!(family["parameters"][1]["name"], "R", "{family}");
+    assert_eq!(family["parameters"][1]["lower"], 1.14, "{family}");
+    let statement = family["robustness"]["statement"].as_str().unwrap();
+
+    let page = app.get(&format!("/jobs/{id}")).await.text().await.unwrap();
+    assert!(page.contains("<table id=\"family\">"), "{page}");
+    assert!(
+        page.contains("<td>R</td><td>1.14</td><td>1.26</td>"),
+        "{page}"
+    );
+    assert!(
+        page.contains("id=\"robustness\"") && page.contains(statement),
+        "{page}"
+    );
+
+    let body: Value = app
+        .post_json(
+            &format!("/v1/controllers/{controller_id}/control"),
+            &json!({"x": [0.05, -0.01]}),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_schema(&body, "ControlResponse");
+    assert_eq!(body["family"]["parameters"], family["parameters"], "{body}");
+    let response = app
+        .put_json(
+            "/v1/deployments/motor-fleet",
+            &json!({"controller_id": controller_id}),
+        )
+        .await;
+    assert_eq!(response.status(), 201);
+    let through: Value = app
+        .post_json(
+            "/v1/deployments/motor-fleet/control",
+            &json!({"x": [0.05, -0.01]}),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(through["family"], body["family"], "{through}");
+    app.stop().await;
+}
