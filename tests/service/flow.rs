@@ -146,3 +146,47 @@ async fn stored_weights_that_do_not_fit_their_job_are_refused() {
     );
     app.stop().await;
 }
+
+/// A family of plants through the service: the certificate lists Θ and the
+/// robustness scale, the job page shows them, and every `/control` answer
+/// (directly and through a deployment) carries the family the controller
+/// is certified for.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_family_is_certified_shown_and_carried_by_control() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), real_engine).await;
+    let mut doc = example("dc-motor-family");
+    doc["certification"] = json!({"robustness": true});
+    let (id, controller_id) = app.controller_of(&doc, "certified").await;
+    let certificate = app.certificate(&controller_id).await;
+    assert_schema(&certificate, "Certificate");
+    let family = &certificate["family"];
+    assert_eq!(family["parameters"][1]["name"], "R", "{family}");
+    assert_eq!(family["parameters"][1]["lower"], 1.14, "{family}");
+    let statement = family["robustness"]["statement"].as_str().unwrap();
+
+    let page = app.get(&format!("/jobs/{id}")).await.text().await.unwrap();
+    assert!(page.contains("<table id=\"family\">"), "{page}");
+    assert!(
+        page.contains("<td>R</td><td>1.14</td><td>1.26</td>"),
+        "{page}"
+    );
+    assert!(
+        page.contains("id=\"robustness\"") && page.contains(statement),
+        "{page}"
+    );
+
+    let body: Value = app
+        .control(&controller_id, &json!({"x": [0.05, -0.01]}))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_schema(&body, "ControlResponse");
+    assert_eq!(body["family"]["parameters"], family["parameters"], "{body}");
+    let response = app.deploy("motor-fleet", &controller_id).await;
+    assert_eq!(response.status(), 201);
+    let through = app.served("motor-fleet", &[0.05, -0.01]).await;
+    assert_eq!(through["family"], body["family"], "{through}");
+    app.stop().await;
+}

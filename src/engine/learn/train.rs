@@ -12,19 +12,24 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::engine::expr::Scratch as ExprScratch;
 use crate::engine::learn::inverse::{self, InverseData};
+use crate::engine::learn::members;
 use crate::engine::learn::run::{
     BestSoFar, Checkpoint, KeptSourceReport, Outcome, Phase, Progress, RunControl,
 };
 use crate::engine::learn::warm_start;
+use crate::engine::model::family::Family;
+use crate::engine::model::family::FamilyInfo;
 use crate::engine::model::job::Job;
 use crate::engine::model::simulator::SimulatorStats;
-use crate::engine::model::spec::{MethodSpec, WarmStart};
-use crate::engine::model::system::Dynamics;
+use crate::engine::model::spec::{FamilyLoss, MethodSpec, WarmStart};
+use crate::engine::model::system::Barrier;
 use crate::engine::nn::mlp::Mlp;
 use crate::engine::nn::network::{Adam, Network, Workspace};
 use crate::engine::num::bound::Bound;
+use crate::engine::num::sets::BoxN;
 use crate::engine::verify::certificate::{
-    Bounds, Cells, Certificate, NextStates, SimulationEffort, Verdict, WorstCell,
+    Bounds, Cells, Certificate, FamilyReport, Irreducible, NextStates, SimulationEffort, Verdict,
+    WorstCell,
 };
 use crate::engine::verify::certify::{CentrePass, Certifier, GlobalBounds, LocalResult};
 use crate::engine::verify::constants::Constants;
@@ -32,6 +37,7 @@ use crate::engine::verify::history::{self, HistoryPoint};
 use crate::engine::verify::shard::ShardRunner;
 use crate::engine::verify::source_check::SourceReport;
 use crate::engine::verify::target::Target;
+use crate::engine::verify::{family, robustness};
 
 /// Cells in the sample a certificate check starts with.
 const SAMPLE_CELLS: usize = 1024;
@@ -71,9 +77,12 @@ struct Half {
     targets: Vec<f32>,
     v: Vec<f32>,
     dv: Vec<f32>,
+    /// `x`, `v`, then a family's parameters (one member per element).
     cols: Vec<Vec<f32>>,
     fh: Vec<Vec<f32>>,
     ju: Vec<Vec<f32>>,
+    /// Every member set's `fh` and `ju` (a family only).
+    members: members::Members,
     /// One centre and its source input `[x; k(x)]`, then the batch's as
     /// columns and their source next states `f(x, k(x))`.
     point: Vec<f64>,
@@ -85,15 +94,16 @@ struct Half {
 }
 
 impl Half {
-    fn new(n: usize, m: usize, mh: usize, size: usize) -> Half {
+    fn new((n, m, mh, p): (usize, usize, usize, usize), size: usize) -> Half {
         Half {
             xs: vec![0.0; n * size],
             targets: vec![0.0; n * size],
             v: vec![0.0; mh * size],
             dv: vec![0.0; mh * size],
-            cols: vec![vec![0.0; size]; n + mh],
+            cols: vec![vec![0.0; size]; n + mh + p],
             fh: vec![vec![0.0; size]; n],
             ju: vec![vec![0.0; size]; n * mh],
+            members: members::Members::default(),
             point: vec![0.0; n + m],
             xu: vec![vec![0.0; size]; n + m],
             f: vec![vec![0.0; size]; n],
@@ -111,10 +121,12 @@ struct Batch {
 }
 
 impl Batch {
-    fn new(n: usize, m: usize, mh: usize, size: usize) -> Batch {
+    /// Halves for `n` states, `m` source and `mh` target inputs and `p`
+    /// family parameters.
+    fn new(dims: (usize, usize, usize, usize), size: usize) -> Batch {
         let half = size.div_ceil(2);
         Batch {
-            halves: [Half::new(n, m, mh, half), Half::new(n, m, mh, half)],
+            halves: [Half::new(dims, half), Half::new(dims, half)],
         }
     }
 
@@ -142,6 +154,8 @@ pub struct Trainer<'a> {
     relevant: std::sync::OnceLock<u64>,
     /// For a simulated target: the regression data `k̂` is fitted to.
     inverse: std::sync::OnceLock<InverseData>,
+    /// For a family: what no controller removes (docs/design.md §9.3).
+    irreducible: std::sync::OnceLock<Option<Irreducible>>,
 }
 
 impl<'a> Trainer<'a> {
@@ -161,7 +175,42 @@ impl<'a> Trainer<'a> {
             source,
             relevant: std::sync::OnceLock::new(),
             inverse: std::sync::OnceLock::new(),
+            irreducible: std::sync::OnceLock::new(),
         }
+    }
+
+    /// The family's irreducible mismatch, computed at first use (`None`
+    /// for one plant without a disturbance, or a simulated target).
+    pub fn irreducible(&self) -> Option<&Irreducible> {
+        self.irreducible
+            .get_or_init(|| family::irreducible(self.job, &self.cert, self.cert.disturbance()))
+            .as_ref()
+    }
+
+    /// The family section of the certificate: Θ and `W`, the irreducible
+    /// mismatch and, when the job asks, the robustness search.
+    fn family_report(
+        &self,
+        mlp: &Mlp,
+        certified: bool,
+        cancel: &AtomicBool,
+    ) -> Option<FamilyReport> {
+        let model = self.job.model();
+        let info = FamilyInfo::new(model.target.as_ref(), model.disturbance.as_ref());
+        if info.is_single() {
+            return None;
+        }
+        let robustness = self
+            .job
+            .spec()
+            .certification
+            .robustness
+            .then(|| robustness::search(self.job, mlp, certified, cancel));
+        Some(FamilyReport {
+            family: info,
+            irreducible: self.irreducible().cloned(),
+            robustness,
+        })
     }
 
     /// Run the full local passes through `runner` (see `verify::shard`).
@@ -201,7 +250,8 @@ impl<'a> Trainer<'a> {
             match self.cert.target.known() {
                 Some(target) => {
                     let cells = self.cert.sample_cells(sizes[k], &mut rng);
-                    self.half_loss(net, target, &cells, size, h)
+                    let sets = members::sets(target, cells.len(), &mut rng);
+                    self.half_loss(net, (target, &sets), &cells, size, h)
                 }
                 None => inverse::half_loss(
                     net,
@@ -218,11 +268,14 @@ impl<'a> Trainer<'a> {
     }
 
     /// The summed loss of `cells` and, in `bt.ws.grad`, its share of the
-    /// gradient of the mean loss over `total` cells.
+    /// gradient of the mean loss over `total` cells. `sets` are the members
+    /// each element is evaluated under (one empty set for one plant); a
+    /// family's loss is [`members::Members::loss`], aimed inward
+    /// (docs/design.md §9.2).
     fn half_loss(
         &self,
         net: &Network,
-        target: &Dynamics,
+        (target, sets): (&Family, &[Vec<f32>]),
         cells: &[u64],
         total: usize,
         bt: &mut Half,
@@ -246,12 +299,15 @@ impl<'a> Trainer<'a> {
             let mut f: Vec<&mut [f64]> = bt.f.iter_mut().map(|c| &mut c[..size]).collect();
             model.source.eval_batch(&xu, &mut f, &mut bt.expr64);
         }
+        // Aim at f − w_c: the disturbance only shifts every next state.
+        let w_centre = self.cert.disturbance().map(BoxN::center);
         for j in 0..n {
+            let shift = w_centre.as_ref().map_or(0.0, |w| w[j]);
             let rows = bt.xs[j * size..(j + 1) * size].iter_mut();
             let targets = bt.targets[j * size..(j + 1) * size].iter_mut();
             for ((x, t), (c, f)) in rows.zip(targets).zip(bt.xu[j].iter().zip(&bt.f[j])) {
                 *x = *c as f32;
-                *t = *f as f32;
+                *t = (*f - shift) as f32;
             }
         }
         net.forward(&bt.xs[..n * size], size, &mut bt.ws, &mut bt.v[..mh * size]);
@@ -261,13 +317,44 @@ impl<'a> Trainer<'a> {
         for k in 0..mh {
             bt.cols[n + k][..size].copy_from_slice(&bt.v[k * size..(k + 1) * size]);
         }
-        {
+        let family = sets.len() > 1 || self.cert.disturbance().is_some();
+        for (k, set) in sets.iter().enumerate() {
+            for (q, col) in bt.cols[n + mh..].iter_mut().enumerate() {
+                col[..size].copy_from_slice(&set[q * size..(q + 1) * size]);
+            }
             let cols: Vec<&[f32]> = bt.cols.iter().map(|c| &c[..size]).collect();
             let mut fh: Vec<&mut [f32]> = bt.fh.iter_mut().map(|c| &mut c[..size]).collect();
             let mut ju: Vec<&mut [f32]> = bt.ju.iter_mut().map(|c| &mut c[..size]).collect();
             target.jacobian_u_batch(&cols, &mut fh, &mut ju, &mut bt.expr);
+            if family {
+                bt.members.store(k, (&bt.fh, &bt.ju), size);
+            }
         }
         let scale = 1.0 / total as f32;
+        if family {
+            let radius = self
+                .cert
+                .disturbance()
+                .map(BoxN::widths)
+                .unwrap_or_default();
+            let radius: Vec<f64> = radius.iter().map(|w| 0.5 * w).collect();
+            let quadratic = match &model.barrier {
+                Barrier::Quadratic(q) => Some(q),
+                _ => None,
+            };
+            let targets = &mut bt.targets[..n * size];
+            bt.members
+                .aim_inward(sets.len(), targets, (quadratic, &radius), size);
+            let worst = self.job.spec().training.family_loss == FamilyLoss::Worst;
+            let loss = bt.members.loss(
+                (sets.len(), worst),
+                targets,
+                &mut bt.dv[..mh * size],
+                (scale, size),
+            );
+            net.backward(&bt.dv[..mh * size], size, &mut bt.ws);
+            return loss;
+        }
         let mut loss = 0.0f64;
         bt.dv[..mh * size].fill(0.0);
         for i in 0..n {
@@ -477,6 +564,7 @@ impl<'a> Trainer<'a> {
             bound: w.bound.get(),
         });
         let controller = mlp.to_weights();
+        let family = self.family_report(mlp, ok, cancel);
         Certificate {
             verdict: match (ok, !self.cert.consts.assumptions.is_empty()) {
                 (false, _) => Verdict::NotCertified,
@@ -523,6 +611,7 @@ impl<'a> Trainer<'a> {
             training,
             history: Vec::new(),
             map: local.map.take().map(|m| m.finish(&self.cert.map_frame)),
+            family,
             controller_sha256: controller.sha256(),
             job_sha256: job.sha256().into(),
             version: env!("CARGO_PKG_VERSION").into(),
@@ -558,17 +647,7 @@ impl<'a> Trainer<'a> {
         let (net, _) = self.initial_network();
         let adam = Adam::new(net.params.len(), t.learning_rate);
         let rng = ChaCha8Rng::seed_from_u64(t.seed);
-        (
-            net,
-            adam,
-            rng,
-            Batch::new(
-                self.job.n(),
-                self.job.m_source(),
-                self.job.m_target(),
-                t.batch_size,
-            ),
-        )
+        (net, adam, rng, Batch::new(self.batch_dims(), t.batch_size))
     }
 
     /// `iterations` plain training steps (no certificate checks) from a
@@ -585,6 +664,14 @@ impl<'a> Trainer<'a> {
 
     pub fn certifier(&self) -> &Certifier<'a> {
         &self.cert
+    }
+
+    /// The batch's dimensions: states, source and target inputs, and the
+    /// target family's parameters (0 for one plant or a simulator).
+    fn batch_dims(&self) -> (usize, usize, usize, usize) {
+        let job = self.job;
+        let p = self.cert.target.known().map_or(0, Family::p);
+        (job.n(), job.m_source(), job.m_target(), p)
     }
 
     /// Train until certified, out of budget, or cancelled.
@@ -618,7 +705,7 @@ impl<'a> Trainer<'a> {
             }
         }
         let elapsed = || elapsed0 + started.elapsed().as_secs_f64();
-        let mut bt = Batch::new(job.n(), job.m_source(), job.m_target(), t.batch_size);
+        let mut bt = Batch::new(self.batch_dims(), t.batch_size);
         let mut last_loss = None;
         let mut iteration = start_iter;
         let mut certified_at = None;

@@ -6,6 +6,7 @@
 //! controller's weights against its job (`served`). Imports `num`, `expr` and `nn`.
 
 pub mod compiled;
+pub mod family;
 pub mod job;
 mod parts;
 pub mod plane;

@@ -10,8 +10,8 @@ use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Mutex, OnceLock};
 
+use crate::engine::model::family::Family;
 use crate::engine::model::simulator::{Simulator, SimulatorError, SimulatorStats};
-use crate::engine::model::system::Dynamics;
 
 /// Memory for states already simulated (keys and answers together).
 const SEEN_BYTES: usize = 128 << 20;
@@ -54,8 +54,12 @@ fn key(x: &[&[f64]], v: &[&[f64]], b: usize) -> Box<[u64]> {
     x.iter().chain(v).map(|c| c[b].to_bits()).collect()
 }
 
+/// Columns of a batch, one slice per coordinate.
+pub type Columns<'c> = &'c [&'c [f64]];
+
 pub enum Target<'a> {
-    Known(&'a Dynamics),
+    /// Compiled: one plant, or a family `f̂_θ`, `θ ∈ Θ`.
+    Known(&'a Family),
     Simulated(Simulated<'a>),
     /// The job's target is a simulator but the caller connected none: every
     /// evaluation fails with [`SimulatorError::NotConnected`].
@@ -83,7 +87,7 @@ impl<'a> Target<'a> {
         Target::Unconnected(OnceLock::new())
     }
 
-    pub fn known(&self) -> Option<&'a Dynamics> {
+    pub fn known(&self) -> Option<&'a Family> {
         match self {
             Target::Known(d) => Some(d),
             _ => None,
@@ -116,21 +120,22 @@ impl<'a> Target<'a> {
         }
     }
 
-    /// `f̂` at a batch of points: `x` holds `n` columns, `v` `mh` columns
-    /// (each `batch` long), `out` receives `n` columns. After a failed call
-    /// `out` is NaN (which every bound treats as unbounded) and the failure
-    /// is kept.
+    /// `f̂_θ` at a batch of points: `x` holds `n` columns, `v` `mh` columns,
+    /// `theta` one column per parameter of a family (none otherwise: each
+    /// point names its member), each `batch` long; `out` receives `n`
+    /// columns. After a failed call `out` is NaN (which every bound treats
+    /// as unbounded) and the failure is kept.
     pub fn eval_columns(
         &self,
-        x: &[&[f64]],
-        v: &[&[f64]],
+        (x, v, theta): (Columns<'_>, Columns<'_>, Columns<'_>),
         out: &mut [&mut [f64]],
         scratch: &mut crate::engine::expr::Scratch<f64>,
     ) {
         let (batch, n) = (x.first().map_or(0, |c| c.len()), out.len());
         let answer = match self {
             Target::Known(d) => {
-                let cols: Vec<&[f64]> = x.iter().chain(v).copied().collect();
+                assert_eq!(theta.len(), d.p(), "one column per parameter of the family");
+                let cols: Vec<&[f64]> = x.iter().chain(v).chain(theta).copied().collect();
                 d.eval_batch(&cols, out, scratch);
                 return;
             }
@@ -231,7 +236,7 @@ mod tests {
 
     fn ask(target: &Target, x: &[f64], v: &[f64]) -> Vec<f64> {
         let mut out = vec![0.0; x.len()];
-        target.eval_columns(&[x], &[v], &mut [&mut out], &mut Default::default());
+        target.eval_columns((&[x], &[v], &[]), &mut [&mut out], &mut Default::default());
         out
     }
 

@@ -107,7 +107,8 @@ impl From<RunError> for ServiceError {
             RunError::Store(e) => ServiceError::Database(e),
             RunError::InvalidWeights { .. }
             | RunError::UnreadableWeights { .. }
-            | RunError::UnreadableJob { .. } => ServiceError::Internal(message),
+            | RunError::UnreadableJob { .. }
+            | RunError::UnreadableCertificate { .. } => ServiceError::Internal(message),
         }
     }
 }

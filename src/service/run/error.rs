@@ -26,6 +26,11 @@ pub enum RunError {
     /// A stored job document that no longer reads as a job.
     #[error("stored job {id} does not read as a job: {detail}")]
     UnreadableJob { id: String, detail: String },
+    #[error("stored certificate of {id} does not parse: {source}")]
+    UnreadableCertificate {
+        id: String,
+        source: serde_json::Error,
+    },
     /// States a controller was asked about that it cannot answer for, each
     /// located in the request.
     #[error("{}", summarize(.0))]

@@ -14,10 +14,11 @@ use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
+use crate::engine::model::family::FamilyInfo;
 use crate::engine::model::problem::summarize;
 use crate::engine::model::served::served_controller_problems;
 use crate::engine::num::sets::BoxN;
-use crate::engine::verify::certificate::{Assumption, Verdict};
+use crate::engine::verify::certificate::{Assumption, FamilyReport, Verdict};
 use crate::engine::{Job, Limits, Mlp, MlpWeights, Problem};
 use crate::service::run::RunError;
 use crate::service::store::{ControllerDocument, Database, DeploymentName};
@@ -28,6 +29,9 @@ pub struct LoadedController {
     /// What a `certified_under_assumptions` verdict rests on.
     pub assumptions: Vec<Assumption>,
     pub state: BoxN,
+    /// The family of plants (and disturbance) the certificate holds for;
+    /// `None` for one plant.
+    pub family: Option<FamilyInfo>,
     mlp: Mlp,
     /// The end of every `/control` answer, which depends on the controller
     /// only: serialised once here rather than at every query.
@@ -43,6 +47,9 @@ struct AnswerTail<'a> {
     verdict: Verdict,
     #[serde(skip_serializing_if = "Vec::is_empty")]
     assumptions: Vec<&'a str>,
+    /// The plants the answer is certified for, when they are a family.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    family: Option<&'a FamilyInfo>,
     controller_id: &'a str,
 }
 
@@ -64,23 +71,41 @@ impl LoadedController {
                 detail: list.join("; "),
             }
         })?;
-        let tail = serde_json::to_vec(&AnswerTail {
-            certified: verdict == Verdict::Certified,
-            verdict,
-            assumptions: assumptions.iter().map(|a| a.constant.as_str()).collect(),
-            controller_id: &id,
-        })
-        .expect("the answer's tail serialises");
-        // `{"certified":…}` without its opening brace: it follows the outputs.
-        let answer_tail = tail[1..].to_vec();
-        Ok(LoadedController {
+        let mut loaded = LoadedController {
             id,
             verdict,
             assumptions,
             state,
+            family: None,
             mlp,
-            answer_tail,
+            answer_tail: Vec::new(),
+        };
+        loaded.answer_tail = loaded.tail();
+        Ok(loaded)
+    }
+
+    /// The same controller, its answers carrying the family it is certified for.
+    pub fn with_family(mut self, family: Option<FamilyInfo>) -> LoadedController {
+        self.family = family.filter(|f| !f.is_single());
+        self.answer_tail = self.tail();
+        self
+    }
+
+    /// `{"certified":…}` without its opening brace: it follows the outputs.
+    fn tail(&self) -> Vec<u8> {
+        let tail = serde_json::to_vec(&AnswerTail {
+            certified: self.verdict == Verdict::Certified,
+            verdict: self.verdict,
+            assumptions: self
+                .assumptions
+                .iter()
+                .map(|a| a.constant.as_str())
+                .collect(),
+            family: self.family.as_ref(),
+            controller_id: &self.id,
         })
+        .expect("the answer's tail serialises");
+        tail[1..].to_vec()
     }
 
     /// The JSON body of the `/control` answer for one state; `age`, for an
@@ -294,13 +319,17 @@ impl ControlSnapshot {
                 problems: misfits,
             });
         }
-        let controller = Arc::new(LoadedController::from_weights(
-            row.id,
-            row.verdict,
-            row.assumptions,
-            BoxN::new(row.state_lower, row.state_upper),
-            &weights,
-        )?);
+        let family = stored_family(db, id).await?;
+        let controller = Arc::new(
+            LoadedController::from_weights(
+                row.id,
+                row.verdict,
+                row.assumptions,
+                BoxN::new(row.state_lower, row.state_upper),
+                &weights,
+            )?
+            .with_family(family),
+        );
         self.insert_controller(controller.clone());
         Ok(controller)
     }
@@ -382,6 +411,28 @@ fn write<T>(lock: &RwLock<T>) -> std::sync::RwLockWriteGuard<'_, T> {
 
 fn lock<T>(mutex: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     mutex.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// The family a stored certificate holds for (`None` for one plant, and
+/// for certificates written before families existed).
+async fn stored_family(db: &Database, id: &str) -> Result<Option<FamilyInfo>, RunError> {
+    let Some(text) = db
+        .controller_document(id, ControllerDocument::Certificate)
+        .await?
+    else {
+        return Ok(None);
+    };
+    #[derive(serde::Deserialize)]
+    struct FamilyOnly {
+        #[serde(default)]
+        family: Option<FamilyReport>,
+    }
+    let parsed: FamilyOnly =
+        serde_json::from_str(&text).map_err(|source| RunError::UnreadableCertificate {
+            id: id.to_string(),
+            source,
+        })?;
+    Ok(parsed.family.map(|f| f.family))
 }
 
 #[cfg(test)]
