@@ -691,11 +691,16 @@ paths:
         `certified`; a `not_certified` one never (409). A controller
         `certified_under_assumptions` only with `accept_assumptions: true` in
         the body: without it the answer is a 409 whose `assumptions` lists what
-        the verdict rests on. Control queries through the name see either the
-        old or the new controller, never a mix. `revision` counts the swaps.
-        Every change is kept in the name's history. With `If-Match` the
-        change is made only if it names the current revision (412
-        otherwise; `*` only needs the deployment to exist). Needs the API token.
+        the verdict rests on. A name is bound to the plant it drives (see
+        `plant`): a controller made for another plant is refused (409 of type
+        `other-plant`, naming both) unless the body says `rebind: true`, which
+        binds the name to the new plant and is recorded as `rebind`. An
+        undeployed name keeps its plant. Control queries through the name see
+        either the old or the new controller, never a mix. `revision` counts
+        the changes. Every change is kept in the name's history. With
+        `If-Match` the change is made only if it names the current revision
+        (412 otherwise; `*` only needs the deployment to exist). 201 when the
+        name served nothing before. Needs the API token.
       parameters:
         - { $ref: "#/components/parameters/DeploymentName" }
         - { $ref: "#/components/parameters/IfMatch" }
@@ -708,6 +713,8 @@ paths:
               certified: { value: { controller_id: 0b7e8a5c-7d0e-4a3b-8e7a-51a1f1f0c0aa } }
               under_assumptions:
                 value: { controller_id: 7c1d2e3f-4a5b-4c6d-8e7f-9a0b1c2d3e4f, accept_assumptions: true }
+              rebind:
+                value: { controller_id: 3e9a6b1d-2c4f-4e8a-9b7c-5d6e7f8a9b0c, rebind: true }
       responses:
         "200":
           description: Swapped.
@@ -732,16 +739,59 @@ paths:
         "415": { $ref: "#/components/responses/UnsupportedMediaType" }
         "422": { $ref: "#/components/responses/Unprocessable" }
         "500": { $ref: "#/components/responses/Internal" }
+    delete:
+      tags: [deployments]
+      operationId: deleteDeployment
+      summary: Undeploy a name.
+      description: |
+        The name answers no control queries any more (404), and is no longer
+        listed. Its history stays (the change is recorded as `undeploy`) and
+        so does its plant: deploying under it again needs `rebind: true` for
+        a controller made for another plant. The controller it served can
+        then be deleted, or expire with its job. `If-Match` with the current
+        revision is required (428 without it, 412 when it is not the current
+        one), so that a change made meanwhile is not undone unseen. Needs the
+        API token.
+      parameters:
+        - { $ref: "#/components/parameters/DeploymentName" }
+        - name: If-Match
+          in: header
+          required: true
+          description: The deployment's `ETag` (its revision, quoted) as last seen, or `*`.
+          schema: { type: string, example: '"3"' }
+      responses:
+        "200":
+          description: Undeployed; the change as the history records it.
+          content:
+            application/json:
+              schema: { $ref: "#/components/schemas/DeploymentChange" }
+              example:
+                revision: 4
+                action: undeploy
+                from_controller_id: 0b7e8a5c-7d0e-4a3b-8e7a-51a1f1f0c0aa
+                to_controller_id: null
+                plant: sha256:5d41402abc4b2a76b9719d911017c592ae3f1c8d4e5f60718293a4b5c6d7e8f9
+                plant_label: dc-motor
+                changed_by: api
+                changed_at: "2026-01-02T10:00:00.000Z"
+        "401": { $ref: "#/components/responses/Unauthorized" }
+        "403": { $ref: "#/components/responses/Forbidden" }
+        "404": { $ref: "#/components/responses/NotFound" }
+        "412": { $ref: "#/components/responses/PreconditionFailed" }
+        "428": { $ref: "#/components/responses/PreconditionRequired" }
+        "500": { $ref: "#/components/responses/Internal" }
   /v1/deployments/{name}/history:
     get:
       tags: [deployments]
       operationId: getDeploymentHistory
       summary: Every change of a name, newest first, a page at a time.
       description: |
-        One entry per revision: what it deployed (`to_controller_id`), what
-        it replaced (`from_controller_id`, null when it created the name),
-        `deploy` or `rollback`, who (`api` for the API token, `anonymous`
-        on a server without tokens), when, and the request's `x-request-id`.
+        One entry per revision: what it deployed (`to_controller_id`, null
+        for an undeploy), what it replaced (`from_controller_id`, null when
+        it created the name), `deploy`, `rebind`, `rollback` or `undeploy`,
+        the plant the name drives after it, who (`api` for the API token,
+        `anonymous` on a server without tokens), when, and the request's
+        `x-request-id`. An undeployed name keeps its history.
         Revisions made before the history was kept appear once, as
         `recorded`. Cursor paging as for jobs: the `next_cursor` of a page,
         passed as `cursor`, gives the next (older) page.
@@ -791,8 +841,11 @@ paths:
         A second rollback undoes the first. No consent is asked again: the
         controller was deployable when it was first deployed, and a
         controller never changes. 409 when the current revision replaced
-        nothing (it created the name, or predates the history) or the earlier
-        controller has been deleted; `If-Match` as for `PUT`. Needs the API token.
+        nothing (it created the name, or predates the history), the earlier
+        controller has been deleted, or it was made for another plant than
+        the name drives now (the change rebound the name: `other-plant`;
+        deploy it with `rebind: true` if that is meant); 404 for a name that
+        is not deployed; `If-Match` as for `PUT`. Needs the API token.
       parameters:
         - { $ref: "#/components/parameters/DeploymentName" }
         - { $ref: "#/components/parameters/IfMatch" }
@@ -889,6 +942,18 @@ paths:
               schema: { type: string }
         "401": { $ref: "#/components/responses/Unauthorized" }
         "500": { $ref: "#/components/responses/Internal" }
+  /openapi.yaml:
+    get:
+      tags: [operations]
+      operationId: openapi
+      summary: This contract, as the running binary was built with it.
+      security: []
+      responses:
+        "200":
+          description: The OpenAPI document.
+          content:
+            application/yaml:
+              schema: { type: string }
 
 components:
   securitySchemes:
@@ -994,9 +1059,11 @@ components:
               detail: job 5f0c… has already ended (certified); there is nothing to cancel }
     DeployConflict:
       description: |
-        The controller is `not_certified` (never deployable), or
+        The controller is `not_certified` (never deployable),
         `certified_under_assumptions` and the request did not set
-        `accept_assumptions: true`; then `assumptions` lists them.
+        `accept_assumptions: true` (then `assumptions` lists them), or made
+        for another plant than the name drives and the request did not set
+        `rebind: true` (type `other-plant`; the detail names both).
       content:
         application/problem+json:
           schema: { $ref: "#/components/schemas/Problem" }
@@ -1018,6 +1085,24 @@ components:
                     path: /barrier/lipschitz
                     value: 1.0
                     evidence: { pairs: 20000, max_quotient: 0.99998, witness: [[0.51], [-0.49]] }
+            other_plant:
+              value:
+                type: "urn:cbc-transfer:problem:other-plant"
+                title: Conflict
+                status: 409
+                detail: >-
+                  deployment motor-1 drives the target of job "dc-motor" (sha256:5d41402abc4b…),
+                  but controller 3e9a… was made for the target of job "pendulum"
+                  (sha256:9f86d081884c…); deploy it with "rebind": true to bind the name to that
+                  plant (the history records it)
+    PreconditionRequired:
+      description: The change must name the revision it replaces in `If-Match`.
+      content:
+        application/problem+json:
+          schema: { $ref: "#/components/schemas/Problem" }
+          example:
+            { type: "urn:cbc-transfer:problem:precondition-required", title: Precondition Required,
+              status: 428, detail: 'undeploying motor-1 needs If-Match with the revision it undeploys (its ETag, now "4"), so that a change made meanwhile is not undone unseen' }
     PreconditionFailed:
       description: "`If-Match` does not name the deployment's current revision (or it does not exist)."
       content:
@@ -1033,7 +1118,7 @@ components:
           schema: { $ref: "#/components/schemas/Problem" }
           example:
             { type: "urn:cbc-transfer:problem:conflict", title: Conflict, status: 409,
-              detail: "controller 0b7e… is not deleted: its controller is deployed (prod); deploy another controller under that name first" }
+              detail: "controller 0b7e… is not deleted: its controller is deployed (prod); deploy another controller under that name or undeploy it first" }
     Timeout:
       description: The request took longer than `CBC_TRANSFER_REQUEST_TIMEOUT_S` (a check is cancelled then).
       content:
@@ -1111,6 +1196,16 @@ components:
       required: [name, state_set, initial_set, unsafe_set, source, target, barrier, eps]
       properties:
         name: { type: string, minLength: 1, maxLength: 200 }
+        system:
+          type: string
+          pattern: "^[A-Za-z0-9][A-Za-z0-9._:/-]{0,99}$"
+          description: >-
+            The name of the target system (the plant) the controller is made for. A
+            deployment name is bound to the plant of the first controller deployed under
+            it: this name when declared, else a fingerprint of `target` and `state_set`
+            (so a change of either, even a declared constant or a simulator URL, makes
+            another plant). Declare it to keep one plant across such changes.
+          example: lab/dc-motor-7
         state_set:
           $ref: "#/components/schemas/Box"
           description: The state set X.
@@ -1689,6 +1784,11 @@ components:
           type: array
           maxItems: 512
           items: { $ref: "#/components/schemas/HistoryPoint" }
+        final_bound:
+          type: number
+          description: >-
+            The certificate's bound, once the job has a controller: tightening after the
+            last check lowers it, often by orders of magnitude (the training figure marks it).
     HistoryPoint:
       type: object
       required: [iteration, loss, E, bound]
@@ -1780,14 +1880,36 @@ components:
           description: >-
             Needed (true) to deploy a controller that is certified_under_assumptions: the
             caller accepts that its safety rests on the listed declared constants.
+        rebind:
+          type: boolean
+          default: false
+          description: >-
+            Needed (true) to deploy a controller made for another plant than the one the
+            name drives: the name is bound to the controller's plant from then on, and the
+            history records the change as `rebind`.
+    Plant:
+      type: [string, "null"]
+      pattern: "^(system:[A-Za-z0-9][A-Za-z0-9._:/-]{0,99}|sha256:[0-9a-f]{64})$"
+      description: >-
+        A plant: `system:` and the job's declared `system`, or `sha256:` and the
+        fingerprint of the job's `target` and `state_set`.
     Deployment:
       type: object
       additionalProperties: false
-      required: [name, controller_id, revision, created_at, updated_at]
+      required: [name, controller_id, revision, plant, plant_label, created_at, updated_at]
       properties:
         name: { type: string }
         controller_id: { type: string }
         revision: { type: integer, minimum: 1 }
+        plant:
+          $ref: "#/components/schemas/Plant"
+          description: >-
+            The plant the name drives. null for a name deployed before names were bound
+            and not changed since: its next change binds it to the plant of the controller
+            it serves then.
+        plant_label:
+          type: [string, "null"]
+          description: The plant for people (the declared system, or the name of the job whose target it is).
         created_at: { $ref: "#/components/schemas/Timestamp" }
         updated_at: { $ref: "#/components/schemas/Timestamp" }
     DeploymentList:
@@ -1804,12 +1926,21 @@ components:
         revision: { type: integer, minimum: 1 }
         action:
           type: string
-          enum: [deploy, rollback, recorded]
-          description: "`recorded`: a revision made before the history was kept (what it replaced is unknown)."
+          enum: [deploy, rebind, rollback, undeploy, recorded]
+          description: >-
+            `rebind`: a deploy of a controller made for another plant, asked for with
+            `rebind: true`; `undeploy`: the name served nothing from then on; `recorded`:
+            a revision made before the history was kept (what it replaced is unknown).
         from_controller_id:
           type: [string, "null"]
           description: What the change replaced; null when it created the name (or is `recorded`).
-        to_controller_id: { type: string }
+        to_controller_id:
+          type: [string, "null"]
+          description: What the change deployed; null for an undeploy.
+        plant:
+          $ref: "#/components/schemas/Plant"
+          description: The plant the name is bound to after the change (absent for changes made before names were bound).
+        plant_label: { type: string }
         changed_by:
           type: string
           description: "`api` (the API token), `anonymous` (a server without tokens) or `migration`."

@@ -49,7 +49,7 @@ enum Command {
     /// Deploy a certified controller under a name on a running service.
     Deploy(cli::client::deployments::DeployArgs),
     /// Undeploy a name on a running service (its history stays).
-    Undeploy(cli::client::deployments::ChangeArgs),
+    Undeploy(cli::client::deployments::UndeployArgs),
     /// Point a deployment back at what its current revision replaced.
     Rollback(cli::client::deployments::ChangeArgs),
     /// A deployment's changes, newest first.

@@ -44,6 +44,13 @@ fn assert_has_texts(svg: &str, wanted: &[&str]) {
     }
 }
 
+/// The bound of the certificate `run` wrote into `dir`.
+fn certificate_bound(dir: &Path) -> f64 {
+    let text = std::fs::read_to_string(dir.join("certificate.json")).unwrap();
+    let certificate: Value = serde_json::from_str(&text).unwrap();
+    certificate["bound"].as_f64().unwrap()
+}
+
 fn count(svg: &str, tag: &str) -> usize {
     let doc = roxmltree::Document::parse(svg).unwrap();
     doc.descendants().filter(|n| n.has_tag_name(tag)).count()
@@ -111,6 +118,12 @@ fn a_certified_run_writes_the_three_figures_and_plot_redraws_them() {
     assert!(count(&trajectories, "polyline") >= 3 * 12);
     let training = read_svg(&dir.path().join("training.svg"));
     assert_has_texts(&training, &["loss", "E", "bound", "η", "iteration"]);
+    // The certificate's bound, after tightening, not only the checks' ones.
+    let bound = certificate_bound(dir.path());
+    assert_has_texts(
+        &training,
+        &[cbc_transfer::plot::training::final_label(bound).as_str()],
+    );
 
     // `plot` draws the same figures from the files.
     let again = dir.path().join("again");

@@ -1,5 +1,8 @@
 //! The training curve: loss, `E` and the bound at each certificate check
-//! against iterations, with η as a line, on a log scale.
+//! against iterations, with η as a line, on a log scale, and the
+//! certificate's final bound at the last iteration: tightening after the
+//! last check can lower it by orders of magnitude, and it is the bound
+//! the certificate states.
 
 use plotters::prelude::*;
 
@@ -10,15 +13,22 @@ const LOSS: RGBColor = RGBColor(120, 120, 120);
 const E: RGBColor = RGBColor(0, 110, 200);
 const BOUND: RGBColor = RGBColor(200, 0, 90);
 const ETA: RGBColor = RGBColor(0, 0, 0);
+const FINAL: RGBColor = RGBColor(120, 0, 160);
 
 /// The series and their colours (also what the SVG test looks for).
 pub const SERIES: [&str; 4] = ["loss", "E", "bound", "η"];
+
+/// The legend's text for the certificate's own bound.
+pub fn final_label(bound: f64) -> String {
+    format!("final bound {bound:.2e} (certificate)")
+}
 
 pub fn draw(certificate: &Certificate) -> Result<String, PlotError> {
     let history = &certificate.history;
     let eta = certificate.eta;
     let last = history.last().map_or(1, |p| p.iteration.max(1));
     let positive = |v: f64| (v > 0.0 && v.is_finite()).then_some(v);
+    let final_bound = positive(certificate.bound);
     let values = history
         .iter()
         .flat_map(|p| {
@@ -29,7 +39,8 @@ pub fn draw(certificate: &Certificate) -> Result<String, PlotError> {
             ]
         })
         .flatten()
-        .chain([eta]);
+        .chain([eta])
+        .chain(final_bound);
     let (lo, hi) = values.fold((f64::INFINITY, 0.0f64), |(lo, hi), v| {
         (lo.min(v), hi.max(v))
     });
@@ -87,6 +98,13 @@ pub fn draw(certificate: &Certificate) -> Result<String, PlotError> {
                     )
                     .map_err(text)?;
             }
+        }
+        if let Some(bound) = final_bound {
+            chart
+                .draw_series([TriangleMarker::new((last, bound), 7, FINAL.filled())])
+                .map_err(text)?
+                .label(final_label(bound))
+                .legend(|(x, y)| TriangleMarker::new((x + 7, y), 6, FINAL.filled()));
         }
         chart
             .configure_series_labels()

@@ -627,6 +627,30 @@ fn the_image_builds_as_ci_does() {
     }
 }
 
+/// The files `include_str!` / `include_bytes!` embed into the crate, as
+/// paths from the repository's root.
+fn embedded_files() -> Vec<String> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let mut embedded = Vec::new();
+    for file in files_below("src") {
+        let text = read(&file);
+        for macro_name in ["include_str!(\"", "include_bytes!(\""] {
+            for (at, _) in text.match_indices(macro_name) {
+                let rest = &text[at + macro_name.len()..];
+                let relative = &rest[..rest.find('"').expect("a closed literal")];
+                let dir = root.join(&file);
+                let path = dir.parent().unwrap().join(relative);
+                let path = path.canonicalize().unwrap_or_else(|e| {
+                    panic!("{file} embeds {relative}, which is not there: {e}")
+                });
+                let inside = path.strip_prefix(root.canonicalize().unwrap()).unwrap();
+                embedded.push(inside.to_string_lossy().into_owned());
+            }
+        }
+    }
+    embedded
+}
+
 #[test]
 fn the_build_context_has_what_the_build_needs() {
     let ignore = DockerIgnore::parse(&read(".dockerignore"));
@@ -639,6 +663,7 @@ fn the_build_context_has_what_the_build_needs() {
     let mut needed = vec!["Cargo.toml".to_string(), "Cargo.lock".to_string()];
     needed.extend(files_below("src"));
     needed.extend(declared_target_files());
+    needed.extend(embedded_files());
     for file in needed {
         assert!(
             !ignore.excludes(&file),

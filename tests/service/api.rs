@@ -38,6 +38,13 @@ async fn health_readiness_and_request_ids() {
         .await
         .unwrap();
     assert_eq!(response.headers()["x-request-id"], "trace-me-42");
+
+    // The contract, served as the binary was built with it.
+    let response = app.get("/openapi.yaml").await;
+    assert_eq!(response.status(), 200);
+    assert_eq!(response.headers()["content-type"], "application/yaml");
+    let served: Value = serde_yaml::from_str(&response.text().await.unwrap()).unwrap();
+    assert_eq!(&served, openapi());
     app.stop().await;
 }
 
@@ -278,6 +285,16 @@ async fn a_jobs_history_outlives_it_and_an_old_certificate_has_no_map() {
     // The scripted certificate's history: one check at the last iteration.
     assert_eq!(history["points"][0]["iteration"], 20, "{history}");
     assert_eq!(history["job_id"], job_id.as_str());
+    // The certificate's own bound beside the checks' (the scripted
+    // certificate states η/2 where its check said 0.05).
+    let certificate: Value = app
+        .get(&format!("/v1/controllers/{controller_id}/certificate"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(history["final_bound"], certificate["bound"], "{history}");
+    assert_ne!(history["final_bound"], history["points"][0]["bound"]);
 
     // The scripted engine keeps no map, as certificates of 0.3.0 did not.
     let response = app
@@ -1522,7 +1539,7 @@ async fn dump(pool: &sqlx::SqlitePool, table: &str) -> Vec<String> {
 /// the AUTOINCREMENT counter: everything a rebuild of the tables could lose.
 /// Columns that migrations after the verdict rebuild add (with defaults):
 /// left out of the comparison, checked on their own.
-const ADDED_LATER: &str = "'crashes', 'run_checkpoints', 'problems'";
+const ADDED_LATER: &str = "'crashes', 'run_checkpoints', 'problems', 'plant', 'plant_label'";
 
 async fn database_contents(pool: &sqlx::SqlitePool) -> Vec<Vec<String>> {
     let mut contents = Vec::new();
@@ -1594,13 +1611,16 @@ async fn a_database_of_the_first_schema_keeps_its_data_when_migrated() {
          VALUES ('j2', 'old not certified', 'not_certified', '{{}}', 'bb', 5, 0.35, 'c2', NULL);
          INSERT INTO jobs (id, name, status, spec, job_sha256, max_iterations, eta, cancel_requested)
          VALUES ('j3', 'old failed', 'failed', '{{}}', 'cc', 5, 0.35, 1);
+         INSERT INTO jobs (id, name, status, spec, job_sha256, max_iterations, eta, controller_id)
+         VALUES ('j6', 'old pendulum', 'certified', '{{}}', 'ff', 5, 0.35, 'c6');
          INSERT INTO jobs (id, name, status, spec, job_sha256, max_iterations, eta)
          VALUES ('j4', 'gone', 'cancelled', '{{}}', 'dd', 5, 0.35);
          DELETE FROM jobs WHERE id = 'j4';
          INSERT INTO controllers (id, job_id, verdict, input_dim, output_dim, state_lower,
                                   state_upper, controller_sha256, weights, certificate)
          VALUES ('c1', 'j1', 'certified', 2, 1, '[-0.7,-0.1]', '[0.7,0.1]', 'h1', '{weights}', '{c1}'),
-                ('c2', 'j2', 'not_certified', 2, 1, '[-0.7,-0.1]', '[0.7,0.1]', 'h2', '{weights}', '{c2}');
+                ('c2', 'j2', 'not_certified', 2, 1, '[-0.7,-0.1]', '[0.7,0.1]', 'h2', '{weights}', '{c2}'),
+                ('c6', 'j6', 'certified', 2, 1, '[-0.7,-0.7]', '[0.7,0.7]', 'h6', '{weights}', '{c1}');
          INSERT INTO deployments (name, controller_id, revision) VALUES ('prod', 'c1', 3);",
         c1 = certificate("certified"),
         c2 = certificate("not_certified"),
@@ -1608,8 +1628,23 @@ async fn a_database_of_the_first_schema_keeps_its_data_when_migrated() {
     .execute(&pool)
     .await
     .unwrap();
-    let before = database_contents(&pool).await;
+    // The plants of the two certified controllers: the motor's and the pendulum's.
+    for (job, case) in [("j1", "dc-motor"), ("j6", "pendulum")] {
+        sqlx::query("UPDATE jobs SET spec = ?1 WHERE id = ?2")
+            .bind(example(case).to_string())
+            .bind(job)
+            .execute(&pool)
+            .await
+            .unwrap();
+    }
+    let mut before = database_contents(&pool).await;
     pool.close().await;
+    // An undeployed name keeps its row without a controller.
+    for definition in before.iter_mut().flatten() {
+        if definition == "controller_id TEXT 1 no default 0" {
+            *definition = "controller_id TEXT 0 no default 0".into();
+        }
+    }
 
     let app = spawn_app_in(dir.path(), |s| s.workers = 0).await;
     let pool = SqlitePoolOptions::new()
@@ -1621,7 +1656,7 @@ async fn a_database_of_the_first_schema_keeps_its_data_when_migrated() {
         .fetch_all(&pool)
         .await
         .unwrap();
-    assert_eq!(added, vec![0, 0, 0]);
+    assert_eq!(added, vec![0; 4]);
     let violations: Vec<String> =
         sqlx::query_scalar("SELECT \"table\" FROM pragma_foreign_key_check")
             .fetch_all(&pool)
@@ -1667,6 +1702,31 @@ async fn a_database_of_the_first_schema_keeps_its_data_when_migrated() {
         409,
     )
     .await;
+    // A name older than the binding drives the plant of what it serves: it
+    // is bound at its first change.
+    let deployment: Value = app.get("/v1/deployments/prod").await.json().await.unwrap();
+    assert_schema(&deployment, "Deployment");
+    assert_eq!(deployment["plant"], Value::Null);
+    let body = assert_problem(
+        app.put_json("/v1/deployments/prod", &json!({"controller_id": "c6"}))
+            .await,
+        409,
+    )
+    .await;
+    assert!(
+        body["detail"].as_str().unwrap().contains("dc motor: R=1"),
+        "{body}"
+    );
+    let rebound = app
+        .put_json(
+            "/v1/deployments/prod",
+            &json!({"controller_id": "c6", "rebind": true}),
+        )
+        .await;
+    assert_eq!(rebound.status(), 200);
+    let rebound: Value = rebound.json().await.unwrap();
+    assert!(rebound["plant"].as_str().unwrap().starts_with("sha256:"));
+    assert_eq!(rebound["plant_label"], example("pendulum")["name"]);
 
     // The widened CHECKs: the new verdict goes in, a made-up one does not.
     sqlx::query(
@@ -1680,7 +1740,7 @@ async fn a_database_of_the_first_schema_keeps_its_data_when_migrated() {
         .fetch_one(&pool)
         .await
         .unwrap();
-    assert_eq!(seq, 5, "AUTOINCREMENT reused the seq of a deleted job");
+    assert_eq!(seq, 6, "AUTOINCREMENT reused the seq of a deleted job");
     sqlx::query(
         "INSERT INTO controllers (id, job_id, verdict, input_dim, output_dim, state_lower,
                                   state_upper, controller_sha256, weights, certificate)

@@ -1,5 +1,6 @@
-//! The client subcommands (`submit`, `status`, `deploy`, `control`) against
-//! the real service binary with the real engine and a token.
+//! The client subcommands (`submit`, `status`, `deploy`, `control`,
+//! `history`, `undeploy`) against the real service binary with the real
+//! engine and a token.
 
 use std::path::Path;
 use std::process::{Command, Output};
@@ -134,6 +135,8 @@ async fn submit_wait_status_deploy_and_control() {
     let output = client(&server, &["deploy", "motor", "no-such-controller"], token);
     assert_eq!(output.status.code(), Some(2), "{output:?}");
 
+    rebind_and_undeploy(&server, dir.path(), controller);
+
     // No token, no server: exit 1; an unknown job is the request's fault, 2.
     let output = client(&server, &["status", id], None);
     assert_eq!(output.status.code(), Some(1), "{output:?}");
@@ -150,6 +153,79 @@ async fn submit_wait_status_deploy_and_control() {
     assert!(stderr(&output).contains("cannot reach"), "{output:?}");
 }
 
+/// The motor of a rig that declares its system: another plant for the
+/// name `motor`, refused until `--rebind`; then `undeploy` with a stale and
+/// with the current revision.
+fn rebind_and_undeploy(server: &Server, dir: &Path, motor_controller: &str) {
+    let token = Some(TOKEN);
+    let mut doc: Value =
+        serde_json::from_str(&std::fs::read_to_string(example("dc-motor.json")).unwrap()).unwrap();
+    doc["system"] = json!("rig-2");
+    let file = dir.join("rig-2.json");
+    std::fs::write(&file, doc.to_string()).unwrap();
+    let output = client(
+        server,
+        &["submit", file.to_str().unwrap(), "--wait", "--json"],
+        token,
+    );
+    assert_eq!(output.status.code(), Some(0), "{output:?}");
+    let rig = stdout_json(&output)["controller_id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+
+    let output = client(server, &["deploy", "motor", &rig], token);
+    assert_eq!(output.status.code(), Some(2), "{output:?}");
+    for part in ["409", "system \"rig-2\"", "rebind"] {
+        assert!(stderr(&output).contains(part), "{part}: {output:?}");
+    }
+    let output = client(
+        server,
+        &["deploy", "motor", &rig, "--rebind", "--json"],
+        token,
+    );
+    assert_eq!(output.status.code(), Some(0), "{output:?}");
+    let deployment = stdout_json(&output);
+    assert_eq!(
+        (&deployment["plant"], &deployment["revision"]),
+        (&json!("system:rig-2"), &json!(2))
+    );
+
+    let output = client(server, &["undeploy", "motor", "--if-match", "1"], token);
+    assert_eq!(output.status.code(), Some(2), "{output:?}");
+    assert!(stderr(&output).contains("412"), "{output:?}");
+    let output = client(
+        server,
+        &["undeploy", "motor", "--if-match", "2", "--json"],
+        token,
+    );
+    assert_eq!(output.status.code(), Some(0), "{output:?}");
+    let change = stdout_json(&output);
+    assert_eq!(
+        (&change["action"], &change["from_controller_id"]),
+        (&json!("undeploy"), &json!(rig))
+    );
+    let output = client(server, &["control", "motor", "--x", "0.01,-0.02"], token);
+    assert_eq!(output.status.code(), Some(2), "{output:?}");
+    assert!(stderr(&output).contains("404"), "{output:?}");
+
+    let output = client(server, &["history", "motor", "--json"], token);
+    let page = stdout_json(&output);
+    let actions: Vec<&str> = page["items"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c["action"].as_str().unwrap())
+        .collect();
+    assert_eq!(actions, ["undeploy", "rebind", "deploy"]);
+    let output = client(server, &["history", "motor"], token);
+    let text = String::from_utf8(output.stdout).unwrap();
+    assert!(
+        text.contains(motor_controller) && text.contains("rig-2"),
+        "{text}"
+    );
+}
+
 /// A usage error is 64, not 2 (an invalid job); help is 0 and documents
 /// every flag of `verify`.
 #[test]
@@ -158,6 +234,7 @@ fn usage_errors_exit_64() {
         &["status"][..],
         &["control", "motor"],
         &["control", "motor", "--x", "a,b"],
+        &["undeploy", "motor"],
         &["export", "--format", "pdf"],
         &["no-such-command"],
     ] {

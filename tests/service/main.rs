@@ -2,7 +2,7 @@
 //! once for all of them (each binary used to link it again) and they share
 //! `support`. Modules by what they run against:
 //! - `router`: the router through `oneshot`, no socket (auth, 404/405, problems);
-//! - `api`, `flow`, `lifecycle`, `ops`: an application in this process on a
+//! - `api`, `flow`, `lifecycle`, `ops`, `plants`: an application in this process on a
 //!   real port and SQLite;
 //! - `process`, `cli_client`, `export`, `firmware`, `browser`, `blackbox`: the real binary
 //!   (and a C compiler, ONNX Runtime, Chromium, simulator processes);
@@ -19,6 +19,7 @@ mod firmware;
 mod flow;
 mod lifecycle;
 mod ops;
+mod plants;
 mod postgres_cluster;
 mod process;
 mod router;

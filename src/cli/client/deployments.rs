@@ -45,6 +45,19 @@ pub struct ChangeArgs {
 }
 
 #[derive(clap::Args)]
+pub struct UndeployArgs {
+    /// The deployment's name.
+    pub name: String,
+    /// The revision being undeployed (its ETag, as `deployments history`
+    /// or a deploy printed it): the service refuses an undeploy that does
+    /// not name it, so that a change made meanwhile is not undone unseen.
+    #[arg(long, value_name = "REVISION", required = true)]
+    pub if_match: u64,
+    #[command(flatten)]
+    pub client: ClientArgs,
+}
+
+#[derive(clap::Args)]
 pub struct HistoryArgs {
     /// The deployment's name.
     pub name: String,
@@ -133,18 +146,25 @@ pub fn deploy(args: DeployArgs) -> ExitCode {
 }
 
 /// `DELETE /v1/deployments/{name}`: the name answers no more control
-/// queries; its history stays.
-pub fn undeploy(args: ChangeArgs) -> ExitCode {
+/// queries; its history and its plant stay.
+pub fn undeploy(args: UndeployArgs) -> ExitCode {
     let json = args.client.json;
     execute(json, async move {
         let client = super::Client::new(&args.client);
         let path = format!("/v1/deployments/{}", segment(&args.name)?);
         let extra = Request {
-            if_match: args.if_match,
+            if_match: Some(args.if_match),
             ..Request::default()
         };
-        let answer = client.call(Method::DELETE, &path, extra).await?;
-        print(json, &answer, |_| format!("{} undeployed", args.name));
+        let change = client.call(Method::DELETE, &path, extra).await?;
+        print(json, &change, |c| {
+            format!(
+                "{} undeployed (revision {}; it served {})",
+                args.name,
+                c["revision"],
+                c["from_controller_id"].as_str().unwrap_or("?")
+            )
+        });
         Ok(0)
     })
 }
@@ -171,13 +191,17 @@ fn history_summary(page: &Value) -> String {
         .flatten()
         .map(|change| {
             format!(
-                "{:>4}  {:<8}  {} -> {}  by {}  {}",
+                "{:>4}  {:<8}  {} -> {}  by {}  {}{}",
                 change["revision"],
                 change["action"].as_str().unwrap_or("?"),
                 change["from_controller_id"].as_str().unwrap_or("-"),
                 change["to_controller_id"].as_str().unwrap_or("-"),
                 change["changed_by"].as_str().unwrap_or("?"),
-                change["changed_at"].as_str().unwrap_or("?")
+                change["changed_at"].as_str().unwrap_or("?"),
+                change["plant_label"]
+                    .as_str()
+                    .map(|plant| format!("  plant {plant}"))
+                    .unwrap_or_default()
             )
         })
         .collect();

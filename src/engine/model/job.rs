@@ -8,6 +8,7 @@ use sha2::{Digest, Sha256};
 use crate::engine::model::compiled::{self, Model};
 use crate::engine::model::parts::{self, ParsedDynamics};
 use crate::engine::model::plane::Plane;
+use crate::engine::model::plant::system_problem;
 use crate::engine::model::problem::Problem;
 use crate::engine::model::spec::*;
 use crate::engine::num::sets::{BoxN, UnsafeSet};
@@ -328,6 +329,7 @@ impl Collector {
 /// The top-level sections of a job document; any other key is a problem.
 pub const SECTIONS: &[&str] = &[
     "name",
+    "system",
     "state_set",
     "initial_set",
     "unsafe_set",
@@ -361,6 +363,7 @@ impl Job {
             }
         }
         let name: Option<String> = c.section(doc, "name", true);
+        let system: Option<String> = c.section(doc, "system", false);
         let state_set: Option<BoxSpec> = c.section(doc, "state_set", true);
         let initial_set: Option<BoxUnionSpec> = c.section(doc, "initial_set", true);
         let unsafe_set: Option<UnsafeSpec> = c.section(doc, "unsafe_set", true);
@@ -398,6 +401,7 @@ impl Job {
         };
         let spec = JobSpec {
             name,
+            system,
             state_set,
             initial_set,
             unsafe_set,
@@ -596,6 +600,9 @@ fn check_spec(spec: JobSpec, limits: &Limits, c: &mut Collector) -> Option<Job> 
             "/name",
             format!("must be at most {MAX_NAME_CHARS} characters"),
         );
+    }
+    if let Some(problem) = spec.system.as_deref().and_then(system_problem) {
+        c.push("/system", problem);
     }
     let state_checked = check_box(c, "/state_set", &spec.state_set, None);
     let n = spec.state_set.lower.len();

@@ -1,13 +1,15 @@
 //! The job document and what it compiles to: serde types (`spec`), validation
 //! into a typed [`job::Job`] with every [`problem::Problem`] located by its
 //! JSON pointer, and the compiled dynamics, controller, barrier and
-//! condition (`system`, `compiled`), the plane the pictures show (`plane`), and the interface of a target known
+//! condition (`system`, `compiled`), the plane the pictures show (`plane`), the plant a controller is made
+//! for (`plant`: a declared `system` or a fingerprint), and the interface of a target known
 //! only through a simulator (`simulator`). Imports `num`, `expr` and `nn`.
 
 pub mod compiled;
 pub mod job;
 mod parts;
 pub mod plane;
+pub mod plant;
 pub mod problem;
 pub mod simulator;
 pub mod spec;

@@ -352,6 +352,11 @@ impl FiguresSpec {
 #[serde(deny_unknown_fields)]
 pub struct JobSpec {
     pub name: String,
+    /// The name of the target system (the plant) the controller is made
+    /// for; a deployment name is bound to it (`model::plant`). Absent from
+    /// the normalised document when not declared, so older jobs keep their hash.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub system: Option<String>,
     pub state_set: BoxSpec,
     pub initial_set: BoxUnionSpec,
     pub unsafe_set: UnsafeSpec,

@@ -269,7 +269,7 @@ pub(super) fn deleted(
     };
     Err(ServiceError::Conflict(format!(
         "{what} {id} is not deleted: its controller is deployed ({names}); \
-         deploy another controller under that name first"
+         deploy another controller under that name or undeploy it first"
     )))
 }
 

@@ -1,8 +1,10 @@
-//! The deployment handlers: names that serve a certified controller, every
-//! change of them kept, rollback in one call, and `If-Match` on the
-//! revision (the deployment's `ETag`) so that two operators cannot
-//! overwrite each other's change unknowingly. `/control` through a name
-//! is in [`super::control`].
+//! The deployment handlers: names that serve a certified controller, each
+//! bound to the plant it drives (a controller made for another plant only
+//! with `rebind`), every change of them kept, rollback in one call,
+//! undeploy, and `If-Match` on the revision (the deployment's `ETag`) so
+//! that two operators cannot overwrite each other's change unknowingly
+//! (an undeploy must name it). `/control` through a name is in
+//! [`super::control`].
 
 use axum::Json;
 use axum::extract::rejection::QueryRejection;
@@ -18,7 +20,7 @@ use crate::service::http::paging::{next_cursor, page_limit, parse_cursor};
 use crate::service::http::state::AppState;
 use crate::service::run::snapshot::LoadedController;
 use crate::service::store::{
-    ChangeKind, ChangeRefused, DeploymentChange, DeploymentChangeRow, DeploymentName,
+    ChangeKind, ChangeRefused, Changed, DeploymentChange, DeploymentChangeRow, DeploymentName,
     DeploymentRow, IfMatch,
 };
 
@@ -30,6 +32,10 @@ pub struct DeploymentRequest {
     /// declared constants.
     #[serde(default)]
     accept_assumptions: bool,
+    /// The caller's consent to bind the name to the plant this controller
+    /// was made for, when it drives another one.
+    #[serde(default)]
+    rebind: bool,
 }
 
 #[derive(Debug, Serialize)]
@@ -37,19 +43,26 @@ pub struct DeploymentView {
     pub name: String,
     pub controller_id: String,
     pub revision: i64,
+    /// The plant the name drives; `null` for a name deployed before names
+    /// were bound and not changed since (it is bound at its next change).
+    pub plant: Option<String>,
+    pub plant_label: Option<String>,
     pub created_at: String,
     pub updated_at: String,
 }
 
-impl From<DeploymentRow> for DeploymentView {
-    fn from(row: DeploymentRow) -> Self {
-        DeploymentView {
+impl DeploymentView {
+    /// The view of a name that serves a controller (`None`: undeployed).
+    fn of(row: DeploymentRow) -> Option<DeploymentView> {
+        Some(DeploymentView {
             name: row.name.to_string(),
-            controller_id: row.controller_id,
+            controller_id: row.controller_id?,
             revision: row.revision,
+            plant: row.plant,
+            plant_label: row.plant_label,
             created_at: row.created_at,
             updated_at: row.updated_at,
-        }
+        })
     }
 }
 
@@ -64,7 +77,14 @@ pub struct DeploymentChangeView {
     pub action: String,
     /// `null` when the change created the name (or is older than the history).
     pub from_controller_id: Option<String>,
-    pub to_controller_id: String,
+    /// `null` for an undeploy.
+    pub to_controller_id: Option<String>,
+    /// The plant the name is bound to after the change (absent before
+    /// names were bound).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub plant: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub plant_label: Option<String>,
     pub changed_by: String,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub request_id: Option<String>,
@@ -78,6 +98,8 @@ impl From<DeploymentChangeRow> for DeploymentChangeView {
             action: row.action,
             from_controller_id: row.from_controller_id,
             to_controller_id: row.to_controller_id,
+            plant: row.plant,
+            plant_label: row.plant_label,
             changed_by: row.changed_by,
             request_id: row.request_id,
             changed_at: row.changed_at,
@@ -162,6 +184,29 @@ fn refused(name: &DeploymentName, refusal: ChangeRefused) -> ServiceError {
             "If-Match names a revision, but deployment {name} does not exist"
         )),
         ChangeRefused::NotDeployed => not_found("deployment", name.as_str()),
+        ChangeRefused::NoSuchController { controller_id } => {
+            not_found("controller", &controller_id)
+        }
+        ChangeRefused::OtherPlant {
+            controller_id,
+            bound,
+            offered,
+            rollback: false,
+        } => ServiceError::OtherPlant(format!(
+            "deployment {name} drives {bound}, but controller {controller_id} was made for \
+             {offered}; deploy it with \"rebind\": true to bind the name to that plant (the \
+             history records it)"
+        )),
+        ChangeRefused::OtherPlant {
+            controller_id,
+            bound,
+            offered,
+            rollback: true,
+        } => ServiceError::OtherPlant(format!(
+            "deployment {name} drives {bound}, but a rollback would serve controller \
+             {controller_id}, made for {offered}; deploy it with \"rebind\": true if that is \
+             meant"
+        )),
         ChangeRefused::NothingToRollBack { revision } => ServiceError::Conflict(format!(
             "revision {revision} of deployment {name} replaced no earlier controller the history \
              knows of: there is nothing to roll back to"
@@ -179,7 +224,7 @@ async fn apply(
     headers: &HeaderMap,
     name: &DeploymentName,
     kind: ChangeKind<'_>,
-) -> Result<DeploymentRow, ServiceError> {
+) -> Result<Changed, ServiceError> {
     let precondition = if_match(headers);
     let change = DeploymentChange {
         name,
@@ -188,34 +233,39 @@ async fn apply(
         changed_by: changed_by(state),
         request_id: request_id(headers),
     };
-    let (row, recorded) = state
+    let changed = state
         .db
         .change_deployment(change)
         .await?
         .map_err(|refusal| refused(name, refusal))?;
-    // A rollback's controller was deployable when first deployed, and
-    // controllers never change: it needs no new consent.
-    let controller = state.snapshot.load(&state.db, &row.controller_id).await?;
-    state.snapshot.deploy(name, row.revision, controller);
+    let row = &changed.row;
+    match &row.controller_id {
+        // A rollback's controller was deployable when first deployed, and
+        // controllers never change: it needs no new consent.
+        Some(id) => {
+            let controller = state.snapshot.load(&state.db, id).await?;
+            state.snapshot.deploy(name, row.revision, controller);
+        }
+        None => state.snapshot.undeploy(name, row.revision),
+    }
     tracing::info!(
         deployment = %name,
-        controller_id = %row.controller_id,
+        controller_id = row.controller_id.as_deref().unwrap_or("none"),
         revision = row.revision,
-        action = recorded.action,
-        changed_by = recorded.changed_by,
+        plant = row.plant.as_deref().unwrap_or("unbound"),
+        action = changed.recorded.action,
+        changed_by = changed.recorded.changed_by,
         "deployment changed"
     );
-    Ok(row)
+    Ok(changed)
 }
 
-fn deployment_response(status: StatusCode, row: DeploymentRow) -> Response {
+/// A name that serves a controller, with its `ETag`; 404 once undeployed.
+fn deployment_response(status: StatusCode, row: DeploymentRow) -> Result<Response, ServiceError> {
     let tag = etag(row.revision);
-    (
-        status,
-        [(header::ETAG, tag)],
-        Json(DeploymentView::from(row)),
-    )
-        .into_response()
+    let name = row.name.to_string();
+    let view = DeploymentView::of(row).ok_or_else(|| not_found("deployment", &name))?;
+    Ok((status, [(header::ETAG, tag)], Json(view)).into_response())
 }
 
 /// Only certified controllers are deployed; one certified under assumptions
@@ -252,14 +302,41 @@ pub async fn put_deployment(
     check_deployable(&controller, request.accept_assumptions)?;
     let kind = ChangeKind::Deploy {
         controller_id: &controller.id,
+        rebind: request.rebind,
     };
-    let row = apply(&state, &headers, &name, kind).await?;
-    let status = if row.revision == 1 {
+    let changed = apply(&state, &headers, &name, kind).await?;
+    let status = if changed.created() {
         StatusCode::CREATED
     } else {
         StatusCode::OK
     };
-    Ok(deployment_response(status, row))
+    deployment_response(status, changed.row)
+}
+
+/// `DELETE`: the name serves nothing any more. Its history and its plant
+/// stay, and the controller it served can then be deleted or expire. The
+/// request must name the revision it undeploys (`If-Match`, 428 without).
+pub async fn delete_deployment(
+    State(state): State<AppState>,
+    Path(name): Path<String>,
+    headers: HeaderMap,
+) -> Result<Json<DeploymentChangeView>, ServiceError> {
+    let name = existing_name(&name)?;
+    if if_match(&headers).is_none() {
+        let current = state
+            .db
+            .deployment(&name)
+            .await?
+            .filter(|row| row.controller_id.is_some())
+            .ok_or_else(|| not_found("deployment", name.as_str()))?;
+        return Err(ServiceError::PreconditionRequired(format!(
+            "undeploying {name} needs If-Match with the revision it undeploys (its ETag, now \
+             \"{}\"), so that a change made meanwhile is not undone unseen",
+            current.revision
+        )));
+    }
+    let changed = apply(&state, &headers, &name, ChangeKind::Undeploy).await?;
+    Ok(Json(DeploymentChangeView::from(changed.recorded)))
 }
 
 pub async fn rollback_deployment(
@@ -268,8 +345,8 @@ pub async fn rollback_deployment(
     headers: HeaderMap,
 ) -> Result<Response, ServiceError> {
     let name = existing_name(&name)?;
-    let row = apply(&state, &headers, &name, ChangeKind::Rollback).await?;
-    Ok(deployment_response(StatusCode::OK, row))
+    let changed = apply(&state, &headers, &name, ChangeKind::Rollback).await?;
+    deployment_response(StatusCode::OK, changed.row)
 }
 
 pub async fn deployment_history(
@@ -303,7 +380,7 @@ pub async fn list_deployments(
         .deployments()
         .await?
         .into_iter()
-        .map(DeploymentView::from)
+        .filter_map(DeploymentView::of)
         .collect();
     Ok(Json(DeploymentList { items }))
 }
@@ -317,5 +394,5 @@ pub async fn get_deployment(
         .deployment(&existing_name(&name)?)
         .await?
         .ok_or_else(|| not_found("deployment", &name))?;
-    Ok(deployment_response(StatusCode::OK, row))
+    deployment_response(StatusCode::OK, row)
 }

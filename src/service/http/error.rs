@@ -32,6 +32,12 @@ pub enum ServiceError {
     /// An `If-Match` that does not name the resource's current revision.
     #[error("{0}")]
     PreconditionFailed(String),
+    /// A change that must name the revision it replaces and did not.
+    #[error("{0}")]
+    PreconditionRequired(String),
+    /// A controller made for another plant than the deployment name drives.
+    #[error("{0}")]
+    OtherPlant(String),
     #[error(
         "controller {controller_id} is certified only under assumptions ({}); deploy it with \"accept_assumptions\": true to accept them",
         listed(.assumptions)
@@ -132,10 +138,11 @@ impl ServiceError {
         match self {
             ServiceError::NotFound { .. } | ServiceError::RouteNotFound(_) => StatusCode::NOT_FOUND,
             ServiceError::MethodNotAllowed(_) => StatusCode::METHOD_NOT_ALLOWED,
-            ServiceError::Conflict(_) | ServiceError::AssumptionsNotAccepted { .. } => {
-                StatusCode::CONFLICT
-            }
+            ServiceError::Conflict(_)
+            | ServiceError::AssumptionsNotAccepted { .. }
+            | ServiceError::OtherPlant(_) => StatusCode::CONFLICT,
             ServiceError::PreconditionFailed(_) => StatusCode::PRECONDITION_FAILED,
+            ServiceError::PreconditionRequired(_) => StatusCode::PRECONDITION_REQUIRED,
             ServiceError::PayloadTooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
             ServiceError::UnsupportedMediaType => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             ServiceError::Unprocessable { .. } | ServiceError::IdempotencyKeyReused { .. } => {
@@ -162,6 +169,8 @@ impl ServiceError {
             ServiceError::Conflict(_) => "conflict",
             ServiceError::AssumptionsNotAccepted { .. } => "assumptions-not-accepted",
             ServiceError::PreconditionFailed(_) => "precondition-failed",
+            ServiceError::PreconditionRequired(_) => "precondition-required",
+            ServiceError::OtherPlant(_) => "other-plant",
             ServiceError::PayloadTooLarge(_) => "payload-too-large",
             ServiceError::UnsupportedMediaType => "unsupported-media-type",
             ServiceError::Unprocessable { .. } => "invalid-request",

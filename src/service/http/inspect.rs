@@ -24,6 +24,10 @@ pub struct HistoryView {
     pub eta: f64,
     /// One point per certificate check, oldest first.
     pub points: Vec<HistoryPoint>,
+    /// The certificate's bound once the job has a controller: after the
+    /// last check's, lowered further by tightening.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub final_bound: Option<f64>,
 }
 
 /// The parts of a stored checkpoint or certificate that pictures need;
@@ -34,6 +38,9 @@ pub struct Pictured {
     pub history: Vec<HistoryPoint>,
     #[serde(default)]
     pub map: Option<CertificationMap>,
+    /// A certificate's bound (a checkpoint has none).
+    #[serde(default)]
+    pub bound: Option<f64>,
 }
 
 fn pictured(text: &str, what: &str) -> Result<Pictured, ServiceError> {
@@ -49,17 +56,21 @@ pub async fn history_of(state: &AppState, id: &str) -> Result<HistoryView, Servi
         .job(id)
         .await?
         .ok_or_else(|| not_found("job", id))?;
-    let points = match &row.controller_id {
-        Some(controller) => certificate_parts(state, controller).await?.history,
+    let (points, final_bound) = match &row.controller_id {
+        Some(controller) => {
+            let certificate = certificate_parts(state, controller).await?;
+            (certificate.history, certificate.bound)
+        }
         None => match state.db.job_checkpoint(id).await? {
-            Some(text) => pictured(&text, "checkpoint")?.history,
-            None => Vec::new(),
+            Some(text) => (pictured(&text, "checkpoint")?.history, None),
+            None => (Vec::new(), None),
         },
     };
     Ok(HistoryView {
         job_id: row.id,
         eta: row.eta,
         points,
+        final_bound,
     })
 }
 

@@ -68,12 +68,14 @@ fn handler(spec: &RouteSpec) -> MethodRouter<AppState> {
         (Verb::Get, "/v1/deployments") => get(deployments::list_deployments),
         (Verb::Get, "/v1/deployments/{name}") => get(deployments::get_deployment),
         (Verb::Put, "/v1/deployments/{name}") => put(deployments::put_deployment),
+        (Verb::Delete, "/v1/deployments/{name}") => delete(deployments::delete_deployment),
         (Verb::Get, "/v1/deployments/{name}/history") => get(deployments::deployment_history),
         (Verb::Post, "/v1/deployments/{name}/rollback") => post(deployments::rollback_deployment),
         (Verb::Post, "/v1/deployments/{name}/control") => post(control::control_deployment),
         (Verb::Get, "/healthz") => get(operations::healthz),
         (Verb::Get, "/readyz") => get(operations::readyz),
         (Verb::Get, "/metrics") => get(operations::metrics),
+        (Verb::Get, "/openapi.yaml") => get(operations::openapi),
         (verb, path) => panic!("route {} {path} is listed without a handler", verb.as_str()),
     }
 }

@@ -1,5 +1,6 @@
 //! What operators and orchestrators ask: liveness, readiness (the
-//! database and its migrations, the workers) and the Prometheus metrics.
+//! database and its migrations, the workers), the Prometheus metrics, and
+//! the API's contract (`openapi.yaml`, as built into this binary).
 
 use std::sync::atomic::Ordering;
 
@@ -68,4 +69,12 @@ pub async fn metrics(State(state): State<AppState>) -> Result<Response, ServiceE
         .workers_alive(state.workers_alive.load(Ordering::Relaxed));
     let text = state.metrics.render(&counts);
     Ok(([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], text).into_response())
+}
+
+/// The contract this binary was built with: the same file the tests hold
+/// the routes and the answers to.
+const OPENAPI: &str = include_str!("../../../openapi.yaml");
+
+pub async fn openapi() -> Response {
+    ([(header::CONTENT_TYPE, "application/yaml")], OPENAPI).into_response()
 }

@@ -258,7 +258,7 @@ pub async fn controller_page(
         .deployments()
         .await?
         .into_iter()
-        .filter(|d| d.controller_id == row.id)
+        .filter(|d| d.controller_id.as_deref() == Some(row.id.as_str()))
         .map(|d| {
             format!(
                 "<li>{} (revision {})</li>",

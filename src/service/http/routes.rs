@@ -73,12 +73,14 @@ pub const ROUTES: &[RouteSpec] = &[
     route(Verb::Get, "/v1/deployments", Access::Read),
     route(Verb::Get, "/v1/deployments/{name}", Access::Read),
     route(Verb::Put, "/v1/deployments/{name}", Access::Write),
+    route(Verb::Delete, "/v1/deployments/{name}", Access::Write),
     route(Verb::Get, "/v1/deployments/{name}/history", Access::Read),
     route(Verb::Post, "/v1/deployments/{name}/rollback", Access::Write),
     route(Verb::Post, "/v1/deployments/{name}/control", Access::Read),
     route(Verb::Get, "/healthz", Access::Public),
     route(Verb::Get, "/readyz", Access::Public),
     route(Verb::Get, "/metrics", Access::Read),
+    route(Verb::Get, "/openapi.yaml", Access::Public),
 ];
 
 /// The browser pages' routes, as metrics label them.

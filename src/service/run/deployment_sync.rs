@@ -25,15 +25,21 @@ pub const POLL: Duration = Duration::from_secs(1);
 /// How old the last complete read may be before deployment queries get 503.
 pub const STALE_AFTER: Duration = Duration::from_secs(5);
 
-/// Read every deployment and apply those newer than the snapshot's;
+/// Read every deployment (undeployed names too) and apply those newer
+/// than the snapshot's;
 /// returns how many changed.
 pub async fn sync(db: &Database, snapshot: &ControlSnapshot) -> Result<usize, RunError> {
     let started = Instant::now();
     let mut changed = 0;
     for row in db.deployments().await? {
         if row.revision > snapshot.revision(&row.name) {
-            let controller = snapshot.load(db, &row.controller_id).await?;
-            snapshot.deploy(&row.name, row.revision, controller);
+            match &row.controller_id {
+                Some(id) => {
+                    let controller = snapshot.load(db, id).await?;
+                    snapshot.deploy(&row.name, row.revision, controller);
+                }
+                None => snapshot.undeploy(&row.name, row.revision),
+            }
             changed += 1;
         }
     }

@@ -147,12 +147,12 @@ impl LoadedController {
     }
 }
 
-/// A deployment as this process holds it: the controller and the revision
-/// of the row it was read from, so that a late reader never replaces a newer
-/// swap with an older one.
+/// A deployment as this process holds it: the controller (`None` once
+/// undeployed) and the revision of the row it was read from, so that a late
+/// reader never replaces a newer change with an older one.
 struct Deployed {
     revision: i64,
-    controller: Arc<LoadedController>,
+    controller: Option<Arc<LoadedController>>,
 }
 
 /// Controllers the cache keeps by default (`CBC_TRANSFER_CONTROLLER_CACHE`).
@@ -263,7 +263,7 @@ impl ControlSnapshot {
         }
         Ok(read(&self.deployments)
             .get(name)
-            .map(|d| d.controller.clone()))
+            .and_then(|d| d.controller.clone()))
     }
 
     /// The revision held for `name` (0: none).
@@ -274,6 +274,22 @@ impl ControlSnapshot {
     /// Swap `name` to `controller`, unless a newer revision is held already.
     pub fn deploy(&self, name: &DeploymentName, revision: i64, controller: Arc<LoadedController>) {
         self.insert_controller(controller.clone());
+        self.apply(name, revision, Some(controller));
+    }
+
+    /// Serve nothing under `name` from `revision` on (unless a newer one is
+    /// held already). The name's revision is kept, so that an older read
+    /// cannot bring the controller back.
+    pub fn undeploy(&self, name: &DeploymentName, revision: i64) {
+        self.apply(name, revision, None);
+    }
+
+    fn apply(
+        &self,
+        name: &DeploymentName,
+        revision: i64,
+        controller: Option<Arc<LoadedController>>,
+    ) {
         let mut deployments = write(&self.deployments);
         if deployments.get(name).is_none_or(|d| d.revision < revision) {
             deployments.insert(
@@ -351,5 +367,19 @@ mod tests {
         assert_eq!(deployed.id, "a");
         snapshot.remove_controllers(&["c".into(), "d".into()]);
         assert_eq!(snapshot.cached_controllers(), 0);
+    }
+
+    #[test]
+    fn an_undeploy_is_not_undone_by_an_older_revision() {
+        let snapshot = ControlSnapshot::default();
+        let name = DeploymentName::parse("prod").unwrap();
+        snapshot.deploy(&name, 1, controller("a"));
+        snapshot.undeploy(&name, 2);
+        assert!(snapshot.deployment(&name).unwrap().is_none());
+        assert_eq!(snapshot.revision(&name), 2);
+        snapshot.deploy(&name, 1, controller("a"));
+        assert!(snapshot.deployment(&name).unwrap().is_none(), "a late read");
+        snapshot.deploy(&name, 3, controller("b"));
+        assert_eq!(snapshot.deployment(&name).unwrap().unwrap().id, "b");
     }
 }

@@ -133,7 +133,8 @@ mod shards;
 pub use shards::{ClaimedShard, NewShard, PassProgress, ShardKey, ShardResult};
 
 pub use deployments::{
-    ChangeKind, ChangeRefused, DeploymentChange, DeploymentChangeRow, DeploymentRow, IfMatch,
+    ChangeKind, ChangeRefused, Changed, DeploymentChange, DeploymentChangeRow, DeploymentRow,
+    IfMatch,
 };
 
 #[derive(Clone)]
