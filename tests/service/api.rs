@@ -185,7 +185,8 @@ async fn controller_documents_are_immutable_and_exported() {
         .await
         .unwrap();
     let sha = certificate["controller_sha256"].as_str().unwrap();
-    let symbol = format!("cbc_{}", &sha[..16]);
+    // The stable entry point firmware links against, whatever the controller.
+    let symbol = "cbc_control";
 
     let mut etags = BTreeSet::new();
     for path in [
@@ -242,7 +243,7 @@ async fn controller_documents_are_immutable_and_exported() {
                 let text = String::from_utf8(body.to_vec()).unwrap();
                 assert!(
                     text.contains(&format!(
-                        "\nvoid {symbol}(const double x[2], double u[1])\n{{"
+                        "\nint {symbol}(const double x[CBC_CONTROL_X_DIM], double u[CBC_CONTROL_U_DIM])\n{{"
                     )),
                     "{text}"
                 );

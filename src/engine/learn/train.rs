@@ -17,13 +17,14 @@ use crate::engine::learn::run::{
 };
 use crate::engine::learn::warm_start;
 use crate::engine::model::job::Job;
+use crate::engine::model::simulator::SimulatorStats;
 use crate::engine::model::spec::{MethodSpec, WarmStart};
 use crate::engine::model::system::Dynamics;
 use crate::engine::nn::mlp::Mlp;
 use crate::engine::nn::network::{Adam, Network, Workspace};
 use crate::engine::num::bound::Bound;
 use crate::engine::verify::certificate::{
-    Bounds, Cells, Certificate, NextStates, Verdict, WorstCell,
+    Bounds, Cells, Certificate, NextStates, SimulationEffort, Verdict, WorstCell,
 };
 use crate::engine::verify::certify::{CentrePass, Certifier, GlobalBounds, LocalResult};
 use crate::engine::verify::constants::Constants;
@@ -202,7 +203,14 @@ impl<'a> Trainer<'a> {
                     let cells = self.cert.sample_cells(sizes[k], &mut rng);
                     self.half_loss(net, target, &cells, size, h)
                 }
-                None => regression_half_loss(net, self.inverse(), sizes[k], size, &mut rng, h),
+                None => inverse::half_loss(
+                    net,
+                    self.inverse(),
+                    (sizes[k], size),
+                    &mut rng,
+                    (&mut h.xs, &mut h.v, &mut h.dv),
+                    &mut h.ws,
+                ),
             }
         };
         let (la, lb) = rayon::join(|| half(0, h0), || half(1, h1));
@@ -510,6 +518,7 @@ impl<'a> Trainer<'a> {
             assumptions: self.cert.consts.assumptions.clone(),
             tightening,
             simulator: self.cert.target.stats(),
+            simulation: simulation_effort(self.cert.target.stats(), centre.relevant, &local),
             warnings: self.cert.consts.warnings.clone(),
             training,
             history: Vec::new(),
@@ -784,39 +793,19 @@ impl<'a> Trainer<'a> {
     }
 }
 
-/// One half of a mini-batch for a simulated target: `size` random points of
-/// the regression data, the loss `½‖k̂(x) − u*‖²` and, in `h.ws.grad`, its
-/// share of the gradient of the mean over `total`.
-fn regression_half_loss(
-    net: &Network,
-    data: &InverseData,
-    size: usize,
-    total: usize,
-    rng: &mut ChaCha8Rng,
-    h: &mut Half,
-) -> f64 {
-    let n = data.xs.len() / data.len.max(1);
-    let mh = data.us.len() / data.len.max(1);
-    // The targets wait in `dv`, which the residuals then overwrite.
-    for b in 0..size {
-        let p = rng.random_range(0..data.len.max(1));
-        for j in 0..n {
-            h.xs[j * size + b] = data.xs[j * data.len + p];
-        }
-        for k in 0..mh {
-            h.dv[k * size + b] = data.us[k * data.len + p];
-        }
-    }
-    net.forward(&h.xs[..n * size], size, &mut h.ws, &mut h.v[..mh * size]);
-    let scale = 1.0 / total as f32;
-    let mut loss = 0.0f64;
-    for (dv, v) in h.dv[..mh * size].iter_mut().zip(&h.v[..mh * size]) {
-        let r = v - *dv;
-        loss += 0.5 * (r as f64) * (r as f64);
-        *dv = scale * r;
-    }
-    net.backward(&h.dv[..mh * size], size, &mut h.ws);
-    loss
+/// Where a simulated target's states went (none for a known target).
+fn simulation_effort(
+    stats: Option<SimulatorStats>,
+    relevant: u64,
+    local: &LocalResult,
+) -> Option<SimulationEffort> {
+    let stats = stats?;
+    let below: u64 = local.by_depth.iter().skip(1).sum();
+    Some(SimulationEffort {
+        cells_per_state: relevant as f64 / stats.states.max(1) as f64,
+        cells_refined: local.cells_refined,
+        states_per_refined_cell: below as f64 / local.cells_refined.max(1) as f64,
+    })
 }
 
 #[cfg(test)]
