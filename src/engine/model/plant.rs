@@ -80,16 +80,14 @@ impl fmt::Display for Plant {
 pub fn system_problem(name: &str) -> Option<String> {
     let allowed = |c: char| c.is_ascii_alphanumeric() || "._:/-".contains(c);
     if name.is_empty() || name.chars().count() > MAX_SYSTEM_CHARS {
-        Some(format!("must be 1 to {MAX_SYSTEM_CHARS} characters"))
-    } else if !name.starts_with(|c: char| c.is_ascii_alphanumeric()) {
-        Some("must start with a letter or a digit".into())
-    } else if let Some(bad) = name.chars().find(|c| !allowed(*c)) {
-        Some(format!(
-            "may hold only letters, digits and . _ : / -, not {bad:?}"
-        ))
-    } else {
-        None
+        return Some(format!("must be 1 to {MAX_SYSTEM_CHARS} characters"));
     }
+    if !name.starts_with(|c: char| c.is_ascii_alphanumeric()) {
+        return Some("must start with a letter or a digit".into());
+    }
+    name.chars()
+        .find(|c| !allowed(*c))
+        .map(|bad| format!("may hold only letters, digits and . _ : / -, not {bad:?}"))
 }
 
 #[cfg(test)]
