@@ -953,7 +953,11 @@ paths:
           description: The OpenAPI document.
           content:
             application/yaml:
-              schema: { type: string }
+              schema:
+                type: object
+                required: [openapi, info, paths, components]
+                properties:
+                  openapi: { type: string, const: 3.1.0 }
 
 components:
   securitySchemes:

@@ -14,6 +14,7 @@ mod api;
 mod blackbox;
 mod browser;
 mod cli_client;
+mod contract;
 mod export;
 mod firmware;
 mod flow;
