@@ -13,8 +13,8 @@ use std::process::ExitCode;
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
-use cbc_transfer::engine::model::served::served_controller_problems;
 use cbc_transfer::engine::model::family::FamilyInfo;
+use cbc_transfer::engine::model::served::served_controller_problems;
 use cbc_transfer::engine::verify::certificate::{Certificate, Verdict};
 use cbc_transfer::engine::verify::target::Target;
 use cbc_transfer::engine::{

@@ -198,6 +198,11 @@ async fn a_jobs_history_outlives_it_and_an_old_certificate_has_no_map() {
     // The scripted certificate's history: one check at the last iteration.
     assert_eq!(history["points"][0]["iteration"], 20, "{history}");
     assert_eq!(history["job_id"], job_id.as_str());
+    // The certificate's own bound beside the checks' (the scripted
+    // certificate states η/2 where its check said 0.05).
+    let certificate = app.certificate(&controller_id).await;
+    assert_eq!(history["final_bound"], certificate["bound"], "{history}");
+    assert_ne!(history["final_bound"], history["points"][0]["bound"]);
 
     // The scripted engine keeps no map, as certificates of 0.3.0 did not.
     let response = app

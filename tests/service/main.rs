@@ -7,8 +7,10 @@
 //! - by resource, an application in this process on a real port and SQLite:
 //!   `jobs`, `controllers`, `deployments`, `assumptions` (a verdict under
 //!   assumptions through all of them), `errors`, `auth`, `restarts`, `ops`,
-//!   `lifecycle` (checks, deletes, retention, idempotency), `flow` (the real
-//!   engine), and `openapi` (the spec against the code);
+//!   `lifecycle` (checks, deletes, retention, idempotency), `plants`
+//!   (deployments bound to their plant), `flow` (the real engine), `openapi`
+//!   (the spec against the code) and `contract` (its examples against its
+//!   schemas and the validator);
 //! - `process`, `cli_client`, `export`, `firmware`, `browser`, `blackbox`: the
 //!   real binary (and a C compiler, ONNX Runtime, Chromium, simulator
 //!   processes);
@@ -23,6 +25,7 @@ mod auth;
 mod blackbox;
 mod browser;
 mod cli_client;
+mod contract;
 mod controllers;
 mod deployments;
 mod errors;
@@ -34,6 +37,7 @@ mod jobs;
 mod lifecycle;
 mod openapi;
 mod ops;
+mod plants;
 mod postgres_cluster;
 mod process;
 mod restarts;

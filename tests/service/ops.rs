@@ -30,6 +30,13 @@ async fn health_readiness_and_request_ids() {
     )
     .await;
     assert_eq!(response.headers()["x-request-id"], "trace-me-42");
+
+    // The contract, served as the binary was built with it.
+    let response = app.get("/openapi.yaml").await;
+    assert_eq!(response.status(), 200);
+    assert_eq!(response.headers()["content-type"], "application/yaml");
+    let served: Value = serde_yaml::from_str(&response.text().await.unwrap()).unwrap();
+    assert_eq!(&served, openapi());
     app.stop().await;
 }
 

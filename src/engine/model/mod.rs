@@ -1,7 +1,8 @@
 //! The job document and what it compiles to: serde types (`spec`), validation
 //! into a typed [`job::Job`] with every [`problem::Problem`] located by its
 //! JSON pointer, and the compiled dynamics, controller, barrier and
-//! condition (`system`, `compiled`), the plane the pictures show (`plane`), the interface of a target known
+//! condition (`system`, `compiled`), the plane the pictures show (`plane`), the plant a controller is made
+//! for (`plant`: a declared `system` or a fingerprint), the interface of a target known
 //! only through a simulator (`simulator`), and the check of a served
 //! controller's weights against its job (`served`). Imports `num`, `expr` and `nn`.
 
@@ -10,6 +11,7 @@ pub mod family;
 pub mod job;
 mod parts;
 pub mod plane;
+pub mod plant;
 pub mod problem;
 pub mod served;
 pub mod simulator;

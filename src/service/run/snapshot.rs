@@ -199,12 +199,12 @@ pub struct Served {
     pub age: Duration,
 }
 
-/// A deployment as this process holds it: the controller and the revision
-/// of the row it was read from, so that a late reader never replaces a newer
-/// swap with an older one.
+/// A deployment as this process holds it: the controller (`None` once
+/// undeployed) and the revision of the row it was read from, so that a late
+/// reader never replaces a newer change with an older one.
 struct Deployed {
     revision: i64,
-    controller: Arc<LoadedController>,
+    controller: Option<Arc<LoadedController>>,
 }
 
 /// Controllers the cache keeps by default (`CBC_TRANSFER_CONTROLLER_CACHE`).
@@ -364,9 +364,10 @@ impl ControlSnapshot {
         {
             return Err(RunError::Stale { age, limit });
         }
-        Ok(read(&self.deployments).get(name).map(|d| Served {
-            controller: d.controller.clone(),
-            age,
+        Ok(read(&self.deployments).get(name).and_then(|d| {
+            d.controller
+                .clone()
+                .map(|controller| Served { controller, age })
         }))
     }
 
@@ -378,6 +379,22 @@ impl ControlSnapshot {
     /// Swap `name` to `controller`, unless a newer revision is held already.
     pub fn deploy(&self, name: &DeploymentName, revision: i64, controller: Arc<LoadedController>) {
         self.insert_controller(controller.clone());
+        self.apply(name, revision, Some(controller));
+    }
+
+    /// Serve nothing under `name` from `revision` on (unless a newer one is
+    /// held already). The name's revision is kept, so that an older read
+    /// cannot bring the controller back.
+    pub fn undeploy(&self, name: &DeploymentName, revision: i64) {
+        self.apply(name, revision, None);
+    }
+
+    fn apply(
+        &self,
+        name: &DeploymentName,
+        revision: i64,
+        controller: Option<Arc<LoadedController>>,
+    ) {
         let mut deployments = write(&self.deployments);
         if deployments.get(name).is_none_or(|d| d.revision < revision) {
             deployments.insert(
@@ -508,5 +525,20 @@ mod tests {
             let served = snapshot.deployment(&name).unwrap().unwrap();
             assert!(served.age < Duration::from_secs(10));
         }
+    }
+
+    #[test]
+    fn an_undeploy_is_not_undone_by_an_older_revision() {
+        let snapshot = ControlSnapshot::default();
+        let name = DeploymentName::parse("prod").unwrap();
+        snapshot.deploy(&name, 1, controller("a"));
+        snapshot.undeploy(&name, 2);
+        assert!(snapshot.deployment(&name).unwrap().is_none());
+        assert_eq!(snapshot.revision(&name), 2);
+        snapshot.deploy(&name, 1, controller("a"));
+        assert!(snapshot.deployment(&name).unwrap().is_none(), "a late read");
+        snapshot.deploy(&name, 3, controller("b"));
+        let served = snapshot.deployment(&name).unwrap().unwrap();
+        assert_eq!(served.controller.id, "b");
     }
 }
