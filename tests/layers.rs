@@ -476,7 +476,7 @@ fn the_floor_rule_catches_an_upward_import_the_top_http_below_http_and_a_cycle()
         check("service::store", "use super::config::Settings;").len(),
         1
     );
-    let framework = "use axum::http::StatusCode;\nfn f() -> StatusCode { todo!() }";
+    let framework = "use axum::http::StatusCode;\nfn f() -> StatusCode { StatusCode::OK }";
     assert_eq!(check("service::run::snapshot", framework).len(), 2);
     assert!(check("service::run::snapshot", "// axum answers StatusCode::OK").is_empty());
 
