@@ -324,7 +324,7 @@ async fn load_that_does_not_stop_leaks_nothing_and_every_accepted_job_ends() {
     print_latencies(&latencies, started, Duration::from_secs(10));
     assert!(ended.load(Ordering::Relaxed) > 0, "no stream saw a job end");
 
-    // Flat after the warm-up (the first quarter): no leak of memory or files.
+    // Memory flat after the warm-up (the first quarter): no leak.
     let warm = soak / 4;
     let (warm_samples, late): (Vec<_>, Vec<_>) = samples.iter().partition(|s| s.0 < warm);
     let peak = |s: &[&(Duration, (u64, usize))]| {
@@ -346,10 +346,8 @@ async fn load_that_does_not_stop_leaks_nothing_and_every_accepted_job_ends() {
         late_rss <= warm_rss + 64 * 1024,
         "memory grew after the warm-up"
     );
-    assert!(
-        late_fds <= warm_fds + 16,
-        "open files grew after the warm-up"
-    );
+    // Open files at a peak count the sockets in flight, which depends on
+    // scheduling, not on a leak: files are judged once the load has stopped.
     drop(client);
     let settled = eventually("the connections close", Duration::from_secs(30), || async {
         let fds = footprint(pid).1;
