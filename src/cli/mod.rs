@@ -15,11 +15,12 @@ use std::time::Instant;
 
 use cbc_transfer::engine::model::family::FamilyInfo;
 use cbc_transfer::engine::model::served::served_controller_problems;
+use cbc_transfer::engine::model::simulator::Simulator;
 use cbc_transfer::engine::verify::certificate::{Certificate, Verdict};
-use cbc_transfer::engine::verify::target::Target;
+use cbc_transfer::engine::verify::source_check;
 use cbc_transfer::engine::{
-    self, EngineError, Job, Limits, Mlp, MlpWeights, Outcome, Phase, Progress, RunControl,
-    verify::{constants, source_check},
+    self, CheckReport, EngineError, Job, Limits, Mlp, MlpWeights, Outcome, Phase, Progress,
+    RunControl,
 };
 use cbc_transfer::plot;
 use cbc_transfer::sim::{self, HttpSimulator};
@@ -154,30 +155,6 @@ fn connect(job: &Job) -> Result<Option<HttpSimulator>, ExitCode> {
         })
 }
 
-fn target_of<'a>(job: &'a Job, sim: &'a Option<HttpSimulator>) -> Target<'a> {
-    match sim {
-        Some(sim) => Target::simulated(sim),
-        None => Target::of_job(job.model()),
-    }
-}
-
-/// Constants through the job's target; a failed simulator call is an
-/// internal error (exit 1), a refuted declaration an invalid job (exit 2).
-fn constants_of(job: &Job, target: &Target) -> Result<constants::Constants, ExitCode> {
-    let consts = constants::compute_with(job, target, &AtomicBool::new(false));
-    if let Some(e) = target.failure() {
-        eprintln!("error: {e}");
-        return Err(ExitCode::from(INTERNAL));
-    }
-    consts.map_err(|problems| {
-        eprintln!("error: declared constants do not hold:");
-        for p in problems {
-            eprintln!("  {p}");
-        }
-        ExitCode::from(INVALID)
-    })
-}
-
 /// Serve one of a job's systems over the simulator protocol.
 pub fn simulate(args: SimulateArgs) -> ExitCode {
     let job = match load_job(&args.job) {
@@ -262,105 +239,112 @@ pub fn check(args: CheckArgs) -> ExitCode {
         Ok(j) => j,
         Err(code) => return code,
     };
-    let started = Instant::now();
-    println!("job          {}", job.spec().name);
-    println!("sha256       {}", job.sha256());
-    println!(
-        "dimensions   state {}, source input {}, target input {}",
-        job.n(),
-        job.m_source(),
-        job.m_target()
-    );
-    let cells = job.cells_for(job.spec().eps);
-    let source_cells = job.cells_for(job.source_eps());
-    println!(
-        "eps          {} -> {:.0} cells (never materialised)",
-        job.spec().eps,
-        cells
-    );
-    println!(
-        "source check eps {} -> {:.0} cells",
-        job.source_eps(),
-        source_cells
-    );
-    // The cost model the limits apply (model::job::Cost: training's buffers
-    // and the expressions' scratch) and the passes' kept leaves.
-    let memory = engine::model::job::Cost::of(
-        job.n(),
-        job.m_target(),
-        &job.spec().network.hidden,
-        job.spec().training.batch_size,
-        cells,
-    )
-    .memory_bytes
-        + engine::model::job::expression_scratch_bytes(job.model())
-        + engine::model::job::pass_bytes(job.n());
-    println!(
-        "estimate     source grid ~{:.1} s, one full certificate pass ~{:.1} s on 2 cores; memory ~{:.0} MiB at most, independent of cells",
-        source_cells / 2.0e7,
-        cells / 2.0e6,
-        memory / f64::from(1 << 20)
-    );
     let sim = match connect(&job) {
         Ok(s) => s,
         Err(code) => return code,
     };
-    let consts = match constants_of(&job, &target_of(&job, &sim)) {
-        Ok(c) => c,
-        Err(code) => return code,
+    let simulator = sim.as_ref().map(|s| s as &dyn Simulator);
+    let report = match engine::check(&job, simulator, &AtomicBool::new(false)) {
+        Ok(report) => report,
+        Err(e) => return engine_error(e),
     };
+    print_check(&report, job.spec().barrier.eta);
+    match report.refusal() {
+        Err(EngineError::Impossible(problems)) => {
+            for p in problems {
+                eprintln!("error: the transfer is impossible: {p}");
+            }
+            ExitCode::from(INVALID)
+        }
+        Err(e) => engine_error(e),
+        Ok(()) => ExitCode::SUCCESS,
+    }
+}
+
+/// The report of `check`, as `check` prints it.
+fn print_check(r: &CheckReport, eta: f64) {
+    println!("job          {}", r.name);
+    println!("sha256       {}", r.job_sha256);
+    let d = &r.dimensions;
+    println!(
+        "dimensions   state {}, source input {}, target input {}",
+        d.state, d.source_input, d.target_input
+    );
+    let c = &r.cells;
+    println!(
+        "eps          {} -> {:.0} cells (never materialised)",
+        c.eps, c.total
+    );
+    println!(
+        "source check eps {} -> {:.0} cells",
+        c.source_check_eps, c.source_check_cells
+    );
+    println!(
+        "estimate     source grid ~{:.1} s, one full certificate pass ~{:.1} s on 2 cores; memory ~{:.0} MiB at most, independent of cells",
+        c.source_check_cells / 2.0e7,
+        c.total / 2.0e6,
+        r.memory_bytes / f64::from(1 << 20)
+    );
     println!("constants (inf-norm):");
-    for (k, v) in consts.to_json(job.model()) {
+    for (k, v) in &r.constants {
         println!(
             "  {k:<14} {:.6}  ({})",
             v["value"].as_f64().unwrap_or(f64::NAN),
             v["provenance"].as_str().unwrap_or("?")
         );
     }
-    print_assumptions(&consts.assumptions, &consts.warnings);
-    let relevant = engine::verify::certify::Certifier::new(&job, &consts)
-        .count_relevant(&AtomicBool::new(false))
-        .expect("never cancelled");
+    print_assumptions(&r.assumptions, &r.warnings);
     println!(
-        "relevant     {relevant} of {cells:.0} cells may meet the region R ({:.1} %)",
-        100.0 * relevant as f64 / cells
+        "relevant     {} of {:.0} cells may meet the region R ({:.1} %)",
+        c.relevant,
+        c.total,
+        100.0 * c.relevant as f64 / c.total
     );
-    let report = source_check::check(&job, &consts, &|_| {}, &AtomicBool::new(false));
-    println!("source certificate (eta = {}):", job.spec().barrier.eta);
-    print_condition("(1) B <= -eta on X0", &report.initial);
-    print_condition("(2) B > eta on Xu", &report.unsafe_);
-    print_condition("(3) source condition on R", &report.condition);
+    let s = &r.source;
+    println!("source certificate (eta = {eta}):");
+    print_condition("(1) B <= -eta on X0", &s.initial);
+    print_condition("(2) B > eta on Xu", &s.unsafe_);
+    print_condition("(3) source condition on R", &s.condition);
     println!(
         "  {:<28} {}  ({})",
         "next states in X",
-        if report.next_states_in_state_set {
+        if s.next_states_in_state_set {
             "pass"
         } else {
             "FAIL"
         },
-        report.next_states_method
+        s.next_states_method
     );
-    let family = engine::verify::family::report(&job, &consts);
-    if let Some(f) = &family {
+    if let Some(f) = &r.family {
         print_family(f);
     }
-    println!("checked in {:.2} s", started.elapsed().as_secs_f64());
-    if let Some(why) = report.failure() {
-        eprintln!("error: the source certificate does not hold: {why}");
-        return ExitCode::from(INVALID);
-    }
-    let refusal = family
-        .as_ref()
-        .and_then(|f| f.irreducible.as_ref())
-        .map(|i| engine::verify::family::refusal(i, &job))
-        .unwrap_or_default();
-    if !refusal.is_empty() {
-        for p in refusal {
-            eprintln!("error: the transfer is impossible: {p}");
+    println!("checked in {:.2} s", r.elapsed_s);
+}
+
+/// An error of the engine's checks, printed, as the exit code: declared
+/// constants that do not hold make the job invalid (2), anything else is
+/// internal (1).
+fn engine_error(e: EngineError) -> ExitCode {
+    match e {
+        EngineError::Invalid(problems) => {
+            eprintln!("error: declared constants do not hold:");
+            for p in problems {
+                eprintln!("  {p}");
+            }
+            ExitCode::from(INVALID)
         }
-        return ExitCode::from(INVALID);
+        EngineError::SourceCheckFailed(problems) => {
+            eprintln!(
+                "error: the source certificate does not hold: {}",
+                problems[0].message
+            );
+            ExitCode::from(INVALID)
+        }
+        e => {
+            eprintln!("error: {e}");
+            ExitCode::from(INTERNAL)
+        }
     }
-    ExitCode::SUCCESS
 }
 
 /// The family a job describes, and what no controller removes from it.
@@ -660,22 +644,12 @@ pub fn verify(args: VerifyArgs) -> ExitCode {
         Ok(s) => s,
         Err(code) => return code,
     };
-    let consts = match constants_of(&job, &target_of(&job, &sim)) {
-        Ok(c) => c,
-        Err(code) => return code,
+    let simulator = sim.as_ref().map(|s| s as &dyn Simulator);
+    let cancel = AtomicBool::new(false);
+    let fresh = match engine::verify(&job, &mlp, stored.training.clone(), simulator, &cancel) {
+        Ok(certificate) => certificate,
+        Err(e) => return engine_error(e),
     };
-    let source = source_check::check(&job, &consts, &|_| {}, &AtomicBool::new(false));
-    if let Some(why) = source.failure() {
-        eprintln!("error: the source certificate does not hold: {why}");
-        return ExitCode::from(INVALID);
-    }
-    let trainer =
-        engine::learn::train::Trainer::with_target(&job, &consts, &source, target_of(&job, &sim));
-    let fresh = trainer.certificate(&mlp, stored.training.clone(), &AtomicBool::new(false));
-    if let Some(e) = trainer.certifier().target.failure() {
-        eprintln!("error: {e}");
-        return ExitCode::from(INTERNAL);
-    }
     print_certificate(&fresh);
     if fresh.verdict != stored.verdict {
         mismatches.push(format!(

@@ -24,6 +24,11 @@ pub use model::job::{Job, Limits};
 pub use model::problem::Problem;
 pub use nn::mlp::{Mlp, MlpWeights};
 pub use verify::certificate::Certificate;
+pub use verify::check::{Cells, CheckReport, Dimensions};
+
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use model::simulator::Simulator;
 
 #[derive(Debug, thiserror::Error)]
 pub enum EngineError {
@@ -37,6 +42,9 @@ pub enum EngineError {
     Impossible(Vec<Problem>),
     #[error("internal error: {0}")]
     Internal(String),
+    /// The caller's cancel flag was set before the checks ended.
+    #[error("cancelled")]
+    Cancelled,
     /// The simulated target could not be asked: the job fails, no verdict.
     #[error("{0}")]
     Simulator(#[from] model::simulator::SimulatorError),
@@ -62,47 +70,147 @@ pub fn transfer(job: &Job, run: &RunControl) -> Result<Outcome, EngineError> {
         })
     };
     report(Phase::SourceCheck, Some(0.0));
-    let target = match (&job.model().target, run.simulator) {
+    let kept = run.resume.as_ref().and_then(|c| c.source.as_ref());
+    let progress = |f| report(Phase::SourceCheck, Some(f));
+    let before = match prepare(job, run.simulator, run.cancel, kept, &progress) {
+        Err(EngineError::Cancelled) => return Ok(Outcome::Cancelled),
+        prepared => prepared?,
+    };
+    source_holds(&before.source)?;
+    let Before {
+        target,
+        consts,
+        source,
+    } = before;
+    let trainer =
+        learn::train::Trainer::with_target(job, &consts, &source, target).with_shards(run.shards);
+    if let Some(irreducible) = trainer.irreducible() {
+        possible(verify::family::refusal(irreducible, job))?;
+    }
+    let outcome = trainer.run(run, started);
+    simulator_failure(&trainer.certifier().target)?;
+    Ok(outcome)
+}
+
+/// Check a job without training (what `cbc-transfer check` and `POST
+/// /v1/checks` answer): the constants through its target (`simulator`
+/// when it is one), the relevant cells, the source certificate and the
+/// family's irreducible mismatch. A source certificate that does not hold
+/// or an impossible transfer is in the report, refused by
+/// [`CheckReport::refusal`]; declared constants that do not hold are
+/// `Invalid`, a failed simulator call `Simulator`, a set `cancel` `Cancelled`.
+pub fn check(
+    job: &Job,
+    simulator: Option<&dyn Simulator>,
+    cancel: &AtomicBool,
+) -> Result<CheckReport, EngineError> {
+    let started = std::time::Instant::now();
+    let Before { consts, source, .. } = prepare(job, simulator, cancel, None, &|_| {})?;
+    let relevant = verify::certify::Certifier::new(job, &consts)
+        .count_relevant(cancel)
+        .ok_or(EngineError::Cancelled)?;
+    let family = verify::family::report(job, &consts);
+    Ok(CheckReport::new(
+        job,
+        &consts,
+        relevant,
+        source,
+        family,
+        started.elapsed(),
+    ))
+}
+
+impl CheckReport {
+    /// Why a job whose checks ran may not be run: its source certificate
+    /// does not hold, or no controller can be certified for its family.
+    pub fn refusal(&self) -> Result<(), EngineError> {
+        source_holds(&self.source)?;
+        possible(self.impossible.clone())
+    }
+}
+
+/// Recompute the certificate of `controller` for `job` (no training): the
+/// constants through the job's target (`simulator` when it is one, asked
+/// again), the source certificate, then every bound of the final pass.
+/// `training` is what the certificate records of how `controller` was
+/// trained.
+pub fn verify(
+    job: &Job,
+    controller: &Mlp,
+    training: serde_json::Value,
+    simulator: Option<&dyn Simulator>,
+    cancel: &AtomicBool,
+) -> Result<Certificate, EngineError> {
+    let before = prepare(job, simulator, cancel, None, &|_| {})?;
+    source_holds(&before.source)?;
+    let trainer =
+        learn::train::Trainer::with_target(job, &before.consts, &before.source, before.target);
+    let certificate = trainer.certificate(controller, training, cancel);
+    simulator_failure(&trainer.certifier().target)?;
+    Ok(certificate)
+}
+
+/// What every run of a job starts with: its target, its constants, and
+/// its source certificate (which may not hold).
+struct Before<'a> {
+    target: verify::target::Target<'a>,
+    consts: verify::constants::Constants,
+    source: verify::source_check::SourceReport,
+}
+
+/// The checks `transfer`, `check` and `verify` share. A source report
+/// `kept` from an earlier attempt of the same job is used as it is.
+fn prepare<'a>(
+    job: &'a Job,
+    simulator: Option<&'a dyn Simulator>,
+    cancel: &AtomicBool,
+    kept: Option<&KeptSourceReport>,
+    progress: &(dyn Fn(f64) + Sync),
+) -> Result<Before<'a>, EngineError> {
+    let target = match (&job.model().target, simulator) {
         (Some(known), _) => verify::target::Target::Known(known),
         (None, Some(sim)) => verify::target::Target::simulated(sim),
         (None, None) => return Err(model::simulator::SimulatorError::NotConnected.into()),
     };
     // Declared constants of a simulated target are sampled through it
     // before anything else: a refuted one ends the job before training.
-    let consts = verify::constants::compute_with(job, &target, run.cancel);
-    if run.cancel.load(std::sync::atomic::Ordering::Relaxed) {
-        return Ok(Outcome::Cancelled);
+    let consts = verify::constants::compute_with(job, &target, cancel);
+    if cancel.load(Ordering::Relaxed) {
+        return Err(EngineError::Cancelled);
     }
     simulator_failure(&target)?;
     let consts = consts.map_err(EngineError::Invalid)?;
-    let kept = run.resume.as_ref().and_then(|c| c.source.as_ref());
     let source = match kept.and_then(|k| k.reusable()) {
         Some(report) => report.clone(),
-        None => verify::source_check::check(
-            job,
-            &consts,
-            &|f| report(Phase::SourceCheck, Some(f)),
-            run.cancel,
-        ),
+        None => verify::source_check::check(job, &consts, progress, cancel),
     };
-    if run.cancel.load(std::sync::atomic::Ordering::Relaxed) {
-        return Ok(Outcome::Cancelled);
+    if cancel.load(Ordering::Relaxed) {
+        return Err(EngineError::Cancelled);
     }
+    Ok(Before {
+        target,
+        consts,
+        source,
+    })
+}
+
+/// The failed conditions of the source certificate, as the error that ends
+/// the job.
+fn source_holds(source: &verify::source_check::SourceReport) -> Result<(), EngineError> {
     let problems = source.problems();
-    if !problems.is_empty() {
-        return Err(EngineError::SourceCheckFailed(problems));
+    match problems.is_empty() {
+        true => Ok(()),
+        false => Err(EngineError::SourceCheckFailed(problems)),
     }
-    let trainer =
-        learn::train::Trainer::with_target(job, &consts, &source, target).with_shards(run.shards);
-    if let Some(irreducible) = trainer.irreducible() {
-        let problems = verify::family::refusal(irreducible, job);
-        if !problems.is_empty() {
-            return Err(EngineError::Impossible(problems));
-        }
+}
+
+/// The family's refusal (`verify::family::refusal`), as the error that
+/// ends the job.
+fn possible(refusal: Vec<Problem>) -> Result<(), EngineError> {
+    match refusal.is_empty() {
+        true => Ok(()),
+        false => Err(EngineError::Impossible(refusal)),
     }
-    let outcome = trainer.run(run, started);
-    simulator_failure(&trainer.certifier().target)?;
-    Ok(outcome)
 }
 
 /// The first failed simulator call, as the error that ends the job.

@@ -6,6 +6,7 @@
 
 pub mod certificate;
 pub mod certify;
+pub mod check;
 pub mod constants;
 pub mod family;
 pub mod history;
