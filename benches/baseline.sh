@@ -36,7 +36,14 @@ fi
 bench_binary() {
     (cd "$1" && CARGO_TARGET_DIR="$1/target" cargo bench --locked --bench engine \
         --no-run --message-format=json) |
-        grep -o '"executable":"[^"]*"' | tail -1 | cut -d'"' -f4
+        python3 -c '
+import json, sys
+# The bench target alone: the build also lists the cbc-transfer binary
+# (the service tests need it), which must not be mistaken for it.
+for line in sys.stdin:
+    msg = json.loads(line)
+    if msg.get("reason") == "compiler-artifact" and "bench" in msg["target"]["kind"]:
+        print(msg["executable"])'
 }
 
 # Runs benchmark binary $3 in directory $2 on case $4 until that case's row
