@@ -15,12 +15,11 @@
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
-use cbc_transfer::engine::model::system::Barrier;
-use cbc_transfer::engine::verify::certificate::Certificate;
+use cbc_transfer::engine::Barrier;
+use cbc_transfer::engine::Certificate;
 use cbc_transfer::engine::{
     self, Job, Limits, Mlp, Outcome, RunControl,
-    learn::train::Trainer,
-    verify::{certify::Certifier, constants, source_check},
+    internals::{Certifier, Trainer, constants, source_check},
 };
 use rand::{Rng, SeedableRng};
 
@@ -435,7 +434,7 @@ fn relevance() {
         let Barrier::Quadratic(q) = &job.model().barrier else {
             continue;
         };
-        let grid = cbc_transfer::engine::num::grid::Grid::new(job.state(), job.spec().eps);
+        let grid = cbc_transfer::engine::internals::Grid::new(job.state(), job.spec().eps);
         let radius = grid.radius();
         let count = |box_bound: bool| {
             let started = Instant::now();
@@ -634,18 +633,18 @@ fn cell_bounds(job: &Job, cert: &Certifier, mlp: &Mlp) {
     let (mut whole, mut halves) = (Vec::new(), Vec::new());
     for cell in cells {
         cert.grid.center(cell, &mut c);
-        let b = cbc_transfer::engine::num::sets::BoxN {
+        let b = cbc_transfer::engine::BoxN {
             lo: (0..n).map(|j| c[j] - 0.5 * cert.grid.h[j]).collect(),
             hi: (0..n).map(|j| c[j] + 0.5 * cert.grid.h[j]).collect(),
         };
-        let of = |b: &cbc_transfer::engine::num::sets::BoxN| {
+        let of = |b: &cbc_transfer::engine::BoxN| {
             let bb = cert.box_bound(mlp, b);
             bb.global.min(bb.gradient) / eta
         };
         whole.push(of(&b));
         let worst = (0..1u32 << n)
             .map(|mask| {
-                let sub = cbc_transfer::engine::num::sets::BoxN {
+                let sub = cbc_transfer::engine::BoxN {
                     lo: (0..n)
                         .map(|j| if mask >> j & 1 == 0 { b.lo[j] } else { c[j] })
                         .collect(),

@@ -8,9 +8,12 @@
 
 use std::collections::BTreeMap;
 
-use cbc_transfer::engine::expr::{Program, Scratch};
-use cbc_transfer::engine::nn::mlp::{EncloseWs, Layer, Mlp};
-use cbc_transfer::engine::num::gemm::sgemm;
+use cbc_transfer::engine::internals::sgemm;
+use cbc_transfer::engine::internals::{Program, Scratch};
+use cbc_transfer::engine::{
+    Mlp,
+    internals::{EncloseWs, Layer},
+};
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use rand::{Rng, SeedableRng};
 

@@ -14,9 +14,9 @@ use std::io::{BufRead, BufReader};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
 
-use cbc_transfer::engine::model::simulator::Simulator;
-use cbc_transfer::engine::model::spec::SimulatorSpec;
-use cbc_transfer::engine::nn::mlp::{Mlp, MlpWeights};
+use cbc_transfer::engine::Simulator;
+use cbc_transfer::engine::SimulatorSpec;
+use cbc_transfer::engine::{Mlp, MlpWeights};
 use cbc_transfer::sim::HttpSimulator;
 use rand::{Rng, SeedableRng};
 use serde_json::{Value, json};

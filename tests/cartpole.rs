@@ -18,13 +18,13 @@ mod common;
 
 use std::sync::atomic::AtomicBool;
 
-use cbc_transfer::engine::learn::warm_start;
-use cbc_transfer::engine::model::system::Barrier;
-use cbc_transfer::engine::num::sets::BoxN;
-use cbc_transfer::engine::verify::certificate::Verdict;
+use cbc_transfer::engine::Barrier;
+use cbc_transfer::engine::BoxN;
+use cbc_transfer::engine::Verdict;
+use cbc_transfer::engine::internals::warm_start;
 use cbc_transfer::engine::{
     Job, Limits, Mlp, MlpWeights,
-    verify::{certify::Certifier, constants, source_check},
+    internals::{Certifier, constants, source_check},
 };
 use rand::{Rng, SeedableRng};
 use serde_json::{Value, json};

@@ -8,13 +8,13 @@ mod common;
 
 use std::sync::atomic::AtomicBool;
 
-use cbc_transfer::engine::model::system::Barrier;
-use cbc_transfer::engine::verify::certificate::{Certificate, Verdict};
-use cbc_transfer::engine::verify::map::CertificationMap;
+use cbc_transfer::engine::Barrier;
+use cbc_transfer::engine::CertificationMap;
 use cbc_transfer::engine::{
     self, Job, Limits, Mlp, MlpWeights, Outcome, RunControl,
-    verify::{constants, source_check},
+    internals::{constants, source_check},
 };
+use cbc_transfer::engine::{Certificate, Verdict};
 use rand::{Rng, SeedableRng};
 
 fn job(path: &str, edit: impl FnOnce(&mut serde_json::Value)) -> Job {
@@ -234,7 +234,7 @@ fn a_too_heavy_pendulum_ends_not_certified_with_its_worst_cell() {
         .as_ref()
         .expect("a not-certified certificate keeps its map");
     assert!(map.failed_total > 0 && !map.failed_boxes.is_empty());
-    assert!(map.failed_boxes.len() <= cbc_transfer::engine::verify::map::MAP_FAILED_BOXES);
+    assert!(map.failed_boxes.len() <= cbc_transfer::engine::MAP_FAILED_BOXES);
     assert!(map.failed_boxes[0].ratio.is_none_or(|r| r >= 1.0));
     assert!(map.failed.iter().any(|&n| n > 0));
     // The warm start's check before the first step, then one per 500 steps.
@@ -257,7 +257,7 @@ fn assert_box_bounds_hold(case: &str, centre_half_width: f64, sizes: std::ops::R
     let consts = constants::compute(&job).unwrap();
     let cancel = AtomicBool::new(false);
     let source = source_check::check(&job, &consts, &|_| {}, &cancel);
-    let trainer = engine::learn::train::Trainer::new(&job, &consts, &source);
+    let trainer = engine::internals::Trainer::new(&job, &consts, &source);
     let cert = trainer.certifier();
     let l_b = cert.l_b.value.get();
     let n = job.n();
@@ -268,7 +268,7 @@ fn assert_box_bounds_hold(case: &str, centre_half_width: f64, sizes: std::ops::R
         let c: Vec<f64> = (0..n)
             .map(|_| rng.random_range(-centre_half_width..centre_half_width))
             .collect();
-        let b = cbc_transfer::engine::num::sets::BoxN::new(
+        let b = cbc_transfer::engine::BoxN::new(
             c.iter().map(|v| v - half).collect(),
             c.iter().map(|v| v + half).collect(),
         );
@@ -322,7 +322,7 @@ fn a_perturbed_network_loses_its_certificate() {
     let consts = constants::compute(&job).unwrap();
     let cancel = AtomicBool::new(false);
     let source = source_check::check(&job, &consts, &|_| {}, &cancel);
-    let trainer = engine::learn::train::Trainer::new(&job, &consts, &source);
+    let trainer = engine::internals::Trainer::new(&job, &consts, &source);
     let gamma = job.model().condition.gamma;
     let samples = sample_region(&job, 20_000, 3);
     for shift in [0.1, 0.2, 0.5, 1.0, 2.0, 5.0] {

@@ -10,10 +10,10 @@ mod common;
 
 use std::sync::Mutex;
 
-use cbc_transfer::engine::verify::certificate::{Certificate, Verdict};
-use cbc_transfer::engine::verify::certify::LocalResult;
-use cbc_transfer::engine::verify::shard::{self, Shard, ShardRunner, ShardedPass};
+use cbc_transfer::engine::LocalResult;
+use cbc_transfer::engine::{Certificate, Verdict};
 use cbc_transfer::engine::{Job, Limits};
+use cbc_transfer::engine::{Shard, ShardRunner, ShardedPass, decode_shard, encode_shard};
 
 fn job(path: &str) -> Job {
     job_with(path, |_| {})
@@ -45,10 +45,10 @@ impl ShardRunner for OneByOne {
     ) -> Option<Vec<(Shard, LocalResult)>> {
         *self.passes.lock().unwrap() += 1;
         let results = pass.plan.iter().rev().map(|s| {
-            let bytes = shard::encode(&local(s));
+            let bytes = encode_shard(&local(s));
             (
                 s.clone(),
-                shard::decode(&bytes).expect("a shard result decodes"),
+                decode_shard(&bytes).expect("a shard result decodes"),
             )
         });
         Some(results.collect())

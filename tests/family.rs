@@ -8,8 +8,8 @@
 
 mod common;
 
-use cbc_transfer::engine::model::system::Barrier;
-use cbc_transfer::engine::verify::certificate::{Certificate, Verdict};
+use cbc_transfer::engine::Barrier;
+use cbc_transfer::engine::{Certificate, Verdict};
 use cbc_transfer::engine::{EngineError, Job, Limits, Mlp};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -106,8 +106,8 @@ fn check_members(
     let hull = q.sublevel_hull();
     let params = &job.spec().target.dynamics.params;
     let range = |name: &str| match params[name].clone() {
-        cbc_transfer::engine::model::spec::ParamValue::Interval(v) => (v[0], v[1]),
-        cbc_transfer::engine::model::spec::ParamValue::Point(v) => (v, v),
+        cbc_transfer::engine::ParamValue::Interval(v) => (v[0], v[1]),
+        cbc_transfer::engine::ParamValue::Point(v) => (v, v),
     };
     let (a_range, b_range) = (range(plant.names[0]), range(plant.names[1]));
     let mut rng = ChaCha8Rng::seed_from_u64(28);

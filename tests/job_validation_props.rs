@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use cbc_transfer::engine::model::job::SECTIONS;
+use cbc_transfer::engine::SECTIONS;
 use cbc_transfer::engine::{Job, Limits};
 use proptest::prelude::*;
 use serde_json::Value;

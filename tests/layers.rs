@@ -1,10 +1,11 @@
 //! The library's top-level modules and folders are layers: the top-level
 //! modules (the engine imports none of the others), the engine's six
 //! folders, lowest first, and the service's floors. Each imports only what
-//! lies below it, nothing below the service's HTTP floor knows HTTP, and no
+//! lies below it, nothing below the service's HTTP floor knows HTTP, no
 //! two modules of the library import each other, directly or round a longer
-//! cycle. A fitness function over the source text — rustc allows all of it,
-//! so nothing else would notice when a change breaks a rule.
+//! cycle, and the outside enters the engine only by its front door. A
+//! fitness function over the source text — rustc allows all of it, so
+//! nothing else would notice when a change breaks a rule.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -349,6 +350,82 @@ fn every_service_floor_imports_only_floors_below_it_and_knows_no_http_below_http
     assert!(wrong.is_empty(), "floor rule broken:\n{}", wrong.join("\n"));
 }
 
+/// The engine's front door, what the outside names of it (`engine::*`,
+/// from `src/` outside the engine, `tests/`, `benches/` and `examples/`):
+/// the items and re-exports of `engine/mod.rs`, never a path through one of
+/// its folders; `engine::internals`, what white-box tests and kernel
+/// benches measure, only where `white_box`. Each such path found in
+/// `source`, in words.
+fn deep_engine_paths(source: &str, white_box: bool) -> Vec<String> {
+    // The code as one text, so that a `use` group over several lines is
+    // read whole.
+    let code: Vec<&str> = code_lines(source)
+        .map(|(_, line)| line.split("//").next().unwrap_or(""))
+        .collect();
+    let code = code.join("\n");
+    let mut wrong = Vec::new();
+    for (i, _) in code.match_indices("engine::") {
+        let before = code[..i].chars().next_back();
+        if before.is_some_and(|c| c.is_alphanumeric() || c == '_') {
+            continue;
+        }
+        for path in expand(&[], &code[i + "engine::".len()..]) {
+            // `engine::verify` alone is the front door's function.
+            let through = path.len() > 1 || path.first().is_some_and(|l| l != "verify");
+            let first = path.first().map(String::as_str);
+            if through && first.is_some_and(|l| LAYERS.contains(&l)) {
+                wrong.push(format!(
+                    "names engine::{} beyond the front door",
+                    path.join("::")
+                ));
+            } else if first == Some("internals") && !white_box {
+                wrong.push(format!(
+                    "names engine::{}, which only tests and benches may",
+                    path.join("::")
+                ));
+            }
+        }
+    }
+    wrong
+}
+
+/// Every Rust file outside the engine, relative to the crate root, with
+/// its text: the rest of `src/`, the binary, the tests (this checker
+/// aside: its samples name deep paths on purpose), benches and examples.
+fn outside_engine_sources() -> Vec<(String, String)> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let mut files = Vec::new();
+    for dir in ["src", "tests", "benches", "examples"] {
+        collect(&root.join(dir), &mut files);
+    }
+    files
+        .into_iter()
+        .filter(|path| !path.starts_with(root.join("src/engine")))
+        .filter(|path| *path != root.join("tests/layers.rs"))
+        .map(|path| {
+            let text = std::fs::read_to_string(&path).unwrap();
+            let rel = path.strip_prefix(root).unwrap().display().to_string();
+            (rel, text)
+        })
+        .collect()
+}
+
+#[test]
+fn the_outside_enters_the_engine_only_by_its_front_door() {
+    let mut wrong = Vec::new();
+    for (file, source) in outside_engine_sources() {
+        let white_box = file.starts_with("tests/") || file.starts_with("benches/");
+        for why in deep_engine_paths(&source, white_box) {
+            wrong.push(format!("{file}: {why}"));
+        }
+    }
+    assert!(
+        wrong.is_empty(),
+        "front door rule broken:\n{}",
+        wrong.join("\n")
+    );
+}
+
 /// Edges between the library's files (a folder's `mod.rs` counts as its
 /// folder), from each to the module it names.
 fn edges(sources: &[(ModPath, String)]) -> BTreeMap<ModPath, BTreeSet<ModPath>> {
@@ -448,6 +525,36 @@ fn the_rule_catches_an_upward_import_and_a_cycle() {
     assert_eq!(top_level_violations("plot", &plot).len(), 1);
     let engine = references(&module("plot::state"), "use crate::engine::Certificate;");
     assert!(top_level_violations("plot", &engine).is_empty());
+}
+
+/// The front door's check must be able to fail: deep paths as tests,
+/// the service and the binary write them.
+#[test]
+fn the_front_door_rule_catches_a_deep_engine_path() {
+    let deep = [
+        "use cbc_transfer::engine::verify::certify::Certifier;",
+        "use crate::engine::model::problem::summarize;",
+        "use cbc_transfer::engine::{self, Job, verify::{constants, source_check}};",
+        "let t = engine::learn::train::Trainer::new(&job, &c, &s);",
+        "use cbc_transfer::engine::learn;",
+        "use cbc_transfer::engine::{\n    self, Job,\n    verify::{constants, source_check},\n};",
+    ];
+    for line in deep {
+        assert!(!deep_engine_paths(line, true).is_empty(), "{line}");
+    }
+    let white_box = "use cbc_transfer::engine::internals::{Certifier, constants};";
+    assert_eq!(deep_engine_paths(white_box, false).len(), 2, "{white_box}");
+    assert!(deep_engine_paths(white_box, true).is_empty(), "{white_box}");
+    let front = [
+        "use cbc_transfer::engine::{self, CheckReport, Job, Verdict};",
+        "let r = engine::check(&job, None, &cancel);",
+        "let c = engine::verify(&job, &k, json!({}), None, &cancel);",
+        "// engine::verify::certify is where the local pass lives",
+        "let engine_verify::x = 1; my_engine::verify::f();",
+    ];
+    for line in front {
+        assert!(deep_engine_paths(line, false).is_empty(), "{line}");
+    }
 }
 
 /// The service's checks must be able to fail too.

@@ -11,12 +11,12 @@ mod common;
 
 use std::sync::atomic::AtomicBool;
 
-use cbc_transfer::engine::learn::warm_start;
-use cbc_transfer::engine::verify::certificate::Verdict;
-use cbc_transfer::engine::verify::certify::Certifier;
+use cbc_transfer::engine::Verdict;
+use cbc_transfer::engine::internals::Certifier;
+use cbc_transfer::engine::internals::warm_start;
 use cbc_transfer::engine::{
     Job, Limits, Mlp, MlpWeights,
-    verify::{constants, source_check},
+    internals::{constants, source_check},
 };
 use nalgebra::DMatrix;
 use serde_json::json;

@@ -10,12 +10,8 @@
 
 use std::sync::atomic::AtomicBool;
 
-use cbc_transfer::engine::learn::train::Trainer;
-use cbc_transfer::engine::verify::certificate::Verdict;
-use cbc_transfer::engine::{
-    Job, Limits, Mlp, MlpWeights,
-    verify::{constants, source_check},
-};
+use cbc_transfer::engine::Verdict;
+use cbc_transfer::engine::{self, EngineError, Job, Limits, Mlp, MlpWeights};
 use serde_json::{Value, json};
 use twofloat::TwoFloat;
 
@@ -74,15 +70,13 @@ fn bump(p: [f64; 2], rho: f64) -> MlpWeights {
 /// stops them.
 fn verdict(doc: &Value, khat: &MlpWeights) -> Result<Verdict, String> {
     let job = Job::from_json(doc, &Limits::default()).unwrap_or_else(|p| panic!("{p:?}"));
-    let consts = constants::compute(&job).map_err(|p| format!("{p:?}"))?;
-    let report = source_check::check(&job, &consts, &|_| {}, &AtomicBool::new(false));
-    if let Some(why) = report.failure() {
-        return Err(why);
-    }
     let mlp = Mlp::from_weights(khat, None).expect("a valid network");
-    let trainer = Trainer::new(&job, &consts, &report);
-    let certificate = trainer.certificate(&mlp, json!({}), &AtomicBool::new(false));
-    Ok(certificate.verdict)
+    match engine::verify(&job, &mlp, json!({}), None, &AtomicBool::new(false)) {
+        Ok(certificate) => Ok(certificate.verdict),
+        Err(EngineError::Invalid(problems)) => Err(format!("{problems:?}")),
+        Err(EngineError::SourceCheckFailed(problems)) => Err(problems[0].message.clone()),
+        Err(e) => panic!("{e}"),
+    }
 }
 
 /// The plant `x' = x/2 + (0, δ)·u` on `±6e6` and a controller `k̂` that is
@@ -141,11 +135,11 @@ fn an_unsafe_set_a_misread_box_qp_keeps_apart_from_s_is_refused() {
     assert!(barrier(&form, x0) < -0.1 && x1[0] > 1.4e6 && barrier(&form, x1) < 0.0);
     let zero = bump([0.0, 0.0], 1.0);
     let zero = MlpWeights {
-        layers: vec![cbc_transfer::engine::nn::mlp::LayerWeights {
+        layers: vec![cbc_transfer::engine::LayerWeights {
             weights: vec![vec![0.0, 0.0]],
             biases: vec![0.0],
         }],
-        output_bounds: Some(cbc_transfer::engine::num::sets::BoxSpec {
+        output_bounds: Some(cbc_transfer::engine::BoxSpec {
             lower: vec![-1.0],
             upper: vec![1.0],
         }),

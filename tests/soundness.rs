@@ -7,8 +7,8 @@ mod common;
 
 use std::sync::atomic::AtomicBool;
 
-use cbc_transfer::engine::verify::certificate::{Certificate, Verdict};
-use cbc_transfer::engine::{self, EngineError, Job, Limits, verify::constants};
+use cbc_transfer::engine::{self, EngineError, Job, Limits, internals::constants};
+use cbc_transfer::engine::{Certificate, Verdict};
 use serde_json::{Value, json};
 
 fn one_dimensional(source: &str, target: &str, controller: Value, barrier: Value) -> Value {
@@ -81,10 +81,7 @@ fn a_true_declared_constant_below_the_derived_one_is_only_a_warning() {
     doc["source"]["lipschitz"] = json!({"u": 1.25});
     let job = parse(&doc);
     let consts = constants::compute(&job).expect("1.25 holds");
-    assert_eq!(
-        consts.l_u.provenance,
-        engine::verify::certificate::Provenance::Derived
-    );
+    assert_eq!(consts.l_u.provenance, engine::Provenance::Derived);
     assert!(consts.l_u.value.get() >= 1.2, "{}", consts.l_u.value.get());
     assert!(consts.assumptions.is_empty());
     // With the derived L_u = 1.2 the source condition fails, as it should.
@@ -194,7 +191,7 @@ fn the_exact_invariance_check_counts_the_residual_cross_term() {
     });
     let job = parse(&doc);
     let consts = constants::compute(&job).expect("constants");
-    let report = cbc_transfer::engine::verify::source_check::check(
+    let report = cbc_transfer::engine::internals::source_check::check(
         &job,
         &consts,
         &|_| {},
@@ -223,8 +220,8 @@ fn contracting_job(barrier: Value) -> Job {
 /// on `next = [−2, 2]` is twice as large, so the global product decides.
 #[test]
 fn the_lipschitz_bound_of_a_box_is_rounded_up() {
-    use cbc_transfer::engine::num::interval::Interval;
-    use cbc_transfer::engine::verify::certify::Certifier;
+    use cbc_transfer::engine::internals::Certifier;
+    use cbc_transfer::engine::internals::Interval;
     let job = contracting_job(json!({"expression": "x1^2 - 1", "eta": 0.5}));
     let consts = constants::compute(&job).expect("constants");
     let certifier = Certifier::new(&job, &consts);
@@ -252,8 +249,8 @@ fn the_lipschitz_bound_of_a_box_is_rounded_up() {
 /// at or below the exact difference `s + e` (`s`, `e` by the error-free sum).
 #[test]
 fn the_margin_of_a_certificate_is_rounded_down() {
-    use cbc_transfer::engine::learn::train::Trainer;
-    use cbc_transfer::engine::verify::source_check;
+    use cbc_transfer::engine::internals::Trainer;
+    use cbc_transfer::engine::internals::source_check;
     let zero = serde_json::from_value(json!({
         "input_dim": 1, "output_dim": 1, "activation": "relu",
         "layers": [{"weights": [[0.0]], "biases": [0.0]}, {"weights": [[0.0]], "biases": [0.0]}],

@@ -21,12 +21,8 @@
 
 use std::sync::atomic::AtomicBool;
 
-use cbc_transfer::engine::learn::train::Trainer;
-use cbc_transfer::engine::verify::certificate::Verdict;
-use cbc_transfer::engine::{
-    Job, Limits, Mlp, MlpWeights,
-    verify::{constants, source_check},
-};
+use cbc_transfer::engine::Verdict;
+use cbc_transfer::engine::{self, EngineError, Job, Limits, Mlp, MlpWeights};
 use proptest::prelude::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -485,16 +481,13 @@ fn engine_says(case: &Case) -> (Said, Option<Job>) {
     let Ok(job) = Job::from_json(&case.doc(), &Limits::default()) else {
         return (Said::Invalid, None);
     };
-    let Ok(consts) = constants::compute(&job) else {
-        return (Said::Refuted, Some(job));
-    };
-    let report = source_check::check(&job, &consts, &|_| {}, &AtomicBool::new(false));
-    if !report.passed {
-        return (Said::SourceFails, Some(job));
-    }
     let mlp = Mlp::from_weights(&case.khat, None).expect("valid network");
-    let trainer = Trainer::new(&job, &consts, &report);
-    let certificate = trainer.certificate(&mlp, json!({}), &AtomicBool::new(false));
+    let certificate = match engine::verify(&job, &mlp, json!({}), None, &AtomicBool::new(false)) {
+        Ok(certificate) => certificate,
+        Err(EngineError::Invalid(_)) => return (Said::Refuted, Some(job)),
+        Err(EngineError::SourceCheckFailed(_)) => return (Said::SourceFails, Some(job)),
+        Err(e) => panic!("{e}"),
+    };
     let said = Said::Decided {
         holds: certificate.verdict != Verdict::NotCertified,
         margin: certificate.margin,

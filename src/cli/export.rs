@@ -6,8 +6,8 @@
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
+use cbc_transfer::engine::BoxSpec;
 use cbc_transfer::engine::MlpWeights;
-use cbc_transfer::engine::model::spec::BoxSpec;
 use cbc_transfer::export::{self, ExportError, Format, Options, Subject};
 use reqwest::Method;
 use serde_json::{Value, json};

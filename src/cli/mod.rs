@@ -13,15 +13,14 @@ use std::process::ExitCode;
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
-use cbc_transfer::engine::model::family::FamilyInfo;
-use cbc_transfer::engine::model::served::served_controller_problems;
-use cbc_transfer::engine::model::simulator::Simulator;
-use cbc_transfer::engine::verify::certificate::{Certificate, Verdict};
-use cbc_transfer::engine::verify::source_check;
+use cbc_transfer::engine::FamilyInfo;
+use cbc_transfer::engine::Simulator;
+use cbc_transfer::engine::served_controller_problems;
 use cbc_transfer::engine::{
-    self, CheckReport, EngineError, Job, Limits, Mlp, MlpWeights, Outcome, Phase, Progress,
-    RunControl,
+    self, CheckReport, ConditionReport, EngineError, Job, Limits, Mlp, MlpWeights, Outcome, Phase,
+    Progress, RunControl,
 };
+use cbc_transfer::engine::{Certificate, Verdict};
 use cbc_transfer::plot;
 use cbc_transfer::sim::{self, HttpSimulator};
 
@@ -208,7 +207,7 @@ pub fn simulate(args: SimulateArgs) -> ExitCode {
     }
 }
 
-fn print_condition(name: &str, r: &source_check::ConditionReport) {
+fn print_condition(name: &str, r: &ConditionReport) {
     println!(
         "  {name:<28} {}  verified eta {:.6e}  margin {:+.3e}  ({}; {} cells)",
         if r.passed { "pass" } else { "FAIL" },
@@ -348,7 +347,7 @@ fn engine_error(e: EngineError) -> ExitCode {
 }
 
 /// The family a job describes, and what no controller removes from it.
-fn print_family(f: &engine::verify::certificate::FamilyReport) {
+fn print_family(f: &engine::FamilyReport) {
     println!("family       {}", f.family.describe());
     if let Some(i) = &f.irreducible {
         println!(
@@ -395,25 +394,7 @@ pub fn run(args: RunArgs) -> ExitCode {
     });
     let last_line = std::sync::Mutex::new((Instant::now(), None::<Phase>));
     let on_progress = |p: &Progress| {
-        let msg = format!(
-            "{}{} loss {} E {} bound {} eta {:.3e}",
-            p.phase.as_str(),
-            p.fraction
-                .map(|f| format!(" {:.0}%", 100.0 * f))
-                .unwrap_or_default(),
-            p.loss.map(|v| format!("{v:.3e}")).unwrap_or("-".into()),
-            p.e.map(|v| format!("{v:.3e}")).unwrap_or("-".into()),
-            p.bound.map(|v| format!("{v:.3e}")).unwrap_or("-".into()),
-            p.eta
-        ) + &p
-            .simulator
-            .map(|s| {
-                format!(
-                    " simulator {} calls {} states ({} reused) {:.1} s waited",
-                    s.calls, s.states, s.reused, s.wait_s
-                )
-            })
-            .unwrap_or_default();
+        let msg = progress_message(p);
         match &bar {
             Some(b) => {
                 b.set_position(p.iteration);
@@ -438,9 +419,7 @@ pub fn run(args: RunArgs) -> ExitCode {
     };
     let control = RunControl {
         on_progress: &on_progress,
-        simulator: sim
-            .as_ref()
-            .map(|s| s as &dyn engine::model::simulator::Simulator),
+        simulator: sim.as_ref().map(|s| s as &dyn engine::Simulator),
         ..RunControl::quiet(&cancel)
     };
     let started = Instant::now();
@@ -452,36 +431,7 @@ pub fn run(args: RunArgs) -> ExitCode {
         Ok(Outcome::Finished {
             controller,
             certificate,
-        }) => {
-            let cpath = args.out.join("controller.json");
-            let kpath = args.out.join("certificate.json");
-            if let Err(e) =
-                write_json(&cpath, &controller).and_then(|_| write_json(&kpath, &certificate))
-            {
-                eprintln!("error: {e}");
-                return ExitCode::from(INTERNAL);
-            }
-            print_certificate(&certificate);
-            println!(
-                "wrote {} and {} in {:.1} s",
-                cpath.display(),
-                kpath.display(),
-                started.elapsed().as_secs_f64()
-            );
-            if !args.no_figures {
-                let khat = Mlp::from_weights(&controller, Some(&job.spec().target.input_set))
-                    .expect("the engine's own controller is valid");
-                if let Err(e) = write_figures(&job, &khat, &certificate, &args.out) {
-                    eprintln!("error: {e}");
-                    return ExitCode::from(INTERNAL);
-                }
-            }
-            match certificate.verdict {
-                Verdict::Certified => ExitCode::SUCCESS,
-                Verdict::CertifiedUnderAssumptions => ExitCode::from(UNDER_ASSUMPTIONS),
-                Verdict::NotCertified => ExitCode::from(NOT_CERTIFIED),
-            }
-        }
+        }) => write_outcome(&args, &job, &controller, &certificate, started),
         Ok(Outcome::Cancelled) => {
             eprintln!("cancelled");
             ExitCode::from(INTERNAL)
@@ -499,6 +449,65 @@ pub fn run(args: RunArgs) -> ExitCode {
             ExitCode::from(INTERNAL)
         }
     }
+}
+
+/// A finished run's controller, certificate and figures in `args.out`, the
+/// certificate printed, and the verdict as the exit code.
+fn write_outcome(
+    args: &RunArgs,
+    job: &Job,
+    controller: &MlpWeights,
+    certificate: &Certificate,
+    started: Instant,
+) -> ExitCode {
+    let cpath = args.out.join("controller.json");
+    let kpath = args.out.join("certificate.json");
+    if let Err(e) = write_json(&cpath, controller).and_then(|_| write_json(&kpath, certificate)) {
+        eprintln!("error: {e}");
+        return ExitCode::from(INTERNAL);
+    }
+    print_certificate(certificate);
+    println!(
+        "wrote {} and {} in {:.1} s",
+        cpath.display(),
+        kpath.display(),
+        started.elapsed().as_secs_f64()
+    );
+    if !args.no_figures {
+        let khat = Mlp::from_weights(controller, Some(&job.spec().target.input_set))
+            .expect("the engine's own controller is valid");
+        if let Err(e) = write_figures(job, &khat, certificate, &args.out) {
+            eprintln!("error: {e}");
+            return ExitCode::from(INTERNAL);
+        }
+    }
+    match certificate.verdict {
+        Verdict::Certified => ExitCode::SUCCESS,
+        Verdict::CertifiedUnderAssumptions => ExitCode::from(UNDER_ASSUMPTIONS),
+        Verdict::NotCertified => ExitCode::from(NOT_CERTIFIED),
+    }
+}
+
+/// A progress report in one line, as `run` shows it.
+fn progress_message(p: &Progress) -> String {
+    let figure = |v: Option<f64>| v.map(|v| format!("{v:.3e}")).unwrap_or("-".into());
+    let simulator = p.simulator.map(|s| {
+        format!(
+            " simulator {} calls {} states ({} reused) {:.1} s waited",
+            s.calls, s.states, s.reused, s.wait_s
+        )
+    });
+    format!(
+        "{}{} loss {} E {} bound {} eta {:.3e}",
+        p.phase.as_str(),
+        p.fraction
+            .map(|f| format!(" {:.0}%", 100.0 * f))
+            .unwrap_or_default(),
+        figure(p.loss),
+        figure(p.e),
+        figure(p.bound),
+        p.eta
+    ) + &simulator.unwrap_or_default()
 }
 
 fn print_certificate(c: &Certificate) {
@@ -558,7 +567,7 @@ fn print_certificate(c: &Certificate) {
     print_assumptions(&c.assumptions, &c.warnings);
 }
 
-fn print_assumptions(assumptions: &[engine::verify::certificate::Assumption], warnings: &[String]) {
+fn print_assumptions(assumptions: &[engine::Assumption], warnings: &[String]) {
     for a in assumptions {
         println!(
             "ASSUMPTION   {} = {} (declared at {}; nothing could be derived): largest sampled quotient {:.6} (rounding {:.1e}{}) over {} pairs",

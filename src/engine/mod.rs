@@ -3,32 +3,68 @@
 //! Flow: a JSON job document → [`Job`] (validated, `model`) →
 //! `verify::source_check` (the source certificate must hold) →
 //! `learn::train` (Algorithm 1) interleaved with `verify::certify` → a
-//! [`Certificate`] and the controller's [`MlpWeights`]. [`transfer`] runs the
-//! whole pipeline and is what the CLI and the service call.
+//! [`Certificate`] and the controller's [`MlpWeights`]. This file is the
+//! front door: [`transfer`] runs the whole pipeline, [`check`] the checks
+//! before training, [`verify`] a controller's certificate again; the CLI,
+//! the service, tests and benches name nothing of the folders below.
 //!
 //! The folders are layers, each importing only those below it:
 //! `num` < `expr` < `nn` < `model` < `verify` < `learn` < this file.
 //! `tests/layers.rs` enforces the rule over the source text.
 
-pub mod expr;
-pub mod learn;
-pub mod model;
-pub mod nn;
-pub mod num;
-pub mod verify;
+pub(crate) mod expr;
+pub(crate) mod learn;
+pub(crate) mod model;
+pub(crate) mod nn;
+pub(crate) mod num;
+pub(crate) mod verify;
 
+// The front door: what the outside (the service, the CLI, tests, benches
+// and examples) names of the engine is here, never a path through one of
+// its folders (`tests/layers.rs` checks it).
 pub use learn::run::{
     BestSoFar, Checkpoint, KeptSourceReport, Outcome, Phase, Progress, RunControl,
 };
-pub use model::job::{Job, Limits};
-pub use model::problem::Problem;
-pub use nn::mlp::{Mlp, MlpWeights};
-pub use verify::certificate::Certificate;
-pub use verify::check::{Cells, CheckReport, Dimensions};
+pub use model::family::FamilyInfo;
+pub use model::job::{Job, Limits, SECTIONS};
+pub use model::plant::Plant;
+pub use model::problem::{Problem, summarize};
+pub use model::served::served_controller_problems;
+pub use model::simulator::{Simulator, SimulatorError, SimulatorStats};
+pub use model::spec::{CertificationSpec, ParamValue, SimulatorSpec, TrainingSpec, origin_of};
+pub use model::system::{Barrier, Dynamics};
+pub use nn::mlp::{LayerWeights, Mlp, MlpWeights};
+pub use num::sets::{BoxN, BoxSpec};
+pub use verify::certificate;
+pub use verify::certificate::{Assumption, Certificate, FamilyReport, Provenance, Verdict};
+pub use verify::certify::LocalResult;
+pub use verify::check::CheckReport;
+pub use verify::history::HistoryPoint;
+pub use verify::map::{CertificationMap, MAP_FAILED_BOXES};
+pub use verify::shard::{
+    Shard, ShardDecodeError, ShardRunner, ShardedPass, decode as decode_shard,
+    encode as encode_shard,
+};
+pub use verify::source_check::{ConditionReport, SourceReport};
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use model::simulator::Simulator;
+/// The inner parts that white-box tests and the kernel benches measure
+/// directly — the local pass's box bounds, the warm start's fit, interval
+/// products, the evaluators' kernels. Not the engine's interface: nothing
+/// in `src/` outside the engine names it (`tests/layers.rs` checks it).
+#[doc(hidden)]
+pub mod internals {
+    pub use super::expr::{Program, Scratch};
+    pub use super::learn::train::Trainer;
+    pub use super::learn::warm_start;
+    pub use super::nn::mlp::{EncloseWs, Layer};
+    pub use super::num::gemm::sgemm;
+    pub use super::num::grid::Grid;
+    pub use super::num::interval::Interval;
+    pub use super::verify::certify::Certifier;
+    pub use super::verify::{constants, source_check};
+}
 
 #[derive(Debug, thiserror::Error)]
 pub enum EngineError {
@@ -148,6 +184,39 @@ pub fn verify(
     let certificate = trainer.certificate(controller, training, cancel);
     simulator_failure(&trainer.certifier().target)?;
     Ok(certificate)
+}
+
+/// A job as a process that certifies shards of its passes holds it: its
+/// constants computed once, for every shard it is given.
+pub struct ShardJob {
+    job: Job,
+    consts: verify::constants::Constants,
+}
+
+impl ShardJob {
+    /// The job's constants through its own dynamics (a helper never asks
+    /// a simulator: the owner's passes hand it what they need).
+    pub fn new(job: Job) -> Result<ShardJob, Vec<Problem>> {
+        let consts = verify::constants::compute(&job)?;
+        Ok(ShardJob { job, consts })
+    }
+
+    /// One shard of a full local pass of `khat`, as the owner's
+    /// [`ShardRunner`] plan describes it.
+    pub fn certify(
+        &self,
+        khat: &Mlp,
+        shard: &Shard,
+        stop_at_failure: bool,
+        cancel: &AtomicBool,
+    ) -> LocalResult {
+        verify::certify::Certifier::new(&self.job, &self.consts).certify_shard(
+            khat,
+            shard,
+            stop_at_failure,
+            cancel,
+        )
+    }
 }
 
 /// What every run of a job starts with: its target, its constants, and

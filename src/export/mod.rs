@@ -12,7 +12,7 @@ pub mod onnx;
 
 use serde_json::Value;
 
-use crate::engine::model::spec::BoxSpec;
+use crate::engine::BoxSpec;
 use crate::engine::{Mlp, MlpWeights};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -11,7 +11,7 @@ pub mod trajectory;
 
 use plotters::prelude::*;
 
-use crate::engine::verify::certificate::Certificate;
+use crate::engine::Certificate;
 use crate::engine::{Job, Mlp};
 
 /// Every figure's size in pixels: readable at 800 px wide.

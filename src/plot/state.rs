@@ -6,9 +6,9 @@ use plotters::coord::Shift;
 use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 
+use crate::engine::Certificate;
+use crate::engine::CertificationMap;
 use crate::engine::Job;
-use crate::engine::verify::certificate::Certificate;
-use crate::engine::verify::map::CertificationMap;
 use crate::plot::{FONT, PlotError, Slice, contour, render, text};
 
 /// Cells per side of the grid the level set is traced on.

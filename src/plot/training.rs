@@ -6,7 +6,7 @@
 
 use plotters::prelude::*;
 
-use crate::engine::verify::certificate::Certificate;
+use crate::engine::Certificate;
 use crate::plot::{FONT, PlotError, render, text};
 
 const LOSS: RGBColor = RGBColor(120, 120, 120);

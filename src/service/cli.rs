@@ -190,7 +190,7 @@ impl ServeArgs {
             .iter()
             .filter(|s| !s.trim().is_empty())
             .map(|s| {
-                crate::engine::model::spec::origin_of(s.trim()).with_context(|| {
+                crate::engine::origin_of(s.trim()).with_context(|| {
                     format!("CBC_TRANSFER_SIMULATORS: {s:?} is not scheme://host:port")
                 })
             })

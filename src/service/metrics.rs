@@ -11,7 +11,7 @@ use metrics_exporter_prometheus::{
     Matcher, PrometheusBuilder, PrometheusHandle, PrometheusRecorder,
 };
 
-use crate::engine::model::simulator::SimulatorStats;
+use crate::engine::SimulatorStats;
 use crate::service::store::JobStatus;
 
 pub const CONTROL_LATENCY: &str = "cbc_control_request_duration_seconds";

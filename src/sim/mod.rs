@@ -1,6 +1,6 @@
 //! The simulator protocol of docs/design.md §6 over HTTP, shared by the CLI
 //! and the service: [`HttpSimulator`] is the engine's
-//! [`Simulator`](crate::engine::model::simulator::Simulator) for a job's
+//! [`Simulator`](crate::engine::Simulator) for a job's
 //! `target.dynamics.simulator`, and [`serve`] answers the protocol for a
 //! system written as expressions (the reference simulator).
 //!
@@ -19,8 +19,8 @@ use std::time::{Duration, Instant};
 
 use futures::stream::{self, StreamExt, TryStreamExt};
 
-use crate::engine::model::simulator::{Simulator, SimulatorError, SimulatorStats};
-use crate::engine::model::spec::SimulatorSpec;
+use crate::engine::SimulatorSpec;
+use crate::engine::{Simulator, SimulatorError, SimulatorStats};
 
 /// Attempts per call, the first included.
 pub const ATTEMPTS: u32 = 5;

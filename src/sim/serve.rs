@@ -14,7 +14,7 @@ use axum::extract::State;
 use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
 
-use crate::engine::model::system::Dynamics;
+use crate::engine::Dynamics;
 
 /// How the reference simulator behaves.
 #[derive(Debug, Clone, Default)]

@@ -6,14 +6,10 @@
 
 use std::sync::atomic::AtomicBool;
 
-use cbc_transfer::engine::learn::train::Trainer;
-use cbc_transfer::engine::model::system::Barrier;
-use cbc_transfer::engine::verify::certificate::{Certificate, Verdict};
-use cbc_transfer::engine::verify::shard::ShardRunner;
-use cbc_transfer::engine::{
-    self, EngineError, Job, Mlp, MlpWeights, Outcome, RunControl,
-    verify::{constants, source_check},
-};
+use cbc_transfer::engine::Barrier;
+use cbc_transfer::engine::ShardRunner;
+use cbc_transfer::engine::{self, EngineError, Job, Mlp, MlpWeights, Outcome, RunControl};
+use cbc_transfer::engine::{Certificate, Verdict};
 use rand::{Rng, SeedableRng};
 
 /// The largest `B(f̂(x, k̂(x))) − B(f(x, k(x)))` over `count` random states
@@ -58,12 +54,9 @@ pub fn sampled_rise(job: &Job, khat: &Mlp, count: usize, seed: u64) -> f64 {
 /// pass; no training): its bound and verdict, and the rise sampled at
 /// `samples` states with `seed`.
 pub fn certify(job: &Job, weights: &MlpWeights, samples: usize, seed: u64) -> (f64, Verdict, f64) {
-    let consts = constants::compute(job).unwrap();
     let cancel = AtomicBool::new(false);
-    let source = source_check::check(job, &consts, &|_| {}, &cancel);
-    let trainer = Trainer::new(job, &consts, &source);
     let khat = Mlp::from_weights(weights, None).unwrap();
-    let cert = trainer.certificate(&khat, serde_json::json!({}), &cancel);
+    let cert = engine::verify(job, &khat, serde_json::json!({}), None, &cancel).unwrap();
     (
         cert.bound,
         cert.verdict,

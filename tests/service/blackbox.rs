@@ -13,7 +13,7 @@ use std::path::Path;
 use std::process::{Child, Command, Stdio};
 
 use crate::support::{assert_problem, example, is_terminal, spawn_app_in};
-use cbc_transfer::engine::nn::mlp::{Mlp, MlpWeights};
+use cbc_transfer::engine::{Mlp, MlpWeights};
 use rand::{Rng, SeedableRng};
 use serde_json::{Value, json};
 
@@ -82,8 +82,8 @@ fn cli(args: &[&str]) -> (i32, String, String) {
 
 /// `f̂(x, u)` through the simulator's protocol, for many states at once.
 fn simulate(url: &str, x: &[Vec<f64>], u: &[Vec<f64>]) -> Vec<Vec<f64>> {
-    use cbc_transfer::engine::model::simulator::Simulator;
-    let spec: cbc_transfer::engine::model::spec::SimulatorSpec =
+    use cbc_transfer::engine::Simulator;
+    let spec: cbc_transfer::engine::SimulatorSpec =
         serde_json::from_value(json!({ "url": url })).unwrap();
     let client = cbc_transfer::sim::HttpSimulator::new(&spec, 2, 1).unwrap();
     let next = client
@@ -212,7 +212,7 @@ async fn the_service_refuses_unlisted_origins_and_fails_a_job_whose_simulator_di
     let sim = tokio::task::spawn_blocking(|| simulator(&["--stop-after", "20"]))
         .await
         .unwrap();
-    let origin = cbc_transfer::engine::model::spec::origin_of(&sim.url).unwrap();
+    let origin = cbc_transfer::engine::origin_of(&sim.url).unwrap();
     let dir = tempfile::tempdir().unwrap();
     let app = spawn_app_in(dir.path(), |s| {
         s.engine = std::sync::Arc::new(cbc_transfer::service::CbcEngine);

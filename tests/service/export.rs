@@ -12,8 +12,8 @@ use std::time::Duration;
 
 use crate::support::binary::{BIN, Server, free_port, start_with};
 use crate::support::{example, is_terminal, wait_for_job};
-use cbc_transfer::engine::model::spec::BoxSpec;
-use cbc_transfer::engine::nn::mlp::LayerWeights;
+use cbc_transfer::engine::BoxSpec;
+use cbc_transfer::engine::LayerWeights;
 use cbc_transfer::engine::{Mlp, MlpWeights};
 use cbc_transfer::export::{Format, Options, Subject};
 use rand::{Rng, SeedableRng};

@@ -4,7 +4,7 @@
 use std::collections::BTreeSet;
 
 use crate::support::*;
-use cbc_transfer::engine::model::spec::{CertificationSpec, TrainingSpec};
+use cbc_transfer::engine::{CertificationSpec, TrainingSpec};
 use cbc_transfer::service::http::auth::Access;
 use cbc_transfer::service::http::routes::ROUTES;
 

@@ -52,7 +52,6 @@ use crate::engine::num::interval::Interval;
 pub use eval::Scratch;
 use graph::{Constant, Graph};
 use ops::Num;
-pub use ops::Real;
 use tape::Inst;
 
 /// Maximum nesting depth of one expression.

@@ -42,10 +42,6 @@ pub struct Family {
     params: Vec<FamilyParam>,
 }
 
-/// Members of Θ drawn at once at most when all corners are wanted: beyond
-/// that, corners are drawn at random.
-pub const MAX_CORNERS: usize = 16;
-
 impl Family {
     /// The one-member family of `dynamics`.
     pub fn single_plant(dynamics: Dynamics) -> Family {

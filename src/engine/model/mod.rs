@@ -18,4 +18,4 @@ pub mod simulator;
 pub mod spec;
 pub mod system;
 
-pub use compiled::{Condition, Model, Region};
+pub use compiled::{Model, Region};

@@ -15,8 +15,8 @@ use axum::Json;
 use axum::extract::State;
 use serde_json::Value;
 
-use crate::engine::model::problem::summarize;
-use crate::engine::model::simulator::Simulator;
+use crate::engine::Simulator;
+use crate::engine::summarize;
 use crate::engine::{self, CheckReport, EngineError, Job, Limits, Problem};
 use crate::service::http::error::ServiceError;
 use crate::service::http::jobs::check_simulator_allowed;

@@ -10,9 +10,9 @@ use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
+use crate::engine::BoxSpec;
 use crate::engine::MlpWeights;
-use crate::engine::model::spec::BoxSpec;
-use crate::engine::verify::certificate::{Assumption, Verdict};
+use crate::engine::{Assumption, Verdict};
 use crate::export::{self, Format};
 use crate::service::http::error::{ServiceError, not_found};
 use crate::service::http::immutable::immutable;

@@ -13,7 +13,7 @@ use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
 
-use crate::engine::verify::certificate::Verdict;
+use crate::engine::Verdict;
 use crate::service::http::error::{ServiceError, not_found};
 use crate::service::http::json::ApiJson;
 use crate::service::http::paging::{next_cursor, page_limit, parse_cursor};

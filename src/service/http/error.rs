@@ -6,9 +6,9 @@ use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use serde::Serialize;
 
+use crate::engine::Assumption;
 use crate::engine::Problem;
-use crate::engine::model::problem::summarize;
-use crate::engine::verify::certificate::Assumption;
+use crate::engine::summarize;
 use crate::service::run::RunError;
 use crate::service::store::DbError;
 

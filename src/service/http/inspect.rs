@@ -8,9 +8,9 @@ use axum::http::HeaderMap;
 use axum::response::Response;
 use serde::{Deserialize, Serialize};
 
-use crate::engine::model::problem::summarize;
-use crate::engine::verify::history::HistoryPoint;
-use crate::engine::verify::map::CertificationMap;
+use crate::engine::CertificationMap;
+use crate::engine::HistoryPoint;
+use crate::engine::summarize;
 use crate::engine::{Certificate, Job, Limits, Mlp, MlpWeights};
 use crate::plot;
 use crate::service::http::error::{ServiceError, not_found};

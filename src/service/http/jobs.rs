@@ -17,7 +17,7 @@ use serde_json::Value;
 use sha2::{Digest, Sha256};
 
 use crate::engine::Problem;
-use crate::engine::model::simulator::SimulatorStats;
+use crate::engine::SimulatorStats;
 use crate::engine::{Job, Phase, Progress};
 use crate::service::http::controllers::deleted;
 use crate::service::http::error::{ServiceError, not_found};

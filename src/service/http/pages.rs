@@ -16,7 +16,7 @@ use axum::response::{Html, IntoResponse, Redirect, Response};
 use serde::Deserialize;
 
 use crate::engine::Certificate;
-use crate::engine::verify::certificate::FamilyReport;
+use crate::engine::FamilyReport;
 use crate::plot::FIGURE_FILES;
 use crate::service::http::auth::{self, Access, TOKEN_COOKIE};
 use crate::service::http::error::{ServiceError, not_found};

@@ -3,7 +3,7 @@
 use std::time::Duration;
 
 use crate::engine::Problem;
-use crate::engine::model::problem::summarize;
+use crate::engine::summarize;
 use crate::service::store::DbError;
 
 #[derive(Debug, thiserror::Error)]

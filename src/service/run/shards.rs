@@ -18,10 +18,10 @@ use tokio::sync::watch;
 use tracing::Instrument;
 
 use crate::engine::Limits;
-use crate::engine::verify::certify::{Certifier, LocalResult};
-use crate::engine::verify::constants::{self, Constants};
-use crate::engine::verify::shard::{self, Shard, ShardRunner, ShardedPass};
 use crate::engine::{Job, Mlp, MlpWeights};
+use crate::engine::{
+    LocalResult, Shard, ShardJob, ShardRunner, ShardedPass, decode_shard, encode_shard,
+};
 use crate::service::run::retry::through_outage;
 use crate::service::store::{ClaimedShard, Database, NewShard, ShardKey};
 
@@ -160,7 +160,7 @@ impl OwnerShards {
                     blocks: row.blocks_start as u64..row.blocks_end as u64,
                     budget: row.budget as u64,
                 };
-                shard::decode(&row.result)
+                decode_shard(&row.result)
                     .inspect_err(|error| tracing::error!(%error, shard = row.number))
                     .ok()
                     .map(|result| (shard, result))
@@ -178,7 +178,7 @@ fn shard_of(claim: &ClaimedShard) -> Shard {
 }
 
 async fn store(db: &Database, key: &ShardKey, result: &LocalResult) {
-    let encoded = shard::encode(result);
+    let encoded = encode_shard(result);
     let write = || db.finish_shard(key, &encoded);
     match through_outage("storing a shard result", write).await {
         Ok(true) => tracing::debug!(shard = key.number, "shard certified"),
@@ -232,8 +232,7 @@ fn keep_lease(db: &Database, key: &ShardKey, lease: Duration) -> Renewal {
 /// its constants, which every shard of it needs.
 pub struct PreparedJob {
     id: String,
-    job: Job,
-    consts: Constants,
+    job: ShardJob,
 }
 
 /// An idle worker's side: what it needs to certify any job's queued shards.
@@ -288,8 +287,7 @@ async fn certify_claimed(
     let (flag, shard, stop) = (cancel.clone(), shard_of(&claim), claim.stop_at_failure);
     ctx.pool.spawn(move || {
         let _ = started_tx.send(());
-        let certifier = Certifier::new(&job.job, &job.consts);
-        let _ = done_tx.send(certifier.certify_shard(&khat, &shard, stop, &flag));
+        let _ = done_tx.send(job.job.certify(&khat, &shard, stop, &flag));
     });
     // The lease is renewed only once the pool runs the shard: while every
     // pool thread waits (an owner waiting for its shards holds one), the
@@ -336,11 +334,9 @@ async fn prepare(
     let limits = ctx.limits.clone();
     let id = claim.key.job_id.clone();
     let job = tokio::task::spawn_blocking(move || {
-        let job = Job::from_json(&document, &limits)
-            .map_err(|p| crate::engine::model::problem::summarize(&p))?;
-        let consts =
-            constants::compute(&job).map_err(|p| crate::engine::model::problem::summarize(&p))?;
-        Ok::<_, String>(PreparedJob { id, job, consts })
+        let job = Job::from_json(&document, &limits).map_err(|p| crate::engine::summarize(&p))?;
+        let job = ShardJob::new(job).map_err(|p| crate::engine::summarize(&p))?;
+        Ok::<_, String>(PreparedJob { id, job })
     })
     .await
     .map_err(|e| e.to_string())??;

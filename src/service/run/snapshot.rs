@@ -14,11 +14,11 @@ use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
-use crate::engine::model::family::FamilyInfo;
-use crate::engine::model::problem::summarize;
-use crate::engine::model::served::served_controller_problems;
-use crate::engine::num::sets::BoxN;
-use crate::engine::verify::certificate::{Assumption, FamilyReport, Verdict};
+use crate::engine::BoxN;
+use crate::engine::FamilyInfo;
+use crate::engine::served_controller_problems;
+use crate::engine::summarize;
+use crate::engine::{Assumption, FamilyReport, Verdict};
 use crate::engine::{Job, Limits, Mlp, MlpWeights, Problem};
 use crate::service::run::RunError;
 use crate::service::store::{ControllerDocument, Database, DeploymentName};
@@ -455,7 +455,7 @@ async fn stored_family(db: &Database, id: &str) -> Result<Option<FamilyInfo>, Ru
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::engine::nn::mlp::LayerWeights;
+    use crate::engine::LayerWeights;
 
     fn controller(id: &str) -> Arc<LoadedController> {
         let weights = MlpWeights {

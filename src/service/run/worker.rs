@@ -15,10 +15,10 @@ use std::time::{Duration, Instant};
 use tokio::sync::{Notify, mpsc, watch};
 use tracing::Instrument;
 
-use crate::engine::model::problem::summarize;
-use crate::engine::model::served::served_controller_problems;
-use crate::engine::model::simulator::Simulator;
-use crate::engine::verify::shard::ShardRunner;
+use crate::engine::ShardRunner;
+use crate::engine::Simulator;
+use crate::engine::served_controller_problems;
+use crate::engine::summarize;
 use crate::engine::{self, Checkpoint, EngineError, Job, Limits, Outcome, Progress, RunControl};
 use crate::service::metrics::Metrics;
 use crate::service::run::retry::through_outage;
@@ -204,7 +204,7 @@ fn parse_claimed(
     claim: &ClaimedJob,
 ) -> Result<Job, (String, Vec<engine::Problem>)> {
     let doc = serde_json::from_str(&claim.spec).map_err(|e| (e.to_string(), Vec::new()))?;
-    Job::from_json(&doc, &ctx.limits).map_err(|p| (engine::model::problem::summarize(&p), p))
+    Job::from_json(&doc, &ctx.limits).map_err(|p| (engine::summarize(&p), p))
 }
 
 fn read_checkpoint(claim: &ClaimedJob) -> Option<Checkpoint> {

@@ -12,7 +12,7 @@
 //! history and its revision count stay, and it holds no controller.
 
 use super::{Database, DbError, DeploymentName, Pools};
-use crate::engine::model::plant::Plant;
+use crate::engine::Plant;
 
 #[derive(Debug, Clone, sqlx::FromRow)]
 pub struct DeploymentRow {

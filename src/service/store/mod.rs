@@ -32,7 +32,7 @@ pub use location::DatabaseLocation;
 pub use time::{parse_time, stored_time};
 pub use types::{DeploymentName, InvalidDeploymentName, JobStatus};
 
-use crate::engine::verify::certificate::{Assumption, Verdict};
+use crate::engine::{Assumption, Verdict};
 
 /// The embedded SQLite migrations, applied at start.
 pub static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");

@@ -14,12 +14,12 @@ use std::sync::atomic::Ordering;
 use std::sync::{Arc, OnceLock};
 use std::time::{Duration, Instant};
 
-use cbc_transfer::engine::model::spec::BoxSpec;
-use cbc_transfer::engine::nn::mlp::LayerWeights;
-use cbc_transfer::engine::verify::certificate::{
+use cbc_transfer::engine::BoxSpec;
+use cbc_transfer::engine::HistoryPoint;
+use cbc_transfer::engine::LayerWeights;
+use cbc_transfer::engine::certificate::{
     Assumption, Bounds, Cells, Certificate, Evidence, NextStates, Verdict,
 };
-use cbc_transfer::engine::verify::history::HistoryPoint;
 use cbc_transfer::engine::{
     Checkpoint, EngineError, Job, MlpWeights, Outcome, Phase, Problem, Progress, RunControl,
 };

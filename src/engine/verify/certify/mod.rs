@@ -52,8 +52,7 @@ use crate::engine::verify::source_check::{PointErrors, sublevel_inside};
 use crate::engine::verify::target::Target;
 
 pub use centres::{CentrePass, GlobalBounds};
-pub use evaluation::BoxBounds;
-pub use result::{Leaf, LocalResult, WorstBox};
+pub use result::LocalResult;
 
 /// Boxes evaluated together in one batched enclosure.
 const BATCH: usize = 64;
