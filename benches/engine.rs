@@ -9,7 +9,7 @@
 //! `-- chain-pass` the six-state chain's cell bounds and final pass alone,
 //! `-- training` the training step in the four configurations of the
 //! PyTorch comparison (2×64 and 4×200, batch 1024 and 4096; also printed
-//! first by the full run), `-- passes` the `E` and local passes at 2×64 and
+//! first by the full run, not when a case is named), `-- passes` the `E` and local passes at 2×64 and
 //! 4×200 with their cost per weight.
 
 use std::sync::atomic::AtomicBool;
@@ -115,6 +115,23 @@ fn transfer(job: &Job) -> (cbc_transfer::engine::MlpWeights, Box<Certificate>) {
         } => (controller, certificate),
         Outcome::Cancelled => panic!("not cancelled"),
     }
+}
+
+/// `cargo bench --bench engine -- pendulum` measures the pendulum alone: the
+/// training table (seconds of CPU before the first case) is printed only by
+/// the full run or when a table row is picked (`2x64`, `b1024`).
+fn case_filter_given() -> bool {
+    let is_table_pick = |a: &str| {
+        a.strip_prefix('b')
+            .is_some_and(|n| n.parse::<usize>().is_ok())
+            || a.split_once('x')
+                .is_some_and(|(l, w)| l.parse::<usize>().is_ok() && w.parse::<usize>().is_ok())
+    };
+    let picks: Vec<String> = std::env::args()
+        .skip(1)
+        .filter(|a| !a.starts_with('-'))
+        .collect();
+    !picks.is_empty() && !picks.iter().any(|a| is_table_pick(a))
 }
 
 fn bench(label: &str, job: &Job) {
@@ -714,7 +731,9 @@ fn main() {
             .find(|l| l.starts_with("model name"))
             .unwrap_or("cpu: unknown")
     );
-    training_table();
+    if !case_filter_given() {
+        training_table();
+    }
     println!(
         "| case | verdict | wall s | iterations | train it/s | E pass M cells/s | local pass s (rate) | E | paper / mismatch / local | eta | cells total / relevant / refined | sampled max B(f̂) − B(f) | tightness (bound ÷ sampled) | tightening | peak RSS MiB |"
     );
