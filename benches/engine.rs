@@ -144,7 +144,7 @@ fn bench(label: &str, job: &Job) {
     let rise = sampled_rise(job, &mlp, 1_000_000);
     let tightening = certificate.tightening.unwrap_or_default();
     println!(
-        "| {label} | {:?} | {wall:.1} | {} | {rate:.0} | {:.2} | {local_s:.2} ({:.1} M cells/s, {:.0} boxes/s) | {:.3e} | {:.3e} / {:.3e} / {:.3e} | {:.4e} | {} / {} / {} | {rise:.3e} | {:.2} | {:.3e} -> {:.3e}, {} boxes, {:.2} s, {:?} | {peak:.0} |",
+        "| {label} | {:?} | {wall:.1} | {} | {rate:.0} | {:.2} | {local_s:.2} ({:.1} M cells/s, {:.0} boxes/s) | {:.3e} | {:.3e} / {:.3e} / {:.3e} | {:.4e} | {} / {} / {} | {rise:.3e} | {:.2} | {:.3e} -> {:.3e}, {} boxes, {:.2} s, {:?} | {} ({:?}) | {peak:.0} |",
         certificate.verdict,
         certificate.training["iterations"],
         e_rate / 1e6,
@@ -164,6 +164,8 @@ fn bench(label: &str, job: &Job) {
         tightening.boxes,
         tightening.seconds,
         tightening.stopped,
+        local.boxes,
+        local.by_depth,
     );
 }
 
@@ -589,9 +591,9 @@ fn main() {
             .unwrap_or("cpu: unknown")
     );
     println!(
-        "| case | verdict | wall s | iterations | train it/s | E pass M cells/s | local pass s (rate) | E | paper / mismatch / local | eta | cells total / relevant / refined | sampled max B(f̂) − B(f) | tightness (bound ÷ sampled) | tightening | peak RSS MiB |"
+        "| case | verdict | wall s | iterations | train it/s | E pass M cells/s | local pass s (rate) | E | paper / mismatch / local | eta | cells total / relevant / refined | sampled max B(f̂) − B(f) | tightness (bound ÷ sampled) | tightening | local pass boxes (by bisection depth) | peak RSS MiB |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     bench("dc-motor", &job("dc-motor", |_| {}));
     bench("pendulum", &job("pendulum", |_| {}));
     bench("drone", &job("drone", |_| {}));
@@ -630,6 +632,16 @@ fn main() {
             d["training"] = serde_json::json!({"time_limit_s": 300.0});
         }),
     );
+    // The six-state nonlinear quadrotor (examples/gen_quadrotor.py): the
+    // exact inverse is a square root; its tilted variant cannot be matched.
+    for case in ["quadrotor", "quadrotor-tilted"] {
+        bench(
+            &format!("{case} (budget 300 s)"),
+            &job(case, |d| {
+                d["training"] = serde_json::json!({"time_limit_s": 300.0});
+            }),
+        );
+    }
     // The paper's network on a bounded budget: a figure, not a promise.
     bench(
         "pendulum 4×200 (budget 120 s)",

@@ -8,3 +8,4 @@ pub mod grid;
 pub mod interval;
 pub mod quadratic;
 pub mod sets;
+pub mod sublevel_box;

@@ -2,6 +2,7 @@
 //! rows' bounds of `d` (docs/design.md §1.2), and whether a box may meet `R`.
 
 use crate::engine::model::Region;
+use crate::engine::model::system::Barrier;
 use crate::engine::nn::mlp::EncloseWs;
 use crate::engine::num::bound::Bound;
 use crate::engine::num::interval::Interval;
@@ -10,6 +11,10 @@ use crate::engine::num::sets::BoxN;
 use crate::engine::verify::source_check::barrier_lower_near;
 
 use super::Certifier;
+
+/// The dimension from which boxes meeting `S` are shrunk to their part in
+/// it: below, a box that meets the ellipsoid mostly lies in it.
+const SHRINK_FROM_DIM: usize = 5;
 
 /// The signed enclosure `D_r = s_r ± (δ_r − |s_r|)` of `d` on a box from the
 /// computed `s = f − f̂` at its centre and the box's row bounds `δ ≥ |s| + …`
@@ -141,6 +146,29 @@ impl Certifier<'_> {
             self.consts.l_b_hull.value.get(),
             self.point.barrier,
         ))
+    }
+
+    /// The box over which `b` is bounded: `b` itself, or for `R = S` with a
+    /// quadratic barrier a box that contains `b ∩ S` and may be much
+    /// smaller (`Quadratic::extent_in_box`); `None` where `b` provably
+    /// misses `R`. Any box containing `b ∩ R` may stand for `b`: the rise
+    /// only has to be bounded on `R`. Only in [`SHRINK_FROM_DIM`] or more
+    /// dimensions, and only for boxes whose centre lies outside `S` (most
+    /// of such a box is outside): the cut costs up to a few dozen box QPs,
+    /// more than the box's own bound where little is cut (a choice of
+    /// effort; the box itself is always a sound choice).
+    pub(super) fn region_box(&self, b: BoxN) -> Option<BoxN> {
+        match &self.job.model().barrier {
+            Barrier::Quadratic(q)
+                if self.shrink
+                    && self.job.n() >= SHRINK_FROM_DIM
+                    && self.job.model().condition.region == Region::Sublevel
+                    && q.value(&b.center()) > 0.0 =>
+            {
+                q.extent_in_box(&b)
+            }
+            _ => Some(b),
+        }
     }
 
     /// Whether the box `b` may meet `R` (the pass's test on sub-boxes).

@@ -92,6 +92,9 @@ pub struct Certifier<'a> {
     affine: bool,
     /// The same for the backward form (on by default, and only with `affine`).
     backward: bool,
+    /// Bound a box meeting `S` over a box around its part in `S` only
+    /// ([`Certifier::region_box`]; on by default, off only to measure it).
+    shrink: bool,
     /// Runs the shards of a full local pass, possibly on other processes.
     pub(crate) shards: Option<&'a dyn ShardRunner>,
 }
@@ -146,6 +149,7 @@ impl<'a> Certifier<'a> {
             max_bisections: job.spec().certification.max_depth * job.n() as u32,
             affine: true,
             backward: true,
+            shrink: true,
             shards: None,
             batch: if target.known().is_some() {
                 BATCH
@@ -162,6 +166,15 @@ impl<'a> Certifier<'a> {
         Certifier {
             affine: false,
             backward: false,
+            ..self
+        }
+    }
+
+    /// The same certifier bounding each box over the whole box, not over a
+    /// box around its part in `S`, so that the benchmark can show what that gains.
+    pub fn without_shrinking(self) -> Certifier<'a> {
+        Certifier {
+            shrink: false,
             ..self
         }
     }

@@ -99,8 +99,9 @@ impl Certifier<'_> {
         pass.absorb(res);
     }
 
-    /// The tasks of `batch` whose boxes may meet `R`, with their boxes; the
-    /// others' cells are decided (irrelevant).
+    /// The tasks of `batch` whose boxes may meet `R`, with the boxes they
+    /// are bounded over (see [`Certifier::region_box`]); the others' cells
+    /// are decided (irrelevant).
     fn relevant_tasks(
         &self,
         batch: Vec<Task>,
@@ -113,11 +114,16 @@ impl Certifier<'_> {
             let b = self.task_box(&t);
             let c = b.center();
             let r = b.radius_about(&c);
-            if self.relevant(&c, &r, grad) {
-                boxes.push(b);
-                kept.push(t);
-            } else {
-                res.cells_decided += grid_cells(&t);
+            match self
+                .relevant(&c, &r, grad)
+                .then(|| self.region_box(b))
+                .flatten()
+            {
+                Some(b) => {
+                    boxes.push(b);
+                    kept.push(t);
+                }
+                None => res.cells_decided += grid_cells(&t),
             }
         }
         (kept, boxes)

@@ -74,6 +74,7 @@ impl Certifier<'_> {
                     [(i, lo), (i, hi)]
                 })
                 .filter(|(_, b)| self.box_relevant(b, &mut grad))
+                .filter_map(|(i, b)| Some((i, self.region_box(b)?)))
                 .unzip();
             let (first, second) = children.split_at(children.len().div_ceil(2));
             let (mut evals, rest) = rayon::join(
