@@ -6,7 +6,9 @@
 //! shared and noisy. `-- rates` prints the kernels' rates alone, `-- relevance`
 //! the relevant-cell counts of the first-order and the box bound, `-- bound`
 //! the local pass with and without the affine form (see `bound_forms`),
-//! `-- chain-pass` the six-state chain's cell bounds and final pass alone.
+//! `-- chain-pass` the six-state chain's cell bounds and final pass alone,
+//! `-- region-pass job.json controller.json` a fixed network's pass with and
+//! without bounding boxes over their part in `S` (see `region_pass`).
 
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
@@ -422,6 +424,73 @@ fn bound_forms_of(label: &str, job: &Job) {
     }
 }
 
+/// The work of a fixed network's local pass with and without bounding
+/// boxes over their part in `S` (`cargo bench --bench engine -- region-pass
+/// job.json controller.json [stride]`): every `stride`-th top-level block
+/// (64 by default) of the pass, full split budget, no stop at a failure.
+/// Counts, not times, are what to compare on a shared machine.
+fn region_pass() {
+    let args: Vec<String> = std::env::args().collect();
+    let mut files = args.iter().filter(|a| a.ends_with(".json"));
+    let (job_path, weights_path) = (files.next(), files.next());
+    let (Some(job_path), Some(weights_path)) = (job_path, weights_path) else {
+        panic!("usage: region-pass job.json controller.json [stride]");
+    };
+    let stride = args
+        .iter()
+        .find_map(|a| a.parse::<u64>().ok())
+        .unwrap_or(64);
+    let doc =
+        serde_json::from_str(&std::fs::read_to_string(job_path).expect("job file")).expect("json");
+    let job = Job::from_json(&doc, &Limits::default()).expect("valid job");
+    let text = std::fs::read_to_string(weights_path).expect("weights file");
+    let mlp = Mlp::from_weights(&serde_json::from_str(&text).expect("weights"), None).expect("mlp");
+    let consts = constants::compute(&job).expect("constants");
+    let cancel = AtomicBool::new(false);
+    let total = Certifier::new(&job, &consts)
+        .shard_plan(&mlp)
+        .last()
+        .map_or(0, |s| s.blocks.end);
+    println!("{job_path}: {total} top-level blocks, every {stride}th");
+    println!("| bounded over | boxes | bisections | failed | bound ÷ eta | by depth | s |");
+    println!("|---|---|---|---|---|---|---|");
+    for shrink in [false, true] {
+        let certifier = Certifier::new(&job, &consts);
+        let certifier = if shrink {
+            certifier
+        } else {
+            certifier.without_shrinking()
+        };
+        let started = Instant::now();
+        let (mut boxes, mut refined, mut failed) = (0, 0, 0);
+        let (mut bound, mut by_depth) = (0.0f64, Vec::new());
+        for first in (0..total).step_by(stride as usize) {
+            let shard = engine::verify::shard::Shard {
+                number: 0,
+                blocks: first..first + 1,
+                budget: u64::MAX,
+            };
+            let r = certifier.certify_shard(&mlp, &shard, false, &cancel);
+            (boxes, refined, failed) = (boxes + r.boxes, refined + r.refined, failed + r.failed);
+            bound = bound.max(r.max_bound.get());
+            by_depth.resize(by_depth.len().max(r.by_depth.len()), 0);
+            for (d, k) in r.by_depth.iter().enumerate() {
+                by_depth[d] += k;
+            }
+        }
+        println!(
+            "| {} | {boxes} | {refined} | {failed} | {:.3} | {by_depth:?} | {:.1} |",
+            if shrink {
+                "box around box ∩ S"
+            } else {
+                "box"
+            },
+            bound / job.spec().barrier.eta,
+            started.elapsed().as_secs_f64()
+        );
+    }
+}
+
 /// The six-state chain's final local pass alone, on a network of plain
 /// training steps from a random start (`warm_start: none`; `cargo bench
 /// --bench engine -- chain-pass [iterations] [weights.json]`, 2 500
@@ -573,6 +642,10 @@ fn main() {
     }
     if std::env::args().any(|a| a == "bound") {
         bound_forms();
+        return;
+    }
+    if std::env::args().any(|a| a == "region-pass") {
+        region_pass();
         return;
     }
     if std::env::args().any(|a| a == "memory") {

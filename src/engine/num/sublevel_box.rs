@@ -4,97 +4,78 @@
 //! In six dimensions most of a box that meets the ellipsoid lies outside
 //! it, and a bound taken over the whole box pays for all of it. What the
 //! certificate needs is a bound over `box ∩ {B ≤ 0}`, and any box that
-//! contains that set will do: [`Quadratic::extent_in_box`] cuts slabs off
-//! each face that the box QP's sound lower bound proves to lie wholly in
-//! `{B > 0}`, so the box it returns always contains `box ∩ {B ≤ 0}`.
+//! contains that set will do: [`Quadratic::clip_by_planes`] cuts the box to
+//! the ellipsoid's bounding box and to slabs between its supporting planes,
+//! each holding the whole ellipsoid, so the box it returns always contains
+//! `box ∩ {B ≤ 0}`. A cut by box QPs per face (a sound lower bound of `B`
+//! on slabs of the box) was tried first: on the quadrotor it removed 4 %
+//! more boxes than the planes but took about twice as long.
 
-use crate::engine::num::interval::{mul_up, sum_up};
+use crate::engine::num::interval::Interval;
 use crate::engine::num::quadratic::Quadratic;
 use crate::engine::num::sets::BoxN;
 
-/// Halvings of a face's slab per coordinate and side: the cut is found to
-/// 1/2⁵ of the box's width (a choice of effort; every cut is proven).
-const CUT_STEPS: u32 = 5;
+/// Rounds of supporting-plane cuts, each at the centre of the box the
+/// last one left (a choice of effort: a round costs O(n²)).
+const PLANE_ROUNDS: usize = 3;
+
+/// Shrinks `b` to a box containing `b ∩ {lo ≤ a·x ≤ hi}` (one sweep of
+/// bound propagation, in outward-rounded intervals); `false` when that set
+/// is proven empty.
+fn clip_to_slab(b: &mut BoxN, a: &[f64], lo: f64, hi: f64) -> bool {
+    let n = b.dim();
+    for j in 0..n {
+        if a[j] == 0.0 {
+            continue;
+        }
+        let rest = (0..n).filter(|&i| i != j).fold(Interval::ZERO, |s, i| {
+            s + Interval::new(b.lo[i], b.hi[i]) * a[i]
+        });
+        // a_j·x_j = a·x − Σ_{i≠j} a_i·x_i ∈ [lo, hi] − rest.
+        let x = (Interval::new(lo, hi) - rest) / Interval::point(a[j]);
+        let (l, h) = (b.lo[j].max(x.lo()), b.hi[j].min(x.hi()));
+        if l > h {
+            return false;
+        }
+        (b.lo[j], b.hi[j]) = (l, h);
+    }
+    true
+}
 
 impl Quadratic {
-    /// A sound upper bound of `B` over the box `center ± radius`:
-    /// `B(c + δ) = B(c) + ∇B(c)ᵀδ + δᵀPδ ≤ B(c) + Σ|∇B(c)_j| r_j + Σ|P_ij| r_i r_j`,
-    /// with a rounding slack relative to the magnitudes of the terms.
-    pub fn upper_bound_on_box(&self, center: &[f64], radius: &[f64]) -> f64 {
+    /// A box containing `b ∩ {B ≤ 0}` from cuts that cost O(n²) each, or
+    /// `None` when that set is proven empty: the ellipsoid's bounding box,
+    /// then the slab `{lo ≤ a·x ≤ hi}` that holds the whole ellipsoid for
+    /// `a = P(m − c)`, the normal of its supporting plane facing the box's
+    /// centre `m` (`lo`, `hi`: [`Quadratic::linear_range_on_sublevel`],
+    /// rounded outward), propagated onto each coordinate. The direction
+    /// only decides how much is cut, never whether the cut is sound.
+    pub fn clip_by_planes(&self, b: &BoxN) -> Option<BoxN> {
         let n = self.dim();
-        let (mut quad, mut lin, mut second, mut magnitude) = (0.0, 0.0, 0.0, self.r.abs());
-        for i in 0..n {
-            let yi = center[i] - self.c[i];
-            let (mut py, mut abs_py) = (0.0, 0.0);
-            for j in 0..n {
-                let p = self.p[(i, j)];
-                let y = center[j] - self.c[j];
-                py += p * y;
-                abs_py += (p * y).abs();
-                second += p.abs() * radius[i] * radius[j];
-            }
-            quad += yi * py;
-            lin += 2.0 * py.abs() * radius[i];
-            magnitude += yi.abs() * abs_py + 2.0 * abs_py * radius[i];
-        }
-        // As in `lower_bound_near`: (n + 3) roundings a term, and the
-        // non-negative second-order sum within a relative (n² + 2)·u.
-        let second = mul_up(second, 1.0 + (n * n + 2) as f64 * f64::EPSILON);
-        let slack = (n + 4) as f64 * f64::EPSILON * (magnitude + second);
-        sum_up(&[quad, -self.r, lin, second, slack])
-    }
-
-    /// A box containing `b ∩ {B ≤ 0}`, or `None` when that set is proven
-    /// empty. A box that lies wholly inside the ellipsoid comes back as it
-    /// is. Otherwise, for each coordinate and side, the slab between the
-    /// face and a cut is dropped where the sound lower bound of `B` over it
-    /// ([`Quadratic::lower_bound_on_box`], the box QP's convexity bound) is
-    /// positive; the cut is moved inward by bisection. Every slab tested is
-    /// enclosed outward, so no point of the ellipsoid in `b` is ever cut.
-    pub fn extent_in_box(&self, b: &BoxN) -> Option<BoxN> {
-        let centre = b.center();
-        if self.upper_bound_on_box(&centre, &b.radius_about(&centre)) <= 0.0 {
-            return Some(b.clone());
-        }
         let mut out = b.clone();
-        let mut grad = vec![0.0; self.dim()];
-        for j in 0..self.dim() {
-            for upper in [true, false] {
-                // The slab of `out` between the cut `t` and the face on this side.
-                let mut misses = |t: f64, out: &BoxN| {
-                    let mut slab = out.clone();
-                    if upper {
-                        slab.lo[j] = t;
-                    } else {
-                        slab.hi[j] = t;
-                    }
-                    let c = slab.center();
-                    let r = slab.radius_about(&c);
-                    self.lower_bound_on_box(&c, &r, &mut grad) > 0.0
-                };
-                let face = if upper { out.hi[j] } else { out.lo[j] };
-                let far = if upper { out.lo[j] } else { out.hi[j] };
-                if !misses(face, &out) {
-                    continue;
-                }
-                if misses(far, &out) {
-                    return None;
-                }
-                // `cut`: proven (its slab misses); `kept`: not proven.
-                let (mut cut, mut kept) = (face, far);
-                for _ in 0..CUT_STEPS {
-                    let mid = 0.5 * cut + 0.5 * kept;
-                    if misses(mid, &out) {
-                        cut = mid;
-                    } else {
-                        kept = mid;
-                    }
-                }
-                if upper {
-                    out.hi[j] = cut;
-                } else {
-                    out.lo[j] = cut;
-                }
+        let hull = self.sublevel_hull();
+        for j in 0..n {
+            let (l, h) = (out.lo[j].max(hull.lo[j]), out.hi[j].min(hull.hi[j]));
+            if l > h {
+                return None;
+            }
+            (out.lo[j], out.hi[j]) = (l, h);
+        }
+        for _ in 0..PLANE_ROUNDS {
+            let m = out.center();
+            let a: Vec<f64> = (0..n)
+                .map(|i| (0..n).map(|k| self.p[(i, k)] * (m[k] - self.c[k])).sum())
+                .collect();
+            if a.iter().all(|v| *v == 0.0) {
+                break;
+            }
+            let (lo, hi) = self.linear_range_on_sublevel(&a, 0.0);
+            let before = out.clone();
+            if !clip_to_slab(&mut out, &a, lo, hi) {
+                return None;
+            }
+            if out == before {
+                break;
             }
         }
         Some(out)
@@ -181,18 +162,20 @@ mod tests {
             let q = ellipsoid(n, &mut rng);
             let b = box_near_boundary(&q, &mut rng);
             let inside = points_inside(&q, &b, &mut rng, 40);
-            match q.extent_in_box(&b) {
-                None => {
-                    empty += 1;
-                    assert!(inside.is_empty(), "a box with points of S was dropped");
-                }
-                Some(t) => {
-                    assert!(b.contains_box(&t));
-                    shrunk += usize::from(t != b);
-                    for x in &inside {
-                        assert!(t.contains(x), "{x:?} of S in {b:?} is outside {t:?}");
+            {
+                match q.clip_by_planes(&b) {
+                    None => {
+                        empty += 1;
+                        assert!(inside.is_empty(), "a box with points of S was dropped");
                     }
-                    points += inside.len();
+                    Some(t) => {
+                        assert!(b.contains_box(&t));
+                        shrunk += usize::from(t != b);
+                        for x in &inside {
+                            assert!(t.contains(x), "{x:?} of S in {b:?} is outside {t:?}");
+                        }
+                        points += inside.len();
+                    }
                 }
             }
         }
@@ -209,28 +192,14 @@ mod tests {
         // the disc reaches x1 ≤ 1 only.
         let q = Quadratic::new(DMatrix::identity(2, 2), 1.0, DVector::zeros(2)).unwrap();
         let b = BoxN::new(vec![0.5, -0.25], vec![2.0, 0.25]);
-        let t = q.extent_in_box(&b).unwrap();
+        let t = q.clip_by_planes(&b).unwrap();
         assert!(t.hi[0] >= 1.0 && t.hi[0] < 1.05, "{t:?}");
         assert_eq!((t.lo[0], t.lo[1], t.hi[1]), (0.5, -0.25, 0.25));
         let inside = BoxN::new(vec![-0.5, -0.5], vec![0.5, 0.5]);
-        assert_eq!(q.extent_in_box(&inside), Some(inside));
+        assert_eq!(q.clip_by_planes(&inside), Some(inside));
         assert_eq!(
-            q.extent_in_box(&BoxN::new(vec![1.1, 1.1], vec![2.0, 2.0])),
+            q.clip_by_planes(&BoxN::new(vec![1.1, 1.1], vec![2.0, 2.0])),
             None
         );
-    }
-
-    #[test]
-    fn the_upper_bound_is_above_every_value_on_the_box() {
-        let mut rng = ChaCha8Rng::seed_from_u64(5);
-        for case in 0..200 {
-            let q = ellipsoid(2 + case % 5, &mut rng);
-            let b = box_near_boundary(&q, &mut rng);
-            let c = b.center();
-            let upper = q.upper_bound_on_box(&c, &b.radius_about(&c));
-            for k in 0..1usize << b.dim() {
-                assert!(q.value(&b.vertex(k)) <= upper);
-            }
-        }
     }
 }

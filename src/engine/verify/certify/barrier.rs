@@ -150,13 +150,13 @@ impl Certifier<'_> {
 
     /// The box over which `b` is bounded: `b` itself, or for `R = S` with a
     /// quadratic barrier a box that contains `b ∩ S` and may be much
-    /// smaller (`Quadratic::extent_in_box`); `None` where `b` provably
+    /// smaller (`Quadratic::clip_by_planes`); `None` where `b` provably
     /// misses `R`. Any box containing `b ∩ R` may stand for `b`: the rise
     /// only has to be bounded on `R`. Only in [`SHRINK_FROM_DIM`] or more
     /// dimensions, and only for boxes whose centre lies outside `S` (most
-    /// of such a box is outside): the cut costs up to a few dozen box QPs,
-    /// more than the box's own bound where little is cut (a choice of
-    /// effort; the box itself is always a sound choice).
+    /// of such a box is outside; on the quadrotor, cutting boxes with
+    /// their centre inside too removed 0.2 % more boxes): a choice of
+    /// effort, the box itself is always a sound choice.
     pub(super) fn region_box(&self, b: BoxN) -> Option<BoxN> {
         match &self.job.model().barrier {
             Barrier::Quadratic(q)
@@ -165,7 +165,7 @@ impl Certifier<'_> {
                     && self.job.model().condition.region == Region::Sublevel
                     && q.value(&b.center()) > 0.0 =>
             {
-                q.extent_in_box(&b)
+                q.clip_by_planes(&b)
             }
             _ => Some(b),
         }
