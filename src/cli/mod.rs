@@ -5,6 +5,7 @@
 //! a usage error; [`client`] speaks to a running service with the same codes.
 
 pub mod client;
+pub mod export;
 
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
@@ -18,7 +19,6 @@ use cbc_transfer::engine::{
     self, EngineError, Job, Limits, Mlp, MlpWeights, Outcome, Phase, Progress, RunControl,
     verify::{constants, source_check},
 };
-use cbc_transfer::export::{self, ExportError, Format};
 use cbc_transfer::plot;
 use cbc_transfer::sim::{self, HttpSimulator};
 
@@ -26,6 +26,20 @@ use cbc_transfer::sim::{self, HttpSimulator};
 pub struct CheckArgs {
     /// The job document (JSON).
     pub job: PathBuf,
+    /// Let a running service check it (`POST /v1/checks`) instead of this process.
+    #[arg(long)]
+    pub remote: bool,
+    /// With --remote: the service's base URL (ignored without it, so that
+    /// CBC_TRANSFER_SERVER in the environment leaves a local check local).
+    #[arg(
+        long,
+        env = "CBC_TRANSFER_SERVER",
+        default_value = "http://127.0.0.1:8080"
+    )]
+    pub server: String,
+    /// With --remote: print the service's JSON answer.
+    #[arg(long, requires = "remote")]
+    pub json: bool,
 }
 
 #[derive(clap::Args)]
@@ -85,22 +99,6 @@ pub struct SimulateArgs {
     /// Exit after answering this many calls (to test a client's failure handling).
     #[arg(long)]
     pub stop_after: Option<u64>,
-}
-
-#[derive(clap::Args)]
-pub struct ExportArgs {
-    /// The controller's weights document (controller.json from `run`).
-    #[arg(long)]
-    pub controller: PathBuf,
-    /// Its certificate (certificate.json from `run`); it must pin these weights.
-    #[arg(long)]
-    pub certificate: PathBuf,
-    /// `c`: one C99 file, bit-exact with /control; `onnx`: a double-precision ONNX model.
-    #[arg(long, value_parser = ["c", "onnx"])]
-    pub format: String,
-    /// Where to write the file [default: cbc_<sha256 prefix>.c or .onnx here].
-    #[arg(long)]
-    pub out: Option<PathBuf>,
 }
 
 const INTERNAL: u8 = 1;
@@ -242,6 +240,13 @@ fn print_condition(name: &str, r: &source_check::ConditionReport) {
 }
 
 pub fn check(args: CheckArgs) -> ExitCode {
+    if args.remote {
+        let client = client::ClientArgs {
+            server: args.server,
+            json: args.json,
+        };
+        return client::jobs::check(&args.job, &client);
+    }
     let job = match load_job(&args.job) {
         Ok(j) => j,
         Err(code) => return code,
@@ -361,8 +366,8 @@ pub fn run(args: RunArgs) -> ExitCode {
     let last_line = std::sync::Mutex::new((Instant::now(), None::<Phase>));
     let on_progress = |p: &Progress| {
         let msg = format!(
-            "{:?}{} loss {} E {} bound {} eta {:.3e}",
-            p.phase,
+            "{}{} loss {} E {} bound {} eta {:.3e}",
+            p.phase.as_str(),
             p.fraction
                 .map(|f| format!(" {:.0}%", 100.0 * f))
                 .unwrap_or_default(),
@@ -374,8 +379,8 @@ pub fn run(args: RunArgs) -> ExitCode {
             .simulator
             .map(|s| {
                 format!(
-                    " simulator {} calls {} states {:.1} s waited",
-                    s.calls, s.states, s.wait_s
+                    " simulator {} calls {} states ({} reused) {:.1} s waited",
+                    s.calls, s.states, s.reused, s.wait_s
                 )
             })
             .unwrap_or_default();
@@ -464,8 +469,10 @@ pub fn run(args: RunArgs) -> ExitCode {
 
 fn print_certificate(c: &Certificate) {
     println!(
-        "verdict      {:?} (method {}, margin {:+.3e})",
-        c.verdict, c.method, c.margin
+        "verdict      {} (method {}, margin {:+.3e})",
+        c.verdict.as_str(),
+        c.method,
+        c.margin
     );
     println!("eta          {:.6e}", c.eta);
     println!(
@@ -482,6 +489,18 @@ fn print_certificate(c: &Certificate) {
         "cells        total {}  relevant {}  refined {}  boxes evaluated {}",
         c.cells.total, c.cells.relevant, c.cells.refined, c.cells.boxes_evaluated
     );
+    if let (Some(s), Some(e)) = (&c.simulator, &c.simulation) {
+        println!(
+            "simulator    {} calls  {} states ({} reused)  {:.1} s waited  {:.3} cells per state  {} cells refined at {:.1} states each",
+            s.calls,
+            s.states,
+            s.reused,
+            s.wait_s,
+            e.cells_per_state,
+            e.cells_refined,
+            e.states_per_refined_cell
+        );
+    }
     if let Some(w) = &c.worst_cell {
         println!(
             "worst box    lower {:?} upper {:?} delta {:.6e} bound {:.6e}",
@@ -591,8 +610,9 @@ pub fn verify(args: VerifyArgs) -> ExitCode {
     print_certificate(&fresh);
     if fresh.verdict != stored.verdict {
         mismatches.push(format!(
-            "the recomputed verdict is {:?}, the stored one {:?}",
-            fresh.verdict, stored.verdict
+            "the recomputed verdict is {}, the stored one {}",
+            fresh.verdict.as_str(),
+            stored.verdict.as_str()
         ));
     }
     if (fresh.bound - stored.bound).abs() > 1e-9 * stored.bound.abs().max(1e-12) {
@@ -691,32 +711,4 @@ pub fn plot(args: PlotArgs) -> ExitCode {
             ExitCode::from(INTERNAL)
         }
     }
-}
-
-pub fn export(args: ExportArgs) -> ExitCode {
-    let (weights, certificate) = match load_controller(&args.controller, &args.certificate) {
-        Ok(loaded) => loaded,
-        Err(code) => return code,
-    };
-    let format = Format::parse(&args.format).expect("clap admits only known formats");
-    let exported = match export::export(&weights, &certificate, format) {
-        Ok(e) => e,
-        Err(e @ ExportError::Mismatch { .. }) => {
-            eprintln!("mismatch: {e}");
-            return ExitCode::from(MISMATCH);
-        }
-        Err(e) => {
-            eprintln!("error: {e}");
-            return ExitCode::from(INVALID);
-        }
-    };
-    let out = args
-        .out
-        .unwrap_or_else(|| PathBuf::from(&exported.file_name));
-    if let Err(e) = std::fs::write(&out, &exported.bytes) {
-        eprintln!("error: {}: {e}", out.display());
-        return ExitCode::from(INTERNAL);
-    }
-    println!("wrote {} ({} bytes)", out.display(), exported.bytes.len());
-    ExitCode::SUCCESS
 }

@@ -53,10 +53,20 @@ impl Certifier<'_> {
             }
             s.centres.clear();
             let mut g = std::mem::take(&mut s.grad);
+            // A simulated target's centres are computed as the local pass
+            // computes a cell's (the midpoint of its box), so that the
+            // simulator's answers serve both (verify::target's reuse).
+            let simulated = self.target.known().is_none();
             self.grid.for_each_center(range, |cell, c| {
                 if self.relevant(c, &self.radius, &mut g) {
                     cells.push(cell);
-                    s.centres.extend_from_slice(c);
+                    if simulated {
+                        let b = self.grid.cell(cell);
+                        s.centres
+                            .extend((0..n).map(|j| 0.5 * b.lo[j] + 0.5 * b.hi[j]));
+                    } else {
+                        s.centres.extend_from_slice(c);
+                    }
                 }
             });
             s.grad = g;
