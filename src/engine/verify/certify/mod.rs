@@ -95,6 +95,9 @@ pub struct Certifier<'a> {
     affine: bool,
     /// The same for the backward form (on by default, and only with `affine`).
     backward: bool,
+    /// Bound a box meeting `S` over a box around its part in `S` only
+    /// ([`Certifier::region_box`]; on by default, off only to measure it).
+    shrink: bool,
     /// Runs the shards of a full local pass, possibly on other processes.
     pub(crate) shards: Option<&'a dyn ShardRunner>,
 }
@@ -150,6 +153,7 @@ impl<'a> Certifier<'a> {
             max_bisections: job.spec().certification.max_depth * job.n() as u32,
             affine: true,
             backward: true,
+            shrink: true,
             shards: None,
             batch: match &job.spec().target.dynamics.simulator {
                 Some(sim) if target.known().is_none() => sim.max_batch.clamp(1, SIMULATED_BATCH),
@@ -184,6 +188,15 @@ impl<'a> Certifier<'a> {
         Certifier {
             affine: false,
             backward: false,
+            ..self
+        }
+    }
+
+    /// The same certifier bounding each box over the whole box, not over a
+    /// box around its part in `S`, so that the benchmark can show what that gains.
+    pub fn without_shrinking(self) -> Certifier<'a> {
+        Certifier {
+            shrink: false,
             ..self
         }
     }
