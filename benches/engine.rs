@@ -599,7 +599,7 @@ fn region_pass() {
         let (mut boxes, mut refined, mut failed) = (0, 0, 0);
         let (mut bound, mut by_depth) = (0.0f64, Vec::new());
         for first in (0..total).step_by(stride as usize) {
-            let shard = engine::verify::shard::Shard {
+            let shard = engine::Shard {
                 number: 0,
                 blocks: first..first + 1,
                 budget: u64::MAX,
