@@ -1240,11 +1240,27 @@ components:
   schemas:
     # ----- the job document (docs/design.md §2) ---------------------------------
     JobDocument:
+      description: >-
+        The job. The schema says every rule JSON Schema can say (every "exactly one of"
+        as a `oneOf`, no unknown field, ranges, enums, lengths); a document it admits may
+        still be refused (422, each problem at its path) for a relation between fields
+        or to the server, which the parts' descriptions name: sizes that must agree with
+        the state's and inputs' dimensions (boxes, matrices, networks, expressions, the
+        barrier's centre, the figures' axes and labels), `lower ≤ upper` in a box or an
+        interval, expressions that parse in the declared names, `X0` inside `X` and
+        apart from `Xu`, a simulated target's declared Lipschitz constants and `local`
+        method (and no robustness search), a positive definite `P`, and the server's
+        limits (cells, work, memory) and allowed simulator origins.
       type: object
       additionalProperties: false
       required: [name, state_set, initial_set, unsafe_set, source, target, barrier, eps]
       properties:
-        name: { type: string, minLength: 1, maxLength: 200 }
+        name:
+          type: string
+          minLength: 1
+          maxLength: 200
+          pattern: '\S'
+          description: Not blank (at least one character that is not white space).
         system:
           type: string
           pattern: "^[A-Za-z0-9][A-Za-z0-9._:/-]{0,99}$"
@@ -1305,10 +1321,11 @@ components:
               description: At most `CBC_TRANSFER_MAX_ITERATIONS` (default 10 000 000).
             learning_rate: { type: number, exclusiveMinimum: 0, default: 0.001 }
             batch_size: { type: integer, minimum: 1, maximum: 1048576, default: 1024 }
-            seed: { type: integer, minimum: 0, default: 0 }
+            seed: { type: integer, minimum: 0, maximum: 18446744073709551615, default: 0 }
             check_every:
               type: integer
               minimum: 1
+              maximum: 18446744073709551615
               default: 500
               description: Iterations between certificate checks (and checkpoints).
             time_limit_s:
@@ -1380,14 +1397,27 @@ components:
               items: { type: string, pattern: '^x[1-9][0-9]*$' }
               minItems: 2
               maxItems: 2
+              uniqueItems: true
               default: [x1, x2]
               description: Two distinct state variables; needs at least two states.
             labels:
               type: array
-              items: { type: string, minLength: 1, maxLength: 24 }
-              description: One name per state coordinate for the axes (default x1 … xn).
+              items:
+                type: string
+                minLength: 1
+                maxLength: 24
+                # Printable: no control character (Unicode Cc), not blank.
+                pattern: '^[^\x00-\x1f\x7f-\x9f]*[^\s\x00-\x1f\x7f-\x9f][^\x00-\x1f\x7f-\x9f]*$'
+              description: >-
+                One name per state coordinate for the axes (default x1 … xn): as many
+                as the state has coordinates.
           example: { axes: [x1, x3], labels: [px, py, vx, vy] }
     Box:
+      description: >-
+        A box `[lower, upper]`. Beyond what the schema says, the validator requires
+        (and a 422 names) what JSON Schema cannot compare: `lower` and `upper` of one
+        length, `lower[i] ≤ upper[i]`, and every box of a job of the state's dimension
+        (the inputs' for `input_set`).
       type: object
       additionalProperties: false
       required: [lower, upper]
@@ -1401,13 +1431,50 @@ components:
       properties:
         boxes: { type: array, items: { $ref: "#/components/schemas/Box" }, minItems: 1 }
     UnsafeSet:
-      description: A union of boxes, or X minus the interior of a box (`outside`).
+      description: Exactly one of a union of boxes, or X minus the interior of a box (`outside`).
       type: object
       additionalProperties: false
       properties:
-        boxes: { type: array, items: { $ref: "#/components/schemas/Box" } }
+        boxes: { type: array, items: { $ref: "#/components/schemas/Box" }, minItems: 1 }
         outside: { $ref: "#/components/schemas/Box" }
-    Dynamics:
+      oneOf:
+        - required: [boxes]
+        - required: [outside]
+    SourceDynamics:
+      description: |
+        Exactly one of `expressions` (one per state, in `x1..xn`, `u1..um` and
+        the named `params`; numbers, `pi`, `+ - * / ^`, unary minus,
+        parentheses, `sin cos tan exp log sqrt abs tanh atan min max`) or
+        `linear` (`x+ = A x + B u`, A n×n, B n×m). The source is the one system
+        its certificate holds for: numbers only, no intervals, no simulator.
+        What the schema cannot say is checked by the validator (a 422 names it):
+        each expression parses and uses only the state's and inputs' variables
+        and the declared params (a param may not be named like a variable, a
+        function or `pi`), and their count and the matrices' shapes agree with
+        the state's and inputs' dimensions.
+      type: object
+      additionalProperties: false
+      properties:
+        expressions: { type: array, items: { type: string }, minItems: 1 }
+        params:
+          type: object
+          description: Named constants of the expressions.
+          additionalProperties: { type: number }
+          default: {}
+        linear:
+          type: object
+          additionalProperties: false
+          required: [A, B]
+          properties:
+            A: { $ref: "#/components/schemas/Matrix" }
+            B: { $ref: "#/components/schemas/Matrix" }
+      oneOf:
+        - required: [expressions]
+          not: { required: [linear] }
+        - required: [linear]
+          not: { required: [expressions] }
+          properties: { params: { maxProperties: 0 } }
+    TargetDynamics:
       description: |
         Exactly one of `expressions` (one per state, in `x1..xn`, `u1..um` and
         the named `params`; numbers, `pi`, `+ - * / ^`, unary minus,
@@ -1423,6 +1490,10 @@ components:
         CBC_TRANSFER_SIMULATORS (any other is a 422). A simulated target needs
         `target.lipschitz.x` and `.u` declared (they are assumptions: the
         verdict is never plain certified) and the `local` method.
+        What the schema cannot say is checked by the validator as for the source
+        (expressions that parse in the declared names, counts and shapes that
+        agree with the dimensions, an interval's lower ≤ upper); `params` go
+        with `expressions` only.
       type: object
       additionalProperties: false
       properties:
@@ -1431,7 +1502,13 @@ components:
           additionalProperties: false
           required: [url]
           properties:
-            url: { type: string, description: "Absolute http:// or https:// url." }
+            url:
+              type: string
+              pattern: '^[Hh][Tt][Tt][Pp][Ss]?://([^/?#@:\[\]]+|\[[0-9A-Fa-f:.]+\])(:([0-9]{1,4}|[0-5][0-9]{4}|6[0-4][0-9]{3}|65[0-4][0-9]{2}|655[0-2][0-9]|6553[0-5]))?([/?#].*)?$'
+              description: >-
+                Absolute http:// or https:// url with a host; its origin must be one
+                the server's CBC_TRANSFER_SIMULATORS lists (a setting, so a 422 the
+                schema cannot foresee).
             max_batch: { type: integer, minimum: 1, maximum: 1048576, default: 4096 }
             timeout_s: { type: number, exclusiveMinimum: 0, maximum: 3600, default: 30 }
             concurrency:
@@ -1440,7 +1517,7 @@ components:
               maximum: 64
               default: 4
               description: Calls in flight at a time for this job.
-        expressions: { type: array, items: { type: string } }
+        expressions: { type: array, items: { type: string }, minItems: 1 }
         params:
           type: object
           description: >-
@@ -1462,6 +1539,15 @@ components:
           properties:
             A: { $ref: "#/components/schemas/ParamMatrix" }
             B: { $ref: "#/components/schemas/ParamMatrix" }
+      oneOf:
+        - required: [expressions]
+          not: { anyOf: [{ required: [linear] }, { required: [simulator] }] }
+        - required: [linear]
+          not: { anyOf: [{ required: [expressions] }, { required: [simulator] }] }
+          properties: { params: { maxProperties: 0 } }
+        - required: [simulator]
+          not: { anyOf: [{ required: [expressions] }, { required: [linear] }] }
+          properties: { params: { maxProperties: 0 } }
     ParamValue:
       description: A number, or (in the target) an interval `[lower, upper]`.
       oneOf:
@@ -1533,12 +1619,16 @@ components:
         params: { type: object, additionalProperties: { type: number }, default: {} }
         mlp: { $ref: "#/components/schemas/Weights" }
         lipschitz: { type: number, minimum: 0, description: "Declared; checked by sampling, used only where none can be derived (see SystemLipschitz)." }
+      oneOf:
+        - required: [linear]
+        - required: [expression]
+        - required: [mlp]
     Source:
       type: object
       additionalProperties: false
       required: [dynamics, input_set, controller]
       properties:
-        dynamics: { $ref: "#/components/schemas/Dynamics" }
+        dynamics: { $ref: "#/components/schemas/SourceDynamics" }
         input_set: { $ref: "#/components/schemas/Box" }
         controller: { $ref: "#/components/schemas/SourceController" }
         lipschitz: { $ref: "#/components/schemas/SystemLipschitz" }
@@ -1547,7 +1637,7 @@ components:
       additionalProperties: false
       required: [dynamics, input_set]
       properties:
-        dynamics: { $ref: "#/components/schemas/Dynamics" }
+        dynamics: { $ref: "#/components/schemas/TargetDynamics" }
         input_set: { $ref: "#/components/schemas/Box" }
         lipschitz: { $ref: "#/components/schemas/SystemLipschitz" }
         disturbance:
@@ -1597,14 +1687,18 @@ components:
                 one of it is 0), or the entry is refused with the way to write it. Positive
                 definiteness is proven by Cholesky's recurrence in interval arithmetic, so it is
                 decided alike at every scale of `P`.
-            r: { type: number }
+            r: { type: number, exclusiveMinimum: 0 }
             center: { type: array, items: { type: number }, description: Default the origin. }
         expression: { type: string }
         params: { type: object, additionalProperties: { type: number }, default: {} }
         mlp: { $ref: "#/components/schemas/Weights" }
         eta: { type: number, exclusiveMinimum: 0 }
         condition: { $ref: "#/components/schemas/Condition" }
-        lipschitz: { type: number, minimum: 0, description: "Declared; checked by sampling, used only where none can be derived (see SystemLipschitz)." }
+        lipschitz: { type: number, exclusiveMinimum: 0, description: "Declared; checked by sampling, used only where none can be derived (see SystemLipschitz)." }
+      oneOf:
+        - required: [quadratic]
+        - required: [expression]
+        - required: [mlp]
     Weights:
       description: >-
         A ReLU MLP, `clamp(W_L σ(… σ(W_1 x + b_1) …) + b_L, output_bounds)`. As a served
@@ -1613,13 +1707,15 @@ components:
         dimension, `output_dim` the target input's, and `output_bounds` must be given and lie
         inside the target's input set (a refusal names the field: 422, or exit 4 from
         `verify`). Normalisation is folded into the first and last layers; there is no
-        separate field for it.
+        separate field for it. Beyond the schema, the shapes must chain (a 422 names the
+        layer): each row as long as the layer's input (`input_dim` for the first), one
+        bias per row, the last layer's rows `output_dim`, `output_bounds` of that length.
       type: object
       additionalProperties: false
       required: [input_dim, output_dim, activation, layers]
       properties:
-        input_dim: { type: integer, minimum: 1 }
-        output_dim: { type: integer, minimum: 1 }
+        input_dim: { type: integer, minimum: 1, maximum: 18446744073709551615 }
+        output_dim: { type: integer, minimum: 1, maximum: 18446744073709551615 }
         activation: { type: string, const: relu }
         layers:
           type: array
@@ -1629,8 +1725,12 @@ components:
             additionalProperties: false
             required: [weights, biases]
             properties:
-              weights: { $ref: "#/components/schemas/Matrix" }
-              biases: { type: array, items: { type: number } }
+              weights:
+                type: array
+                minItems: 1
+                items: { type: array, items: { type: number } }
+                description: One row per output of the layer, each as long as the layer's input.
+              biases: { type: array, items: { type: number }, description: One per row. }
         output_bounds: { $ref: "#/components/schemas/Box" }
 
     # ----- jobs -----------------------------------------------------------
