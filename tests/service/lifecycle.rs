@@ -214,6 +214,51 @@ async fn retention_deletes_ended_jobs_that_are_not_deployed() {
     app.stop().await;
 }
 
+/// An undeploy lets the retention have the controller the name held (as
+/// ARCHITECTURE.md says: an undeployed row no longer holds it), while the
+/// name keeps its history; a controller still deployed elsewhere stays.
+#[tokio::test]
+async fn retention_collects_a_controller_once_its_deployment_is_undeployed() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), |_| {}).await;
+    let (freed_job, freed) = app.certified_controller("retired motor").await;
+    let (held_job, held) = app.certified_controller("serving motor").await;
+    deploy(&app, "line-1", &freed).await;
+    deploy(&app, "line-2", &held).await;
+    let undeployed = app
+        .client
+        .delete(app.url("/v1/deployments/line-1"))
+        .header("if-match", "\"1\"")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(undeployed.status(), 200);
+    app.stop().await;
+
+    let app = spawn_app_in(dir.path(), |s| s.retention = Some(Duration::from_secs(1))).await;
+    wait_until_gone(&app, &format!("/v1/jobs/{freed_job}")).await;
+    assert_problem(app.get(&format!("/v1/controllers/{freed}")).await, 404).await;
+    assert_eq!(app.job(&held_job).await["controller_id"], json!(held));
+    assert_eq!(
+        app.served("line-2", &[0.1, 0.0]).await["controller_id"],
+        json!(held)
+    );
+    let history: Value = app
+        .get("/v1/deployments/line-1/history")
+        .await
+        .json()
+        .await
+        .unwrap();
+    let actions: Vec<&Value> = history["items"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| &c["action"])
+        .collect();
+    assert_eq!(actions, [&json!("undeploy"), &json!("deploy")], "{history}");
+    app.stop().await;
+}
+
 /// Poll until `path` answers 404 (a generous bound, not a timing assertion).
 async fn wait_until_gone(app: &TestApp, path: &str) {
     for _ in 0..600 {
