@@ -323,7 +323,8 @@ impl Collector {
                 }
                 None
             }
-            Some(v) => match serde_path_to_error::deserialize::<_, T>(v) {
+            Some(v) => match serde_path_to_error::deserialize::<_, T>(whole_numbers_as_integers(v))
+            {
                 Ok(t) => Some(t),
                 Err(e) => {
                     let mut path = format!("/{key}");
@@ -341,6 +342,38 @@ impl Collector {
                 }
             },
         }
+    }
+}
+
+/// `v` with every float that is a whole number (`195.0`) written as the
+/// integer it is. JSON Schema's `integer` is any number without a fraction,
+/// so a client (or a fuzzer) may write a count as `195.0`; serde's integer
+/// types refuse a float, and this is the one place that reads the document.
+/// Every whole float in the range of `i64` or `u64` is exactly that integer;
+/// one beyond it, and `-0.0` (no integer JSON writes), stay floats.
+fn whole_numbers_as_integers(v: &Value) -> Value {
+    const TWO_63: f64 = 9_223_372_036_854_775_808.0;
+    const TWO_64: f64 = 18_446_744_073_709_551_616.0;
+    match v {
+        Value::Number(n) => match n.as_f64() {
+            Some(f) if n.is_f64() && f.fract() == 0.0 && (0.0..TWO_64).contains(&f) => {
+                if f == 0.0 && f.is_sign_negative() {
+                    v.clone()
+                } else {
+                    Value::from(f as u64)
+                }
+            }
+            Some(f) if n.is_f64() && f.fract() == 0.0 && (-TWO_63..0.0).contains(&f) => {
+                Value::from(f as i64)
+            }
+            _ => v.clone(),
+        },
+        Value::Array(items) => items.iter().map(whole_numbers_as_integers).collect(),
+        Value::Object(map) => map
+            .iter()
+            .map(|(k, x)| (k.clone(), whole_numbers_as_integers(x)))
+            .collect(),
+        _ => v.clone(),
     }
 }
 
