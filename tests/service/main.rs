@@ -9,8 +9,9 @@
 //!   assumptions through all of them), `errors`, `auth`, `restarts`, `ops`,
 //!   `lifecycle` (checks, deletes, retention, idempotency), `plants`
 //!   (deployments bound to their plant), `flow` (the real engine), `openapi`
-//!   (the spec against the code) and `contract` (its examples against its
-//!   schemas and the validator);
+//!   (the spec against the code), `contract` (its examples against its
+//!   schemas and the validator) and `generated_jobs` (documents made from
+//!   the job schema against the validator);
 //! - `process`, `cli_client`, `export`, `firmware`, `browser`, `blackbox`: the
 //!   real binary (and a C compiler, ONNX Runtime, Chromium, simulator
 //!   processes);
@@ -33,6 +34,7 @@ mod export;
 mod faults;
 mod firmware;
 mod flow;
+mod generated_jobs;
 mod jobs;
 mod lifecycle;
 mod openapi;
