@@ -252,6 +252,7 @@ const CROSS_FIELD: &[&str] = &[
     "is empty",
     // A property of a matrix's entries together.
     "must be positive definite",
+    "the barrier depends only on their mean",
     // The server's limits against the grid and the network.
     "more than the limit",
 ];
