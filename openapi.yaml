@@ -936,7 +936,7 @@ paths:
     get:
       tags: [operations]
       operationId: readyz
-      summary: Readiness (database reachable, migrations applied, workers alive).
+      summary: Readiness (database reachable, migrations applied, workers alive; on Postgres, a deployment snapshot read at most 2 s ago, read again by the probe if older).
       security: []
       responses:
         "200":

@@ -13,6 +13,7 @@ use serde::Serialize;
 
 use crate::service::http::error::ServiceError;
 use crate::service::http::state::AppState;
+use crate::service::run::deployment_sync::{POLL, sync};
 
 #[derive(Debug, Serialize)]
 pub struct Health {
@@ -47,7 +48,12 @@ pub async fn readyz(State(state): State<AppState>) -> Result<Json<Readiness>, Se
             READY_TIMEOUT.as_secs()
         ))
     }) {
-        Ok(()) => "ok".to_string(),
+        Ok(()) => {
+            if let Some(stale) = fresh_snapshot(&state).await {
+                failures.push(stale);
+            }
+            "ok".to_string()
+        }
         Err(e) => {
             failures.push(e.clone());
             if let Some(age) = state.snapshot.age() {
@@ -77,6 +83,33 @@ pub async fn readyz(State(state): State<AppState>) -> Result<Json<Readiness>, Se
         database,
         workers: format!("{alive}/{}", state.workers_expected),
     }))
+}
+
+/// A snapshot older than this when the database answers was not read
+/// again since the database came back (the sync reads it every
+/// [`POLL`], and its read that waited for the outage began before it):
+/// readiness reads it again itself rather than wait for the next poll.
+const FRESH_SNAPSHOT: Duration = Duration::from_secs(2 * POLL.as_secs());
+
+/// On a shared database, `None` once the deployment snapshot is fresh:
+/// a process is ready to answer `/control` only from deployments read
+/// since the database returned, so readiness reads them again when the
+/// last read is older than [`FRESH_SNAPSHOT`]; else why not.
+async fn fresh_snapshot(state: &AppState) -> Option<String> {
+    let age = state.snapshot.age()?;
+    if age <= FRESH_SNAPSHOT {
+        return None;
+    }
+    let read = tokio::time::timeout(READY_TIMEOUT, sync(&state.db, &state.snapshot)).await;
+    let why = match read {
+        Ok(Ok(_)) => return None,
+        Ok(Err(error)) => error.to_string(),
+        Err(_) => format!("no answer within {} s", READY_TIMEOUT.as_secs()),
+    };
+    Some(format!(
+        "the deployment snapshot is {:.1} s old and reading it again failed: {why}",
+        age.as_secs_f64()
+    ))
 }
 
 pub async fn metrics(State(state): State<AppState>) -> Result<Response, ServiceError> {

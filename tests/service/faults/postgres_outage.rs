@@ -233,21 +233,14 @@ async fn postgres_stopped_and_restarted_under_two_nodes_loses_nothing() {
     eprintln!("outage with {in_flight} shard(s) in flight: {seen:?}");
     assert_eq!(seen.readyz_refused, [true, true], "readyz never said");
     assert!(seen.oldest_snapshot_s > 3.0, "{seen:?}");
+    // Ready means ready to answer from deployments read since the
+    // database came back: the first ready answer already has a fresh
+    // snapshot (read at most 2 s before it, by the sync or by the probe).
     for node in &nodes {
         wait_ready(&client, node).await;
-    }
-    // The deployment sync reads the table again at its next poll after its
-    // connection comes back (bounded, not timed).
-    for node in &nodes {
-        eventually(
-            "the snapshot is read again",
-            Duration::from_secs(30),
-            || async {
-                let (_, _, age) = control_arm(&client, &node.base).await;
-                (age.expect("an age") < 3.0).then_some(())
-            },
-        )
-        .await;
+        let (_, _, age) = control_arm(&client, &node.base).await;
+        let age = age.expect("an age");
+        assert!(age < 3.0, "ready with a snapshot {age} s old");
     }
 
     // A crash and a restart of the database while the training jobs run.
