@@ -1975,7 +1975,9 @@ components:
       description: >-
         Lower bounds, before training, of what no single controller removes: the mismatch
         min_v max_{θ,w} ‖f − f̂_θ(x, v) − w‖ and the rise of B over the source's next state,
-        at the states bounded. `impossible` (rise ≥ η at a state of R) refuses the job.
+        at the states bounded. `impossible` (rise ≥ η at a state of R: no controller can meet the
+        engine's bound with this barrier, which is not a proof that no controller is safe)
+        refuses the job.
       type: object
       additionalProperties: false
       required: [mismatch, mismatch_at, rise, rise_at, eta, allowance, members, states, impossible]

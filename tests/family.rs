@@ -319,7 +319,12 @@ fn a_family_no_controller_can_serve_is_refused_before_training() {
     match common::try_transfer(&job, None) {
         Err(EngineError::Impossible(problems)) => {
             assert_eq!(problems[0].path, "/target/dynamics");
-            assert!(problems[0].message.contains("too wide"), "{problems:?}");
+            let message = &problems[0].message;
+            assert!(
+                message.contains("no controller can meet the engine's bound"),
+                "{problems:?}"
+            );
+            assert!(!message.contains("impossible"), "{problems:?}");
         }
         Err(e) => panic!("another error: {e}"),
         Ok((_, c)) => panic!("not refused: {:?}", c.verdict),

@@ -356,7 +356,7 @@ pub fn check(args: CheckArgs) -> ExitCode {
         .unwrap_or_default();
     if !refusal.is_empty() {
         for p in refusal {
-            eprintln!("error: the transfer is impossible: {p}");
+            eprintln!("error: no controller can meet the engine's bound for this target: {p}");
         }
         return ExitCode::from(INVALID);
     }
@@ -378,7 +378,11 @@ fn print_family(f: &engine::verify::certificate::FamilyReport) {
                 i.rise_at,
                 i.states,
                 i.members,
-                if i.impossible { ": IMPOSSIBLE" } else { "" }
+                if i.impossible {
+                    ": exceeds eta, no controller can meet the bound"
+                } else {
+                    ""
+                }
             ),
             None => println!("             rise of B: no state could be bounded"),
         }

@@ -32,8 +32,10 @@ pub enum EngineError {
     /// Each failed condition, located in the job document.
     #[error("source certificate does not hold: {}", model::problem::summarize(.0))]
     SourceCheckFailed(Vec<Problem>),
-    /// No controller can be certified (a target family too wide, docs/design.md §9.3).
-    #[error("the transfer is impossible: {}", model::problem::summarize(.0))]
+    /// No controller can meet the engine's bound with this barrier: the rise
+    /// of `B` that no input removes exceeds what `η` allows (a target family
+    /// too wide, docs/design.md §9.3). Not a proof that no safe controller exists.
+    #[error("no controller can meet the engine's bound for this target: {}", model::problem::summarize(.0))]
     Impossible(Vec<Problem>),
     #[error("internal error: {0}")]
     Internal(String),

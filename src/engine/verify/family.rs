@@ -41,7 +41,10 @@ const BISECTIONS: usize = 48;
 const THETA_MEMBERS: usize = 8;
 const W_MEMBERS: usize = 4;
 
-/// The refusal of an impossible family, located at the family in the document.
+/// The refusal of a family whose rise no input removes exceeds `η`,
+/// located at the family in the document: what is proven is that no
+/// controller meets the engine's bound with this barrier, not that no
+/// controller keeps the plant safe.
 pub fn refusal(irreducible: &Irreducible, job: &Job) -> Vec<Problem> {
     if !irreducible.impossible {
         return Vec::new();
@@ -55,7 +58,7 @@ pub fn refusal(irreducible: &Irreducible, job: &Job) -> Vec<Problem> {
     vec![Problem {
         path: path.into(),
         message: format!(
-            "the family is too wide for any controller: at x = {:?} (in R), every input in the input set lets some member raise B by at least {:.6e} above the source's next state, and eta is {:.6e}; the irreducible mismatch is at least {:.6e} against eta/L_B = {:.6e}. Narrow the tolerances or the disturbance.",
+            "no controller can meet the engine's bound for this family: at x = {:?} (in R), whatever the input in the input set, some member raises B at least {:.6e} above the source's next state, which is more than eta = {:.6e} allows (the irreducible mismatch is at least {:.6e}, against eta/L_B = {:.6e}). This is a limit of the bound with this barrier, not a proof that no controller keeps the plant safe. Narrow the tolerances or the disturbance.",
             irreducible.rise_at,
             irreducible.rise.unwrap_or(f64::NAN),
             irreducible.eta,
