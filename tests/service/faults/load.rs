@@ -19,7 +19,8 @@ use serde_json::{Value, json};
 use tokio::sync::Mutex;
 
 use super::{
-    client_with_timeout, deploy, eventually, motor_job, training_job, wait_terminal, wait_verdict,
+    client_with_timeout, deploy, eventually, metric, motor_job, training_job, wait_terminal,
+    wait_verdict,
 };
 use crate::support::binary::{free_port, start_logged};
 
@@ -109,6 +110,31 @@ async fn burst(base: &str, count: usize, round: usize, into: &Mutex<Submissions>
             _ => panic!("a submission got {status}: {body}"),
         }
     }
+}
+
+/// A burst may take this long: each refusal is answered before any work,
+/// and each acceptance after a validation of milliseconds.
+const BURST_DEADLINE: Duration = Duration::from_secs(90);
+
+/// [`burst`] within [`BURST_DEADLINE`], then the queue's length checked at
+/// once: with its limit gone the jobs it let in would take the rest of the
+/// test to train (a break seen as a timeout after many minutes).
+async fn bounded_burst(
+    client: &reqwest::Client,
+    base: &str,
+    count: usize,
+    round: usize,
+    into: &Mutex<Submissions>,
+) {
+    tokio::time::timeout(BURST_DEADLINE, burst(base, count, round, into))
+        .await
+        .unwrap_or_else(|_| panic!("{count} submissions did not end within {BURST_DEADLINE:?}"));
+    let queued = metric(client, base, r#"cbc_jobs{status="queued"}"#).await;
+    let limit: f64 = QUEUE_LIMIT.parse().unwrap();
+    assert!(
+        queued <= limit,
+        "after a burst of {count}, {queued} jobs wait: the queue limit is {limit}"
+    );
 }
 
 /// One event stream after another on accepted jobs until `stop`; counts
@@ -259,7 +285,7 @@ async fn load_that_does_not_stop_leaks_nothing_and_every_accepted_job_ends() {
 
     let submissions = Arc::new(Mutex::new(Submissions::default()));
     let started = Instant::now();
-    burst(&base, BURST, 0, &submissions).await;
+    bounded_burst(&client, &base, BURST, 0, &submissions).await;
     let after_burst = submissions.lock().await.accepted.len();
     eprintln!(
         "{BURST} at once: {after_burst} accepted, {} refused with 503 in {:.1} s",
@@ -297,7 +323,7 @@ async fn load_that_does_not_stop_leaks_nothing_and_every_accepted_job_ends() {
     while started.elapsed() < soak {
         tokio::select! {
             _ = top_up.tick() => {
-                burst(&base, TOP_UP, round, &submissions).await;
+                bounded_burst(&client, &base, TOP_UP, round, &submissions).await;
                 round += 1;
             }
             _ = sample.tick() => samples.push((started.elapsed(), footprint(pid))),
