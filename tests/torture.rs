@@ -40,6 +40,8 @@ enum E {
     X(usize),
     U(usize),
     C(f64),
+    /// A parameter of the target, `th{k+1}`: the case's `params[k]`.
+    P(usize),
     Add(Box<E>, Box<E>),
     Sub(Box<E>, Box<E>),
     Mul(Box<E>, Box<E>),
@@ -60,27 +62,36 @@ fn sin(a: E) -> E {
 }
 
 impl E {
-    fn render(&self) -> String {
+    /// The expression as the job writes it: a parameter whose interval is
+    /// a point is written as its number (so a one-plant case is written as
+    /// it always was), else by its name.
+    fn render(&self, params: &[[f64; 2]]) -> String {
+        let go = |e: &E| e.render(params);
         match self {
             E::X(i) => format!("x{}", i + 1),
             E::U(i) => format!("u{}", i + 1),
             E::C(c) => format!("({c:?})"),
-            E::Add(a, b) => format!("({} + {})", a.render(), b.render()),
-            E::Sub(a, b) => format!("({} - {})", a.render(), b.render()),
-            E::Mul(a, b) => format!("({} * {})", a.render(), b.render()),
-            E::Sin(a) => format!("sin({})", a.render()),
+            E::P(k) if params[*k][0] == params[*k][1] => format!("({:?})", params[*k][0]),
+            E::P(k) => format!("th{}", k + 1),
+            E::Add(a, b) => format!("({} + {})", go(a), go(b)),
+            E::Sub(a, b) => format!("({} - {})", go(a), go(b)),
+            E::Mul(a, b) => format!("({} * {})", go(a), go(b)),
+            E::Sin(a) => format!("sin({})", go(a)),
         }
     }
 
-    fn eval(&self, x: &[TwoFloat], u: &[TwoFloat]) -> TwoFloat {
+    /// The value at state `x`, input `u` and member `theta` of Θ.
+    fn eval(&self, x: &[TwoFloat], u: &[TwoFloat], theta: &[TwoFloat]) -> TwoFloat {
+        let go = |e: &E| e.eval(x, u, theta);
         match self {
             E::X(i) => x[*i],
             E::U(i) => u[*i],
             E::C(c) => TwoFloat::from(*c),
-            E::Add(a, b) => a.eval(x, u) + b.eval(x, u),
-            E::Sub(a, b) => a.eval(x, u) - b.eval(x, u),
-            E::Mul(a, b) => a.eval(x, u) * b.eval(x, u),
-            E::Sin(a) => a.eval(x, u).sin(),
+            E::P(k) => theta[*k],
+            E::Add(a, b) => go(a) + go(b),
+            E::Sub(a, b) => go(a) - go(b),
+            E::Mul(a, b) => go(a) * go(b),
+            E::Sin(a) => go(a).sin(),
         }
     }
 }
@@ -93,6 +104,11 @@ struct Case {
     source: Vec<E>,
     target: Vec<E>,
     controller: Vec<E>,
+    /// Θ: the target's parameters `th1, th2, …` as intervals (a point when
+    /// both ends are equal).
+    params: Vec<[f64; 2]>,
+    /// `W`, added to the target's next state.
+    disturbance: Option<[Vec<f64>; 2]>,
     /// `B = (x − c)ᵀP(x − c) − 1`, `P` symmetric.
     p: Vec<Vec<f64>>,
     centre: Vec<f64>,
@@ -140,12 +156,12 @@ impl Case {
             "initial_set": {"boxes": [boxed(&self.initial)]},
             "unsafe_set": {"outside": boxed(&self.inner)},
             "source": {
-                "dynamics": {"expressions": self.source.iter().map(E::render).collect::<Vec<_>>()},
+                "dynamics": {"expressions": self.source.iter().map(|e| e.render(&[])).collect::<Vec<_>>()},
                 "input_set": inputs,
-                "controller": {"expression": self.controller.iter().map(E::render).collect::<Vec<_>>()}
+                "controller": {"expression": self.controller.iter().map(|e| e.render(&[])).collect::<Vec<_>>()}
             },
             "target": {
-                "dynamics": {"expressions": self.target.iter().map(E::render).collect::<Vec<_>>()},
+                "dynamics": {"expressions": self.target.iter().map(|e| e.render(&self.params)).collect::<Vec<_>>()},
                 "input_set": inputs
             },
             "barrier": {
@@ -155,6 +171,16 @@ impl Case {
             "eps": self.eps,
             "certification": {"max_depth": 3}
         });
+        let intervals: serde_json::Map<String, Value> = (self.params.iter().enumerate())
+            .filter(|(_, p)| p[0] < p[1])
+            .map(|(k, p)| (format!("th{}", k + 1), json!(p)))
+            .collect();
+        if !intervals.is_empty() {
+            doc["target"]["dynamics"]["params"] = Value::Object(intervals);
+        }
+        if let Some(w) = &self.disturbance {
+            doc["target"]["disturbance"] = boxed(w);
+        }
         if let Some((l_x, l_u)) = self.lipschitz {
             doc["source"]["lipschitz"] = json!({"u": l_u, "x": l_x});
         }
@@ -200,6 +226,9 @@ fn generate(seed: u64) -> Case {
     }
     let eta = rng.random_range(0.05..0.6);
     let (mut source, mut target, mut controller, mut inverse) = (vec![], vec![], vec![], vec![]);
+    // The target's coefficients are parameters, points here ([`as_family`]
+    // widens them).
+    let mut params: Vec<[f64; 2]> = Vec::new();
     for i in 0..n {
         // Cancelling rows come close to the identity, where f64's loss of
         // `x` matters most to the source condition.
@@ -212,11 +241,12 @@ fn generate(seed: u64) -> Case {
         let b_hat = b * rng.random_range(0.7..1.3);
         let c_hat = c + rng.random_range(-0.05..0.05);
         let g = rng.random_range(-0.9..0.3);
-        let state = |c: f64| match family {
-            Family::Cancelling => mul(E::C(c), sub(add(E::X(i), E::C(big)), E::C(big))),
-            Family::Trigonometric => add(mul(E::C(c), E::X(i)), mul(E::C(0.1), sin(E::X(i)))),
-            _ => mul(E::C(c), E::X(i)),
+        let state = |c: E| match family {
+            Family::Cancelling => mul(c, sub(add(E::X(i), E::C(big)), E::C(big))),
+            Family::Trigonometric => add(mul(c, E::X(i)), mul(E::C(0.1), sin(E::X(i)))),
+            _ => mul(c, E::X(i)),
         };
+        let (pc, pb) = (params.len(), params.len() + 1);
         match family {
             Family::HiddenOscillation => {
                 let w = 2.0 * std::f64::consts::PI / eps * rng.random_range(1..4) as f64;
@@ -226,15 +256,17 @@ fn generate(seed: u64) -> Case {
                 ));
                 source.push(mul(E::X(i), add(E::C(c), mul(E::C(b), E::U(i)))));
                 target.push(add(
-                    mul(E::X(i), add(E::C(c), mul(E::C(b), k.clone()))),
+                    mul(E::X(i), add(E::P(pc), mul(E::P(pb), k.clone()))),
                     mul(E::C(0.0), E::U(i)),
                 ));
+                params.extend([[c, c], [b, b]]);
                 controller.push(k);
                 inverse.push(vec![0.0; n]);
             }
             _ => {
-                source.push(add(state(c), mul(E::C(b), E::U(i))));
-                target.push(add(state(c_hat), mul(E::C(b_hat), E::U(i))));
+                source.push(add(state(E::C(c)), mul(E::C(b), E::U(i))));
+                target.push(add(state(E::P(pc)), mul(E::P(pb), E::U(i))));
+                params.extend([[c_hat, c_hat], [b_hat, b_hat]]);
                 controller.push(mul(E::C(g), E::X(i)));
                 // The exact inverse, v = (b·g·x + (c − ĉ)·x)/b̂ (ignoring the
                 // saturation), times a random factor near 1.
@@ -263,6 +295,8 @@ fn generate(seed: u64) -> Case {
         source,
         target,
         controller,
+        params,
+        disturbance: None,
         p,
         centre: vec![0.0; n],
         writing: Writing::Symmetric,
@@ -274,6 +308,47 @@ fn generate(seed: u64) -> Case {
         lipschitz,
         khat: linear_network(&inverse),
     }
+}
+
+/// How wide [`as_family`] made a case.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Width {
+    /// One plant, as [`generate`] made it.
+    Point,
+    /// Tolerances of at most 10⁻⁴ of the values: the verdict rarely moves.
+    Narrow,
+    /// Tolerances of 5–50 % and a disturbance of up to 5 % of `S`'s
+    /// radius: wide enough to change what holds.
+    Wide,
+}
+
+/// The case as a family, drawn from `seed` apart from [`generate`]'s own
+/// draws (so that the one-plant cases stay what they were): 3 in 10 stay
+/// one plant, 4 in 10 get narrow tolerances, 3 in 10 wide ones. Each
+/// coefficient of the target becomes an interval around its value with
+/// probability 0.7, and `W` a box around 0 with probability 0.6.
+fn as_family(case: Case, seed: u64) -> Case {
+    family_of(case, seed).0
+}
+
+fn family_of(mut case: Case, seed: u64) -> (Case, Width) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x0fa3_1117);
+    let (width, relative) = match rng.random_range(0..10) {
+        0..3 => return (case, Width::Point),
+        3..7 => (Width::Narrow, 10f64.powf(rng.random_range(-9.0..-4.0))),
+        _ => (Width::Wide, rng.random_range(0.05..0.5)),
+    };
+    for p in &mut case.params {
+        if rng.random_bool(0.7) {
+            let half = relative * p[0].abs().max(0.1) * rng.random_range(0.2..1.0);
+            *p = [p[0] - half, p[0] + half];
+        }
+    }
+    if rng.random_bool(0.6) {
+        let w = relative * rng.random_range(0.0..0.1);
+        case.disturbance = Some([vec![-w; case.n], vec![w; case.n]]);
+    }
+    (case, width)
 }
 
 /// A ReLU network computing `v = A·x` exactly: `relu(Ax) − relu(−Ax)`,
@@ -369,7 +444,7 @@ impl Rewrite {
         let go = |a: &E| Box::new(self.substitute(a));
         match e {
             E::X(j) => self.old_state(*j),
-            E::U(_) | E::C(_) => e.clone(),
+            E::U(_) | E::C(_) | E::P(_) => e.clone(),
             E::Add(a, b) => E::Add(go(a), go(b)),
             E::Sub(a, b) => E::Sub(go(a), go(b)),
             E::Mul(a, b) => E::Mul(go(a), go(b)),
@@ -437,6 +512,15 @@ impl Rewrite {
             source: self.dynamics(&case.source),
             target: self.dynamics(&case.target),
             controller: case.controller.iter().map(|k| self.substitute(k)).collect(),
+            params: case.params.clone(),
+            // `w` moves with the states, without the translation.
+            disturbance: case.disturbance.as_ref().map(|w| {
+                let moved = Rewrite {
+                    shift: vec![0.0; n],
+                    ..self.clone()
+                };
+                moved.boxed(w)
+            }),
             p,
             centre,
             writing: self.writing,
@@ -502,17 +586,43 @@ fn engine_says(case: &Case) -> (Said, Option<Job>) {
     (said, Some(job))
 }
 
-/// The job when the engine certified it.
-fn engine_verdict(case: &Case) -> Option<(Job, bool)> {
-    match engine_says(case) {
-        (Said::Decided { holds, .. }, Some(job)) => Some((job, holds)),
+/// The engine's bound on the rise when it certified the case.
+fn engine_bound(case: &Case) -> Option<f64> {
+    match engine_says(case).0 {
+        Said::Decided {
+            holds: true,
+            margin,
+        } => Some(case.eta - margin),
         _ => None,
     }
 }
 
+/// A member of Θ × W: a corner half the time (every parameter and every
+/// `w_i` at one of its ends), else uniform.
+fn member(case: &Case, rng: &mut ChaCha8Rng) -> (Vec<TwoFloat>, Vec<TwoFloat>) {
+    let corner = rng.random_bool(0.5);
+    let mut pick = |lo: f64, hi: f64| {
+        let v = match (corner, lo < hi) {
+            (_, false) => lo,
+            (true, true) => [lo, hi][rng.random_range(0..2)],
+            (false, true) => rng.random_range(lo..=hi),
+        };
+        TwoFloat::from(v)
+    };
+    let theta = case.params.iter().map(|p| pick(p[0], p[1])).collect();
+    let w = match &case.disturbance {
+        Some([lo, hi]) => lo.iter().zip(hi).map(|(l, h)| pick(*l, *h)).collect(),
+        None => vec![TwoFloat::from(0.0); case.n],
+    };
+    (theta, w)
+}
+
 /// Check the source condition and the target condition at 10⁴ states of
-/// `S = {B ≤ 0}` in double-double; returns the first violation.
-fn violation(case: &Case, seed: u64) -> Option<String> {
+/// `S = {B ≤ 0}` in double-double, each for a member of Θ × W drawn anew:
+/// `B(f̂_θ(x, k̂(x)) + w) ≤ 0`, and the rise over the source's next state
+/// at most the certificate's `bound` (what the engine claims to have
+/// bounded over every member). Returns the first violation.
+fn violation(case: &Case, seed: u64, bound: f64) -> Option<String> {
     let n = case.n;
     let mlp = Mlp::from_weights(&case.khat, None).expect("valid network");
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
@@ -536,7 +646,7 @@ fn violation(case: &Case, seed: u64) -> Option<String> {
             .controller
             .iter()
             .map(|k| {
-                let v = k.eval(&xd, &[]);
+                let v = k.eval(&xd, &[], &[]);
                 if v > TwoFloat::from(1.0) {
                     TwoFloat::from(1.0)
                 } else if v < TwoFloat::from(-1.0) {
@@ -546,7 +656,7 @@ fn violation(case: &Case, seed: u64) -> Option<String> {
                 }
             })
             .collect();
-        let next: Vec<TwoFloat> = case.source.iter().map(|f| f.eval(&xd, &u)).collect();
+        let next: Vec<TwoFloat> = case.source.iter().map(|f| f.eval(&xd, &u, &[])).collect();
         let b_next = barrier(case, &next);
         if b_next > TwoFloat::from(-case.eta) {
             return Some(format!(
@@ -556,12 +666,28 @@ fn violation(case: &Case, seed: u64) -> Option<String> {
         }
         // The served controller is the f64 network, evaluated as served.
         let v: Vec<TwoFloat> = mlp.eval(&x).iter().map(|v| TwoFloat::from(*v)).collect();
-        let next_hat: Vec<TwoFloat> = case.target.iter().map(|f| f.eval(&xd, &v)).collect();
+        let (theta, w) = member(case, &mut rng);
+        let next_hat: Vec<TwoFloat> = (case.target.iter().zip(&w))
+            .map(|(f, w)| f.eval(&xd, &v, &theta) + *w)
+            .collect();
         let b_hat = barrier(case, &next_hat);
+        let member = || {
+            let theta: Vec<f64> = theta.iter().map(|t| t.hi()).collect();
+            let w: Vec<f64> = w.iter().map(|t| t.hi()).collect();
+            format!("at x = {x:?}, theta = {theta:?}, w = {w:?}")
+        };
         if b_hat > TwoFloat::from(0.0) {
             return Some(format!(
-                "certified, but B(f̂(x, k̂(x))) = {:e} > 0 at x = {x:?}",
-                b_hat.hi()
+                "certified, but B(f̂_θ(x, k̂(x)) + w) = {:e} > 0 {}",
+                b_hat.hi(),
+                member()
+            ));
+        }
+        let rise = (b_hat - b_next).hi();
+        if rise > bound {
+            return Some(format!(
+                "certified with bound {bound:e}, but the rise B(f̂_θ(x, k̂(x)) + w) − B(f(x, k(x))) = {rise:e} {}",
+                member()
             ));
         }
     }
@@ -573,11 +699,46 @@ proptest! {
 
     #[test]
     fn whatever_the_engine_certifies_holds_at_dense_samples(seed in any::<u64>()) {
-        let case = generate(seed);
-        if let Some((_, true)) = engine_verdict(&case)
-            && let Some(why) = violation(&case, seed)
+        let case = as_family(generate(seed), seed);
+        if let Some(bound) = engine_bound(&case)
+            && let Some(why) = violation(&case, seed, bound)
         {
             prop_assert!(false, "seed {seed}: {why}\njob: {}", case.doc());
+        }
+    }
+}
+
+/// Random families, on fixed seeds: whatever the engine certifies for a
+/// family holds, at dense samples, for the members drawn (corners of Θ × W
+/// half the time), its rise within the certificate's bound. Narrow and wide
+/// families must each be both certified and not among these seeds, or this
+/// checks too little (an engine that enclosed the nominal member `θ₀` only
+/// fails it: wide families it certifies have members that rise past its bound).
+#[test]
+fn what_the_engine_certifies_for_a_random_family_holds_for_every_member_drawn() {
+    let mut seen = std::collections::BTreeMap::<(&str, bool), usize>::new();
+    for seed in 0..40u64 {
+        let (case, width) = family_of(generate(2000 + seed), 2000 + seed);
+        let bound = engine_bound(&case);
+        let kind = match width {
+            Width::Point => "point",
+            Width::Narrow => "narrow",
+            Width::Wide => "wide",
+        };
+        *seen.entry((kind, bound.is_some())).or_default() += 1;
+        if let Some(bound) = bound
+            && let Some(why) = violation(&case, seed, bound)
+        {
+            panic!("seed {}: {why}\njob: {}", 2000 + seed, case.doc());
+        }
+    }
+    eprintln!("families (width, certified): {seen:?}");
+    for kind in ["narrow", "wide"] {
+        for certified in [true, false] {
+            assert!(
+                seen.get(&(kind, certified)).is_some_and(|n| *n >= 2),
+                "too few {kind} families with certified = {certified}: {seen:?}"
+            );
         }
     }
 }
@@ -589,7 +750,7 @@ fn the_generator_yields_certified_jobs_in_every_dimension() {
     let mut certified = [0, 0];
     for seed in 0..40 {
         let case = generate(seed);
-        if let Some((_, true)) = engine_verdict(&case) {
+        if engine_bound(&case).is_some() {
             certified[case.n - 1] += 1;
         }
     }
@@ -647,7 +808,7 @@ fn rewriting_a_job_in_other_coordinates_changes_nothing() {
                     );
                     assert_eq!(holds, h, "{}", context());
                     widest = widest.max((margin - m).abs() / case.eta);
-                    if h && let Some(why) = violation(&moved, seed) {
+                    if h && let Some(why) = violation(&moved, seed, moved.eta - m) {
                         panic!("{why}: {}", context());
                     }
                     decided += 1;
