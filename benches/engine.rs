@@ -10,7 +10,9 @@
 //! `-- training` the training step in the four configurations of the
 //! PyTorch comparison (2×64 and 4×200, batch 1024 and 4096; also printed
 //! first by the full run), `-- passes` the `E` and local passes at 2×64 and
-//! 4×200 with their cost per weight.
+//! 4×200 with their cost per weight, `-- robustness` the family examples'
+//! one certification pass against their robustness search (passes, boxes,
+//! seconds: the search is to cost at most 5 single passes).
 
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
@@ -20,7 +22,7 @@ use cbc_transfer::engine::verify::certificate::Certificate;
 use cbc_transfer::engine::{
     self, Job, Limits, Mlp, Outcome, RunControl,
     learn::train::Trainer,
-    verify::{certify::Certifier, constants, source_check},
+    verify::{certify::Certifier, constants, robustness, source_check, target::Target},
 };
 use rand::{Rng, SeedableRng};
 
@@ -422,6 +424,56 @@ fn passes() {
     }
 }
 
+/// Per family example, the controller its job trains (the search left off),
+/// then one pass as the robustness search makes it (the family's constants
+/// and the local pass stopping at a failure, at scale 1) against the whole
+/// search on the same controller: passes, boxes and seconds (wall and CPU),
+/// and the ratios the at-most-5× claim is about. Meaningful idle only.
+fn robustness_cost() {
+    println!(
+        "| family | verdict | one pass s (CPU s) | boxes | search passes (scales) | search boxes | search s (CPU s) | search ÷ pass, s / CPU s / boxes |"
+    );
+    println!("|---|---|---|---|---|---|---|---|");
+    for case in ["dc-motor-family", "pendulum-family"] {
+        let job = job(case, |d| {
+            d["certification"]["robustness"] = serde_json::json!(false)
+        });
+        let (controller, certificate) = transfer(&job);
+        let mlp = Mlp::from_weights(&controller, None).expect("weights");
+        let cancel = AtomicBool::new(false);
+        let model = job.model();
+        let family = model.target.as_ref().expect("a known family");
+        let (t0, c0) = (Instant::now(), cpu_seconds());
+        let target = Target::Known(family);
+        let consts = constants::compute_for(&job, &target, model.disturbance.as_ref(), &cancel)
+            .expect("the family's constants");
+        let cert = Certifier::for_family(&job, &consts, target, model.disturbance.clone());
+        let pass = cert.local_pass(&mlp, true, &cancel, &|_| {});
+        let (pass_s, pass_cpu) = (t0.elapsed().as_secs_f64(), cpu_seconds() - c0);
+        let certified = certificate.verdict == engine::verify::certificate::Verdict::Certified;
+        let (t1, c1) = (Instant::now(), cpu_seconds());
+        let search = robustness::search(&job, &mlp, certified, &cancel);
+        let (search_s, search_cpu) = (t1.elapsed().as_secs_f64(), cpu_seconds() - c1);
+        let boxes: u64 = search.passes.iter().map(|p| p.boxes).sum();
+        let scales: Vec<String> = search
+            .passes
+            .iter()
+            .map(|p| format!("{}", p.scale))
+            .collect();
+        println!(
+            "| {case} | {:?} | {pass_s:.2} ({pass_cpu:.2}) | {} | {} ({}) | {boxes} | {search_s:.2} ({search_cpu:.2}) | {:.2} / {:.2} / {:.2} |",
+            certificate.verdict,
+            pass.boxes,
+            search.passes.len(),
+            scales.join(", "),
+            search_s / pass_s,
+            search_cpu / pass_cpu,
+            boxes as f64 / pass.boxes as f64,
+        );
+        println!("  {}: {}", case, search.statement);
+    }
+}
+
 /// Relevant cells of each case's ε grid by the first-order lower bound of
 /// `B` and by the box bound the engine uses (`Quadratic::lower_bound_on_box`,
 /// which decides as the box QP does): the first-order test's over-count.
@@ -685,6 +737,10 @@ fn main() {
     }
     if std::env::args().any(|a| a == "passes") {
         passes();
+        return;
+    }
+    if std::env::args().any(|a| a == "robustness") {
+        robustness_cost();
         return;
     }
     if std::env::args().any(|a| a == "rates") {
