@@ -251,7 +251,7 @@ pub fn check(args: CheckArgs) -> ExitCode {
     match report.refusal() {
         Err(EngineError::Impossible(problems)) => {
             for p in problems {
-                eprintln!("error: the transfer is impossible: {p}");
+                eprintln!("error: no controller can meet the engine's bound for this target: {p}");
             }
             ExitCode::from(INVALID)
         }
@@ -361,7 +361,11 @@ fn print_family(f: &engine::FamilyReport) {
                 i.rise_at,
                 i.states,
                 i.members,
-                if i.impossible { ": IMPOSSIBLE" } else { "" }
+                if i.impossible {
+                    ": exceeds eta, no controller can meet the bound"
+                } else {
+                    ""
+                }
             ),
             None => println!("             rise of B: no state could be bounded"),
         }
