@@ -88,7 +88,7 @@ fn sampled_rise(job: &Job, khat: &Mlp, count: usize) -> f64 {
         job.model().controller.eval(&x, &mut u);
         let mut xu = x.clone();
         xu.extend_from_slice(&u);
-        job.model().source.eval(&xu, &mut f);
+        job.model().known_source().eval(&xu, &mut f);
         let mut xv = x.clone();
         xv.extend(khat.eval(&x));
         debug_assert_eq!(xv.len(), n + mh);

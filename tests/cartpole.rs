@@ -81,10 +81,10 @@ fn rise_of(job: &Job, p: &[f64], du: f64) -> f64 {
     xu.push(0.0);
     model.controller.eval(p, &mut xu[4..]);
     let mut next = vec![0.0; 4];
-    model.source.eval(&xu, &mut next);
+    model.known_source().eval(&xu, &mut next);
     let before = model.barrier.value(&next);
     xu[4] += du;
-    model.source.eval(&xu, &mut next);
+    model.known_source().eval(&xu, &mut next);
     model.barrier.value(&next) - before
 }
 
@@ -210,7 +210,7 @@ fn sampled_condition_max(job: &Job, count: usize) -> f64 {
         let mut xu = x.clone();
         xu.push(0.0);
         model.controller.eval(&x, &mut xu[4..]);
-        model.source.eval(&xu, &mut next);
+        model.known_source().eval(&xu, &mut next);
         worst = worst.max(model.barrier.value(&next));
     }
     worst

@@ -67,7 +67,7 @@ fn next_states(job: &Job, khat: &Mlp, x: &[f64]) -> (Vec<f64>, Vec<f64>) {
     xu.resize(n + m, 0.0);
     model.controller.eval(x, &mut xu[n..]);
     let mut f = vec![0.0; n];
-    model.source.eval(&xu, &mut f);
+    model.known_source().eval(&xu, &mut f);
     let mut xv = x.to_vec();
     xv.extend(khat.eval(x));
     let mut fh = vec![0.0; n];

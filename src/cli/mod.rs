@@ -16,7 +16,7 @@ use std::time::Instant;
 use cbc_transfer::engine::model::family::FamilyInfo;
 use cbc_transfer::engine::model::served::served_controller_problems;
 use cbc_transfer::engine::verify::certificate::{Certificate, Verdict};
-use cbc_transfer::engine::verify::target::Target;
+use cbc_transfer::engine::verify::target::{Source, Target};
 use cbc_transfer::engine::{
     self, EngineError, Job, Limits, Mlp, MlpWeights, Outcome, Phase, Progress, RunControl,
     verify::{constants, source_check},
@@ -143,15 +143,34 @@ fn load_job(path: &Path) -> Result<Job, ExitCode> {
 /// The job's simulator over HTTP when its target is one (the CLI calls
 /// whatever the job names), or the error printed and exit code 1.
 fn connect(job: &Job) -> Result<Option<HttpSimulator>, ExitCode> {
-    let Some(spec) = &job.spec().target.dynamics.simulator else {
+    connect_to(
+        &job.spec().target.dynamics.simulator,
+        job.n(),
+        job.m_target(),
+    )
+}
+
+/// [`connect`] for the job's source.
+fn connect_source(job: &Job) -> Result<Option<HttpSimulator>, ExitCode> {
+    connect_to(
+        &job.spec().source.dynamics.simulator,
+        job.n(),
+        job.m_source(),
+    )
+}
+
+fn connect_to(
+    spec: &Option<engine::model::spec::SimulatorSpec>,
+    n: usize,
+    m: usize,
+) -> Result<Option<HttpSimulator>, ExitCode> {
+    let Some(spec) = spec else {
         return Ok(None);
     };
-    HttpSimulator::new(spec, job.n(), job.m_target())
-        .map(Some)
-        .map_err(|e| {
-            eprintln!("error: cannot start the simulator client: {e}");
-            ExitCode::from(INTERNAL)
-        })
+    HttpSimulator::new(spec, n, m).map(Some).map_err(|e| {
+        eprintln!("error: cannot start the simulator client: {e}");
+        ExitCode::from(INTERNAL)
+    })
 }
 
 fn target_of<'a>(job: &'a Job, sim: &'a Option<HttpSimulator>) -> Target<'a> {
@@ -161,11 +180,14 @@ fn target_of<'a>(job: &'a Job, sim: &'a Option<HttpSimulator>) -> Target<'a> {
     }
 }
 
-/// Constants through the job's target; a failed simulator call is an
-/// internal error (exit 1), a refuted declaration an invalid job (exit 2).
-fn constants_of(job: &Job, target: &Target) -> Result<constants::Constants, ExitCode> {
-    let consts = constants::compute_with(job, target, &AtomicBool::new(false));
-    if let Some(e) = target.failure() {
+/// Constants through the job's source and target; a failed simulator call
+/// is an internal error (exit 1), a refuted declaration an invalid job (exit 2).
+fn constants_of(
+    job: &Job,
+    (source, target): (&Source, &Target),
+) -> Result<constants::Constants, ExitCode> {
+    let consts = constants::compute_with(job, (source, target), &AtomicBool::new(false));
+    if let Some(e) = target.failure().or(source.failure()) {
         eprintln!("error: {e}");
         return Err(ExitCode::from(INTERNAL));
     }
@@ -185,7 +207,7 @@ pub fn simulate(args: SimulateArgs) -> ExitCode {
         Err(code) => return code,
     };
     let dynamics = if args.system == "source" {
-        Some(job.model().source.clone())
+        job.model().source.clone()
     } else {
         match &job.model().target {
             Some(family) if family.single().is_none() => {
@@ -301,11 +323,17 @@ pub fn check(args: CheckArgs) -> ExitCode {
         cells / 2.0e6,
         memory / f64::from(1 << 20)
     );
-    let sim = match connect(&job) {
-        Ok(s) => s,
-        Err(code) => return code,
+    let (sim, source_sim) = match (connect(&job), connect_source(&job)) {
+        (Ok(t), Ok(s)) => (t, s),
+        (Err(code), _) | (_, Err(code)) => return code,
     };
-    let consts = match constants_of(&job, &target_of(&job, &sim)) {
+    let source = Source::of(
+        job.model(),
+        source_sim
+            .as_ref()
+            .map(|s| s as &dyn engine::model::simulator::Simulator),
+    );
+    let consts = match constants_of(&job, (&source, &target_of(&job, &sim))) {
         Ok(c) => c,
         Err(code) => return code,
     };
@@ -325,7 +353,12 @@ pub fn check(args: CheckArgs) -> ExitCode {
         "relevant     {relevant} of {cells:.0} cells may meet the region R ({:.1} %)",
         100.0 * relevant as f64 / cells
     );
-    let report = source_check::check(&job, &consts, &|_| {}, &AtomicBool::new(false));
+    let report =
+        source_check::check_through(&job, &consts, &source, &|_| {}, &AtomicBool::new(false));
+    if let Some(e) = source.failure() {
+        eprintln!("error: {e}");
+        return ExitCode::from(INTERNAL);
+    }
     println!("source certificate (eta = {}):", job.spec().barrier.eta);
     print_condition("(1) B <= -eta on X0", &report.initial);
     print_condition("(2) B > eta on Xu", &report.unsafe_);
@@ -340,11 +373,23 @@ pub fn check(args: CheckArgs) -> ExitCode {
         },
         report.next_states_method
     );
+    if let Some(s) = source.stats() {
+        println!(
+            "source simulator {} calls  {} states ({} reused)  {:.1} s waited",
+            s.calls, s.states, s.reused, s.wait_s
+        );
+    }
     let family = engine::verify::family::report(&job, &consts);
     if let Some(f) = &family {
         print_family(f);
     }
     println!("checked in {:.2} s", started.elapsed().as_secs_f64());
+    if job.model().source.is_none() && report.passed {
+        println!(
+            "note         the source check rests on the declared L_x, L_u above; {}",
+            engine::source_simulator_refused().message
+        );
+    }
     if let Some(why) = report.failure() {
         eprintln!("error: the source certificate does not hold: {why}");
         return ExitCode::from(INVALID);
@@ -601,6 +646,10 @@ pub fn verify(args: VerifyArgs) -> ExitCode {
         Ok(j) => j,
         Err(code) => return code,
     };
+    if job.model().source.is_none() {
+        eprintln!("error: {}", engine::source_simulator_refused());
+        return ExitCode::from(INVALID);
+    }
     let (weights, stored) = match load_controller(&args.controller, &args.certificate) {
         Ok(loaded) => loaded,
         Err(code) => return code,
@@ -660,7 +709,10 @@ pub fn verify(args: VerifyArgs) -> ExitCode {
         Ok(s) => s,
         Err(code) => return code,
     };
-    let consts = match constants_of(&job, &target_of(&job, &sim)) {
+    let consts = match constants_of(
+        &job,
+        (&Source::of(job.model(), None), &target_of(&job, &sim)),
+    ) {
         Ok(c) => c,
         Err(code) => return code,
     };

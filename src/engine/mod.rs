@@ -61,6 +61,9 @@ pub fn transfer(job: &Job, run: &RunControl) -> Result<Outcome, EngineError> {
             simulator: None,
         })
     };
+    if job.model().source.is_none() {
+        return Err(EngineError::Invalid(vec![source_simulator_refused()]));
+    }
     report(Phase::SourceCheck, Some(0.0));
     let target = match (&job.model().target, run.simulator) {
         (Some(known), _) => verify::target::Target::Known(known),
@@ -69,7 +72,8 @@ pub fn transfer(job: &Job, run: &RunControl) -> Result<Outcome, EngineError> {
     };
     // Declared constants of a simulated target are sampled through it
     // before anything else: a refuted one ends the job before training.
-    let consts = verify::constants::compute_with(job, &target, run.cancel);
+    let source = verify::target::Source::of(job.model(), None);
+    let consts = verify::constants::compute_with(job, (&source, &target), run.cancel);
     if run.cancel.load(std::sync::atomic::Ordering::Relaxed) {
         return Ok(Outcome::Cancelled);
     }
@@ -103,6 +107,16 @@ pub fn transfer(job: &Job, run: &RunControl) -> Result<Outcome, EngineError> {
     let outcome = trainer.run(run, started);
     simulator_failure(&trainer.certifier().target)?;
     Ok(outcome)
+}
+
+/// What a transfer answers a job whose source is a simulator: its source
+/// certificate can be checked, but training and certification against a
+/// source seen only at points are not built yet.
+pub fn source_simulator_refused() -> Problem {
+    Problem {
+        path: "/source/dynamics/simulator".into(),
+        message: "a source behind a simulator is checked (`cbc-transfer check`, POST /v1/checks) but cannot be trained against or certified yet: give the source as `expressions` or `linear` to run the transfer".into(),
+    }
 }
 
 /// The first failed simulator call, as the error that ends the job.

@@ -102,7 +102,7 @@ fn step(job: &Job, khat: &Mlp, which: Loop, x: &[f64], member: (&[f64], &[f64]))
             xu.extend(u);
             if which == Loop::SourceUnderK {
                 let mut next = vec![0.0; job.n()];
-                model.source.eval(&xu, &mut next);
+                model.known_source().eval(&xu, &mut next);
                 return next;
             }
             target()

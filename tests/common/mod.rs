@@ -45,7 +45,7 @@ pub fn sampled_rise(job: &Job, khat: &Mlp, count: usize, seed: u64) -> f64 {
         let mut xu = x.clone();
         xu.resize(n + m, 0.0);
         job.model().controller.eval(&x, &mut xu[n..]);
-        job.model().source.eval(&xu, &mut f);
+        job.model().known_source().eval(&xu, &mut f);
         let mut xv = x.clone();
         xv.extend(khat.eval(&x));
         target.eval(&xv, &mut fh);

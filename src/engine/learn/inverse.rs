@@ -305,7 +305,7 @@ pub fn compute(job: &Job, cert: &Certifier, rng: &mut ChaCha8Rng) -> InverseData
         cert.grid.center(*cell, x);
         xu[..n].copy_from_slice(x);
         job.model().controller.eval(x, &mut xu[n..]);
-        job.model().source.eval(&xu, goal);
+        job.model().known_source().eval(&xu, goal);
         // Aim at f − w_c: the disturbance only shifts every next state.
         if let Some(w) = cert.disturbance() {
             for (g, c) in goal.iter_mut().zip(w.center()) {

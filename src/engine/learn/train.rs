@@ -297,7 +297,7 @@ impl<'a> Trainer<'a> {
         {
             let xu: Vec<&[f64]> = bt.xu.iter().map(|c| &c[..size]).collect();
             let mut f: Vec<&mut [f64]> = bt.f.iter_mut().map(|c| &mut c[..size]).collect();
-            model.source.eval_batch(&xu, &mut f, &mut bt.expr64);
+            model.known_source().eval_batch(&xu, &mut f, &mut bt.expr64);
         }
         // Aim at f − w_c: the disturbance only shifts every next state.
         let w_centre = self.cert.disturbance().map(BoxN::center);

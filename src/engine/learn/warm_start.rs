@@ -202,7 +202,7 @@ fn next_state_points<'j>(job: &Job, cert: &Certifier<'j>) -> Vec<Point<'j>> {
             xu[..n].copy_from_slice(&x);
             model.controller.eval(&x, &mut xu[n..]);
             let mut next = vec![0.0; n];
-            model.source.eval(&xu, &mut next);
+            model.known_source().eval(&xu, &mut next);
             if let Some(c) = &centre {
                 next.iter_mut().zip(c).for_each(|(y, c)| *y -= c);
             }

@@ -54,7 +54,10 @@ impl Condition {
 
 #[derive(Debug, Clone)]
 pub struct Model {
-    pub source: Dynamics,
+    /// `None` when the source is known only through a simulator
+    /// (`spec.source.dynamics.simulator`): its check then rests on the
+    /// declared `L_x`, `L_u` (docs/design.md §6).
+    pub source: Option<Dynamics>,
     /// `None` when the target is known only through a simulator
     /// (`spec.target.dynamics.simulator`): it is then seen only at points.
     /// Otherwise the family of plants `f̂_θ`, `θ ∈ Θ` (one plant when no
@@ -101,14 +104,25 @@ fn push_domain(
 }
 
 impl Model {
+    /// The source's dynamics where only known dynamics can go: training,
+    /// certification, the enclosure-based refinement of the source check.
+    /// A simulated source is checked on its own path
+    /// (`verify::source_check::check_through`) but not yet trained against:
+    /// `engine::transfer` and the CLI's `verify` refuse one first.
+    pub fn known_source(&self) -> &Dynamics {
+        self.source
+            .as_ref()
+            .expect("a simulated source is refused before training and certification")
+    }
+
     /// The expression programs of the job with their document paths and the
     /// bytes one thread's scratch for each takes (derivatives with respect to
     /// every state and input).
     pub fn expression_scratch(&self) -> Vec<(&'static str, f64)> {
         let dynamics = |path, d: Option<&Program>| d.map(|p| (path, p.scratch_bytes(p.n_vars())));
         let source = match &self.source {
-            Dynamics::Expr(p) => Some(p),
-            Dynamics::Linear { .. } => None,
+            Some(Dynamics::Expr(p)) => Some(p),
+            _ => None,
         };
         let controller = match &self.controller {
             Controller::Expr { program, .. } => Some((
@@ -137,10 +151,10 @@ impl Model {
     }
 }
 
-/// What `parts` parsed: the dynamics (no target for a simulated one), the
+/// What `parts` parsed: the dynamics (none for a simulated system), the
 /// source controller and the barrier.
 pub struct Parts {
-    pub source: Dynamics,
+    pub source: Option<Dynamics>,
     pub target: Option<Family>,
     pub disturbance: Option<BoxN>,
     pub controller: Controller,
@@ -159,7 +173,7 @@ pub fn build(
     let n = state.dim();
     let (m, mh) = (source_input.dim(), target_input.dim());
     let depth = if n + m.max(mh) <= 4 { 6 } else { 3 };
-    if let Dynamics::Expr(p) = &parts.source {
+    if let Some(Dynamics::Expr(p)) = &parts.source {
         let b = state.product(source_input);
         let found = domain_problem(&b, depth, &|xu| {
             let mut out = vec![Interval::ZERO; n];

@@ -567,29 +567,29 @@ fn dynamics_input_dim(d: &DynamicsSpec) -> Option<usize> {
     None
 }
 
-/// A simulated target has no expressions to derive `L_x̂`, `L_û` from: both
-/// must be declared (they become assumptions of the verdict), and only the
-/// target may be a simulator (the source must be known to be checked).
+/// A system behind a simulator has no expressions to derive its Lipschitz
+/// constants from: both must be declared (they become assumptions of the
+/// verdict). A simulated target is certified by the local bound only.
 fn check_black_box(c: &mut Collector, spec: &JobSpec) {
-    if spec.source.dynamics.simulator.is_some() {
-        c.push(
-            "/source/dynamics/simulator",
-            "only the target may be a simulator: the source certificate is checked on known dynamics",
-        );
-    }
-    if spec.target.dynamics.simulator.is_none() {
-        return;
-    }
-    let declared = spec.target.lipschitz.clone().unwrap_or_default();
-    for (name, v) in [("x", declared.x), ("u", declared.u)] {
-        if v.is_none() {
-            c.push(
-                format!("/target/lipschitz/{name}"),
-                "is required for a simulated target: nothing can be derived from a black box, so the declared constant is an assumption of the verdict",
-            );
+    let systems = [
+        ("source", &spec.source.dynamics, &spec.source.lipschitz),
+        ("target", &spec.target.dynamics, &spec.target.lipschitz),
+    ];
+    for (system, dynamics, lipschitz) in systems {
+        if dynamics.simulator.is_none() {
+            continue;
+        }
+        let declared = lipschitz.clone().unwrap_or_default();
+        for (name, v) in [("x", declared.x), ("u", declared.u)] {
+            if v.is_none() {
+                c.push(
+                    format!("/{system}/lipschitz/{name}"),
+                    format!("is required for a simulated {system}: nothing can be derived from a black box, so the declared constant is an assumption of the verdict"),
+                );
+            }
         }
     }
-    if spec.certification.method != MethodSpec::Local {
+    if spec.target.dynamics.simulator.is_some() && spec.certification.method != MethodSpec::Local {
         c.push(
             "/certification/method",
             "a simulated target is certified by the local (per-cell) bound only",
@@ -849,12 +849,11 @@ fn check_spec(spec: JobSpec, limits: &Limits, c: &mut Collector) -> Option<Job> 
     let target_input = target_input?;
     let plane = plane.ok()?;
     let (controller, barrier) = (controller?, barrier?);
-    // A simulated source is refused by `check_black_box`, an interval in
-    // the source by `parts::dynamics`.
-    let ParsedDynamics::Known(source) = source_dynamics? else {
-        return None;
+    // An interval in the source is refused by `parts::dynamics`.
+    let source = match source_dynamics? {
+        ParsedDynamics::Known(source) => Some(source.into_single()?),
+        ParsedDynamics::Simulated => None,
     };
-    let source = source.into_single()?;
     let disturbance = match disturbance {
         Some(w) => Some(w?),
         None => None,

@@ -96,7 +96,7 @@ pub(super) fn dynamics(
             None
         }
         (None, None) => {
-            let message = "needs `expressions`, `linear` or (for the target) `simulator`";
+            let message = "needs `expressions`, `linear` or `simulator`";
             push(problems, path, message);
             None
         }

@@ -104,8 +104,7 @@ impl<'de> Deserialize<'de> for ParamValue {
     }
 }
 
-/// Exactly one of `expressions` (with `params`), `linear`, or (for the
-/// target only) `simulator`.
+/// Exactly one of `expressions` (with `params`), `linear`, or `simulator`.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct DynamicsSpec {
@@ -119,7 +118,7 @@ pub struct DynamicsSpec {
     pub simulator: Option<SimulatorSpec>,
 }
 
-/// A target known only through a simulator (docs/design.md §6): `POST url`
+/// A system known only through a simulator (docs/design.md §6): `POST url`
 /// with `{"x": [[…]], "u": [[…]]}`, at most `max_batch` rows a call, at most
 /// `concurrency` calls at a time, each given `timeout_s`.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]

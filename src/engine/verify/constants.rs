@@ -19,7 +19,7 @@ use crate::engine::num::bound::Bound;
 use crate::engine::num::interval::{Interval, inf_norm_rows, mul_up, sum_down};
 use crate::engine::num::sets::BoxN;
 use crate::engine::verify::certificate::{Assumption, Constant, Evidence, Provenance};
-use crate::engine::verify::target::Target;
+use crate::engine::verify::target::{Source, Target};
 
 /// A map evaluated at many points at once (one simulator round trip for a
 /// simulated target).
@@ -336,9 +336,28 @@ fn target_at(target: &Target, (n, mh): (usize, usize), points: &[Vec<f64>]) -> V
         .collect()
 }
 
-/// The image of a simulated `f̂` over `X × Û` under the declared constants:
-/// `f̂(c) ± (L_x̂·r_x + L_û·r_u)` around the centre `c` (rounded outward).
-fn simulated_image(target: &Target, xv: &BoxN, n: usize, l_x: f64, l_u: f64) -> Option<BoxN> {
+/// `f` at points `[x; u]` through the source (NaN rows after a failed call
+/// of a simulated one).
+fn source_at(source: &Source, n: usize, points: &[Vec<f64>]) -> Vec<Vec<f64>> {
+    let Some(width) = points.first().map(Vec::len) else {
+        return Vec::new();
+    };
+    let cols: Vec<Vec<f64>> = (0..width)
+        .map(|j| points.iter().map(|p| p[j]).collect())
+        .collect();
+    let col_refs: Vec<&[f64]> = cols.iter().map(Vec::as_slice).collect();
+    let mut out = vec![vec![0.0; points.len()]; n];
+    let mut out_refs: Vec<&mut [f64]> = out.iter_mut().map(Vec::as_mut_slice).collect();
+    source.eval_columns(col_refs.split_at(n), &mut out_refs, &mut Default::default());
+    (0..points.len())
+        .map(|b| out.iter().map(|c| c[b]).collect())
+        .collect()
+}
+
+/// The image of a simulated system `g` (`f` or `f̂`) over `X × U` under the
+/// declared constants: `g(c) ± (L_x·r_x + L_u·r_u)` around the centre `c`
+/// (rounded outward); `map` asks the simulator.
+fn simulated_image(map: BatchMap, xv: &BoxN, n: usize, l_x: f64, l_u: f64) -> Option<BoxN> {
     let c = xv.center();
     let half = |range: std::ops::Range<usize>| {
         range
@@ -349,7 +368,7 @@ fn simulated_image(target: &Target, xv: &BoxN, n: usize, l_x: f64, l_u: f64) -> 
         crate::engine::num::interval::mul_up(l_x, half(0..n)),
         crate::engine::num::interval::mul_up(l_u, half(n..xv.dim())),
     ]);
-    let at = target_at(target, (n, xv.dim() - n), &[c]).pop()?;
+    let at = map(&[c]).pop()?;
     if !spread.is_finite() || at.iter().any(|v| !v.is_finite()) {
         return None;
     }
@@ -613,18 +632,18 @@ struct MapErrors {
 }
 
 impl MapErrors {
-    fn of(job: &Job, target: &Target) -> MapErrors {
+    fn of(job: &Job, source: &Source, target: &Target) -> MapErrors {
         let model = job.model();
         let (n, m) = (job.n(), job.m_source());
         let xu = job.state().product(job.source_input()).intervals();
         let xv = job.state().product(job.target_input()).intervals();
         let unbounded = |len| vec![f64::INFINITY; len];
         MapErrors {
-            source: model
-                .source
-                .rounding_bound(&xu)
-                .unwrap_or_else(|_| unbounded(n)),
-            // A simulator's answer is `f̂` by definition: nothing to bound.
+            // A simulator's answer is the system by definition: nothing to bound.
+            source: match source.known() {
+                Some(s) => s.rounding_bound(&xu).unwrap_or_else(|_| unbounded(n)),
+                None => vec![0.0; n],
+            },
             target: match target.known() {
                 Some(t) => t.rounding_bound(&xv).unwrap_or_else(|_| unbounded(n)),
                 None => vec![0.0; n],
@@ -651,7 +670,12 @@ struct Reconciled {
 /// Derive every constant of the job, reconcile declared ones, and report
 /// refuted declarations as problems (with their JSON path and witness).
 pub fn compute(job: &Job) -> Result<Constants, Vec<Problem>> {
-    compute_with(job, &Target::of_job(job.model()), &AtomicBool::new(false))
+    let source = Source::of(job.model(), None);
+    compute_with(
+        job,
+        (&source, &Target::of_job(job.model())),
+        &AtomicBool::new(false),
+    )
 }
 
 /// Nothing can be derived about a simulated target.
@@ -660,16 +684,22 @@ const UNBOUNDED: Constant = Constant {
     provenance: Provenance::Derived,
 };
 
-/// [`compute`] for a target seen through `target`: for a simulated one the
-/// declarations are sampled through the simulator (in one batch each).
-/// After a failed simulator call the result is meaningless; the caller
-/// checks [`Target::failure`] first.
+/// [`compute`] for a source and a target seen through `source` and
+/// `target`: for a simulated one the declarations are sampled through its
+/// simulator (in one batch each). After a failed simulator call the result
+/// is meaningless; the caller checks [`Target::failure`] and
+/// [`Source::failure`] first.
 pub fn compute_with(
     job: &Job,
-    target: &Target,
+    (source, target): (&Source, &Target),
     cancel: &AtomicBool,
 ) -> Result<Constants, Vec<Problem>> {
-    compute_for(job, target, job.model().disturbance.as_ref(), cancel)
+    compute_for(
+        job,
+        (source, target),
+        job.model().disturbance.as_ref(),
+        cancel,
+    )
 }
 
 /// [`compute_with`] for the family `target` holds and the disturbance `w`
@@ -678,7 +708,7 @@ pub fn compute_with(
 /// holds every member's image plus `W`.
 pub fn compute_for(
     job: &Job,
-    target: &Target,
+    (source, target): (&Source, &Target),
     w: Option<&BoxN>,
     cancel: &AtomicBool,
 ) -> Result<Constants, Vec<Problem>> {
@@ -691,29 +721,21 @@ pub fn compute_for(
         Some(t) => t.extended(&x.product(job.target_input())).1,
         None => x.product(job.target_input()),
     };
-    let (l_x, l_u) = dynamics_constants(&model.source, &xu, job.m_source(), cancel);
+    let (l_x, l_u) = source.known().map_or((UNBOUNDED, UNBOUNDED), |f| {
+        dynamics_constants(f, &xu, job.m_source(), cancel)
+    });
     let (l_xh, l_uh) = known.map_or((UNBOUNDED, UNBOUNDED), |t| {
         dynamics_constants(t.extended(&xv).0, &xv, job.m_target(), cancel)
     });
-    let l_dx = known.map_or(UNBOUNDED, |t| {
+    let l_dx = known.zip(source.known()).map_or(UNBOUNDED, |(t, f)| {
         let (dynamics, _) = t.extended(&xv);
         let v_theta = job.target_input().product(&t.theta_box());
-        mismatch_constant(
-            &model.source,
-            dynamics,
-            (x, job.source_input(), &v_theta),
-            cancel,
-        )
+        mismatch_constant(f, dynamics, (x, job.source_input(), &v_theta), cancel)
     });
     let l_k = controller_constant(&model.controller, x, cancel);
     let n = job.n();
     let (m, mh) = (job.m_source(), job.m_target());
-    let eval = |d: &Dynamics, p: &[f64]| {
-        let mut o = vec![0.0; n];
-        d.eval(p, &mut o);
-        o
-    };
-    let source_map = |ps: &[Vec<f64>]| ps.iter().map(|p| eval(&model.source, p)).collect();
+    let source_map = |ps: &[Vec<f64>]| source_at(source, n, ps);
     let target_map = |ps: &[Vec<f64>]| target_at(target, (n, mh), ps);
     let controller_map = |ps: &[Vec<f64>]| {
         ps.iter()
@@ -727,7 +749,7 @@ pub fn compute_for(
     let src_l = job.spec().source.lipschitz.clone().unwrap_or_default();
     let tgt_l = job.spec().target.lipschitz.clone().unwrap_or_default();
     let mut found = Reconciled::default();
-    let errors = MapErrors::of(job, target);
+    let errors = MapErrors::of(job, source, target);
     let declare = |name, path, domain, vary, map, errors| Declaration {
         name,
         path,
@@ -802,11 +824,11 @@ pub fn compute_for(
         &mut found,
     );
 
-    // ‖∂f/∂x − ∂f̂/∂x‖ ≤ L_x + L_x̂: all that is known of a simulated target's
-    // mismatch, and as conditional as L_x̂ itself.
-    let l_dx = match known {
-        Some(_) => l_dx,
-        None => Constant {
+    // ‖∂f/∂x − ∂f̂/∂x‖ ≤ L_x + L_x̂: all that is known of the mismatch when
+    // either system is simulated, and as conditional as their declarations.
+    let l_dx = match (known, source.known()) {
+        (Some(_), Some(_)) => l_dx,
+        _ => Constant {
             value: crate::engine::num::bound::Bound::new(crate::engine::num::interval::sum_up(&[
                 l_x.value.get(),
                 l_xh.value.get(),
@@ -816,10 +838,13 @@ pub fn compute_for(
     };
     let mut h = x.clone();
     let images = [
-        image_hull(&model.source, &xu),
+        match source.known() {
+            Some(f) => image_hull(f, &xu),
+            None => simulated_image(&source_map, &xu, n, l_x.value.get(), l_u.value.get()),
+        },
         match known {
             Some(t) => image_hull(t.extended(&xv).0, &xv),
-            None => simulated_image(target, &xv, n, l_xh.value.get(), l_uh.value.get()),
+            None => simulated_image(&target_map, &xv, n, l_xh.value.get(), l_uh.value.get()),
         }
         .map(|image| plus_disturbance(&image, w)),
     ];

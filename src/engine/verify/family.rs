@@ -322,7 +322,7 @@ fn screened_states(job: &Job, cert: &Certifier, rng: &mut ChaCha8Rng) -> Vec<Sta
         }
         xu[..n].copy_from_slice(&x);
         model.controller.eval(&x, &mut xu[n..]);
-        model.source.eval(&xu, &mut f);
+        model.known_source().eval(&xu, &mut f);
         let next: Vec<Interval> = (0..n)
             .map(|r| Interval::centered(f[r], point.source[r]))
             .collect();

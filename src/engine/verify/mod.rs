@@ -15,6 +15,7 @@ pub mod robustness;
 pub mod shard;
 pub mod source_check;
 mod source_refine;
+mod source_simulated;
 mod spread;
 pub mod target;
 pub mod tightening;

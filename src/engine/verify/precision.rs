@@ -51,12 +51,13 @@ impl PointErrors {
         let n = job.n();
         let k_err = or_unbounded(model.controller.rounding_bound(&x), f64::INFINITY);
         let k_effect = times(consts.l_u.value.get(), k_err);
-        let source: Vec<f64> =
-            or_unbounded(model.source.rounding_bound(&xu), vec![f64::INFINITY; n])
-                .into_iter()
-                .map(|e| sum_up(&[e, k_effect]))
-                .collect();
-        // A simulator's answer is `f̂` by definition: it has no rounding to bound.
+        // A simulator's answer is the system by definition: it has no
+        // rounding to bound (the rounding of `k(x)` still enters through `L_u`).
+        let own = match &model.source {
+            Some(known) => or_unbounded(known.rounding_bound(&xu), vec![f64::INFINITY; n]),
+            None => vec![0.0; n],
+        };
+        let source: Vec<f64> = own.into_iter().map(|e| sum_up(&[e, k_effect])).collect();
         let target = match target {
             Some(known) => or_unbounded(known.rounding_bound(&xv), vec![f64::INFINITY; n]),
             None => vec![0.0; n],

@@ -16,7 +16,7 @@ use crate::engine::nn::mlp::Mlp;
 use crate::engine::verify::certificate::{Robustness, ScalePass};
 use crate::engine::verify::certify::Certifier;
 use crate::engine::verify::constants;
-use crate::engine::verify::target::Target;
+use crate::engine::verify::target::{Source, Target};
 
 /// The largest scale searched above the stated tolerances.
 pub const MAX_SCALE: f64 = 4.0;
@@ -38,7 +38,12 @@ fn pass_at(job: &Job, khat: &Mlp, s: f64, cancel: &AtomicBool) -> ScalePass {
     let Some(family) = family.as_ref() else {
         return failed;
     };
-    let Ok(consts) = constants::compute_for(job, &Target::Known(family), w.as_ref(), cancel) else {
+    let Ok(consts) = constants::compute_for(
+        job,
+        (&Source::of(job.model(), None), &Target::Known(family)),
+        w.as_ref(),
+        cancel,
+    ) else {
         return failed;
     };
     let cert = Certifier::for_family(job, &consts, Target::Known(family), w);

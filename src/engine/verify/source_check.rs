@@ -20,6 +20,8 @@ use crate::engine::num::sets::BoxN;
 use crate::engine::verify::constants::{Constants, sup_bound};
 pub use crate::engine::verify::precision::PointErrors;
 use crate::engine::verify::source_refine::{RefineScratch, Refiner, SOURCE_SPLIT_BUDGET, exceeds};
+use crate::engine::verify::source_simulated::simulated_condition;
+use crate::engine::verify::target::Source;
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct Worst {
@@ -119,7 +121,7 @@ fn describe(what: &str, r: &ConditionReport) -> String {
     )
 }
 
-fn report(
+pub(super) fn report(
     verified: f64,
     eta: f64,
     strict: bool,
@@ -198,7 +200,7 @@ fn exact_condition(model: &Model, job: &Job) -> Option<(f64, String)> {
     if model.condition.region != Region::Sublevel {
         return None;
     }
-    let aff = model.source.affine()?;
+    let aff = model.source.as_ref()?.affine()?;
     for i in 0..gain.nrows() {
         let g: Vec<f64> = (0..job.n()).map(|j| gain[(i, j)]).collect();
         let (a, b) = q.linear_range_on_sublevel(&g, offset[i]);
@@ -301,6 +303,20 @@ pub fn check(
     progress: &(dyn Fn(f64) + Sync),
     cancel: &AtomicBool,
 ) -> SourceReport {
+    check_through(job, k, &Source::of(job.model(), None), progress, cancel)
+}
+
+/// [`check`] with the source seen through `source`: a simulated one is
+/// checked on the grid through its simulator with the declared `L_x`, `L_u`
+/// (`source_simulated`). After a failed call the report is meaningless:
+/// the caller reports [`Source::failure`] instead.
+pub fn check_through(
+    job: &Job,
+    k: &Constants,
+    source: &Source,
+    progress: &(dyn Fn(f64) + Sync),
+    cancel: &AtomicBool,
+) -> SourceReport {
     let model = job.model();
     let eta = job.spec().barrier.eta;
 
@@ -376,7 +392,10 @@ pub fn check(
             None,
         ),
         None => {
-            let (r, ok) = grid_condition(job, k, !next_by_sublevel, progress, cancel);
+            let (r, ok) = match source.known() {
+                Some(_) => grid_condition(job, k, !next_by_sublevel, progress, cancel),
+                None => simulated_condition(job, k, source, !next_by_sublevel, progress, cancel),
+            };
             (r, Some(ok))
         }
     };
@@ -386,11 +405,13 @@ pub fn check(
             "next states satisfy B <= -eta, and the ellipsoid {B <= 0} lies inside X".to_string(),
         )
     } else if let Some(ok) = grid_next_ok {
+        let refined = match source.known() {
+            Some(_) => "or per refined box its mean-value enclosure of f(x, k(x))",
+            None => "or the same per refined box (a simulated source)",
+        };
         (
             ok,
-            "per cell: f(x_c, k(x_c)) ± (L_x + L_u L_k)·h/2 inside X, or per refined box \
-             its mean-value enclosure of f(x, k(x))"
-                .to_string(),
+            format!("per cell: f(x_c, k(x_c)) ± (L_x + L_u L_k)·h/2 inside X, {refined}"),
         )
     } else {
         (
@@ -511,7 +532,7 @@ fn grid_condition(
                 let xu: Vec<&[f64]> = columns.iter().map(|c| c.as_slice()).collect();
                 let mut out: Vec<&mut [f64]> = next.iter_mut().map(|c| c.as_mut_slice()).collect();
                 model
-                    .source
+                    .known_source()
                     .eval_batch(&xu, &mut out, &mut ExprScratch::default());
             }
             let mut fx = vec![0.0; n];

@@ -220,7 +220,7 @@ impl Refiner<'_> {
             .map_err(err)?;
         let xu: Vec<Interval> = x.iter().chain(&s.k_box).copied().collect();
         model
-            .source
+            .known_source()
             .enclose_jacobian(&xu, &mut s.f_box, &mut s.jac_f)
             .map_err(err)?;
         for i in 0..n {
@@ -241,7 +241,7 @@ impl Refiner<'_> {
             .map_err(err)?;
         let xu_c: Vec<Interval> = xc.iter().chain(&k_c).copied().collect();
         let mut f_c = vec![Interval::ZERO; n];
-        model.source.enclose(&xu_c, &mut f_c).map_err(err)?;
+        model.known_source().enclose(&xu_c, &mut f_c).map_err(err)?;
         // Next states: f(c) + J·(x − c), intersected with the direct enclosure.
         let next: Vec<Interval> = (0..n)
             .map(|i| {

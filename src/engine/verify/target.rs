@@ -154,6 +154,67 @@ impl<'a> Target<'a> {
     }
 }
 
+/// How the engine sees the source `f`: its compiled dynamics, or (when the
+/// job's source is a simulator) through that simulator as a [`Target`]
+/// seen only at points — the same reuse of answers and the same kept first
+/// failure. Only the source check asks a simulated source (docs/design.md §6).
+pub enum Source<'a> {
+    Known(&'a crate::engine::model::system::Dynamics),
+    Simulated(Target<'a>),
+}
+
+impl<'a> Source<'a> {
+    /// The job's source: its dynamics, or `sim` (an unconnected simulator,
+    /// whose every answer fails, when there is none).
+    pub fn of(model: &'a crate::engine::model::Model, sim: Option<&'a dyn Simulator>) -> Self {
+        match (&model.source, sim) {
+            (Some(known), _) => Source::Known(known),
+            (None, Some(sim)) => Source::Simulated(Target::simulated(sim)),
+            (None, None) => Source::Simulated(Target::unconnected()),
+        }
+    }
+
+    pub fn known(&self) -> Option<&'a crate::engine::model::system::Dynamics> {
+        match self {
+            Source::Known(d) => Some(d),
+            Source::Simulated(_) => None,
+        }
+    }
+
+    /// The first failed simulator call, if any.
+    pub fn failure(&self) -> Option<&SimulatorError> {
+        match self {
+            Source::Known(_) => None,
+            Source::Simulated(t) => t.failure(),
+        }
+    }
+
+    /// A simulated source's counts (with the states it answered again).
+    pub fn stats(&self) -> Option<SimulatorStats> {
+        match self {
+            Source::Known(_) => None,
+            Source::Simulated(t) => t.stats(),
+        }
+    }
+
+    /// `f` at a batch of points: `x` holds `n` columns, `u` `m`, each
+    /// `batch` long; `out` receives `n` columns (NaN after a failed call).
+    pub fn eval_columns(
+        &self,
+        (x, u): (Columns<'_>, Columns<'_>),
+        out: &mut [&mut [f64]],
+        scratch: &mut crate::engine::expr::Scratch<f64>,
+    ) {
+        match self {
+            Source::Known(d) => {
+                let cols: Vec<&[f64]> = x.iter().chain(u).copied().collect();
+                d.eval_batch(&cols, out, scratch);
+            }
+            Source::Simulated(t) => t.eval_columns((x, u, &[]), out, scratch),
+        }
+    }
+}
+
 impl Simulated<'_> {
     /// The next states of `batch` rows (row-major), those seen before from
     /// [`Seen`], the others in one step of the simulator; `None` (and the

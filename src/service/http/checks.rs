@@ -24,13 +24,13 @@ use crate::engine::verify::certify::Certifier;
 use crate::engine::verify::constants;
 use crate::engine::verify::family as engine_family;
 use crate::engine::verify::source_check::{self, SourceReport};
-use crate::engine::verify::target::Target;
-use crate::engine::{Job, Limits, Problem};
+use crate::engine::verify::target::{Source, Target};
+use crate::engine::{EngineError, Job, Limits, Problem};
 use crate::service::http::error::ServiceError;
 use crate::service::http::jobs::check_simulator_allowed;
 use crate::service::http::json::ApiJson;
 use crate::service::http::state::AppState;
-use crate::service::run::worker::connect_simulator;
+use crate::service::run::worker::{connect_simulator, connect_source_simulator};
 
 /// The answer to a document whose source certificate holds.
 #[derive(Debug, Serialize)]
@@ -122,13 +122,19 @@ fn check(
     let started = Instant::now();
     let job = Job::from_json(document, limits).map_err(unprocessable)?;
     check_simulator_allowed(&job, simulators)?;
-    let simulator = connect_simulator(&job).map_err(|e| ServiceError::Internal(e.to_string()))?;
+    let internal = |e: EngineError| ServiceError::Internal(e.to_string());
+    let simulator = connect_simulator(&job).map_err(internal)?;
+    let source_simulator = connect_source_simulator(&job).map_err(internal)?;
     let target = match &simulator {
         Some(sim) => Target::simulated(sim as &dyn Simulator),
         None => Target::of_job(job.model()),
     };
-    let consts = constants::compute_with(&job, &target, cancel);
-    if let Some(failure) = target.failure() {
+    let source_view = Source::of(
+        job.model(),
+        source_simulator.as_ref().map(|s| s as &dyn Simulator),
+    );
+    let consts = constants::compute_with(&job, (&source_view, &target), cancel);
+    if let Some(failure) = target.failure().or(source_view.failure()) {
         return Err(ServiceError::Unavailable(format!(
             "the job's simulator could not be asked: {failure}"
         )));
@@ -137,9 +143,14 @@ fn check(
     let relevant = Certifier::new(&job, &consts)
         .count_relevant(cancel)
         .ok_or_else(cancelled)?;
-    let source = source_check::check(&job, &consts, &|_| {}, cancel);
+    let source = source_check::check_through(&job, &consts, &source_view, &|_| {}, cancel);
     if cancel.load(Ordering::Relaxed) {
         return Err(cancelled());
+    }
+    if let Some(failure) = source_view.failure() {
+        return Err(ServiceError::Unavailable(format!(
+            "the job's source simulator could not be asked: {failure}"
+        )));
     }
     let problems = source.problems();
     if !problems.is_empty() {

@@ -140,26 +140,33 @@ impl JobView {
     }
 }
 
-/// The service calls only the simulator origins its operator listed.
+/// Every simulator a job names (its source's, its target's) must be at an
+/// origin the service may call.
 pub(crate) fn check_simulator_allowed(job: &Job, allowed: &[String]) -> Result<(), ServiceError> {
-    let Some(sim) = &job.spec().target.dynamics.simulator else {
-        return Ok(());
-    };
-    let origin = sim.origin().unwrap_or_default();
-    if allowed.contains(&origin) {
-        return Ok(());
+    let spec = job.spec();
+    let named = [
+        ("source", &spec.source.dynamics.simulator),
+        ("target", &spec.target.dynamics.simulator),
+    ];
+    for (system, sim) in named {
+        let Some(sim) = sim else { continue };
+        let origin = sim.origin().unwrap_or_default();
+        if allowed.contains(&origin) {
+            continue;
+        }
+        let listed = if allowed.is_empty() {
+            "none are listed".to_string()
+        } else {
+            format!("it lists {}", allowed.join(", "))
+        };
+        return Err(ServiceError::invalid(
+            format!("/{system}/dynamics/simulator/url"),
+            format!(
+                "the simulator origin {origin} is not allowed: this service calls only the origins in the setting CBC_TRANSFER_SIMULATORS, and {listed}"
+            ),
+        ));
     }
-    let listed = if allowed.is_empty() {
-        "none are listed".to_string()
-    } else {
-        format!("it lists {}", allowed.join(", "))
-    };
-    Err(ServiceError::invalid(
-        "/target/dynamics/simulator/url",
-        format!(
-            "the simulator origin {origin} is not allowed: this service calls only the origins in the setting CBC_TRANSFER_SIMULATORS, and {listed}"
-        ),
-    ))
+    Ok(())
 }
 
 /// A submission's `Idempotency-Key` with the hash of its body.
@@ -225,6 +232,11 @@ async fn validate_submission(state: &AppState, document: Value) -> Result<Job, S
         .map_err(|e| ServiceError::Internal(format!("validation task failed: {e}")))?
         .map_err(ServiceError::unprocessable)?;
     check_simulator_allowed(&job, &state.simulators)?;
+    // Refused at once rather than queued to fail (its check is POST /v1/checks).
+    if job.model().source.is_none() {
+        let problem = crate::engine::source_simulator_refused();
+        return Err(ServiceError::invalid(problem.path, problem.message));
+    }
     Ok(job)
 }
 

@@ -44,10 +44,31 @@ impl TransferEngine for CbcEngine {
 
 /// The HTTP client of a job whose target is a simulator.
 pub(crate) fn connect_simulator(job: &Job) -> Result<Option<HttpSimulator>, EngineError> {
-    let Some(spec) = &job.spec().target.dynamics.simulator else {
+    connect(
+        &job.spec().target.dynamics.simulator,
+        job.n(),
+        job.m_target(),
+    )
+}
+
+/// The HTTP client of a job whose source is a simulator.
+pub(crate) fn connect_source_simulator(job: &Job) -> Result<Option<HttpSimulator>, EngineError> {
+    connect(
+        &job.spec().source.dynamics.simulator,
+        job.n(),
+        job.m_source(),
+    )
+}
+
+fn connect(
+    spec: &Option<crate::engine::model::spec::SimulatorSpec>,
+    n: usize,
+    m: usize,
+) -> Result<Option<HttpSimulator>, EngineError> {
+    let Some(spec) = spec else {
         return Ok(None);
     };
-    HttpSimulator::new(spec, job.n(), job.m_target())
+    HttpSimulator::new(spec, n, m)
         .map(Some)
         .map_err(|e| EngineError::Internal(format!("cannot start the simulator client: {e}")))
 }

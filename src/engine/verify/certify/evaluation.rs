@@ -183,7 +183,7 @@ impl Certifier<'_> {
         let x_cols: Vec<&[f64]> = x_rows.collect();
         let v_cols: Vec<&[f64]> = s.khat.chunks_exact(batch).collect();
         let mut f: Vec<&mut [f64]> = s.f.chunks_exact_mut(batch).collect();
-        model.source.eval_batch(&xu, &mut f, &mut s.expr);
+        model.known_source().eval_batch(&xu, &mut f, &mut s.expr);
         // A family's members are enclosed at each centre instead (below).
         let family = self.target.known().filter(|t| t.p() > 0);
         if family.is_none() {
@@ -347,7 +347,7 @@ impl Certifier<'_> {
             w.xv[n + v] = Interval::new(enc.out_lo[k], enc.out_hi[k]);
         }
         ok && model
-            .source
+            .known_source()
             .enclose_jacobian(&w.xu, &mut w.fo, &mut w.jf)
             .is_ok()
             && self
