@@ -1412,7 +1412,7 @@ components:
         Exactly one of `expressions` (one per state, in `x1..xn`, `u1..um` and
         the named `params`; numbers, `pi`, `+ - * / ^`, unary minus,
         parentheses, `sin cos tan exp log sqrt abs tanh atan min max`) or
-        `linear` (`x+ = A x + B u`), or, for the target only, `simulator`: a
+        `linear` (`x+ = A x + B u`), or `simulator`: a
         black box the service POSTs `{"x": [[...]], "u": [[...]]}` to and that
         answers 200 `{"next": [[...]]}`, one row per state in order. Failed
         calls (status, shape, non-finite number, timeout) are retried with
@@ -1420,9 +1420,14 @@ components:
         (and, for a non-finite number, the state and input it answered; a
         bare `NaN` or `Infinity` token, as Python writes one, counts as such).
         The service calls only origins listed in its setting
-        CBC_TRANSFER_SIMULATORS (any other is a 422). A simulated target needs
-        `target.lipschitz.x` and `.u` declared (they are assumptions: the
-        verdict is never plain certified) and the `local` method.
+        CBC_TRANSFER_SIMULATORS (any other is a 422). A simulated system needs
+        its `lipschitz.x` and `.u` declared (they are assumptions, sampled
+        through the simulator and refuted with a witness pair: the verdict is
+        never plain certified); a simulated target needs the `local` method.
+        A simulated source (`source.dynamics.simulator`) is checked by
+        POST /v1/checks, its condition (3) on the source-check grid through
+        the simulator; a job with one is not yet accepted by POST /v1/jobs
+        (422 at /source/dynamics/simulator).
       type: object
       additionalProperties: false
       properties:

@@ -261,3 +261,167 @@ fn a_declared_input_constant_below_the_truth_is_refuted_before_training() {
     assert!(!done.stderr.contains("Training"), "{}", done.stderr);
     assert!(done.certificate.is_none());
 }
+
+/// What `cbc-transfer check` printed and its exit code.
+fn check(doc: &Value, dir: &Path) -> (i32, String, String) {
+    let path = dir.join("job.json");
+    std::fs::write(&path, serde_json::to_string_pretty(doc).unwrap()).unwrap();
+    let done = Command::new(BIN)
+        .args(["check", path.to_str().unwrap()])
+        .output()
+        .expect("run cbc-transfer check");
+    (
+        done.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&done.stdout).into_owned(),
+        String::from_utf8_lossy(&done.stderr).into_owned(),
+    )
+}
+
+/// The source-behind-a-simulator example pointed at `url`.
+fn source_job(url: &str) -> Value {
+    let mut doc = example("pendulum-source-blackbox");
+    doc["source"]["dynamics"]["simulator"]["url"] = json!(url);
+    doc
+}
+
+/// The line of `check`'s output that starts (after its indent) with `what`.
+fn line<'a>(out: &'a str, what: &str) -> &'a str {
+    out.lines()
+        .find(|l| l.trim_start().starts_with(what))
+        .unwrap_or_else(|| panic!("no line {what:?} in\n{out}"))
+}
+
+#[test]
+fn a_source_behind_a_simulator_is_checked_as_its_expression_twin_is() {
+    let sim = python("pendulum_source", &[]);
+    let dir = tempfile::tempdir().unwrap();
+    let doc = source_job(&sim.url);
+    let (code, out, err) = check(&doc, dir.path());
+    // The same job with the source written as expressions.
+    let mut twin = doc.clone();
+    twin["source"]["dynamics"] = json!({
+        "expressions": ["x1 + tau*x2", "x2 + g*tau/l*sin(x1 + u1/(m*l^2))"],
+        "params": {"tau": 0.01, "g": 9.8, "l": 1.0, "m": 1.0}
+    });
+    let (twin_code, twin_out, twin_err) = check(&twin, dir.path());
+    assert_eq!((code, twin_code), (0, 0), "{err}\n{twin_err}");
+    for what in ["(1)", "(2)", "(3)", "next states in X"] {
+        let verdict = |o: &str| line(o, what).split_whitespace().any(|w| w == "pass");
+        assert!(
+            verdict(&out) && verdict(&twin_out),
+            "{what}\n{out}\n{twin_out}"
+        );
+    }
+    // The simulated source's constants are declared assumptions; the twin's derived.
+    assert!(
+        line(&out, "(3)").contains("through the source's simulator"),
+        "{out}"
+    );
+    for constant in ["L_x", "L_u"] {
+        assert!(
+            line(&out, &format!("{constant} ")).contains("(declared)"),
+            "{out}"
+        );
+        assert!(
+            line(&twin_out, &format!("{constant} ")).contains("(derived)"),
+            "{twin_out}"
+        );
+        assert!(
+            out.contains(&format!("ASSUMPTION   {constant} = ")),
+            "{constant} is an assumption:\n{out}"
+        );
+    }
+    assert!(line(&out, "source simulator").contains("states"), "{out}");
+    // A transfer against it is refused clearly, before any training.
+    let done = run(&doc, dir.path());
+    assert_eq!(done.code, 2, "{}", done.stderr);
+    assert!(
+        done.stderr.contains("/source/dynamics/simulator")
+            && done
+                .stderr
+                .contains("cannot be trained against or certified yet"),
+        "{}",
+        done.stderr
+    );
+    assert!(done.certificate.is_none());
+}
+
+#[test]
+fn a_declared_source_constant_below_the_truth_is_refuted_through_its_simulator() {
+    let sim = python("pendulum_source", &[]);
+    let dir = tempfile::tempdir().unwrap();
+    let mut doc = source_job(&sim.url);
+    // The truth is 1.098 (docs/design.md, the pendulum's reference constants).
+    doc["source"]["lipschitz"]["x"] = json!(1.05);
+    let (code, _, err) = check(&doc, dir.path());
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("/source/lipschitz/x") && err.contains("too small: between ["),
+        "{err}"
+    );
+}
+
+#[test]
+fn a_source_simulator_whose_next_states_leave_the_safe_set_fails_its_check_clearly() {
+    // The same pendulum, pushed 0.004 along x1 at every step: next states of
+    // S's edge leave S, which (3) under invariance forbids.
+    let sim = python("pendulum_source", &["--drift", "0.004"]);
+    let dir = tempfile::tempdir().unwrap();
+    let (code, out, err) = check(&source_job(&sim.url), dir.path());
+    assert_eq!(code, 2, "{out}\n{err}");
+    assert!(line(&out, "(3)").contains("FAIL"), "{out}");
+    assert!(
+        err.contains("the source certificate does not hold: (3) the source condition fails (through the source's simulator")
+            && err.contains("cells fail; worst cell lower ["),
+        "{err}"
+    );
+}
+
+/// A simulator (`x⁺ = x`) that holds each request 30 ms and counts how many
+/// it holds at once; its address and the largest count seen.
+fn counting_simulator() -> (String, std::sync::Arc<std::sync::atomic::AtomicUsize>) {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    let (now, most) = (Arc::new(AtomicUsize::new(0)), Arc::new(AtomicUsize::new(0)));
+    let seen = most.clone();
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let url = format!("http://{}/step", listener.local_addr().unwrap());
+    listener.set_nonblocking(true).unwrap();
+    std::thread::spawn(move || {
+        let runtime = tokio::runtime::Runtime::new().unwrap();
+        runtime.block_on(async move {
+            let step = move |axum::Json(body): axum::Json<Value>| {
+                let (now, most) = (now.clone(), most.clone());
+                async move {
+                    let held = now.fetch_add(1, Ordering::SeqCst) + 1;
+                    most.fetch_max(held, Ordering::SeqCst);
+                    tokio::time::sleep(std::time::Duration::from_millis(30)).await;
+                    now.fetch_sub(1, Ordering::SeqCst);
+                    axum::Json(json!({ "next": body["x"] }))
+                }
+            };
+            let app = axum::Router::new().route("/step", axum::routing::post(step));
+            let listener = tokio::net::TcpListener::from_std(listener).unwrap();
+            axum::serve(listener, app).await.unwrap();
+        });
+    });
+    (url, seen)
+}
+
+#[test]
+fn a_simulator_is_sent_as_many_calls_at_once_as_its_concurrency_and_no_more() {
+    let (url, most) = counting_simulator();
+    let spec: SimulatorSpec =
+        serde_json::from_value(json!({ "url": url, "max_batch": 10, "concurrency": 3 })).unwrap();
+    let client = HttpSimulator::new(&spec, 1, 1).unwrap();
+    let x: Vec<f64> = (0..100).map(f64::from).collect();
+    // Four engine threads step at once, 10 calls each.
+    std::thread::scope(|s| {
+        for _ in 0..4 {
+            s.spawn(|| assert_eq!(client.step(&x, &x, 100).unwrap(), x));
+        }
+    });
+    let most = most.load(std::sync::atomic::Ordering::SeqCst);
+    assert_eq!(most, 3, "calls in flight at most: {most}");
+    assert_eq!(client.stats().calls, 40);
+}

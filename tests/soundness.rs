@@ -287,3 +287,89 @@ fn the_margin_of_a_certificate_is_rounded_down() {
         "no η − bound rounded up: the test cannot fail"
     );
 }
+
+/// A source known only through a simulator: `x⁺ = peak − |x − x0| + 0·u`
+/// (1-Lipschitz in `x`; 1.001 declared), with `B = x² − 0.25`. Near `x0` the
+/// next state reaches `∂S` for `peak = 0.5`: `B(f(x)) > −η` for
+/// `|x − x0| < 0.0101`, a window
+/// that no grid centre (h = 0.1) lies in — only the `L·r` term between
+/// centres can see it.
+struct Tent {
+    x0: f64,
+    peak: f64,
+    states: std::sync::atomic::AtomicU64,
+}
+
+impl cbc_transfer::engine::model::simulator::Simulator for Tent {
+    fn step(
+        &self,
+        x: &[f64],
+        _u: &[f64],
+        rows: usize,
+    ) -> Result<Vec<f64>, cbc_transfer::engine::model::simulator::SimulatorError> {
+        self.states
+            .fetch_add(rows as u64, std::sync::atomic::Ordering::Relaxed);
+        Ok(x.iter().map(|v| self.peak - (v - self.x0).abs()).collect())
+    }
+
+    fn stats(&self) -> cbc_transfer::engine::model::simulator::SimulatorStats {
+        cbc_transfer::engine::model::simulator::SimulatorStats {
+            states: self.states.load(std::sync::atomic::Ordering::Relaxed),
+            ..Default::default()
+        }
+    }
+}
+
+fn simulated_source_check(x0: f64, peak: f64) -> engine::verify::source_check::SourceReport {
+    use cbc_transfer::engine::verify::{source_check, target::Source, target::Target};
+    let mut doc = one_dimensional(
+        "0",
+        "0.5*x1 + 0*u1",
+        json!({"linear": {"gain": [[0.0]]}}),
+        json!({"quadratic": {"P": [[1.0]], "r": 0.25}, "eta": 0.01, "condition": "invariance"}),
+    );
+    doc["state_set"] = json!({"lower": [-1.0], "upper": [1.0]});
+    doc["unsafe_set"] = json!({"outside": {"lower": [-0.9], "upper": [0.9]}});
+    doc["source"]["dynamics"] = json!({"simulator": {"url": "http://127.0.0.1:9/step"}});
+    // Its answers are computed in f64: a slope of 1 to within rounding.
+    doc["source"]["lipschitz"] = json!({"x": 1.001, "u": 1.0});
+    doc["source_check"] = json!({"eps": 0.1});
+    let job = parse(&doc);
+    let sim = Tent {
+        x0,
+        peak,
+        states: Default::default(),
+    };
+    let source = Source::of(job.model(), Some(&sim));
+    let target = Target::of_job(job.model());
+    let cancel = AtomicBool::new(false);
+    let consts = constants::compute_with(&job, (&source, &target), &cancel)
+        .unwrap_or_else(|p| panic!("L_x = 1.001 holds: {p:?}"));
+    assert_eq!(consts.assumptions.len(), 2, "L_x and L_u are assumptions");
+    let report = source_check::check_through(&job, &consts, &source, &|_| {}, &cancel);
+    assert!(source.failure().is_none());
+    report
+}
+
+#[test]
+fn a_simulated_source_that_breaks_the_condition_between_grid_centres_fails_its_check() {
+    // x0 = 0.03: the nearest centres (0.05, −0.05) are 0.02 and 0.08 away.
+    let report = simulated_source_check(0.03, 0.5);
+    let c = &report.condition;
+    assert!(!report.passed && !c.passed, "{c:?}");
+    assert!(c.cells_failed >= 1, "{c:?}");
+    let worst = c.worst.as_ref().expect("the failing box");
+    assert!(
+        worst.value > -0.01 && worst.lower[0] <= 0.03 + 0.0101 && worst.upper[0] >= 0.03 - 0.0101,
+        "the worst box is at the violation: {worst:?}"
+    );
+    let message = report.failure().expect("a message");
+    assert!(
+        message.starts_with("(3) the source condition fails (through the source's simulator"),
+        "{message}"
+    );
+    // The same source lowered by 0.1 holds (B(f) ≤ 0.16 − 0.25): it passes,
+    // so the failure above is the violation's, not the method's.
+    let lowered = simulated_source_check(0.03, 0.4);
+    assert!(lowered.passed, "{:?}", lowered.condition);
+}

@@ -5,7 +5,7 @@ The system the source controller and barrier were made for, known here only
 through its answers: x1' = x1 + tau*x2, x2' = x2 + g*tau/l*sin(x1 + u/(m*l^2)).
 Standard library only; see protocol.py for the protocol and the switches.
 
-    python3 examples/simulators/pendulum_source.py --port 9101
+    python3 examples/simulators/pendulum_source.py --port 9105
 """
 
 import math

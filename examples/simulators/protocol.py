@@ -6,7 +6,7 @@ n numbers) and its input `u` (a list of m numbers). `serve` answers
     POST /step  {"x": [[x_1..x_n], ...], "u": [[u_1..u_m], ...]}
     200         {"next": [[...n numbers...], ...]}        (one row per state, in order)
 
-and a malformed request with 422. Three switches make a simulator misbehave
+and a malformed request with 422. Four switches make a simulator misbehave
 on purpose, so that a client's retries and failure handling can be tried
 against a real process:
 
@@ -15,6 +15,8 @@ against a real process:
                        (a p99 of 1 s)
     --nan-above V      answer NaN for the first coordinate of every state whose
                        first coordinate exceeds V
+    --drift D          add D to the first coordinate of every next state (a
+                       system other than the one its controller was made for)
 
 The first line printed is `... at http://HOST:PORT/step` (`--port 0` picks a
 free port).
@@ -37,6 +39,7 @@ def serve(description, step, n, m):
     parser.add_argument("--fail-every", type=int, default=0)
     parser.add_argument("--slow", action="store_true")
     parser.add_argument("--nan-above", type=float, default=None)
+    parser.add_argument("--drift", type=float, default=0.0)
     args = parser.parse_args()
     lock = threading.Lock()
     counter = {"requests": 0}
@@ -77,6 +80,8 @@ def serve(description, step, n, m):
                 nxt = [step(xi, ui) for xi, ui in zip(x, u)]
             except (KeyError, TypeError, ValueError) as e:
                 return self.answer(422, {"error": str(e)})
+            for row in nxt:
+                row[0] += args.drift
             if args.nan_above is not None:
                 for xi, row in zip(x, nxt):
                     if xi[0] > args.nan_above:

@@ -42,9 +42,10 @@ struct StepAnswer {
 }
 
 /// A job's simulator over HTTP: batches of at most `max_batch` states, at
-/// most `concurrency` calls in flight, each with its own timeout. Owns a
-/// small tokio runtime, so [`Simulator::step`] may be called from the
-/// engine's rayon threads (never from inside another runtime).
+/// most `concurrency` calls in flight — in all, however many engine threads
+/// step at once — each with its own timeout. Owns a small tokio runtime, so
+/// [`Simulator::step`] may be called from the engine's rayon threads (never
+/// from inside another runtime).
 pub struct HttpSimulator {
     spec: SimulatorSpec,
     n: usize,
@@ -52,6 +53,8 @@ pub struct HttpSimulator {
     client: reqwest::Client,
     runtime: tokio::runtime::Runtime,
     stats: Mutex<SimulatorStats>,
+    /// One permit per call in flight, shared by every `step`.
+    in_flight: tokio::sync::Semaphore,
     /// Calls made so far, to number them in errors.
     calls: AtomicU64,
 }
@@ -75,6 +78,7 @@ impl HttpSimulator {
             client,
             runtime,
             stats: Mutex::new(SimulatorStats::default()),
+            in_flight: tokio::sync::Semaphore::new(spec.concurrency.max(1)),
             calls: AtomicU64::new(0),
         })
     }
@@ -130,8 +134,11 @@ impl HttpSimulator {
         let mut backoff = FIRST_BACKOFF;
         let mut last = String::new();
         for attempt in 1..=ATTEMPTS {
+            // Held for the attempt only, not through the backoff after it.
+            let permit = self.in_flight.acquire().await.expect("never closed");
             let started = Instant::now();
             let result = self.attempt(x, u, rows).await;
+            drop(permit);
             let waited = started.elapsed().as_secs_f64();
             match result {
                 Ok(next) => {

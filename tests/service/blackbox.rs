@@ -238,5 +238,26 @@ async fn the_service_refuses_unlisted_origins_and_fails_a_job_whose_simulator_di
     assert!(error.contains("simulator call"), "{error}");
     assert!(error.contains(&sim.url), "{error}");
     assert!(ended["controller"].is_null(), "{ended}");
+    // The progress kept what was simulated before the simulator died.
+    let simulated = &ended["progress"]["simulator"];
+    assert!(simulated["states"].as_u64() > Some(0), "{ended}");
+    assert!(simulated["calls"].as_u64() > Some(0), "{ended}");
+
+    // A job whose source is a simulator: its origin is checked as the
+    // target's, and the transfer (not built for it) is refused at once.
+    let mut source_simulated = job(&sim.url, 0.01937);
+    source_simulated["source"]["dynamics"] =
+        json!({"simulator": {"url": "http://127.0.0.1:2/step"}});
+    source_simulated["source"]["lipschitz"] = json!({"x": 1.1, "u": 0.1});
+    let refused = app.post_json("/v1/jobs", &source_simulated).await;
+    let text = assert_problem(refused, 422).await.to_string();
+    assert!(text.contains("/source/dynamics/simulator/url"), "{text}");
+    source_simulated["source"]["dynamics"]["simulator"]["url"] = json!(sim.url);
+    let refused = app.post_json("/v1/jobs", &source_simulated).await;
+    let text = assert_problem(refused, 422).await.to_string();
+    assert!(
+        text.contains("/source/dynamics/simulator") && text.contains("cannot be trained against"),
+        "{text}"
+    );
     app.stop().await;
 }

@@ -102,6 +102,14 @@ fn summary(job: &Value) -> String {
             progress["eta"].as_f64().unwrap_or(0.0)
         );
     }
+    let simulator = &progress["simulator"];
+    if let Some(states) = simulator["states"].as_u64() {
+        line += &format!(
+            "  simulated {states} states ({} reused) in {} calls",
+            simulator["reused"].as_u64().unwrap_or(0),
+            simulator["calls"].as_u64().unwrap_or(0)
+        );
+    }
     if let Some(controller) = job["controller_id"].as_str() {
         line += &format!("  controller {controller}");
     }

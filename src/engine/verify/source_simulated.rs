@@ -49,12 +49,36 @@ struct Bounds {
     check_next: bool,
 }
 
-/// One box to decide: its cell, its centre and radii, its depth.
+/// One box to decide: its cell, the box, its centre and radii (each radius
+/// rounded up to cover the box from the computed centre), its depth.
 struct Pending {
     cell: u64,
+    region: BoxN,
     centre: Vec<f64>,
     radius: Vec<f64>,
     depth: u32,
+}
+
+impl Pending {
+    fn new(cell: u64, region: BoxN, depth: u32) -> Pending {
+        let centre: Vec<f64> = (0..region.dim())
+            .map(|j| 0.5 * region.lo[j] + 0.5 * region.hi[j])
+            .collect();
+        let radius = (0..region.dim())
+            .map(|j| {
+                (region.hi[j] - centre[j])
+                    .max(centre[j] - region.lo[j])
+                    .next_up()
+            })
+            .collect();
+        Pending {
+            cell,
+            region,
+            centre,
+            radius,
+            depth,
+        }
+    }
 }
 
 #[derive(Default)]
@@ -71,16 +95,9 @@ struct Acc {
 impl Acc {
     fn keep_worst(&mut self, value: f64, p: &Pending) {
         if self.worst.as_ref().is_none_or(|w| exceeds(value, w.0)) {
-            self.worst = Some((value, boxed(p)));
+            self.worst = Some((value, p.region.clone()));
         }
     }
-}
-
-fn boxed(p: &Pending) -> BoxN {
-    BoxN::new(
-        p.centre.iter().zip(&p.radius).map(|(c, r)| c - r).collect(),
-        p.centre.iter().zip(&p.radius).map(|(c, r)| c + r).collect(),
-    )
 }
 
 /// Check (3) (and, with `check_next`, that next states stay in `X`) over the
@@ -150,19 +167,10 @@ fn decide_chunk(
     budget: &AtomicU64,
     acc: &mut Acc,
 ) {
-    let mut round = Vec::new();
-    let radius = grid.radius();
-    grid.for_each_center(range, |cell, c| {
-        let p = Pending {
-            cell,
-            centre: c.to_vec(),
-            radius: radius.clone(),
-            depth: 0,
-        };
-        if relevant(job, b, &p) {
-            round.push(p);
-        }
-    });
+    let mut round: Vec<Pending> = range
+        .map(|cell| Pending::new(cell, grid.cell(cell), 0))
+        .filter(|p| relevant(job, b, p))
+        .collect();
     acc.relevant = round.len() as u64;
     let mut failed = Vec::new();
     while !round.is_empty() {
@@ -296,23 +304,20 @@ fn decide(job: &Job, b: &Bounds, p: &Pending, fx: &[f64]) -> Decision {
     }
 }
 
-/// The `2^n` halves of a box, every coordinate halved.
+/// The `2^n` halves of a box, every coordinate cut at its computed centre
+/// (so that the halves cover the box exactly).
 fn halve(p: &Pending) -> impl Iterator<Item = Pending> + '_ {
     let n = p.centre.len();
     (0..1u64 << n).map(move |corner| {
-        let radius: Vec<f64> = p.radius.iter().map(|r| (0.5 * r).next_up()).collect();
-        let centre = (0..n)
-            .map(|j| {
-                let sign = if corner >> j & 1 == 1 { 1.0 } else { -1.0 };
-                p.centre[j] + sign * 0.5 * p.radius[j]
-            })
-            .collect();
-        Pending {
-            cell: p.cell,
-            centre,
-            radius,
-            depth: p.depth + 1,
+        let (mut lo, mut hi) = (p.region.lo.clone(), p.region.hi.clone());
+        for j in 0..n {
+            if corner >> j & 1 == 1 {
+                lo[j] = p.centre[j];
+            } else {
+                hi[j] = p.centre[j];
+            }
         }
+        Pending::new(p.cell, BoxN::new(lo, hi), p.depth + 1)
     })
 }
 
