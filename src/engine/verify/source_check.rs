@@ -121,7 +121,7 @@ fn describe(what: &str, r: &ConditionReport) -> String {
     )
 }
 
-pub(super) fn report(
+fn report(
     verified: f64,
     eta: f64,
     strict: bool,
@@ -394,7 +394,7 @@ pub fn check_through(
         None => {
             let (r, ok) = match source.known() {
                 Some(_) => grid_condition(job, k, !next_by_sublevel, progress, cancel),
-                None => simulated_condition(job, k, source, !next_by_sublevel, progress, cancel),
+                None => simulated_report(job, k, source, !next_by_sublevel, progress, cancel),
             };
             (r, Some(ok))
         }
@@ -617,6 +617,48 @@ fn grid_condition(
         report(verified, eta, false, &how, all.relevant, all.failed, worst),
         all.next_bad == 0,
     )
+}
+
+/// The grid pass for (3) through a simulated source (`source_simulated`),
+/// as a report.
+fn simulated_report(
+    job: &Job,
+    k: &Constants,
+    source: &Source,
+    check_next: bool,
+    progress: &(dyn Fn(f64) + Sync),
+    cancel: &AtomicBool,
+) -> (ConditionReport, bool) {
+    let model = job.model();
+    let sublevel = model.condition.region == Region::Sublevel;
+    let (l_b_rel, b_err) = (k.l_b_hull.value.get(), PointErrors::new(job, k).barrier);
+    let may_meet = |c: &[f64], r: &[f64]| {
+        let mut g = vec![0.0; c.len()];
+        !(sublevel && barrier_lower_near(&model.barrier, &mut g, c, r, l_b_rel, b_err) > 0.0)
+    };
+    let pass = simulated_condition(job, k, (source, &may_meet), check_next, progress, cancel);
+    let (verified, worst) = match pass.worst {
+        Some((v, region)) => (
+            -v,
+            Some(Worst {
+                lower: region.lo,
+                upper: region.hi,
+                value: v,
+            }),
+        ),
+        None => (f64::INFINITY, None),
+    };
+    let eta = job.spec().barrier.eta;
+    let condition = report(
+        verified,
+        eta,
+        false,
+        &pass.method,
+        pass.relevant,
+        pass.failed,
+        worst,
+    );
+    (condition, pass.next_ok)
 }
 
 /// Report progress about every 2^22 cells.

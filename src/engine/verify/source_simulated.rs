@@ -22,7 +22,6 @@ use crate::engine::num::interval::{mul_up, sum_up};
 use crate::engine::num::sets::BoxN;
 use crate::engine::verify::constants::Constants;
 use crate::engine::verify::precision::PointErrors;
-use crate::engine::verify::source_check::{ConditionReport, Worst, barrier_lower_near, report};
 use crate::engine::verify::source_refine::exceeds;
 use crate::engine::verify::target::Source;
 
@@ -36,17 +35,31 @@ const MAX_DEPTH: u32 = 12;
 
 /// What the bound of one box needs: `g`'s slope `L`, what every point value
 /// adds (rounding), how far next states reach per unit of radius.
-struct Bounds {
+struct Bounds<'a> {
     eta: f64,
     nu: f64,
     lipschitz: f64,
     value_err: f64,
     step: f64,
     reach: f64,
-    l_b_rel: f64,
     barrier_err: f64,
     sublevel: bool,
     check_next: bool,
+    may_meet: MayMeet<'a>,
+}
+
+/// Whether a box (centre, radii) may meet the region `R`.
+pub(super) type MayMeet<'a> = &'a (dyn Fn(&[f64], &[f64]) -> bool + Sync);
+
+/// What the pass found, for `source_check` to report: the relevant cells,
+/// those that fail (3), whether next states were shown in `X`, the worst
+/// box and its bound, and how the bound was made.
+pub(super) struct SimulatedPass {
+    pub relevant: u64,
+    pub failed: u64,
+    pub next_ok: bool,
+    pub worst: Option<(f64, BoxN)>,
+    pub method: String,
 }
 
 /// One box to decide: its cell, the box, its centre and radii (each radius
@@ -104,14 +117,15 @@ impl Acc {
 /// grid at `source_check.eps` through the simulated `source`. After a failed
 /// simulator call every answer is NaN, so the check fails; the caller reports
 /// the call (`Source::failure`) instead of the verdict.
+/// `may_meet` tells the boxes that may meet the region `R`.
 pub(super) fn simulated_condition(
     job: &Job,
     k: &Constants,
-    source: &Source,
+    (source, may_meet): (&Source, MayMeet),
     check_next: bool,
     progress: &(dyn Fn(f64) + Sync),
     cancel: &AtomicBool,
-) -> (ConditionReport, bool) {
+) -> SimulatedPass {
     let model = job.model();
     let grid = Grid::new(job.state(), job.source_eps());
     let points = PointErrors::new(job, k);
@@ -123,6 +137,7 @@ pub(super) fn simulated_condition(
     ]);
     let reach = points.source.iter().copied().fold(0.0, f64::max);
     let b = Bounds {
+        sublevel: model.condition.region == Region::Sublevel,
         eta: job.spec().barrier.eta,
         nu,
         lipschitz: sum_up(&[
@@ -136,10 +151,9 @@ pub(super) fn simulated_condition(
         ]),
         step,
         reach,
-        l_b_rel,
         barrier_err: points.barrier,
-        sublevel: model.condition.region == Region::Sublevel,
         check_next,
+        may_meet,
     };
     let budget = AtomicU64::new(SIMULATED_SPLIT_BUDGET);
     let done = AtomicU64::new(0);
@@ -169,7 +183,7 @@ fn decide_chunk(
 ) {
     let mut round: Vec<Pending> = range
         .map(|cell| Pending::new(cell, grid.cell(cell), 0))
-        .filter(|p| relevant(job, b, p))
+        .filter(|p| relevant(b, p))
         .collect();
     acc.relevant = round.len() as u64;
     let mut failed = Vec::new();
@@ -189,7 +203,7 @@ fn decide_chunk(
                             .is_ok();
                     if granted {
                         acc.boxes += halves;
-                        children.extend(halve(&p).filter(|c| relevant(job, b, c)));
+                        children.extend(halve(&p).filter(|c| relevant(b, c)));
                     } else {
                         acc.unsplit += 1;
                         fail(acc, &mut failed, (b, value, next_bad), &p);
@@ -224,18 +238,8 @@ fn fail(
 
 /// Whether a box may meet the region `R` (on `R = S`, a box where `B > 0`
 /// everywhere cannot).
-fn relevant(job: &Job, b: &Bounds, p: &Pending) -> bool {
-    let mut g = vec![0.0; job.n()];
-    let barrier = &job.model().barrier;
-    !(b.sublevel
-        && barrier_lower_near(
-            barrier,
-            &mut g,
-            &p.centre,
-            &p.radius,
-            b.l_b_rel,
-            b.barrier_err,
-        ) > 0.0)
+fn relevant(b: &Bounds, p: &Pending) -> bool {
+    (b.may_meet)(&p.centre, &p.radius)
 }
 
 /// `f(c, k(c))` at every box centre of a round, in one simulator step.
@@ -321,7 +325,7 @@ fn halve(p: &Pending) -> impl Iterator<Item = Pending> + '_ {
     })
 }
 
-fn summarize(accs: Vec<Acc>, b: &Bounds, grid: &Grid) -> (ConditionReport, bool) {
+fn summarize(accs: Vec<Acc>, b: &Bounds, grid: &Grid) -> SimulatedPass {
     let (mut relevant, mut failed, mut next_bad, mut boxes, mut unsplit) = (0, 0, 0, 0, 0);
     let mut worst: Option<(f64, BoxN)> = None;
     for a in accs {
@@ -336,17 +340,6 @@ fn summarize(accs: Vec<Acc>, b: &Bounds, grid: &Grid) -> (ConditionReport, bool)
             worst = Some(w);
         }
     }
-    let (verified, worst) = match worst {
-        Some((v, region)) => (
-            -v,
-            Some(Worst {
-                lower: region.lo,
-                upper: region.hi,
-                value: v,
-            }),
-        ),
-        None => (f64::INFINITY, None),
-    };
     let mut how = format!(
         "through the source's simulator, on the declared L_x, L_u: grid h = {:.3e}, value at the centre + L·r with L = {:.6}",
         2.0 * grid.radius().iter().copied().fold(0.0, f64::max),
@@ -360,8 +353,11 @@ fn summarize(accs: Vec<Acc>, b: &Bounds, grid: &Grid) -> (ConditionReport, bool)
     if unsplit > 0 {
         how += &format!("; {unsplit} boxes did not close at that limit");
     }
-    (
-        report(verified, b.eta, false, &how, relevant, failed, worst),
-        next_bad == 0,
-    )
+    SimulatedPass {
+        relevant,
+        failed,
+        next_ok: next_bad == 0,
+        worst,
+        method: how,
+    }
 }
