@@ -1440,13 +1440,38 @@ components:
       oneOf:
         - required: [boxes]
         - required: [outside]
+    Simulator:
+      description: A black-box system behind HTTP (see TargetDynamics for the protocol).
+      type: object
+      additionalProperties: false
+      required: [url]
+      properties:
+        url:
+          type: string
+          pattern: '^[Hh][Tt][Tt][Pp][Ss]?://([^/?#@:\[\]]+|\[[0-9A-Fa-f:.]+\])(:([0-9]{1,4}|[0-5][0-9]{4}|6[0-4][0-9]{3}|65[0-4][0-9]{2}|655[0-2][0-9]|6553[0-5]))?([/?#].*)?$'
+          description: >-
+            Absolute http:// or https:// url with a host; its origin must be one
+            the server's CBC_TRANSFER_SIMULATORS lists (a setting, so a 422 the
+            schema cannot foresee).
+        max_batch: { type: integer, minimum: 1, maximum: 1048576, default: 4096 }
+        timeout_s: { type: number, exclusiveMinimum: 0, maximum: 3600, default: 30 }
+        concurrency:
+          type: integer
+          minimum: 1
+          maximum: 64
+          default: 4
+          description: Calls in flight at a time for this job.
     SourceDynamics:
       description: |
         Exactly one of `expressions` (one per state, in `x1..xn`, `u1..um` and
         the named `params`; numbers, `pi`, `+ - * / ^`, unary minus,
         parentheses, `sin cos tan exp log sqrt abs tanh atan min max`) or
         `linear` (`x+ = A x + B u`, A n×n, B n×m). The source is the one system
-        its certificate holds for: numbers only, no intervals, no simulator.
+        its certificate holds for: numbers only, no intervals. Or `simulator`
+        (the protocol of TargetDynamics): its `lipschitz.x` and `.u` must then
+        be declared (assumptions, sampled and refutable), POST /v1/checks checks
+        condition (3) on the source-check grid through it, and a job with one is
+        not yet accepted by POST /v1/jobs (422 at /source/dynamics/simulator).
         What the schema cannot say is checked by the validator (a 422 names it):
         each expression parses and uses only the state's and inputs' variables
         and the declared params (a param may not be named like a variable, a
@@ -1455,6 +1480,7 @@ components:
       type: object
       additionalProperties: false
       properties:
+        simulator: { $ref: "#/components/schemas/Simulator" }
         expressions: { type: array, items: { type: string }, minItems: 1 }
         params:
           type: object
@@ -1470,16 +1496,19 @@ components:
             B: { $ref: "#/components/schemas/Matrix" }
       oneOf:
         - required: [expressions]
-          not: { required: [linear] }
+          not: { anyOf: [{ required: [linear] }, { required: [simulator] }] }
         - required: [linear]
-          not: { required: [expressions] }
+          not: { anyOf: [{ required: [expressions] }, { required: [simulator] }] }
+          properties: { params: { maxProperties: 0 } }
+        - required: [simulator]
+          not: { anyOf: [{ required: [expressions] }, { required: [linear] }] }
           properties: { params: { maxProperties: 0 } }
     TargetDynamics:
       description: |
         Exactly one of `expressions` (one per state, in `x1..xn`, `u1..um` and
         the named `params`; numbers, `pi`, `+ - * / ^`, unary minus,
         parentheses, `sin cos tan exp log sqrt abs tanh atan min max`) or
-        `linear` (`x+ = A x + B u`), or, for the target only, `simulator`: a
+        `linear` (`x+ = A x + B u`), or `simulator`: a
         black box the service POSTs `{"x": [[...]], "u": [[...]]}` to and that
         answers 200 `{"next": [[...]]}`, one row per state in order. Failed
         calls (status, shape, non-finite number, timeout) are retried with
@@ -1487,9 +1516,10 @@ components:
         (and, for a non-finite number, the state and input it answered; a
         bare `NaN` or `Infinity` token, as Python writes one, counts as such).
         The service calls only origins listed in its setting
-        CBC_TRANSFER_SIMULATORS (any other is a 422). A simulated target needs
-        `target.lipschitz.x` and `.u` declared (they are assumptions: the
-        verdict is never plain certified) and the `local` method.
+        CBC_TRANSFER_SIMULATORS (any other is a 422). A simulated system needs
+        its `lipschitz.x` and `.u` declared (they are assumptions, sampled
+        through the simulator and refuted with a witness pair: the verdict is
+        never plain certified); a simulated target needs the `local` method.
         What the schema cannot say is checked by the validator as for the source
         (expressions that parse in the declared names, counts and shapes that
         agree with the dimensions, an interval's lower ≤ upper); `params` go
@@ -1497,26 +1527,7 @@ components:
       type: object
       additionalProperties: false
       properties:
-        simulator:
-          type: object
-          additionalProperties: false
-          required: [url]
-          properties:
-            url:
-              type: string
-              pattern: '^[Hh][Tt][Tt][Pp][Ss]?://([^/?#@:\[\]]+|\[[0-9A-Fa-f:.]+\])(:([0-9]{1,4}|[0-5][0-9]{4}|6[0-4][0-9]{3}|65[0-4][0-9]{2}|655[0-2][0-9]|6553[0-5]))?([/?#].*)?$'
-              description: >-
-                Absolute http:// or https:// url with a host; its origin must be one
-                the server's CBC_TRANSFER_SIMULATORS lists (a setting, so a 422 the
-                schema cannot foresee).
-            max_batch: { type: integer, minimum: 1, maximum: 1048576, default: 4096 }
-            timeout_s: { type: number, exclusiveMinimum: 0, maximum: 3600, default: 30 }
-            concurrency:
-              type: integer
-              minimum: 1
-              maximum: 64
-              default: 4
-              description: Calls in flight at a time for this job.
+        simulator: { $ref: "#/components/schemas/Simulator" }
         expressions: { type: array, items: { type: string }, minItems: 1 }
         params:
           type: object

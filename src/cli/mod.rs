@@ -143,15 +143,34 @@ fn load_job(path: &Path) -> Result<Job, ExitCode> {
 /// The job's simulator over HTTP when its target is one (the CLI calls
 /// whatever the job names), or the error printed and exit code 1.
 fn connect(job: &Job) -> Result<Option<HttpSimulator>, ExitCode> {
-    let Some(spec) = &job.spec().target.dynamics.simulator else {
+    connect_to(
+        &job.spec().target.dynamics.simulator,
+        job.n(),
+        job.m_target(),
+    )
+}
+
+/// [`connect`] for the job's source.
+fn connect_source(job: &Job) -> Result<Option<HttpSimulator>, ExitCode> {
+    connect_to(
+        &job.spec().source.dynamics.simulator,
+        job.n(),
+        job.m_source(),
+    )
+}
+
+fn connect_to(
+    spec: &Option<engine::SimulatorSpec>,
+    n: usize,
+    m: usize,
+) -> Result<Option<HttpSimulator>, ExitCode> {
+    let Some(spec) = spec else {
         return Ok(None);
     };
-    HttpSimulator::new(spec, job.n(), job.m_target())
-        .map(Some)
-        .map_err(|e| {
-            eprintln!("error: cannot start the simulator client: {e}");
-            ExitCode::from(INTERNAL)
-        })
+    HttpSimulator::new(spec, n, m).map(Some).map_err(|e| {
+        eprintln!("error: cannot start the simulator client: {e}");
+        ExitCode::from(INTERNAL)
+    })
 }
 
 /// Serve one of a job's systems over the simulator protocol.
@@ -161,7 +180,7 @@ pub fn simulate(args: SimulateArgs) -> ExitCode {
         Err(code) => return code,
     };
     let dynamics = if args.system == "source" {
-        Some(job.model().source.clone())
+        job.model().source.clone()
     } else {
         match &job.model().target {
             Some(family) if family.single().is_none() => {
@@ -238,16 +257,24 @@ pub fn check(args: CheckArgs) -> ExitCode {
         Ok(j) => j,
         Err(code) => return code,
     };
-    let sim = match connect(&job) {
-        Ok(s) => s,
-        Err(code) => return code,
+    let (sim, source_sim) = match (connect(&job), connect_source(&job)) {
+        (Ok(t), Ok(s)) => (t, s),
+        (Err(code), _) | (_, Err(code)) => return code,
     };
     let simulator = sim.as_ref().map(|s| s as &dyn Simulator);
-    let report = match engine::check(&job, simulator, &AtomicBool::new(false)) {
+    let source_simulator = source_sim.as_ref().map(|s| s as &dyn Simulator);
+    let cancel = AtomicBool::new(false);
+    let report = match engine::check(&job, simulator, source_simulator, &cancel) {
         Ok(report) => report,
         Err(e) => return engine_error(e),
     };
     print_check(&report, job.spec().barrier.eta);
+    if job.model().source.is_none() && report.source.passed {
+        println!(
+            "note         the source check rests on the declared L_x, L_u above; {}",
+            engine::source_simulator_refused().message
+        );
+    }
     match report.refusal() {
         Err(EngineError::Impossible(problems)) => {
             for p in problems {
@@ -314,6 +341,12 @@ fn print_check(r: &CheckReport, eta: f64) {
         },
         s.next_states_method
     );
+    if let Some(s) = &r.source_simulator {
+        println!(
+            "source simulator {} calls  {} states ({} reused)  {:.1} s waited",
+            s.calls, s.states, s.reused, s.wait_s
+        );
+    }
     if let Some(f) = &r.family {
         print_family(f);
     }
@@ -598,6 +631,10 @@ pub fn verify(args: VerifyArgs) -> ExitCode {
         Ok(j) => j,
         Err(code) => return code,
     };
+    if job.model().source.is_none() {
+        eprintln!("error: {}", engine::source_simulator_refused());
+        return ExitCode::from(INVALID);
+    }
     let (weights, stored) = match load_controller(&args.controller, &args.certificate) {
         Ok(loaded) => loaded,
         Err(code) => return code,

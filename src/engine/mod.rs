@@ -108,10 +108,13 @@ pub fn transfer(job: &Job, run: &RunControl) -> Result<Outcome, EngineError> {
             simulator: None,
         })
     };
+    if job.model().source.is_none() {
+        return Err(EngineError::Invalid(vec![source_simulator_refused()]));
+    }
     report(Phase::SourceCheck, Some(0.0));
     let kept = run.resume.as_ref().and_then(|c| c.source.as_ref());
     let progress = |f| report(Phase::SourceCheck, Some(f));
-    let before = match prepare(job, run.simulator, run.cancel, kept, &progress) {
+    let before = match prepare(job, run.simulator, None, run.cancel, kept, &progress) {
         Err(EngineError::Cancelled) => return Ok(Outcome::Cancelled),
         prepared => prepared?,
     };
@@ -120,6 +123,7 @@ pub fn transfer(job: &Job, run: &RunControl) -> Result<Outcome, EngineError> {
         target,
         consts,
         source,
+        ..
     } = before;
     let trainer =
         learn::train::Trainer::with_target(job, &consts, &source, target).with_shards(run.shards);
@@ -132,8 +136,8 @@ pub fn transfer(job: &Job, run: &RunControl) -> Result<Outcome, EngineError> {
 }
 
 /// Check a job without training (what `cbc-transfer check` and `POST
-/// /v1/checks` answer): the constants through its target (`simulator`
-/// when it is one), the relevant cells, the source certificate and the
+/// /v1/checks` answer): the constants through its source and target
+/// (`source_simulator`, `simulator` when they are one), the relevant cells, the source certificate and the
 /// family's irreducible mismatch. A source certificate that does not hold
 /// or an impossible transfer is in the report, refused by
 /// [`CheckReport::refusal`]; declared constants that do not hold are
@@ -141,22 +145,23 @@ pub fn transfer(job: &Job, run: &RunControl) -> Result<Outcome, EngineError> {
 pub fn check(
     job: &Job,
     simulator: Option<&dyn Simulator>,
+    source_simulator: Option<&dyn Simulator>,
     cancel: &AtomicBool,
 ) -> Result<CheckReport, EngineError> {
     let started = std::time::Instant::now();
-    let Before { consts, source, .. } = prepare(job, simulator, cancel, None, &|_| {})?;
+    let Before {
+        consts,
+        source,
+        source_simulator,
+        ..
+    } = prepare(job, simulator, source_simulator, cancel, None, &|_| {})?;
     let relevant = verify::certify::Certifier::new(job, &consts)
         .count_relevant(cancel)
         .ok_or(EngineError::Cancelled)?;
     let family = verify::family::report(job, &consts);
-    Ok(CheckReport::new(
-        job,
-        &consts,
-        relevant,
-        source,
-        family,
-        started.elapsed(),
-    ))
+    let mut report = CheckReport::new(job, &consts, relevant, source, family, started.elapsed());
+    report.source_simulator = source_simulator;
+    Ok(report)
 }
 
 impl CheckReport {
@@ -180,7 +185,10 @@ pub fn verify(
     simulator: Option<&dyn Simulator>,
     cancel: &AtomicBool,
 ) -> Result<Certificate, EngineError> {
-    let before = prepare(job, simulator, cancel, None, &|_| {})?;
+    if job.model().source.is_none() {
+        return Err(EngineError::Invalid(vec![source_simulator_refused()]));
+    }
+    let before = prepare(job, simulator, None, cancel, None, &|_| {})?;
     source_holds(&before.source)?;
     let trainer =
         learn::train::Trainer::with_target(job, &before.consts, &before.source, before.target);
@@ -228,6 +236,8 @@ struct Before<'a> {
     target: verify::target::Target<'a>,
     consts: verify::constants::Constants,
     source: verify::source_check::SourceReport,
+    /// What a simulated source was asked for its check.
+    source_simulator: Option<SimulatorStats>,
 }
 
 /// The checks `transfer`, `check` and `verify` share. A source report
@@ -235,6 +245,7 @@ struct Before<'a> {
 fn prepare<'a>(
     job: &'a Job,
     simulator: Option<&'a dyn Simulator>,
+    source_simulator: Option<&'a dyn Simulator>,
     cancel: &AtomicBool,
     kept: Option<&KeptSourceReport>,
     progress: &(dyn Fn(f64) + Sync),
@@ -246,23 +257,27 @@ fn prepare<'a>(
     };
     // Declared constants of a simulated target are sampled through it
     // before anything else: a refuted one ends the job before training.
-    let consts = verify::constants::compute_with(job, &target, cancel);
+    let source_view = verify::target::Source::of(job.model(), source_simulator);
+    let consts = verify::constants::compute_with(job, (&source_view, &target), cancel);
     if cancel.load(Ordering::Relaxed) {
         return Err(EngineError::Cancelled);
     }
     simulator_failure(&target)?;
+    source_simulator_failure(&source_view)?;
     let consts = consts.map_err(EngineError::Invalid)?;
     let source = match kept.and_then(|k| k.reusable()) {
         Some(report) => report.clone(),
-        None => verify::source_check::check(job, &consts, progress, cancel),
+        None => verify::source_check::check_through(job, &consts, &source_view, progress, cancel),
     };
     if cancel.load(Ordering::Relaxed) {
         return Err(EngineError::Cancelled);
     }
+    source_simulator_failure(&source_view)?;
     Ok(Before {
         target,
         consts,
         source,
+        source_simulator: source_view.stats(),
     })
 }
 
@@ -285,9 +300,27 @@ fn possible(refusal: Vec<Problem>) -> Result<(), EngineError> {
     }
 }
 
+/// What a transfer answers a job whose source is a simulator: its source
+/// certificate can be checked, but training and certification against a
+/// source seen only at points are not built yet.
+pub fn source_simulator_refused() -> Problem {
+    Problem {
+        path: "/source/dynamics/simulator".into(),
+        message: "a source behind a simulator is checked (`cbc-transfer check`, POST /v1/checks) but cannot be trained against or certified yet: give the source as `expressions` or `linear` to run the transfer".into(),
+    }
+}
+
 /// The first failed simulator call, as the error that ends the job.
 fn simulator_failure(target: &verify::target::Target) -> Result<(), EngineError> {
     match target.failure() {
+        Some(e) => Err(e.clone().into()),
+        None => Ok(()),
+    }
+}
+
+/// [`simulator_failure`] for a source behind a simulator.
+fn source_simulator_failure(source: &verify::target::Source) -> Result<(), EngineError> {
+    match source.failure() {
         Some(e) => Err(e.clone().into()),
         None => Ok(()),
     }

@@ -11,6 +11,7 @@ use serde_json::Value;
 
 use crate::engine::model::job::{Cost, Job, expression_scratch_bytes, pass_bytes};
 use crate::engine::model::problem::Problem;
+use crate::engine::model::simulator::SimulatorStats;
 use crate::engine::verify::certificate::{Assumption, FamilyReport};
 use crate::engine::verify::constants::Constants;
 use crate::engine::verify::family;
@@ -42,6 +43,10 @@ pub struct CheckReport {
     /// when one may be.
     #[serde(skip)]
     pub impossible: Vec<Problem>,
+    /// What the source's simulator was asked (absent for a source of
+    /// expressions or matrices); the CLI prints it.
+    #[serde(skip)]
+    pub source_simulator: Option<SimulatorStats>,
     pub elapsed_s: f64,
 }
 
@@ -103,6 +108,7 @@ impl CheckReport {
             family,
             memory_bytes: memory_bytes(job, cells),
             impossible,
+            source_simulator: None,
             elapsed_s: elapsed.as_secs_f64(),
         }
     }

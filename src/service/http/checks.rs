@@ -22,7 +22,7 @@ use crate::service::http::error::ServiceError;
 use crate::service::http::jobs::check_simulator_allowed;
 use crate::service::http::json::ApiJson;
 use crate::service::http::state::AppState;
-use crate::service::run::worker::connect_simulator;
+use crate::service::run::worker::{connect_simulator, connect_source_simulator};
 
 /// Sets the flag when dropped: the request's future is dropped when the
 /// client goes away or the request times out, and the check stops with it.
@@ -71,9 +71,12 @@ fn check(
 ) -> Result<CheckReport, ServiceError> {
     let job = Job::from_json(document, limits).map_err(unprocessable)?;
     check_simulator_allowed(&job, simulators)?;
-    let simulator = connect_simulator(&job).map_err(|e| ServiceError::Internal(e.to_string()))?;
+    let internal = |e: EngineError| ServiceError::Internal(e.to_string());
+    let simulator = connect_simulator(&job).map_err(internal)?;
+    let source_simulator = connect_source_simulator(&job).map_err(internal)?;
     let simulator = simulator.as_ref().map(|sim| sim as &dyn Simulator);
-    let report = engine::check(&job, simulator, cancel).map_err(refused)?;
+    let source_simulator = source_simulator.as_ref().map(|sim| sim as &dyn Simulator);
+    let report = engine::check(&job, simulator, source_simulator, cancel).map_err(refused)?;
     report.refusal().map_err(refused)?;
     Ok(report)
 }
