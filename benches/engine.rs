@@ -24,7 +24,7 @@ use cbc_transfer::engine::Barrier;
 use cbc_transfer::engine::Certificate;
 use cbc_transfer::engine::{
     self, Job, Limits, Mlp, Outcome, RunControl,
-    internals::{Certifier, Target, Trainer, constants, robustness, source_check},
+    internals::{Certifier, Source, Target, Trainer, constants, robustness, source_check},
 };
 use rand::{Rng, SeedableRng};
 
@@ -466,12 +466,18 @@ fn robustness_cost() {
         let family = model.target.as_ref().expect("a known family");
         let (t0, c0) = (Instant::now(), cpu_seconds());
         let target = Target::Known(family);
-        let consts = constants::compute_for(&job, &target, model.disturbance.as_ref(), &cancel)
-            .expect("the family's constants");
+        let source = Source::of(model, None);
+        let consts = constants::compute_for(
+            &job,
+            (&source, &target),
+            model.disturbance.as_ref(),
+            &cancel,
+        )
+        .expect("the family's constants");
         let cert = Certifier::for_family(&job, &consts, target, model.disturbance.clone());
         let pass = cert.local_pass(&mlp, true, &cancel, &|_| {});
         let (pass_s, pass_cpu) = (t0.elapsed().as_secs_f64(), cpu_seconds() - c0);
-        let certified = certificate.verdict == engine::verify::certificate::Verdict::Certified;
+        let certified = certificate.verdict == engine::Verdict::Certified;
         let (t1, c1) = (Instant::now(), cpu_seconds());
         let search = robustness::search(&job, &mlp, certified, &cancel);
         let (search_s, search_cpu) = (t1.elapsed().as_secs_f64(), cpu_seconds() - c1);

@@ -297,28 +297,27 @@ struct Tent {
     states: std::sync::atomic::AtomicU64,
 }
 
-impl cbc_transfer::engine::model::simulator::Simulator for Tent {
+impl cbc_transfer::engine::Simulator for Tent {
     fn step(
         &self,
         x: &[f64],
         _u: &[f64],
         rows: usize,
-    ) -> Result<Vec<f64>, cbc_transfer::engine::model::simulator::SimulatorError> {
+    ) -> Result<Vec<f64>, cbc_transfer::engine::SimulatorError> {
         self.states
             .fetch_add(rows as u64, std::sync::atomic::Ordering::Relaxed);
         Ok(x.iter().map(|v| self.peak - (v - self.x0).abs()).collect())
     }
 
-    fn stats(&self) -> cbc_transfer::engine::model::simulator::SimulatorStats {
-        cbc_transfer::engine::model::simulator::SimulatorStats {
+    fn stats(&self) -> cbc_transfer::engine::SimulatorStats {
+        cbc_transfer::engine::SimulatorStats {
             states: self.states.load(std::sync::atomic::Ordering::Relaxed),
             ..Default::default()
         }
     }
 }
 
-fn simulated_source_check(x0: f64, peak: f64) -> engine::verify::source_check::SourceReport {
-    use cbc_transfer::engine::verify::{source_check, target::Source, target::Target};
+fn simulated_source_check(x0: f64, peak: f64) -> engine::SourceReport {
     let mut doc = one_dimensional(
         "0",
         "0.5*x1 + 0*u1",
@@ -337,15 +336,12 @@ fn simulated_source_check(x0: f64, peak: f64) -> engine::verify::source_check::S
         peak,
         states: Default::default(),
     };
-    let source = Source::of(job.model(), Some(&sim));
-    let target = Target::of_job(job.model());
     let cancel = AtomicBool::new(false);
-    let consts = constants::compute_with(&job, (&source, &target), &cancel)
-        .unwrap_or_else(|p| panic!("L_x = 1.001 holds: {p:?}"));
-    assert_eq!(consts.assumptions.len(), 2, "L_x and L_u are assumptions");
-    let report = source_check::check_through(&job, &consts, &source, &|_| {}, &cancel);
-    assert!(source.failure().is_none());
-    report
+    let checked = engine::check(&job, None, Some(&sim), &cancel)
+        .unwrap_or_else(|e| panic!("L_x = 1.001 holds and the simulator answers: {e}"));
+    assert_eq!(checked.assumptions.len(), 2, "L_x and L_u are assumptions");
+    assert!(checked.source_simulator.is_some_and(|s| s.states > 0));
+    checked.source
 }
 
 #[test]

@@ -63,7 +63,7 @@ pub mod internals {
     pub use super::num::grid::Grid;
     pub use super::num::interval::Interval;
     pub use super::verify::certify::Certifier;
-    pub use super::verify::target::Target;
+    pub use super::verify::target::{Source, Target};
     pub use super::verify::{constants, robustness, source_check};
 }
 

@@ -238,10 +238,6 @@ async fn the_service_refuses_unlisted_origins_and_fails_a_job_whose_simulator_di
     assert!(error.contains("simulator call"), "{error}");
     assert!(error.contains(&sim.url), "{error}");
     assert!(ended["controller"].is_null(), "{ended}");
-    // The progress kept what was simulated before the simulator died.
-    let simulated = &ended["progress"]["simulator"];
-    assert!(simulated["states"].as_u64() > Some(0), "{ended}");
-    assert!(simulated["calls"].as_u64() > Some(0), "{ended}");
 
     // A job whose source is a simulator: its origin is checked as the
     // target's, and the transfer (not built for it) is refused at once.

@@ -242,10 +242,11 @@ const CROSS_FIELD: &[&str] = &[
     "names, the state has",
     "is not a state variable",
     "a one-dimensional state has only one coordinate",
-    // A simulated target: the local method only, nothing to scale.
+    // A simulated system: its constants declared; a simulated target: the
+    // local method only, nothing to scale.
     "a simulated target is certified by the local",
     "a simulated target has no parameters to scale",
-    "is required for a simulated target",
+    "is required for a simulated ",
     // One set against another; an interval's ends.
     "meets the unsafe set",
     "must lie inside",

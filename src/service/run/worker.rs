@@ -61,7 +61,7 @@ pub(crate) fn connect_source_simulator(job: &Job) -> Result<Option<HttpSimulator
 }
 
 fn connect(
-    spec: &Option<crate::engine::model::spec::SimulatorSpec>,
+    spec: &Option<crate::engine::SimulatorSpec>,
     n: usize,
     m: usize,
 ) -> Result<Option<HttpSimulator>, EngineError> {
