@@ -319,26 +319,28 @@ pub fn barrier_constant_on_box(b: &Barrier, over: &BoxN, cancel: &AtomicBool) ->
 /// `f̂` at points `[x; v]` (`[x; v; θ]` for a family) through the target
 /// (NaN rows after a failed call); `mh` inputs.
 fn target_at(target: &Target, (n, mh): (usize, usize), points: &[Vec<f64>]) -> Vec<Vec<f64>> {
-    let Some(width) = points.first().map(Vec::len) else {
-        return Vec::new();
-    };
-    let cols: Vec<Vec<f64>> = (0..width)
-        .map(|j| points.iter().map(|p| p[j]).collect())
-        .collect();
-    let col_refs: Vec<&[f64]> = cols.iter().map(Vec::as_slice).collect();
-    let mut out = vec![vec![0.0; points.len()]; n];
-    let mut out_refs: Vec<&mut [f64]> = out.iter_mut().map(Vec::as_mut_slice).collect();
-    let (x, rest) = col_refs.split_at(n);
-    let (v, theta) = rest.split_at(mh);
-    target.eval_columns((x, v, theta), &mut out_refs, &mut Default::default());
-    (0..points.len())
-        .map(|b| out.iter().map(|c| c[b]).collect())
-        .collect()
+    at_points(n, points, |cols, out| {
+        let (x, rest) = cols.split_at(n);
+        let (v, theta) = rest.split_at(mh);
+        target.eval_columns((x, v, theta), out, &mut Default::default());
+    })
 }
 
 /// `f` at points `[x; u]` through the source (NaN rows after a failed call
 /// of a simulated one).
 fn source_at(source: &Source, n: usize, points: &[Vec<f64>]) -> Vec<Vec<f64>> {
+    at_points(n, points, |cols, out| {
+        source.eval_columns(cols.split_at(n), out, &mut Default::default());
+    })
+}
+
+/// A map of `n` outputs evaluated column-wise (`eval`: the points' columns,
+/// the outputs' columns), at points given and answered as rows.
+fn at_points(
+    n: usize,
+    points: &[Vec<f64>],
+    eval: impl FnOnce(&[&[f64]], &mut [&mut [f64]]),
+) -> Vec<Vec<f64>> {
     let Some(width) = points.first().map(Vec::len) else {
         return Vec::new();
     };
@@ -348,7 +350,7 @@ fn source_at(source: &Source, n: usize, points: &[Vec<f64>]) -> Vec<Vec<f64>> {
     let col_refs: Vec<&[f64]> = cols.iter().map(Vec::as_slice).collect();
     let mut out = vec![vec![0.0; points.len()]; n];
     let mut out_refs: Vec<&mut [f64]> = out.iter_mut().map(Vec::as_mut_slice).collect();
-    source.eval_columns(col_refs.split_at(n), &mut out_refs, &mut Default::default());
+    eval(&col_refs, &mut out_refs);
     (0..points.len())
         .map(|b| out.iter().map(|c| c[b]).collect())
         .collect()
