@@ -592,17 +592,7 @@ fn grid_condition(
             all.worst = Some(w);
         }
     }
-    let (verified, worst) = match all.worst {
-        Some(WorstCell { value: v, region }) => (
-            -v,
-            Some(Worst {
-                lower: region.lo,
-                upper: region.hi,
-                value: v,
-            }),
-        ),
-        None => (f64::INFINITY, None),
-    };
+    let (verified, worst) = verified_margin(all.worst.map(|w| (w.value, w.region)));
     let mut how = format!(
         "sound grid: h = {:.3e}, value at the centre + L·h/2 with L = {lipschitz:.6}",
         rmax * 2.0
@@ -617,6 +607,22 @@ fn grid_condition(
         report(verified, eta, false, &how, all.relevant, all.failed, worst),
         all.next_bad == 0,
     )
+}
+
+/// The margin a grid pass verified (its worst cell's value, negated; +∞
+/// when no cell was relevant) and that cell, as the report shows it.
+fn verified_margin(worst: Option<(f64, BoxN)>) -> (f64, Option<Worst>) {
+    match worst {
+        Some((v, region)) => (
+            -v,
+            Some(Worst {
+                lower: region.lo,
+                upper: region.hi,
+                value: v,
+            }),
+        ),
+        None => (f64::INFINITY, None),
+    }
 }
 
 /// The grid pass for (3) through a simulated source (`source_simulated`),
@@ -637,17 +643,7 @@ fn simulated_report(
         !(sublevel && barrier_lower_near(&model.barrier, &mut g, c, r, l_b_rel, b_err) > 0.0)
     };
     let pass = simulated_condition(job, k, (source, &may_meet), check_next, progress, cancel);
-    let (verified, worst) = match pass.worst {
-        Some((v, region)) => (
-            -v,
-            Some(Worst {
-                lower: region.lo,
-                upper: region.hi,
-                value: v,
-            }),
-        ),
-        None => (f64::INFINITY, None),
-    };
+    let (verified, worst) = verified_margin(pass.worst);
     let eta = job.spec().barrier.eta;
     let condition = report(
         verified,
